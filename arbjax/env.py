@@ -1,0 +1,363 @@
+"""BaxterReach: the planar reach-and-grasp scene of the paper's Sec. IV-A, as a Brax-style env.
+
+The Baxter arm (MJCF in `arbjax/assets`, an `mjx.Model`) moves its gripper on a plane above a
+50 cm x 50 cm table; three goal objects stand on the far edge, a vertical cylinder obstacle
+near the middle, and the gripper starts behind the obstacle. The action is the gripper's planar
+velocity; a damped-least-squares step turns it into joint velocities that keep the gripper's
+height and its straight-down orientation, leaving its yaw free. Collisions are detected, not
+simulated: every arm capsule against the obstacle, the gripper against the workspace boundary.
+
+`R_env` (Sec. IV-A): -10 per step in collision with the obstacle, -2 per step outside the
+boundary, +10 on reaching the true goal. Reaching any goal terminates the episode
+(`info["terminated"]`); the time limit truncates it (`info["truncated"]`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from arbjax import geometry, kinematics
+
+# Baxter's "untucked" right-arm posture (s0, s1, e0, e1, w0, w1, w2), which holds the gripper
+# pointing down over the table; the IK of `reset` starts here and the controller's
+# null-space term pulls back toward the configuration `reset` found.
+UNTUCKED_QPOS = (0.08, -1.0, 1.19, 1.94, -0.67, 1.03, 0.5)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Scene, control and reward settings. Lengths in metres, times in seconds.
+
+    All fields are static (they shape the compiled program); `validate` checks them.
+    """
+
+    num_goals: int = 3
+    episode_length: int = 80  # control steps before truncation
+    dt: float = 0.1  # control period
+    max_speed: float = 0.15  # top planar speed of the gripper (m/s); actions are clipped to it
+    plane_height: float = -0.30  # height of the tool point in the base frame
+    table_height: float = -0.40  # table top
+    workspace_center: tuple[float, float] = (0.45, -0.35)
+    workspace_size: float = 0.50  # side of the square workspace
+    # Goals: x drawn in goal_x_range, y at equally spaced slots over goal_y_span, jittered.
+    goal_x_range: tuple[float, float] = (0.63, 0.67)
+    goal_y_span: tuple[float, float] = (-0.53, -0.17)
+    goal_y_jitter: float = 0.02
+    goal_radius: float = 0.025
+    goal_tolerance: float = 0.03  # the gripper reaches a goal within this planar distance
+    obstacle_x_range: tuple[float, float] = (0.43, 0.48)
+    obstacle_y_range: tuple[float, float] = (-0.39, -0.31)
+    obstacle_radius_range: tuple[float, float] = (0.035, 0.045)
+    obstacle_height: float = 0.50  # the cylinder stands on the table up to this height
+    start_x_range: tuple[float, float] = (0.22, 0.27)
+    start_y_range: tuple[float, float] = (-0.40, -0.30)
+    reward_collision: float = -10.0
+    reward_boundary: float = -2.0
+    reward_goal: float = 10.0
+    ik_iterations: int = 40
+    dls_damping: float = 0.05
+    height_gain: float = 5.0
+    orientation_gain: float = 5.0
+    posture_gain: float = 0.5
+    max_joint_speed: float = 2.0
+
+    def replace(self, **kwargs: Any) -> EnvConfig:
+        return dataclasses.replace(self, **kwargs)
+
+    def validate(self) -> EnvConfig:
+        """Raises ValueError naming the first bad value; returns self."""
+        _positive(self, "num_goals", "episode_length", "dt", "max_speed", "workspace_size",
+                  "goal_radius", "goal_tolerance", "obstacle_height", "ik_iterations",
+                  "dls_damping", "max_joint_speed")
+        for name in ("height_gain", "orientation_gain", "posture_gain", "goal_y_jitter"):
+            if not math.isfinite(getattr(self, name)) or getattr(self, name) < 0:
+                raise ValueError(f"EnvConfig.{name}={getattr(self, name)!r} must be finite and >= 0")
+        for name in ("goal_x_range", "goal_y_span", "obstacle_x_range", "obstacle_y_range",
+                     "obstacle_radius_range", "start_x_range", "start_y_range"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ValueError(f"EnvConfig.{name}={getattr(self, name)!r} must be a finite (low, high) pair")
+        if self.obstacle_radius_range[0] <= 0:
+            raise ValueError(f"EnvConfig.obstacle_radius_range={self.obstacle_radius_range!r} must be > 0")
+        if self.dt * self.max_speed > 2 * self.goal_tolerance:
+            raise ValueError(
+                f"EnvConfig.max_speed={self.max_speed!r} moves {self.dt * self.max_speed:.3f} m a "
+                f"step, more than twice goal_tolerance={self.goal_tolerance!r}: goals could be skipped")
+        if self.plane_height <= self.table_height:
+            raise ValueError(f"EnvConfig.plane_height={self.plane_height!r} must be above table_height")
+        lo, hi = self.workspace_bounds()
+        for name in ("goal_x_range", "obstacle_x_range", "start_x_range"):
+            r = getattr(self, name)
+            if r[0] < lo[0] or r[1] > hi[0]:
+                raise ValueError(f"EnvConfig.{name}={r!r} leaves the workspace x range {(lo[0], hi[0])}")
+        for name in ("goal_y_span", "obstacle_y_range", "start_y_range"):
+            r = getattr(self, name)
+            if r[0] < lo[1] or r[1] > hi[1]:
+                raise ValueError(f"EnvConfig.{name}={r!r} leaves the workspace y range {(lo[1], hi[1])}")
+        _check_reachable(self)
+        return self
+
+    def workspace_bounds(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        h = self.workspace_size / 2
+        cx, cy = self.workspace_center
+        return (cx - h, cy - h), (cx + h, cy + h)
+
+    def gains(self) -> kinematics.DLSGains:
+        return kinematics.DLSGains(
+            damping=self.dls_damping,
+            height_gain=self.height_gain,
+            orientation_gain=self.orientation_gain,
+            posture_gain=self.posture_gain,
+            max_joint_speed=self.max_joint_speed,
+        )
+
+
+def default_config() -> EnvConfig:
+    """The scene of the paper: three goals, one obstacle, 50 cm x 50 cm workspace."""
+    return EnvConfig()
+
+
+def _positive(cfg: EnvConfig, *names: str) -> None:
+    for name in names:
+        v = getattr(cfg, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"EnvConfig.{name}={v!r} must be a finite number > 0")
+
+
+@functools.lru_cache(maxsize=64)
+def _check_reachable(cfg: EnvConfig) -> None:
+    """IK to a 5x5 grid over the workspace square: every point reachable, pointing down."""
+    (x0, y0), (x1, y1) = cfg.workspace_bounds()
+    xy = np.stack(np.meshgrid(np.linspace(x0, x1, 5), np.linspace(y0, y1, 5)), -1).reshape(-1, 2)
+    params = kinematics.ArmParams.from_model()
+    _, residual = _grid_ik(params, jnp.asarray(xy, jnp.float32), cfg.plane_height, cfg.ik_iterations)
+    err = np.abs(np.asarray(residual)).max(-1)
+    if not np.all(err < 2e-3):
+        bad = xy[np.argmax(err)]
+        raise ValueError(
+            f"EnvConfig.workspace_center={cfg.workspace_center!r}, workspace_size={cfg.workspace_size!r}, "
+            f"plane_height={cfg.plane_height!r}: the arm cannot reach ({bad[0]:.3f}, {bad[1]:.3f}) "
+            f"pointing down (IK error {err.max():.3g})")
+
+
+@functools.partial(jax.jit, static_argnums=(3,))
+def _grid_ik(params, xy, plane_height, iterations):
+    seed = jnp.asarray(UNTUCKED_QPOS, jnp.float32)
+    return jax.vmap(lambda p: kinematics.solve_ik(
+        params, p, plane_height, seed, kinematics.DLSGains(), iterations))(xy)
+
+
+@struct.dataclass
+class Observation:
+    """What later stages observe, as named fields. Positions are planar (x, y) in metres."""
+
+    gripper_pos: jax.Array  # (2,) tool point
+    gripper_vel: jax.Array  # (2,) its velocity over the last step (m/s)
+    rot: jax.Array  # (2,) [cos phi, sin phi], gripper yaw
+    obstacle_pos: jax.Array  # (2,)
+    obstacle_radius: jax.Array  # ()
+    goal_pos: jax.Array  # (G, 2)
+    goal_dist: jax.Array  # (G,) gripper to each goal
+    obstacle_dist: jax.Array  # () gripper to the obstacle's surface
+    arm_clearance: jax.Array  # () smallest gap between any arm capsule and the obstacle
+
+    def vector(self) -> jax.Array:
+        """All fields flattened, in declaration order: (11 + 3 G,)."""
+        return jnp.concatenate([jnp.ravel(x) for x in jax.tree_util.tree_leaves(self)])
+
+
+@struct.dataclass
+class Scene:
+    """One draw of `reset`'s placements."""
+
+    goal_pos: jax.Array  # (G, 2)
+    obstacle_pos: jax.Array  # (2,)
+    obstacle_radius: jax.Array  # ()
+    start_pos: jax.Array  # (2,) where the gripper starts
+
+
+@struct.dataclass
+class State:
+    """Environment state (Brax / MuJoCo Playground convention)."""
+
+    data: mjx.Data  # qpos, qvel and the kinematic fields (xpos, xmat, site_xpos) of the arm
+    obs: Observation
+    reward: jax.Array  # () R_env of the last step
+    done: jax.Array  # () float32, terminated or truncated
+    metrics: dict[str, jax.Array]  # per-step reward terms and events
+    info: dict[str, Any]  # scene, true goal, step count, terminated, truncated, home posture
+
+
+class BaxterReach:
+    """The planar reach environment. `reset` and `step` are pure and jit/vmap-able.
+
+    Non-finite actions: each non-finite component is replaced by 0 (the gripper holds still
+    along it) and `metrics["nonfinite_action"]` is 1 for that step; the state never holds NaN.
+    """
+
+    def __init__(self, config: EnvConfig | None = None, model: mjx.Model | None = None):
+        self.config = (default_config() if config is None else config).validate()
+        self.mjx_model = kinematics.load_mjx_model() if model is None else model
+        self.arm = kinematics.ArmParams.from_model(self.mjx_model)
+        self._data0 = mjx.make_data(self.mjx_model)
+        cmodel = kinematics.load_model()
+        self._chain_body_ids = np.array(
+            [cmodel.body(n).id for n in kinematics.CHAIN_BODIES])
+        if not np.array_equal(self._chain_body_ids, np.arange(1, cmodel.nbody)):
+            raise ValueError("the model must hold the world and the arm chain only")
+
+    @property
+    def observation_size(self) -> int:
+        return 11 + 3 * self.config.num_goals
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    # ---------------------------------------------------------------- scene and reset
+    def sample_scene(self, key: jax.Array) -> Scene:
+        """Draws goal, obstacle and start placements from the configured ranges."""
+        c = self.config
+        g = c.num_goals
+        k_gx, k_gy, k_ox, k_oy, k_or, k_sx, k_sy = jax.random.split(key, 7)
+        slots = jnp.linspace(c.goal_y_span[0], c.goal_y_span[1], g) if g > 1 else jnp.full(
+            (1,), 0.5 * (c.goal_y_span[0] + c.goal_y_span[1]))
+        jitter = jax.random.uniform(k_gy, (g,), minval=-c.goal_y_jitter, maxval=c.goal_y_jitter)
+        goal_y = jnp.clip(slots + jitter, c.goal_y_span[0], c.goal_y_span[1])
+        goal_x = jax.random.uniform(k_gx, (g,), minval=c.goal_x_range[0], maxval=c.goal_x_range[1])
+        u = functools.partial(jax.random.uniform, shape=())
+        return Scene(
+            goal_pos=jnp.stack([goal_x, goal_y], -1),
+            obstacle_pos=jnp.stack([u(k_ox, minval=c.obstacle_x_range[0], maxval=c.obstacle_x_range[1]),
+                                    u(k_oy, minval=c.obstacle_y_range[0], maxval=c.obstacle_y_range[1])]),
+            obstacle_radius=u(k_or, minval=c.obstacle_radius_range[0], maxval=c.obstacle_radius_range[1]),
+            start_pos=jnp.stack([u(k_sx, minval=c.start_x_range[0], maxval=c.start_x_range[1]),
+                                 u(k_sy, minval=c.start_y_range[0], maxval=c.start_y_range[1])]),
+        )
+
+    def reset(self, key: jax.Array) -> State:
+        """Samples a scene and a true goal, and solves IK for the start configuration."""
+        key_scene, key_goal = jax.random.split(key)
+        scene = self.sample_scene(key_scene)
+        true_goal = jax.random.randint(key_goal, (), 0, self.config.num_goals)
+        return self.reset_to(scene, true_goal)
+
+    def reset_to(self, scene: Scene, true_goal: jax.Array) -> State:
+        """Starts an episode in a given scene with a given true goal."""
+        c = self.config
+        seed = jnp.asarray(UNTUCKED_QPOS, jnp.float32)
+        qpos, _ = kinematics.solve_ik(
+            self.arm, scene.start_pos, jnp.float32(c.plane_height), seed, c.gains(), c.ik_iterations)
+        kin = kinematics.forward_kinematics(self.arm, qpos)
+        zero = jnp.zeros((), jnp.float32)
+        obs = self._observe(kin, jnp.zeros(2, jnp.float32), scene)
+        metrics = self._events(kin, obs, scene, jnp.asarray(true_goal))
+        metrics = {k: zero for k in metrics}
+        info = {
+            "scene": scene,
+            "true_goal": jnp.asarray(true_goal, jnp.int32),
+            "step": jnp.zeros((), jnp.int32),
+            "terminated": zero,
+            "truncated": zero,
+            "home_qpos": qpos,
+        }
+        return State(
+            data=self._sync_data(self._data0, qpos, jnp.zeros(7, jnp.float32), kin),
+            obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
+
+    # ---------------------------------------------------------------- step
+    def step(self, state: State, action: jax.Array) -> State:
+        """Moves the gripper with planar velocity `action` (m/s) for one control period."""
+        c = self.config
+        action = jnp.asarray(action, jnp.float32)
+        finite = jnp.isfinite(action)
+        action = jnp.where(finite, action, 0.0)
+        speed = jnp.sqrt(jnp.sum(action * action) + 1e-12)
+        action = action * jnp.minimum(1.0, c.max_speed / speed)
+
+        qpos = state.data.qpos
+        kin = kinematics.forward_kinematics(self.arm, qpos)
+        dq = kinematics.dls_joint_velocity(
+            self.arm, kin, qpos, action, jnp.float32(c.plane_height), state.info["home_qpos"], c.gains())
+        qpos_next = kinematics.integrate(self.arm, qpos, dq, c.dt)
+        kin_next = kinematics.forward_kinematics(self.arm, qpos_next)
+        scene = state.info["scene"]
+        vel = (kin_next.tool_pos[:2] - kin.tool_pos[:2]) / c.dt
+        obs = self._observe(kin_next, vel, scene)
+        metrics = self._events(kin_next, obs, scene, state.info["true_goal"])
+        metrics["nonfinite_action"] = 1.0 - jnp.all(finite).astype(jnp.float32)
+        reward = metrics["reward_collision"] + metrics["reward_boundary"] + metrics["reward_goal"]
+        step = state.info["step"] + 1
+        terminated = metrics["any_goal_reached"]
+        truncated = (1.0 - terminated) * (step >= c.episode_length).astype(jnp.float32)
+        info = {**state.info, "step": step, "terminated": terminated, "truncated": truncated}
+        return state.replace(
+            data=self._sync_data(state.data, qpos_next, dq, kin_next),
+            obs=obs, reward=reward, done=jnp.maximum(terminated, truncated), metrics=metrics, info=info)
+
+    # ---------------------------------------------------------------- pieces
+    def _observe(self, kin: kinematics.Kinematics, vel: jax.Array, scene: Scene) -> Observation:
+        pos = kin.tool_pos[:2]
+        yaw = kin.tool_rot[:2, 0]
+        rot = yaw / jnp.sqrt(jnp.sum(yaw * yaw) + 1e-12)
+        goal_dist = jnp.sqrt(jnp.sum((scene.goal_pos - pos) ** 2, -1) + 1e-12)
+        centre = jnp.sqrt(jnp.sum((scene.obstacle_pos - pos) ** 2) + 1e-12)
+        return Observation(
+            gripper_pos=pos, gripper_vel=vel, rot=rot, obstacle_pos=scene.obstacle_pos,
+            obstacle_radius=scene.obstacle_radius, goal_pos=scene.goal_pos, goal_dist=goal_dist,
+            obstacle_dist=centre - scene.obstacle_radius,
+            arm_clearance=jnp.min(self.capsule_clearance(kin, scene)))
+
+    def capsule_clearance(self, kin: kinematics.Kinematics, scene: Scene) -> jax.Array:
+        """(C,) gap between each arm capsule and the obstacle; < 0 is a collision.
+
+        The obstacle is the vertical segment from the table to `obstacle_height` above it,
+        swept by its radius (a capsule, so its top edge is rounded; the arm works well below
+        the top).
+        """
+        c = self.config
+        base = jnp.concatenate([scene.obstacle_pos, jnp.array([c.table_height], jnp.float32)])
+        top = base + jnp.array([0.0, 0.0, c.obstacle_height], jnp.float32)
+        dist = geometry.segment_segment_distance(kin.capsule_a, kin.capsule_b, base, top)
+        return dist - self.arm.capsule_radius - scene.obstacle_radius
+
+    def _events(self, kin, obs: Observation, scene: Scene, true_goal: jax.Array) -> dict[str, jax.Array]:
+        c = self.config
+        (x0, y0), (x1, y1) = c.workspace_bounds()
+        p = obs.gripper_pos
+        collision = (obs.arm_clearance < 0).astype(jnp.float32)
+        outside = ((p[0] < x0) | (p[0] > x1) | (p[1] < y0) | (p[1] > y1)).astype(jnp.float32)
+        reached = (obs.goal_dist < c.goal_tolerance).astype(jnp.float32)
+        goal_reached = reached[true_goal]
+        return {
+            "collision": collision,
+            "boundary": outside,
+            "goal_reached": goal_reached,
+            "any_goal_reached": jnp.max(reached),
+            "reward_collision": c.reward_collision * collision,
+            "reward_boundary": c.reward_boundary * outside,
+            "reward_goal": c.reward_goal * goal_reached,
+            "nonfinite_action": jnp.zeros((), jnp.float32),
+        }
+
+    def _sync_data(self, data: mjx.Data, qpos, qvel, kin: kinematics.Kinematics) -> mjx.Data:
+        """Writes the chain's kinematics into the MJX data (world body first, then the chain)."""
+        xpos = jnp.concatenate([jnp.zeros((1, 3), jnp.float32), kin.body_pos])
+        xmat = jnp.concatenate([jnp.eye(3, dtype=jnp.float32)[None], kin.body_rot])
+        return data.replace(
+            qpos=qpos, qvel=qvel, xpos=xpos, xmat=xmat,
+            site_xpos=kin.tool_pos[None], site_xmat=kin.tool_rot[None])
+
+
+def make(config: EnvConfig | None = None) -> BaxterReach:
+    """Builds the environment (validating its config)."""
+    return BaxterReach(config)

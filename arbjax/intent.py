@@ -1,0 +1,254 @@
+"""Goal prediction from the gripper's path (Dragan & Srinivasa), as a recursive Bayes filter.
+
+The paper scores each goal by its posterior given the path so far (Section IV-C, following
+Dragan and Srinivasa, "A policy-blending formalism for shared control", 2013), with the sum of
+squared velocities as the cost:
+
+    P(g | xi_{S->U})  ∝  exp(-beta * [C(xi_{S->U}) + V_g(U)]) / exp(-beta * V_g(S)) * P(g)
+
+where S is the start, U the current position, C the cost of the path travelled and V_g the
+optimal cost-to-go from a point to goal g under the same cost.
+
+Discretisation. A path is the sequence of gripper positions x_0 .. x_T one environment step
+`dt` apart, and its cost is the sum of squared velocities, scaled into metres by the top speed
+v = `max_speed` (l = v * dt is the length of one step at top speed):
+
+    C(xi) = sum_t ||v_t||^2 dt / v = sum_t ||x_{t+1} - x_t||^2 / l.
+
+Without a time limit this cost has no minimum (moving ever slower is ever cheaper), so the
+cost-to-go is taken over the fastest arrivals, the paths that reach g in the fewest steps the
+top speed allows, K = d / l with d = ||x - g|| (relaxed to a real number). For K steps the sum of
+squares is least when the steps are equal and on the straight line, K * (d / K)^2 / l, so
+
+    V_g(x) = d^2 / (K l) = ||x - g||,
+
+the Euclidean distance. A top-speed step straight at g then costs exactly what it saves in
+V_g and any other top-speed step costs more (the triangle inequality), so for a path at top
+speed C + V_g(U) - V_g(S) >= 0 is its detour in metres against going straight to g. (Slower
+steps cost less than their length; that shifts every goal's score alike.)
+
+Temperature. `beta` (1/m) is the evidence in nats against a goal per metre of detour. The
+default 250 / m (one nat per 4 mm) was set on the scene's geometry: three goals 15-20 cm apart
+along the far edge of the 50 cm table, a start 30-40 cm from them, 1.5 cm steps. Moving 10 cm
+straight at any one goal from 35 cm away gives it at least 0.83 (12.5 cm from 40 cm: 0.85),
+while the most telling single step, a sideways 1.5 cm, gives at most 0.86 from 35 cm away
+(0.90 from 30 cm). Goals seen at a narrow angle from far away are the hard case: going
+straight at the middle goal gains on a side goal only the difference in path lengths.
+Probabilities are then clipped to [eps, 1 - eps] and renormalised so no score is exactly 0
+or 1.
+
+Recursion. C is a sum over steps and the V_g terms telescope, so the posterior after step t is
+the posterior after step t - 1 times the one-step likelihood exp(-beta * [c_t + V_g(x_{t+1}) -
+V_g(x_t)]), renormalised. The step cost c_t is the same for every goal and cancels in the
+renormalisation, so `update` leaves it out; `batch_posterior` evaluates the formula above as
+written, with C, and the tests hold the two equal.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+def _check(name: str, value, ok, expected: str) -> None:
+    """Raise ValueError if `value` is concrete and not `ok`.
+
+    Tracers, and the None and placeholder leaves JAX builds pytrees with (vmap's in_axes,
+    unflattening), pass unchecked.
+    """
+    if value is None:
+        return
+    try:
+        concrete = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return
+    if not np.all(ok(concrete)):
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
+
+
+@struct.dataclass
+class IntentConfig:
+    """Configuration of the goal predictor. Every field is a traced pytree leaf.
+
+    Attributes:
+        beta: temperature, nats of evidence per metre of detour (1/m), >= 0. Zero ignores the
+            motion and keeps the prior.
+        eps: probabilities are clipped to [eps, 1 - eps] and renormalised; in (0, 0.5).
+        max_speed: top gripper speed v (m/s), > 0; with `dt` sets the step length l = v * dt
+            that scales the path cost C. C cancels in the posterior, so these two change
+            `trajectory_cost` but not the scores.
+        dt: environment step (s), > 0.
+    """
+
+    beta: float = 250.0
+    eps: float = 1e-3
+    max_speed: float = 0.15
+    dt: float = 0.1
+
+    def __post_init__(self):
+        _check("beta", self.beta, lambda x: x >= 0, ">= 0")
+        _check("eps", self.eps, lambda x: (x > 0) & (x < 0.5), "in (0, 0.5)")
+        _check("max_speed", self.max_speed, lambda x: x > 0, "> 0")
+        _check("dt", self.dt, lambda x: x > 0, "> 0")
+
+
+def default_config() -> IntentConfig:
+    """The default predictor configuration (see the module docstring for the choice of beta)."""
+    return IntentConfig()
+
+
+@struct.dataclass
+class IntentState:
+    """The predictor's recursive state for one episode.
+
+    Attributes:
+        log_posterior: log P(g | xi_{S->U}) before clipping, normalised. (G,) float32
+        pos: the last position seen, U. (2,) float32
+        goals: the goal positions. (G, 2) float32
+    """
+
+    log_posterior: jax.Array  # (G,) float32
+    pos: jax.Array  # (2,) float32
+    goals: jax.Array  # (G, 2) float32
+
+
+def _safe_norm(x: jax.Array) -> jax.Array:
+    """Euclidean norm over the last axis, with a zero (not NaN) gradient at the origin."""
+    sq = jnp.sum(jnp.square(x), axis=-1)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def cost_to_go(pos: jax.typing.ArrayLike, goals: jax.typing.ArrayLike) -> jax.Array:
+    """Optimal cost-to-go V_g(x) = ||x - g|| (m) from `pos` to each goal.
+
+    Args:
+        pos: gripper position x, (2,).
+        goals: goal positions, (G, 2).
+
+    Returns:
+        (G,) distances; finite with finite gradients also where x coincides with a goal.
+    """
+    return _safe_norm(jnp.asarray(goals) - jnp.asarray(pos))
+
+
+def trajectory_cost(trajectory: jax.typing.ArrayLike, config: IntentConfig) -> jax.Array:
+    """Sum-of-squared-velocities cost of a path, in metres.
+
+    C(xi) = sum_t ||x_{t+1} - x_t||^2 / l with l = max_speed * dt, which equals
+    sum_t ||v_t||^2 dt / max_speed; a straight path at top speed costs its length.
+
+    Args:
+        trajectory: positions x_0 .. x_T, (T + 1, 2).
+        config: predictor configuration.
+
+    Returns:
+        Scalar cost C(xi) >= 0 (zero for T = 0).
+    """
+    steps = jnp.diff(jnp.asarray(trajectory), axis=0)
+    return jnp.sum(jnp.square(steps)) / (config.max_speed * config.dt)
+
+
+def _clipped_probs(log_p: jax.Array, eps: jax.typing.ArrayLike) -> jax.Array:
+    p = jnp.clip(jax.nn.softmax(log_p), eps, 1.0 - eps)
+    return p / jnp.sum(p)
+
+
+def _log_prior(prior: jax.typing.ArrayLike | None, num_goals: int) -> jax.Array:
+    if prior is None:
+        return jnp.full((num_goals,), -jnp.log(num_goals), dtype=jnp.float32)
+    log_p = jnp.log(jnp.asarray(prior, dtype=jnp.float32))
+    return log_p - jax.nn.logsumexp(log_p)
+
+
+def init(
+    goals: jax.typing.ArrayLike,
+    start_pos: jax.typing.ArrayLike,
+    config: IntentConfig,
+    prior: jax.typing.ArrayLike | None = None,
+) -> IntentState:
+    """Start the filter at S = `start_pos` with the prior P(g).
+
+    Args:
+        goals: goal positions, (G, 2).
+        start_pos: start position S, (2,).
+        config: predictor configuration (unused; kept so the (init, update) pair share it).
+        prior: P(g), (G,), non-negative, normalised here; uniform 1/G when None.
+
+    Returns:
+        The state whose scores are the (clipped) prior.
+    """
+    del config
+    goals = jnp.asarray(goals, dtype=jnp.float32)
+    return IntentState(
+        log_posterior=_log_prior(prior, goals.shape[0]),
+        pos=jnp.asarray(start_pos, dtype=jnp.float32),
+        goals=goals,
+    )
+
+
+def update(state: IntentState, new_pos: jax.typing.ArrayLike, config: IntentConfig) -> IntentState:
+    """One Bayes step from the last position x_t to `new_pos` x_{t+1}.
+
+    log P_{t+1}(g) = log P_t(g) - beta * [V_g(x_{t+1}) - V_g(x_t)] - log Z,
+
+    with Z the normaliser; the step cost c_t is the same for every goal and cancels in Z.
+
+    Args:
+        state: the filter state after x_t.
+        new_pos: the new position x_{t+1}, (2,).
+        config: predictor configuration.
+
+    Returns:
+        The state after x_{t+1}.
+    """
+    new_pos = jnp.asarray(new_pos, dtype=state.pos.dtype)
+    delta_v = cost_to_go(new_pos, state.goals) - cost_to_go(state.pos, state.goals)
+    log_p = state.log_posterior - config.beta * delta_v
+    return state.replace(log_posterior=log_p - jax.nn.logsumexp(log_p), pos=new_pos)
+
+
+def scores(state: IntentState, config: IntentConfig) -> jax.Array:
+    """Goal scores b_g: the posterior clipped to [eps, 1 - eps] and renormalised.
+
+    Args:
+        state: filter state.
+        config: predictor configuration.
+
+    Returns:
+        (G,) probabilities summing to 1, none exactly 0 or 1.
+    """
+    return _clipped_probs(state.log_posterior, config.eps)
+
+
+def batch_posterior(
+    trajectory: jax.typing.ArrayLike,
+    goals: jax.typing.ArrayLike,
+    config: IntentConfig,
+    prior: jax.typing.ArrayLike | None = None,
+) -> jax.Array:
+    """The posterior from a whole path, evaluated directly (the reference for `update`).
+
+    P(g | xi_{S->U}) ∝ exp(-beta * [C(xi_{S->U}) + V_g(U) - V_g(S)]) * P(g), with S = x_0,
+    U = x_T, then clipped to [eps, 1 - eps] and renormalised as in `scores`.
+
+    Args:
+        trajectory: positions x_0 .. x_T, (T + 1, 2).
+        goals: goal positions, (G, 2).
+        config: predictor configuration.
+        prior: P(g), (G,); uniform when None.
+
+    Returns:
+        (G,) probabilities, equal to `scores` after `init` at x_0 and `update` with x_1 .. x_T.
+    """
+    trajectory = jnp.asarray(trajectory, dtype=jnp.float32)
+    goals = jnp.asarray(goals, dtype=jnp.float32)
+    detour = (
+        trajectory_cost(trajectory, config)
+        + cost_to_go(trajectory[-1], goals)
+        - cost_to_go(trajectory[0], goals)
+    )
+    log_p = _log_prior(prior, goals.shape[0]) - config.beta * detour
+    return _clipped_probs(log_p, config.eps)

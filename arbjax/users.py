@@ -1,0 +1,275 @@
+"""Simulated teleoperators (Section IV-E), plus two failure modes from other shared-autonomy work.
+
+A user maps the observation and its true goal to a planar gripper velocity (m/s), clipped in
+norm to `max_speed`. The paper's three users:
+
+- ``noisy``: the robot's sub-policy for the true goal plus Gaussian noise each step. The noise
+  size is relative to the top speed: `noise` = 0.5 or 1.0 (Table 1) means a per-axis standard
+  deviation of 0.5 or 1.0 times `max_speed` before clipping.
+- ``straight``: straight at the true goal at `speed_scale * max_speed`, ignoring the obstacle.
+- ``biased``: the sub-policy for a misperceived goal, the true goal shifted by an offset drawn
+  at `init`, uniform in a disc of radius `bias` (m), and kept for the whole episode; no
+  per-step noise.
+
+Beyond the paper:
+
+- ``laggy``: with probability `lag_prob` repeats its previous action (a stale command), else
+  acts as the noisy user. Before its first action the previous action is zero, so a lag on
+  the first step is a late start.
+- ``noop``: the noisy user, but a two-state Markov chain switches it off (zero action) with
+  probability `p_stop` per responding step and back on with probability `p_resume` per
+  stopped step, so it stops for stretches of mean length 1 / p_resume and a fraction
+  p_stop / (p_stop + p_resume) of the steps in the long run. Episodes start responding.
+
+Setting `noise = 0` gives laggy and noop users on top of the clean sub-policy.
+
+Every mode shares one `UserState` pytree, so `make_user_switch` can pick the mode by a traced
+index and one compiled program can evaluate many modes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+MODES = ("noisy", "straight", "biased", "laggy", "noop")
+
+SubPolicy = Callable[[Any, jax.Array], jax.Array]
+"""`subpolicy(obs, goal_pos) -> action`: the robot's goal-conditioned policy, (2,) m/s."""
+
+
+def _check(name: str, value, ok, expected: str) -> None:
+    """Raise ValueError if `value` is concrete and not `ok`.
+
+    Tracers, and the None and placeholder leaves JAX builds pytrees with (vmap's in_axes,
+    unflattening), pass unchecked.
+    """
+    if value is None:
+        return
+    try:
+        concrete = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return
+    if not np.all(ok(concrete)):
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
+
+
+def _probability(x):
+    return (x >= 0) & (x <= 1)
+
+
+@struct.dataclass
+class UserConfig:
+    """Configuration of a simulated user.
+
+    `mode` is static (it picks the code); the numeric fields are traced leaves, so a sweep over
+    them can be a `vmap`.
+
+    Attributes:
+        mode: one of "noisy", "straight", "biased", "laggy", "noop".
+        max_speed: top speed (m/s), > 0; every action is clipped to this norm.
+        noise: noisy/laggy/noop users: per-axis noise std as a multiple of `max_speed`, >= 0.
+        speed_scale: straight user: speed as a multiple of `max_speed`, >= 0.
+        bias: biased user: radius (m) of the disc the goal offset is drawn from, >= 0.
+        lag_prob: laggy user: probability of repeating the previous action, in [0, 1].
+        p_stop: noop user: probability per responding step of stopping, in [0, 1].
+        p_resume: noop user: probability per stopped step of resuming, in [0, 1].
+    """
+
+    mode: str = struct.field(pytree_node=False, default="noisy")
+    max_speed: float = 0.15
+    noise: float = 0.5
+    speed_scale: float = 1.0
+    bias: float = 0.05
+    lag_prob: float = 0.3
+    p_stop: float = 0.05
+    p_resume: float = 0.2
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        _check("max_speed", self.max_speed, lambda x: x > 0, "> 0")
+        _check("noise", self.noise, lambda x: x >= 0, ">= 0")
+        _check("speed_scale", self.speed_scale, lambda x: x >= 0, ">= 0")
+        _check("bias", self.bias, lambda x: x >= 0, ">= 0")
+        _check("lag_prob", self.lag_prob, _probability, "in [0, 1]")
+        _check("p_stop", self.p_stop, _probability, "in [0, 1]")
+        _check("p_resume", self.p_resume, _probability, "in [0, 1]")
+
+
+def default_config() -> UserConfig:
+    """The default user: noisy, noise 0.5 (Table 1), top speed 0.15 m/s."""
+    return UserConfig()
+
+
+@struct.dataclass
+class UserState:
+    """Per-episode user memory, the same pytree for every mode.
+
+    Attributes:
+        offset: biased user's goal offset (m), zero for the other modes. (2,) float32
+        prev_action: the last action returned, zero before the first. (2,) float32
+        stopped: noop user's switch, True while it is not responding. () bool
+    """
+
+    offset: jax.Array  # (2,) float32
+    prev_action: jax.Array  # (2,) float32
+    stopped: jax.Array  # () bool
+
+
+class User(NamedTuple):
+    """A simulated user as an (init, act) pair of pure functions.
+
+    Attributes:
+        init: `init(key, obs, true_goal) -> UserState`.
+        act: `act(key, obs, true_goal, user_state) -> (action, UserState)`, action (2,) m/s.
+    """
+
+    init: Callable[[jax.Array, Any, jax.typing.ArrayLike], UserState]
+    act: Callable[[jax.Array, Any, jax.typing.ArrayLike, UserState], tuple[jax.Array, UserState]]
+
+
+def clip_norm(action: jax.typing.ArrayLike, max_norm: jax.typing.ArrayLike) -> jax.Array:
+    """Scale `action` down to norm `max_norm` if it is longer: a * min(1, max_norm / ||a||).
+
+    Args:
+        action: (..., 2) velocities.
+        max_norm: the largest norm allowed.
+
+    Returns:
+        The clipped action; zero stays zero, with finite gradients.
+    """
+    action = jnp.asarray(action)
+    sq = jnp.sum(jnp.square(action), axis=-1, keepdims=True)
+    over = sq > jnp.square(max_norm)
+    scale = jnp.where(over, max_norm * jax.lax.rsqrt(jnp.where(over, sq, 1.0)), 1.0)
+    return action * scale
+
+
+def _unit(x: jax.Array) -> jax.Array:
+    """x / ||x||, and zero for x = 0 (no NaN value or gradient)."""
+    sq = jnp.sum(jnp.square(x), axis=-1, keepdims=True)
+    positive = sq > 0
+    return jnp.where(positive, x * jax.lax.rsqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def _true_goal_pos(obs, true_goal: jax.typing.ArrayLike) -> jax.Array:
+    return jnp.asarray(obs.goal_pos)[true_goal]
+
+
+def _noisy_action(key: jax.Array, obs, goal_pos: jax.Array, config: UserConfig, subpolicy):
+    """Sub-policy at `goal_pos` plus N(0, (noise * max_speed)^2 I) noise, before clipping."""
+    mean = subpolicy(obs, goal_pos)
+    noise = jax.random.normal(key, mean.shape, mean.dtype)
+    return mean + config.noise * config.max_speed * noise
+
+
+def _disc_sample(key: jax.Array, radius: jax.typing.ArrayLike, dtype) -> jax.Array:
+    """Uniform in the disc of `radius`: r = radius * sqrt(u1), angle = 2 pi u2."""
+    u = jax.random.uniform(key, (2,), dtype)
+    r = radius * jnp.sqrt(u[0])
+    angle = 2.0 * jnp.pi * u[1]
+    return r * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+
+
+def make_user(config: UserConfig, subpolicy: SubPolicy) -> User:
+    """Build the simulated user of `config.mode`.
+
+    Args:
+        config: user configuration; `mode` picks the behaviour (module docstring).
+        subpolicy: `subpolicy(obs, goal_pos) -> action (2,)`, the robot's goal-conditioned
+            policy evaluated for a goal position, used by the noisy, biased, laggy and noop
+            users. `obs` needs `gripper_pos` (2,) and `goal_pos` (G, 2).
+
+    Returns:
+        A `User`. Its functions are pure and can be jitted and vmapped; `true_goal` is an int
+        index into `obs.goal_pos` and may be traced.
+    """
+    mode = config.mode
+
+    def init(key: jax.Array, obs, true_goal: jax.typing.ArrayLike) -> UserState:
+        del true_goal  # the biased user's offset is drawn independently of the goal
+        dtype = jnp.asarray(obs.gripper_pos).dtype
+        if mode == "biased":
+            offset = _disc_sample(key, config.bias, dtype)
+        else:
+            offset = jnp.zeros((2,), dtype)
+        return UserState(
+            offset=offset,
+            prev_action=jnp.zeros((2,), dtype),
+            stopped=jnp.zeros((), bool),
+        )
+
+    def act(
+        key: jax.Array, obs, true_goal: jax.typing.ArrayLike, state: UserState
+    ) -> tuple[jax.Array, UserState]:
+        goal_pos = _true_goal_pos(obs, true_goal)
+        dtype = state.prev_action.dtype
+        stopped = state.stopped
+
+        def clip(action):
+            return clip_norm(action, config.max_speed).astype(dtype)
+
+        if mode == "noisy":
+            action = clip(_noisy_action(key, obs, goal_pos, config, subpolicy))
+        elif mode == "straight":
+            direction = goal_pos - jnp.asarray(obs.gripper_pos)
+            action = clip(config.speed_scale * config.max_speed * _unit(direction))
+        elif mode == "biased":
+            action = clip(subpolicy(obs, goal_pos + state.offset))
+        elif mode == "laggy":
+            key_noise, key_lag = jax.random.split(key)
+            fresh = clip(_noisy_action(key_noise, obs, goal_pos, config, subpolicy))
+            repeat = jax.random.uniform(key_lag) < config.lag_prob
+            # The stored action is already clipped; clipping it again could move it by
+            # an ulp, and a repeat should be the very same command.
+            action = jnp.where(repeat, state.prev_action, fresh)
+        elif mode == "noop":
+            key_noise, key_switch = jax.random.split(key)
+            u = jax.random.uniform(key_switch)
+            stopped = jnp.where(state.stopped, u >= config.p_resume, u < config.p_stop)
+            fresh = clip(_noisy_action(key_noise, obs, goal_pos, config, subpolicy))
+            action = jnp.where(stopped, jnp.zeros_like(fresh), fresh)
+        else:  # unreachable: UserConfig validates the mode
+            raise ValueError(f"unknown mode {mode!r}")
+        return action, state.replace(prev_action=action, stopped=stopped)
+
+    return User(init=init, act=act)
+
+
+def make_user_switch(
+    configs: Sequence[UserConfig], subpolicy: SubPolicy
+) -> Callable[[jax.typing.ArrayLike], User]:
+    """Users of several modes behind one traced index, through `lax.switch`.
+
+    `make_user_switch(configs, subpolicy)(index)` behaves as `make_user(configs[index],
+    subpolicy)` (index clamped to [0, len(configs) - 1]) but `index` may be traced, so one
+    compiled program, vmapped over indices, evaluates every mode. Under vmap `lax.switch`
+    runs every branch and selects, so each step evaluates the sub-policy once per config.
+
+    Args:
+        configs: one `UserConfig` per branch (modes may repeat with other numbers).
+        subpolicy: as for `make_user`.
+
+    Returns:
+        A function from an int index to a `User`.
+    """
+    users = [make_user(c, subpolicy) for c in configs]
+    inits = [u.init for u in users]
+    acts = [u.act for u in users]
+
+    def select(index: jax.typing.ArrayLike) -> User:
+        def init(key, obs, true_goal):
+            return jax.lax.switch(index, inits, key, obs, true_goal)
+
+        def act(key, obs, true_goal, state):
+            return jax.lax.switch(index, acts, key, obs, true_goal, state)
+
+        return User(init=init, act=act)
+
+    return select

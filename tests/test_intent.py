@@ -1,0 +1,217 @@
+"""Tests of arbjax.intent: golden values, recursion against the batch formula, scene probes."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from arbjax import intent
+
+STEP = 0.015  # one 0.1 s step at the top speed 0.15 m/s
+
+
+def scene_goals(spacing: float) -> jax.Array:
+    """Three goals `spacing` apart along the far edge of the 50 cm table."""
+    return jnp.array([[0.25 - spacing, 0.45], [0.25, 0.45], [0.25 + spacing, 0.45]])
+
+
+START = jnp.array([0.25, 0.10])  # behind the obstacle, 35 cm from the middle goal
+
+
+@jax.jit
+def run_filter(trajectory, goals, config, prior=None):
+    """Scores after each of x_0 .. x_T, by `init` then `update` in a scan."""
+    state = intent.init(goals, trajectory[0], config, prior)
+
+    def step(state, pos):
+        state = intent.update(state, pos, config)
+        return state, intent.scores(state, config)
+
+    _, later = jax.lax.scan(step, state, trajectory[1:])
+    return jnp.concatenate([intent.scores(state, config)[None], later])
+
+
+def straight_path(start, goal, num_steps, step=STEP):
+    direction = (goal - start) / jnp.linalg.norm(goal - start)
+    return start + step * jnp.arange(num_steps + 1)[:, None] * direction
+
+
+def test_golden_two_goals():
+    # S = (0, 0), goals g1 = (0, 1), g2 = (1, 0); the path goes up to U = (0, 0.5) in two
+    # steps of 0.25. V_1(S) = V_2(S) = 1, V_1(U) = 0.5, V_2(U) = sqrt(1.25) = 1.118034.
+    # With l = max_speed * dt = 0.5 * 0.5 = 0.25, C = 2 * 0.25^2 / 0.25 = 0.5: a straight
+    # top-speed path costs its length. C is common to both goals, so with beta = 2
+    # logit_1 - logit_2 = 2 * (1.118034 - 0.5) = 1.236068 and
+    # P(g1) = 1 / (1 + exp(-1.236068)) = 0.774879.
+    config = intent.IntentConfig(beta=2.0, eps=1e-6, max_speed=0.5, dt=0.5)
+    goals = jnp.array([[0.0, 1.0], [1.0, 0.0]])
+    path = jnp.array([[0.0, 0.0], [0.0, 0.25], [0.0, 0.5]])
+    np.testing.assert_allclose(intent.trajectory_cost(path, config), 0.5, rtol=1e-6)
+    np.testing.assert_allclose(intent.cost_to_go(path[-1], goals), [0.5, 1.118034], rtol=1e-6)
+    expected = [0.774879, 0.225121]
+    np.testing.assert_allclose(intent.batch_posterior(path, goals, config), expected, atol=1e-6)
+    np.testing.assert_allclose(run_filter(path, goals, config)[-1], expected, atol=1e-6)
+
+
+def test_recursive_matches_batch_on_random_walks():
+    config = intent.default_config()
+    num_paths, num_steps = 16, 60
+    key_goals, key_start, key_steps, key_prior = jax.random.split(jax.random.key(0), 4)
+    goals = jax.random.uniform(key_goals, (num_paths, 3, 2), maxval=0.5)
+    starts = jax.random.uniform(key_start, (num_paths, 2), maxval=0.5)
+    steps = 0.01 * jax.random.normal(key_steps, (num_paths, num_steps, 2))
+    paths = jnp.concatenate([starts[:, None], starts[:, None] + jnp.cumsum(steps, axis=1)], axis=1)
+    priors = jax.random.uniform(key_prior, (num_paths, 3), minval=0.05)
+    priors = priors / jnp.sum(priors, axis=1, keepdims=True)
+
+    recursive = jax.vmap(run_filter, in_axes=(0, 0, None, 0))(paths, goals, config, priors)
+    chex.assert_shape(recursive, (num_paths, num_steps + 1, 3))
+    for t in (0, 1, 7, 30, num_steps):
+        batch = jax.jit(jax.vmap(intent.batch_posterior, in_axes=(0, 0, None, 0)))(
+            paths[:, : t + 1], goals, config, priors
+        )
+        chex.assert_trees_all_close(recursive[:, t], batch, atol=2e-5)
+    # The walks must actually move the posterior for the comparison to mean anything.
+    assert float(jnp.max(jnp.abs(recursive[:, -1] - priors))) > 0.3
+
+
+def test_uniform_prior_at_start_and_given_prior_is_used():
+    config = intent.default_config()
+    goals = scene_goals(0.18)
+    np.testing.assert_allclose(
+        intent.scores(intent.init(goals, START, config), config), [1 / 3] * 3, atol=1e-7
+    )
+    state = intent.init(goals, START, config, prior=jnp.array([2.0, 1.0, 1.0]))
+    np.testing.assert_allclose(intent.scores(state, config), [0.5, 0.25, 0.25], atol=1e-6)
+
+
+@pytest.mark.parametrize("spacing", [0.15, 0.2])
+@pytest.mark.parametrize("goal", [0, 1, 2])
+def test_posterior_concentrates_when_heading_straight_at_a_goal(spacing, goal):
+    config = intent.default_config()
+    goals = scene_goals(spacing)
+    num_steps = int(jnp.floor(jnp.linalg.norm(goals[goal] - START) / STEP))
+    probs = run_filter(straight_path(START, goals[goal], num_steps), goals, config)
+    belief = probs[:, goal]
+    # Rising until it meets the clip at 1 - eps.
+    assert bool(jnp.all(jnp.diff(belief) >= 0)), belief
+    # 7 steps = 10.5 cm: already convinced, but not saturated after the first step.
+    assert float(belief[7]) > 0.8, belief[7]
+    assert float(belief[1]) < 0.6, belief[1]
+    assert float(belief[-1]) > 0.99
+    assert bool(jnp.all(jnp.argmax(probs[1:], axis=1) == goal))
+
+
+def test_no_single_step_saturates():
+    config = intent.default_config()
+    goals = scene_goals(0.15)
+    angles = jnp.linspace(0.0, 2 * jnp.pi, 72, endpoint=False)
+    ends = START + STEP * jnp.stack([jnp.cos(angles), jnp.sin(angles)], axis=1)
+    state = intent.init(goals, START, config)
+    probs = jax.vmap(lambda p: intent.scores(intent.update(state, p, config), config))(ends)
+    # Worst case is a sideways step, which gains 1.5 cm * sin(23 deg) = 5.9 mm towards one
+    # side goal and loses as much to the other.
+    assert float(jnp.max(probs)) < 0.9
+
+
+def test_coincident_start_and_goal_and_zero_motion_are_finite():
+    config = intent.default_config()
+    goals = scene_goals(0.18)
+    state = intent.init(goals, goals[1], config)
+    for _ in range(3):
+        state = intent.update(state, goals[1], config)
+    probs = intent.scores(state, config)
+    chex.assert_tree_all_finite(state)
+    np.testing.assert_allclose(probs, [1 / 3] * 3, atol=1e-6)
+    path = jnp.stack([goals[1]] * 4)
+    np.testing.assert_allclose(intent.batch_posterior(path, goals, config), probs, atol=1e-6)
+
+    def belief_after_step(pos):
+        return intent.scores(intent.update(intent.init(goals, goals[1], config), pos, config), config)
+
+    chex.assert_tree_all_finite(jax.jacobian(belief_after_step)(goals[1]))
+    chex.assert_tree_all_finite(jax.grad(lambda p: intent.batch_posterior(p, goals, config)[1])(path))
+
+
+def test_scores_never_reach_zero_or_one():
+    config = intent.IntentConfig(beta=1e4, eps=1e-3)
+    goals = scene_goals(0.18)
+    path = straight_path(START, goals[0], 20)
+    probs = run_filter(path, goals, config)
+    assert float(jnp.min(probs)) > 0.0
+    assert float(jnp.max(probs)) < 1.0
+    # The unclipped posterior is (1, 0, 0) to float32; clipped it is (0.999, 0.001, 0.001),
+    # which sums to 1.001 and renormalises to (0.998002, 0.000999, 0.000999).
+    np.testing.assert_allclose(probs[-1], [0.998002, 0.000999, 0.000999], atol=1e-6)
+    np.testing.assert_allclose(jnp.sum(probs, axis=1), 1.0, atol=1e-6)
+
+
+def test_beta_zero_keeps_the_prior():
+    config = intent.IntentConfig(beta=0.0)
+    goals = scene_goals(0.18)
+    probs = run_filter(straight_path(START, goals[0], 10), goals, config)
+    np.testing.assert_allclose(probs, jnp.full((11, 3), 1 / 3), atol=1e-6)
+
+
+def test_vmap_over_episodes_and_over_beta():
+    config = intent.default_config()
+    batch = 8
+    key_start, key_pos = jax.random.split(jax.random.key(1))
+    goals = jnp.broadcast_to(scene_goals(0.18), (batch, 3, 2))
+    starts = jax.random.uniform(key_start, (batch, 2), maxval=0.5)
+    new_pos = starts + 0.015 * jax.random.normal(key_pos, (batch, 2))
+
+    states = jax.jit(jax.vmap(intent.init, in_axes=(0, 0, None)))(goals, starts, config)
+    states = jax.jit(jax.vmap(intent.update, in_axes=(0, 0, None)))(states, new_pos, config)
+    probs = jax.jit(jax.vmap(intent.scores, in_axes=(0, None)))(states, config)
+    chex.assert_shape(states.log_posterior, (batch, 3))
+    chex.assert_shape(states.pos, (batch, 2))
+    chex.assert_shape(probs, (batch, 3))
+    chex.assert_tree_all_finite(probs)
+
+    betas = jnp.array([0.0, 100.0, 250.0, 500.0])
+    axes = intent.IntentConfig(beta=0, eps=None, max_speed=None, dt=None)
+    path = straight_path(START, scene_goals(0.18)[2], 5)
+    swept = jax.jit(jax.vmap(intent.batch_posterior, in_axes=(None, None, axes)))(
+        path, scene_goals(0.18), config.replace(beta=betas)
+    )
+    chex.assert_shape(swept, (4, 3))
+    assert bool(jnp.all(jnp.diff(swept[:, 2]) > 0))
+
+
+def test_jit_does_not_retrace():
+    config = intent.default_config()
+    goals = scene_goals(0.18)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(state, pos, config):
+        state = intent.update(state, pos, config)
+        return state, intent.scores(state, config)
+
+    state = intent.init(goals, START, config)
+    for k in range(4):
+        state, probs = step(state, START + jnp.array([0.0, STEP * (k + 1)]), config)
+    # A new beta is a new traced value, not a new trace.
+    step(state, START, config.replace(beta=100.0))
+    chex.assert_shape(probs, (3,))
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"beta": -1.0}, "beta"),
+        ({"eps": 0.0}, "eps"),
+        ({"eps": 0.5}, "eps"),
+        ({"eps": -0.1}, "eps"),
+        ({"max_speed": 0.0}, "max_speed"),
+        ({"dt": -0.1}, "dt"),
+    ],
+)
+def test_config_validation_names_the_bad_value(kwargs, name):
+    ((field, value),) = kwargs.items()
+    with pytest.raises(ValueError, match=f"{name}.*{value}"):
+        intent.IntentConfig(**kwargs)
+    with pytest.raises(ValueError, match=name):
+        intent.default_config().replace(**kwargs)
