@@ -1,0 +1,420 @@
+"""The arbitration task of the paper (Sec. III, IV-F): state s_t, networks, pretraining, reward.
+
+`ArbitrationEnv` wraps `BaxterReach` with the robot sub-policies, Dragan-Srinivasa intent
+scores and a simulated user, and exposes the DDPG protocol of `arbjax.ddpg`: its observation is
+the paper's s_t and its action the arbitrated action a^S, both normalised by the top speed.
+
+    s_t = [a^H, a^R_1..G, b_1..G, gripper position, distances to the goals, to the obstacle]
+
+(17 numbers for G = 3). `relabel` is the paper's Algorithm 2 computed in hindsight for a whole
+episode at once, once its true goal g* is known:
+
+    R_agree = -||a^H - a^S||^2          where the FVMM of (a^R, b) is multimodal,
+            = -||a^R_{g*} - a^S||^2      where it is unimodal,
+    R_speed = -| ||a^H|| - ||a^S|| |,    r = R_agree + R_speed + R_env,
+
+with the environment-reward ablation r = R_env selected by a traced flag, so both variants
+train in one compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from arbjax import ddpg, intent, users, vonmises
+from arbjax import env as env_lib
+from arbjax.subpolicy import SubPolicy
+
+# Simulated users the agent trains with (one drawn per episode) and is evaluated on.
+TRAIN_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased")
+EVAL_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased", "laggy", "noop")
+VARIANTS = ("combined", "env")  # reward variants: R_agree + R_speed + R_env, and R_env only
+
+
+def user_config(name: str, max_speed: float) -> users.UserConfig:
+    """The simulated user of a Table 1 row name (plus the extra users of this project)."""
+    table = {
+        "noisy_0.5": users.UserConfig(mode="noisy", noise=0.5, max_speed=max_speed),
+        "noisy_1.0": users.UserConfig(mode="noisy", noise=1.0, max_speed=max_speed),
+        "straight": users.UserConfig(mode="straight", max_speed=max_speed),
+        "biased": users.UserConfig(mode="biased", bias=0.08, noise=0.0, max_speed=max_speed),
+        "laggy": users.UserConfig(mode="laggy", noise=0.5, lag_prob=0.5, max_speed=max_speed),
+        "noop": users.UserConfig(mode="noop", noise=0.5, max_speed=max_speed),
+    }
+    if name not in table:
+        raise ValueError(f"unknown user {name!r}; choose from {tuple(table)}")
+    return table[name]
+
+
+@struct.dataclass
+class ArbState:
+    """State of the arbitration task (DDPG protocol: obs, reward, done, info, metrics)."""
+
+    base: env_lib.State  # the BaxterReach state
+    user_state: users.UserState
+    intent_state: intent.IntentState
+    user_index: jax.Array  # () int32, which simulated user drives this episode
+    user_action: jax.Array  # (2,) a^H_t, normalised
+    sub_actions: jax.Array  # (G, 2) a^R_{t,g}, normalised
+    scores: jax.Array  # (G,) b_{t,g}
+    key: jax.Array
+    obs: jax.Array  # (observation_size,) s_t
+    reward: jax.Array  # () R_env of the last step
+    done: jax.Array  # ()
+    info: dict[str, Any]
+    metrics: dict[str, jax.Array]
+
+
+def state_vector(user_action, sub_actions, scores, obs: env_lib.Observation, env_config) -> jax.Array:
+    """s_t for any number of goals: (2 + 2G + G + 2 + G + 1,) = (17,) for G = 3.
+
+    Positions in the workspace frame (centred, divided by half its side) and distances divided
+    by half the side, so every entry is O(1).
+    """
+    scale = 0.5 * env_config.workspace_size
+    centre = jnp.asarray(env_config.workspace_center, jnp.float32)
+    return jnp.concatenate([
+        user_action,
+        jnp.ravel(sub_actions),
+        scores,
+        (obs.gripper_pos - centre) / scale,
+        obs.goal_dist / scale,
+        jnp.reshape(obs.obstacle_dist, (1,)) / scale,
+    ])
+
+
+class ArbitrationEnv:
+    """BaxterReach + sub-policies + intent + simulated user, with s_t as observation.
+
+    The action is a^S, normalised: the gripper moves with velocity `max_speed * a^S` (norm
+    clipped to `max_speed`). One simulated user of `user_names` is drawn per episode, or
+    fixed with `reset_with_user`.
+    """
+
+    def __init__(self, env: env_lib.BaxterReach, subpolicy: SubPolicy,
+                 user_names: tuple[str, ...] = TRAIN_USERS,
+                 intent_config: intent.IntentConfig | None = None,
+                 vonmises_config: vonmises.VonMisesConfig | None = None):
+        self.env = env
+        self.subpolicy = subpolicy
+        self.user_names = tuple(user_names)
+        self.max_speed = env.config.max_speed
+        self.intent_config = intent.default_config() if intent_config is None else intent_config
+        self.vonmises_config = vonmises.default_config() if vonmises_config is None else vonmises_config
+        self._users = users.make_user_switch(
+            [user_config(n, self.max_speed) for n in self.user_names], subpolicy)
+
+    @property
+    def num_goals(self) -> int:
+        return self.env.config.num_goals
+
+    @property
+    def observation_size(self) -> int:
+        g = self.num_goals
+        return 2 + 2 * g + g + 2 + g + 1
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    def _observe(self, base: env_lib.State, user_state, intent_state, user_index, key):
+        sub = self.subpolicy.all_goals(base.obs) / self.max_speed
+        scores = intent.scores(intent_state, self.intent_config)
+        a_h, user_state = self._users(user_index).act(key, base.obs, base.info["true_goal"], user_state)
+        a_h = a_h / self.max_speed
+        vec = state_vector(a_h, sub, scores, base.obs, self.env.config)
+        return a_h, sub, scores, user_state, vec
+
+    def reset(self, key: jax.Array) -> ArbState:
+        key_user, key = jax.random.split(key)
+        index = jax.random.randint(key_user, (), 0, len(self.user_names))
+        return self.reset_with_user(key, index)
+
+    def reset_with_user(self, key: jax.Array, user_index: jax.Array) -> ArbState:
+        key_env, key_init, key_act, key = jax.random.split(key, 4)
+        base = self.env.reset(key_env)
+        return self.reset_from(base, user_index, key_init, key_act, key)
+
+    def reset_from(self, base: env_lib.State, user_index, key_init, key_act, key) -> ArbState:
+        user_index = jnp.asarray(user_index, jnp.int32)
+        user_state = self._users(user_index).init(key_init, base.obs, base.info["true_goal"])
+        intent_state = intent.init(base.obs.goal_pos, base.obs.gripper_pos, self.intent_config)
+        a_h, sub, scores, user_state, vec = self._observe(base, user_state, intent_state, user_index, key_act)
+        zero = jnp.zeros((), jnp.float32)
+        return ArbState(
+            base=base, user_state=user_state, intent_state=intent_state, user_index=user_index,
+            user_action=a_h, sub_actions=sub, scores=scores, key=key, obs=vec, reward=zero, done=zero,
+            info=self._info(base, a_h, sub, scores, jnp.zeros(2, jnp.float32), user_index),
+            metrics=self._metrics(base.metrics, zero, jnp.zeros(2), a_h, sub, scores))
+
+    def _info(self, base, a_h, sub, scores, a_s, user_index):
+        return {
+            "terminated": base.info["terminated"],
+            "truncated": base.info["truncated"],
+            # What Algorithm 2 needs about step t, handed to `relabel` through the episode
+            # buffer (the DDPG stores `info["extras"]` of the state *after* the step).
+            "extras": {"user_action": a_h, "sub_actions": sub, "scores": scores, "executed_action": a_s,
+                       "true_goal": base.info["true_goal"], "user_index": user_index},
+        }
+
+    def _metrics(self, env_metrics, travel, a_s, a_h, sub, scores):
+        predicted = sub[jnp.argmax(scores)]
+        return {
+            **env_metrics,
+            "travel": travel,
+            "dist_to_human": jnp.linalg.norm(a_s - a_h),
+            "dist_to_predicted": jnp.linalg.norm(a_s - predicted),
+        }
+
+    def step(self, state: ArbState, action: jax.Array) -> ArbState:
+        a_s = users.clip_norm(jnp.where(jnp.isfinite(action), action, 0.0), 1.0)
+        base = self.env.step(state.base, self.max_speed * a_s)
+        travel = jnp.linalg.norm(base.obs.gripper_pos - state.base.obs.gripper_pos)
+        intent_state = intent.update(state.intent_state, base.obs.gripper_pos, self.intent_config)
+        key_act, key = jax.random.split(state.key)
+        a_h, sub, scores, user_state, vec = self._observe(base, state.user_state, intent_state,
+                                                          state.user_index, key_act)
+        info = self._info(base, state.user_action, state.sub_actions, state.scores, a_s, state.user_index)
+        metrics = self._metrics(base.metrics, travel, a_s, state.user_action, state.sub_actions, state.scores)
+        return state.replace(
+            base=base, user_state=user_state, intent_state=intent_state, user_action=a_h,
+            sub_actions=sub, scores=scores, key=key, obs=vec, reward=base.reward, done=base.done,
+            info=info, metrics=metrics)
+
+
+def agreement_reward(user_action, sub_actions, scores, executed_action, true_goal, multimodal):
+    """R_agree + R_speed of Algorithm 2 for one step (normalised actions).
+
+    Args:
+      user_action: a^H (2,); sub_actions: a^R (G, 2); scores: b (G,) (unused here, the
+      verdict is passed in); executed_action: a^S (2,); true_goal: g* index;
+      multimodal: the FVMM verdict (bool).
+    """
+    del scores
+    target = jnp.where(multimodal, user_action, sub_actions[true_goal])
+    r_agree = -jnp.sum((target - executed_action) ** 2)
+    r_speed = -jnp.abs(jnp.linalg.norm(user_action) - jnp.linalg.norm(executed_action))
+    return r_agree + r_speed
+
+
+def make_relabel(vonmises_config: vonmises.VonMisesConfig, variant: jax.Array):
+    """Hindsight relabelling (Algorithm 1, after the episode): r_t for a whole episode.
+
+    `variant` (traced): 0 for the combined reward R_agree + R_speed + R_env, 1 for R_env only.
+    The true goal is read from the episode's own record (known once the episode is over).
+    """
+
+    def relabel(episode: ddpg.Transition, final_state) -> jax.Array:
+        del final_state
+        ex = episode.extras
+        multimodal = vonmises.is_decision_point(ex["sub_actions"], ex["scores"], vonmises_config)
+        agree = jax.vmap(agreement_reward)(ex["user_action"], ex["sub_actions"], ex["scores"],
+                                           ex["executed_action"], ex["true_goal"], multimodal)
+        combined = jnp.asarray(variant == 0, jnp.float32)
+        return episode.reward + combined * agree
+
+    return relabel
+
+
+# ------------------------------------------------------------------ the paper's networks
+class Head(nn.Module):
+    """s_t without a^H -> three dense layers of 32 -> 2 (the paper's "head")."""
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(3):
+            x = nn.relu(nn.Dense(32)(x))
+        return nn.Dense(2)(x)
+
+
+class Actor(nn.Module):
+    """[head(s_t \\ a^H), a^H] -> three dense layers of 16 -> tanh -> a^S."""
+
+    @nn.compact
+    def __call__(self, s):
+        user, rest = s[..., :2], s[..., 2:]
+        h = Head(name="head")(rest)
+        x = jnp.concatenate([h, user], -1)
+        for _ in range(3):
+            x = nn.relu(nn.Dense(16)(x))
+        return jnp.tanh(nn.Dense(2)(x))
+
+
+class Critic(nn.Module):
+    """[head(s_t \\ a^H), a^H, a^S] -> two dense layers of 128 -> Q."""
+
+    @nn.compact
+    def __call__(self, s, a):
+        user, rest = s[..., :2], s[..., 2:]
+        h = Head(name="head")(rest)
+        x = jnp.concatenate([h, user, a], -1)
+        for _ in range(2):
+            x = nn.relu(nn.Dense(128)(x))
+        return nn.Dense(1)(x)[..., 0]
+
+
+def _head_labels(params):
+    """'frozen' for the head's leaves, 'train' for the rest (for optax.multi_transform)."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: "frozen" if any(getattr(k, "key", None) == "head" for k in path) else "train", params)
+
+
+def make_networks(config: ddpg.DDPGConfig, obs_size: int) -> ddpg.DDPGNetworks:
+    """The paper's actor and critic with their heads frozen (optax.set_to_zero)."""
+    actor, critic = Actor(), Critic()
+    s0, a0 = jnp.zeros((obs_size,)), jnp.zeros((2,))
+
+    def frozen_head(lr):
+        return optax.multi_transform({"train": optax.adam(lr), "frozen": optax.set_to_zero()}, _head_labels)
+
+    return ddpg.DDPGNetworks(
+        actor=ddpg.FeedForwardNetwork(init=lambda k: actor.init(k, s0), apply=actor.apply),
+        critic=ddpg.FeedForwardNetwork(init=lambda k: critic.init(k, s0, a0), apply=critic.apply),
+        actor_optimizer=frozen_head(config.actor_lr),
+        critic_optimizer=frozen_head(config.critic_lr),
+    )
+
+
+# ------------------------------------------------------------------ pretraining
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    """Sec. IV-F pretraining: the head, then the actor, imitate the highest-score sub-policy."""
+
+    episodes: int = 32  # rollouts whose states are the pretraining data
+    head_steps: int = 1500
+    actor_steps: int = 1500
+    batch_size: int = 256
+    learning_rate: float = 3e-3
+    robot_share: float = 0.5  # rollouts move with a^R_{argmax b} mixed in this share with a^H
+
+    def validate(self) -> PretrainConfig:
+        for name in ("episodes", "head_steps", "actor_steps", "batch_size"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"PretrainConfig.{name}={getattr(self, name)!r} must be an integer >= 1")
+        if not 0 < self.learning_rate < 1:
+            raise ValueError(f"PretrainConfig.learning_rate={self.learning_rate!r} must be in (0, 1)")
+        if not 0 <= self.robot_share <= 1:
+            raise ValueError(f"PretrainConfig.robot_share={self.robot_share!r} must be in [0, 1]")
+        return self
+
+
+def predicted_action(obs_vec: jax.Array, num_goals: int) -> jax.Array:
+    """a^R of the highest-score goal, read off s_t (normalised)."""
+    sub = obs_vec[..., 2:2 + 2 * num_goals].reshape(obs_vec.shape[:-1] + (num_goals, 2))
+    scores = obs_vec[..., 2 + 2 * num_goals:2 + 3 * num_goals]
+    idx = jnp.argmax(scores, -1)
+    return jnp.take_along_axis(sub, idx[..., None, None], axis=-2)[..., 0, :]
+
+
+def collect_states(arb_env: ArbitrationEnv, key: jax.Array, episodes: int, robot_share: float) -> jax.Array:
+    """s_t of rollouts that blend the user with the predicted sub-policy: (episodes * T, obs)."""
+    horizon = arb_env.env.config.episode_length
+
+    def episode(key):
+        state = arb_env.reset(key)
+
+        def body(s, _):
+            g = arb_env.num_goals
+            a = robot_share * predicted_action(s.obs, g) + (1 - robot_share) * s.user_action
+            return arb_env.step(s, a), s.obs
+
+        return jax.lax.scan(body, state, None, length=horizon)[1]
+
+    return jax.vmap(episode)(jax.random.split(key, episodes)).reshape(-1, arb_env.observation_size)
+
+
+def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | None = None):
+    """Pretrained (actor_params, critic_params): full robot authority at the start of training.
+
+    1. the head learns to output a^R_{argmax b} from s_t without a^H;
+    2. with the head frozen, the rest of the actor learns to output it too;
+    3. the critic's head is the pretrained head (the rest of the critic is freshly drawn).
+    Pure and jit/vmap-able (one per seed).
+    """
+    config = (PretrainConfig() if config is None else config).validate()
+    key_data, key_actor, key_critic, key_head, key_act = jax.random.split(key, 5)
+    states = collect_states(arb_env, key_data, config.episodes, config.robot_share)
+    target = predicted_action(states, arb_env.num_goals)
+    actor, critic = Actor(), Critic()
+    actor_params = actor.init(key_actor, states[0])
+    critic_params = critic.init(key_critic, states[0], jnp.zeros(2))
+    n = states.shape[0]
+    head = Head()
+
+    def fit(params, loss_fn, steps, key):
+        opt = optax.adam(config.learning_rate)
+
+        def step(carry, key):
+            p, s = carry
+            idx = jax.random.randint(key, (config.batch_size,), 0, n)
+            grads = jax.grad(loss_fn)(p, states[idx], target[idx])
+            updates, s = opt.update(grads, s, p)
+            return (optax.apply_updates(p, updates), s), None
+
+        return jax.lax.scan(step, (params, opt.init(params)), jax.random.split(key, steps))[0][0]
+
+    head_params = fit(actor_params["params"]["head"],
+                      lambda p, s, t: jnp.mean(jnp.sum((head.apply({"params": p}, s[:, 2:]) - t) ** 2, -1)),
+                      config.head_steps, key_head)
+    actor_params = {"params": {**actor_params["params"], "head": head_params}}
+    rest = {k: v for k, v in actor_params["params"].items() if k != "head"}
+
+    def actor_loss(p, s, t):
+        full = {"params": {**p, "head": jax.lax.stop_gradient(head_params)}}
+        return jnp.mean(jnp.sum((actor.apply(full, s) - t) ** 2, -1))
+
+    rest = fit(rest, actor_loss, config.actor_steps, key_act)
+    actor_params = {"params": {**rest, "head": head_params}}
+    critic_params = {"params": {**critic_params["params"], "head": head_params}}
+    return actor_params, critic_params
+
+
+# ------------------------------------------------------------------ the training program
+def default_ddpg_config(episode_length: int) -> ddpg.DDPGConfig:
+    """DDPG settings for the arbitration task (Sec. IV-F)."""
+    return ddpg.default_config().replace(
+        num_episodes=120, episode_length=episode_length, warmup_episodes=5, updates_per_step=1,
+        buffer_size=50_000, batch_size=128, actor_lr=1e-4, critic_lr=1e-3, gamma=0.95, tau=0.005,
+        exploration_noise=0.1)
+
+
+@struct.dataclass
+class Trainer:
+    """The compiled training program's pieces: `init(key, variant)` and `run_episodes`."""
+
+    init: Any = struct.field(pytree_node=False)
+    run_episodes: Any = struct.field(pytree_node=False)
+
+
+def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
+                 pretrain_config: PretrainConfig | None = None) -> Trainer:
+    """Per-seed program: pretraining then DDPG with hindsight relabelling (Algorithms 1, 2).
+
+    `init(key, variant) -> TrainState` pretrains and builds the DDPG state; `run_episodes(state,
+    variant, n)` runs n episodes (n static). Both are pure: `jax.vmap` over (keys, variants)
+    trains seeds and reward variants together.
+    """
+    pretrain_config = (PretrainConfig() if pretrain_config is None else pretrain_config).validate()
+    networks = make_networks(config, arb_env.observation_size)
+
+    def fns(variant, actor_params=None, critic_params=None):
+        relabel = make_relabel(arb_env.vonmises_config, variant)
+        nets = networks.replace(actor_params=actor_params, critic_params=critic_params)
+        return ddpg.make_train_fns(config, arb_env, relabel=relabel, networks=nets)
+
+    def init(key, variant):
+        key_pre, key_train = jax.random.split(key)
+        actor_params, critic_params = pretrain(arb_env, key_pre, pretrain_config)
+        return fns(variant, actor_params, critic_params).init(key_train)
+
+    def run_episodes(train_state, variant, num_episodes: int):
+        return fns(variant).run_episodes(train_state, num_episodes)
+
+    return Trainer(init=init, run_episodes=run_episodes)

@@ -1,0 +1,356 @@
+"""Robot sub-policies (Sec. IV-B): one goal-conditioned network pi(s~, g) -> a^R_g by imitation.
+
+The sub-policy state s~ of the paper is the gripper position and velocity, `[cos phi, sin phi]`
+and the obstacle position (with its radius); the network is conditioned on the goal's position.
+Evaluating it for every goal of the scene with `vmap` gives the paper's "sub-policies".
+
+Inputs are expressed in the workspace frame (centred on the table, scaled by half its side) and
+the goal and obstacle also relative to the gripper, which are functions of s~ and g; the output
+is the planar gripper velocity divided by the top speed (a normalised action, |a| <= 1).
+
+`python -m arbjax.subpolicy --dataset FILE --out DIR` trains it with optax (Adam, MSE on the
+normalised actions), reports held-out imitation error with a progress bar, evaluates
+robot-only control in the environment, and writes an orbax checkpoint with its config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import pathlib
+import shutil
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from arbjax import env as env_lib
+
+CHECKPOINT_VERSION = 1
+PACKAGED_CHECKPOINT = pathlib.Path(__file__).parent / "data" / "subpolicy"
+
+
+@dataclasses.dataclass(frozen=True)
+class SubPolicyConfig:
+    """Network and imitation settings (static)."""
+
+    hidden: tuple[int, ...] = (128, 128, 128)
+    learning_rate: float = 1e-3
+    final_learning_rate: float = 1e-5
+    steps: int = 20_000
+    batch_size: int = 512
+    holdout_fraction: float = 0.05
+    weight_decay: float = 1e-5
+    seed: int = 0
+
+    def replace(self, **kwargs: Any) -> SubPolicyConfig:
+        return dataclasses.replace(self, **kwargs)
+
+    def validate(self) -> SubPolicyConfig:
+        if not self.hidden or any((not isinstance(h, int)) or h <= 0 for h in self.hidden):
+            raise ValueError(f"SubPolicyConfig.hidden={self.hidden!r} must be positive layer widths")
+        for name in ("learning_rate", "final_learning_rate"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"SubPolicyConfig.{name}={v!r} must be finite and > 0")
+        for name in ("steps", "batch_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"SubPolicyConfig.{name}={getattr(self, name)!r} must be > 0")
+        if not 0 < self.holdout_fraction < 0.5:
+            raise ValueError(f"SubPolicyConfig.holdout_fraction={self.holdout_fraction!r} must be in (0, 0.5)")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"SubPolicyConfig.weight_decay={self.weight_decay!r} must be >= 0")
+        return self
+
+
+def default_config() -> SubPolicyConfig:
+    return SubPolicyConfig()
+
+
+class MLP(nn.Module):
+    hidden: tuple[int, ...]
+    out: int = 2
+
+    @nn.compact
+    def __call__(self, x):
+        for h in self.hidden:
+            x = nn.gelu(nn.Dense(h)(x))
+        return nn.Dense(self.out)(x)
+
+
+def features(gripper_pos, gripper_vel, rot, obstacle_pos, obstacle_radius, goal_pos,
+             env_config: env_lib.EnvConfig) -> jax.Array:
+    """The network input for one state and one goal: (13,) float32."""
+    centre = jnp.asarray(env_config.workspace_center, jnp.float32)
+    scale = 0.5 * env_config.workspace_size
+    return jnp.concatenate([
+        (gripper_pos - centre) / scale,
+        gripper_vel / env_config.max_speed,
+        rot,
+        (obstacle_pos - gripper_pos) / scale,
+        jnp.reshape(obstacle_radius, (1,)) / 0.05,
+        (goal_pos - gripper_pos) / scale,
+        (obstacle_pos - centre) / scale,
+    ])
+
+
+@struct.dataclass
+class SubPolicy:
+    """A trained sub-policy: the network's parameters and static settings."""
+
+    params: Any
+    config: SubPolicyConfig = struct.field(pytree_node=False)
+    env_config: env_lib.EnvConfig = struct.field(pytree_node=False)
+
+    def normalised(self, obs: env_lib.Observation, goal_pos: jax.Array) -> jax.Array:
+        """a^R_g / max_speed for one goal position (2,), norm clipped to 1."""
+        x = features(obs.gripper_pos, obs.gripper_vel, obs.rot, obs.obstacle_pos,
+                     obs.obstacle_radius, goal_pos, self.env_config)
+        a = MLP(self.config.hidden).apply(self.params, x)
+        norm = jnp.sqrt(jnp.sum(a * a) + 1e-12)
+        return a * jnp.minimum(1.0, 1.0 / norm)
+
+    def __call__(self, obs: env_lib.Observation, goal_pos: jax.Array) -> jax.Array:
+        """a^R_g in m/s: the planar velocity toward goal position `goal_pos` (2,)."""
+        return self.env_config.max_speed * self.normalised(obs, goal_pos)
+
+    def all_goals(self, obs: env_lib.Observation) -> jax.Array:
+        """(G, 2) the sub-policy actions (m/s) for every goal of the scene."""
+        return jax.vmap(lambda g: self(obs, g))(obs.goal_pos)
+
+
+def init_params(config: SubPolicyConfig, key: jax.Array):
+    return MLP(config.hidden).init(key, jnp.zeros(13, jnp.float32))
+
+
+def _sample_arrays(samples: dict[str, np.ndarray], env_config: env_lib.EnvConfig):
+    x = jax.vmap(lambda p, v, r, o, orad, g: features(p, v, r, o, orad, g, env_config))(
+        *(jnp.asarray(samples[k], jnp.float32) for k in
+          ("gripper_pos", "gripper_vel", "rot", "obstacle_pos", "obstacle_radius", "goal")))
+    y = jnp.asarray(samples["action"], jnp.float32) / env_config.max_speed
+    return x, y
+
+
+def train(samples: dict[str, np.ndarray], env_config: env_lib.EnvConfig, config: SubPolicyConfig | None = None,
+          progress: bool = False) -> tuple[SubPolicy, dict[str, float]]:
+    """Behaviour cloning on dataset samples (`Dataset.samples()`); held-out split by trajectory.
+
+    Impure only through the optional progress bar (training runs as compiled chunks).
+
+    Returns:
+      The sub-policy and metrics: train and held-out MSE of the normalised action, and the
+      held-out mean cosine between predicted and demonstrated directions.
+    """
+    config = (default_config() if config is None else config).validate()
+    traj = np.asarray(samples["trajectory"])
+    rng = np.random.default_rng(config.seed)
+    ids = np.unique(traj)
+    held = rng.choice(ids, size=max(1, int(len(ids) * config.holdout_fraction)), replace=False)
+    is_held = np.isin(traj, held)
+    x, y = _sample_arrays(samples, env_config)
+    x_tr, y_tr = x[~is_held], y[~is_held]
+    x_te, y_te = x[is_held], y[is_held]
+    model = MLP(config.hidden)
+    schedule = optax.cosine_decay_schedule(config.learning_rate, config.steps,
+                                           alpha=config.final_learning_rate / config.learning_rate)
+    opt = optax.adamw(schedule, weight_decay=config.weight_decay)
+    key = jax.random.PRNGKey(config.seed)
+    key_init, key_data = jax.random.split(key)
+    params = init_params(config, key_init)
+    opt_state = opt.init(params)
+    n = x_tr.shape[0]
+
+    def loss_fn(p, xb, yb):
+        return jnp.mean(jnp.sum((model.apply(p, xb) - yb) ** 2, -1))
+
+    def step(carry, key):
+        p, s = carry
+        idx = jax.random.randint(key, (config.batch_size,), 0, n)
+        loss, grads = jax.value_and_grad(loss_fn)(p, x_tr[idx], y_tr[idx])
+        updates, s = opt.update(grads, s, p)
+        return (optax.apply_updates(p, updates), s), loss
+
+    chunk = min(1000, config.steps)
+
+    @jax.jit
+    def run_chunk(carry, keys):
+        return jax.lax.scan(step, carry, keys)
+
+    keys = jax.random.split(key_data, config.steps)
+    carry = (params, opt_state)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=config.steps, desc="imitation", unit="step")
+    done = 0
+    while done < config.steps:
+        k = keys[done:done + chunk]
+        if k.shape[0] < chunk:  # keep one compiled shape: pad with extra (unused) keys
+            k = jnp.concatenate([k, keys[: chunk - k.shape[0]]])
+        carry, losses = run_chunk(carry, k)
+        done += chunk
+        if bar is not None:
+            bar.update(chunk)
+            bar.set_postfix(train_mse=f"{float(losses.mean()):.4f}")
+    if bar is not None:
+        bar.close()
+    params = carry[0]
+    pred = model.apply(params, x_te)
+    cos = jnp.sum(pred * y_te, -1) / (jnp.linalg.norm(pred, axis=-1) * jnp.linalg.norm(y_te, axis=-1) + 1e-9)
+    metrics = {
+        "train_mse": float(loss_fn(params, x_tr[:20000], y_tr[:20000])),
+        "heldout_mse": float(loss_fn(params, x_te, y_te)),
+        "heldout_cosine": float(jnp.mean(cos)),
+        "train_samples": int(n),
+        "heldout_samples": int(x_te.shape[0]),
+    }
+    return SubPolicy(params=params, config=config, env_config=env_config), metrics
+
+
+def robot_only_rollouts(env: env_lib.BaxterReach, policy: SubPolicy, key: jax.Array, num_episodes: int):
+    """Robot-only control: the true goal's sub-policy drives the env. Returns per-episode stats."""
+
+    def episode(key):
+        state = env.reset(key)
+
+        def body(s, _):
+            a = policy(s.obs, s.info["scene"].goal_pos[s.info["true_goal"]])
+            nxt = env.step(s, a)
+            alive = 1.0 - s.done
+            nxt = jax.tree_util.tree_map(lambda a_, b_: jnp.where(s.done > 0, a_, b_), s, nxt)
+            return nxt, (alive * nxt.metrics["collision"], alive * nxt.metrics["boundary"])
+
+        final, (col, bnd) = jax.lax.scan(body, state, None, length=env.config.episode_length)
+        success = final.metrics["goal_reached"] * final.info["terminated"]
+        return {"success": success, "collision_steps": col.sum(), "boundary_steps": bnd.sum(),
+                "steps": final.info["step"].astype(jnp.float32)}
+
+    return jax.jit(jax.vmap(episode))(jax.random.split(key, num_episodes))
+
+
+def summarise_rollouts(stats) -> dict[str, float]:
+    s = {k: np.asarray(v) for k, v in stats.items()}
+    clean = (s["success"] > 0) & (s["collision_steps"] == 0)
+    return {
+        "episodes": int(s["success"].shape[0]),
+        "success": float(s["success"].mean()),
+        "success_without_collision": float(clean.mean()),
+        "collision_episodes": float((s["collision_steps"] > 0).mean()),
+        "boundary_episodes": float((s["boundary_steps"] > 0).mean()),
+        "mean_steps": float(s["steps"].mean()),
+    }
+
+
+# ------------------------------------------------------------------ checkpoints
+def _config_json(policy_config: SubPolicyConfig, env_config: env_lib.EnvConfig) -> dict[str, Any]:
+    return {"version": CHECKPOINT_VERSION, "subpolicy": dataclasses.asdict(policy_config),
+            "env": dataclasses.asdict(env_config)}
+
+
+def save(policy: SubPolicy, directory: str | pathlib.Path, metrics: dict | None = None,
+         overwrite: bool = False) -> pathlib.Path:
+    """Writes an orbax checkpoint of the parameters plus `config.json` (impure)."""
+    import orbax.checkpoint as ocp
+
+    directory = pathlib.Path(directory).resolve()
+    if directory.exists() and not overwrite:
+        raise FileExistsError(f"{directory} exists; pass overwrite=True (--overwrite) to replace it")
+    tmp = directory.with_name(directory.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    ckptr = ocp.PyTreeCheckpointer()
+    ckptr.save(tmp / "params", jax.tree_util.tree_map(np.asarray, policy.params))
+    meta = _config_json(policy.config, policy.env_config)
+    meta["metrics"] = metrics or {}
+    (tmp / "config.json").write_text(json.dumps(meta, indent=2))
+    if directory.exists():
+        shutil.rmtree(directory)
+    tmp.rename(directory)
+    return directory
+
+
+def _tuples(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvConfig | None = None) -> SubPolicy:
+    """Loads a sub-policy checkpoint; default: the one shipped in the package.
+
+    Raises:
+      ValueError: the checkpoint is missing or damaged, of another version, or was trained for
+        an environment config other than `env_config` (when given).
+    """
+    import orbax.checkpoint as ocp
+
+    directory = pathlib.Path(PACKAGED_CHECKPOINT if directory is None else directory)
+    meta_path = directory / "config.json"
+    if not meta_path.exists():
+        raise ValueError(f"{directory}: no sub-policy checkpoint (config.json missing)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{meta_path}: damaged config ({err})") from err
+    if meta.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{directory}: checkpoint version {meta.get('version')!r}, expected {CHECKPOINT_VERSION}")
+    config = SubPolicyConfig(**_tuples(meta["subpolicy"]))
+    saved_env = env_lib.EnvConfig(**_tuples(meta["env"]))
+    if env_config is not None and saved_env != env_config:
+        diff = {k: (getattr(saved_env, k), getattr(env_config, k)) for k in dataclasses.asdict(env_config)
+                if getattr(saved_env, k) != getattr(env_config, k)}
+        raise ValueError(f"{directory}: trained for another environment config (saved, asked): {diff}")
+    target = jax.tree_util.tree_map(np.asarray, init_params(config, jax.random.PRNGKey(0)))
+    try:
+        params = ocp.PyTreeCheckpointer().restore((directory / "params").resolve(), item=target)
+    except Exception as err:  # orbax raises many types for damaged files
+        raise ValueError(f"{directory}: could not restore the parameters ({err})") from err
+    shapes_ok = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: np.shape(a) == np.shape(b), params, target))
+    if not shapes_ok:
+        raise ValueError(f"{directory}: parameter shapes do not match the config's network {config.hidden}")
+    params = jax.tree_util.tree_map(jnp.asarray, params)
+    if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(params)):
+        raise ValueError(f"{directory}: parameters hold non-finite values")
+    return SubPolicy(params=params, config=config, env_config=saved_env)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Train the goal-conditioned sub-policy by imitation.")
+    parser.add_argument("--dataset", required=True, help="dataset file from `python -m arbjax.rrt_dataset`")
+    parser.add_argument("--out", required=True, help="checkpoint directory to write")
+    parser.add_argument("--steps", type=int, default=default_config().steps)
+    parser.add_argument("--batch-size", type=int, default=default_config().batch_size)
+    parser.add_argument("--hidden", type=int, nargs="+", default=list(default_config().hidden))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=1000)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    from arbjax import rrt_dataset
+
+    config = default_config().replace(steps=args.steps, batch_size=args.batch_size,
+                                      hidden=tuple(args.hidden), seed=args.seed).validate()
+    dataset = rrt_dataset.load(args.dataset)
+    env_config = dataset.meta.env_config
+    policy, metrics = train(dataset.samples(), env_config, config, progress=True)
+    print(f"held-out imitation MSE {metrics['heldout_mse']:.4f} (normalised action), "
+          f"cosine {metrics['heldout_cosine']:.3f}")
+    env = env_lib.BaxterReach(env_config)
+    stats = summarise_rollouts(robot_only_rollouts(env, policy, jax.random.PRNGKey(args.seed + 1),
+                                                   args.eval_episodes))
+    print(f"robot-only control over {stats['episodes']} episodes: success {stats['success']:.3f}, "
+          f"success without collision {stats['success_without_collision']:.3f}")
+    metrics.update({f"robot_only_{k}": v for k, v in stats.items()})
+    metrics["dataset"] = str(args.dataset)
+    metrics["dataset_trajectories"] = dataset.num_trajectories
+    out = save(policy, args.out, metrics, overwrite=args.overwrite)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
