@@ -41,12 +41,12 @@ VARIANTS = ("combined", "env")  # reward variants: R_agree + R_speed + R_env, an
 def user_config(name: str, max_speed: float) -> users.UserConfig:
     """The simulated user of a Table 1 row name (plus the extra users of this project)."""
     table = {
-        "noisy_0.5": users.UserConfig(mode="noisy", noise=0.5, max_speed=max_speed),
-        "noisy_1.0": users.UserConfig(mode="noisy", noise=1.0, max_speed=max_speed),
+        "noisy_0.5": users.UserConfig(mode="noisy", noise=0.5, keep_speed=True, max_speed=max_speed),
+        "noisy_1.0": users.UserConfig(mode="noisy", noise=1.0, keep_speed=True, max_speed=max_speed),
         "straight": users.UserConfig(mode="straight", max_speed=max_speed),
         "biased": users.UserConfig(mode="biased", bias=0.08, noise=0.0, max_speed=max_speed),
-        "laggy": users.UserConfig(mode="laggy", noise=0.5, lag_prob=0.5, max_speed=max_speed),
-        "noop": users.UserConfig(mode="noop", noise=0.5, max_speed=max_speed),
+        "laggy": users.UserConfig(mode="laggy", noise=0.5, lag_prob=0.5, keep_speed=True, max_speed=max_speed),
+        "noop": users.UserConfig(mode="noop", noise=0.5, keep_speed=True, max_speed=max_speed),
     }
     if name not in table:
         raise ValueError(f"unknown user {name!r}; choose from {tuple(table)}")

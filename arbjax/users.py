@@ -5,7 +5,9 @@ norm to `max_speed`. The paper's three users:
 
 - ``noisy``: the robot's sub-policy for the true goal plus Gaussian noise each step. The noise
   size is relative to the top speed: `noise` = 0.5 or 1.0 (Table 1) means a per-axis standard
-  deviation of 0.5 or 1.0 times `max_speed` before clipping.
+  deviation of 0.5 or 1.0 times `max_speed` before clipping. With `keep_speed` the noisy
+  command is rescaled to the sub-policy's speed: the noise turns the direction only (the users
+  of `arbjax.arbitration` work this way, so that a noisy user is slowed by no clipping).
 - ``straight``: straight at the true goal at `speed_scale * max_speed`, ignoring the obstacle.
 - ``biased``: the sub-policy for a misperceived goal, the true goal shifted by an offset drawn
   at `init`, uniform in a disc of radius `bias` (m), and kept for the whole episode; no
@@ -79,9 +81,12 @@ class UserConfig:
         lag_prob: laggy user: probability of repeating the previous action, in [0, 1].
         p_stop: noop user: probability per responding step of stopping, in [0, 1].
         p_resume: noop user: probability per stopped step of resuming, in [0, 1].
+        keep_speed: noisy/laggy/noop users: rescale the noisy command to the sub-policy's own
+            speed, so the noise turns the direction but does not change the speed (static).
     """
 
     mode: str = struct.field(pytree_node=False, default="noisy")
+    keep_speed: bool = struct.field(pytree_node=False, default=False)
     max_speed: float = 0.15
     noise: float = 0.5
     speed_scale: float = 1.0
@@ -166,7 +171,11 @@ def _noisy_action(key: jax.Array, obs, goal_pos: jax.Array, config: UserConfig, 
     """Sub-policy at `goal_pos` plus N(0, (noise * max_speed)^2 I) noise, before clipping."""
     mean = subpolicy(obs, goal_pos)
     noise = jax.random.normal(key, mean.shape, mean.dtype)
-    return mean + config.noise * config.max_speed * noise
+    noisy = mean + config.noise * config.max_speed * noise
+    if config.keep_speed:
+        speed = jnp.sqrt(jnp.sum(jnp.square(mean), axis=-1, keepdims=True))
+        return _unit(noisy) * speed
+    return noisy
 
 
 def _disc_sample(key: jax.Array, radius: jax.typing.ArrayLike, dtype) -> jax.Array:

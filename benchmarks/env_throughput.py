@@ -129,7 +129,7 @@ def single_env_latency(fn, arg, steps):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-batch", type=int, default=16384)
-    parser.add_argument("--max-mjx-batch", type=int, default=1024,
+    parser.add_argument("--max-mjx-batch", type=int, default=16,
                         help="plain MJX is slow on the CPU; cap its batch separately")
     parser.add_argument("--max-c-batch", type=int, default=64)
     parser.add_argument("--steps", type=int, default=50)

@@ -279,3 +279,19 @@ def test_config_validation_names_the_bad_value(kwargs, message):
         users.UserConfig(**kwargs)
     with pytest.raises(ValueError, match=message):
         users.default_config().replace(**kwargs)
+
+
+def test_keep_speed_noise_turns_the_direction_only():
+    # Sub-policy of speed 0.6 v_max along +x; noise 0.3: the command keeps speed 0.6 v_max and
+    # its perpendicular component has std ~ 0.3 v_max * 0.6/|a + n| ~ 0.3 v_max (small angles).
+    speed = 0.6 * MAX_SPEED
+    user = users.make_user(config("noisy", noise=0.1).replace(keep_speed=True),
+                           lambda obs, goal: jnp.array([speed, 0.0]))
+    obs = Obs(gripper_pos=jnp.zeros(2), goal_pos=jnp.ones((3, 2)), obstacle_pos=jnp.zeros(2))
+    state = user.init(jax.random.key(0), obs, 0)
+    keys = jax.random.split(jax.random.key(1), 20000)
+    actions = jax.vmap(lambda k: user.act(k, obs, 0, state)[0])(keys)
+    np.testing.assert_allclose(np.linalg.norm(actions, axis=-1), speed, rtol=1e-5)
+    angle = np.arctan2(actions[:, 1], actions[:, 0])
+    # tan(angle) = n_y / (speed + n_x) ~ n_y / speed: std(angle) ~ 0.1 v_max / (0.6 v_max).
+    assert abs(np.std(angle) - 0.1 / 0.6) < 0.01

@@ -1,0 +1,731 @@
+"""Pure-functional DDPG with an episode buffer and hindsight reward relabelling.
+
+This is Deep Deterministic Policy Gradient (Lillicrap et al., 2016) arranged as
+Algorithm 1 of the paper ("DDPG for Arbitration Learning"):
+
+* an outer loop over episodes and an inner loop over the steps of one episode;
+* every step acts with ``a_t = clip(mu(s_t) + N_t, -1, 1)``, steps the environment
+  and stores the transition in an *episode buffer* ``R_E``;
+* once ``warmup_episodes`` (the paper's ``n``) episodes have been collected, every
+  step also performs ``updates_per_step`` DDPG updates from the replay buffer ``R``;
+* when the episode is over, the rewards of the whole episode are (re)computed in
+  hindsight by ``relabel(episode, final_env_state)`` and only then is the episode
+  written to ``R``.
+
+Everything is a pure function of explicit pytrees, so ``jax.jit(jax.vmap(train))``
+trains many seeds at once, and a hyperparameter sweep over the traced (numeric)
+fields of :class:`DDPGConfig` is a ``vmap`` too::
+
+    train = make_train(default_config().replace(num_episodes=100), env)
+    final_state, metrics = jax.jit(jax.vmap(train))(jax.random.split(key, 8))
+
+Environment protocol (Brax / MuJoCo Playground style, no auto-reset):
+``env.reset(key) -> State``, ``env.step(state, action) -> State``,
+``env.observation_size`` and ``env.action_size`` (ints). ``State`` has ``obs``
+(``(observation_size,)`` float), ``reward`` and ``done`` (scalars) and ``info``, a
+dict with scalar 0/1 entries ``"terminated"`` and ``"truncated"``, plus optionally
+``"extras"`` (any pytree, handed to ``relabel``); an optional ``metrics`` dict of
+scalars is summed over each episode's steps and reported. Actions live in
+``[-1, 1]^action_size``. Truncation bootstraps; only termination zeroes the TD target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import numbers
+from collections.abc import Callable
+from typing import Any, NamedTuple, Protocol
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+Params = Any
+PyTree = Any
+
+
+class Environment(Protocol):
+    """The environment interface :func:`make_train` relies on."""
+
+    observation_size: int
+    action_size: int
+
+    def reset(self, key: jax.Array) -> Any:
+        """Returns the first state of an episode."""
+
+    def step(self, state: Any, action: jax.Array) -> Any:
+        """Returns the state after applying ``action`` (shape ``(action_size,)``)."""
+
+
+def _static(default: Any) -> Any:
+    return struct.field(pytree_node=False, default=default)
+
+
+@struct.dataclass
+class DDPGConfig:
+    """DDPG hyperparameters.
+
+    Fields that fix shapes or loop lengths are static (not pytree leaves); the numeric
+    hyperparameters are pytree leaves, so a stacked config can be ``vmap``-ed over::
+
+        configs = jax.tree.map(lambda *x: jnp.stack(x), c1, c2)  # same static fields
+        jax.vmap(lambda c, k: make_train(c, env)(k))(configs, keys)
+
+    Attributes:
+        num_episodes: Episodes run by ``train`` (``M`` in Algorithm 1).
+        episode_length: Steps per episode (``T``); the env may end an episode earlier.
+        warmup_episodes: Episodes collected before the first update (``n``).
+        updates_per_step: DDPG updates per environment step after warm-up.
+        buffer_size: Replay buffer capacity in transitions.
+        batch_size: Minibatch size ``N`` per update.
+        actor_hidden: Hidden layer widths of the default actor MLP.
+        critic_hidden: Hidden layer widths of the default critic MLP.
+        unroll: ``unroll`` of the inner (per-step) ``lax.scan``.
+        actor_lr: Adam learning rate of the default actor optimiser.
+        critic_lr: Adam learning rate of the default critic optimiser.
+        gamma: Discount factor in ``[0, 1]``.
+        tau: Polyak rate of the target networks, in ``(0, 1]``.
+        exploration_noise: Standard deviation of the Gaussian action noise ``N_t``.
+    """
+
+    num_episodes: int = _static(200)
+    episode_length: int = _static(200)
+    warmup_episodes: int = _static(10)
+    updates_per_step: int = _static(1)
+    buffer_size: int = _static(100_000)
+    batch_size: int = _static(128)
+    actor_hidden: tuple[int, ...] = _static((256, 256))
+    critic_hidden: tuple[int, ...] = _static((256, 256))
+    unroll: int = _static(1)
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    exploration_noise: float = 0.1
+
+    def validate(self) -> DDPGConfig:
+        """Checks every field, returning ``self`` if all are valid.
+
+        Numeric fields may be arrays (a stacked sweep config: every element is
+        checked) or tracers (inside a ``vmap`` over configs: skipped, they were
+        checked before the ``vmap``).
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: naming the first bad field and its value.
+        """
+        for name in (
+            "num_episodes",
+            "episode_length",
+            "warmup_episodes",
+            "updates_per_step",
+            "buffer_size",
+            "batch_size",
+            "unroll",
+        ):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 1:
+                _fail(name, value, "must be an integer >= 1")
+        if self.warmup_episodes > self.num_episodes:
+            _fail(
+                "warmup_episodes",
+                self.warmup_episodes,
+                f"must be <= num_episodes={self.num_episodes}",
+            )
+        if self.buffer_size < self.batch_size:
+            _fail("buffer_size", self.buffer_size, f"must be >= batch_size={self.batch_size}")
+        if self.buffer_size < self.episode_length:
+            # One episode is written with a single scatter; more slots than the
+            # capacity would collide inside that scatter.
+            _fail(
+                "buffer_size",
+                self.buffer_size,
+                f"must be >= episode_length={self.episode_length}",
+            )
+        for name in ("actor_hidden", "critic_hidden"):
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or not all(_is_int(h) and h >= 1 for h in value):
+                _fail(name, value, "must be a tuple of integers >= 1")
+        _check_number(self, "actor_lr", lambda x: x > 0, "must be finite and > 0")
+        _check_number(self, "critic_lr", lambda x: x > 0, "must be finite and > 0")
+        _check_number(self, "gamma", lambda x: (x >= 0) & (x <= 1), "must be in [0, 1]")
+        _check_number(self, "tau", lambda x: (x > 0) & (x <= 1), "must be in (0, 1]")
+        _check_number(self, "exploration_noise", lambda x: x >= 0, "must be finite and >= 0")
+        return self
+
+
+def _fail(name: str, value: Any, why: str) -> None:
+    raise ValueError(f"DDPGConfig.{name}={value!r} is invalid: {why}")
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _check_number(config: DDPGConfig, name: str, ok: Callable, why: str) -> None:
+    value = getattr(config, name)
+    if isinstance(value, jax.core.Tracer):
+        return
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        _fail(name, value, why)
+    if not (np.all(np.isfinite(array)) and np.all(ok(array))):
+        _fail(name, value, why)
+
+
+def default_config() -> DDPGConfig:
+    """Returns the default DDPG hyperparameters (change them with ``.replace``).
+
+    Learning rates follow Lillicrap et al. (2016); ``tau`` and Gaussian exploration
+    noise follow the common TD3-era defaults.
+    """
+    return DDPGConfig()
+
+
+@struct.dataclass
+class Transition:
+    """One environment step ``(s_t, a_t, r_t, s_{t+1})`` and its flags.
+
+    Leading dimensions are ``()`` for one step, ``(T,)`` for an episode buffer,
+    ``(buffer_size,)`` in the replay buffer and ``(batch_size,)`` for a minibatch.
+    """
+
+    obs: jax.Array  # (..., observation_size) float32, s_t
+    action: jax.Array  # (..., action_size) float32 in [-1, 1], a_t (with noise)
+    reward: jax.Array  # (...) float32, env reward (relabelled once in the buffer)
+    next_obs: jax.Array  # (..., observation_size) float32, s_{t+1}
+    terminated: jax.Array  # (...) float32 0/1: s_{t+1} is terminal (no bootstrap)
+    truncated: jax.Array  # (...) float32 0/1: cut by a time limit (bootstrap)
+    valid: jax.Array  # (...) float32 0/1: a real step, the episode had not ended
+    extras: PyTree = struct.field(default_factory=dict)  # env's info["extras"]
+
+
+@struct.dataclass
+class ReplayBuffer:
+    """Fixed-capacity ring buffer of transitions."""
+
+    data: Transition  # leaves (capacity, ...)
+    pointer: jax.Array  # () int32, the next slot to write
+    size: jax.Array  # () int32, filled slots, <= capacity
+
+
+def replay_buffer_init(example: Transition, capacity: int) -> ReplayBuffer:
+    """Creates an empty replay buffer.
+
+    Args:
+        example: One transition (no leading dimension); only shapes and dtypes are
+            used.
+        capacity: Number of slots (static).
+
+    Returns:
+        A buffer of zeros with ``pointer = size = 0``.
+    """
+    data = jax.tree.map(lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.result_type(x)), example)
+    return ReplayBuffer(data=data, pointer=jnp.int32(0), size=jnp.int32(0))
+
+
+def replay_buffer_add(buffer: ReplayBuffer, transitions: Transition) -> ReplayBuffer:
+    """Writes the valid transitions of a ``(T, ...)`` batch, wrapping around.
+
+    The ``k``-th valid transition goes to slot ``(pointer + k) % capacity`` with
+    ``k = cumsum(valid) - 1``; invalid ones get the out-of-range index ``capacity``
+    and are dropped by the scatter. The pointer advances by the number of valid
+    transitions, so masked steps never overwrite live data. Cost is O(T), never
+    O(capacity). Requires ``T <= capacity`` (checked by :meth:`DDPGConfig.validate`).
+
+    Args:
+        buffer: The buffer.
+        transitions: Leaves with leading dimension ``T``; ``valid`` selects rows.
+
+    Returns:
+        The updated buffer.
+    """
+    capacity = buffer.data.reward.shape[0]
+    valid = transitions.valid > 0
+    count = jnp.sum(valid, dtype=jnp.int32)
+    offset = jnp.cumsum(valid, dtype=jnp.int32) - 1
+    index = jnp.where(valid, (buffer.pointer + offset) % capacity, capacity)
+    data = jax.tree.map(lambda b, x: b.at[index].set(x, mode="drop"), buffer.data, transitions)
+    return ReplayBuffer(
+        data=data,
+        pointer=(buffer.pointer + count) % capacity,
+        size=jnp.minimum(buffer.size + count, capacity),
+    )
+
+
+def replay_buffer_sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
+    """Samples ``batch_size`` filled slots uniformly, with replacement, in O(batch).
+
+    Args:
+        buffer: A buffer with ``size >= 1`` (an empty one returns its zero slots).
+        key: PRNG key, consumed.
+        batch_size: Minibatch size (static).
+
+    Returns:
+        A :class:`Transition` with leading dimension ``batch_size``.
+    """
+    index = jax.random.randint(key, (batch_size,), 0, buffer.size)
+    return jax.tree.map(lambda x: x[index], buffer.data)
+
+
+def polyak_update(target: Params, online: Params, tau: jax.typing.ArrayLike) -> Params:
+    """Soft target update ``theta' <- tau * theta + (1 - tau) * theta'``.
+
+    Args:
+        target: Target parameters ``theta'``.
+        online: Online parameters ``theta``, same structure.
+        tau: Rate in ``(0, 1]``.
+
+    Returns:
+        The new target parameters.
+    """
+    return jax.tree.map(lambda t, o: t + tau * (o - t), target, online)
+
+
+def td_target(
+    reward: jax.typing.ArrayLike,
+    terminated: jax.typing.ArrayLike,
+    next_q: jax.typing.ArrayLike,
+    gamma: jax.typing.ArrayLike,
+) -> jax.Array:
+    """DDPG critic target ``y = r + gamma * (1 - terminated) * Q'(s', mu'(s'))``.
+
+    Truncated transitions are not terminal: they bootstrap from ``next_q``.
+
+    Args:
+        reward: ``r_i``, shape ``(N,)``.
+        terminated: 1 where ``s_{i+1}`` is terminal, shape ``(N,)``.
+        next_q: ``Q'(s_{i+1}, mu'(s_{i+1}))`` from the target networks, ``(N,)``.
+        gamma: Discount factor.
+
+    Returns:
+        ``y``, shape ``(N,)``.
+    """
+    return reward + gamma * (1.0 - terminated) * next_q
+
+
+@dataclasses.dataclass(frozen=True)
+class FeedForwardNetwork:
+    """An ``(init, apply)`` pair (Brax ``FeedForwardNetwork`` style).
+
+    Attributes:
+        init: ``init(key) -> params``.
+        apply: ``apply(params, *inputs) -> output``; must accept leading batch dims.
+    """
+
+    init: Callable[[jax.Array], Params]
+    apply: Callable[..., jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class DDPGNetworks:
+    """The actor and critic, with optional initial parameters and optimisers.
+
+    Attributes:
+        actor: ``apply(params, obs (..., O)) -> action (..., A)`` in ``[-1, 1]``
+            (end in ``tanh``).
+        critic: ``apply(params, obs (..., O), action (..., A)) -> q (...)``.
+        actor_params: Initial actor parameters (e.g. pretrained); ``None`` draws
+            them with ``actor.init``. The target actor starts as a copy.
+        critic_params: Initial critic parameters, likewise.
+        actor_optimizer: Replaces ``optax.adam(config.actor_lr)``; e.g.
+            ``optax.multi_transform({"train": optax.adam(lr), "frozen":
+            optax.set_to_zero()}, labels)`` freezes the ``"frozen"`` leaves (their
+            targets then stay equal to them under Polyak averaging).
+        critic_optimizer: Replaces ``optax.adam(config.critic_lr)``, likewise.
+    """
+
+    actor: FeedForwardNetwork
+    critic: FeedForwardNetwork
+    actor_params: Params | None = None
+    critic_params: Params | None = None
+    actor_optimizer: optax.GradientTransformation | None = None
+    critic_optimizer: optax.GradientTransformation | None = None
+
+    def replace(self, **changes: Any) -> DDPGNetworks:
+        """Returns a copy with ``changes`` applied."""
+        return dataclasses.replace(self, **changes)
+
+
+def _final_layer_init(key: jax.Array, shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.Array:
+    # Lillicrap et al. (2016), Sec. 7: small final weights keep initial actions and
+    # Q estimates near zero.
+    return jax.random.uniform(key, shape, dtype, -3e-3, 3e-3)
+
+
+class MLP(nn.Module):
+    """ReLU multilayer perceptron with a small-initialised linear output layer."""
+
+    hidden: tuple[int, ...]
+    out_size: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return nn.Dense(self.out_size, kernel_init=_final_layer_init)(x)
+
+
+def make_networks(config: DDPGConfig, observation_size: int, action_size: int) -> DDPGNetworks:
+    """Builds the default networks: ``tanh(MLP(obs))`` and ``MLP(concat(obs, action))``.
+
+    Args:
+        config: Supplies ``actor_hidden`` and ``critic_hidden``.
+        observation_size: Length of the flat observation.
+        action_size: Length of the action.
+
+    Returns:
+        Networks without initial parameters or optimiser overrides.
+    """
+    actor = MLP(config.actor_hidden, action_size)
+    critic = MLP(config.critic_hidden, 1)
+    obs = jnp.zeros((observation_size,))
+    act = jnp.zeros((action_size,))
+    return DDPGNetworks(
+        actor=FeedForwardNetwork(
+            init=lambda key: actor.init(key, obs),
+            apply=lambda params, o: jnp.tanh(actor.apply(params, o)),
+        ),
+        critic=FeedForwardNetwork(
+            init=lambda key: critic.init(key, jnp.concatenate([obs, act])),
+            apply=lambda params, o, a: critic.apply(params, jnp.concatenate([o, a], -1))[..., 0],
+        ),
+    )
+
+
+def _optimizers(
+    config: DDPGConfig, networks: DDPGNetworks
+) -> tuple[optax.GradientTransformation, optax.GradientTransformation]:
+    actor_opt = networks.actor_optimizer or optax.adam(config.actor_lr)
+    critic_opt = networks.critic_optimizer or optax.adam(config.critic_lr)
+    return actor_opt, critic_opt
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that changes during training."""
+
+    actor_params: Params  # theta^mu
+    critic_params: Params  # theta^Q
+    target_actor_params: Params  # theta^mu'
+    target_critic_params: Params  # theta^Q'
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    buffer: ReplayBuffer  # R
+    key: jax.Array  # PRNG key for everything after init
+    episode: jax.Array  # () int32, episodes completed
+    env_steps: jax.Array  # () int32, valid environment steps taken
+    num_updates: jax.Array  # () int32, DDPG updates applied
+
+    def learner(self) -> tuple[Params, ...]:
+        """The fields a DDPG update changes, in :data:`_LEARNER_FIELDS` order."""
+        return tuple(getattr(self, f) for f in _LEARNER_FIELDS)
+
+
+_LEARNER_FIELDS = (
+    "actor_params",
+    "critic_params",
+    "target_actor_params",
+    "target_critic_params",
+    "actor_opt_state",
+    "critic_opt_state",
+)
+
+
+def make_update(
+    config: DDPGConfig, networks: DDPGNetworks
+) -> Callable[[TrainState, Transition], tuple[TrainState, dict[str, jax.Array]]]:
+    """Builds one DDPG update (Lillicrap et al., 2016, Algorithm 1, inner loop).
+
+    On a minibatch ``(s, a, r, s', d)``:
+
+    * critic: minimise ``mean((Q(s, a) - y)^2)`` with ``y`` from :func:`td_target`
+      using the target actor and critic;
+    * actor: minimise ``-mean(Q(s, mu(s)))`` with the just-updated critic;
+    * targets: :func:`polyak_update` of both with ``config.tau``.
+
+    Args:
+        config: Supplies ``gamma``, ``tau`` and the default learning rates.
+        networks: Actor, critic and optional optimiser overrides.
+
+    Returns:
+        ``update(train_state, batch) -> (train_state, metrics)``; only the fields in
+        ``TrainState.learner()`` change. ``metrics`` holds scalar ``critic_loss``
+        (before the step), ``actor_loss`` and ``q_mean``.
+    """
+    actor_opt, critic_opt = _optimizers(config, networks)
+
+    def update(train_state: TrainState, batch: Transition) -> tuple[TrainState, dict[str, jax.Array]]:
+        next_action = networks.actor.apply(train_state.target_actor_params, batch.next_obs)
+        next_q = networks.critic.apply(train_state.target_critic_params, batch.next_obs, next_action)
+        target = td_target(batch.reward, batch.terminated, next_q, config.gamma)
+
+        def critic_loss_fn(params: Params) -> tuple[jax.Array, jax.Array]:
+            q = networks.critic.apply(params, batch.obs, batch.action)
+            return jnp.mean(jnp.square(q - target)), q
+
+        (critic_loss, q), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(train_state.critic_params)
+        updates, critic_opt_state = critic_opt.update(
+            grads, train_state.critic_opt_state, train_state.critic_params
+        )
+        critic_params = optax.apply_updates(train_state.critic_params, updates)
+
+        def actor_loss_fn(params: Params) -> jax.Array:
+            action = networks.actor.apply(params, batch.obs)
+            return -jnp.mean(networks.critic.apply(critic_params, batch.obs, action))
+
+        actor_loss, grads = jax.value_and_grad(actor_loss_fn)(train_state.actor_params)
+        updates, actor_opt_state = actor_opt.update(
+            grads, train_state.actor_opt_state, train_state.actor_params
+        )
+        actor_params = optax.apply_updates(train_state.actor_params, updates)
+
+        train_state = train_state.replace(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_actor_params=polyak_update(train_state.target_actor_params, actor_params, config.tau),
+            target_critic_params=polyak_update(train_state.target_critic_params, critic_params, config.tau),
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+        )
+        metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "q_mean": jnp.mean(q)}
+        return train_state, metrics
+
+    return update
+
+
+def env_rewards(episode: Transition, final_env_state: Any) -> jax.Array:
+    """The default ``relabel``: keep the environment's own per-step rewards."""
+    del final_env_state
+    return episode.reward
+
+
+class TrainFns(NamedTuple):
+    """The pure functions built by :func:`make_train_fns`.
+
+    Attributes:
+        init: ``init(key) -> TrainState``.
+        run_episodes: ``run_episodes(train_state, num_episodes) -> (train_state,
+            metrics)`` with ``num_episodes`` static (``jax.jit(run_episodes,
+            static_argnums=1)``, or ``jax.vmap(lambda s: run_episodes(s, k))`` over
+            seeds); each metric has leading dimension ``num_episodes``. Chunks
+            compose: two calls of ``k`` episodes equal one of ``2 k``, bit for bit.
+        train: ``train(key) = run_episodes(init(key), config.num_episodes)``.
+    """
+
+    init: Callable[[jax.Array], TrainState]
+    run_episodes: Callable[[TrainState, int], tuple[TrainState, dict[str, jax.Array]]]
+    train: Callable[[jax.Array], tuple[TrainState, dict[str, jax.Array]]]
+
+
+def _as_float(x: jax.typing.ArrayLike) -> jax.Array:
+    return jnp.asarray(x, jnp.float32)
+
+
+def make_train_fns(
+    config: DDPGConfig,
+    env: Environment,
+    relabel: Callable[[Transition, Any], jax.Array] | None = None,
+    networks: DDPGNetworks | None = None,
+) -> TrainFns:
+    """Builds ``init``, ``run_episodes`` and ``train`` (Algorithm 1 of the paper).
+
+    ``config.validate()`` runs here, before anything is traced.
+
+    Args:
+        config: Hyperparameters.
+        env: An environment following the module's protocol; it must not auto-reset.
+        relabel: ``relabel(episode, final_env_state) -> rewards (T,)``, called once
+            per episode on the whole episode buffer (leaves ``(T, ...)``, with
+            ``episode.reward`` the env's rewards and ``episode.extras`` the env's
+            ``info["extras"]`` returned by each step) and the env state the episode
+            ended in. Rows with ``valid == 0`` are ignored. Default: the env rewards.
+        networks: Actor/critic and optional initial params/optimisers; default
+            :func:`make_networks`.
+
+    Returns:
+        A :class:`TrainFns`. Every function is pure and ``jit``/``vmap``-able.
+    """
+    config.validate()
+    relabel = env_rewards if relabel is None else relabel
+    networks = make_networks(config, env.observation_size, env.action_size) if networks is None else networks
+    actor_opt, critic_opt = _optimizers(config, networks)
+    update = make_update(config, networks)
+    horizon = config.episode_length
+
+    def init(key: jax.Array) -> TrainState:
+        key, key_actor, key_critic = jax.random.split(key, 3)
+        actor_params = networks.actor_params
+        if actor_params is None:
+            actor_params = networks.actor.init(key_actor)
+        critic_params = networks.critic_params
+        if critic_params is None:
+            critic_params = networks.critic.init(key_critic)
+        # Shapes only: nothing of the reset runs.
+        obs = jax.tree.map(jnp.zeros_like, jax.eval_shape(env.reset, key).obs)
+        scalar = jnp.zeros((), jnp.float32)
+        example = Transition(
+            obs=obs,
+            action=jnp.zeros((env.action_size,), jnp.float32),
+            reward=scalar,
+            next_obs=obs,
+            terminated=scalar,
+            truncated=scalar,
+            valid=scalar,
+        )
+        return TrainState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_actor_params=actor_params,
+            target_critic_params=critic_params,
+            actor_opt_state=actor_opt.init(actor_params),
+            critic_opt_state=critic_opt.init(critic_params),
+            buffer=replay_buffer_init(example, config.buffer_size),
+            key=key,
+            episode=jnp.int32(0),
+            env_steps=jnp.int32(0),
+            num_updates=jnp.int32(0),
+        )
+
+    def learn(train_state: TrainState, key: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
+        # The key is carried rather than scanned over as split keys: under `vmap`
+        # those would need a transpose, which jax's key-reuse checker (0.10) does
+        # not know and reports as reuse.
+        def one_update(carry: tuple, _: None) -> tuple[tuple, dict]:
+            ts, key = carry
+            key, key_batch = jax.random.split(key)
+            batch = replay_buffer_sample(ts.buffer, key_batch, config.batch_size)
+            ts, metrics = update(ts, batch)
+            return (ts, key), metrics
+
+        (train_state, _), metrics = jax.lax.scan(
+            one_update, (train_state, key), None, length=config.updates_per_step
+        )
+        return train_state, jax.tree.map(jnp.mean, metrics)
+
+    def env_step(carry: tuple, t: jax.Array) -> tuple[tuple, tuple]:
+        train_state, env_state, alive = carry
+        key, key_noise, key_update = jax.random.split(train_state.key, 3)
+        train_state = train_state.replace(key=key)
+
+        mu = networks.actor.apply(train_state.actor_params, env_state.obs)
+        noise = config.exploration_noise * jax.random.normal(key_noise, mu.shape, mu.dtype)
+        action = jnp.clip(mu + noise, -1.0, 1.0)
+        next_state = env.step(env_state, action)
+        terminated = _as_float(next_state.info["terminated"])
+        # The end of the inner scan is a time limit too, so it counts as truncation.
+        cut = (1.0 - terminated) * _as_float(t == horizon - 1)
+        transition = Transition(
+            obs=env_state.obs,
+            action=action,
+            reward=_as_float(next_state.reward),
+            next_obs=next_state.obs,
+            terminated=terminated,
+            truncated=jnp.maximum(_as_float(next_state.info["truncated"]), cut),
+            valid=alive,
+            extras=next_state.info.get("extras", {}),
+        )
+        env_metrics = getattr(next_state, "metrics", None) or {}
+        # Once the episode is over the env state is frozen (steps of a finished
+        # episode may return anything; `where`, unlike a multiply, drops NaNs).
+        env_state = jax.tree.map(lambda new, old: jnp.where(alive > 0, new, old), next_state, env_state)
+        alive = alive * (1.0 - _as_float(next_state.done))
+
+        # Update gating: Algorithm 1 updates on every real step once `n` episodes
+        # are in R. The gate is traced (per seed), so under `vmap` a `lax.cond`
+        # would run both branches anyway, and without `vmap` a cond inside a GPU
+        # loop typically costs a device-to-host read of the predicate every step.
+        # So the update is always computed and kept with `jnp.where` on the
+        # learner fields only (O(params), never O(buffer)); the compute wasted is
+        # that of the warm-up episodes and of the masked steps after an episode's
+        # end, and the step stays one fused, sync-free loop body.
+        gate = (train_state.episode >= config.warmup_episodes) & (transition.valid > 0)
+        updated, update_metrics = learn(train_state, key_update)
+        learner = jax.tree.map(
+            lambda new, old: jnp.where(gate, new, old), updated.learner(), train_state.learner()
+        )
+        train_state = train_state.replace(
+            **dict(zip(_LEARNER_FIELDS, learner, strict=True)),
+            num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step,
+        )
+        step_out = (transition, env_metrics, gate, update_metrics)
+        return (train_state, env_state, alive), step_out
+
+    def episode_fn(train_state: TrainState, _: None) -> tuple[TrainState, dict[str, jax.Array]]:
+        key, key_reset = jax.random.split(train_state.key)
+        env_state = env.reset(key_reset)
+        alive = 1.0 - _as_float(env_state.done)
+        (train_state, env_state, _), (episode, env_metrics, gate, update_metrics) = jax.lax.scan(
+            env_step,
+            (train_state.replace(key=key), env_state, alive),
+            jnp.arange(horizon),
+            unroll=config.unroll,
+        )
+
+        # Hindsight relabelling (Algorithm 1, after the inner loop): the whole
+        # episode buffer R_E at once, then into R. Extras are dropped from R: the
+        # update never reads them and they would multiply its memory.
+        rewards = relabel(episode, env_state)
+        if jnp.shape(rewards) != (horizon,):
+            raise ValueError(f"relabel must return shape ({horizon},), got {jnp.shape(rewards)}")
+        stored = episode.replace(reward=_as_float(rewards), extras={})
+        buffer = replay_buffer_add(train_state.buffer, stored)
+
+        valid = episode.valid > 0
+        length = jnp.sum(valid, dtype=jnp.int32)
+        update_steps = jnp.sum(gate, dtype=jnp.int32)
+        per_update = jnp.maximum(update_steps, 1)
+
+        def valid_sum(x: jax.Array) -> jax.Array:
+            mask = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
+            return jnp.sum(jnp.where(mask, x, 0.0), axis=0)
+
+        metrics = {
+            "episode_return": valid_sum(episode.reward),
+            "relabelled_return": valid_sum(stored.reward),
+            "episode_length": length,
+            "terminated": valid_sum(episode.terminated),
+            "num_updates": update_steps * config.updates_per_step,
+            "critic_loss": jnp.sum(jnp.where(gate, update_metrics["critic_loss"], 0.0)) / per_update,
+            "actor_loss": jnp.sum(jnp.where(gate, update_metrics["actor_loss"], 0.0)) / per_update,
+            "q_mean": jnp.sum(jnp.where(gate, update_metrics["q_mean"], 0.0)) / per_update,
+            **{f"env/{name}": valid_sum(_as_float(value)) for name, value in env_metrics.items()},
+        }
+        train_state = train_state.replace(
+            buffer=buffer,
+            episode=train_state.episode + 1,
+            env_steps=train_state.env_steps + length,
+        )
+        return train_state, metrics
+
+    def run_episodes(train_state: TrainState, num_episodes: int) -> tuple[TrainState, dict[str, jax.Array]]:
+        return jax.lax.scan(episode_fn, train_state, None, length=num_episodes)
+
+    def train(key: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
+        return run_episodes(init(key), config.num_episodes)
+
+    return TrainFns(init=init, run_episodes=run_episodes, train=train)
+
+
+def make_train(
+    config: DDPGConfig,
+    env: Environment,
+    relabel: Callable[[Transition, Any], jax.Array] | None = None,
+    networks: DDPGNetworks | None = None,
+) -> Callable[[jax.Array], tuple[TrainState, dict[str, jax.Array]]]:
+    """Builds ``train(key) -> (final_state, metrics)``; see :func:`make_train_fns`.
+
+    Metrics are stacked over episodes (leading dimension ``num_episodes``):
+    ``episode_return`` (env rewards), ``relabelled_return`` (what went into the
+    replay buffer), ``episode_length``, ``terminated``, ``num_updates``, the means
+    over the episode's updates of ``critic_loss``, ``actor_loss`` and ``q_mean``
+    (0 without updates), and ``env/<name>`` for each entry of the env's ``metrics``,
+    summed over the episode's valid steps.
+    """
+    return make_train_fns(config, env, relabel=relabel, networks=networks).train

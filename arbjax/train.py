@@ -1,0 +1,381 @@
+"""`python -m arbjax.train`: train arbitration agents for many seeds and both reward variants.
+
+A thin Python shell around one compiled program (`arbitration.make_trainer`, vmapped over
+seeds x reward variants): it runs the program in chunks of episodes, draws a progress bar with
+the success rate and return, writes per-episode metrics (`metrics.jsonl`, one line per
+episode, seed and variant), saves orbax checkpoints between chunks and resumes exactly from
+them, plots the training curves, and finally runs the evaluation (`arbjax.evaluate`).
+
+Presets: `cpu` (default; 2 CPU cores, a few minutes) and `paper` (12 seeds, both variants,
+200 episodes, for a GPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import shutil
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arbjax import arbitration, ddpg, subpolicy
+from arbjax import env as env_lib
+
+RUN_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a run depends on (written to `config.json` of the run)."""
+
+    preset: str = "cpu"
+    seeds: int = 2
+    variants: tuple[str, ...] = arbitration.VARIANTS
+    episodes: int = 60
+    chunk: int = 10  # episodes per compiled call (progress, metrics and checkpoints between)
+    warmup_episodes: int = 5
+    batch_size: int = 64
+    buffer_size: int = 20_000
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    gamma: float = 0.95
+    tau: float = 0.005
+    exploration_noise: float = 0.1
+    unroll: int = 1
+    pretrain_episodes: int = 16
+    pretrain_steps: int = 800
+    eval_episodes: int = 20
+    seed: int = 0
+    subpolicy: str | None = None  # checkpoint directory; None: the one shipped in the package
+
+    def replace(self, **kw: Any) -> TrainConfig:
+        return dataclasses.replace(self, **kw)
+
+    def validate(self) -> TrainConfig:
+        for name in ("seeds", "episodes", "chunk", "warmup_episodes", "batch_size", "buffer_size",
+                     "unroll", "pretrain_episodes", "pretrain_steps", "eval_episodes"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"--{name.replace('_', '-')}={v!r}: must be an integer >= 1")
+        if self.warmup_episodes > self.episodes:
+            raise ValueError(f"--warmup-episodes={self.warmup_episodes}: must be <= --episodes={self.episodes}")
+        if self.episodes % self.chunk:
+            raise ValueError(f"--chunk={self.chunk}: must divide --episodes={self.episodes}")
+        if not self.variants or any(v not in arbitration.VARIANTS for v in self.variants):
+            raise ValueError(f"--variants={','.join(self.variants)}: choose from {arbitration.VARIANTS}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"--preset={self.preset!r}: choose from {tuple(PRESETS)}")
+        self.ddpg_config(env_lib.default_config().episode_length).validate()
+        return self
+
+    def ddpg_config(self, episode_length: int) -> ddpg.DDPGConfig:
+        return arbitration.default_ddpg_config(episode_length).replace(
+            num_episodes=self.episodes, warmup_episodes=self.warmup_episodes, batch_size=self.batch_size,
+            buffer_size=self.buffer_size, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
+            gamma=self.gamma, tau=self.tau, exploration_noise=self.exploration_noise, unroll=self.unroll)
+
+    def pretrain_config(self) -> arbitration.PretrainConfig:
+        return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
+                                          actor_steps=self.pretrain_steps)
+
+
+PRESETS = {
+    "cpu": TrainConfig(),
+    "paper": TrainConfig(preset="paper", seeds=12, episodes=200, chunk=20, batch_size=128,
+                         buffer_size=50_000, pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100,
+                         unroll=4),
+}
+
+
+class Program:
+    """The compiled training program for one run config (built once, called per chunk)."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        self.env = env_lib.BaxterReach()
+        self.policy = subpolicy.load(config.subpolicy, self.env.config)
+        self.arb_env = arbitration.ArbitrationEnv(self.env, self.policy)
+        self.ddpg_config = config.ddpg_config(self.env.config.episode_length)
+        self.trainer = arbitration.make_trainer(self.arb_env, self.ddpg_config, config.pretrain_config())
+        variants = jnp.asarray([arbitration.VARIANTS.index(v) for v in config.variants], jnp.int32)
+        # Programs: variant-major, seeds inner; the same seed keys for both variants so the
+        # variants differ only in their reward.
+        self.variant_ids = jnp.repeat(variants, config.seeds)
+        self.seed_ids = jnp.tile(jnp.arange(config.seeds), len(config.variants))
+        self.init = jax.jit(jax.vmap(self.trainer.init))
+        chunk = config.chunk
+        self.run_chunk = jax.jit(jax.vmap(lambda s, v: self.trainer.run_episodes(s, v, chunk)))
+
+    def keys(self) -> jax.Array:
+        base = jax.random.PRNGKey(self.config.seed)
+        return jax.vmap(lambda i: jax.random.fold_in(base, i))(self.seed_ids)
+
+    def initial_state(self):
+        return self.init(self.keys(), self.variant_ids)
+
+    def state_shape(self):
+        return jax.eval_shape(self.init, self.keys(), self.variant_ids)
+
+
+# ------------------------------------------------------------------ run folder
+def _config_to_json(config: TrainConfig) -> dict[str, Any]:
+    return {"version": RUN_VERSION, **dataclasses.asdict(config)}
+
+
+def _config_from_json(data: dict[str, Any]) -> TrainConfig:
+    data = dict(data)
+    version = data.pop("version", None)
+    if version != RUN_VERSION:
+        raise ValueError(f"run config version {version!r}, expected {RUN_VERSION}")
+    data["variants"] = tuple(data["variants"])
+    return TrainConfig(**data)
+
+
+def save_checkpoint(run_dir: pathlib.Path, state, episodes_done: int) -> pathlib.Path:
+    """Writes `checkpoints/<episodes>` atomically (temp folder, then rename); impure."""
+    import orbax.checkpoint as ocp
+
+    root = run_dir / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    final = (root / f"{episodes_done:06d}").resolve()
+    tmp = final.with_name(final.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    ocp.PyTreeCheckpointer().save(tmp, jax.device_get(state))
+    (tmp / "DONE").write_text(json.dumps({"episodes": episodes_done}))
+    if final.exists():
+        shutil.rmtree(final)
+    tmp.rename(final)
+    return final
+
+
+def latest_checkpoint(run_dir: pathlib.Path) -> tuple[pathlib.Path, int] | None:
+    root = run_dir / "checkpoints"
+    if not root.exists():
+        return None
+    done = sorted(p for p in root.iterdir() if p.is_dir() and (p / "DONE").exists() and p.name.isdigit())
+    if not done:
+        return None
+    return done[-1], int(done[-1].name)
+
+
+def load_checkpoint(path: pathlib.Path, shape_tree):
+    """Restores a training state and checks it against the program's state structure."""
+    import orbax.checkpoint as ocp
+
+    target = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shape_tree)
+    try:
+        state = ocp.PyTreeCheckpointer().restore(path.resolve(), item=target)
+    except Exception as err:  # orbax raises many types for damaged or foreign files
+        raise ValueError(f"{path}: not a checkpoint of this run's program ({err})") from err
+    bad = [str(p) for p, a, b in zip(jax.tree_util.tree_leaves_with_path(state),
+                                     jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(target))
+           if np.shape(a) != np.shape(b)]
+    if bad:
+        raise ValueError(f"{path}: shapes differ from this run's program at {bad[:3]}")
+    return jax.tree_util.tree_map(jnp.asarray, state)
+
+
+def append_metrics(run_dir: pathlib.Path, config: TrainConfig, metrics: dict[str, np.ndarray], start: int) -> None:
+    """One JSON line per (episode, seed, variant); metrics arrays are (programs, chunk)."""
+    names = sorted(metrics)
+    programs, chunk = np.asarray(metrics[names[0]]).shape[:2]
+    variants = np.repeat(np.arange(len(config.variants)), config.seeds)
+    seeds = np.tile(np.arange(config.seeds), len(config.variants))
+    with open(run_dir / "metrics.jsonl", "a", encoding="utf-8") as f:
+        for e in range(chunk):
+            for p in range(programs):
+                row = {"episode": start + e + 1, "seed": int(seeds[p]), "variant": config.variants[variants[p]]}
+                row.update({k: float(np.asarray(metrics[k])[p, e]) for k in names})
+                f.write(json.dumps(row) + "\n")
+
+
+def read_metrics(run_dir: pathlib.Path) -> list[dict[str, Any]]:
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def truncate_metrics(run_dir: pathlib.Path, episodes: int) -> None:
+    """Keeps only rows up to `episodes` (what the checkpoint being resumed had seen)."""
+    rows = [r for r in read_metrics(run_dir) if r["episode"] <= episodes]
+    path = run_dir / "metrics.jsonl"
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    tmp.replace(path)
+
+
+def success_of(metrics: dict[str, np.ndarray]) -> np.ndarray:
+    return np.asarray(metrics["env/goal_reached"]) > 0
+
+
+# ------------------------------------------------------------------ plots
+def plot_curves(run_dir: pathlib.Path, window: int = 10) -> pathlib.Path:
+    """Fig. 3, first two panels: success rate and R_env per episode, mean over seeds with a
+    band (one standard error), moving average of `window` episodes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(run_dir)
+    config = _config_from_json(json.loads((run_dir / "config.json").read_text()))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for variant, colour in zip(config.variants, ("tab:blue", "tab:orange")):
+        label = {"combined": "combined reward (R_agree + R_env)", "env": "environment reward (R_env)"}[variant]
+        for ax, key, title in ((axes[0], "env/goal_reached", "success rate"),
+                               (axes[1], "episode_return", "R_env per episode")):
+            data = np.full((config.seeds, max(r["episode"] for r in rows)), np.nan)
+            for r in rows:
+                if r["variant"] == variant:
+                    data[r["seed"], r["episode"] - 1] = r[key]
+            kernel = np.ones(window) / window
+            smooth = np.stack([np.convolve(np.nan_to_num(d), kernel, mode="valid") for d in data])
+            x = np.arange(window, data.shape[1] + 1)
+            mean = smooth.mean(0)
+            err = smooth.std(0, ddof=1) / np.sqrt(smooth.shape[0]) if smooth.shape[0] > 1 else 0 * mean
+            ax.plot(x, mean, color=colour, label=label)
+            ax.fill_between(x, mean - err, mean + err, color=colour, alpha=0.25)
+            ax.set_title(title)
+            ax.set_xlabel("training episode")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[0].legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"training curves, {config.seeds} seeds, moving average {window} (band: 1 s.e.)", fontsize=9)
+    fig.tight_layout()
+    out = run_dir / "training_curves.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def write_curves_csv(run_dir: pathlib.Path) -> pathlib.Path:
+    rows = read_metrics(run_dir)
+    config = _config_from_json(json.loads((run_dir / "config.json").read_text()))
+    out = run_dir / "training_curves.csv"
+    with open(out, "w", encoding="utf-8") as f:
+        f.write("episode,variant,success_mean,return_mean,seeds\n")
+        for variant in config.variants:
+            for e in sorted({r["episode"] for r in rows}):
+                sel = [r for r in rows if r["variant"] == variant and r["episode"] == e]
+                f.write(f"{e},{variant},{np.mean([r['env/goal_reached'] for r in sel]):.4f},"
+                        f"{np.mean([r['episode_return'] for r in sel]):.4f},{len(sel)}\n")
+    return out
+
+
+# ------------------------------------------------------------------ CLI
+def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]:
+    parser = argparse.ArgumentParser(
+        prog="python -m arbjax.train", description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--preset", default="cpu", choices=tuple(PRESETS),
+                        help="starting point for every other option: cpu (2 cores, minutes) or paper (GPU)")
+    parser.add_argument("--run", default=None, help="run folder (default: runs/<preset>)")
+    parser.add_argument("--resume", action="store_true", help="continue the run folder from its last checkpoint")
+    parser.add_argument("--overwrite", action="store_true", help="delete an existing run folder first")
+    parser.add_argument("--no-eval", action="store_true", help="skip the evaluation at the end")
+    parser.add_argument("--stop-after", type=int, default=None,
+                        help="stop after this many episodes (a checkpoint is written; --resume continues)")
+    for f in dataclasses.fields(TrainConfig):
+        if f.name == "preset":
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if f.name == "variants":
+            parser.add_argument(flag, default=None, help="comma-separated: combined,env")
+        elif f.name == "subpolicy":
+            parser.add_argument(flag, default=None, help="sub-policy checkpoint folder (default: the packaged one)")
+        else:
+            parser.add_argument(flag, type=type(f.default), default=None,
+                                help=f"(preset value: cpu {getattr(PRESETS['cpu'], f.name)}, "
+                                     f"paper {getattr(PRESETS['paper'], f.name)})")
+    args = parser.parse_args(argv)
+    config = PRESETS[args.preset]
+    changes = {}
+    for f in dataclasses.fields(TrainConfig):
+        v = getattr(args, f.name, None)
+        if f.name != "preset" and v is not None:
+            changes[f.name] = tuple(x for x in v.split(",") if x) if f.name == "variants" else v
+    return config.replace(**changes), args
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        config, args = parse_args(argv)
+        config.validate()
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    run_dir = pathlib.Path(args.run or f"runs/{config.preset}")
+    if run_dir.exists() and not (args.resume or args.overwrite):
+        print(f"error: {run_dir} exists: pass --resume to continue it or --overwrite to start again",
+              file=sys.stderr)
+        return 2
+    if args.resume and (run_dir / "config.json").exists():
+        saved = _config_from_json(json.loads((run_dir / "config.json").read_text()))
+        if saved != config:
+            diff = {k: (getattr(saved, k), getattr(config, k)) for k in dataclasses.asdict(config)
+                    if getattr(saved, k) != getattr(config, k)}
+            print(f"error: --resume with other options than the run's (saved, given): {diff}", file=sys.stderr)
+            return 2
+    if args.overwrite and run_dir.exists() and not args.resume:
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(_config_to_json(config), indent=2))
+
+    from tqdm import tqdm
+
+    t0 = time.time()
+    program = Program(config)
+    found = latest_checkpoint(run_dir) if args.resume else None
+    if found:
+        state = load_checkpoint(found[0], program.state_shape())
+        done = found[1]
+        truncate_metrics(run_dir, done)
+        print(f"resumed {run_dir} at episode {done}")
+    else:
+        state = program.initial_state()
+        done = 0
+        (run_dir / "metrics.jsonl").unlink(missing_ok=True)
+    stop = config.episodes if args.stop_after is None else min(config.episodes, args.stop_after)
+    programs = config.seeds * len(config.variants)
+    bar = tqdm(total=config.episodes, initial=done, desc=f"{programs} agents", unit="ep")
+    timings = {"setup_s": time.time() - t0}
+    t_train = time.time()
+    while done < stop:
+        state, metrics = program.run_chunk(state, program.variant_ids)
+        metrics = jax.device_get(metrics)
+        append_metrics(run_dir, config, metrics, done)
+        done += config.chunk
+        save_checkpoint(run_dir, state, done)
+        ok = success_of(metrics).reshape(len(config.variants), config.seeds, -1)
+        ret = np.asarray(metrics["episode_return"]).reshape(len(config.variants), config.seeds, -1)
+        bar.update(config.chunk)
+        bar.set_postfix({f"{v}_success": f"{ok[i].mean():.2f}" for i, v in enumerate(config.variants)}
+                        | {f"{v}_Renv": f"{ret[i].mean():.1f}" for i, v in enumerate(config.variants)})
+    bar.close()
+    timings["train_s"] = time.time() - t_train
+    steps = sum(r["episode_length"] for r in read_metrics(run_dir))
+    timings["env_steps"] = steps
+    (run_dir / "timings.json").write_text(json.dumps(timings, indent=2))
+    if done < config.episodes:
+        print(f"stopped at episode {done} of {config.episodes}; --resume continues from the checkpoint")
+        return 0
+    curves = plot_curves(run_dir)
+    write_curves_csv(run_dir)
+    print(f"wrote {curves}")
+    if not args.no_eval:
+        from arbjax import evaluate
+
+        evaluate.main(["--run", str(run_dir)])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,490 @@
+"""Tests for arbjax.ddpg: hand-worked golden values, then probe problems."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from probe_envs import Bandit, PointMass
+
+from arbjax import ddpg
+
+
+def small_config(**changes) -> ddpg.DDPGConfig:
+    config = ddpg.default_config().replace(
+        num_episodes=6,
+        episode_length=30,
+        warmup_episodes=2,
+        buffer_size=1000,
+        batch_size=16,
+        actor_hidden=(16,),
+        critic_hidden=(16,),
+    )
+    return config.replace(**changes)
+
+
+def assert_trees_equal(a, b) -> None:
+    """Bit-for-bit equality of two pytrees (typed keys compared by their data)."""
+
+    def data(x):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return jax.random.key_data(x)
+        return x
+
+    a, b = jax.tree.map(data, a), jax.tree.map(data, b)
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def success_rate(env: PointMass, policy, key: jax.Array, n: int = 200) -> jax.Array:
+    """Fraction of ``n`` episodes reaching the goal; ``policy(obs, key) -> action``."""
+
+    def episode(key):
+        key_reset, key_policy = jax.random.split(key)
+        state = env.reset(key_reset)
+
+        def body(carry, key_step):
+            state, alive = carry
+            next_state = env.step(state, policy(state.obs, key_step))
+            state = jax.tree.map(lambda a, b: jnp.where(alive > 0, a, b), next_state, state)
+            return (state, alive * (1.0 - next_state.done)), None
+
+        keys = jax.random.split(key_policy, env.max_steps)
+        (state, _), _ = jax.lax.scan(body, (state, jnp.float32(1.0)), keys)
+        return state.info["terminated"]
+
+    return jnp.mean(jax.vmap(episode)(jax.random.split(key, n)))
+
+
+def unstack(tree) -> list:
+    """Splits a pytree with a leading (seed) axis into a list of pytrees."""
+    n = jax.tree.leaves(tree)[0].shape[0]
+    return [jax.tree.map(lambda x, i=i: x[i], tree) for i in range(n)]
+
+
+def test_config_static_fields_are_not_leaves():
+    config = ddpg.default_config()
+    leaves = jax.tree.leaves(config)
+    # Only the numeric hyperparameters are traced, in field order.
+    assert leaves == [
+        config.actor_lr,
+        config.critic_lr,
+        config.gamma,
+        config.tau,
+        config.exploration_noise,
+    ]
+    assert config.replace(batch_size=7).batch_size == 7
+    assert config.batch_size == 128  # replace did not mutate
+    assert config.validate() is config
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"batch_size": -3}, "batch_size=-3"),
+        ({"num_episodes": 0}, "num_episodes=0"),
+        ({"episode_length": 2.5}, "episode_length=2.5"),
+        ({"updates_per_step": True}, "updates_per_step=True"),
+        ({"warmup_episodes": 0}, "warmup_episodes=0"),
+        ({"warmup_episodes": 300}, "warmup_episodes=300"),
+        ({"buffer_size": 64}, "buffer_size=64 .*batch_size=128"),
+        ({"buffer_size": 150, "batch_size": 100}, "buffer_size=150 .*episode_length=200"),
+        ({"actor_hidden": (64, 0)}, r"actor_hidden=\(64, 0\)"),
+        ({"critic_hidden": [64]}, r"critic_hidden=\[64\]"),
+        ({"unroll": 0}, "unroll=0"),
+        ({"gamma": 1.5}, "gamma=1.5"),
+        ({"gamma": -0.1}, "gamma=-0.1"),
+        ({"tau": 0.0}, "tau=0.0"),
+        ({"actor_lr": float("nan")}, "actor_lr=nan"),
+        ({"critic_lr": float("inf")}, "critic_lr=inf"),
+        ({"critic_lr": -1e-3}, "critic_lr=-0.001"),
+        ({"exploration_noise": -0.1}, "exploration_noise=-0.1"),
+        ({"gamma": np.array([0.9, 1.5])}, r"gamma=array\(\[0.9, 1.5\]\)"),
+    ],
+)
+def test_validate_names_the_bad_value(changes, message):
+    config = ddpg.default_config().replace(**changes)
+    with pytest.raises(ValueError, match=message):
+        config.validate()
+    # make_train validates before touching the environment or tracing anything.
+    with pytest.raises(ValueError, match=message):
+        ddpg.make_train(config, env=None)
+
+
+def test_polyak_update_hand_worked():
+    target = {"w": jnp.array([1.0, 2.0]), "b": jnp.array(0.0)}
+    online = {"w": jnp.array([3.0, -2.0]), "b": jnp.array(8.0)}
+    new = ddpg.polyak_update(target, online, 0.25)
+    # 0.25 * 3 + 0.75 * 1 = 1.5;  0.25 * -2 + 0.75 * 2 = 1.0;  0.25 * 8 + 0.75 * 0 = 2.0
+    chex.assert_trees_all_close(new, {"w": jnp.array([1.5, 1.0]), "b": jnp.array(2.0)})
+    # tau = 1 copies the online parameters (a hard update).
+    chex.assert_trees_all_close(ddpg.polyak_update(target, online, 1.0), online)
+
+
+def test_td_target_hand_worked():
+    reward = jnp.array([1.0, 1.0, -2.0])
+    terminated = jnp.array([0.0, 1.0, 0.0])
+    next_q = jnp.array([10.0, 10.0, 4.0])
+    # 1 + 0.9 * 10 = 10;  terminal: 1 + 0 = 1;  -2 + 0.9 * 4 = 1.6
+    chex.assert_trees_all_close(ddpg.td_target(reward, terminated, next_q, 0.9), jnp.array([10.0, 1.0, 1.6]))
+
+
+def constant_critic_networks() -> ddpg.DDPGNetworks:
+    """Q(s, a) = c for a scalar parameter c; a linear tanh actor; SGD for the critic."""
+    return ddpg.DDPGNetworks(
+        actor=ddpg.FeedForwardNetwork(
+            init=lambda key: {"w": jnp.zeros((1, 2))},
+            apply=lambda p, obs: jnp.tanh(obs @ p["w"]),
+        ),
+        critic=ddpg.FeedForwardNetwork(
+            init=lambda key: {"c": jnp.zeros(())},
+            apply=lambda p, obs, action: jnp.broadcast_to(p["c"], obs.shape[:-1]),
+        ),
+        critic_optimizer=optax.sgd(0.1),
+    )
+
+
+def test_update_truncation_bootstraps_termination_zeroes():
+    config = small_config(gamma=0.5, tau=0.25)
+    networks = constant_critic_networks()
+    fns = ddpg.make_train_fns(config, Bandit(), networks=networks)
+    state = fns.init(jax.random.key(0))
+    state = state.replace(target_critic_params={"c": jnp.array(4.0)})
+    batch = ddpg.Transition(
+        obs=jnp.ones((2, 1)),
+        action=jnp.zeros((2, 2)),
+        reward=jnp.array([1.0, 2.0]),
+        next_obs=jnp.ones((2, 1)),
+        terminated=jnp.array([0.0, 1.0]),
+        truncated=jnp.array([1.0, 0.0]),
+        valid=jnp.ones(2),
+    )
+    new, metrics = jax.jit(ddpg.make_update(config, networks))(state, batch)
+    # Targets: truncated row bootstraps, 1 + 0.5 * Q'=4 -> 3; terminated row -> 2.
+    # (Zeroing on truncation would give [1, 2], loss 2.5; bootstrapping on
+    # termination [3, 4], loss 12.5; both swapped [1, 4], loss 8.5.)
+    # Q = c = 0: loss = ((0 - 3)^2 + (0 - 2)^2) / 2 = 6.5.
+    np.testing.assert_allclose(metrics["critic_loss"], 6.5, rtol=1e-6)
+    # dL/dc = 2 * mean(c - y) = 2 * (-3 - 2) / 2 = -5;  SGD(0.1): c = 0 - 0.1 * -5 = 0.5.
+    np.testing.assert_allclose(new.critic_params["c"], 0.5, rtol=1e-6)
+    # Polyak: c' = 4 + 0.25 * (0.5 - 4) = 3.125.
+    np.testing.assert_allclose(new.target_critic_params["c"], 3.125, rtol=1e-6)
+    # The constant critic gives the actor no gradient; -Q(s, mu(s)) = -0.5 (new critic).
+    np.testing.assert_allclose(metrics["actor_loss"], -0.5, rtol=1e-6)
+    chex.assert_trees_all_close(new.actor_params, state.actor_params)
+    assert_trees_equal(new.buffer, state.buffer)
+
+
+def scalar_transitions(values, valid) -> ddpg.Transition:
+    values = jnp.asarray(values, jnp.float32)
+    return ddpg.Transition(
+        obs=values[:, None],
+        action=jnp.stack([values, -values], -1),
+        reward=values,
+        next_obs=values[:, None] + 0.5,
+        terminated=jnp.zeros_like(values),
+        truncated=jnp.zeros_like(values),
+        valid=jnp.asarray(valid, jnp.float32),
+    )
+
+
+def test_replay_buffer_wraparound_hand_worked():
+    example = jax.tree.map(lambda x: x[0], scalar_transitions([0.0], [1.0]))
+    buffer = ddpg.replay_buffer_init(example, capacity=5)
+    chex.assert_shape(buffer.data.action, (5, 2))
+    add = jax.jit(ddpg.replay_buffer_add)
+
+    buffer = add(buffer, scalar_transitions([1, 2, 3], [1, 1, 1]))
+    # Slots 0, 1, 2 written; pointer = 3; size = 3.
+    np.testing.assert_array_equal(buffer.data.reward, [1, 2, 3, 0, 0])
+    assert (int(buffer.pointer), int(buffer.size)) == (3, 3)
+
+    buffer = add(buffer, scalar_transitions([4, 5, 6, 7], [1, 1, 1, 0]))
+    # Three valid rows go to (3 + [0, 1, 2]) % 5 = slots 3, 4, 0; 7 is masked and
+    # dropped (it must not overwrite slot 1, which is live data now the buffer is full).
+    # pointer = (3 + 3) % 5 = 1; size = min(3 + 3, 5) = 5.
+    np.testing.assert_array_equal(buffer.data.reward, [6, 2, 3, 4, 5])
+    np.testing.assert_array_equal(buffer.data.action[:, 1], [-6, -2, -3, -4, -5])
+    np.testing.assert_array_equal(buffer.data.next_obs[:, 0], [6.5, 2.5, 3.5, 4.5, 5.5])
+    assert (int(buffer.pointer), int(buffer.size)) == (1, 5)
+
+    buffer = add(buffer, scalar_transitions([8, 9, 10], [1, 0, 1]))
+    # Valid mask [1, 0, 1]: cumsum - 1 = [0, -, 1] -> slots 1, 2; pointer = 3.
+    np.testing.assert_array_equal(buffer.data.reward, [6, 8, 10, 4, 5])
+    assert (int(buffer.pointer), int(buffer.size)) == (3, 5)
+
+
+def test_replay_buffer_samples_only_filled_slots():
+    example = jax.tree.map(lambda x: x[0], scalar_transitions([0.0], [1.0]))
+    buffer = ddpg.replay_buffer_init(example, capacity=8)
+    buffer = ddpg.replay_buffer_add(buffer, scalar_transitions([1, 2, 3], [1, 1, 1]))
+    batch = jax.jit(ddpg.replay_buffer_sample, static_argnums=2)(buffer, jax.random.key(0), 256)
+    chex.assert_shape(batch.obs, (256, 1))
+    # Rows stay whole and come from the three filled slots, each of them drawn.
+    assert set(np.asarray(batch.reward).tolist()) == {1.0, 2.0, 3.0}
+    np.testing.assert_array_equal(batch.action[:, 0], batch.reward)
+    np.testing.assert_array_equal(batch.next_obs[:, 0], batch.reward + 0.5)
+
+
+def test_bandit_learns_optimal_action_and_value():
+    env = Bandit(optimum=(0.4, -0.2))
+    config = ddpg.default_config().replace(
+        num_episodes=300,
+        episode_length=1,
+        warmup_episodes=20,
+        updates_per_step=8,
+        buffer_size=1000,
+        batch_size=64,
+        actor_hidden=(32,),
+        critic_hidden=(64, 64),
+        actor_lr=3e-3,
+        critic_lr=3e-3,
+        tau=0.05,
+        exploration_noise=0.2,
+    )
+    networks = ddpg.make_networks(config, env.observation_size, env.action_size)
+    train = ddpg.make_train(config, env, networks=networks)
+    state, metrics = jax.jit(jax.vmap(train))(jax.random.split(jax.random.key(0), 4))
+    obs = jnp.ones((1,))
+    actions = jax.vmap(networks.actor.apply, (0, None))(state.actor_params, obs)
+    q = jax.vmap(networks.critic.apply, (0, None, None))
+
+    # Every seed's deterministic action is within 0.1 of a* = (0.4, -0.2).
+    np.testing.assert_array_less(jnp.abs(actions - env.optimum), 0.1)
+    # Q(s, a*) is close to the optimum Q* = 0, and Q(s, 0) to Q*(s, 0) = -(0.16 + 0.04).
+    np.testing.assert_array_less(jnp.abs(q(state.critic_params, obs, env.optimum)), 0.05)
+    np.testing.assert_array_less(jnp.abs(q(state.critic_params, obs, jnp.zeros(2)) + 0.2), 0.05)
+    chex.assert_shape(metrics["episode_return"], (4, 300))
+    np.testing.assert_array_equal(metrics["episode_length"], 1)
+    np.testing.assert_array_equal(metrics["terminated"], 1)
+    # 8 updates per step from episode 20 on, none before.
+    np.testing.assert_array_equal(metrics["num_updates"][:, :20], 0)
+    np.testing.assert_array_equal(metrics["num_updates"][:, 20:], 8)
+    np.testing.assert_array_equal(state.num_updates, 280 * 8)
+
+
+def test_point_mass_reaches_goal():
+    env = PointMass()
+    config = ddpg.default_config().replace(
+        num_episodes=150,
+        episode_length=env.max_steps,
+        warmup_episodes=5,
+        buffer_size=10_000,
+        batch_size=64,
+        actor_hidden=(64, 64),
+        critic_hidden=(64, 64),
+        actor_lr=1e-3,
+        critic_lr=1e-3,
+        gamma=0.95,
+        tau=0.01,
+        exploration_noise=0.4,
+    )
+    fns = ddpg.make_train_fns(config, env)
+    networks = ddpg.make_networks(config, env.observation_size, env.action_size)
+    keys = jax.random.split(jax.random.key(1), 2)
+    state, metrics = jax.jit(jax.vmap(fns.train))(keys)
+    initial = jax.vmap(fns.init)(keys)
+
+    def greedy(params):
+        return lambda obs, key: networks.actor.apply(params, obs)
+
+    key_eval = jax.random.key(123)
+    success = np.array([success_rate(env, greedy(p), key_eval) for p in unstack(state.actor_params)])
+    initial_success = np.array(
+        [success_rate(env, greedy(p), key_eval) for p in unstack(initial.actor_params)]
+    )
+    random_success = success_rate(
+        env, lambda obs, key: jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0), key_eval
+    )
+    assert np.all(success >= 0.8), success
+    assert np.all(initial_success < 0.2), initial_success
+    assert random_success < 0.3, random_success
+    # Training episodes (with noise) also end by termination at the end of training.
+    assert np.all(metrics["terminated"][:, -10:].mean(-1) >= 0.8)
+    # env metrics are summed over valid steps: "reached" counts the terminal step once.
+    np.testing.assert_array_equal(metrics["env/reached"], metrics["terminated"])
+
+
+def test_relabel_hook_sets_buffer_rewards_and_sees_extras():
+    env = PointMass()
+    config = small_config(num_episodes=3, warmup_episodes=3, episode_length=env.max_steps)
+    key = jax.random.key(3)
+
+    def constant(episode, final_state):
+        del final_state
+        return jnp.full(episode.reward.shape, 7.0)
+
+    state, metrics = jax.jit(ddpg.make_train(config, env, relabel=constant))(key)
+    size = int(state.buffer.size)
+    # Only valid steps were written: one per step of each (possibly short) episode.
+    assert size == int(jnp.sum(metrics["episode_length"])) == int(state.env_steps)
+    np.testing.assert_array_equal(state.buffer.data.reward[:size], 7.0)
+    np.testing.assert_array_equal(metrics["relabelled_return"], 7.0 * metrics["episode_length"])
+
+    def from_extras(episode, final_state):
+        # The env reward recomputed from the goal the env put in info["extras"], and
+        # the final env state's step count, which is the episode length.
+        distance = jnp.linalg.norm(episode.next_obs[:, :2] - episode.extras["goal"], axis=-1)
+        return -distance + final_state.data["step"]
+
+    extras_state, relabelled = jax.jit(ddpg.make_train(config, env, relabel=from_extras))(key)
+    length = relabelled["episode_length"]
+    np.testing.assert_allclose(
+        relabelled["relabelled_return"], relabelled["episode_return"] + length * length, rtol=1e-5
+    )
+    # Same seed and no updates yet, so the same transitions: only the rewards differ.
+    np.testing.assert_array_equal(extras_state.buffer.data.obs, state.buffer.data.obs)
+    np.testing.assert_array_equal(relabelled["episode_return"], metrics["episode_return"])
+
+    with pytest.raises(ValueError, match="relabel must return shape"):
+        jax.eval_shape(ddpg.make_train(config, env, relabel=lambda e, s: jnp.sum(e.reward)), key)
+
+
+def test_episode_flags_in_buffer():
+    env = PointMass(max_steps=12, goal_radius=0.5)
+    config = small_config(num_episodes=40, warmup_episodes=40, episode_length=12, exploration_noise=1.0)
+    state, metrics = jax.jit(ddpg.make_train(config, env))(jax.random.key(4))
+    size = int(state.buffer.size)
+    data = jax.tree.map(lambda x: np.asarray(x[:size]), state.buffer.data)
+    ends = np.cumsum(np.asarray(metrics["episode_length"])) - 1
+    last = np.zeros(size, bool)
+    last[ends] = True
+    # Terminated exactly at goal arrivals, truncated exactly at the ends of the
+    # other episodes; both only on an episode's last step; every stored row valid.
+    distance = np.linalg.norm(data.next_obs[:, :2] - data.next_obs[:, 2:], axis=-1)
+    np.testing.assert_array_equal(data.terminated, distance < env.goal_radius)
+    np.testing.assert_array_equal(data.terminated + data.truncated, last)
+    np.testing.assert_array_equal(data.valid, 1.0)
+    assert 0 < data.terminated.sum() < len(ends)  # some of each kind
+    # Consecutive rows within an episode chain: next_obs of t is obs of t + 1.
+    chain = ~last[:-1]
+    np.testing.assert_array_equal(data.next_obs[:-1][chain], data.obs[1:][chain])
+
+
+def test_chunked_run_equals_uninterrupted():
+    env = PointMass()
+    config = small_config(num_episodes=6, warmup_episodes=2)
+    fns = ddpg.make_train_fns(config, env)
+    key = jax.random.key(5)
+    full_state, full_metrics = jax.jit(fns.train)(key)
+
+    run = chex.assert_max_traces(fns.run_episodes, n=1)
+    run = jax.jit(run, static_argnums=1)
+    state = jax.jit(fns.init)(key)
+    chunks = []
+    for num in (3, 3):  # the first chunk straddles the end of warm-up
+        state, metrics = run(state, num)
+        chunks.append(metrics)
+    chunked_metrics = jax.tree.map(lambda *x: jnp.concatenate(x), *chunks)
+
+    assert_trees_equal(state, full_state)
+    assert_trees_equal(chunked_metrics, full_metrics)
+    assert int(state.episode) == 6
+    assert int(state.num_updates) > 0
+
+
+def test_vmap_seeds_are_independent_without_key_reuse():
+    env = PointMass()
+    config = small_config(num_episodes=3, warmup_episodes=1)
+    train = ddpg.make_train(config, env)
+    keys = jax.random.split(jax.random.key(6), 3)
+    key_1 = jax.random.split(jax.random.key(6), 3)[1]  # a fresh copy of keys[1]
+    with jax.debug_key_reuse(True):
+        state, metrics = jax.jit(jax.vmap(train))(keys)
+        _, single_metrics = jax.jit(train)(key_1)
+    chex.assert_tree_all_finite((state.actor_params, state.critic_params, metrics))
+    # Different seeds: different initial parameters and different episodes.
+    kernels = np.asarray(state.actor_params["params"]["Dense_0"]["kernel"])
+    returns = np.asarray(metrics["episode_return"])
+    for i in range(3):
+        for j in range(i + 1, 3):
+            assert not np.allclose(kernels[i], kernels[j])
+            assert not np.allclose(returns[i], returns[j])
+    # Seed 1 under vmap is seed 1 alone (up to batched float arithmetic).
+    np.testing.assert_allclose(returns[1], single_metrics["episode_return"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(metrics["episode_length"][1], single_metrics["episode_length"])
+
+
+def test_vmap_over_traced_hyperparameters():
+    env = Bandit()
+    configs = [small_config(episode_length=1, num_episodes=4, actor_lr=lr) for lr in (1e-4, 1e-2)]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *configs)
+    stacked.validate()
+
+    def train(config, key):
+        return ddpg.make_train(config, env)(key)
+
+    keys = jnp.stack([jax.random.key(8)] * 2)  # same seed: only actor_lr differs
+    state, _ = jax.jit(jax.vmap(train))(stacked, keys)
+    initial = ddpg.make_train_fns(configs[0], env).init(jax.random.key(8))
+    kernel0 = initial.actor_params["params"]["Dense_1"]["kernel"]
+    kernels = state.actor_params["params"]["Dense_1"]["kernel"]
+    moved = [float(jnp.max(jnp.abs(kernels[i] - kernel0))) for i in range(2)]
+    # Two Adam steps move a weight by about lr each: ~2e-4 against ~2e-2.
+    assert 0 < 20 * moved[0] < moved[1], moved
+
+
+def test_pretrained_params_and_frozen_layers():
+    env = PointMass()
+    config = small_config(num_episodes=4, warmup_episodes=1)
+    default = ddpg.make_networks(config, env.observation_size, env.action_size)
+    pretrained = jax.tree.map(lambda x: x + 0.1, default.actor.init(jax.random.key(42)))
+    # Freeze the first (head) layer of the actor; train the rest with Adam.
+    params = pretrained["params"]
+    labels = {
+        "params": {
+            "Dense_0": jax.tree.map(lambda _: "frozen", params["Dense_0"]),
+            "Dense_1": jax.tree.map(lambda _: "train", params["Dense_1"]),
+        }
+    }
+    actor_optimizer = optax.multi_transform(
+        {"train": optax.adam(1e-3), "frozen": optax.set_to_zero()}, labels
+    )
+    networks = default.replace(actor_params=pretrained, actor_optimizer=actor_optimizer)
+    fns = ddpg.make_train_fns(config, env, networks=networks)
+    initial = fns.init(jax.random.key(9))
+    assert_trees_equal(initial.actor_params, pretrained)
+    assert_trees_equal(initial.target_actor_params, pretrained)
+
+    state, _ = jax.jit(fns.train)(jax.random.key(9))
+    assert int(state.num_updates) > 0
+    for params in (state.actor_params, state.target_actor_params):
+        assert_trees_equal(params["params"]["Dense_0"], pretrained["params"]["Dense_0"])
+        assert not np.allclose(
+            params["params"]["Dense_1"]["kernel"], pretrained["params"]["Dense_1"]["kernel"]
+        )
+
+
+def test_jit_shapes_and_finiteness():
+    env = PointMass()
+    config = small_config(num_episodes=4, warmup_episodes=2)
+    state, metrics = jax.jit(ddpg.make_train(config, env))(jax.random.key(10))
+    for name in (
+        "episode_return",
+        "relabelled_return",
+        "episode_length",
+        "terminated",
+        "num_updates",
+        "critic_loss",
+        "actor_loss",
+        "q_mean",
+        "env/reached",
+        "env/distance",
+    ):
+        chex.assert_shape(metrics[name], (4,))
+    chex.assert_tree_all_finite((state.actor_params, state.critic_params, state.buffer, metrics))
+    # The default relabel keeps the env rewards.
+    np.testing.assert_array_equal(metrics["relabelled_return"], metrics["episode_return"])
+    size = int(state.buffer.size)
+    assert size == int(jnp.sum(metrics["episode_length"]))
+    assert np.all(state.buffer.data.reward[:size] < 0)
+    chex.assert_shape(state.buffer.data.obs, (config.buffer_size, env.observation_size))
+    # Losses are reported only for episodes with updates.
+    np.testing.assert_array_equal(metrics["critic_loss"][:2], 0.0)
+    assert np.all(metrics["critic_loss"][2:] > 0)
+    np.testing.assert_array_equal(metrics["num_updates"], [0, 0, *metrics["episode_length"][2:]])
+    assert int(state.num_updates) == int(jnp.sum(metrics["num_updates"]))
