@@ -1,0 +1,457 @@
+"""`python -m arbjax.evaluate --run DIR`: Table 1 and Fig. 3 of the paper for a trained run.
+
+Every rollout of an evaluation is one compiled, vmapped program over users x methods x seeds x
+episodes. Methods: the two trained reward variants (Combined, Environment reward), Direct
+control (a^S = a^H) and linear policy blending after Dragan & Srinivasa (a^S = alpha a^R_pred +
+(1 - alpha) a^H with alpha = (b_max - 1/G) / (1 - 1/G), the prediction's confidence), which the
+paper does not have. All methods of one (user, seed, episode) see the same scene and user noise.
+
+Two protocols, each written as Markdown and CSV under `DIR/eval/`:
+- `paper`: the best model per method (highest mean return over its last 10 training episodes)
+  and 15 randomised episodes per user, reported as in Table 1 (counts out of 15, mean +- std);
+- `sound`: every seed, `--episodes` (>= 100 by default) episodes each; means with 95%
+  confidence intervals from Student's t over the per-seed means (seeds are the independent
+  units).
+
+Figures: `authority.png` (Fig. 3, last two panels), `trajectories.png` (paths, decision points,
+polar insets of the mixture, like Fig. 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import json
+import math
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arbjax import arbitration, vonmises
+
+METHODS = ("combined", "env", "direct", "blend")
+METHOD_LABELS = {"combined": "Combined reward", "env": "Environment reward", "direct": "Direct control",
+                 "blend": "Linear blending"}
+USER_LABELS = {"noisy_0.5": "Noisy 0.5", "noisy_1.0": "Noisy 1.0", "straight": "Straight", "biased": "Biased",
+               "laggy": "Laggy", "noop": "Noop-switching"}
+# Table 1 of the paper: success (of 15), travel distance (cm, mean +- std), collisions (of 15).
+PAPER_TABLE1 = {
+    ("noisy_0.5", "combined"): (14, 53.68, 3.17, 0), ("noisy_0.5", "env"): (12, 53.06, 2.64, 2),
+    ("noisy_0.5", "direct"): (14, 59.12, 16.09, 1),
+    ("noisy_1.0", "combined"): (14, 59.41, 18.70, 0), ("noisy_1.0", "env"): (12, 53.99, 4.06, 2),
+    ("noisy_1.0", "direct"): (14, 71.16, 13.23, 0),
+    ("straight", "combined"): (13, 51.63, 1.65, 2), ("straight", "env"): (10, 54.02, 2.38, 9),
+    ("straight", "direct"): (11, 49.19, 2.17, 7),
+    ("biased", "combined"): (8, 54.60, 11.81, 0), ("biased", "env"): (6, 62.54, 21.46, 1),
+    ("biased", "direct"): (3, 65.27, 22.21, 0),
+}
+
+
+def blend_action(obs_vec: jax.Array, user_action: jax.Array, num_goals: int) -> jax.Array:
+    """Dragan & Srinivasa linear blending toward the most likely goal's sub-policy."""
+    scores = obs_vec[2 + 2 * num_goals:2 + 3 * num_goals]
+    alpha = jnp.clip((jnp.max(scores) - 1.0 / num_goals) / (1.0 - 1.0 / num_goals), 0.0, 1.0)
+    return alpha * arbitration.predicted_action(obs_vec, num_goals) + (1.0 - alpha) * user_action
+
+
+def episode_stats(trace: dict[str, jax.Array], success: jax.Array, dt: float) -> dict[str, jax.Array]:
+    """Table 1 metrics of one episode from its per-step trace (pure).
+
+    Args:
+      trace: per step t (leading axis T): `pos` and `next_pos` (2,) gripper before and after
+        the step (m), `alive` (1 while the episode runs), `collision` and `boundary` (0/1
+        after the step), `multimodal` (FVMM verdict at s_t).
+      success: 1 if the episode ended by reaching the true goal.
+      dt: control period (s).
+    """
+    alive = trace["alive"]
+    step = jnp.sqrt(jnp.sum((trace["next_pos"] - trace["pos"]) ** 2, -1) + 1e-18)
+    steps = jnp.sum(alive)
+    collision_steps = jnp.sum(alive * trace["collision"])
+    return {
+        "success": success,
+        "travel_cm": 100.0 * jnp.sum(alive * step),
+        "collision": (collision_steps > 0).astype(jnp.float32),
+        "collision_steps": collision_steps,
+        "boundary": (jnp.sum(alive * trace["boundary"]) > 0).astype(jnp.float32),
+        "time_to_goal_s": jnp.where(success > 0, steps * dt, jnp.nan),
+        "steps": steps,
+        "decision_fraction": jnp.sum(trace["multimodal"] * alive) / jnp.maximum(steps, 1.0),
+    }
+
+
+def make_rollout(arb_env: arbitration.ArbitrationEnv):
+    """rollout(actor_params, method, user, key) -> (episode stats, per-step trace); pure."""
+    actor = arbitration.Actor()
+    g = arb_env.num_goals
+    horizon = arb_env.env.config.episode_length
+    dt = arb_env.env.config.dt
+
+    def act(params, method, s):
+        learned = actor.apply(params, s.obs)
+        direct = s.user_action
+        blend = blend_action(s.obs, s.user_action, g)
+        return jnp.where(method < 2, learned, jnp.where(method == 2, direct, blend))
+
+    def rollout(params, method, user, key):
+        s = arb_env.reset_with_user(key, user)
+
+        def body(s, _):
+            a = act(params, method, s)
+            nxt = arb_env.step(s, a)
+            alive = 1.0 - s.done
+            nxt = jax.tree_util.tree_map(lambda x, y: jnp.where(s.done > 0, x, y), s, nxt)
+            multimodal = vonmises.is_decision_point(s.sub_actions, s.scores, arb_env.vonmises_config)
+            trace = {"pos": s.base.obs.gripper_pos, "next_pos": nxt.base.obs.gripper_pos, "alive": alive,
+                     "multimodal": multimodal, "dist_human": nxt.metrics["dist_to_human"],
+                     "dist_predicted": nxt.metrics["dist_to_predicted"],
+                     "collision": nxt.metrics["collision"], "boundary": nxt.metrics["boundary"]}
+            return nxt, trace
+
+        final, trace = jax.lax.scan(body, s, None, length=horizon)
+        success = final.base.metrics["goal_reached"] * final.base.info["terminated"]
+        return episode_stats(trace, success, dt), trace
+
+    return rollout
+
+
+@dataclasses.dataclass
+class Evaluation:
+    users: tuple[str, ...]
+    methods: tuple[str, ...]
+    seeds: int
+    episodes: int
+    stats: dict[str, np.ndarray]  # each (U, M, S, E)
+    trace: dict[str, np.ndarray] | None  # each (U, M, S, E, T, ...) or None
+
+
+def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, key, keep_trace=True,
+                   seed_index=None):
+    """Rolls out users x methods x seeds x episodes in one compiled call.
+
+    Args:
+      actor_params: the trained actors stacked over programs (variant-major, seeds inner).
+      variants: the run's variant names, the order of `actor_params`.
+      seed_index: which trained seeds to evaluate (default all `seeds`).
+    """
+    seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
+    method_ids, program = [], []
+    for m in methods:
+        method_ids.append(METHODS.index(m))
+        variant = m if m in variants else variants[0]
+        program.append(variants.index(variant))
+    u_n, m_n, s_n = len(users), len(methods), len(seed_index)
+    user_ids = np.asarray([arb_env.user_names.index(u) for u in users])
+    grid = np.stack(np.meshgrid(np.arange(u_n), np.arange(m_n), np.arange(s_n), np.arange(episodes),
+                                indexing="ij"), -1).reshape(-1, 4)
+    flat_program = np.asarray(program)[grid[:, 1]] * seeds + seed_index[grid[:, 2]]
+    params = jax.tree_util.tree_map(lambda x: x[flat_program], actor_params)
+    # Common random numbers: the key depends on (user, seed, episode), not on the method.
+    keys = jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s), e))(
+        jnp.asarray(grid[:, 0]), jnp.asarray(seed_index[grid[:, 2]]), jnp.asarray(grid[:, 3]))
+    rollout = make_rollout(arb_env)
+    fn = jax.jit(jax.vmap(rollout))
+    stats, trace = fn(params, jnp.asarray(np.asarray(method_ids)[grid[:, 1]]),
+                      jnp.asarray(user_ids[grid[:, 0]]), keys)
+    shape = (u_n, m_n, s_n, episodes)
+    stats = {k: np.asarray(v).reshape(shape) for k, v in stats.items()}
+    trace = {k: np.asarray(v).reshape(shape + v.shape[1:]) for k, v in trace.items()} if keep_trace else None
+    return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace)
+
+
+# ------------------------------------------------------------------ tables
+def t_interval(values: np.ndarray) -> tuple[float, float]:
+    """Mean and 95% half-width (Student's t over the given independent values)."""
+    from scipy import stats as st  # scipy is a test/eval extra; imported lazily
+
+    values = np.asarray(values, np.float64)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return float("nan"), float("nan")
+    if values.size == 1:
+        return float(values[0]), float("nan")
+    half = st.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size)
+    return float(values.mean()), float(half)
+
+
+def sound_rows(ev: Evaluation) -> list[dict[str, Any]]:
+    rows = []
+    for ui, u in enumerate(ev.users):
+        for mi, m in enumerate(ev.methods):
+            s = {k: v[ui, mi] for k, v in ev.stats.items()}  # (S, E)
+            row = {"user": u, "method": m, "seeds": ev.seeds, "episodes_per_seed": ev.episodes}
+            for name, key in (("success", "success"), ("travel_cm", "travel_cm"), ("collision", "collision"),
+                              ("boundary", "boundary"), ("time_to_goal_s", "time_to_goal_s")):
+                if key == "time_to_goal_s":  # over the successful episodes of each seed
+                    per_seed = np.array([np.nanmean(r) if np.any(np.isfinite(r)) else np.nan for r in s[key]])
+                else:
+                    per_seed = s[key].mean(axis=1)
+                mean, half = t_interval(per_seed)
+                row[name] = mean
+                row[name + "_ci95"] = half
+            rows.append(row)
+    return rows
+
+
+def paper_rows(ev: Evaluation) -> list[dict[str, Any]]:
+    """Table 1 layout: counts of `episodes` and travel mean +- std, one model per method."""
+    rows = []
+    for ui, u in enumerate(ev.users):
+        for mi, m in enumerate(ev.methods):
+            s = {k: v[ui, mi, 0] for k, v in ev.stats.items()}  # (E,)
+            row = {"user": u, "method": m, "episodes": ev.episodes, "success": int(s["success"].sum()),
+                   "travel_cm": float(s["travel_cm"].mean()), "travel_cm_std": float(s["travel_cm"].std(ddof=1)),
+                   "collision": int(s["collision"].sum()), "boundary": int(s["boundary"].sum())}
+            paper = PAPER_TABLE1.get((u, m))
+            row["paper_success"], row["paper_travel_cm"], row["paper_travel_cm_std"], row["paper_collision"] = (
+                paper if paper else (None, None, None, None))
+            rows.append(row)
+    return rows
+
+
+def write_csv(rows: list[dict[str, Any]], path: pathlib.Path) -> None:
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: ("" if v is None else (f"{v:.6g}" if isinstance(v, float) else v))
+                             for k, v in r.items()})
+
+
+def read_csv(path: pathlib.Path) -> list[dict[str, Any]]:
+    """Reads a table back: numbers as float/int, empty cells as None."""
+    def parse(v):
+        if v == "":
+            return None
+        for cast in (int, float):
+            try:
+                return cast(v)
+            except ValueError:
+                pass
+        return v
+
+    with open(path, encoding="utf-8") as f:
+        return [{k: parse(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def _fmt(mean, half, digits=2, pct=False):
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "-"
+    scale = 100.0 if pct else 1.0
+    text = f"{scale * mean:.{digits}f}"
+    if half is not None and not (isinstance(half, float) and math.isnan(half)):
+        text += f" ± {scale * half:.{digits}f}"
+    return text + ("%" if pct else "")
+
+
+def sound_markdown(rows) -> str:
+    out = io.StringIO()
+    out.write("| User | Assistance | Success | Travel (cm) | Collisions | Out of bounds | Time to goal (s) |\n")
+    out.write("|---|---|---|---|---|---|---|\n")
+    for r in rows:
+        out.write(f"| {USER_LABELS[r['user']]} | {METHOD_LABELS[r['method']]} | "
+                  f"{_fmt(r['success'], r['success_ci95'], 1, True)} | {_fmt(r['travel_cm'], r['travel_cm_ci95'], 1)} | "
+                  f"{_fmt(r['collision'], r['collision_ci95'], 1, True)} | {_fmt(r['boundary'], r['boundary_ci95'], 1, True)} | "
+                  f"{_fmt(r['time_to_goal_s'], r['time_to_goal_s_ci95'], 2)} |\n")
+    return out.getvalue()
+
+
+def paper_markdown(rows) -> str:
+    out = io.StringIO()
+    out.write("| User | Assistance | Success | Travel (cm) | Collisions | paper: Success | paper: Travel (cm) | paper: Collisions |\n")
+    out.write("|---|---|---|---|---|---|---|---|\n")
+    for r in rows:
+        n = r["episodes"]
+        paper = (f"{r['paper_success']}/15 | {r['paper_travel_cm']:.2f} ± {r['paper_travel_cm_std']:.2f} | "
+                 f"{r['paper_collision']}/15") if r["paper_success"] is not None else "- | - | -"
+        out.write(f"| {USER_LABELS[r['user']]} | {METHOD_LABELS[r['method']]} | {r['success']}/{n} | "
+                  f"{r['travel_cm']:.2f} ± {r['travel_cm_std']:.2f} | {r['collision']}/{n} | {paper} |\n")
+    return out.getvalue()
+
+
+# ------------------------------------------------------------------ figures
+def plot_authority(ev: Evaluation, path: pathlib.Path, bins: int = 20) -> None:
+    """L2 distance of a^S to a^H and to the predicted sub-policy over normalised duration
+    (Straight user), for each learned method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    learned = [m for m in ev.methods if m in ("combined", "env")]
+    ui = ev.users.index("straight")
+    fig, axes = plt.subplots(1, len(learned), figsize=(5 * len(learned), 3.6), squeeze=False)
+    for ax, m in zip(axes[0], learned):
+        mi = ev.methods.index(m)
+        alive = ev.trace["alive"][ui, mi].reshape(-1, ev.trace["alive"].shape[-1])
+        for key, label, colour in (("dist_human", "|a^S - a^H|", "tab:blue"),
+                                   ("dist_predicted", "|a^S - a^R_pred|", "tab:orange")):
+            d = ev.trace[key][ui, mi].reshape(alive.shape)
+            sums, counts = np.zeros(bins), np.zeros(bins)
+            for row_d, row_a in zip(d, alive):
+                n = int(row_a.sum())
+                if n == 0:
+                    continue
+                b = np.minimum((np.arange(n) / n * bins).astype(int), bins - 1)
+                np.add.at(sums, b, row_d[:n])
+                np.add.at(counts, b, 1)
+            x = (np.arange(bins) + 0.5) / bins * 100
+            ax.plot(x, sums / np.maximum(counts, 1), color=colour, label=label)
+        ax.set_title(f"{METHOD_LABELS[m]}, Straight user")
+        ax.set_xlabel("episode duration (%)")
+        ax.set_ylabel("L2 distance (normalised actions)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, user: str = "noisy_0.5") -> None:
+    """One scene: Direct and Combined paths, decision points (multimodal FVMM), polar insets."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from arbjax import plotting
+
+    ui = ev.users.index(user)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(0), 0), 0), 0)
+    state = arb_env.reset_with_user(key, arb_env.user_names.index(user))
+    fig = plt.figure(figsize=(9, 7))
+    ax = fig.add_axes([0.08, 0.08, 0.6, 0.85])
+    scene = jax.tree_util.tree_map(lambda x: x, state.base.info["scene"])
+    # The evaluation's first episode of seed 0 for this user is exactly this scene.
+    plotting.draw_scene(ax, arb_env.env.config, scene, int(state.base.info["true_goal"]))
+    styles = {"direct": ("0.3", "Direct control"), "combined": ("tab:blue", "Combined reward")}
+    inset_points = []
+    for m, (colour, label) in styles.items():
+        if m not in ev.methods:
+            continue
+        mi = ev.methods.index(m)
+        alive = ev.trace["alive"][ui, mi, 0, 0] > 0
+        pos = ev.trace["pos"][ui, mi, 0, 0][alive]
+        multi = ev.trace["multimodal"][ui, mi, 0, 0][alive]
+        plotting.draw_path(ax, pos, colour, label)
+        ax.plot(pos[multi, 1], pos[multi, 0], "o", mfc="none", mec="magenta", ms=6, zorder=7)
+        if m == "combined":
+            inset_points = [int(i) for i in np.linspace(0, len(pos) - 1, 3).round()]
+    ax.plot([], [], "o", mfc="none", mec="magenta", label="decision point (FVMM multimodal)")
+    ax.legend(loc="lower left", fontsize=8)
+    # Polar insets: the mixture at a few points of the combined run (recomputed from the env).
+    if inset_points:
+        mi = ev.methods.index("combined")
+        pos = ev.trace["pos"][ui, mi, 0, 0]
+        angles = np.linspace(-np.pi, np.pi, 256)
+        for j, t in enumerate(inset_points):
+            s = arb_env.reset_with_user(key, arb_env.user_names.index(user))
+            # Recompute sub-policies and scores at that point along the path.
+            obs = s.base.obs.replace(gripper_pos=jnp.asarray(pos[t]))
+            sub = arb_env.subpolicy.all_goals(obs) / arb_env.max_speed
+            from arbjax import intent as intent_lib
+
+            ist = intent_lib.init(obs.goal_pos, s.base.obs.gripper_pos, arb_env.intent_config)
+            ist = intent_lib.update(ist, obs.gripper_pos, arb_env.intent_config)
+            scores = intent_lib.scores(ist, arb_env.intent_config)
+            mix = vonmises.from_subpolicies(sub, scores, arb_env.vonmises_config)
+            dens = np.exp(np.asarray(jax.vmap(lambda a: vonmises.mixture_log_prob(a, *mix))(jnp.asarray(angles))))
+            verdict = bool(vonmises.is_multimodal(mix, arb_env.vonmises_config))
+            iax = fig.add_axes([0.72, 0.68 - 0.3 * j, 0.25, 0.25], projection="polar")
+            iax.plot(angles, dens, "k--", lw=1)
+            for gi in range(sub.shape[0]):
+                comp = np.exp(np.asarray(vonmises.log_prob(jnp.asarray(angles), mix.locs[gi], mix.concentrations[gi])))
+                iax.plot(angles, float(mix.weights[gi]) * comp, color=plotting.GOAL_COLOURS[gi], lw=1)
+            iax.set_xticklabels([])
+            iax.set_yticklabels([])
+            iax.set_title(f"step {t}: {'multimodal' if verdict else 'unimodal'}\nscores "
+                          + "/".join(f"{float(b):.2f}" for b in scores), fontsize=7)
+            ax.annotate(str(j + 1), (pos[t, 1], pos[t, 0]), fontsize=9, color="tab:blue", zorder=8,
+                        xytext=(4, 4), textcoords="offset points")
+            iax.text(0.0, 1.05, str(j + 1), transform=iax.transAxes, fontsize=9, color="tab:blue")
+    ax.set_title(f"{USER_LABELS[user]} user: Direct vs Combined; insets: mixture at points 1-3")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------ CLI
+def best_seeds(run_dir: pathlib.Path, variants: tuple[str, ...], seeds: int) -> dict[str, int]:
+    """The seed with the highest mean return over its last 10 training episodes, per variant."""
+    from arbjax.train import read_metrics
+
+    rows = read_metrics(run_dir)
+    last = max(r["episode"] for r in rows)
+    best = {}
+    for v in variants:
+        means = [np.mean([r["episode_return"] for r in rows if r["variant"] == v and r["seed"] == s
+                          and r["episode"] > last - 10]) for s in range(seeds)]
+        best[v] = int(np.argmax(means))
+    return best
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m arbjax.evaluate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", required=True, help="run folder written by python -m arbjax.train")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="episodes per seed and user for the sound protocol (default: the run's eval_episodes)")
+    parser.add_argument("--paper-episodes", type=int, default=15)
+    parser.add_argument("--seed", type=int, default=1234)
+    args = parser.parse_args(argv)
+    from arbjax import train as train_lib
+
+    run_dir = pathlib.Path(args.run)
+    if not (run_dir / "config.json").exists():
+        parser.error(f"--run={args.run}: no config.json (not a training run folder)")
+    config = train_lib._config_from_json(json.loads((run_dir / "config.json").read_text()))
+    episodes = config.eval_episodes if args.episodes is None else args.episodes
+    if episodes < 2 or args.paper_episodes < 2:
+        parser.error("--episodes and --paper-episodes must be >= 2")
+    found = train_lib.latest_checkpoint(run_dir)
+    if found is None:
+        parser.error(f"--run={args.run}: no finished checkpoint")
+    t0 = time.time()
+    program = train_lib.Program(config)
+    state = train_lib.load_checkpoint(found[0], program.state_shape())
+    eval_env = arbitration.ArbitrationEnv(program.env, program.policy, user_names=arbitration.EVAL_USERS)
+    methods = tuple(m for m in METHODS if m in config.variants or m in ("direct", "blend"))
+    key = jax.random.PRNGKey(args.seed)
+    out = run_dir / "eval"
+    out.mkdir(exist_ok=True)
+
+    ev = run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS, methods,
+                        config.seeds, episodes, key)
+    rows = sound_rows(ev)
+    write_csv(rows, out / "table1_sound.csv")
+    (out / "table1_sound.md").write_text(sound_markdown(rows))
+    np.savez_compressed(out / "episodes_sound.npz", **{f"stats_{k}": v for k, v in ev.stats.items()})
+    plot_authority(ev, out / "authority.png")
+    plot_trajectories(eval_env, ev, out / "trajectories.png")
+
+    # Paper protocol: best model per learned method, 15 episodes; baselines use seed 0's scenes.
+    best = best_seeds(run_dir, config.variants, config.seeds)
+    paper_tables = []
+    for m in methods:
+        seed = best.get(m, 0)
+        ev_m = run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS, (m,),
+                              config.seeds, args.paper_episodes, jax.random.fold_in(key, 7), keep_trace=False,
+                              seed_index=[seed])
+        paper_tables.append(paper_rows(ev_m))
+    prow = [r for ui in range(len(arbitration.EVAL_USERS)) for t in paper_tables for r in t[ui:ui + 1]]
+    write_csv(prow, out / "table1_paper.csv")
+    (out / "table1_paper.md").write_text(paper_markdown(prow))
+    elapsed = time.time() - t0
+    (out / "summary.json").write_text(json.dumps({
+        "checkpoint": str(found[0]), "episodes_per_seed": episodes, "paper_episodes": args.paper_episodes,
+        "best_seeds": best, "seconds": elapsed, "device": str(jax.devices()[0].device_kind)}, indent=2))
+    print(sound_markdown(rows))
+    print(f"wrote {out} ({elapsed:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,128 @@
+"""The arbitration task: s_t, Algorithm 2's reward, hindsight relabelling, pretraining, frozen head."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from arbjax import arbitration, ddpg, subpolicy, vonmises
+from arbjax import env as env_lib
+
+
+@pytest.fixture(scope="module")
+def arb_env():
+    env = env_lib.BaxterReach()
+    return arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
+
+
+def test_state_is_17_dimensional_for_three_goals_and_grows_with_goals(arb_env):
+    state = jax.jit(arb_env.reset)(jax.random.PRNGKey(0))
+    chex.assert_shape(state.obs, (17,))
+    assert arb_env.observation_size == 17
+    # 2 (a^H) + 2G (a^R) + G (b) + 2 (gripper) + G (goal distances) + 1 (obstacle) for G = 4: 21.
+    obs = env_lib.Observation(
+        gripper_pos=jnp.zeros(2), gripper_vel=jnp.zeros(2), rot=jnp.array([1.0, 0.0]),
+        obstacle_pos=jnp.zeros(2), obstacle_radius=jnp.float32(0.04), goal_pos=jnp.zeros((4, 2)),
+        goal_dist=jnp.ones(4), obstacle_dist=jnp.float32(0.1), arm_clearance=jnp.float32(0.1))
+    vec = arbitration.state_vector(jnp.zeros(2), jnp.zeros((4, 2)), jnp.full(4, 0.25), obs, env_lib.default_config())
+    chex.assert_shape(vec, (21,))
+    # The scores sit right after the user and sub-policy actions.
+    np.testing.assert_allclose(vec[10:14], 0.25)
+
+
+def test_agreement_reward_golden_values():
+    a_h = jnp.array([1.0, 0.0])
+    a_s = jnp.array([0.6, 0.8])
+    sub = jnp.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0]])
+    scores = jnp.array([0.5, 0.3, 0.2])
+    # Multimodal: R_agree = -|a^H - a^S|^2 = -(0.4^2 + 0.8^2) = -0.8; R_speed = -|1 - 1| = 0.
+    r = arbitration.agreement_reward(a_h, sub, scores, a_s, 0, True)
+    assert float(r) == pytest.approx(-0.8, abs=1e-6)
+    # Unimodal, true goal 0: R_agree = -|a^R_0 - a^S|^2 = -(0.6^2 + 0.2^2) = -0.4.
+    r = arbitration.agreement_reward(a_h, sub, scores, a_s, 0, False)
+    assert float(r) == pytest.approx(-0.4, abs=1e-6)
+    # Unimodal, true goal 1: -(0.4^2 + 0.8^2) = -0.8.
+    r = arbitration.agreement_reward(a_h, sub, scores, a_s, 1, False)
+    assert float(r) == pytest.approx(-0.8, abs=1e-6)
+    # Speed term: a^H at half speed, a^S = a^H at full speed, multimodal:
+    # R_agree = -|(0.5, 0) - (1, 0)|^2 = -0.25; R_speed = -|0.5 - 1| = -0.5; total -0.75.
+    r = arbitration.agreement_reward(jnp.array([0.5, 0.0]), sub, scores, jnp.array([1.0, 0.0]), 0, True)
+    assert float(r) == pytest.approx(-0.75, abs=1e-6)
+
+
+def _episode(true_goal, scores, sub, a_s, a_h, env_reward):
+    t = scores.shape[0]
+    extras = {"user_action": a_h, "sub_actions": sub, "scores": scores, "executed_action": a_s,
+              "true_goal": jnp.full((t,), true_goal, jnp.int32), "user_index": jnp.zeros((t,), jnp.int32)}
+    zeros = jnp.zeros((t,))
+    return ddpg.Transition(obs=jnp.zeros((t, 17)), action=a_s, reward=env_reward, next_obs=jnp.zeros((t, 17)),
+                           terminated=zeros, truncated=zeros, valid=jnp.ones((t,)), extras=extras)
+
+
+def test_relabel_uses_the_true_goal_not_the_predicted_one():
+    # One step, unimodal (score 0.97 on goal 0 dominates), but the true goal is 1: the reward
+    # must pull a^S toward a^R_1 = (0, 1), so a^S = (0, 1) gets R_agree = 0, and with
+    # |a^H| = |a^S| = 1 also R_speed = 0: r = R_env = 3.
+    sub = jnp.array([[[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]])
+    scores = jnp.array([[0.97, 0.02, 0.01]])
+    cfg = vonmises.default_config()
+    assert not bool(vonmises.is_decision_point(sub[0], scores[0], cfg))
+    ep = _episode(1, scores, sub, jnp.array([[0.0, 1.0]]), jnp.array([[0.0, -1.0]]), jnp.array([3.0]))
+    r = arbitration.make_relabel(cfg, jnp.int32(0))(ep, None)
+    np.testing.assert_allclose(r, [3.0], atol=1e-6)
+    # Had the predicted goal (0) been used, R_agree would be -|(1,0) - (0,1)|^2 = -2.
+    ep0 = _episode(0, scores, sub, jnp.array([[0.0, 1.0]]), jnp.array([[0.0, -1.0]]), jnp.array([3.0]))
+    np.testing.assert_allclose(arbitration.make_relabel(cfg, jnp.int32(0))(ep0, None), [1.0], atol=1e-6)
+
+
+def test_relabel_follows_the_human_at_decision_points_and_the_env_variant():
+    # Two opposite sub-policies with equal scores: multimodal, so R_agree = -|a^H - a^S|^2.
+    sub = jnp.array([[[0.0, 1.0], [0.0, -1.0], [0.0, 1.0]]])
+    scores = jnp.array([[0.45, 0.45, 0.10]])
+    cfg = vonmises.default_config()
+    assert bool(vonmises.is_decision_point(sub[0], scores[0], cfg))
+    a_h, a_s = jnp.array([[1.0, 0.0]]), jnp.array([[0.0, 0.0]])
+    ep = _episode(0, scores, sub, a_s, a_h, jnp.array([-10.0]))
+    # -|(1, 0)|^2 - |1 - 0| + R_env = -1 - 1 - 10.
+    np.testing.assert_allclose(arbitration.make_relabel(cfg, jnp.int32(0))(ep, None), [-12.0], atol=1e-6)
+    # The environment-reward variant keeps R_env only.
+    np.testing.assert_allclose(arbitration.make_relabel(cfg, jnp.int32(1))(ep, None), [-10.0], atol=1e-6)
+
+
+def test_step_records_what_algorithm_2_needs(arb_env):
+    state = jax.jit(arb_env.reset)(jax.random.PRNGKey(1))
+    nxt = jax.jit(arb_env.step)(state, jnp.array([0.5, 0.0]))
+    ex = nxt.info["extras"]
+    np.testing.assert_allclose(ex["user_action"], state.user_action)
+    np.testing.assert_allclose(ex["sub_actions"], state.sub_actions)
+    np.testing.assert_allclose(ex["scores"], state.scores)
+    np.testing.assert_allclose(ex["executed_action"], [0.5, 0.0])
+    assert int(ex["true_goal"]) == int(state.base.info["true_goal"])
+    chex.assert_tree_all_finite(nxt.obs)
+
+
+def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_frozen(arb_env):
+    cfg = arbitration.PretrainConfig(episodes=8, head_steps=600, actor_steps=600)
+    actor_params, critic_params = jax.jit(lambda k: arbitration.pretrain(arb_env, k, cfg))(jax.random.PRNGKey(2))
+    states = arbitration.collect_states(arb_env, jax.random.PRNGKey(3), 4, 0.5)
+    target = arbitration.predicted_action(states, 3)
+    pred = arbitration.Actor().apply(actor_params, states)
+    mse = float(jnp.mean(jnp.sum((pred - target) ** 2, -1)))
+    # Actions have norm <= 1: an untrained actor is off by ~0.5-1 on this scale.
+    assert mse < 0.05, mse
+    chex.assert_trees_all_equal(actor_params["params"]["head"], critic_params["params"]["head"])
+
+    ddpg_cfg = arbitration.default_ddpg_config(arb_env.env.config.episode_length).replace(
+        num_episodes=3, warmup_episodes=1, batch_size=32, buffer_size=2000)
+    trainer = arbitration.make_trainer(arb_env, ddpg_cfg, cfg)
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(2), jnp.int32(0))
+    ts2, metrics = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 3))(ts)
+    assert int(ts2.num_updates) > 0
+    chex.assert_trees_all_equal(ts2.actor_params["params"]["head"], ts.actor_params["params"]["head"])
+    chex.assert_trees_all_equal(ts2.critic_params["params"]["head"], ts.critic_params["params"]["head"])
+    # The rest of the actor did learn.
+    moved = jax.tree_util.tree_map(lambda a, b: float(jnp.max(jnp.abs(a - b))),
+                                   ts2.actor_params["params"]["Dense_0"], ts.actor_params["params"]["Dense_0"])
+    assert max(jax.tree_util.tree_leaves(moved)) > 0
+    chex.assert_tree_all_finite(metrics)

@@ -1,0 +1,75 @@
+"""Evaluation: metrics on hand-made trajectories, determinism, tables that parse back."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from arbjax import arbitration, evaluate, subpolicy
+from arbjax import env as env_lib
+
+
+def test_episode_stats_on_a_hand_made_trajectory():
+    # A 10 cm x 10 cm square walked in 4 steps (40 cm), then 2 masked steps that must not count.
+    pos = jnp.array([[0, 0], [0.1, 0], [0.1, 0.1], [0, 0.1], [0, 0], [0, 0]], jnp.float32)
+    nxt = jnp.array([[0.1, 0], [0.1, 0.1], [0, 0.1], [0, 0], [0.5, 0.5], [0.5, 0.5]], jnp.float32)
+    trace = {
+        "pos": pos, "next_pos": nxt,
+        "alive": jnp.array([1, 1, 1, 1, 0, 0], jnp.float32),
+        "collision": jnp.array([0, 1, 1, 0, 1, 1], jnp.float32),  # 2 steps in collision while alive
+        "boundary": jnp.zeros(6), "multimodal": jnp.array([1, 0, 0, 0, 1, 1], jnp.float32),
+    }
+    stats = evaluate.episode_stats(trace, jnp.float32(1.0), 0.1)
+    assert float(stats["travel_cm"]) == pytest.approx(40.0, abs=1e-3)
+    assert float(stats["collision_steps"]) == 2.0 and float(stats["collision"]) == 1.0
+    assert float(stats["boundary"]) == 0.0
+    assert float(stats["time_to_goal_s"]) == pytest.approx(0.4)
+    assert float(stats["decision_fraction"]) == pytest.approx(0.25)
+    failed = evaluate.episode_stats(trace, jnp.float32(0.0), 0.1)
+    assert np.isnan(float(failed["time_to_goal_s"]))
+
+
+def test_blend_weight_follows_confidence():
+    sub = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    a_h = jnp.array([0.0, -1.0])
+
+    def vec(scores):
+        return jnp.concatenate([a_h, sub.ravel(), jnp.asarray(scores), jnp.zeros(6)])
+
+    # Uniform scores: alpha = 0, pure user. Score 1 on goal 0: alpha = 1, pure a^R_0.
+    np.testing.assert_allclose(evaluate.blend_action(vec([1 / 3, 1 / 3, 1 / 3]), a_h, 3), a_h, atol=1e-6)
+    np.testing.assert_allclose(evaluate.blend_action(vec([1.0, 0.0, 0.0]), a_h, 3), sub[0], atol=1e-6)
+    # b_max = 2/3: alpha = (2/3 - 1/3) / (2/3) = 0.5.
+    np.testing.assert_allclose(evaluate.blend_action(vec([2 / 3, 1 / 6, 1 / 6]), a_h, 3),
+                               0.5 * sub[0] + 0.5 * a_h, atol=1e-6)
+
+
+def test_tables_parse_back(tmp_path):
+    rows = [{"user": "straight", "method": "direct", "seeds": 2, "success": 0.5, "success_ci95": 0.1234567,
+             "time_to_goal_s": None}]
+    evaluate.write_csv(rows, tmp_path / "t.csv")
+    back = evaluate.read_csv(tmp_path / "t.csv")
+    assert back[0]["user"] == "straight" and back[0]["seeds"] == 2 and back[0]["time_to_goal_s"] is None
+    assert back[0]["success"] == pytest.approx(0.5) and back[0]["success_ci95"] == pytest.approx(0.1234567, rel=1e-5)
+
+
+def test_evaluation_is_one_deterministic_program():
+    env = env_lib.BaxterReach()
+    arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config), user_names=arbitration.EVAL_USERS)
+    actor = arbitration.Actor()
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    params = jax.vmap(lambda k: actor.init(k, jnp.zeros(17)))(keys)  # 2 programs: variants x 1 seed
+    args = (arb, params, ("combined", "env"), ("straight", "noisy_0.5"), evaluate.METHODS, 1, 3,
+            jax.random.PRNGKey(5))
+    ev1 = evaluate.run_evaluation(*args)
+    ev2 = evaluate.run_evaluation(*args)
+    for k in ev1.stats:
+        np.testing.assert_array_equal(ev1.stats[k], ev2.stats[k])
+    assert ev1.stats["success"].shape == (2, 4, 1, 3)
+    # Common random numbers: every method starts from the same scenes.
+    start = ev1.trace["pos"][:, :, :, :, 0]
+    np.testing.assert_allclose(start, np.broadcast_to(start[:, :1], start.shape))
+    # Direct control with the Straight user reaches the goal (straight lines are feasible).
+    assert ev1.stats["success"][0, evaluate.METHODS.index("direct")].mean() == 1.0
+    rows = evaluate.sound_rows(ev1)
+    assert len(rows) == 8 and all(0 <= r["success"] <= 1 for r in rows)
