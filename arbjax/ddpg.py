@@ -78,6 +78,8 @@ class DDPGConfig:
         num_episodes: Episodes run by ``train`` (``M`` in Algorithm 1).
         episode_length: Steps per episode (``T``); the env may end an episode earlier.
         warmup_episodes: Episodes collected before the first update (``n``).
+        actor_delay_episodes: Episodes after the warm-up during which only the critic
+            learns (the actor, e.g. a pretrained one, waits for a critic worth following).
         updates_per_step: DDPG updates per environment step after warm-up.
         buffer_size: Replay buffer capacity in transitions.
         batch_size: Minibatch size ``N`` per update.
@@ -94,6 +96,7 @@ class DDPGConfig:
     num_episodes: int = _static(200)
     episode_length: int = _static(200)
     warmup_episodes: int = _static(10)
+    actor_delay_episodes: int = _static(0)
     updates_per_step: int = _static(1)
     buffer_size: int = _static(100_000)
     batch_size: int = _static(128)
@@ -131,6 +134,8 @@ class DDPGConfig:
             value = getattr(self, name)
             if not _is_int(value) or value < 1:
                 _fail(name, value, "must be an integer >= 1")
+        if not _is_int(self.actor_delay_episodes) or self.actor_delay_episodes < 0:
+            _fail("actor_delay_episodes", self.actor_delay_episodes, "must be an integer >= 0")
         if self.warmup_episodes > self.num_episodes:
             _fail(
                 "warmup_episodes",
@@ -461,7 +466,9 @@ def make_update(
     """
     actor_opt, critic_opt = _optimizers(config, networks)
 
-    def update(train_state: TrainState, batch: Transition) -> tuple[TrainState, dict[str, jax.Array]]:
+    def update(
+        train_state: TrainState, batch: Transition, actor_gate: jax.typing.ArrayLike = True
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
         next_action = networks.actor.apply(train_state.target_actor_params, batch.next_obs)
         next_q = networks.critic.apply(train_state.target_critic_params, batch.next_obs, next_action)
         target = td_target(batch.reward, batch.terminated, next_q, config.gamma)
@@ -485,11 +492,18 @@ def make_update(
             grads, train_state.actor_opt_state, train_state.actor_params
         )
         actor_params = optax.apply_updates(train_state.actor_params, updates)
+        # While the critic warms up (actor_gate false) the actor, its optimiser state and its
+        # target stay exactly as they were.
+        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(actor_gate, n, o), new, old)  # noqa: E731
+        actor_params = keep(actor_params, train_state.actor_params)
+        actor_opt_state = keep(actor_opt_state, train_state.actor_opt_state)
+        target_actor = keep(polyak_update(train_state.target_actor_params, actor_params, config.tau),
+                            train_state.target_actor_params)
 
         train_state = train_state.replace(
             actor_params=actor_params,
             critic_params=critic_params,
-            target_actor_params=polyak_update(train_state.target_actor_params, actor_params, config.tau),
+            target_actor_params=target_actor,
             target_critic_params=polyak_update(train_state.target_critic_params, critic_params, config.tau),
             actor_opt_state=actor_opt_state,
             critic_opt_state=critic_opt_state,
@@ -593,7 +607,9 @@ def make_train_fns(
             num_updates=jnp.int32(0),
         )
 
-    def learn(train_state: TrainState, key: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
+    def learn(
+        train_state: TrainState, key: jax.Array, actor_gate: jax.Array
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
         # The key is carried rather than scanned over as split keys: under `vmap`
         # those would need a transpose, which jax's key-reuse checker (0.10) does
         # not know and reports as reuse.
@@ -601,7 +617,7 @@ def make_train_fns(
             ts, key = carry
             key, key_batch = jax.random.split(key)
             batch = replay_buffer_sample(ts.buffer, key_batch, config.batch_size)
-            ts, metrics = update(ts, batch)
+            ts, metrics = update(ts, batch, actor_gate)
             return (ts, key), metrics
 
         (train_state, _), metrics = jax.lax.scan(
@@ -646,7 +662,8 @@ def make_train_fns(
         # that of the warm-up episodes and of the masked steps after an episode's
         # end, and the step stays one fused, sync-free loop body.
         gate = (train_state.episode >= config.warmup_episodes) & (transition.valid > 0)
-        updated, update_metrics = learn(train_state, key_update)
+        actor_gate = train_state.episode >= config.warmup_episodes + config.actor_delay_episodes
+        updated, update_metrics = learn(train_state, key_update, actor_gate)
         learner = jax.tree.map(
             lambda new, old: jnp.where(gate, new, old), updated.learner(), train_state.learner()
         )

@@ -8,8 +8,9 @@ height and its straight-down orientation, leaving its yaw free. Collisions are d
 simulated: every arm capsule against the obstacle, the gripper against the workspace boundary.
 
 `R_env` (Sec. IV-A): -10 per step in collision with the obstacle, -2 per step outside the
-boundary, +10 on reaching the true goal. Reaching any goal terminates the episode
-(`info["terminated"]`); the time limit truncates it (`info["truncated"]`).
+boundary, +10 on reaching the true goal. Reaching the true goal terminates the episode
+(`info["terminated"]`; the gripper may pass by the other goals); the time limit truncates it
+(`info["truncated"]`).
 """
 
 from __future__ import annotations
@@ -297,7 +298,8 @@ class BaxterReach:
         metrics["nonfinite_action"] = 1.0 - jnp.all(finite).astype(jnp.float32)
         reward = metrics["reward_collision"] + metrics["reward_boundary"] + metrics["reward_goal"]
         step = state.info["step"] + 1
-        terminated = metrics["any_goal_reached"]
+        # The user grasps the object they meant: passing by another goal does not end the episode.
+        terminated = metrics["goal_reached"]
         truncated = (1.0 - terminated) * (step >= c.episode_length).astype(jnp.float32)
         info = {**state.info, "step": step, "terminated": terminated, "truncated": truncated}
         return state.replace(

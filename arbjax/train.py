@@ -41,6 +41,7 @@ class TrainConfig:
     episodes: int = 60
     chunk: int = 10  # episodes per compiled call (progress, metrics and checkpoints between)
     warmup_episodes: int = 5
+    actor_delay_episodes: int = 10  # after the warm-up, only the critic learns for these episodes
     batch_size: int = 64
     buffer_size: int = 20_000
     actor_lr: float = 1e-4
@@ -59,6 +60,8 @@ class TrainConfig:
         return dataclasses.replace(self, **kw)
 
     def validate(self) -> TrainConfig:
+        if not isinstance(self.actor_delay_episodes, int) or self.actor_delay_episodes < 0:
+            raise ValueError(f"--actor-delay-episodes={self.actor_delay_episodes!r}: must be an integer >= 0")
         for name in ("seeds", "episodes", "chunk", "warmup_episodes", "batch_size", "buffer_size",
                      "unroll", "pretrain_episodes", "pretrain_steps", "eval_episodes"):
             v = getattr(self, name)
@@ -77,7 +80,8 @@ class TrainConfig:
 
     def ddpg_config(self, episode_length: int) -> ddpg.DDPGConfig:
         return arbitration.default_ddpg_config(episode_length).replace(
-            num_episodes=self.episodes, warmup_episodes=self.warmup_episodes, batch_size=self.batch_size,
+            num_episodes=self.episodes, warmup_episodes=self.warmup_episodes,
+            actor_delay_episodes=self.actor_delay_episodes, batch_size=self.batch_size,
             buffer_size=self.buffer_size, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
             gamma=self.gamma, tau=self.tau, exploration_noise=self.exploration_noise, unroll=self.unroll)
 

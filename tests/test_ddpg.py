@@ -488,3 +488,21 @@ def test_jit_shapes_and_finiteness():
     assert np.all(metrics["critic_loss"][2:] > 0)
     np.testing.assert_array_equal(metrics["num_updates"], [0, 0, *metrics["episode_length"][2:]])
     assert int(state.num_updates) == int(jnp.sum(metrics["num_updates"]))
+
+
+def test_actor_waits_while_the_critic_warms_up():
+    env = PointMass()
+    config = small_config(num_episodes=3, warmup_episodes=1, actor_delay_episodes=1)
+    fns = ddpg.make_train_fns(config, env)
+    state = jax.jit(fns.init)(jax.random.key(9))
+    run = jax.jit(fns.run_episodes, static_argnums=1)
+    after_warmup, _ = run(state, 1)  # episode 1: warm-up, nothing learns
+    after_delay, _ = run(after_warmup, 1)  # episode 2: the critic learns, the actor waits
+    assert_trees_equal(after_delay.actor_params, state.actor_params)
+    assert_trees_equal(after_delay.target_actor_params, state.target_actor_params)
+    assert_trees_equal(after_delay.actor_opt_state, state.actor_opt_state)
+    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), after_delay.critic_params, state.critic_params)
+    assert max(jax.tree.leaves(moved)) > 0
+    after_both, _ = run(after_delay, 1)  # episode 3: both learn
+    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), after_both.actor_params, state.actor_params)
+    assert max(jax.tree.leaves(moved)) > 0

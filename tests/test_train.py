@@ -1,0 +1,75 @@
+"""`python -m arbjax.train`: option checking, exact resume, and a run that learns."""
+
+import json
+
+import numpy as np
+import pytest
+
+from arbjax import train
+
+TINY = ["--episodes", "4", "--chunk", "2", "--warmup-episodes", "1", "--actor-delay-episodes", "0",
+        "--seeds", "1", "--pretrain-episodes", "2", "--pretrain-steps", "20", "--batch-size", "16",
+        "--buffer-size", "500", "--no-eval"]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--episodes", "-3"], "--episodes=-3"),
+        (["--chunk", "7"], "--chunk=7"),
+        (["--variants", "combined,bogus"], "--variants=combined,bogus"),
+        (["--gamma", "1.5"], "gamma=1.5"),
+        (["--warmup-episodes", "500"], "--warmup-episodes=500"),
+    ],
+)
+def test_bad_options_are_rejected_before_compiling(argv, message, tmp_path, capsys):
+    assert train.main(argv + ["--run", str(tmp_path / "r")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # rejected before anything was written
+
+
+def test_existing_run_is_not_overwritten_silently(tmp_path, capsys):
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "keep.txt").write_text("x")
+    assert train.main(TINY + ["--run", str(tmp_path / "r")]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert (tmp_path / "r" / "keep.txt").exists()
+
+
+def test_resumed_run_ends_with_the_same_metrics(tmp_path):
+    full, split = tmp_path / "full", tmp_path / "split"
+    assert train.main(TINY + ["--run", str(full)]) == 0
+    assert train.main(TINY + ["--run", str(split), "--stop-after", "2"]) == 0
+    assert len(train.read_metrics(split)) == 2 * 2  # 2 episodes x 2 variants
+    assert train.main(TINY + ["--run", str(split), "--resume"]) == 0
+    a, b = train.read_metrics(full), train.read_metrics(split)
+    assert len(a) == len(b) == 4 * 2
+    for ra, rb in zip(a, b):
+        assert ra == rb
+    assert (full / "training_curves.png").exists() and (full / "training_curves.csv").exists()
+    # Resuming with other options is refused.
+    assert train.main(TINY + ["--run", str(split), "--resume", "--gamma", "0.5"]) == 2
+
+
+def test_corrupt_checkpoint_is_detected(tmp_path):
+    run = tmp_path / "r"
+    assert train.main(TINY + ["--run", str(run), "--stop-after", "2"]) == 0
+    ckpt, _ = train.latest_checkpoint(run)
+    for f in ckpt.rglob("*"):
+        if f.is_file() and f.stat().st_size > 64 and f.name != "DONE":
+            f.write_bytes(b"\0" * f.stat().st_size)
+    config = train._config_from_json(json.loads((run / "config.json").read_text()))
+    program = train.Program(config)
+    with pytest.raises(ValueError, match="checkpoint"):
+        train.load_checkpoint(ckpt, program.state_shape())
+    # What was written before is still there.
+    assert len(train.read_metrics(run)) == 4
+
+
+def test_metrics_rows_name_episode_seed_and_variant(tmp_path):
+    run = tmp_path / "r"
+    assert train.main(TINY + ["--run", str(run)]) == 0
+    rows = train.read_metrics(run)
+    assert {(r["episode"], r["seed"], r["variant"]) for r in rows} == {
+        (e, 0, v) for e in range(1, 5) for v in ("combined", "env")}
+    assert all(np.isfinite(r["episode_return"]) for r in rows)
