@@ -380,9 +380,9 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
 def default_ddpg_config(episode_length: int) -> ddpg.DDPGConfig:
     """DDPG settings for the arbitration task (Sec. IV-F)."""
     return ddpg.default_config().replace(
-        num_episodes=120, episode_length=episode_length, warmup_episodes=5, updates_per_step=1,
-        buffer_size=50_000, batch_size=128, actor_lr=1e-4, critic_lr=1e-3, gamma=0.95, tau=0.005,
-        exploration_noise=0.1)
+        num_episodes=120, episode_length=episode_length, warmup_episodes=5, actor_delay_episodes=10,
+        updates_per_step=1, buffer_size=50_000, batch_size=128, actor_lr=1e-3, critic_lr=1e-3, gamma=0.95,
+        tau=0.005, exploration_noise=0.1)
 
 
 @struct.dataclass

@@ -38,13 +38,13 @@ class TrainConfig:
     preset: str = "cpu"
     seeds: int = 2
     variants: tuple[str, ...] = arbitration.VARIANTS
-    episodes: int = 60
+    episodes: int = 100
     chunk: int = 10  # episodes per compiled call (progress, metrics and checkpoints between)
     warmup_episodes: int = 5
     actor_delay_episodes: int = 10  # after the warm-up, only the critic learns for these episodes
     batch_size: int = 64
     buffer_size: int = 20_000
-    actor_lr: float = 1e-4
+    actor_lr: float = 1e-3
     critic_lr: float = 1e-3
     gamma: float = 0.95
     tau: float = 0.005
