@@ -47,13 +47,13 @@ CAPSULE_GEOMS = (
 )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_model() -> mujoco.MjModel:
     """The MuJoCo C model of the arm and scene (cached; treat it as read-only)."""
     return mujoco.MjModel.from_xml_path(str(ASSET))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_mjx_model() -> mjx.Model:
     """The `mjx.Model` of `load_model()` (cached)."""
     return mjx.put_model(load_model())
@@ -153,6 +153,15 @@ class Kinematics:
     capsule_b: jax.Array  # (C, 3)
 
 
+# Full float32 products: on GPUs the default matmul precision (TF32) moved the tool by up to
+# 0.7 mm in this chain; the chain is a few dozen products, so exactness costs nothing.
+_HIGHEST = jax.lax.Precision.HIGHEST
+
+
+def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
+    return jnp.matmul(a, b, precision=_HIGHEST)
+
+
 def _rot_z(angle: jax.Array) -> jax.Array:
     c, s = jnp.cos(angle), jnp.sin(angle)
     zero, one = jnp.zeros_like(c), jnp.ones_like(c)
@@ -175,26 +184,26 @@ def forward_kinematics(params: ArmParams, qpos: jax.Array) -> Kinematics:
     rot = jnp.eye(3, dtype=qpos.dtype)
     body_pos, body_rot, axes, origins = [], [], [], []
     for i, j in enumerate(params.body_joint):
-        pos = pos + rot @ params.body_pos[i]
-        rot = rot @ params.body_rot[i]
+        pos = pos + _mm(rot, params.body_pos[i])
+        rot = _mm(rot, params.body_rot[i])
         if j >= 0:
             axes.append(rot[:, 2])
             origins.append(pos)
-            rot = rot @ _rot_z(qpos[j])
+            rot = _mm(rot, _rot_z(qpos[j]))
         body_pos.append(pos)
         body_rot.append(rot)
     body_pos = jnp.stack(body_pos)
     body_rot = jnp.stack(body_rot)
     cb = np.asarray(params.capsule_body)
     cap_rot, cap_pos = body_rot[cb], body_pos[cb]
-    cap_a = cap_pos + jnp.einsum("cij,cj->ci", cap_rot, params.capsule_a)
-    cap_b = cap_pos + jnp.einsum("cij,cj->ci", cap_rot, params.capsule_b)
+    cap_a = cap_pos + jnp.einsum("cij,cj->ci", cap_rot, params.capsule_a, precision=_HIGHEST)
+    cap_b = cap_pos + jnp.einsum("cij,cj->ci", cap_rot, params.capsule_b, precision=_HIGHEST)
     return Kinematics(
         body_pos=body_pos,
         body_rot=body_rot,
         joint_axis=jnp.stack(axes),
         joint_pos=jnp.stack(origins),
-        tool_pos=body_pos[-1] + rot @ params.tool_pos,
+        tool_pos=body_pos[-1] + _mm(rot, params.tool_pos),
         tool_rot=rot,
         capsule_a=cap_a,
         capsule_b=cap_b,
@@ -258,8 +267,8 @@ def dls_joint_velocity(
     )
     posture = gains.posture_gain * (home_qpos - qpos)
     # J^+ v* + (I - J^+ J) p = p + J^T (J J^T + lambda^2 I)^-1 (v* - J p): one 5x5 solve.
-    gram = jac @ jac.T + gains.damping**2 * jnp.eye(5, dtype=jac.dtype)
-    dq = posture + jac.T @ spd_solve(gram, target - jac @ posture)
+    gram = _mm(jac, jac.T) + gains.damping**2 * jnp.eye(5, dtype=jac.dtype)
+    dq = posture + _mm(jac.T, spd_solve(gram, target - _mm(jac, posture)))
     lo = params.joint_range[:, 0] + gains.limit_margin
     hi = params.joint_range[:, 1] - gains.limit_margin
     dq = jnp.where((qpos <= lo) & (dq < 0) | (qpos >= hi) & (dq > 0), 0.0, dq)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, ddpg, subpolicy
+from arbjax import arbitration, ddpg, sharding, subpolicy
 from arbjax import env as env_lib
 
 RUN_VERSION = 1
@@ -101,7 +101,7 @@ PRESETS = {
 class Program:
     """The compiled training program for one run config (built once, called per chunk)."""
 
-    def __init__(self, config: TrainConfig):
+    def __init__(self, config: TrainConfig, devices: int | None = None):
         self.config = config
         self.env = env_lib.BaxterReach()
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
@@ -113,9 +113,12 @@ class Program:
         # variants differ only in their reward.
         self.variant_ids = jnp.repeat(variants, config.seeds)
         self.seed_ids = jnp.tile(jnp.arange(config.seeds), len(config.variants))
-        self.init = jax.jit(jax.vmap(self.trainer.init))
+        # Programs are sharded over a one-axis device mesh (padded to a multiple of the device
+        # count); on one device this is plain jit(vmap).
+        self.mesh = sharding.make_mesh(devices)
+        self.init = sharding.sharded_vmap(self.trainer.init, self.mesh)
         chunk = config.chunk
-        self.run_chunk = jax.jit(jax.vmap(lambda s, v: self.trainer.run_episodes(s, v, chunk)))
+        self.run_chunk = sharding.sharded_vmap(lambda s, v: self.trainer.run_episodes(s, v, chunk), self.mesh)
 
     def keys(self) -> jax.Array:
         base = jax.random.PRNGKey(self.config.seed)
@@ -150,13 +153,17 @@ def save_checkpoint(run_dir: pathlib.Path, state, episodes_done: int) -> pathlib
     root.mkdir(parents=True, exist_ok=True)
     final = (root / f"{episodes_done:06d}").resolve()
     tmp = final.with_name(final.name + ".partial")
-    if tmp.exists():
+    # Every process takes part in the orbax save; only the first touches the folders.
+    if sharding.is_primary() and tmp.exists():
         shutil.rmtree(tmp)
-    ocp.PyTreeCheckpointer().save(tmp, jax.device_get(state))
-    (tmp / "DONE").write_text(json.dumps({"episodes": episodes_done}))
-    if final.exists():
-        shutil.rmtree(final)
-    tmp.rename(final)
+    sharding.barrier("checkpoint-start")
+    ocp.PyTreeCheckpointer().save(tmp, sharding.unshard(state))
+    if sharding.is_primary():
+        (tmp / "DONE").write_text(json.dumps({"episodes": episodes_done}))
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.rename(final)
+    sharding.barrier("checkpoint-done")
     return final
 
 
@@ -285,6 +292,8 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
     parser.add_argument("--resume", action="store_true", help="continue the run folder from its last checkpoint")
     parser.add_argument("--overwrite", action="store_true", help="delete an existing run folder first")
     parser.add_argument("--no-eval", action="store_true", help="skip the evaluation at the end")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="devices to shard the seeds x variants over (default: all JAX sees)")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after this many episodes (a checkpoint is written; --resume continues)")
     for f in dataclasses.fields(TrainConfig):
@@ -310,9 +319,11 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
 
 
 def main(argv: list[str] | None = None) -> int:
+    sharding.initialize_distributed_from_env()
     try:
         config, args = parse_args(argv)
         config.validate()
+        sharding.make_mesh(args.devices)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -330,23 +341,26 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     if args.overwrite and run_dir.exists() and not args.resume:
         shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(_config_to_json(config), indent=2))
+    if sharding.is_primary():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(_config_to_json(config), indent=2))
 
     from tqdm import tqdm
 
     t0 = time.time()
-    program = Program(config)
+    program = Program(config, args.devices)
     found = latest_checkpoint(run_dir) if args.resume else None
     if found:
         state = load_checkpoint(found[0], program.state_shape())
         done = found[1]
-        truncate_metrics(run_dir, done)
+        if sharding.is_primary():
+            truncate_metrics(run_dir, done)
         print(f"resumed {run_dir} at episode {done}")
     else:
         state = program.initial_state()
         done = 0
-        (run_dir / "metrics.jsonl").unlink(missing_ok=True)
+        if sharding.is_primary():
+            (run_dir / "metrics.jsonl").unlink(missing_ok=True)
     stop = config.episodes if args.stop_after is None else min(config.episodes, args.stop_after)
     programs = config.seeds * len(config.variants)
     bar = tqdm(total=config.episodes, initial=done, desc=f"{programs} agents", unit="ep")
@@ -354,8 +368,9 @@ def main(argv: list[str] | None = None) -> int:
     t_train = time.time()
     while done < stop:
         state, metrics = program.run_chunk(state, program.variant_ids)
-        metrics = jax.device_get(metrics)
-        append_metrics(run_dir, config, metrics, done)
+        metrics = sharding.unshard(metrics)
+        if sharding.is_primary():
+            append_metrics(run_dir, config, metrics, done)
         done += config.chunk
         save_checkpoint(run_dir, state, done)
         ok = success_of(metrics).reshape(len(config.variants), config.seeds, -1)
@@ -365,6 +380,8 @@ def main(argv: list[str] | None = None) -> int:
                         | {f"{v}_Renv": f"{ret[i].mean():.1f}" for i, v in enumerate(config.variants)})
     bar.close()
     timings["train_s"] = time.time() - t_train
+    if not sharding.is_primary():  # the first process writes files, plots and evaluates
+        return 0
     steps = sum(r["episode_length"] for r in read_metrics(run_dir))
     timings["env_steps"] = steps
     (run_dir / "timings.json").write_text(json.dumps(timings, indent=2))

@@ -127,14 +127,14 @@ def test_normal_equations_match_autodiff_of_the_full_residual(env, planned):
     _, _, init, problem, _ = planned
     q = jnp.asarray(init)
     diag, off, grad = jax.jit(lambda q: optimise.normal_equations(env, CONFIG, problem, q))(q)
-    jac = jax.jacfwd(lambda x: optimise.residuals(env, CONFIG, problem, x.reshape(q.shape)))(q.ravel())
+    jac = jax.jit(jax.jacfwd(lambda x: optimise.residuals(env, CONFIG, problem, x.reshape(q.shape))))(q.ravel())
     h = np.asarray(jac.T @ jac)
     t = q.shape[0]
     for i in range(t):
         np.testing.assert_allclose(diag[i], h[7 * i:7 * i + 7, 7 * i:7 * i + 7], rtol=1e-3, atol=1e-3)
         if i + 1 < t:
             np.testing.assert_allclose(h[7 * i:7 * i + 7, 7 * i + 7:7 * i + 14], off * np.eye(7), atol=1e-4)
-    np.testing.assert_allclose(grad, jax.grad(lambda x: optimise.cost(env, CONFIG, problem, x))(q),
+    np.testing.assert_allclose(grad, jax.jit(jax.grad(lambda x: optimise.cost(env, CONFIG, problem, x)))(q),
                                rtol=1e-3, atol=1e-4)
 
 
@@ -235,6 +235,12 @@ def test_kept_trajectories_replay_collision_free_to_their_goal(env, dataset):
         assert np.all(d.arm_clearance[i, :n] >= 0)
     speed = np.linalg.norm(d.action, axis=-1)
     assert speed.max() <= c.max_speed + 1e-5
+    # The action moves the gripper from sample t to sample t + 1, up to the controller's
+    # tracking error (its DLS damping; about 0.013 m/s typically, 10% of the speed).
+    nxt = np.concatenate([d.gripper_pos[:, 1:], d.gripper_pos[:, :1]], axis=1)
+    nxt[np.arange(len(d.length)), d.length - 1] = d.final_gripper_pos
+    tracking = np.linalg.norm((nxt - d.gripper_pos) / c.dt - d.action, axis=-1)[d.mask]
+    assert tracking.max() < 0.05, tracking.max()
     # Consecutive samples one env step apart at the configured speed (slower only near the goal).
     steps = np.linalg.norm(np.diff(d.gripper_pos, axis=1), axis=-1)[d.mask[:, 1:]]
     assert np.median(steps) == pytest.approx(CONFIG.speed * c.dt, rel=0.05)
@@ -254,11 +260,11 @@ def test_generate_does_not_depend_on_the_batch_size(env, dataset):
 
 
 def test_batch_core_compiles_once_and_is_finite(env):
-    core = ds.make_generate_batch(env, CONFIG.replace(rrt_iterations=32, gn_iterations=3))
+    core = ds.make_generate_batch(env, CONFIG.replace(batch_size=4))  # shared with the test above
     keys = ds.problem_keys(jax.random.PRNGKey(1), 0, 4)
     out = core(keys)
     core(ds.problem_keys(jax.random.PRNGKey(1), 4, 4))
-    assert core._cache_size() == 1
+    assert core.jitted._cache_size() == 1
     chex.assert_tree_all_finite(out.gn_cost)
     chex.assert_shape(out.gripper_pos, (4, env.config.episode_length, 2))
     chex.assert_shape(out.qpos, (4, env.config.episode_length, 7))
@@ -381,3 +387,29 @@ def test_config_checked_against_the_env():
         DatasetConfig(speed=0.2).check_env(env_lib.default_config())
     with pytest.raises(ValueError, match="num_trajectories"):
         ds.generate(env_lib.BaxterReach(), jax.random.PRNGKey(0), 0, CONFIG)
+
+
+def test_generate_gives_up_after_max_attempts(env):
+    with pytest.raises(RuntimeError, match="only 0 of 5 trajectories kept after 0 problems"):
+        ds.generate(env, jax.random.PRNGKey(0), 5, CONFIG, max_attempts=0)
+
+
+def test_cli_writes_a_dataset_and_refuses_to_overwrite(env, tmp_path, capsys, monkeypatch):
+    from arbjax.rrt_dataset import __main__ as cli
+
+    # The test config and env instead of new ones: the compiled batch is cached from above.
+    monkeypatch.setattr(cli, "DatasetConfig", lambda batch_size: CONFIG.replace(batch_size=batch_size))
+    monkeypatch.setattr(cli.env_lib, "BaxterReach", lambda: env)
+    args = ["--num-trajectories", "2", "--batch-size", "4", "--seed", "3", "--out", str(tmp_path)]
+    assert cli.main(args) == 0
+    path = tmp_path / cli.FILE_NAME
+    data = ds.load(path)
+    assert data.num_trajectories == 2 and data.meta.seed == 3
+    assert json.loads((tmp_path / "rrt_dataset.json").read_text())["sha256"] == ds.read_header(path)["sha256"]
+    out = capsys.readouterr().out
+    assert "kept 2 of" in out and "discarded" in out
+    before = path.read_bytes()
+    assert cli.main(args) == 1
+    assert "exists" in capsys.readouterr().err
+    assert path.read_bytes() == before
+    assert cli.main([*args, "--overwrite"]) == 0

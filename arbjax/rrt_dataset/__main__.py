@@ -1,0 +1,94 @@
+"""`python -m arbjax.rrt_dataset --num-trajectories 24000 --out DIR`: writes the dataset.
+
+Impure shell: a tqdm bar over the jitted batches, then an atomic write of
+`DIR/rrt_dataset.npz` (arrays + header, the file `load` reads) and `DIR/rrt_dataset.json`
+(a copy of the header for reading without numpy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+import jax
+import tqdm
+
+from arbjax import env as env_lib
+from arbjax.rrt_dataset import dataset as dataset_lib
+from arbjax.rrt_dataset.config import DatasetConfig
+
+FILE_NAME = "rrt_dataset.npz"
+
+
+def default_batch_size() -> int:
+    """Problems per compiled call: small on the CPU, large on an accelerator."""
+    return 256 if jax.default_backend() == "cpu" else 8192
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m arbjax.rrt_dataset", description=__doc__)
+    parser.add_argument("--num-trajectories", type=int, default=24000,
+                        help="kept trajectories to write (default: 24000, the paper's)")
+    parser.add_argument("--out", type=pathlib.Path, required=True, help="output directory")
+    parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the problem stream")
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="problems per compiled call (default: 256 on CPU, 8192 otherwise); "
+                             "the dataset does not depend on it")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing dataset in --out")
+    args = parser.parse_args(argv)
+
+    path = args.out / FILE_NAME
+    if path.exists() and not args.overwrite:
+        print(f"error: {path} exists; pass --overwrite to replace it", file=sys.stderr)
+        return 1
+    batch_size = default_batch_size() if args.batch_size is None else args.batch_size
+    try:
+        config = DatasetConfig(batch_size=batch_size).validate()
+        if args.num_trajectories < 1:
+            raise ValueError(f"--num-trajectories={args.num_trajectories} must be >= 1")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    env = env_lib.BaxterReach()
+    print(f"devices: {jax.devices()}; batch size {batch_size}", flush=True)
+
+    bar = tqdm.tqdm(total=args.num_trajectories, unit="traj", desc="rrt_dataset")
+
+    def progress(kept: int, attempted: int, discarded: int) -> None:
+        bar.update(min(kept, args.num_trajectories) - bar.n)
+        bar.set_postfix(attempted=attempted, discarded=discarded)
+
+    start = time.perf_counter()
+    data = dataset_lib.generate(env, jax.random.PRNGKey(args.seed), args.num_trajectories,
+                                config, seed=args.seed, progress=progress)
+    seconds = time.perf_counter() - start
+    bar.close()
+    meta = data.meta
+    discarded = dict(meta.discarded)
+    total = sum(discarded.values())
+    print(f"kept {data.num_trajectories} of {meta.attempted} problems "
+          f"({data.num_trajectories / meta.attempted:.1%}); discarded {total}: "
+          + ", ".join(f"{k} {v}" for k, v in discarded.items()))
+    print(f"{int(data.length.sum())} samples; {seconds:.1f} s including compilation "
+          f"({data.num_trajectories / seconds:.1f} kept trajectories/s)")
+    try:
+        dataset_lib.save(data, path, overwrite=args.overwrite)
+    except FileExistsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    head = dataset_lib.read_header(path)
+    side = path.with_suffix(".json")
+    tmp = side.with_name(f".{side.name}.tmp")
+    tmp.write_text(json.dumps(head, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, side)
+    print(f"wrote {path} (sha256 of arrays {head['sha256'][:16]}...) and {side}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
