@@ -1,0 +1,378 @@
+"""Wall time and success of arbjax's DDPG beside Stable-Baselines3's DDPG on the arbitration task.
+
+Both learn the same task, with the same reward and the same budget:
+
+* arbjax: `arbitration.make_trainer` (Sec. IV-F pretraining, then DDPG with the hindsight
+  relabel of Algorithm 2), the paper's networks, one compiled program vmapped over seeds
+  (`paper` row); and, with `--arbjax-nets paper,mlp`, `ddpg.make_train_fns` with plain MLPs of
+  the sizes SB3 gets and no pretraining (`mlp` row: the like-for-like network).
+* SB3: `stable_baselines3.DDPG` (PyTorch, CPU) on `arbjax.gym_adapter.ArbitrationGymEnv`,
+  whose per-step combined reward equals the relabel; seeds one after the other.
+
+Budget: SB3 seed i gets `total_timesteps` = the env steps arbjax seed i took (arbjax runs a
+fixed number of episodes, which end early at the goal) and `learning_starts` = the steps of
+arbjax's warm-up episodes, with `train_freq=1, gradient_steps=1`; so the two make the same
+number of env steps and of gradient updates (shown in the table). Hyperparameters shared:
+actor and critic learning rates (SB3 has one rate: a subclass gives the actor its own),
+gamma, tau, batch size, buffer size, Gaussian action noise std (actions in [-1, 1]^2).
+
+Evaluation: every trained policy, acting deterministically, on the same `--eval-episodes`
+episodes: `reset(seed=eval_seed + i)` of the gym adapter for SB3, the same episodes replayed
+in pure JAX (`gym_adapter.first_episode_key`) for arbjax. Success: the true goal reached.
+
+arbjax time is split into compile (AOT `lower().compile()` of init and of the training run),
+pretraining (the compiled init) and training (the compiled run of all episodes). SB3 time is
+its `learn()`; it includes the gym adapter's jitted JAX env step, whose rate alone is printed
+in the notes. Usage:
+
+    python benchmarks/vs_sb3.py [--episodes 20] [--seeds 12] [--sb3-seeds 12] [--skip-sb3]
+
+On a GPU machine `--skip-sb3` gives the arbjax rows of that device (SB3 stays a CPU baseline).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arbjax import arbitration, ddpg, gym_adapter, train
+
+try:
+    from benchmarks import _common
+except ImportError:  # run as a script from the benchmarks folder
+    import _common
+
+# SB3 MLPs as close to the paper's networks as an MLP gets (see the notes of the table):
+# actor: head 3 x 32 -> 3 x 16 -> tanh; critic: head 3 x 32 -> 2 x 128.
+MLP_ACTOR = (32, 32, 32, 16, 16, 16)
+MLP_CRITIC = (32, 32, 32, 128, 128)
+
+
+@dataclasses.dataclass
+class Run:
+    """What one implementation did for a set of seeds (times in seconds)."""
+
+    name: str
+    networks: str
+    seeds: int
+    env_steps: np.ndarray  # (seeds,) int
+    updates: np.ndarray  # (seeds,) int
+    compile_s: float | None
+    pretrain_s: float | None
+    train_s: float
+    success: np.ndarray  # (seeds,) float, eval success rate per seed
+    extrapolated_from: int | None = None
+
+
+def ddpg_config(args, episode_length: int) -> ddpg.DDPGConfig:
+    return arbitration.default_ddpg_config(episode_length).replace(
+        num_episodes=args.episodes, warmup_episodes=args.warmup_episodes, actor_delay_episodes=0,
+        updates_per_step=1, buffer_size=args.buffer_size, batch_size=args.batch_size,
+        actor_hidden=MLP_ACTOR, critic_hidden=MLP_CRITIC, actor_lr=args.actor_lr,
+        critic_lr=args.critic_lr, gamma=args.gamma, tau=args.tau, exploration_noise=args.noise)
+
+
+def make_arbjax(arb_env, args, networks: str):
+    """(init(keys) -> states, run(states) -> (states, metrics), actor apply), all vmapped."""
+    config = ddpg_config(args, arb_env.env.config.episode_length)
+    combined = jnp.int32(arbitration.VARIANTS.index("combined"))
+    if networks == "paper":
+        pretrain = arbitration.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
+                                              actor_steps=args.pretrain_steps)
+        trainer = arbitration.make_trainer(arb_env, config, pretrain)
+        init = jax.vmap(lambda key: trainer.init(key, combined))
+        run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes))
+        return init, run, arbitration.Actor().apply
+    fns = ddpg.make_train_fns(config, arb_env, relabel=arbitration.make_relabel(arb_env.vonmises_config, combined))
+    actor = ddpg.make_networks(config, arb_env.observation_size, arb_env.action_size).actor
+    return jax.vmap(fns.init), jax.vmap(lambda s: fns.run_episodes(s, args.episodes)), actor.apply
+
+
+def make_evaluate(arb_env, actor_apply):
+    """success(params stacked over seeds, keys (E,)) -> (seeds, E): deterministic rollouts."""
+    core = gym_adapter.make_core(arb_env)
+    horizon = arb_env.env.config.episode_length
+
+    def episode(params, key):
+        def body(carry, _):
+            s, done, success = carry
+            nxt, _, _ = core.step(s, actor_apply(params, s.obs), 1.0)
+            reached = nxt.info["terminated"] * nxt.base.metrics["goal_reached"]
+            success = jnp.maximum(success, (1.0 - done) * reached)
+            s = jax.tree.map(lambda old, new: jnp.where(done > 0, old, new), s, nxt)
+            return (s, jnp.maximum(done, nxt.done), success), None
+
+        zero = jnp.float32(0.0)
+        return jax.lax.scan(body, (core.reset(key), zero, zero), None, length=horizon)[0][2]
+
+    return jax.jit(jax.vmap(jax.vmap(episode, (None, 0)), (0, None)))
+
+
+def eval_keys(args) -> jax.Array:
+    return jnp.stack([gym_adapter.first_episode_key(args.eval_seed + i) for i in range(args.eval_episodes)])
+
+
+def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarray]:
+    """Trains `seeds` agents in one compiled program; returns the run and per-seed warm-up steps."""
+    init, run, actor_apply = make_arbjax(arb_env, args, networks)
+    base = jax.random.PRNGKey(args.seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(seeds))
+    start = time.perf_counter()
+    init_c = jax.jit(init).lower(keys).compile()
+    state_shape = jax.eval_shape(init, keys)
+    run_c = jax.jit(run).lower(state_shape).compile()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    state = jax.block_until_ready(init_c(keys))
+    pretrain_s = time.perf_counter() - start
+    start = time.perf_counter()
+    state, metrics = jax.block_until_ready(run_c(state))
+    train_s = time.perf_counter() - start
+    success = make_evaluate(arb_env, actor_apply)(state.actor_params, eval_keys(args))
+    lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
+    result = Run(name="arbjax (JAX)", networks="paper" if networks == "paper" else "MLP", seeds=seeds,
+                 env_steps=np.asarray(state.env_steps),
+                 updates=np.asarray(state.num_updates), compile_s=compile_s,
+                 pretrain_s=pretrain_s if networks == "paper" else None, train_s=train_s,
+                 success=np.asarray(success).mean(axis=1))
+    return result, lengths[:, : args.warmup_episodes].sum(axis=1)
+
+
+def run_sb3(arb_env, args, seed: int, total_steps: int, learning_starts: int) -> tuple[float, int, float]:
+    """One SB3 DDPG run (impure): (learn seconds, gradient updates, eval success rate)."""
+    import torch
+    from stable_baselines3 import DDPG
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    class TwoRateDDPG(DDPG):
+        """SB3's DDPG with its own actor learning rate (SB3 sets one rate on both optimisers)."""
+
+        def __init__(self, *a, actor_lr: float, **kw):
+            self._actor_lr = actor_lr
+            super().__init__(*a, **kw)
+
+        def _update_learning_rate(self, optimizers) -> None:
+            super()._update_learning_rate(optimizers)
+            for group in self.actor.optimizer.param_groups:
+                group["lr"] = self._actor_lr
+
+    env = gym_adapter.ArbitrationGymEnv(arb_env, variant="combined")
+    torch.set_num_threads(args.torch_threads)
+    torch.manual_seed(seed)
+    model = TwoRateDDPG(
+        "MlpPolicy", env, actor_lr=args.actor_lr, learning_rate=args.critic_lr,
+        buffer_size=args.buffer_size, learning_starts=learning_starts, batch_size=args.batch_size,
+        tau=args.tau, gamma=args.gamma, train_freq=1, gradient_steps=1,
+        action_noise=NormalActionNoise(np.zeros(2), args.noise * np.ones(2)),
+        policy_kwargs=dict(net_arch=dict(pi=list(MLP_ACTOR), qf=list(MLP_CRITIC))),
+        device="cpu", seed=seed, verbose=0)
+    for group in model.actor.optimizer.param_groups:
+        group["lr"] = args.actor_lr
+    start = time.perf_counter()
+    model.learn(total_timesteps=int(total_steps))
+    learn_s = time.perf_counter() - start
+    eval_env = gym_adapter.ArbitrationGymEnv(arb_env, variant="combined")
+    successes = []
+    for i in range(args.eval_episodes):
+        obs, _ = eval_env.reset(seed=args.eval_seed + i)
+        done, info = False, {}
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, _, terminated, truncated, info = eval_env.step(action)
+            done = terminated or truncated
+        successes.append(float(info["is_success"]))
+    return learn_s, int(model._n_updates), float(np.mean(successes))
+
+
+def adapter_timings(arb_env, steps: int = 400) -> tuple[float, float]:
+    """(seconds to compile the gym adapter's reset and step, its env steps/s afterwards)."""
+    env = gym_adapter.ArbitrationGymEnv(arb_env)
+    start = time.perf_counter()
+    env.reset(seed=0)
+    env.step(np.zeros(2, np.float32))
+    compile_s = time.perf_counter() - start
+    rng = np.random.default_rng(0)
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        if terminated or truncated:
+            env.reset()
+    return compile_s, steps / (time.perf_counter() - start)
+
+
+def _fmt_s(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f}"
+
+
+def table_rows(runs: list[Run], sb3: dict[int, Run]) -> list[list[str]]:
+    rows = []
+    for r in runs:
+        steps, updates = int(r.env_steps.sum()), int(r.updates.sum())
+        ref = sb3.get(r.seeds)
+        ratio = ratio_total = "-"
+        if ref is not None and r is not ref:
+            # SB3's seconds per env step over this row's: the plain time ratio where the steps
+            # match (SB3's budget is that of the first arbjax networks), fair where they do not.
+            sb3_here = ref.train_s / ref.env_steps.sum() * steps
+            ratio = f"{sb3_here / r.train_s:.1f}x"
+            ratio_total = f"{sb3_here / (r.train_s + (r.compile_s or 0.0) + (r.pretrain_s or 0.0)):.1f}x"
+        seeds = str(r.seeds) if r.extrapolated_from is None else f"{r.seeds} (extrapolated from {r.extrapolated_from})"
+        spread = f" ± {r.success.std(ddof=1):.2f}" if r.success.size > 1 else ""
+        rows.append([r.name, r.networks, seeds, f"{steps:,}", f"{updates:,}", _fmt_s(r.compile_s),
+                     _fmt_s(r.pretrain_s), f"{r.train_s:.1f}", _common.format_rate(steps / r.train_s),
+                     ratio, ratio_total, f"{r.success.mean():.2f}{spread}"])
+    return rows
+
+
+def parameter_counts(arb_env, args) -> dict[str, int]:
+    """Parameters of the paper's and the MLP actor and critic (the head counted once in each)."""
+    config = ddpg_config(args, arb_env.env.config.episode_length)
+    key = jax.random.PRNGKey(0)
+    paper = arbitration.make_networks(config, arb_env.observation_size)
+    mlp = ddpg.make_networks(config, arb_env.observation_size, arb_env.action_size)
+    count = lambda p: sum(int(np.size(x)) for x in jax.tree.leaves(p))  # noqa: E731
+    return {"paper_actor": count(paper.actor.init(key)), "paper_critic": count(paper.critic.init(key)),
+            "mlp_actor": count(mlp.actor.init(key)), "mlp_critic": count(mlp.critic.init(key))}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=20, help="training episodes per seed (80 steps at most)")
+    parser.add_argument("--warmup-episodes", type=int, default=train.PRESETS["paper"].warmup_episodes,
+                        help="episodes before the first update")
+    parser.add_argument("--seeds", type=int, default=12, help="seeds of the many-seed rows")
+    parser.add_argument("--sb3-seeds", type=int, default=12,
+                        help="SB3 seeds really run for the many-seed row; fewer are extrapolated to --seeds")
+    parser.add_argument("--torch-threads", type=int, default=1,
+                        help="PyTorch intra-op threads for SB3 (SB3's advice for small nets on a CPU: 1; on a "
+                             "shared 2-core host 2 threads made each 128 x 32 linear layer ~40x slower)")
+    parser.add_argument("--skip-sb3", action="store_true", help="arbjax rows only (e.g. on a GPU machine)")
+    parser.add_argument("--arbjax-nets", default="paper,mlp", help="comma-separated: paper, mlp")
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--eval-seed", type=int, default=10_000)
+    # Hyperparameter defaults: the `paper` training preset's (pretraining: the `cpu` preset's sizes).
+    paper, cpu = train.PRESETS["paper"], train.PRESETS["cpu"]
+    parser.add_argument("--batch-size", type=int, default=paper.batch_size)
+    parser.add_argument("--buffer-size", type=int, default=paper.buffer_size)
+    parser.add_argument("--actor-lr", type=float, default=paper.actor_lr)
+    parser.add_argument("--critic-lr", type=float, default=paper.critic_lr)
+    parser.add_argument("--gamma", type=float, default=paper.gamma)
+    parser.add_argument("--tau", type=float, default=paper.tau)
+    parser.add_argument("--noise", type=float, default=paper.exploration_noise, help="Gaussian action noise std")
+    parser.add_argument("--pretrain-episodes", type=int, default=cpu.pretrain_episodes)
+    parser.add_argument("--pretrain-steps", type=int, default=cpu.pretrain_steps)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-append", action="store_true", help="print only, leave RESULTS.md")
+    args = parser.parse_args(argv)
+    nets = tuple(n for n in args.arbjax_nets.split(",") if n)
+    if not nets or any(n not in ("paper", "mlp") for n in nets):
+        parser.error(f"--arbjax-nets={args.arbjax_nets!r}: choose from paper, mlp")
+    if not 1 <= args.sb3_seeds <= args.seeds or args.warmup_episodes > args.episodes:
+        parser.error("need 1 <= --sb3-seeds <= --seeds and --warmup-episodes <= --episodes")
+
+    load_start = os.getloadavg()[0]
+    arb_env = gym_adapter.default_arb_env()
+    runs: list[Run] = []
+    warmup_steps = {}
+    for seeds in (1, args.seeds):
+        for net in nets:
+            run, warm = run_arbjax(arb_env, args, net, seeds)
+            runs.append(run)
+            warmup_steps[(net, seeds)] = warm
+            print(f"arbjax {net} x{seeds}: compile {run.compile_s:.1f} s, pretrain {_fmt_s(run.pretrain_s)} s, "
+                  f"train {run.train_s:.1f} s, {int(run.env_steps.sum())} steps, success {run.success.mean():.2f}",
+                  flush=True)
+
+    sb3: dict[int, Run] = {}
+    notes_sb3 = ""
+    if not args.skip_sb3:
+        import torch
+
+        # Compiled before SB3 starts, so that no seed's learn() time holds the adapter's compile.
+        adapter_compile_s, adapter_rate = adapter_timings(arb_env)
+        # The budget of SB3 seed i: the env steps and warm-up steps of arbjax seed i (first nets).
+        ref = next(r for r in runs if r.networks.lower() == nets[0] and r.seeds == args.seeds)
+        warm = warmup_steps[(nets[0], args.seeds)]
+        times, steps, updates, success = [], [], [], []
+        for i in range(args.sb3_seeds):
+            learn_s, n_updates, ok = run_sb3(arb_env, args, args.seed + i, int(ref.env_steps[i]), int(warm[i]))
+            times.append(learn_s)
+            steps.append(int(ref.env_steps[i]))
+            updates.append(n_updates)
+            success.append(ok)
+            print(f"SB3 seed {i}: learn {learn_s:.1f} s, {steps[-1]} steps, {n_updates} updates, success {ok:.2f}",
+                  flush=True)
+        steps, updates = np.asarray(steps), np.asarray(updates)
+        sb3[1] = Run("SB3 DDPG (PyTorch, CPU)", "MLP", 1, steps[:1], updates[:1], None, None, times[0],
+                     np.asarray(success[:1]))
+        if args.sb3_seeds == args.seeds:
+            many = Run("SB3 DDPG (PyTorch, CPU)", "MLP", args.seeds, steps, updates, None, None, float(np.sum(times)),
+                       np.asarray(success))
+        else:  # seconds per step of the seeds run, times the steps of all arbjax seeds
+            per_step = float(np.sum(times) / steps.sum())
+            many = Run("SB3 DDPG (PyTorch, CPU)", "MLP", args.seeds, ref.env_steps, ref.env_steps - warm,
+                       None, None, per_step * float(ref.env_steps.sum()), np.asarray(success),
+                       extrapolated_from=args.sb3_seeds)
+        sb3[args.seeds] = many
+        runs = [sb3[1]] + [r for r in runs if r.seeds == 1] + [many] + [r for r in runs if r.seeds == args.seeds]
+        notes_sb3 = (
+            f" SB3 {_sb3_version()} with torch {torch.__version__} (intra-op threads: {torch.get_num_threads()}), seeds run "
+            f"one after the other; SB3 seed i gets the env steps and warm-up steps arbjax's `{nets[0]}` seed i took. "
+            + ("" if args.sb3_seeds == args.seeds else
+               f"The {args.seeds}-seed SB3 row is EXTRAPOLATED: {args.sb3_seeds} seeds were run, and their seconds "
+               f"per env step are multiplied by the env steps of all {args.seeds} arbjax seeds; its success is the "
+               f"mean over the {args.sb3_seeds} seeds run. ")
+            + f"The gym adapter alone steps at {adapter_rate:.0f} env steps/s (one jitted JAX call per step), "
+            f"part of SB3's time; its compile ({adapter_compile_s:.1f} s) ran before SB3 and is in no row.")
+
+    headers = ["implementation", "networks", "seeds", "env steps (all seeds)", "updates (all seeds)",
+               "compile (s)", "pretrain (s)", "train (s)", "env steps/s in training",
+               "speed-up vs SB3, train", "speed-up vs SB3, compile + pretrain + train", "eval success (mean ± sd over seeds)"]
+    table = _common.markdown_table(headers, table_rows(runs, sb3))
+    n = parameter_counts(arb_env, args)
+    print(table)
+    notes = (
+        f"{args.episodes} training episodes per seed (at most 80 steps each; episodes end at the goal), "
+        f"{args.warmup_episodes} warm-up episodes, one update per env step after them (actor and critic from the "
+        f"first update: arbjax's presets hold the actor back for {train.PRESETS['paper'].actor_delay_episodes} "
+        "episodes more, which SB3 cannot, so that is off here); batch "
+        f"{args.batch_size}, "
+        f"buffer {args.buffer_size:,}, actor lr {args.actor_lr:g}, critic lr {args.critic_lr:g}, "
+        f"gamma {args.gamma:g}, tau {args.tau:g}, Gaussian action noise std {args.noise:g}; reward: combined "
+        f"(R_agree + R_speed + R_env). Eval: {args.eval_episodes} deterministic episodes, the same ones for "
+        f"every policy (gym seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}). "
+        "arbjax compile = AOT compile of init and of the whole training run; pretrain = the compiled init "
+        f"(Sec. IV-F, {args.pretrain_episodes} rollouts, {args.pretrain_steps} steps per stage; `paper` only); "
+        "train = the compiled run of all episodes. Networks: `paper` = the paper's actor (frozen pretrained "
+        "head 3x32 on s_t without a^H, then [head, a^H] -> 3x16 -> tanh) and critic (frozen head, then "
+        "[head, a^H, a^S] -> 2x128); `MLP` = plain MLPs actor 17 -> 32-32-32-16-16-16 -> 2 (tanh), critic "
+        "19 -> 32-32-32-128-128 -> 1, the same depth and widths without the frozen shared head, the a^H skip "
+        f"input or pretraining, which SB3's net_arch cannot express ({n['mlp_actor']:,} / {n['mlp_critic']:,} "
+        f"actor / critic parameters against the paper's {n['paper_actor']:,} / {n['paper_critic']:,}). "
+        "Speed-up: SB3's seconds per env step over the row's, in training alone and with the row's compile "
+        "and pretraining added (the plain time ratio where the env steps match). SB3 also differs in: uniform random actions during its warm-up "
+        "(arbjax acts with actor + noise), PyTorch's default layer initialisation (arbjax: small final "
+        "layers), reward computed per step (equal to arbjax's hindsight relabel, "
+        "tests/test_gym_adapter.py)." + notes_sb3
+        + f" Host load average (1 min) at the start and the end: {load_start:.1f}, {os.getloadavg()[0]:.1f}.")
+    if not args.no_append:
+        path = _common.append_results("arbjax DDPG vs Stable-Baselines3 DDPG (benchmarks/vs_sb3.py)",
+                                      _common.command_line(), table, notes=notes)
+        print(f"appended to {path}")
+
+
+def _sb3_version() -> str:
+    import stable_baselines3
+
+    return stable_baselines3.__version__
+
+
+if __name__ == "__main__":
+    main()
