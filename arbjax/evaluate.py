@@ -312,8 +312,11 @@ def plot_authority(ev: Evaluation, path: pathlib.Path, bins: int = 20) -> None:
     plt.close(fig)
 
 
-def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, user: str = "noisy_0.5") -> None:
-    """One scene: Direct and Combined paths, decision points (multimodal FVMM), polar insets."""
+def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, key: jax.Array, user: str = "noisy_0.5") -> None:
+    """One scene: Direct and Combined paths, decision points (multimodal FVMM), polar insets.
+
+    `key` is the evaluation's key: the scene drawn is that of its first episode of seed 0.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -322,7 +325,7 @@ def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, user: str = "
     from arbjax import plotting
 
     ui = ev.users.index(user)
-    key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(0), 0), 0), 0)
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, ui), 0), 0)
     state = arb_env.reset_with_user(key, arb_env.user_names.index(user))
     fig = plt.figure(figsize=(9, 7))
     ax = fig.add_axes([0.08, 0.08, 0.6, 0.85])
@@ -430,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "table1_sound.md").write_text(sound_markdown(rows))
     np.savez_compressed(out / "episodes_sound.npz", **{f"stats_{k}": v for k, v in ev.stats.items()})
     plot_authority(ev, out / "authority.png")
-    plot_trajectories(eval_env, ev, out / "trajectories.png")
+    plot_trajectories(eval_env, ev, out / "trajectories.png", key)
 
     # Paper protocol: best model per learned method, 15 episodes; baselines use seed 0's scenes.
     best = best_seeds(run_dir, config.variants, config.seeds)

@@ -239,6 +239,7 @@ def plot_curves(run_dir: pathlib.Path, window: int = 10) -> pathlib.Path:
 
     rows = read_metrics(run_dir)
     config = _config_from_json(json.loads((run_dir / "config.json").read_text()))
+    window = max(1, min(window, max(r["episode"] for r in rows)))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for variant, colour in zip(config.variants, ("tab:blue", "tab:orange")):
         label = {"combined": "combined reward (R_agree + R_env)", "env": "environment reward (R_env)"}[variant]

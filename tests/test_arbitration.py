@@ -114,7 +114,7 @@ def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_froz
     chex.assert_trees_all_equal(actor_params["params"]["head"], critic_params["params"]["head"])
 
     ddpg_cfg = arbitration.default_ddpg_config(arb_env.env.config.episode_length).replace(
-        num_episodes=3, warmup_episodes=1, batch_size=32, buffer_size=2000)
+        num_episodes=3, warmup_episodes=1, actor_delay_episodes=0, batch_size=32, buffer_size=2000)
     trainer = arbitration.make_trainer(arb_env, ddpg_cfg, cfg)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(2), jnp.int32(0))
     ts2, metrics = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 3))(ts)
