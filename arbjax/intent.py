@@ -48,24 +48,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
+from arbjax._validate import check
 
-def _check(name: str, value, ok, expected: str) -> None:
-    """Raise ValueError if `value` is concrete and not `ok`.
-
-    Tracers, and the None and placeholder leaves JAX builds pytrees with (vmap's in_axes,
-    unflattening), pass unchecked.
-    """
-    if value is None:
-        return
-    try:
-        concrete = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        return
-    if not np.all(ok(concrete)):
-        raise ValueError(f"{name} must be {expected}, got {value!r}")
+_check = check
 
 
 @struct.dataclass

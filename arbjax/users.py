@@ -36,8 +36,9 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
+
+from arbjax._validate import check
 
 MODES = ("noisy", "straight", "biased", "laggy", "noop")
 
@@ -45,20 +46,7 @@ SubPolicy = Callable[[Any, jax.Array], jax.Array]
 """`subpolicy(obs, goal_pos) -> action`: the robot's goal-conditioned policy, (2,) m/s."""
 
 
-def _check(name: str, value, ok, expected: str) -> None:
-    """Raise ValueError if `value` is concrete and not `ok`.
-
-    Tracers, and the None and placeholder leaves JAX builds pytrees with (vmap's in_axes,
-    unflattening), pass unchecked.
-    """
-    if value is None:
-        return
-    try:
-        concrete = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        return
-    if not np.all(ok(concrete)):
-        raise ValueError(f"{name} must be {expected}, got {value!r}")
+_check = check
 
 
 def _probability(x):

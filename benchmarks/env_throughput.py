@@ -6,8 +6,8 @@ Rows:
 - `plain MJX step`: the same controller and checks written on `mjx.kinematics` (poses, joint
   axes and anchors, geom frames from MJX), what a user of MJX would write first.
 - `MuJoCo C (Python loop)`: `mj_kinematics` + `mj_jacSite` + numpy DLS per env on the CPU.
-- `full task step` (when sub-policy weights are given or trainable quickly): env + sub-policies
-  for all goals + intent update + simulated user, see `--with-task`.
+- `full task step`: the arbitration task's step, env + the shipped sub-policy for all goals +
+  intent update + simulated user + s_t (`ArbitrationEnv.step`).
 
 Also the latency of one step for a single env inside a compiled scan. Usage:
 
@@ -47,6 +47,21 @@ def make_arbjax_rollout(env, steps):
         _, rewards = jax.lax.scan(body, states, jnp.arange(steps, dtype=jnp.float32))
         return rewards.sum()
     return jax.jit(rollout)
+
+
+def make_task_rollout(env, steps):
+    """The arbitration task's step: env + sub-policies for all goals + intent + user (+ s_t)."""
+    from arbjax import arbitration, subpolicy
+
+    arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
+
+    def rollout(states):
+        def body(s, t):
+            s = jax.vmap(arb.step)(s, actions(t, s.reward.shape[0]) / env.config.max_speed)
+            return s, s.reward
+        _, rewards = jax.lax.scan(body, states, jnp.arange(steps, dtype=jnp.float32))
+        return rewards.sum()
+    return arb, jax.jit(rollout)
 
 
 def make_mjx_step(env):
@@ -140,11 +155,14 @@ def main(argv=None):
     batches = [b for b in (1, 16, 256, 1024, 4096, 16384, 65536, 131072) if b <= args.max_batch]
     ours = make_arbjax_rollout(env, args.steps)
     plain = make_mjx_step(env)
+    arb, task = make_task_rollout(env, args.steps)
     rows = []
     for batch in batches:
         states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(batch), batch))
         t_ours = _common.time_fn(ours, states, repeats=3, warmup=1)
         rate_ours = batch * args.steps / t_ours
+        task_states = jax.jit(jax.vmap(arb.reset))(jax.random.split(jax.random.PRNGKey(batch), batch))
+        rate_task = batch * args.steps / _common.time_fn(task, task_states, repeats=3, warmup=1)
         rate_mjx = rate_c = float("nan")
         if batch <= args.max_mjx_batch:
             carry = (states.data, states.info["scene"], states.info["home_qpos"])
@@ -154,7 +172,7 @@ def main(argv=None):
             rate_c = mujoco_c_steps_per_second(env, states.data.qpos, max(5, args.steps // 5))
         fmt = lambda r: "-" if np.isnan(r) else _common.format_rate(r)  # noqa: E731
         ratio = "-" if np.isnan(rate_mjx) else f"{rate_ours / rate_mjx:.1f}x"
-        rows.append([batch, fmt(rate_ours), fmt(rate_mjx), fmt(rate_c), ratio])
+        rows.append([batch, fmt(rate_ours), fmt(rate_task), fmt(rate_mjx), fmt(rate_c), ratio])
         print(rows[-1], flush=True)
 
     # Single-env latency inside a compiled scan (the sequential DDPG loop runs at this speed).
@@ -162,15 +180,21 @@ def main(argv=None):
     single = jax.jit(lambda s: jax.lax.scan(lambda s, t: (env.step(s, actions(t, 1)[0]), None), s,
                                             jnp.arange(steps, dtype=jnp.float32))[0].reward)
     lat_ours = single_env_latency(single, env.reset(jax.random.PRNGKey(0)), steps)
+    single_task = jax.jit(lambda s: jax.lax.scan(
+        lambda s, t: (arb.step(s, actions(t, 1)[0] / env.config.max_speed), None), s,
+        jnp.arange(steps, dtype=jnp.float32))[0].reward)
+    lat_task = single_env_latency(single_task, arb.reset(jax.random.PRNGKey(0)), steps)
     s0 = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 1))
     lat_mjx = _common.time_fn(plain, (s0.data, s0.info["scene"], s0.info["home_qpos"]), steps,
                               repeats=5, warmup=1) / steps * 1e6
 
     table = _common.markdown_table(
-        ["batch", "arbjax step (env-steps/s)", "plain MJX step", "MuJoCo C, Python loop", "arbjax / MJX"], rows)
+        ["batch", "arbjax step (env-steps/s)", "full task step", "plain MJX step", "MuJoCo C, Python loop",
+         "arbjax / MJX"], rows)
     latency = _common.markdown_table(
         ["single env in a compiled scan", "us per step"],
-        [["arbjax step", f"{lat_ours:.1f}"], ["plain MJX step", f"{lat_mjx:.1f}"]])
+        [["arbjax step", f"{lat_ours:.1f}"], ["full task step (env + sub-policies + intent + user)",
+                                                f"{lat_task:.1f}"], ["plain MJX step", f"{lat_mjx:.1f}"]])
     print(table)
     print(latency)
     if not args.no_append:

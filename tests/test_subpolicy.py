@@ -1,0 +1,107 @@
+"""Sub-policies: the shipped checkpoint solves the task alone; checkpoints refuse mismatches."""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from arbjax import arbitration, subpolicy, users
+from arbjax import env as env_lib
+
+
+@pytest.fixture(scope="module")
+def env():
+    return env_lib.BaxterReach()
+
+
+@pytest.fixture(scope="module")
+def policy(env):
+    return subpolicy.load(None, env.config)
+
+
+def test_robot_only_control_solves_the_task(env, policy):
+    # Measured on 1000 episodes when the checkpoint was made: 95.9% reach the goal with no
+    # whole-arm collision. 400 fresh episodes: the bar 0.93 is ~3 standard errors below 0.959.
+    stats = subpolicy.summarise_rollouts(
+        subpolicy.robot_only_rollouts(env, policy, jax.random.PRNGKey(123), 400))
+    assert stats["success_without_collision"] >= 0.93, stats
+
+
+def test_all_goals_at_once_and_norm_clipped(env, policy):
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    actions = jax.jit(policy.all_goals)(state.obs)
+    assert actions.shape == (3, 2)
+    assert np.all(np.linalg.norm(np.asarray(actions), axis=-1) <= env.config.max_speed + 1e-6)
+    # Each goal's action heads (roughly) toward its own goal side at the start: distinct actions.
+    assert np.linalg.norm(np.asarray(actions[0] - actions[2])) > 1e-3
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path, env, policy):
+    out = subpolicy.save(policy, tmp_path / "ckpt")
+    again = subpolicy.load(out, env.config)
+    state = env.reset(jax.random.PRNGKey(1))
+    np.testing.assert_allclose(again.all_goals(state.obs), policy.all_goals(state.obs), atol=1e-6)
+    with pytest.raises(FileExistsError):
+        subpolicy.save(policy, out)
+    with pytest.raises(ValueError, match="another environment config"):
+        subpolicy.load(out, env.config.replace(max_speed=0.1))
+    meta = json.loads((out / "config.json").read_text())
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    meta["version"] = 99
+    (bad / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="version 99"):
+        subpolicy.load(bad)
+    with pytest.raises(ValueError, match="config.json missing"):
+        subpolicy.load(tmp_path / "nowhere")
+
+
+def test_imitation_fits_a_known_policy(env):
+    # Demonstrations from an analytic policy (unit vector to the goal at 0.8 of top speed):
+    # imitation must reproduce it on held-out trajectories.
+    rng = np.random.default_rng(0)
+    n = 4000
+    pos = rng.uniform([0.2, -0.6], [0.7, -0.1], size=(n, 2))
+    goal = rng.uniform([0.6, -0.55], [0.7, -0.15], size=(n, 2))
+    d = goal - pos
+    action = 0.8 * env.config.max_speed * d / np.linalg.norm(d, axis=-1, keepdims=True)
+    samples = {"gripper_pos": pos, "gripper_vel": np.zeros((n, 2)), "rot": np.tile([1.0, 0.0], (n, 1)),
+               "obstacle_pos": np.tile([0.45, -0.35], (n, 1)), "obstacle_radius": np.full(n, 0.04),
+               "goal": goal, "action": action, "trajectory": np.arange(n) // 10}
+    cfg = subpolicy.default_config().replace(steps=1500, hidden=(64, 64))
+    _, metrics = subpolicy.train(samples, env.config, cfg)
+    # An untrained network (output ~0) has MSE ~0.64 = |0.8 v|^2 / v^2 and cosine ~0.
+    assert metrics["heldout_cosine"] > 0.99 and metrics["heldout_mse"] < 0.03, metrics
+
+
+def test_straight_user_hits_the_obstacle_where_the_line_crosses_it(env, policy):
+    # Scenes whose straight start-to-goal segment passes within (obstacle radius + gripper
+    # radius) of the obstacle centre: the Straight user must collide there.
+    straight = users.make_user(arbitration.user_config("straight", env.config.max_speed), policy)
+
+    def episode(key):
+        s = env.reset(key)
+        u = straight.init(key, s.obs, s.info["true_goal"])
+
+        def body(carry, k):
+            s, u = carry
+            a, u = straight.act(k, s.obs, s.info["true_goal"], u)
+            nxt = env.step(s, a)
+            nxt = jax.tree_util.tree_map(lambda x, y: jnp.where(s.done > 0, x, y), s, nxt)
+            return (nxt, u), (1 - s.done) * nxt.metrics["collision"]
+
+        _, col = jax.lax.scan(body, (s, u), jax.random.split(key, env.config.episode_length))
+        scene = s.info["scene"]
+        start, goal = scene.start_pos, scene.goal_pos[s.info["true_goal"]]
+        d = goal - start
+        t = jnp.clip(jnp.dot(scene.obstacle_pos - start, d) / jnp.dot(d, d), 0, 1)
+        miss = jnp.linalg.norm(start + t * d - scene.obstacle_pos)
+        return col.sum(), miss - scene.obstacle_radius
+
+    collisions, gap = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(7), 200))
+    crossing = np.asarray(gap) < 0.03  # the gripper capsule (3 cm) overlaps the obstacle
+    assert crossing.sum() > 10
+    assert np.all(np.asarray(collisions)[crossing] > 0)
