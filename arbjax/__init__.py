@@ -6,19 +6,56 @@ sub-policies, Dragan-Srinivasa intent scores, a von Mises mixture decision-point
 DDPG arbitration agent rewarded in hindsight.
 """
 
+from arbjax import arbitration, ddpg, intent, sharding, subpolicy, users, vonmises
+from arbjax.arbitration import ArbitrationEnv, agreement_reward, make_relabel, make_trainer, pretrain
+from arbjax.ddpg import DDPGConfig, make_train, make_train_fns
 from arbjax.env import BaxterReach, EnvConfig, Observation, Scene, State
 from arbjax.env import default_config as default_env_config
 from arbjax.kinematics import ArmParams, forward_kinematics
+from arbjax.subpolicy import SubPolicy
+from arbjax.users import UserConfig, make_user
+from arbjax.vonmises import (
+    VonMisesConfig,
+    from_subpolicies,
+    is_decision_point,
+    is_multimodal,
+    log_prob,
+    mixture_log_prob,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "ArbitrationEnv",
     "ArmParams",
     "BaxterReach",
+    "DDPGConfig",
     "EnvConfig",
     "Observation",
     "Scene",
     "State",
+    "SubPolicy",
+    "UserConfig",
+    "VonMisesConfig",
+    "agreement_reward",
+    "arbitration",
+    "ddpg",
     "default_env_config",
     "forward_kinematics",
+    "from_subpolicies",
+    "intent",
+    "is_decision_point",
+    "is_multimodal",
+    "log_prob",
+    "make_relabel",
+    "make_train",
+    "make_train_fns",
+    "make_trainer",
+    "make_user",
+    "mixture_log_prob",
+    "pretrain",
+    "sharding",
+    "subpolicy",
+    "users",
+    "vonmises",
 ]
