@@ -58,7 +58,8 @@ def make_task_rollout(env, steps):
     def rollout(states):
         def body(s, t):
             s = jax.vmap(arb.step)(s, actions(t, s.reward.shape[0]) / env.config.max_speed)
-            return s, s.reward
+            # Consume s_t (sub-policies, scores, user action), else XLA drops them as dead code.
+            return s, s.reward + jnp.sum(s.obs, -1)
         _, rewards = jax.lax.scan(body, states, jnp.arange(steps, dtype=jnp.float32))
         return rewards.sum()
     return arb, jax.jit(rollout)
@@ -182,7 +183,7 @@ def main(argv=None):
     lat_ours = single_env_latency(single, env.reset(jax.random.PRNGKey(0)), steps)
     single_task = jax.jit(lambda s: jax.lax.scan(
         lambda s, t: (arb.step(s, actions(t, 1)[0] / env.config.max_speed), None), s,
-        jnp.arange(steps, dtype=jnp.float32))[0].reward)
+        jnp.arange(steps, dtype=jnp.float32))[0].obs)
     lat_task = single_env_latency(single_task, arb.reset(jax.random.PRNGKey(0)), steps)
     s0 = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 1))
     lat_mjx = _common.time_fn(plain, (s0.data, s0.info["scene"], s0.info["home_qpos"]), steps,
