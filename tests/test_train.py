@@ -73,3 +73,21 @@ def test_metrics_rows_name_episode_seed_and_variant(tmp_path):
     assert {(r["episode"], r["seed"], r["variant"]) for r in rows} == {
         (e, 0, v) for e in range(1, 5) for v in ("combined", "env")}
     assert all(np.isfinite(r["episode_return"]) for r in rows)
+
+
+def test_cpu_preset_learns_with_the_combined_reward(tmp_path):
+    """The main job's training (cpu preset, --no-eval): combined-reward success rises.
+
+    Measured when written (2-core CPU, jax 0.10.2): success over episodes 1-20 was 0.20 and over
+    61-100 0.45 for the combined reward, against 0.23 and 0.28 for the environment reward.
+    """
+    run = tmp_path / "cpu"
+    assert train.main(["--run", str(run), "--no-eval"]) == 0
+    rows = train.read_metrics(run)
+
+    def success(variant, lo, hi):
+        return np.mean([r["env/goal_reached"] for r in rows if r["variant"] == variant and lo <= r["episode"] <= hi])
+
+    first, last = success("combined", 1, 20), success("combined", 61, 100)
+    assert last >= first + 0.1, (first, last)
+    assert last > success("env", 61, 100), (last, success("env", 61, 100))
