@@ -360,6 +360,14 @@ class BaxterReach:
             site_xpos=kin.tool_pos[None], site_xmat=kin.tool_rot[None])
 
 
+def hold_when_done(state: Any, next_state: Any) -> Any:
+    """`next_state` while the episode runs, `state` once it is over (for fixed-length scans).
+
+    Works on any state pytree with a `done` field (BaxterReach's and the arbitration task's).
+    """
+    return jax.tree_util.tree_map(lambda old, new: jnp.where(state.done > 0, old, new), state, next_state)
+
+
 def make(config: EnvConfig | None = None) -> BaxterReach:
     """Builds the environment (validating its config)."""
     return BaxterReach(config)

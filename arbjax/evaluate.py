@@ -34,6 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax import arbitration, vonmises
+from arbjax import env as env_lib
+from arbjax import intent as intent_lib
 
 METHODS = ("combined", "env", "direct", "blend")
 METHOD_LABELS = {"combined": "Combined reward", "env": "Environment reward", "direct": "Direct control",
@@ -106,7 +108,7 @@ def make_rollout(arb_env: arbitration.ArbitrationEnv):
             a = act(params, method, s)
             nxt = arb_env.step(s, a)
             alive = 1.0 - s.done
-            nxt = jax.tree_util.tree_map(lambda x, y: jnp.where(s.done > 0, x, y), s, nxt)
+            nxt = env_lib.hold_when_done(s, nxt)
             multimodal = vonmises.is_decision_point(s.sub_actions, s.scores, arb_env.vonmises_config)
             trace = {"pos": s.base.obs.gripper_pos, "next_pos": nxt.base.obs.gripper_pos, "alive": alive,
                      "multimodal": multimodal, "dist_human": nxt.metrics["dist_to_human"],
@@ -329,7 +331,7 @@ def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, key: jax.Arra
     state = arb_env.reset_with_user(key, arb_env.user_names.index(user))
     fig = plt.figure(figsize=(9, 7))
     ax = fig.add_axes([0.08, 0.08, 0.6, 0.85])
-    scene = jax.tree_util.tree_map(lambda x: x, state.base.info["scene"])
+    scene = state.base.info["scene"]
     # The evaluation's first episode of seed 0 for this user is exactly this scene.
     plotting.draw_scene(ax, arb_env.env.config, scene, int(state.base.info["true_goal"]))
     styles = {"direct": ("0.3", "Direct control"), "combined": ("tab:blue", "Combined reward")}
@@ -357,8 +359,6 @@ def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, key: jax.Arra
             # Recompute sub-policies and scores at that point along the path.
             obs = s.base.obs.replace(gripper_pos=jnp.asarray(pos[t]))
             sub = arb_env.subpolicy.all_goals(obs) / arb_env.max_speed
-            from arbjax import intent as intent_lib
-
             ist = intent_lib.init(obs.goal_pos, s.base.obs.gripper_pos, arb_env.intent_config)
             ist = intent_lib.update(ist, obs.gripper_pos, arb_env.intent_config)
             scores = intent_lib.scores(ist, arb_env.intent_config)

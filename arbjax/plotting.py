@@ -73,8 +73,7 @@ def straight_line_rollout(env: env_lib.BaxterReach, key: jax.Array):
         d = goal - s.obs.gripper_pos
         action = env.config.max_speed * d / jnp.sqrt(jnp.sum(d * d) + 1e-12)
         nxt = env.step(s, action)
-        # Hold the last state once the episode is over.
-        nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(s.done > 0, a, b), s, nxt)
+        nxt = env_lib.hold_when_done(s, nxt)
         return nxt, (nxt.obs.gripper_pos, nxt.data.qpos, nxt.metrics["collision"], nxt.done)
 
     final, (path, qpos, collision, done) = jax.lax.scan(body, state, None, length=env.config.episode_length)

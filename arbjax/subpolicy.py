@@ -223,7 +223,7 @@ def robot_only_rollouts(env: env_lib.BaxterReach, policy: SubPolicy, key: jax.Ar
             a = policy(s.obs, s.info["scene"].goal_pos[s.info["true_goal"]])
             nxt = env.step(s, a)
             alive = 1.0 - s.done
-            nxt = jax.tree_util.tree_map(lambda a_, b_: jnp.where(s.done > 0, a_, b_), s, nxt)
+            nxt = env_lib.hold_when_done(s, nxt)
             return nxt, (alive * nxt.metrics["collision"], alive * nxt.metrics["boundary"])
 
         final, (col, bnd) = jax.lax.scan(body, state, None, length=env.config.episode_length)

@@ -168,7 +168,9 @@ def test_collision_check_matches_brute_force(env, params):
         kin = kinematics.forward_kinematics(params, jnp.asarray(qs[i]))
         want = _brute_clearance(kin, scene, env)
         np.testing.assert_allclose(got, want, atol=3e-3)
-        assert np.array_equal(got < -3e-3, want < -3e-3) or np.all(np.abs(got - want) < 3e-3)
+        # Collision verdicts agree wherever the sampled distance is not within its 3 mm error.
+        clear = np.abs(want) > 3e-3
+        np.testing.assert_array_equal((got < 0)[clear], (want < 0)[clear])
         hits += int(np.any(want < 0))
     assert hits > 0  # some random configurations do collide
 

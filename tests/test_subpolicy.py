@@ -90,7 +90,7 @@ def test_straight_user_hits_the_obstacle_where_the_line_crosses_it(env, policy):
             s, u = carry
             a, u = straight.act(k, s.obs, s.info["true_goal"], u)
             nxt = env.step(s, a)
-            nxt = jax.tree_util.tree_map(lambda x, y: jnp.where(s.done > 0, x, y), s, nxt)
+            nxt = env_lib.hold_when_done(s, nxt)
             return (nxt, u), (1 - s.done) * nxt.metrics["collision"]
 
         _, col = jax.lax.scan(body, (s, u), jax.random.split(key, env.config.episode_length))
