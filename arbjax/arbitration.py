@@ -398,7 +398,8 @@ def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
     """Per-seed program: pretraining then DDPG with hindsight relabelling (Algorithms 1, 2).
 
     `init(key, variant) -> TrainState` pretrains and builds the DDPG state; `run_episodes(state,
-    variant, n)` runs n episodes (n static). Both are pure: `jax.vmap` over (keys, variants)
+    variant, n, start_episode=None)` runs n episodes (n and start_episode static; see
+    `ddpg.TrainFns`). Both are pure: `jax.vmap` over (keys, variants)
     trains seeds and reward variants together.
     """
     pretrain_config = (PretrainConfig() if pretrain_config is None else pretrain_config).validate()
@@ -414,7 +415,7 @@ def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
         actor_params, critic_params = pretrain(arb_env, key_pre, pretrain_config)
         return fns(variant, actor_params, critic_params).init(key_train)
 
-    def run_episodes(train_state, variant, num_episodes: int):
-        return fns(variant).run_episodes(train_state, num_episodes)
+    def run_episodes(train_state, variant, num_episodes: int, start_episode: int | None = None):
+        return fns(variant).run_episodes(train_state, num_episodes, start_episode)
 
     return Trainer(init=init, run_episodes=run_episodes)

@@ -460,8 +460,10 @@ def make_update(
         networks: Actor, critic and optional optimiser overrides.
 
     Returns:
-        ``update(train_state, batch) -> (train_state, metrics)``; only the fields in
-        ``TrainState.learner()`` change. ``metrics`` holds scalar ``critic_loss``
+        ``update(train_state, batch, actor_gate=True) -> (train_state, metrics)``; only the
+        fields in ``TrainState.learner()`` change. ``actor_gate`` (a traced bool, or a Python
+        bool to decide while tracing) says whether the actor and its target learn; the
+        Python ``False`` skips the actor's gradient altogether. ``metrics`` holds scalar ``critic_loss``
         (before the step), ``actor_loss`` and ``q_mean``.
     """
     actor_opt, critic_opt = _optimizers(config, networks)
@@ -487,18 +489,25 @@ def make_update(
             action = networks.actor.apply(params, batch.obs)
             return -jnp.mean(networks.critic.apply(critic_params, batch.obs, action))
 
-        actor_loss, grads = jax.value_and_grad(actor_loss_fn)(train_state.actor_params)
-        updates, actor_opt_state = actor_opt.update(
-            grads, train_state.actor_opt_state, train_state.actor_params
-        )
-        actor_params = optax.apply_updates(train_state.actor_params, updates)
-        # While the critic warms up (actor_gate false) the actor, its optimiser state and its
-        # target stay exactly as they were.
-        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(actor_gate, n, o), new, old)  # noqa: E731
-        actor_params = keep(actor_params, train_state.actor_params)
-        actor_opt_state = keep(actor_opt_state, train_state.actor_opt_state)
-        target_actor = keep(polyak_update(train_state.target_actor_params, actor_params, config.tau),
-                            train_state.target_actor_params)
+        if actor_gate is False:  # statically off: the loss for the metrics, no gradient
+            actor_loss = actor_loss_fn(train_state.actor_params)
+            actor_params = train_state.actor_params
+            actor_opt_state = train_state.actor_opt_state
+            target_actor = train_state.target_actor_params
+        else:
+            actor_loss, grads = jax.value_and_grad(actor_loss_fn)(train_state.actor_params)
+            updates, actor_opt_state = actor_opt.update(
+                grads, train_state.actor_opt_state, train_state.actor_params
+            )
+            actor_params = optax.apply_updates(train_state.actor_params, updates)
+            target_actor = polyak_update(train_state.target_actor_params, actor_params, config.tau)
+            if actor_gate is not True:
+                # While the critic warms up (actor_gate false) the actor, its optimiser state
+                # and its target stay exactly as they were.
+                keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(actor_gate, n, o), new, old)  # noqa: E731
+                actor_params = keep(actor_params, train_state.actor_params)
+                actor_opt_state = keep(actor_opt_state, train_state.actor_opt_state)
+                target_actor = keep(target_actor, train_state.target_actor_params)
 
         train_state = train_state.replace(
             actor_params=actor_params,
@@ -525,11 +534,17 @@ class TrainFns(NamedTuple):
 
     Attributes:
         init: ``init(key) -> TrainState``.
-        run_episodes: ``run_episodes(train_state, num_episodes) -> (train_state,
-            metrics)`` with ``num_episodes`` static (``jax.jit(run_episodes,
+        run_episodes: ``run_episodes(train_state, num_episodes, start_episode=None) ->
+            (train_state, metrics)`` with ``num_episodes`` static (``jax.jit(run_episodes,
             static_argnums=1)``, or ``jax.vmap(lambda s: run_episodes(s, k))`` over
             seeds); each metric has leading dimension ``num_episodes``. Chunks
             compose: two calls of ``k`` episodes equal one of ``2 k``, bit for bit.
+            ``start_episode`` (static, optional) is the episode count ``train_state`` is
+            at (``train_state.episode``; the caller's promise, not checked): given it, the
+            program is built per :func:`episode_phases` and skips the updates of the
+            warm-up episodes and the actor's gradients in the delay episodes instead of
+            computing and masking them (the same states; unknown, every step computes a
+            full update and keeps it with ``where``, which ``vmap`` needs anyway).
         train: ``train(key) = run_episodes(init(key), config.num_episodes)``.
     """
 
@@ -625,107 +640,132 @@ def make_train_fns(
         )
         return train_state, jax.tree.map(jnp.mean, metrics)
 
-    def env_step(carry: tuple, t: jax.Array) -> tuple[tuple, tuple]:
-        train_state, env_state, alive = carry
-        key, key_noise, key_update = jax.random.split(train_state.key, 3)
-        train_state = train_state.replace(key=key)
+    def make_env_step(phase: str | None):
+        def env_step(carry: tuple, t: jax.Array) -> tuple[tuple, tuple]:
+            train_state, env_state, alive = carry
+            key, key_noise, key_update = jax.random.split(train_state.key, 3)
+            train_state = train_state.replace(key=key)
 
-        mu = networks.actor.apply(train_state.actor_params, env_state.obs)
-        noise = config.exploration_noise * jax.random.normal(key_noise, mu.shape, mu.dtype)
-        action = jnp.clip(mu + noise, -1.0, 1.0)
-        next_state = env.step(env_state, action)
-        terminated = _as_float(next_state.info["terminated"])
-        # The end of the inner scan is a time limit too, so it counts as truncation.
-        cut = (1.0 - terminated) * _as_float(t == horizon - 1)
-        transition = Transition(
-            obs=env_state.obs,
-            action=action,
-            reward=_as_float(next_state.reward),
-            next_obs=next_state.obs,
-            terminated=terminated,
-            truncated=jnp.maximum(_as_float(next_state.info["truncated"]), cut),
-            valid=alive,
-            extras=next_state.info.get("extras", {}),
-        )
-        env_metrics = getattr(next_state, "metrics", None) or {}
-        # Once the episode is over the env state is frozen (steps of a finished
-        # episode may return anything; `where`, unlike a multiply, drops NaNs).
-        env_state = jax.tree.map(lambda new, old: jnp.where(alive > 0, new, old), next_state, env_state)
-        alive = alive * (1.0 - _as_float(next_state.done))
+            mu = networks.actor.apply(train_state.actor_params, env_state.obs)
+            noise = config.exploration_noise * jax.random.normal(key_noise, mu.shape, mu.dtype)
+            action = jnp.clip(mu + noise, -1.0, 1.0)
+            next_state = env.step(env_state, action)
+            terminated = _as_float(next_state.info["terminated"])
+            # The end of the inner scan is a time limit too, so it counts as truncation.
+            cut = (1.0 - terminated) * _as_float(t == horizon - 1)
+            transition = Transition(
+                obs=env_state.obs,
+                action=action,
+                reward=_as_float(next_state.reward),
+                next_obs=next_state.obs,
+                terminated=terminated,
+                truncated=jnp.maximum(_as_float(next_state.info["truncated"]), cut),
+                valid=alive,
+                extras=next_state.info.get("extras", {}),
+            )
+            env_metrics = getattr(next_state, "metrics", None) or {}
+            # Once the episode is over the env state is frozen (steps of a finished
+            # episode may return anything; `where`, unlike a multiply, drops NaNs).
+            env_state = jax.tree.map(lambda new, old: jnp.where(alive > 0, new, old), next_state, env_state)
+            alive = alive * (1.0 - _as_float(next_state.done))
 
-        # Update gating: Algorithm 1 updates on every real step once `n` episodes
-        # are in R. The gate is traced (per seed), so under `vmap` a `lax.cond`
-        # would run both branches anyway, and without `vmap` a cond inside a GPU
-        # loop typically costs a device-to-host read of the predicate every step.
-        # So the update is always computed and kept with `jnp.where` on the
-        # learner fields only (O(params), never O(buffer)); the compute wasted is
-        # that of the warm-up episodes and of the masked steps after an episode's
-        # end, and the step stays one fused, sync-free loop body.
-        gate = (train_state.episode >= config.warmup_episodes) & (transition.valid > 0)
-        actor_gate = train_state.episode >= config.warmup_episodes + config.actor_delay_episodes
-        updated, update_metrics = learn(train_state, key_update, actor_gate)
-        learner = jax.tree.map(
-            lambda new, old: jnp.where(gate, new, old), updated.learner(), train_state.learner()
-        )
-        train_state = train_state.replace(
-            **dict(zip(_LEARNER_FIELDS, learner, strict=True)),
-            num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step,
-        )
-        step_out = (transition, env_metrics, gate, update_metrics)
-        return (train_state, env_state, alive), step_out
+            # Update gating: Algorithm 1 updates on every real step once `n` episodes
+            # are in R. The gate is traced (per seed), so under `vmap` a `lax.cond`
+            # would run both branches anyway, and without `vmap` a cond inside a GPU
+            # loop typically costs a device-to-host read of the predicate every step.
+            # So the update is always computed and kept with `jnp.where` on the
+            # learner fields only (O(params), never O(buffer)); the compute wasted is
+            # that of the masked steps after an episode's end and, where the caller
+            # cannot say which episodes these are (`phase is None`), of the warm-up
+            # episodes and of the actor's updates in the delay episodes.
+            if phase == "warmup":  # statically no update: the same keys, no compute
+                gate = jnp.zeros((), bool)
+                update_metrics = dict.fromkeys(("critic_loss", "actor_loss", "q_mean"), jnp.zeros((), jnp.float32))
+            else:
+                if phase is None:
+                    gate = (train_state.episode >= config.warmup_episodes) & (transition.valid > 0)
+                    actor_gate = train_state.episode >= config.warmup_episodes + config.actor_delay_episodes
+                else:
+                    gate = transition.valid > 0
+                    actor_gate = phase == "full"
+                updated, update_metrics = learn(train_state, key_update, actor_gate)
+                learner = jax.tree.map(
+                    lambda new, old: jnp.where(gate, new, old), updated.learner(), train_state.learner()
+                )
+                train_state = train_state.replace(
+                    **dict(zip(_LEARNER_FIELDS, learner, strict=True)),
+                    num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step,
+                )
+            step_out = (transition, env_metrics, gate, update_metrics)
+            return (train_state, env_state, alive), step_out
 
-    def episode_fn(train_state: TrainState, _: None) -> tuple[TrainState, dict[str, jax.Array]]:
-        key, key_reset = jax.random.split(train_state.key)
-        env_state = env.reset(key_reset)
-        alive = 1.0 - _as_float(env_state.done)
-        (train_state, env_state, _), (episode, env_metrics, gate, update_metrics) = jax.lax.scan(
-            env_step,
-            (train_state.replace(key=key), env_state, alive),
-            jnp.arange(horizon),
-            unroll=config.unroll,
-        )
+        return env_step
 
-        # Hindsight relabelling (Algorithm 1, after the inner loop): the whole
-        # episode buffer R_E at once, then into R. Extras are dropped from R: the
-        # update never reads them and they would multiply its memory.
-        rewards = relabel(episode, env_state)
-        if jnp.shape(rewards) != (horizon,):
-            raise ValueError(f"relabel must return shape ({horizon},), got {jnp.shape(rewards)}")
-        stored = episode.replace(reward=_as_float(rewards), extras={})
-        buffer = replay_buffer_add(train_state.buffer, stored)
+    def make_episode_fn(phase: str | None):
+        env_step = make_env_step(phase)
 
-        valid = episode.valid > 0
-        length = jnp.sum(valid, dtype=jnp.int32)
-        update_steps = jnp.sum(gate, dtype=jnp.int32)
-        per_update = jnp.maximum(update_steps, 1)
+        def episode_fn(train_state: TrainState, _: None) -> tuple[TrainState, dict[str, jax.Array]]:
+            key, key_reset = jax.random.split(train_state.key)
+            env_state = env.reset(key_reset)
+            alive = 1.0 - _as_float(env_state.done)
+            (train_state, env_state, _), (episode, env_metrics, gate, update_metrics) = jax.lax.scan(
+                env_step,
+                (train_state.replace(key=key), env_state, alive),
+                jnp.arange(horizon),
+                unroll=config.unroll,
+            )
 
-        def valid_sum(x: jax.Array) -> jax.Array:
-            mask = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
-            return jnp.sum(jnp.where(mask, x, 0.0), axis=0)
+            # Hindsight relabelling (Algorithm 1, after the inner loop): the whole
+            # episode buffer R_E at once, then into R. Extras are dropped from R: the
+            # update never reads them and they would multiply its memory.
+            rewards = relabel(episode, env_state)
+            if jnp.shape(rewards) != (horizon,):
+                raise ValueError(f"relabel must return shape ({horizon},), got {jnp.shape(rewards)}")
+            stored = episode.replace(reward=_as_float(rewards), extras={})
+            buffer = replay_buffer_add(train_state.buffer, stored)
 
-        metrics = {
-            "episode_return": valid_sum(episode.reward),
-            "relabelled_return": valid_sum(stored.reward),
-            "episode_length": length,
-            "terminated": valid_sum(episode.terminated),
-            "num_updates": update_steps * config.updates_per_step,
-            "critic_loss": jnp.sum(jnp.where(gate, update_metrics["critic_loss"], 0.0)) / per_update,
-            "actor_loss": jnp.sum(jnp.where(gate, update_metrics["actor_loss"], 0.0)) / per_update,
-            "q_mean": jnp.sum(jnp.where(gate, update_metrics["q_mean"], 0.0)) / per_update,
-            **{f"env/{name}": valid_sum(_as_float(value)) for name, value in env_metrics.items()},
-        }
-        train_state = train_state.replace(
-            buffer=buffer,
-            episode=train_state.episode + 1,
-            env_steps=train_state.env_steps + length,
-        )
-        return train_state, metrics
+            valid = episode.valid > 0
+            length = jnp.sum(valid, dtype=jnp.int32)
+            update_steps = jnp.sum(gate, dtype=jnp.int32)
+            per_update = jnp.maximum(update_steps, 1)
 
-    def run_episodes(train_state: TrainState, num_episodes: int) -> tuple[TrainState, dict[str, jax.Array]]:
-        return jax.lax.scan(episode_fn, train_state, None, length=num_episodes)
+            def valid_sum(x: jax.Array) -> jax.Array:
+                mask = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
+                return jnp.sum(jnp.where(mask, x, 0.0), axis=0)
+
+            metrics = {
+                "episode_return": valid_sum(episode.reward),
+                "relabelled_return": valid_sum(stored.reward),
+                "episode_length": length,
+                "terminated": valid_sum(episode.terminated),
+                "num_updates": update_steps * config.updates_per_step,
+                "critic_loss": jnp.sum(jnp.where(gate, update_metrics["critic_loss"], 0.0)) / per_update,
+                "actor_loss": jnp.sum(jnp.where(gate, update_metrics["actor_loss"], 0.0)) / per_update,
+                "q_mean": jnp.sum(jnp.where(gate, update_metrics["q_mean"], 0.0)) / per_update,
+                **{f"env/{name}": valid_sum(_as_float(value)) for name, value in env_metrics.items()},
+            }
+            train_state = train_state.replace(
+                buffer=buffer,
+                episode=train_state.episode + 1,
+                env_steps=train_state.env_steps + length,
+            )
+            return train_state, metrics
+
+        return episode_fn
+
+    def run_episodes(
+        train_state: TrainState, num_episodes: int, start_episode: int | None = None
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
+        if start_episode is None:
+            return jax.lax.scan(make_episode_fn(None), train_state, None, length=num_episodes)
+        parts = []
+        for phase, count in episode_phases(config, start_episode, num_episodes):
+            train_state, metrics = jax.lax.scan(make_episode_fn(phase), train_state, None, length=count)
+            parts.append(metrics)
+        return train_state, jax.tree.map(lambda *m: jnp.concatenate(m), *parts)
 
     def train(key: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
-        return run_episodes(init(key), config.num_episodes)
+        return run_episodes(init(key), config.num_episodes, 0)
 
     return TrainFns(init=init, run_episodes=run_episodes, train=train)
 
@@ -746,3 +786,28 @@ def make_train(
     summed over the episode's valid steps.
     """
     return make_train_fns(config, env, relabel=relabel, networks=networks).train
+
+
+def episode_phases(config: DDPGConfig, start_episode: int, num_episodes: int) -> list[tuple[str, int]]:
+    """Splits episodes ``start_episode, ..., start_episode + num_episodes - 1`` by what learns.
+
+    Returns ``[(phase, count), ...]`` in order, with ``phase`` ``"warmup"`` (no update: the
+    paper's first ``n`` episodes), ``"critic"`` (the critic alone, during
+    ``actor_delay_episodes``) or ``"full"``; counts are >= 1 and sum to ``num_episodes``.
+
+    Raises:
+        ValueError: ``start_episode`` or ``num_episodes`` is not a non-negative integer.
+    """
+    if not _is_int(start_episode) or start_episode < 0:
+        raise ValueError(f"start_episode={start_episode!r} is invalid: must be an integer >= 0 (or None)")
+    if not _is_int(num_episodes) or num_episodes < 0:
+        raise ValueError(f"num_episodes={num_episodes!r} is invalid: must be an integer >= 0")
+    bounds = (config.warmup_episodes, config.warmup_episodes + config.actor_delay_episodes)
+    phases: list[tuple[str, int]] = []
+    for episode in range(start_episode, start_episode + num_episodes):
+        phase = "warmup" if episode < bounds[0] else "critic" if episode < bounds[1] else "full"
+        if phases and phases[-1][0] == phase:
+            phases[-1] = (phase, phases[-1][1] + 1)
+        else:
+            phases.append((phase, 1))
+    return phases

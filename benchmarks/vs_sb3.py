@@ -34,14 +34,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
+import pathlib
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, ddpg, gym_adapter, train
+from arbjax import arbitration, ddpg, gym_adapter, sharding, train
 
 try:
     from benchmarks import _common
@@ -68,6 +70,17 @@ class Run:
     train_s: float
     success: np.ndarray  # (seeds,) float, eval success rate per seed
     extrapolated_from: int | None = None
+    devices: int = 1  # devices the seeds were split over
+    device: str = ""  # e.g. "cpu" or "NVIDIA H100 80GB HBM3"
+
+    def to_json(self) -> dict:
+        out = dataclasses.asdict(self)
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in out.items()}
+
+    @classmethod
+    def from_json(cls, data: dict) -> Run:
+        arrays = {"env_steps", "updates", "success"}
+        return cls(**{k: (np.asarray(v) if k in arrays else v) for k, v in data.items()})
 
 
 def ddpg_config(args, episode_length: int) -> ddpg.DDPGConfig:
@@ -87,11 +100,11 @@ def make_arbjax(arb_env, args, networks: str):
                                               actor_steps=args.pretrain_steps)
         trainer = arbitration.make_trainer(arb_env, config, pretrain)
         init = jax.vmap(lambda key: trainer.init(key, combined))
-        run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes))
+        run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=0))
         return init, run, arbitration.Actor().apply
     fns = ddpg.make_train_fns(config, arb_env, relabel=arbitration.make_relabel(arb_env.vonmises_config, combined))
     actor = ddpg.make_networks(config, arb_env.observation_size, arb_env.action_size).actor
-    return jax.vmap(fns.init), jax.vmap(lambda s: fns.run_episodes(s, args.episodes)), actor.apply
+    return jax.vmap(fns.init), jax.vmap(lambda s: fns.run_episodes(s, args.episodes, 0)), actor.apply
 
 
 def make_evaluate(arb_env, actor_apply):
@@ -123,10 +136,14 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     init, run, actor_apply = make_arbjax(arb_env, args, networks)
     base = jax.random.PRNGKey(args.seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(seeds))
+    # Seeds split over the devices (one per core on a CPU), where they divide evenly.
+    devices = args.devices if seeds % args.devices == 0 else 1
+    split = sharding.program_sharding(sharding.make_mesh(devices))
+    keys = jax.device_put(keys, split)
     start = time.perf_counter()
-    init_c = jax.jit(init).lower(keys).compile()
+    init_c = jax.jit(init, in_shardings=split, out_shardings=split).lower(keys).compile()
     state_shape = jax.eval_shape(init, keys)
-    run_c = jax.jit(run).lower(state_shape).compile()
+    run_c = jax.jit(run, in_shardings=split, out_shardings=split).lower(state_shape).compile()
     compile_s = time.perf_counter() - start
     start = time.perf_counter()
     state = jax.block_until_ready(init_c(keys))
@@ -136,11 +153,11 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     train_s = time.perf_counter() - start
     success = make_evaluate(arb_env, actor_apply)(state.actor_params, eval_keys(args))
     lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
-    result = Run(name="arbjax (JAX)", networks="paper" if networks == "paper" else "MLP", seeds=seeds,
+    result = Run(name="arbjax (JAX)", networks="paper" if networks == "paper" else "MLP", seeds=seeds, devices=devices,
                  env_steps=np.asarray(state.env_steps),
                  updates=np.asarray(state.num_updates), compile_s=compile_s,
                  pretrain_s=pretrain_s if networks == "paper" else None, train_s=train_s,
-                 success=np.asarray(success).mean(axis=1))
+                 success=np.asarray(success).mean(axis=1), device=_device_name())
     return result, lengths[:, : args.warmup_episodes].sum(axis=1)
 
 
@@ -224,7 +241,8 @@ def table_rows(runs: list[Run], sb3: dict[int, Run]) -> list[list[str]]:
             ratio_total = f"{sb3_here / (r.train_s + (r.compile_s or 0.0) + (r.pretrain_s or 0.0)):.1f}x"
         seeds = str(r.seeds) if r.extrapolated_from is None else f"{r.seeds} (extrapolated from {r.extrapolated_from})"
         spread = f" ± {r.success.std(ddof=1):.2f}" if r.success.size > 1 else ""
-        rows.append([r.name, r.networks, seeds, f"{steps:,}", f"{updates:,}", _fmt_s(r.compile_s),
+        where = r.device + (f" x{r.devices}" if r.devices > 1 else "")
+        rows.append([r.name, where, r.networks, seeds, f"{steps:,}", f"{updates:,}", _fmt_s(r.compile_s),
                      _fmt_s(r.pretrain_s), f"{r.train_s:.1f}", _common.format_rate(steps / r.train_s),
                      ratio, ratio_total, f"{r.success.mean():.2f}{spread}"])
     return rows
@@ -269,19 +287,37 @@ def main(argv=None):
     parser.add_argument("--pretrain-episodes", type=int, default=cpu.pretrain_episodes)
     parser.add_argument("--pretrain-steps", type=int, default=cpu.pretrain_steps)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--devices", type=int, default=1,
+                        help="devices the arbjax seeds are sharded over (on a CPU: host devices, one per core, "
+                             "made with XLA_FLAGS=--xla_force_host_platform_device_count before JAX starts)")
+    parser.add_argument("--save-json", default=None, help="also write every row's figures to this JSON file")
+    parser.add_argument("--sb3-from", default=None,
+                        help="a --save-json file of a run with SB3 rows (e.g. the CPU run): ratios against its SB3 "
+                             "rows, for a --skip-sb3 run on another device")
+    parser.add_argument("--rows-from", default=None,
+                        help="a --save-json file of a --skip-sb3 run (e.g. on a GPU machine): render its arbjax rows "
+                             "against --sb3-from's SB3 rows instead of training (nothing runs)")
     parser.add_argument("--no-append", action="store_true", help="print only, leave RESULTS.md")
     args = parser.parse_args(argv)
     nets = tuple(n for n in args.arbjax_nets.split(",") if n)
     if not nets or any(n not in ("paper", "mlp") for n in nets):
         parser.error(f"--arbjax-nets={args.arbjax_nets!r}: choose from paper, mlp")
-    if not 1 <= args.sb3_seeds <= args.seeds or args.warmup_episodes > args.episodes:
+    if (not args.skip_sb3 and not 1 <= args.sb3_seeds <= args.seeds) or args.warmup_episodes > args.episodes:
         parser.error("need 1 <= --sb3-seeds <= --seeds and --warmup-episodes <= --episodes")
 
+    if args.rows_from and not (args.sb3_from and args.skip_sb3):
+        parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
     arb_env = gym_adapter.default_arb_env()
     runs: list[Run] = []
     warmup_steps = {}
-    for seeds in (1, args.seeds):
+    rows_record = None
+    if args.rows_from:  # render a saved run: its own command, date and device go in the notes
+        rows_record = json.loads(pathlib.Path(args.rows_from).read_text())
+        for name in _RUN_ARGS:  # the saved run's budget and hyperparameters describe its rows
+            setattr(args, name, rows_record["args"][name])
+        runs = [Run.from_json(d) for d in rows_record["runs"] if not d["name"].startswith("SB3")]
+    for seeds in () if args.rows_from else (1, args.seeds):
         for net in nets:
             run, warm = run_arbjax(arb_env, args, net, seeds)
             runs.append(run)
@@ -310,16 +346,17 @@ def main(argv=None):
             print(f"SB3 seed {i}: learn {learn_s:.1f} s, {steps[-1]} steps, {n_updates} updates, success {ok:.2f}",
                   flush=True)
         steps, updates = np.asarray(steps), np.asarray(updates)
+        sb3_device = f"CPU (PyTorch, {torch.get_num_threads()} thread{'s' * (torch.get_num_threads() > 1)})"
         sb3[1] = Run("SB3 DDPG (PyTorch, CPU)", "MLP", 1, steps[:1], updates[:1], None, None, times[0],
-                     np.asarray(success[:1]))
+                     np.asarray(success[:1]), device=sb3_device)
         if args.sb3_seeds == args.seeds:
             many = Run("SB3 DDPG (PyTorch, CPU)", "MLP", args.seeds, steps, updates, None, None, float(np.sum(times)),
-                       np.asarray(success))
+                       np.asarray(success), device=sb3_device)
         else:  # seconds per step of the seeds run, times the steps of all arbjax seeds
             per_step = float(np.sum(times) / steps.sum())
             many = Run("SB3 DDPG (PyTorch, CPU)", "MLP", args.seeds, ref.env_steps, ref.env_steps - warm,
                        None, None, per_step * float(ref.env_steps.sum()), np.asarray(success),
-                       extrapolated_from=args.sb3_seeds)
+                       extrapolated_from=args.sb3_seeds, device=sb3_device)
         sb3[args.seeds] = many
         runs = [sb3[1]] + [r for r in runs if r.seeds == 1] + [many] + [r for r in runs if r.seeds == args.seeds]
         notes_sb3 = (
@@ -332,7 +369,25 @@ def main(argv=None):
             + f"The gym adapter alone steps at {adapter_rate:.0f} env steps/s (one jitted JAX call per step), "
             f"part of SB3's time; its compile ({adapter_compile_s:.1f} s) ran before SB3 and is in no row.")
 
-    headers = ["implementation", "networks", "seeds", "env steps (all seeds)", "updates (all seeds)",
+    if args.sb3_from:
+        if sb3:
+            parser.error("--sb3-from needs --skip-sb3")
+        saved = json.loads(pathlib.Path(args.sb3_from).read_text())
+        for data in saved["runs"]:
+            if data["name"].startswith("SB3"):
+                ref = Run.from_json(data)
+                sb3[ref.seeds] = ref
+        if not sb3:
+            parser.error(f"--sb3-from={args.sb3_from}: the file holds no SB3 rows")
+        runs = [r for n in sorted(sb3) for r in ([sb3[n]] + [x for x in runs if x.seeds == n])]
+        if rows_record is not None:
+            notes_sb3 += (f" The arbjax rows are read from `{args.rows_from}`, written by `{rows_record['command']}` "
+                          f"on {rows_record['date']} on {rows_record['host']}; nothing was trained by this command.")
+        notes_sb3 += (f" SB3 rows are read from `{args.sb3_from}` (written by `{saved['command']}` on "
+                     f"{saved['date']}, {saved['host']}); the speed-ups divide their seconds per env step by "
+                     "this run's.")
+
+    headers = ["implementation", "device", "networks", "seeds", "env steps (all seeds)", "updates (all seeds)",
                "compile (s)", "pretrain (s)", "train (s)", "env steps/s in training",
                "speed-up vs SB3, train", "speed-up vs SB3, compile + pretrain + train", "eval success (mean ± sd over seeds)"]
     table = _common.markdown_table(headers, table_rows(runs, sb3))
@@ -361,11 +416,28 @@ def main(argv=None):
         "(arbjax acts with actor + noise), PyTorch's default layer initialisation (arbjax: small final "
         "layers), reward computed per step (equal to arbjax's hindsight relabel, "
         "tests/test_gym_adapter.py)." + notes_sb3
+        + (f" arbjax's seeds are split over {args.devices} devices (`--devices`; a seed count they do not divide "
+           "runs on one)." if args.devices > 1 else "")
         + f" Host load average (1 min) at the start and the end: {load_start:.1f}, {os.getloadavg()[0]:.1f}.")
+    if args.save_json:
+        record = {"command": _common.command_line(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                  "host": _device_name() + ("" if jax.devices()[0].platform != "cpu" else f", {os.cpu_count()} cores"),
+                  "args": {name: getattr(args, name) for name in _RUN_ARGS}, "runs": [r.to_json() for r in runs]}
+        pathlib.Path(args.save_json).write_text(json.dumps(record, indent=1))
+        print(f"wrote {args.save_json}")
     if not args.no_append:
         path = _common.append_results("arbjax DDPG vs Stable-Baselines3 DDPG (benchmarks/vs_sb3.py)",
                                       _common.command_line(), table, notes=notes)
         print(f"appended to {path}")
+
+
+_RUN_ARGS = ("episodes", "warmup_episodes", "seeds", "batch_size", "buffer_size", "actor_lr", "critic_lr", "gamma",
+             "tau", "noise", "pretrain_episodes", "pretrain_steps", "eval_episodes", "eval_seed", "seed", "devices")
+
+
+def _device_name() -> str:
+    device = jax.devices()[0]
+    return "CPU (JAX)" if device.platform == "cpu" else device.device_kind
 
 
 def _sb3_version() -> str:

@@ -506,3 +506,38 @@ def test_actor_waits_while_the_critic_warms_up():
     after_both, _ = run(after_delay, 1)  # episode 3: both learn
     moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), after_both.actor_params, state.actor_params)
     assert max(jax.tree.leaves(moved)) > 0
+
+
+def test_episode_phases_split_by_what_learns():
+    config = small_config(num_episodes=10, warmup_episodes=2, actor_delay_episodes=3)
+    assert ddpg.episode_phases(config, 0, 10) == [("warmup", 2), ("critic", 3), ("full", 5)]
+    assert ddpg.episode_phases(config, 3, 4) == [("critic", 2), ("full", 2)]
+    assert ddpg.episode_phases(config, 6, 2) == [("full", 2)]
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="start_episode"):
+            ddpg.episode_phases(config, bad, 2)
+
+
+def test_known_start_episode_skips_masked_work_with_the_same_result():
+    env = PointMass()
+    config = small_config(num_episodes=7, warmup_episodes=2, actor_delay_episodes=2)
+    fns = ddpg.make_train_fns(config, env)
+    state = jax.jit(fns.init)(jax.random.key(11))
+    auto = jax.jit(lambda s: fns.run_episodes(s, 7))
+    phased = jax.jit(lambda s, start, n: fns.run_episodes(s, n, start), static_argnums=(1, 2))
+    want, want_metrics = auto(state)
+    got, got_metrics = phased(state, 0, 7)
+    assert_trees_equal(got, want)
+    # Chunks of a phased run compose like unphased ones (4 + 3 straddles every boundary).
+    mid, m1 = phased(state, 0, 4)
+    end, m2 = phased(mid, 4, 3)
+    assert_trees_equal(end, want)
+    for name in want_metrics:  # the delay episodes' actor loss comes from a forward pass only
+        np.testing.assert_allclose(np.concatenate([m1[name], m2[name]]), want_metrics[name], rtol=1e-5, atol=1e-6,
+                                   err_msg=name)
+        np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=1e-5, atol=1e-6, err_msg=name)
+    # The warm-up program has no update in it: no gradient means far fewer dots.
+    def dots(start, n):
+        return phased.lower(state, start, n).as_text().count("dot_general")
+    assert dots(0, 2) < dots(4, 2) / 2
+    assert dots(2, 2) < dots(4, 2)  # the critic-only episodes drop the actor's gradient
