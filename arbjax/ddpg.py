@@ -541,10 +541,10 @@ class TrainFns(NamedTuple):
             compose: two calls of ``k`` episodes equal one of ``2 k``, bit for bit.
             ``start_episode`` (static, optional) is the episode count ``train_state`` is
             at (``train_state.episode``; the caller's promise, not checked): given it, the
-            program is built per :func:`episode_phases` and skips the updates of the
-            warm-up episodes and the actor's gradients in the delay episodes instead of
-            computing and masking them (the same states; unknown, every step computes a
-            full update and keeps it with ``where``, which ``vmap`` needs anyway).
+            warm-up episodes' steps skip the update through a ``lax.cond`` on that one
+            count, shared by every seed under ``vmap``, instead of computing it and
+            masking it away per seed (the same program size; on a GPU the cond's
+            predicate is read by the host each step).
         train: ``train(key) = run_episodes(init(key), config.num_episodes)``.
     """
 
@@ -640,7 +640,7 @@ def make_train_fns(
         )
         return train_state, jax.tree.map(jnp.mean, metrics)
 
-    def make_env_step(phase: str | None):
+    def make_env_step(episode: jax.Array | None):
         def env_step(carry: tuple, t: jax.Array) -> tuple[tuple, tuple]:
             train_state, env_state, alive = carry
             key, key_noise, key_update = jax.random.split(train_state.key, 3)
@@ -670,99 +670,104 @@ def make_train_fns(
             alive = alive * (1.0 - _as_float(next_state.done))
 
             # Update gating: Algorithm 1 updates on every real step once `n` episodes
-            # are in R. The gate is traced (per seed), so under `vmap` a `lax.cond`
-            # would run both branches anyway, and without `vmap` a cond inside a GPU
-            # loop typically costs a device-to-host read of the predicate every step.
-            # So the update is always computed and kept with `jnp.where` on the
-            # learner fields only (O(params), never O(buffer)); the compute wasted is
-            # that of the masked steps after an episode's end and, where the caller
-            # cannot say which episodes these are (`phase is None`), of the warm-up
-            # episodes and of the actor's updates in the delay episodes.
-            if phase == "warmup":  # statically no update: the same keys, no compute
-                gate = jnp.zeros((), bool)
-                update_metrics = dict.fromkeys(("critic_loss", "actor_loss", "q_mean"), jnp.zeros((), jnp.float32))
+            # are in R. Where the gate is per seed (`episode is None`: it comes from the
+            # traced, vmapped `train_state.episode`) a `lax.cond` would run both branches
+            # under `vmap` anyway, so the update is always computed and kept with
+            # `jnp.where` on the learner fields only (O(params), never O(buffer)); the
+            # compute wasted is that of the warm-up episodes and of the masked steps after
+            # an episode's end. Where the caller knows the episode (`run_episodes`'
+            # `start_episode`), `episode` is one unbatched scalar for every seed, so a
+            # `lax.cond` on it really skips the warm-up episodes' updates.
+            if episode is None:
+                learning = train_state.episode >= config.warmup_episodes
+                actor_gate = train_state.episode >= config.warmup_episodes + config.actor_delay_episodes
             else:
-                if phase is None:
-                    gate = (train_state.episode >= config.warmup_episodes) & (transition.valid > 0)
-                    actor_gate = train_state.episode >= config.warmup_episodes + config.actor_delay_episodes
-                else:
-                    gate = transition.valid > 0
-                    actor_gate = phase == "full"
-                updated, update_metrics = learn(train_state, key_update, actor_gate)
-                learner = jax.tree.map(
-                    lambda new, old: jnp.where(gate, new, old), updated.learner(), train_state.learner()
-                )
-                train_state = train_state.replace(
-                    **dict(zip(_LEARNER_FIELDS, learner, strict=True)),
-                    num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step,
-                )
+                learning = episode >= config.warmup_episodes
+                actor_gate = episode >= config.warmup_episodes + config.actor_delay_episodes
+            gate = learning & (transition.valid > 0)
+
+            def with_update(ts: TrainState) -> tuple[tuple, dict[str, jax.Array]]:
+                updated, update_metrics = learn(ts, key_update, actor_gate)
+                learner = jax.tree.map(lambda new, old: jnp.where(gate, new, old), updated.learner(), ts.learner())
+                return learner, update_metrics
+
+            def without_update(ts: TrainState) -> tuple[tuple, dict[str, jax.Array]]:
+                zero = jnp.zeros((), jnp.float32)
+                return ts.learner(), {"critic_loss": zero, "actor_loss": zero, "q_mean": zero}
+
+            if episode is None:
+                learner, update_metrics = with_update(train_state)
+            else:
+                learner, update_metrics = jax.lax.cond(learning, with_update, without_update, train_state)
+            train_state = train_state.replace(
+                **dict(zip(_LEARNER_FIELDS, learner, strict=True)),
+                num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step,
+            )
             step_out = (transition, env_metrics, gate, update_metrics)
             return (train_state, env_state, alive), step_out
 
         return env_step
 
-    def make_episode_fn(phase: str | None):
-        env_step = make_env_step(phase)
+    def episode_fn(
+        train_state: TrainState, episode_index: jax.Array | None
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
+        env_step = make_env_step(episode_index)
+        key, key_reset = jax.random.split(train_state.key)
+        env_state = env.reset(key_reset)
+        alive = 1.0 - _as_float(env_state.done)
+        (train_state, env_state, _), (episode, env_metrics, gate, update_metrics) = jax.lax.scan(
+            env_step,
+            (train_state.replace(key=key), env_state, alive),
+            jnp.arange(horizon),
+            unroll=config.unroll,
+        )
 
-        def episode_fn(train_state: TrainState, _: None) -> tuple[TrainState, dict[str, jax.Array]]:
-            key, key_reset = jax.random.split(train_state.key)
-            env_state = env.reset(key_reset)
-            alive = 1.0 - _as_float(env_state.done)
-            (train_state, env_state, _), (episode, env_metrics, gate, update_metrics) = jax.lax.scan(
-                env_step,
-                (train_state.replace(key=key), env_state, alive),
-                jnp.arange(horizon),
-                unroll=config.unroll,
-            )
+        # Hindsight relabelling (Algorithm 1, after the inner loop): the whole
+        # episode buffer R_E at once, then into R. Extras are dropped from R: the
+        # update never reads them and they would multiply its memory.
+        rewards = relabel(episode, env_state)
+        if jnp.shape(rewards) != (horizon,):
+            raise ValueError(f"relabel must return shape ({horizon},), got {jnp.shape(rewards)}")
+        stored = episode.replace(reward=_as_float(rewards), extras={})
+        buffer = replay_buffer_add(train_state.buffer, stored)
 
-            # Hindsight relabelling (Algorithm 1, after the inner loop): the whole
-            # episode buffer R_E at once, then into R. Extras are dropped from R: the
-            # update never reads them and they would multiply its memory.
-            rewards = relabel(episode, env_state)
-            if jnp.shape(rewards) != (horizon,):
-                raise ValueError(f"relabel must return shape ({horizon},), got {jnp.shape(rewards)}")
-            stored = episode.replace(reward=_as_float(rewards), extras={})
-            buffer = replay_buffer_add(train_state.buffer, stored)
+        valid = episode.valid > 0
+        length = jnp.sum(valid, dtype=jnp.int32)
+        update_steps = jnp.sum(gate, dtype=jnp.int32)
+        per_update = jnp.maximum(update_steps, 1)
 
-            valid = episode.valid > 0
-            length = jnp.sum(valid, dtype=jnp.int32)
-            update_steps = jnp.sum(gate, dtype=jnp.int32)
-            per_update = jnp.maximum(update_steps, 1)
+        def valid_sum(x: jax.Array) -> jax.Array:
+            mask = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
+            return jnp.sum(jnp.where(mask, x, 0.0), axis=0)
 
-            def valid_sum(x: jax.Array) -> jax.Array:
-                mask = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
-                return jnp.sum(jnp.where(mask, x, 0.0), axis=0)
+        metrics = {
+            "episode_return": valid_sum(episode.reward),
+            "relabelled_return": valid_sum(stored.reward),
+            "episode_length": length,
+            "terminated": valid_sum(episode.terminated),
+            "num_updates": update_steps * config.updates_per_step,
+            "critic_loss": jnp.sum(jnp.where(gate, update_metrics["critic_loss"], 0.0)) / per_update,
+            "actor_loss": jnp.sum(jnp.where(gate, update_metrics["actor_loss"], 0.0)) / per_update,
+            "q_mean": jnp.sum(jnp.where(gate, update_metrics["q_mean"], 0.0)) / per_update,
+            **{f"env/{name}": valid_sum(_as_float(value)) for name, value in env_metrics.items()},
+        }
+        train_state = train_state.replace(
+            buffer=buffer,
+            episode=train_state.episode + 1,
+            env_steps=train_state.env_steps + length,
+        )
+        return train_state, metrics
 
-            metrics = {
-                "episode_return": valid_sum(episode.reward),
-                "relabelled_return": valid_sum(stored.reward),
-                "episode_length": length,
-                "terminated": valid_sum(episode.terminated),
-                "num_updates": update_steps * config.updates_per_step,
-                "critic_loss": jnp.sum(jnp.where(gate, update_metrics["critic_loss"], 0.0)) / per_update,
-                "actor_loss": jnp.sum(jnp.where(gate, update_metrics["actor_loss"], 0.0)) / per_update,
-                "q_mean": jnp.sum(jnp.where(gate, update_metrics["q_mean"], 0.0)) / per_update,
-                **{f"env/{name}": valid_sum(_as_float(value)) for name, value in env_metrics.items()},
-            }
-            train_state = train_state.replace(
-                buffer=buffer,
-                episode=train_state.episode + 1,
-                env_steps=train_state.env_steps + length,
-            )
-            return train_state, metrics
-
-        return episode_fn
 
     def run_episodes(
         train_state: TrainState, num_episodes: int, start_episode: int | None = None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
         if start_episode is None:
-            return jax.lax.scan(make_episode_fn(None), train_state, None, length=num_episodes)
-        parts = []
-        for phase, count in episode_phases(config, start_episode, num_episodes):
-            train_state, metrics = jax.lax.scan(make_episode_fn(phase), train_state, None, length=count)
-            parts.append(metrics)
-        return train_state, jax.tree.map(lambda *m: jnp.concatenate(m), *parts)
+            return jax.lax.scan(episode_fn, train_state, None, length=num_episodes)
+        if not _is_int(start_episode) or start_episode < 0:
+            raise ValueError(f"start_episode={start_episode!r} is invalid: must be an integer >= 0 (or None)")
+        episodes = jnp.arange(start_episode, start_episode + num_episodes, dtype=jnp.int32)
+        return jax.lax.scan(episode_fn, train_state, episodes)
 
     def train(key: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
         return run_episodes(init(key), config.num_episodes, 0)
@@ -787,27 +792,3 @@ def make_train(
     """
     return make_train_fns(config, env, relabel=relabel, networks=networks).train
 
-
-def episode_phases(config: DDPGConfig, start_episode: int, num_episodes: int) -> list[tuple[str, int]]:
-    """Splits episodes ``start_episode, ..., start_episode + num_episodes - 1`` by what learns.
-
-    Returns ``[(phase, count), ...]`` in order, with ``phase`` ``"warmup"`` (no update: the
-    paper's first ``n`` episodes), ``"critic"`` (the critic alone, during
-    ``actor_delay_episodes``) or ``"full"``; counts are >= 1 and sum to ``num_episodes``.
-
-    Raises:
-        ValueError: ``start_episode`` or ``num_episodes`` is not a non-negative integer.
-    """
-    if not _is_int(start_episode) or start_episode < 0:
-        raise ValueError(f"start_episode={start_episode!r} is invalid: must be an integer >= 0 (or None)")
-    if not _is_int(num_episodes) or num_episodes < 0:
-        raise ValueError(f"num_episodes={num_episodes!r} is invalid: must be an integer >= 0")
-    bounds = (config.warmup_episodes, config.warmup_episodes + config.actor_delay_episodes)
-    phases: list[tuple[str, int]] = []
-    for episode in range(start_episode, start_episode + num_episodes):
-        phase = "warmup" if episode < bounds[0] else "critic" if episode < bounds[1] else "full"
-        if phases and phases[-1][0] == phase:
-            phases[-1] = (phase, phases[-1][1] + 1)
-        else:
-            phases.append((phase, 1))
-    return phases

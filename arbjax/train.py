@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import pathlib
 import shutil
 import sys
@@ -295,6 +296,11 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
     parser.add_argument("--no-eval", action="store_true", help="skip the evaluation at the end")
     parser.add_argument("--devices", type=int, default=None,
                         help="devices to shard the seeds x variants over (default: all JAX sees)")
+    parser.add_argument("--cpu-devices", type=int, default=None,
+                        help="on a CPU, split it into this many JAX devices (at most one per core) for --devices "
+                             "to shard the agents over: 2 on 2 cores trains the cpu preset 1.8x faster, but the "
+                             "numbers then differ from a 1-device run in the last bits, and RL amplifies that. "
+                             "0: one per core. No effect on a GPU's devices")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after this many episodes (a checkpoint is written; --resume continues)")
     for f in dataclasses.fields(TrainConfig):
@@ -319,10 +325,41 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
     return config.replace(**changes), args
 
 
+def cpu_device_count(requested: int | None) -> int:
+    """The CPU devices to make: 1 by default (bitwise the same results on any machine), `requested`,
+    or for 0 the cores this process may use."""
+    if requested is None:
+        return 1
+    if not isinstance(requested, int) or isinstance(requested, bool) or requested < 0:
+        raise ValueError(f"--cpu-devices={requested!r}: must be an integer >= 0")
+    if requested == 0:
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return requested
+
+
+def set_cpu_devices(count: int, explicit: bool) -> None:
+    """Asks JAX for `count` CPU devices; once a backend runs (e.g. `main` called in a process that
+    already used JAX) that is only possible if it already has them, or if nobody asked (default)."""
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:
+        have = len(jax.devices("cpu"))
+        if explicit and have != count:
+            raise ValueError(f"--cpu-devices={count}: JAX already started with {have} CPU devices in this "
+                             "process; pass it before any JAX work (e.g. from the command line)") from None
+
+
 def main(argv: list[str] | None = None) -> int:
-    sharding.initialize_distributed_from_env()
     try:
         config, args = parse_args(argv)
+        # Before anything starts a JAX backend: on a CPU the seeds x variants are sharded over one
+        # device per core (XLA runs a small program's matrix products on one core at a time).
+        set_cpu_devices(cpu_device_count(args.cpu_devices), explicit=args.cpu_devices is not None)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    sharding.initialize_distributed_from_env()
+    try:
         config.validate()
         sharding.make_mesh(args.devices)
     except ValueError as err:
@@ -364,6 +401,7 @@ def main(argv: list[str] | None = None) -> int:
             (run_dir / "metrics.jsonl").unlink(missing_ok=True)
     stop = config.episodes if args.stop_after is None else min(config.episodes, args.stop_after)
     programs = config.seeds * len(config.variants)
+    print(f"{programs} agents on {program.mesh.size} {program.mesh.devices.flat[0].platform} device(s)")
     bar = tqdm(total=config.episodes, initial=done, desc=f"{programs} agents", unit="ep")
     timings = {"setup_s": time.time() - t0}
     t_train = time.time()

@@ -70,6 +70,7 @@ class Run:
     train_s: float
     success: np.ndarray  # (seeds,) float, eval success rate per seed
     extrapolated_from: int | None = None
+    env_s: float | None = None  # SB3 rows: the part of train_s its gym env steps took (measured rate)
     devices: int = 1  # devices the seeds were split over
     device: str = ""  # e.g. "cpu" or "NVIDIA H100 80GB HBM3"
 
@@ -232,19 +233,21 @@ def table_rows(runs: list[Run], sb3: dict[int, Run]) -> list[list[str]]:
     for r in runs:
         steps, updates = int(r.env_steps.sum()), int(r.updates.sum())
         ref = sb3.get(r.seeds)
-        ratio = ratio_total = "-"
+        ratio = ratio_total = ratio_learner = "-"
         if ref is not None and r is not ref:
             # SB3's seconds per env step over this row's: the plain time ratio where the steps
             # match (SB3's budget is that of the first arbjax networks), fair where they do not.
             sb3_here = ref.train_s / ref.env_steps.sum() * steps
             ratio = f"{sb3_here / r.train_s:.1f}x"
             ratio_total = f"{sb3_here / (r.train_s + (r.compile_s or 0.0) + (r.pretrain_s or 0.0)):.1f}x"
+            if ref.env_s is not None:  # as if SB3's env cost nothing: its learner alone
+                ratio_learner = f"{(ref.train_s - ref.env_s) / ref.env_steps.sum() * steps / r.train_s:.1f}x"
         seeds = str(r.seeds) if r.extrapolated_from is None else f"{r.seeds} (extrapolated from {r.extrapolated_from})"
         spread = f" ± {r.success.std(ddof=1):.2f}" if r.success.size > 1 else ""
         where = r.device + (f" x{r.devices}" if r.devices > 1 else "")
         rows.append([r.name, where, r.networks, seeds, f"{steps:,}", f"{updates:,}", _fmt_s(r.compile_s),
                      _fmt_s(r.pretrain_s), f"{r.train_s:.1f}", _common.format_rate(steps / r.train_s),
-                     ratio, ratio_total, f"{r.success.mean():.2f}{spread}"])
+                     ratio, ratio_learner, ratio_total, f"{r.success.mean():.2f}{spread}"])
     return rows
 
 
@@ -305,6 +308,8 @@ def main(argv=None):
     if (not args.skip_sb3 and not 1 <= args.sb3_seeds <= args.seeds) or args.warmup_episodes > args.episodes:
         parser.error("need 1 <= --sb3-seeds <= --seeds and --warmup-episodes <= --episodes")
 
+    if args.devices > 1:  # on a CPU: one JAX device per core, made before JAX starts its backend
+        train.set_cpu_devices(args.devices, explicit=False)
     if args.rows_from and not (args.sb3_from and args.skip_sb3):
         parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
@@ -358,6 +363,8 @@ def main(argv=None):
                        None, None, per_step * float(ref.env_steps.sum()), np.asarray(success),
                        extrapolated_from=args.sb3_seeds, device=sb3_device)
         sb3[args.seeds] = many
+        for r in sb3.values():  # what SB3's env steps cost at the adapter's own measured rate
+            r.env_s = float(r.env_steps.sum()) / adapter_rate
         runs = [sb3[1]] + [r for r in runs if r.seeds == 1] + [many] + [r for r in runs if r.seeds == args.seeds]
         notes_sb3 = (
             f" SB3 {_sb3_version()} with torch {torch.__version__} (intra-op threads: {torch.get_num_threads()}), seeds run "
@@ -389,7 +396,8 @@ def main(argv=None):
 
     headers = ["implementation", "device", "networks", "seeds", "env steps (all seeds)", "updates (all seeds)",
                "compile (s)", "pretrain (s)", "train (s)", "env steps/s in training",
-               "speed-up vs SB3, train", "speed-up vs SB3, compile + pretrain + train", "eval success (mean ± sd over seeds)"]
+               "speed-up vs SB3, train", "speed-up vs SB3's learner alone, train",
+               "speed-up vs SB3, compile + pretrain + train", "eval success (mean ± sd over seeds)"]
     table = _common.markdown_table(headers, table_rows(runs, sb3))
     n = parameter_counts(arb_env, args)
     print(table)
@@ -411,7 +419,9 @@ def main(argv=None):
         "19 -> 32-32-32-128-128 -> 1, the same depth and widths without the frozen shared head, the a^H skip "
         f"input or pretraining, which SB3's net_arch cannot express ({n['mlp_actor']:,} / {n['mlp_critic']:,} "
         f"actor / critic parameters against the paper's {n['paper_actor']:,} / {n['paper_critic']:,}). "
-        "Speed-up: SB3's seconds per env step over the row's, in training alone and with the row's compile "
+        "Speed-up: SB3's seconds per env step over the row's, in training alone, in training with SB3's env "
+        "steps taken out (SB3's learn() minus its env steps at the gym adapter's own measured rate: SB3 as if "
+        "its env cost nothing, an upper bound on any gym env's help), and with the row's compile "
         "and pretraining added (the plain time ratio where the env steps match). SB3 also differs in: uniform random actions during its warm-up "
         "(arbjax acts with actor + noise), PyTorch's default layer initialisation (arbjax: small final "
         "layers), reward computed per step (equal to arbjax's hindsight relabel, "

@@ -508,16 +508,6 @@ def test_actor_waits_while_the_critic_warms_up():
     assert max(jax.tree.leaves(moved)) > 0
 
 
-def test_episode_phases_split_by_what_learns():
-    config = small_config(num_episodes=10, warmup_episodes=2, actor_delay_episodes=3)
-    assert ddpg.episode_phases(config, 0, 10) == [("warmup", 2), ("critic", 3), ("full", 5)]
-    assert ddpg.episode_phases(config, 3, 4) == [("critic", 2), ("full", 2)]
-    assert ddpg.episode_phases(config, 6, 2) == [("full", 2)]
-    for bad in (-1, 1.5, True):
-        with pytest.raises(ValueError, match="start_episode"):
-            ddpg.episode_phases(config, bad, 2)
-
-
 def test_known_start_episode_skips_masked_work_with_the_same_result():
     env = PointMass()
     config = small_config(num_episodes=7, warmup_episodes=2, actor_delay_episodes=2)
@@ -536,8 +526,10 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
         np.testing.assert_allclose(np.concatenate([m1[name], m2[name]]), want_metrics[name], rtol=1e-5, atol=1e-6,
                                    err_msg=name)
         np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=1e-5, atol=1e-6, err_msg=name)
-    # The warm-up program has no update in it: no gradient means far fewer dots.
-    def dots(start, n):
-        return phased.lower(state, start, n).as_text().count("dot_general")
-    assert dots(0, 2) < dots(4, 2) / 2
-    assert dots(2, 2) < dots(4, 2)  # the critic-only episodes drop the actor's gradient
+    # The warm-up episodes run no update: a cond on the shared episode count, kept a cond
+    # (not a select of both branches) under vmap over seeds.
+    seeds = jax.vmap(fns.init)(jax.random.split(jax.random.key(12), 3))
+    hlo = jax.jit(jax.vmap(lambda s: fns.run_episodes(s, 7, 0))).lower(seeds).compile().as_text()
+    assert "conditional" in hlo
+    with pytest.raises(ValueError, match="start_episode"):
+        fns.run_episodes(state, 2, -1)

@@ -1,7 +1,10 @@
 """`python -m arbjax.train`: option checking, exact resume, and a run that learns."""
 
 import json
+import subprocess
+import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -91,3 +94,30 @@ def test_cpu_preset_learns_with_the_combined_reward(tmp_path):
     first, last = success("combined", 1, 20), success("combined", 61, 100)
     assert last >= first + 0.1, (first, last)
     assert last > success("env", 61, 100), (last, success("env", 61, 100))
+
+
+def test_cpu_devices_option():
+    assert train.cpu_device_count(None) == 1
+    assert train.cpu_device_count(3) == 3
+    assert train.cpu_device_count(0) >= 1
+    for bad in (-1, True):
+        with pytest.raises(ValueError, match="--cpu-devices"):
+            train.cpu_device_count(bad)
+    # JAX already runs in this process: asking for a count it lacks is a clear error, not a crash.
+    have = len(jax.devices("cpu"))
+    train.set_cpu_devices(have, explicit=True)
+    train.set_cpu_devices(have + 1, explicit=False)
+    with pytest.raises(ValueError, match="already started"):
+        train.set_cpu_devices(have + 1, explicit=True)
+    assert train.main(["--cpu-devices", "-2"]) == 2
+
+
+def test_cpu_devices_shard_the_main_job(tmp_path):
+    """`--cpu-devices 2 --devices 2` in a fresh process: the agents are split over two CPU devices."""
+    run = tmp_path / "r"
+    proc = subprocess.run([sys.executable, "-m", "arbjax.train", *TINY, "--run", str(run), "--no-eval",
+                           "--cpu-devices", "2", "--devices", "2"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "2 agents on 2 cpu device(s)" in proc.stdout, proc.stdout[-2000:]
+    rows = train.read_metrics(run)
+    assert len(rows) == 4 * 2 and all(np.isfinite(r["episode_return"]) for r in rows)
