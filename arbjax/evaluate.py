@@ -15,6 +15,13 @@ Two protocols, each written as Markdown and CSV under `DIR/eval/`:
 
 Figures: `authority.png` (Fig. 3, last two panels), `trajectories.png` (paths, decision points,
 polar insets of the mixture, like Fig. 2).
+
+Recorded human (`--recorded DIR`, episodes of `python -m arbjax.teleop`): instead of the
+simulated users, each recorded episode's scene and true goal are replayed under every method
+and every trained seed, with the person's recorded actions as the user (`users.recorded_action`:
+open-loop by time step, the last action held past the recording's end), into
+`DIR_RUN/eval/recorded_sound.{csv,md}`, `recorded_episodes.csv` and `recorded_episodes.npz`
+(stats and per-step traces, each (1, methods, seeds, episodes, ...)).
 """
 
 from __future__ import annotations
@@ -33,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, vonmises
+from arbjax import arbitration, users, vonmises
 from arbjax import env as env_lib
 from arbjax import intent as intent_lib
 
@@ -41,7 +48,7 @@ METHODS = ("combined", "env", "direct", "blend")
 METHOD_LABELS = {"combined": "Combined reward", "env": "Environment reward", "direct": "Direct control",
                  "blend": "Linear blending"}
 USER_LABELS = {"noisy_0.5": "Noisy 0.5", "noisy_1.0": "Noisy 1.0", "straight": "Straight", "biased": "Biased",
-               "laggy": "Laggy", "noop": "Noop-switching"}
+               "laggy": "Laggy", "noop": "Noop-switching", "recorded": "Recorded human"}
 # Table 1 of the paper: success (of 15), travel distance (cm, mean +- std), collisions (of 15).
 PAPER_TABLE1 = {
     ("noisy_0.5", "combined"): (14, 53.68, 3.17, 0), ("noisy_0.5", "env"): (12, 53.06, 2.64, 2),
@@ -165,6 +172,91 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
     stats = {k: np.asarray(v).reshape(shape) for k, v in stats.items()}
     trace = {k: np.asarray(v).reshape(shape + v.shape[1:]) for k, v in trace.items()} if keep_trace else None
     return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace)
+
+
+def make_recorded_rollout(env: env_lib.BaxterReach, policy):
+    """rollout(actor_pair, method, scene, true_goal, actions, length) -> (stats, trace); pure.
+
+    The recorded human drives the human-in-the-loop step of `arbjax.teleop.core` (the step the
+    teleoperation server runs) from the recorded scene; `actor_pair` stacks the Combined and
+    Environment-reward actors; `actions` (H, 2) are the recorded actions padded to the
+    episode length H, `length` the recorded steps.
+    """
+    from arbjax.teleop import core
+
+    task = core.make(env, policy)
+    horizon, dt = env.config.episode_length, env.config.dt
+
+    def rollout(actor_pair, method, scene, true_goal, actions, length):
+        s = task.reset_to(scene, true_goal)
+
+        def body(s, t):
+            nxt, rec = task.step(actor_pair, s, users.recorded_action(actions, length, t), method)
+            alive = 1.0 - s.done
+            nxt = env_lib.hold_when_done(s, nxt)
+            trace = {"pos": s.base.obs.gripper_pos, "next_pos": nxt.base.obs.gripper_pos, "alive": alive,
+                     "multimodal": rec["multimodal"], "dist_human": rec["dist_to_human"],
+                     "dist_predicted": rec["dist_to_predicted"], "collision": rec["collision"],
+                     "boundary": rec["boundary"]}
+            return nxt, trace
+
+        final, trace = jax.lax.scan(body, s, jnp.arange(horizon))
+        success = final.base.metrics["goal_reached"] * final.base.info["terminated"]
+        return episode_stats(trace, success, dt), trace
+
+    return rollout
+
+
+def run_recorded_evaluation(env, policy, actor_params, variants, seeds, methods, evalset,
+                            seed_index=None) -> Evaluation:
+    """Replays recorded episodes under methods x seeds in one compiled call (user "recorded").
+
+    Args:
+      actor_params: the trained actors stacked over programs (variant-major, seeds inner).
+      variants: the run's variant names; a learned method whose variant the run lacks uses
+        the first variant's actors, as `run_evaluation` does.
+      evalset: an `arbjax.teleop.recording.EvaluationSet`.
+
+    Returns:
+      An `Evaluation` with users ("recorded",), stats (1, M, S, E) and the trace.
+    """
+    seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
+    e_n = len(evalset.files)
+    grid = np.stack(np.meshgrid(np.arange(len(methods)), np.arange(len(seed_index)), np.arange(e_n),
+                                indexing="ij"), -1).reshape(-1, 3)
+    seed = seed_index[grid[:, 1]]
+
+    def program(variant):
+        v = variant if variant in variants else variants[0]
+        return variants.index(v) * seeds + seed
+
+    pair = np.stack([program("combined"), program("env")], 1)  # (N, 2)
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[jnp.asarray(pair)], actor_params)
+    e = grid[:, 2]
+    scene = env_lib.Scene(goal_pos=jnp.asarray(evalset.goal_pos[e]), obstacle_pos=jnp.asarray(evalset.obstacle_pos[e]),
+                          obstacle_radius=jnp.asarray(evalset.obstacle_radius[e]),
+                          start_pos=jnp.asarray(evalset.start_pos[e]))
+    method_ids = jnp.asarray(np.asarray([METHODS.index(m) for m in methods])[grid[:, 0]])
+    fn = jax.jit(jax.vmap(make_recorded_rollout(env, policy)))
+    stats, trace = fn(params, method_ids, scene, jnp.asarray(evalset.true_goal[e]),
+                      jnp.asarray(evalset.human_action[e]), jnp.asarray(evalset.length[e]))
+    shape = (1, len(methods), len(seed_index), e_n)
+    stats = {k: np.asarray(v).reshape(shape) for k, v in stats.items()}
+    trace = {k: np.asarray(v).reshape(shape + v.shape[1:]) for k, v in trace.items()}
+    return Evaluation(("recorded",), tuple(methods), len(seed_index), e_n, stats, trace)
+
+
+def recorded_episode_rows(ev: Evaluation, evalset) -> list[dict[str, Any]]:
+    """Per recorded episode: how it went live, and each method's replay (mean over seeds)."""
+    rows = []
+    for i, f in enumerate(evalset.files):
+        row = {"file": pathlib.Path(f).name, "live_method": evalset.methods[i], "live_outcome": evalset.outcomes[i],
+               "recorded_steps": int(evalset.length[i])}
+        for mi, m in enumerate(ev.methods):
+            row[f"{m}_success"] = float(ev.stats["success"][0, mi, :, i].mean())
+            row[f"{m}_collision"] = float(ev.stats["collision"][0, mi, :, i].mean())
+        rows.append(row)
+    return rows
 
 
 # ------------------------------------------------------------------ tables
@@ -404,6 +496,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="episodes per seed and user for the sound protocol (default: the run's eval_episodes)")
     parser.add_argument("--paper-episodes", type=int, default=15)
     parser.add_argument("--seed", type=int, default=1234)
+    parser.add_argument("--recorded", default=None, metavar="DIR",
+                        help="evaluate on episodes recorded by python -m arbjax.teleop (folder of episode_*.npz) "
+                             "instead of the simulated users")
     args = parser.parse_args(argv)
     from arbjax import train as train_lib
 
@@ -417,6 +512,11 @@ def main(argv: list[str] | None = None) -> int:
     found = train_lib.latest_checkpoint(run_dir)
     if found is None:
         parser.error(f"--run={args.run}: no finished checkpoint")
+    if args.recorded is not None:
+        from arbjax.teleop import recording
+
+        if not recording.episode_files(args.recorded):  # before the program is built
+            parser.error(f"--recorded={args.recorded}: no recorded episodes (episode_*.npz) there")
     t0 = time.time()
     program = train_lib.Program(config)
     state = train_lib.load_checkpoint(found[0], program.state_shape())
@@ -424,6 +524,27 @@ def main(argv: list[str] | None = None) -> int:
     methods = tuple(m for m in METHODS if m in config.variants or m in ("direct", "blend"))
     key = jax.random.PRNGKey(args.seed)
     out = run_dir / "eval"
+    if args.recorded is not None:
+        from arbjax.teleop import recording
+
+        c = program.env.config
+        try:
+            evalset = recording.load_evaluation_set(args.recorded, c.episode_length, c.dt, c.max_speed)
+        except ValueError as err:
+            parser.error(f"--recorded={args.recorded}: {err}")
+        out.mkdir(exist_ok=True)
+        ev = run_recorded_evaluation(program.env, program.policy, state.actor_params, config.variants,
+                                     config.seeds, methods, evalset)
+        rows = sound_rows(ev)
+        write_csv(rows, out / "recorded_sound.csv")
+        (out / "recorded_sound.md").write_text(sound_markdown(rows))
+        write_csv(recorded_episode_rows(ev, evalset), out / "recorded_episodes.csv")
+        np.savez_compressed(out / "recorded_episodes.npz", files=np.asarray(evalset.files),
+                            methods=np.asarray(ev.methods), **{f"stats_{k}": v for k, v in ev.stats.items()},
+                            **{f"trace_{k}": v for k, v in ev.trace.items()})
+        print(sound_markdown(rows))
+        print(f"{len(evalset.files)} recorded episodes x {config.seeds} seeds; wrote {out} ({time.time() - t0:.1f} s)")
+        return 0
     out.mkdir(exist_ok=True)
 
     ev = run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS, methods,

@@ -25,6 +25,10 @@ Beyond the paper:
 
 Setting `noise = 0` gives laggy and noop users on top of the clean sub-policy.
 
+A real person, recorded (`arbjax.teleop`), is the user `recorded_action`: a policy indexed by
+the time step that replays the recorded actions open-loop; it is not one of the modes above
+(it needs the step, not the observation) and `arbjax.evaluate --recorded` drives it.
+
 Every mode shares one `UserState` pytree, so `make_user_switch` can pick the mode by a traced
 index and one compiled program can evaluate many modes.
 """
@@ -270,3 +274,24 @@ def make_user_switch(
         return User(init=init, act=act)
 
     return select
+
+
+def recorded_action(actions: jax.typing.ArrayLike, length: jax.typing.ArrayLike,
+                    t: jax.typing.ArrayLike) -> jax.Array:
+    """The recorded human: a^H_t = actions[min(t, length - 1)].
+
+    Open-loop replay of a person's recorded actions by time step; past the end of the
+    recording (a rollout under another assistance method may take longer) the person keeps
+    their last action, as a held key or stick would.
+
+    Args:
+        actions: the recorded actions, (H, 2), normalised by the top speed, padded to H.
+        length: recorded steps, >= 1 (may be traced).
+        t: time step (may be traced).
+
+    Returns:
+        (2,) the action at step t.
+    """
+    actions = jnp.asarray(actions)
+    index = jnp.clip(jnp.asarray(t), 0, jnp.maximum(jnp.asarray(length), 1) - 1)
+    return actions[jnp.minimum(index, actions.shape[0] - 1)]

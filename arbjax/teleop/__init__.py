@@ -1,0 +1,32 @@
+"""Teleoperation: a person drives the Baxter gripper from a web page while a trained arbitration
+policy blends in live; every episode is recorded (`docs/teleop.md`).
+
+`python -m arbjax.teleop --run DIR` serves the page. The pieces: `core` (the pure
+human-in-the-loop step), `server` (the fixed-rate tick thread and the HTTP front, impure) and
+`recording` (the episode file format).
+"""
+
+from arbjax.teleop import core, recording, server
+from arbjax.teleop.core import HumanInTheLoop, TeleopState, make
+from arbjax.teleop.recording import Episode, EvaluationSet, load_episode, load_evaluation_set, save_episode
+from arbjax.teleop.server import MessageError, Session, TeleopConfig, load_run, make_server, parse_message
+
+__all__ = [
+    "Episode",
+    "EvaluationSet",
+    "HumanInTheLoop",
+    "MessageError",
+    "Session",
+    "TeleopConfig",
+    "TeleopState",
+    "core",
+    "load_episode",
+    "load_evaluation_set",
+    "load_run",
+    "make",
+    "make_server",
+    "parse_message",
+    "recording",
+    "save_episode",
+    "server",
+]

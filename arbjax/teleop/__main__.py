@@ -1,0 +1,78 @@
+"""`python -m arbjax.teleop --run DIR`: drive the gripper from a browser with live arbitration.
+
+Impure: loads the run, compiles and warms up the step, then serves the page until Ctrl-C or
+SIGTERM (an episode in progress is then recorded as aborted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+from arbjax.evaluate import METHODS
+
+
+def parse_args(argv: list[str] | None):
+    from arbjax.teleop.server import TeleopConfig
+
+    d = TeleopConfig()
+    parser = argparse.ArgumentParser(prog="python -m arbjax.teleop", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--run", required=True, help="run folder written by python -m arbjax.train")
+    parser.add_argument("--host", default=d.host, help="address to listen on (loopback by default)")
+    parser.add_argument("--port", type=int, default=d.port, help="port (0: any free port)")
+    parser.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                        help="a further host name the page is reached by (repeatable; with --host 0.0.0.0)")
+    parser.add_argument("--rate", type=float, default=d.rate_hz, help="ticks per second (one env step each)")
+    parser.add_argument("--method", default=d.method, choices=METHODS, help="assistance method at the start")
+    parser.add_argument("--assign-goals", action="store_true", help="the page assigns every episode's goal")
+    parser.add_argument("--record-dir", default=None, help="where episodes are recorded (default: RUN/teleop)")
+    parser.add_argument("--seed", type=int, default=d.seed, help="scene seed")
+    parser.add_argument("--actor-seed", default=d.actor_seed,
+                        help="trained seed whose actors assist: 'best' (highest late return) or an index")
+    parser.add_argument("--input-timeout", type=float, default=d.input_timeout_s,
+                        help="seconds after which the last input counts as none")
+    args = parser.parse_args(argv)
+    config = TeleopConfig(host=args.host, port=args.port, rate_hz=args.rate, method=args.method,
+                          seed=args.seed, assign_goals=args.assign_goals, record_dir=args.record_dir,
+                          actor_seed=args.actor_seed, input_timeout_s=args.input_timeout,
+                          allow_hosts=tuple(args.allow_host))
+    return args, config
+
+
+def main(argv: list[str] | None = None) -> int:
+    from arbjax.teleop import server
+
+    try:
+        args, config = parse_args(argv)
+        config.validate()
+        run = server.load_run(args.run, config.actor_seed)
+        session = server.Session(run, config)
+        httpd = server.make_server(session)
+    except (ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if not server.is_loopback(config.host):
+        print(f"warning: listening on {config.host}: anyone who reaches this address can drive (no login)",
+              file=sys.stderr)
+    def interrupt(signum, frame):  # SIGTERM stops as Ctrl-C does: the episode in progress is kept
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+    session.start()
+    print(f"compiled and warmed up in {session.compile_s:.1f} s; recording to {session.record_dir}")
+    print(f"serving {httpd.url} (Ctrl-C to stop)", flush=True)
+    try:
+        httpd.serve_forever(poll_interval=0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        session.stop()
+        httpd.server_close()
+        print(f"stopped; {len(session.recordings)} episodes recorded in {session.record_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
