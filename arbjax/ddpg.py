@@ -461,9 +461,8 @@ def make_update(
 
     Returns:
         ``update(train_state, batch, actor_gate=True) -> (train_state, metrics)``; only the
-        fields in ``TrainState.learner()`` change. ``actor_gate`` (a traced bool, or a Python
-        bool to decide while tracing) says whether the actor and its target learn; the
-        Python ``False`` skips the actor's gradient altogether. ``metrics`` holds scalar ``critic_loss``
+        fields in ``TrainState.learner()`` change. ``actor_gate`` (a bool, may be traced) says
+        whether the actor and its target learn. ``metrics`` holds scalar ``critic_loss``
         (before the step), ``actor_loss`` and ``q_mean``.
     """
     actor_opt, critic_opt = _optimizers(config, networks)
@@ -489,25 +488,19 @@ def make_update(
             action = networks.actor.apply(params, batch.obs)
             return -jnp.mean(networks.critic.apply(critic_params, batch.obs, action))
 
-        if actor_gate is False:  # statically off: the loss for the metrics, no gradient
-            actor_loss = actor_loss_fn(train_state.actor_params)
-            actor_params = train_state.actor_params
-            actor_opt_state = train_state.actor_opt_state
-            target_actor = train_state.target_actor_params
-        else:
-            actor_loss, grads = jax.value_and_grad(actor_loss_fn)(train_state.actor_params)
-            updates, actor_opt_state = actor_opt.update(
-                grads, train_state.actor_opt_state, train_state.actor_params
-            )
-            actor_params = optax.apply_updates(train_state.actor_params, updates)
-            target_actor = polyak_update(train_state.target_actor_params, actor_params, config.tau)
-            if actor_gate is not True:
-                # While the critic warms up (actor_gate false) the actor, its optimiser state
-                # and its target stay exactly as they were.
-                keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(actor_gate, n, o), new, old)  # noqa: E731
-                actor_params = keep(actor_params, train_state.actor_params)
-                actor_opt_state = keep(actor_opt_state, train_state.actor_opt_state)
-                target_actor = keep(target_actor, train_state.target_actor_params)
+        actor_loss, grads = jax.value_and_grad(actor_loss_fn)(train_state.actor_params)
+        updates, actor_opt_state = actor_opt.update(
+            grads, train_state.actor_opt_state, train_state.actor_params
+        )
+        actor_params = optax.apply_updates(train_state.actor_params, updates)
+        target_actor = polyak_update(train_state.target_actor_params, actor_params, config.tau)
+        if actor_gate is not True:
+            # While the critic warms up (actor_gate false) the actor, its optimiser state and
+            # its target stay exactly as they were.
+            keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(actor_gate, n, o), new, old)  # noqa: E731
+            actor_params = keep(actor_params, train_state.actor_params)
+            actor_opt_state = keep(actor_opt_state, train_state.actor_opt_state)
+            target_actor = keep(target_actor, train_state.target_actor_params)
 
         train_state = train_state.replace(
             actor_params=actor_params,

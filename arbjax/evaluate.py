@@ -499,6 +499,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--recorded", default=None, metavar="DIR",
                         help="evaluate on episodes recorded by python -m arbjax.teleop (folder of episode_*.npz) "
                              "instead of the simulated users")
+    parser.add_argument("--include-aborted", action="store_true",
+                        help="with --recorded: keep the episodes the person abandoned (left out by default)")
     args = parser.parse_args(argv)
     from arbjax import train as train_lib
 
@@ -529,7 +531,8 @@ def main(argv: list[str] | None = None) -> int:
 
         c = program.env.config
         try:
-            evalset = recording.load_evaluation_set(args.recorded, c.episode_length, c.dt, c.max_speed)
+            evalset = recording.load_evaluation_set(args.recorded, c.episode_length, c.dt, c.max_speed,
+                                                    num_goals=c.num_goals, include_aborted=args.include_aborted)
         except ValueError as err:
             parser.error(f"--recorded={args.recorded}: {err}")
         out.mkdir(exist_ok=True)

@@ -298,9 +298,9 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
                         help="devices to shard the seeds x variants over (default: all JAX sees)")
     parser.add_argument("--cpu-devices", type=int, default=None,
                         help="on a CPU, split it into this many JAX devices (at most one per core) for --devices "
-                             "to shard the agents over: 2 on 2 cores trains the cpu preset 1.8x faster, but the "
-                             "numbers then differ from a 1-device run in the last bits, and RL amplifies that. "
-                             "0: one per core. No effect on a GPU's devices")
+                             "to shard the agents over: faster on several cores, but the numbers then differ from "
+                             "a 1-device run in the last bits, and RL amplifies that. 0: one per core. Default: "
+                             "JAX's (one device, or the count XLA_FLAGS forces). No effect on a GPU's devices")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after this many episodes (a checkpoint is written; --resume continues)")
     for f in dataclasses.fields(TrainConfig):
@@ -326,7 +326,7 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
 
 
 def cpu_device_count(requested: int | None) -> int:
-    """The CPU devices to make: 1 by default (bitwise the same results on any machine), `requested`,
+    """The CPU devices to make: 1 for None (bitwise the same results on any machine), `requested`,
     or for 0 the cores this process may use."""
     if requested is None:
         return 1
@@ -354,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
         config, args = parse_args(argv)
         # Before anything starts a JAX backend: on a CPU the seeds x variants are sharded over one
         # device per core (XLA runs a small program's matrix products on one core at a time).
-        set_cpu_devices(cpu_device_count(args.cpu_devices), explicit=args.cpu_devices is not None)
+        if args.cpu_devices is not None:  # else JAX's own default (one, or XLA_FLAGS' forced count)
+            set_cpu_devices(cpu_device_count(args.cpu_devices), explicit=True)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -143,8 +143,8 @@ def main(argv: list[str] | None = None) -> None:
         if jax.devices()[0].platform == "cpu" and len(jax.devices()) > 1:
             notes += (
                 f" CPU devices forced with XLA_FLAGS=--xla_force_host_platform_device_count="
-                f"{len(jax.devices())} share the host's cores (see Device), so these rows check "
-                "that the sharded program runs and what it costs, not a speed-up."
+                f"{len(jax.devices())} share the host's cores (see Device): a speed-up needs idle cores, "
+                "which a small program leaves (XLA runs its matrix products on one core at a time)."
             )
         command = command_line()
         if os.environ.get("XLA_FLAGS"):

@@ -291,8 +291,8 @@ def main(argv=None):
     parser.add_argument("--pretrain-steps", type=int, default=cpu.pretrain_steps)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--devices", type=int, default=1,
-                        help="devices the arbjax seeds are sharded over (on a CPU: host devices, one per core, "
-                             "made with XLA_FLAGS=--xla_force_host_platform_device_count before JAX starts)")
+                        help="devices the arbjax seeds are sharded over (on a CPU: that many host devices, one "
+                             "per core, are made before JAX starts)")
     parser.add_argument("--save-json", default=None, help="also write every row's figures to this JSON file")
     parser.add_argument("--sb3-from", default=None,
                         help="a --save-json file of a run with SB3 rows (e.g. the CPU run): ratios against its SB3 "
@@ -310,6 +310,8 @@ def main(argv=None):
 
     if args.devices > 1:  # on a CPU: one JAX device per core, made before JAX starts its backend
         train.set_cpu_devices(args.devices, explicit=False)
+    if args.sb3_from and not args.skip_sb3:
+        parser.error("--sb3-from needs --skip-sb3")
     if args.rows_from and not (args.sb3_from and args.skip_sb3):
         parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
@@ -377,8 +379,6 @@ def main(argv=None):
             f"part of SB3's time; its compile ({adapter_compile_s:.1f} s) ran before SB3 and is in no row.")
 
     if args.sb3_from:
-        if sb3:
-            parser.error("--sb3-from needs --skip-sb3")
         saved = json.loads(pathlib.Path(args.sb3_from).read_text())
         for data in saved["runs"]:
             if data["name"].startswith("SB3"):

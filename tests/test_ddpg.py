@@ -522,7 +522,7 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     mid, m1 = phased(state, 0, 4)
     end, m2 = phased(mid, 4, 3)
     assert_trees_equal(end, want)
-    for name in want_metrics:  # the delay episodes' actor loss comes from a forward pass only
+    for name in want_metrics:
         np.testing.assert_allclose(np.concatenate([m1[name], m2[name]]), want_metrics[name], rtol=1e-5, atol=1e-6,
                                    err_msg=name)
         np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=1e-5, atol=1e-6, err_msg=name)

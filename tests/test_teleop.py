@@ -318,7 +318,8 @@ def test_cli_rejects_bad_input_by_name(run, tmp_path, capsys):
     assert teleop_cli.main(["--run", str(tmp_path / "notrun")]) == 2
     assert "no config.json" in capsys.readouterr().err
     for argv, message in ((["--rate", "5"], "--rate=5.0"), (["--port", "70000"], "--port=70000"),
-                          (["--actor-seed", "x"], "--actor-seed='x'"), (["--input-timeout", "0"], "--input-timeout=0.0")):
+                          (["--actor-seed", "x"], "--actor-seed='x'"), (["--input-timeout", "0"], "--input-timeout=0.0"),
+                          (["--input-timeout", "0.05"], "--input-timeout=0.05")):
         assert teleop_cli.main(["--run", str(run)] + argv) == 2
         assert message in capsys.readouterr().err
     with pytest.raises(SystemExit):
@@ -366,6 +367,7 @@ def test_http_front_checks_origin_validates_and_never_stalls(loaded, tmp_path):
         status, headers, page = request(srv, "GET", "/")
         assert status == 200 and b"<canvas" in page and "default-src 'none'" in headers["Content-Security-Policy"]
         assert request(srv, "GET", "/", headers={"Host": f"localhost:{port}"})[0] == 200
+        assert request(srv, "GET", "/", headers={"Host": f"LocalHost:{port}"})[0] == 200  # case-insensitive
         # Other origins and other host names are refused.
         status, _, body = request(srv, "GET", "/state", headers={"Origin": "http://evil.example"})
         assert status == 403 and "Origin 'http://evil.example' refused" in json.loads(body)["error"]
@@ -420,3 +422,22 @@ def test_http_front_checks_origin_validates_and_never_stalls(loaded, tmp_path):
     # The episode in progress at shutdown is recorded as aborted.
     (path,) = recording.episode_files(session.record_dir)
     assert recording.load_episode(path).meta["outcome"] == "aborted"
+
+
+def test_evaluation_set_leaves_out_aborted_episodes_and_checks_goals(tmp_path):
+    meta, arrays = synthetic_episode()
+    recording.save_episode(tmp_path, {**meta, "outcome": "aborted"}, arrays)
+    with pytest.raises(ValueError, match="all 1 recorded episodes were aborted"):
+        recording.load_evaluation_set(tmp_path, 80, 0.1, 0.15)
+    recording.save_episode(tmp_path, {**meta, "episode": 2}, arrays)
+    kept = recording.load_evaluation_set(tmp_path, 80, 0.1, 0.15, num_goals=3)
+    assert kept.outcomes == (meta["outcome"],) and kept.files[0].endswith("episode_00002.npz")
+    both = recording.load_evaluation_set(tmp_path, 80, 0.1, 0.15, include_aborted=True)
+    assert sorted(both.outcomes) == sorted(["aborted", meta["outcome"]])
+    with pytest.raises(ValueError, match="recorded with 3 goals, this run's environment has 4"):
+        recording.load_evaluation_set(tmp_path, 80, 0.1, 0.15, num_goals=4)
+
+
+def test_frames_with_non_finite_numbers_are_sent_as_null():
+    frame = {"a": float("nan"), "b": [1.0, float("inf"), {"c": -float("inf")}], "d": "x", "e": 2}
+    assert server._finite(frame) == {"a": None, "b": [1.0, None, {"c": None}], "d": "x", "e": 2}

@@ -1,6 +1,7 @@
 """`python -m arbjax.train`: option checking, exact resume, and a run that learns."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -112,11 +113,18 @@ def test_cpu_devices_option():
     assert train.main(["--cpu-devices", "-2"]) == 2
 
 
-def test_cpu_devices_shard_the_main_job(tmp_path):
-    """`--cpu-devices 2 --devices 2` in a fresh process: the agents are split over two CPU devices."""
+@pytest.mark.parametrize("how", ["--cpu-devices", "XLA_FLAGS"])
+def test_cpu_devices_shard_the_main_job(tmp_path, how):
+    """In a fresh process, `--cpu-devices 2` or XLA_FLAGS' forced count split the CPU and
+    `--devices 2` shards the agents over both devices."""
     run = tmp_path / "r"
-    proc = subprocess.run([sys.executable, "-m", "arbjax.train", *TINY, "--run", str(run), "--no-eval",
-                           "--cpu-devices", "2", "--devices", "2"], capture_output=True, text=True, timeout=600)
+    argv = [sys.executable, "-m", "arbjax.train", *TINY, "--run", str(run), "--devices", "2"]
+    env = dict(os.environ)
+    if how == "XLA_FLAGS":
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    else:
+        argv += ["--cpu-devices", "2"]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "2 agents on 2 cpu device(s)" in proc.stdout, proc.stdout[-2000:]
     rows = train.read_metrics(run)

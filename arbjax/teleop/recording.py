@@ -262,19 +262,31 @@ class EvaluationSet:
     outcomes: tuple[str, ...]
 
 
-def load_evaluation_set(directory: str | os.PathLike, episode_length: int, dt: float, max_speed: float) -> EvaluationSet:
-    """All episodes of a folder as one `EvaluationSet`.
+def load_evaluation_set(directory: str | os.PathLike, episode_length: int, dt: float, max_speed: float,
+                        num_goals: int | None = None, include_aborted: bool = False) -> EvaluationSet:
+    """The episodes of a folder as one `EvaluationSet`.
+
+    Episodes the person abandoned (outcome "aborted") are left out unless `include_aborted`:
+    their recorded actions stop before the person's intent played out.
 
     Raises:
-      ValueError: the folder holds no episode, an episode is damaged, or it was recorded in an
-        environment with another episode length, control period or top speed.
+      ValueError: the folder holds no (kept) episode, an episode is damaged, or it was recorded in
+        an environment with another episode length, control period, top speed or goal count.
     """
     directory = pathlib.Path(directory)
     files = episode_files(directory)
     if not files:
         raise ValueError(f"{directory}: no recorded episodes (episode_*.npz)")
     eps = [load_episode(p) for p in files]
+    kept = [(p, e) for p, e in zip(files, eps) if include_aborted or e.meta.get("outcome") != "aborted"]
+    if not kept:
+        raise ValueError(f"{directory}: all {len(files)} recorded episodes were aborted (include_aborted "
+                         "keeps them)")
+    files, eps = [p for p, _ in kept], [e for _, e in kept]
     for p, e in zip(files, eps):
+        goals = np.shape(e.arrays["goal_pos"])[0]
+        if num_goals is not None and goals != num_goals:
+            raise ValueError(f"{p}: recorded with {goals} goals, this run's environment has {num_goals}")
         for name, want in (("episode_length", episode_length), ("dt", dt), ("max_speed", max_speed)):
             if not math.isclose(float(e.meta[name]), float(want), rel_tol=1e-6):
                 raise ValueError(f"{p}: recorded with {name}={e.meta[name]!r}, this run's environment has {want!r}")

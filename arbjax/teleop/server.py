@@ -152,8 +152,9 @@ class TeleopConfig:
             raise ValueError(f"--rate={self.rate_hz!r}: must be in [20, 120] ticks per second")
         if self.method not in METHODS:
             raise ValueError(f"--method={self.method!r}: choose from {METHODS}")
-        if not (math.isfinite(self.input_timeout_s) and 0 < self.input_timeout_s <= 10):
-            raise ValueError(f"--input-timeout={self.input_timeout_s!r}: must be in (0, 10] seconds")
+        if not (math.isfinite(self.input_timeout_s) and 0.1 <= self.input_timeout_s <= 10):
+            # The page sends input every 50 ms; a shorter timeout would drop a held key.
+            raise ValueError(f"--input-timeout={self.input_timeout_s!r}: must be in [0.1, 10] seconds")
         if not (math.isfinite(self.end_pause_s) and 0 <= self.end_pause_s <= 60):
             raise ValueError(f"end_pause_s={self.end_pause_s!r}: must be in [0, 60] seconds")
         if self.actor_seed != "best" and not (self.actor_seed.isdigit()):
@@ -352,7 +353,8 @@ class Session:
         self._stop.set()
         for t in self._threads[:1]:
             t.join(timeout=5)
-        if self._phase == "running" and self._steps:
+        ticking = any(t.is_alive() for t in self._threads[:1])
+        if self._phase == "running" and self._steps and not ticking:  # never beside a live tick
             self._finish("aborted", time.monotonic())
         if len(self._threads) > 1:
             self._writes.put(None)
@@ -366,7 +368,11 @@ class Session:
         period = 1.0 / self.config.rate_hz
         next_t = time.monotonic()
         while not self._stop.is_set():
-            self.tick()
+            try:
+                self.tick()
+            except Exception as err:  # never end the loop: the page shows the error, ticking goes on
+                self.errors += 1
+                self.last_error = f"{type(err).__name__}: {err}"
             next_t += period
             delay = next_t - time.monotonic()
             if delay < 0:  # late: run the next tick now, never a burst to catch up
@@ -537,7 +543,13 @@ class Session:
     # ---------------------------------------------------------------- frames
     def _publish(self, now: float) -> None:
         frame = self.frame(now)
-        data = json.dumps(frame, allow_nan=False, separators=(",", ":")).encode()
+        try:
+            data = json.dumps(frame, allow_nan=False, separators=(",", ":")).encode()
+        except ValueError:  # a NaN or infinity somewhere: sent as null, and said on the page
+            self.errors += 1
+            self.last_error = "a frame held non-finite numbers (sent as null)"
+            frame["error"] = self.last_error
+            data = json.dumps(_finite(frame), allow_nan=False, separators=(",", ":")).encode()
         with self._frame_cond:
             self._seq += 1
             self._frame = data
@@ -597,6 +609,17 @@ _PAGE_CSP = ("default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-
              "img-src data:; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 
 
+def _finite(value: Any) -> Any:
+    """`value` with every non-finite float replaced by None (JSON null)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
 class TeleopServer(http.server.ThreadingHTTPServer):
     """`ThreadingHTTPServer` holding the session and the names it answers to."""
 
@@ -613,6 +636,7 @@ class TeleopServer(http.server.ThreadingHTTPServer):
         names = {host if ":" not in host or host.startswith("[") else f"[{host}]", *allow_hosts}
         if is_loopback(host):
             names |= {"localhost", "127.0.0.1", "[::1]"}
+        names = {n.lower() for n in names}  # host names compare case-insensitively
         self.allowed_hosts = frozenset({f"{n}:{port}" for n in names} | ({*names} if port == 80 else set()))
         self.allowed_origins = frozenset(f"http://{h}" for h in self.allowed_hosts)
 
@@ -656,11 +680,11 @@ class Handler(http.server.BaseHTTPRequestHandler):
 
     def _origin_ok(self) -> bool:
         host = self.headers.get("Host")
-        if host not in self.server.allowed_hosts:
+        if host is None or host.lower() not in self.server.allowed_hosts:
             self._refuse(403, f"Host {host!r} is not served here")
             return False
         origin = self.headers.get("Origin")
-        if origin is not None and origin not in self.server.allowed_origins:
+        if origin is not None and origin.lower() not in self.server.allowed_origins:
             self._refuse(403, f"Origin {origin!r} refused: only {sorted(self.server.allowed_origins)}")
             return False
         return True
