@@ -155,6 +155,25 @@ def test_a_person_drives_the_page_to_the_end_of_episodes(browser, tmp_path_facto
         assert end2["outcome"] == "success"
         size = browser.execute_script("return [window.innerWidth * devicePixelRatio, window.innerHeight * devicePixelRatio]")
         assert browser.execute_script("return window.teleop.rejected") == 0
+
+        # A gamepad (the Gamepad API, stubbed: headless Chromium has no pad): the left stick pushed
+        # up drives away from the robot (+x), through the page's dead zone and mapping; the episode
+        # in progress at shutdown is recorded as aborted with the stick's action.
+        deadline = time.monotonic() + 10
+        while frame(browser)["phase"] != "ready":
+            assert time.monotonic() < deadline, "no new episode after the second"
+            time.sleep(0.05)
+        browser.execute_script("""
+            const pad = (a, axes) => [{connected: true, axes: axes,
+                                       buttons: Array.from({length: 16}, (_, i) => ({pressed: a && i === 0}))}];
+            window.__pad = pad(true, [0, 0]);
+            navigator.getGamepads = () => window.__pad;
+            setTimeout(() => { window.__pad = pad(false, [0, -0.8]); }, 300);""")
+        deadline = time.monotonic() + 15
+        while frame(browser)["step"] < 5 or frame(browser)["phase"] != "running":
+            assert time.monotonic() < deadline, f"the gamepad never drove: {frame(browser)['phase']}"
+            time.sleep(0.05)
+        pad_frame = frame(browser)
     finally:
         srv.shutdown()
         session.stop()
@@ -162,7 +181,11 @@ def test_a_person_drives_the_page_to_the_end_of_episodes(browser, tmp_path_facto
         thread.join(timeout=5)
 
     files = recording.episode_files(tmp_path / "rec")
-    assert len(files) == 2, files
+    assert len(files) == 3, files
+    pad = recording.load_episode(files[2])
+    assert pad.meta["outcome"] == "aborted" and pad.meta["goal_source"] == "assigned"
+    assert pad.true_goal == pad_frame["goal"] and pad.steps >= 5
+    np.testing.assert_allclose(pad.arrays["human_action"][:5], [[0.8, 0.0]] * 5, atol=1e-3)
     for path, want, f in ((files[0], "combined", end), (files[1], "blend", end2)):
         ep = recording.load_episode(path)
         assert ep.meta["method"] == want and ep.meta["goal_source"] == "assigned"
