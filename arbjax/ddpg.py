@@ -493,14 +493,13 @@ def make_update(
             grads, train_state.actor_opt_state, train_state.actor_params
         )
         actor_params = optax.apply_updates(train_state.actor_params, updates)
-        target_actor = polyak_update(train_state.target_actor_params, actor_params, config.tau)
-        if actor_gate is not True:
-            # While the critic warms up (actor_gate false) the actor, its optimiser state and
-            # its target stay exactly as they were.
-            keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(actor_gate, n, o), new, old)  # noqa: E731
-            actor_params = keep(actor_params, train_state.actor_params)
-            actor_opt_state = keep(actor_opt_state, train_state.actor_opt_state)
-            target_actor = keep(target_actor, train_state.target_actor_params)
+        # While the critic warms up (actor_gate false) the actor, its optimiser state and its
+        # target stay exactly as they were.
+        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(actor_gate, n, o), new, old)  # noqa: E731
+        actor_params = keep(actor_params, train_state.actor_params)
+        actor_opt_state = keep(actor_opt_state, train_state.actor_opt_state)
+        target_actor = keep(polyak_update(train_state.target_actor_params, actor_params, config.tau),
+                            train_state.target_actor_params)
 
         train_state = train_state.replace(
             actor_params=actor_params,
@@ -671,12 +670,9 @@ def make_train_fns(
             # an episode's end. Where the caller knows the episode (`run_episodes`'
             # `start_episode`), `episode` is one unbatched scalar for every seed, so a
             # `lax.cond` on it really skips the warm-up episodes' updates.
-            if episode is None:
-                learning = train_state.episode >= config.warmup_episodes
-                actor_gate = train_state.episode >= config.warmup_episodes + config.actor_delay_episodes
-            else:
-                learning = episode >= config.warmup_episodes
-                actor_gate = episode >= config.warmup_episodes + config.actor_delay_episodes
+            count = train_state.episode if episode is None else episode
+            learning = count >= config.warmup_episodes
+            actor_gate = count >= config.warmup_episodes + config.actor_delay_episodes
             gate = learning & (transition.valid > 0)
 
             def with_update(ts: TrainState) -> tuple[tuple, dict[str, jax.Array]]:
@@ -751,7 +747,6 @@ def make_train_fns(
         )
         return train_state, metrics
 
-
     def run_episodes(
         train_state: TrainState, num_episodes: int, start_episode: int | None = None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -784,4 +779,3 @@ def make_train(
     summed over the episode's valid steps.
     """
     return make_train_fns(config, env, relabel=relabel, networks=networks).train
-

@@ -69,6 +69,14 @@ def blend_action(obs_vec: jax.Array, user_action: jax.Array, num_goals: int) -> 
     return alpha * arbitration.predicted_action(obs_vec, num_goals) + (1.0 - alpha) * user_action
 
 
+def method_action(method: jax.Array, learned: jax.Array, obs_vec: jax.Array, user_action: jax.Array,
+                  num_goals: int) -> jax.Array:
+    """a^S of assistance method `method` (an index into `METHODS`, may be traced): the learned
+    actor's action for the two learned methods, a^H for Direct control, else linear blending."""
+    blend = blend_action(obs_vec, user_action, num_goals)
+    return jnp.where(method < 2, learned, jnp.where(method == 2, user_action, blend))
+
+
 def episode_stats(trace: dict[str, jax.Array], success: jax.Array, dt: float) -> dict[str, jax.Array]:
     """Table 1 metrics of one episode from its per-step trace (pure).
 
@@ -103,10 +111,7 @@ def make_rollout(arb_env: arbitration.ArbitrationEnv):
     dt = arb_env.env.config.dt
 
     def act(params, method, s):
-        learned = actor.apply(params, s.obs)
-        direct = s.user_action
-        blend = blend_action(s.obs, s.user_action, g)
-        return jnp.where(method < 2, learned, jnp.where(method == 2, direct, blend))
+        return method_action(method, actor.apply(params, s.obs), s.obs, s.user_action, g)
 
     def rollout(params, method, user, key):
         s = arb_env.reset_with_user(key, user)

@@ -352,7 +352,7 @@ def set_cpu_devices(count: int, explicit: bool) -> None:
 def main(argv: list[str] | None = None) -> int:
     try:
         config, args = parse_args(argv)
-        # Before anything starts a JAX backend: on a CPU the seeds x variants are sharded over one
+        # Before anything starts a JAX backend, so that --devices can shard the agents over one CPU
         # device per core (XLA runs a small program's matrix products on one core at a time).
         if args.cpu_devices is not None:  # else JAX's own default (one, or XLA_FLAGS' forced count)
             set_cpu_devices(cpu_device_count(args.cpu_devices), explicit=True)

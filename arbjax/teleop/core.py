@@ -5,7 +5,7 @@
 
     s_t  = [a^H_t, a^R_{t,1..G}, b_{t,1..G}, gripper position, goal and obstacle distances]
     a^S_t = Combined / Environment-reward actor(s_t), a^H_t (Direct), or
-            alpha a^R_pred + (1 - alpha) a^H_t (Linear blending, `evaluate.blend_action`)
+            alpha a^R_pred + (1 - alpha) a^H_t (Linear blending): `evaluate.method_action`
     x_{t+1} = BaxterReach.step(x_t, max_speed * a^S_t),  b_{t+1} = intent update at x_{t+1}
 
 with a^R and b of the state carried in `TeleopState`, so each state's sub-policies, scores and
@@ -25,7 +25,7 @@ from flax import struct
 
 from arbjax import arbitration, intent, kinematics, users, vonmises
 from arbjax import env as env_lib
-from arbjax.evaluate import METHODS, blend_action
+from arbjax.evaluate import METHODS, method_action
 
 DENSITY_ANGLES = 64  # directions of the FVMM density sent to the page's polar plot
 
@@ -104,9 +104,7 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
         method = jnp.asarray(method, jnp.int32)
         s_t = arbitration.state_vector(a_h, state.sub_actions, state.scores, state.base.obs, env.config)
         params = jax.tree_util.tree_map(lambda x: x[jnp.clip(method, 0, 1)], actor_params)
-        learned = actor.apply(params, s_t)
-        blend = blend_action(s_t, a_h, g)
-        a_s = jnp.where(method < 2, learned, jnp.where(method == 2, a_h, blend))
+        a_s = method_action(method, actor.apply(params, s_t), s_t, a_h, g)
         # As ArbitrationEnv.step: non-finite parts to 0, norm clipped to 1.
         a_s = users.clip_norm(jnp.where(jnp.isfinite(a_s), a_s, 0.0), 1.0)
         base = env.step(state.base, max_speed * a_s)
