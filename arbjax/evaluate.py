@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -135,6 +136,13 @@ def make_rollout(arb_env: arbitration.ArbitrationEnv):
     return rollout
 
 
+@functools.lru_cache(maxsize=8)
+def _compiled_rollout(arb_env: arbitration.ArbitrationEnv):
+    """`jax.jit(jax.vmap(make_rollout(arb_env)))`, one per env, so the calls of an evaluation
+    (the sound protocol, then the paper protocol once per method) share its compile cache."""
+    return jax.jit(jax.vmap(make_rollout(arb_env)))
+
+
 @dataclasses.dataclass
 class Evaluation:
     users: tuple[str, ...]
@@ -169,9 +177,7 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
     # Common random numbers: the key depends on (user, seed, episode), not on the method.
     keys = jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s), e))(
         jnp.asarray(grid[:, 0]), jnp.asarray(seed_index[grid[:, 2]]), jnp.asarray(grid[:, 3]))
-    rollout = make_rollout(arb_env)
-    fn = jax.jit(jax.vmap(rollout))
-    stats, trace = fn(params, jnp.asarray(np.asarray(method_ids)[grid[:, 1]]),
+    stats, trace = _compiled_rollout(arb_env)(params, jnp.asarray(np.asarray(method_ids)[grid[:, 1]]),
                       jnp.asarray(user_ids[grid[:, 0]]), keys)
     shape = (u_n, m_n, s_n, episodes)
     stats = {k: np.asarray(v).reshape(shape) for k, v in stats.items()}

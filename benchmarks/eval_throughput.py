@@ -1,0 +1,93 @@
+"""The evaluation program: compile time and rollout throughput of `evaluate.run_evaluation`.
+
+One compiled, vmapped call rolls out evaluation users x methods x seeds x episodes (the
+`paper` preset evaluates 4 users x 4 methods x 12 seeds x 100 episodes = 19,200 rollouts of 80
+steps). The actors here are freshly initialised (the program, not the policy, is measured).
+
+    python benchmarks/eval_throughput.py [--seeds 12] [--episodes 100 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+
+try:
+    from benchmarks import _common, _hlo
+except ImportError:  # run as a script from the benchmarks folder
+    import _common
+    import _hlo
+
+from arbjax import arbitration, evaluate, subpolicy
+from arbjax import env as env_lib
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=12)
+    parser.add_argument("--episodes", type=int, nargs="+", default=[100, 10], help="episodes per user and seed")
+    parser.add_argument("--keep-trace", action="store_true", help="also return the per-step traces")
+    parser.add_argument("--save-hlo", default=None, help="folder to write the compiled HLO text to")
+    parser.add_argument("--no-append", action="store_true")
+    args = parser.parse_args(argv)
+    if args.seeds < 1 or min(args.episodes) < 1:
+        parser.error("--seeds and --episodes must be >= 1")
+    env = env_lib.BaxterReach()
+    eval_env = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config), user_names=arbitration.EVAL_USERS)
+    variants = ("combined", "env")
+    actor = arbitration.Actor()
+    params = jax.vmap(lambda k: actor.init(k, jnp.zeros(eval_env.observation_size)))(
+        jax.random.split(jax.random.PRNGKey(0), len(variants) * args.seeds))
+    horizon = env.config.episode_length
+    rows = []
+    for episodes in args.episodes:
+        clock = {}
+
+        def listener(event, duration, **_):
+            if event == "/jax/core/compile/backend_compile_duration":
+                clock["compile"] = clock.get("compile", 0.0) + duration
+
+        jax.monitoring.register_event_duration_secs_listener(listener)
+        t0 = time.perf_counter()
+        ev = evaluate.run_evaluation(eval_env, params, variants, arbitration.EVAL_USERS, evaluate.METHODS,
+                                     args.seeds, episodes, jax.random.PRNGKey(1), keep_trace=args.keep_trace)
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ev = evaluate.run_evaluation(eval_env, params, variants, arbitration.EVAL_USERS, evaluate.METHODS,
+                                     args.seeds, episodes, jax.random.PRNGKey(2), keep_trace=args.keep_trace)
+        second = time.perf_counter() - t0
+        jax.monitoring.clear_event_listeners()
+        rollouts = len(arbitration.EVAL_USERS) * len(evaluate.METHODS) * args.seeds * episodes
+        steps = float(ev.stats["steps"].sum())
+        rows.append([rollouts, f"{clock.get('compile', float('nan')):.1f}", f"{first:.1f}", f"{second:.2f}",
+                     _common.format_rate(rollouts * horizon / second), _common.format_rate(steps / second)])
+        print(rows[-1], flush=True)
+        if args.save_hlo:
+            fn = jax.jit(jax.vmap(evaluate.make_rollout(eval_env)))
+            n = rollouts
+            lowered = fn.lower(jax.tree.map(lambda x: jnp.repeat(x[:1], n, 0), params), jnp.zeros(n, jnp.int32),
+                               jnp.zeros(n, jnp.int32), jax.random.split(jax.random.PRNGKey(0), n))
+            text = lowered.compile().as_text()
+            os.makedirs(args.save_hlo, exist_ok=True)
+            with open(os.path.join(args.save_hlo, f"eval_{n}.hlo.txt"), "w", encoding="utf-8") as f:
+                f.write(text)
+            print(f"kernels per step: {_hlo.loop_kernels(text, horizon)}")
+    table = _common.markdown_table(
+        ["rollouts", "backend compile (s)", "first call, compile included (s)", "second call (s)",
+         "scan steps/s", "episode steps/s (before the end)"], rows)
+    print(table)
+    if not args.no_append:
+        _common.append_results(
+            "Evaluation program (benchmarks/eval_throughput.py)", _common.command_line(), table,
+            notes=f"evaluate.run_evaluation over {len(arbitration.EVAL_USERS)} users x {len(evaluate.METHODS)} "
+                  f"methods x {args.seeds} seeds x episodes, {horizon}-step scans, freshly initialised actors; "
+                  f"per-step traces {'kept' if args.keep_trace else 'dropped'}; a call includes the transfer "
+                  "of the stats to the host.")
+
+
+if __name__ == "__main__":
+    main()

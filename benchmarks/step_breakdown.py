@@ -1,0 +1,143 @@
+"""Where one step of the training program goes: the environment's part, the DDPG update's part.
+
+The training program's inner loop does, every step, (a) acting: the actor on s_t, the noise,
+the arbitration env's step (Baxter FK and DLS, sub-policies, intent, simulated user) and (b)
+one DDPG update on a batch from the replay buffer. On a GPU a sequential step costs about as
+many microseconds as it launches kernels, so for each part, alone and together, this prints
+the time per step and the kernels per loop iteration counted in the compiled HLO
+(`benchmarks/_hlo.py`), vmapped over 1 and 12 programs (seeds).
+
+    python benchmarks/step_breakdown.py [--programs 1 12] [--episodes 5] [--unroll 1]
+
+Parts, each one compiled `lax.scan` over `episodes x episode_length` steps:
+- `full`: `Trainer.run_episodes` (acting + update per step, relabelling per episode);
+- `acting`: actor + noise + `ArbitrationEnv.step` (no update);
+- `update`: buffer sample + `ddpg.make_update`'s update (no env), on the filled buffer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+
+try:
+    from benchmarks import _common, _hlo
+except ImportError:  # run as a script from the benchmarks folder
+    import _common
+    import _hlo
+
+from arbjax import arbitration, ddpg, subpolicy
+from arbjax import env as env_lib
+
+
+def build(episodes: int, unroll: int):
+    env = env_lib.BaxterReach()
+    arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
+    horizon = env.config.episode_length
+    cfg = arbitration.default_ddpg_config(horizon).replace(
+        num_episodes=episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=128, buffer_size=20_000,
+        unroll=unroll)
+    trainer = arbitration.make_trainer(arb, cfg, arbitration.PretrainConfig(episodes=4, head_steps=50, actor_steps=50))
+    networks = arbitration.make_networks(cfg, arb.observation_size)
+    update = ddpg.make_update(cfg, networks)
+    steps = episodes * horizon
+
+    def full(state, variant):
+        state, metrics = trainer.run_episodes(state, variant, episodes)
+        return state, metrics["episode_length"]
+
+    def acting(state, variant):
+        del variant
+
+        def body(carry, _):
+            s, key = carry
+            key, key_noise = jax.random.split(key)
+            mu = networks.actor.apply(state.actor_params, s.obs)
+            action = jnp.clip(mu + cfg.exploration_noise * jax.random.normal(key_noise, mu.shape), -1.0, 1.0)
+            return (env_lib.hold_when_done(s, arb.step(s, action)), key), s.done
+
+        key_reset, key = jax.random.split(state.key)
+        (_, key), done = jax.lax.scan(body, (arb.reset(key_reset), key), None, length=steps, unroll=unroll)
+        return state.replace(key=key), jnp.sum(1.0 - done)
+
+    def update_only(state, variant):
+        del variant
+
+        def body(carry, _):
+            ts, key = carry
+            key, key_batch = jax.random.split(key)
+            ts, metrics = update(ts, ddpg.replay_buffer_sample(ts.buffer, key_batch, cfg.batch_size))
+            return (ts, key), metrics["critic_loss"]
+
+        (state, key), loss = jax.lax.scan(body, (state, state.key), None, length=steps, unroll=unroll)
+        return state.replace(key=key), jnp.sum(jnp.isfinite(loss))
+
+    return trainer, {"full": full, "acting": acting, "update": update_only}, horizon, steps
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--programs", type=int, nargs="+", default=[1, 12])
+    parser.add_argument("--episodes", type=int, default=5, help="episodes per timed call")
+    parser.add_argument("--unroll", type=int, default=1, help="unroll of every part's step scan")
+    parser.add_argument("--parts", nargs="+", default=["full", "acting", "update"],
+                        choices=["full", "acting", "update"])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
+    parser.add_argument("--label", default="", help="a note for the table (e.g. the XLA flags of this run)")
+    parser.add_argument("--no-append", action="store_true")
+    args = parser.parse_args(argv)
+    if min(args.programs) < 1 or args.episodes < 1 or args.unroll < 1 or args.repeats < 1:
+        parser.error("--programs, --episodes, --unroll and --repeats must be >= 1")
+    trainer, parts, horizon, steps = build(args.episodes, args.unroll)
+    rows = []
+    for n in args.programs:
+        keys = jax.random.split(jax.random.PRNGKey(0), n)
+        variants = jnp.arange(n) % 2
+        state = jax.jit(jax.vmap(trainer.init))(keys, variants)
+        compiled_full = None
+        for name in ["full"] + [p for p in args.parts if p != "full"]:
+            t0 = time.perf_counter()
+            compiled = jax.jit(jax.vmap(parts[name])).lower(state, variants).compile()
+            compile_s = time.perf_counter() - t0
+            if compiled_full is None:
+                # Fill the buffer and leave the warm-up behind with one chunk of the full program.
+                compiled_full = compiled
+                state, _ = compiled_full(state, variants)
+                if "full" not in args.parts:
+                    continue
+            text = compiled.as_text()
+            if args.save_hlo:
+                os.makedirs(args.save_hlo, exist_ok=True)
+                with open(os.path.join(args.save_hlo, f"{name}_{n}.hlo.txt"), "w", encoding="utf-8") as f:
+                    f.write(text)
+            per_iteration = _hlo.loop_kernels(text, steps if name != "full" else horizon)
+            jax.block_until_ready(compiled(state, variants))
+            times = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(compiled(state, variants))
+                times.append(time.perf_counter() - t0)
+            seconds = sorted(times)[len(times) // 2]
+            rows.append([name, n, f"{seconds / steps * 1e6:.1f}", per_iteration, f"{compile_s:.1f}"])
+            print(rows[-1], flush=True)
+    table = _common.markdown_table(
+        ["part", "programs (seeds)", "us per step", "kernels per loop iteration (compiled HLO)", "compile (s)"], rows)
+    print(table)
+    flags = os.environ.get("XLA_FLAGS", "")
+    notes = (f"{args.episodes} episodes x {horizon} steps per timed call, median of {args.repeats} after a warm-up "
+             f"call; scan unroll {args.unroll}; batch 128; the paper's networks. 'kernels per loop iteration': "
+             "non-bookkeeping instructions of the step loop's body in the compiled HLO (fusions, library calls, "
+             "copies; branches counted at their largest), so with unroll k one iteration is k steps. "
+             f"XLA_FLAGS: `{flags or '(none)'}`." + (f" {args.label}" if args.label else ""))
+    if not args.no_append:
+        _common.append_results("Step breakdown of the training program (benchmarks/step_breakdown.py)",
+                               _common.command_line(), table, notes=notes)
+
+
+if __name__ == "__main__":
+    main()
