@@ -234,27 +234,38 @@ class Head(nn.Module):
         return nn.Dense(2)(x)
 
 
+def head_features(params, s):
+    """[head(s_t \\ a^H), a^H] (..., 4): what the actor's and the critic's layers after the head
+    read, from the `params` of either network (their "head" entry)."""
+    h = Head().apply({"params": params["params"]["head"]}, s[..., 2:])
+    return jnp.concatenate([h, s[..., :2]], -1)
+
+
 class Actor(nn.Module):
-    """[head(s_t \\ a^H), a^H] -> three dense layers of 16 -> tanh -> a^S."""
+    """[head(s_t \\ a^H), a^H] -> three dense layers of 16 -> tanh -> a^S.
+
+    `features` (optional) are `head_features` computed beforehand (s is then not read)."""
 
     @nn.compact
-    def __call__(self, s):
-        user, rest = s[..., :2], s[..., 2:]
-        h = Head(name="head")(rest)
-        x = jnp.concatenate([h, user], -1)
+    def __call__(self, s, features=None):
+        if features is None:
+            features = jnp.concatenate([Head(name="head")(s[..., 2:]), s[..., :2]], -1)
+        x = features
         for _ in range(3):
             x = nn.relu(nn.Dense(16)(x))
         return jnp.tanh(nn.Dense(2)(x))
 
 
 class Critic(nn.Module):
-    """[head(s_t \\ a^H), a^H, a^S] -> two dense layers of 128 -> Q."""
+    """[head(s_t \\ a^H), a^H, a^S] -> two dense layers of 128 -> Q.
+
+    `features` (optional) are `head_features` computed beforehand (s is then not read)."""
 
     @nn.compact
-    def __call__(self, s, a):
-        user, rest = s[..., :2], s[..., 2:]
-        h = Head(name="head")(rest)
-        x = jnp.concatenate([h, user, a], -1)
+    def __call__(self, s, a, features=None):
+        if features is None:
+            features = jnp.concatenate([Head(name="head")(s[..., 2:]), s[..., :2]], -1)
+        x = jnp.concatenate([features, a], -1)
         for _ in range(2):
             x = nn.relu(nn.Dense(128)(x))
         return nn.Dense(1)(x)[..., 0]
@@ -274,11 +285,18 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int) -> ddpg.DDPGNetworks:
     def frozen_head(lr):
         return optax.multi_transform({"train": optax.adam(lr), "frozen": optax.set_to_zero()}, _head_labels)
 
+    # The heads are frozen, so the replay buffer caches their features (ddpg.FrozenFeatures).
+    features = ddpg.FrozenFeatures(
+        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s),
+                                                       head_features(critic_params, s)),
+        actor=lambda params, f: actor.apply(params, None, features=f),
+        critic=lambda params, f, a: critic.apply(params, None, a, features=f))
     return ddpg.DDPGNetworks(
         actor=ddpg.FeedForwardNetwork(init=lambda k: actor.init(k, s0), apply=actor.apply),
         critic=ddpg.FeedForwardNetwork(init=lambda k: critic.init(k, s0, a0), apply=critic.apply),
         actor_optimizer=frozen_head(config.actor_lr),
         critic_optimizer=frozen_head(config.critic_lr),
+        features=features,
     )
 
 

@@ -209,6 +209,9 @@ class Transition:
     truncated: jax.Array  # (...) float32 0/1: cut by a time limit (bootstrap)
     valid: jax.Array  # (...) float32 0/1: a real step, the episode had not ended
     extras: PyTree = struct.field(default_factory=dict)  # env's info["extras"]
+    # With `DDPGNetworks.features`: (actor, critic) features of s_t and of s_{t+1}, cached.
+    features: PyTree = struct.field(default_factory=dict)
+    next_features: PyTree = struct.field(default_factory=dict)
 
 
 @struct.dataclass
@@ -329,6 +332,36 @@ class FeedForwardNetwork:
 
 
 @dataclasses.dataclass(frozen=True)
+class FrozenFeatures:
+    """A frozen front end of the actor and the critic, whose outputs the replay buffer caches.
+
+    Where the first layers of both networks never learn (a pretrained, frozen encoder, as the
+    paper's shared "head"), their outputs for a stored state never change either, so they are
+    computed once per transition, for the whole episode at once when it goes into the replay
+    buffer, instead of four times per update (online and target actor and critic, on s_t and
+    s_{t+1}) on the sequential path of every step.
+
+    Attributes:
+        encode: ``encode(actor_params, critic_params, obs (..., O)) -> (actor_features,
+            critic_features)``, pytrees with the leading dimensions of ``obs``; it may read
+            only parameters that training never changes (their optimiser zeroes them, e.g.
+            ``optax.set_to_zero`` through ``optax.multi_transform``), which makes the cached
+            features the ones the networks would compute at any time.
+        actor: ``actor(params, actor_features) -> action``, equal to ``actor.apply(params,
+            obs)`` of the network it belongs to.
+        critic: ``critic(params, critic_features, action) -> q``, equal to
+            ``critic.apply(params, obs, action)``.
+
+    The target networks read the same cached features: their frozen parameters are the online
+    ones (Polyak averaging of two equal values), up to the rounding of the average.
+    """
+
+    encode: Callable[[Params, Params, jax.Array], tuple[PyTree, PyTree]]
+    actor: Callable[[Params, PyTree], jax.Array]
+    critic: Callable[[Params, PyTree, jax.Array], jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
 class DDPGNetworks:
     """The actor and critic, with optional initial parameters and optimisers.
 
@@ -344,6 +377,9 @@ class DDPGNetworks:
             optax.set_to_zero()}, labels)`` freezes the ``"frozen"`` leaves (their
             targets then stay equal to them under Polyak averaging).
         critic_optimizer: Replaces ``optax.adam(config.critic_lr)``, likewise.
+        features: Optional :class:`FrozenFeatures`: the replay buffer then stores both
+            networks' frozen features of s_t and s_{t+1}, and the update reads them instead of
+            recomputing the frozen layers (acting still calls ``actor.apply`` on s_t).
     """
 
     actor: FeedForwardNetwork
@@ -352,6 +388,7 @@ class DDPGNetworks:
     critic_params: Params | None = None
     actor_optimizer: optax.GradientTransformation | None = None
     critic_optimizer: optax.GradientTransformation | None = None
+    features: FrozenFeatures | None = None
 
     def replace(self, **changes: Any) -> DDPGNetworks:
         """Returns a copy with ``changes`` applied."""
@@ -466,16 +503,29 @@ def make_update(
         (before the step), ``actor_loss`` and ``q_mean``.
     """
     actor_opt, critic_opt = _optimizers(config, networks)
+    features = networks.features
+
+    # The networks on s_t (at_next=False) or s_{t+1} of a batch: from the cached frozen features
+    # where there are some, else from the observations.
+    def actor_on(params: Params, batch: Transition, at_next: bool) -> jax.Array:
+        if features is None:
+            return networks.actor.apply(params, batch.next_obs if at_next else batch.obs)
+        return features.actor(params, (batch.next_features if at_next else batch.features)[0])
+
+    def critic_on(params: Params, batch: Transition, at_next: bool, action: jax.Array) -> jax.Array:
+        if features is None:
+            return networks.critic.apply(params, batch.next_obs if at_next else batch.obs, action)
+        return features.critic(params, (batch.next_features if at_next else batch.features)[1], action)
 
     def update(
         train_state: TrainState, batch: Transition, actor_gate: jax.typing.ArrayLike = True
     ) -> tuple[TrainState, dict[str, jax.Array]]:
-        next_action = networks.actor.apply(train_state.target_actor_params, batch.next_obs)
-        next_q = networks.critic.apply(train_state.target_critic_params, batch.next_obs, next_action)
+        next_action = actor_on(train_state.target_actor_params, batch, True)
+        next_q = critic_on(train_state.target_critic_params, batch, True, next_action)
         target = td_target(batch.reward, batch.terminated, next_q, config.gamma)
 
         def critic_loss_fn(params: Params) -> tuple[jax.Array, jax.Array]:
-            q = networks.critic.apply(params, batch.obs, batch.action)
+            q = critic_on(params, batch, False, batch.action)
             return jnp.mean(jnp.square(q - target)), q
 
         (critic_loss, q), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(train_state.critic_params)
@@ -485,8 +535,7 @@ def make_update(
         critic_params = optax.apply_updates(train_state.critic_params, updates)
 
         def actor_loss_fn(params: Params) -> jax.Array:
-            action = networks.actor.apply(params, batch.obs)
-            return -jnp.mean(networks.critic.apply(critic_params, batch.obs, action))
+            return -jnp.mean(critic_on(critic_params, batch, False, actor_on(params, batch, False)))
 
         actor_loss, grads = jax.value_and_grad(actor_loss_fn)(train_state.actor_params)
         updates, actor_opt_state = actor_opt.update(
@@ -600,6 +649,10 @@ def make_train_fns(
             truncated=scalar,
             valid=scalar,
         )
+        if networks.features is not None:
+            feats = jax.tree.map(jnp.zeros_like, jax.eval_shape(
+                networks.features.encode, actor_params, critic_params, obs))
+            example = example.replace(features=feats, next_features=feats)
         return TrainState(
             actor_params=actor_params,
             critic_params=critic_params,
@@ -718,6 +771,11 @@ def make_train_fns(
         if jnp.shape(rewards) != (horizon,):
             raise ValueError(f"relabel must return shape ({horizon},), got {jnp.shape(rewards)}")
         stored = episode.replace(reward=_as_float(rewards), extras={})
+        if networks.features is not None:  # the frozen features, once per stored transition
+            encode = networks.features.encode
+            stored = stored.replace(
+                features=encode(train_state.actor_params, train_state.critic_params, episode.obs),
+                next_features=encode(train_state.actor_params, train_state.critic_params, episode.next_obs))
         buffer = replay_buffer_add(train_state.buffer, stored)
 
         valid = episode.valid > 0

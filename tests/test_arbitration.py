@@ -126,3 +126,31 @@ def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_froz
                                    ts2.actor_params["params"]["Dense_0"], ts.actor_params["params"]["Dense_0"])
     assert max(jax.tree_util.tree_leaves(moved)) > 0
     chex.assert_tree_all_finite(metrics)
+
+
+def test_cached_head_features_give_the_update_of_the_full_networks(arb_env):
+    """The replay buffer's cached head features (ddpg.FrozenFeatures) change nothing: one update
+    from them equals the update that runs the heads on the stored states, and the stored
+    features are the heads' outputs."""
+    cfg = arbitration.default_ddpg_config(arb_env.env.config.episode_length).replace(
+        num_episodes=2, warmup_episodes=1, actor_delay_episodes=0, batch_size=32, buffer_size=2000)
+    trainer = arbitration.make_trainer(arb_env, cfg, arbitration.PretrainConfig(episodes=2, head_steps=20,
+                                                                              actor_steps=20))
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(4), jnp.int32(0))
+    state, _ = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 2))(state)
+    size = int(state.buffer.size)
+    assert size > 0
+    data = jax.tree.map(lambda x: x[:size], state.buffer.data)
+    for params, which in ((state.actor_params, 0), (state.critic_params, 1)):
+        np.testing.assert_allclose(data.features[which], arbitration.head_features(params, data.obs), atol=1e-6)
+        np.testing.assert_allclose(data.next_features[which], arbitration.head_features(params, data.next_obs),
+                                   atol=1e-6)
+    networks = arbitration.make_networks(cfg, arb_env.observation_size)
+    batch = ddpg.replay_buffer_sample(state.buffer, jax.random.PRNGKey(5), cfg.batch_size)
+    cached, cached_metrics = jax.jit(ddpg.make_update(cfg, networks))(state, batch)
+    full, full_metrics = jax.jit(ddpg.make_update(cfg, networks.replace(features=None)))(state, batch)
+    chex.assert_trees_all_close(cached_metrics, full_metrics, rtol=1e-5)
+    chex.assert_trees_all_close(cached.learner(), full.learner(), rtol=1e-5, atol=1e-7)
+    # And the update did something.
+    assert float(jnp.max(jnp.abs(cached.critic_params["params"]["Dense_0"]["kernel"]
+                                 - state.critic_params["params"]["Dense_0"]["kernel"]))) > 0
