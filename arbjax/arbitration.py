@@ -297,6 +297,7 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int) -> ddpg.DDPGNetworks:
         actor_optimizer=frozen_head(config.actor_lr),
         critic_optimizer=frozen_head(config.critic_lr),
         features=features,
+        frozen=lambda params: jax.tree.map(lambda label: label == "frozen", _head_labels(params)),
     )
 
 

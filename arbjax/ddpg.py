@@ -380,6 +380,12 @@ class DDPGNetworks:
         features: Optional :class:`FrozenFeatures`: the replay buffer then stores both
             networks' frozen features of s_t and s_{t+1}, and the update reads them instead of
             recomputing the frozen layers (acting still calls ``actor.apply`` on s_t).
+        frozen: Optional ``frozen(params) -> pytree of Python bools`` (the structure of
+            ``params``), True for the leaves that never learn (their optimiser must zero
+            their updates, as ``optax.set_to_zero`` does). The update then leaves them, and
+            their targets, exactly as they are (no ``p + 0`` step, no Polyak average, no
+            gate): bit-for-bit constant, and a few kernels fewer per leaf on a GPU. Used for
+            both networks.
     """
 
     actor: FeedForwardNetwork
@@ -389,6 +395,7 @@ class DDPGNetworks:
     actor_optimizer: optax.GradientTransformation | None = None
     critic_optimizer: optax.GradientTransformation | None = None
     features: FrozenFeatures | None = None
+    frozen: Callable[[Params], PyTree] | None = None
 
     def replace(self, **changes: Any) -> DDPGNetworks:
         """Returns a copy with ``changes`` applied."""
@@ -517,6 +524,16 @@ def make_update(
             return networks.critic.apply(params, batch.next_obs if at_next else batch.obs, action)
         return features.critic(params, (batch.next_features if at_next else batch.features)[1], action)
 
+    def freeze(new: Params, old: Params) -> Params:
+        """`new`, with the frozen leaves (`networks.frozen`) taken from `old` as they are."""
+        if networks.frozen is None:
+            return new
+        mask = networks.frozen(old)
+        for flag in jax.tree.leaves(mask):
+            if not isinstance(flag, bool):
+                raise TypeError(f"DDPGNetworks.frozen must give Python bools, got {flag!r}")
+        return jax.tree.map(lambda n, o, f: o if f else n, new, old, mask)
+
     def update(
         train_state: TrainState, batch: Transition, actor_gate: jax.typing.ArrayLike = True
     ) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -545,16 +562,19 @@ def make_update(
         # While the critic warms up (actor_gate false) the actor, its optimiser state and its
         # target stay exactly as they were.
         keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(actor_gate, n, o), new, old)  # noqa: E731
-        actor_params = keep(actor_params, train_state.actor_params)
+        actor_params = freeze(keep(actor_params, train_state.actor_params), train_state.actor_params)
         actor_opt_state = keep(actor_opt_state, train_state.actor_opt_state)
-        target_actor = keep(polyak_update(train_state.target_actor_params, actor_params, config.tau),
-                            train_state.target_actor_params)
+        target_actor = freeze(keep(polyak_update(train_state.target_actor_params, actor_params, config.tau),
+                                   train_state.target_actor_params), train_state.target_actor_params)
+        critic_params = freeze(critic_params, train_state.critic_params)
+        target_critic = freeze(polyak_update(train_state.target_critic_params, critic_params, config.tau),
+                               train_state.target_critic_params)
 
         train_state = train_state.replace(
             actor_params=actor_params,
             critic_params=critic_params,
             target_actor_params=target_actor,
-            target_critic_params=polyak_update(train_state.target_critic_params, critic_params, config.tau),
+            target_critic_params=target_critic,
             actor_opt_state=actor_opt_state,
             critic_opt_state=critic_opt_state,
         )

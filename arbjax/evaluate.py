@@ -122,14 +122,17 @@ def make_rollout(arb_env: arbitration.ArbitrationEnv):
             nxt = arb_env.step(s, a)
             alive = 1.0 - s.done
             nxt = env_lib.hold_when_done(s, nxt)
-            multimodal = vonmises.is_decision_point(s.sub_actions, s.scores, arb_env.vonmises_config)
             trace = {"pos": s.base.obs.gripper_pos, "next_pos": nxt.base.obs.gripper_pos, "alive": alive,
-                     "multimodal": multimodal, "dist_human": nxt.metrics["dist_to_human"],
+                     "sub_actions": s.sub_actions, "scores": s.scores, "dist_human": nxt.metrics["dist_to_human"],
                      "dist_predicted": nxt.metrics["dist_to_predicted"],
                      "collision": nxt.metrics["collision"], "boundary": nxt.metrics["boundary"]}
             return nxt, trace
 
         final, trace = jax.lax.scan(body, s, None, length=horizon)
+        # The FVMM verdict at every s_t, for the whole episode at once after the loop (as the
+        # training program's relabelling does), not on the sequential path of each step.
+        trace["multimodal"] = vonmises.is_decision_point(trace.pop("sub_actions"), trace.pop("scores"),
+                                                         arb_env.vonmises_config)
         success = final.base.metrics["goal_reached"] * final.base.info["terminated"]
         return episode_stats(trace, success, dt), trace
 

@@ -153,21 +153,31 @@ class Kinematics:
     capsule_b: jax.Array  # (C, 3)
 
 
-# Full float32 products: on GPUs the default matmul precision (TF32) moved the tool by up to
-# 0.7 mm in this chain; the chain is a few dozen products, so exactness costs nothing.
-_HIGHEST = jax.lax.Precision.HIGHEST
+def _mm_unrolled(a: jax.Array, b: jax.Array) -> jax.Array:
+    n = a.shape[-1]
+    if b.ndim == 1:
+        return sum(a[..., :, k] * b[k] for k in range(n))
+    return sum(a[..., :, k:k + 1] * b[..., k:k + 1, :] for k in range(n))
 
 
 def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
-    return jnp.matmul(a, b, precision=_HIGHEST)
+    """a @ b (b a matrix or a vector) in full float32, fastest form per backend.
+
+    The chain's products are 3x3 and 5x7. On a GPU a `jnp.matmul` is a separate kernel (~30 per
+    step, in sequence, ~1.3 us each inside a CUDA graph; benchmarks/step_breakdown.py), and its
+    default precision there (TF32) moved the tool by up to 0.7 mm; written out as a sum of
+    broadcast products over the inner axis they are multiply-adds XLA fuses with the rest of the
+    step. XLA's CPU backend runs the small products faster as dots (45 against 67 us per
+    acting step), so the CPU keeps `matmul` at HIGHEST precision.
+    """
+    return jax.lax.platform_dependent(
+        a, b, cpu=lambda x, y: jnp.matmul(x, y, precision=jax.lax.Precision.HIGHEST), default=_mm_unrolled)
 
 
-def _rot_z(angle: jax.Array) -> jax.Array:
+def _turn_z(rot: jax.Array, angle: jax.Array) -> jax.Array:
+    """rot @ Rz(angle), column by column: [c r0 + s r1, c r1 - s r0, r2]."""
     c, s = jnp.cos(angle), jnp.sin(angle)
-    zero, one = jnp.zeros_like(c), jnp.ones_like(c)
-    return jnp.stack(
-        [jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]), jnp.stack([zero, zero, one])]
-    )
+    return jnp.stack([c * rot[:, 0] + s * rot[:, 1], c * rot[:, 1] - s * rot[:, 0], rot[:, 2]], axis=1)
 
 
 def forward_kinematics(params: ArmParams, qpos: jax.Array) -> Kinematics:
@@ -189,15 +199,15 @@ def forward_kinematics(params: ArmParams, qpos: jax.Array) -> Kinematics:
         if j >= 0:
             axes.append(rot[:, 2])
             origins.append(pos)
-            rot = _mm(rot, _rot_z(qpos[j]))
+            rot = _turn_z(rot, qpos[j])
         body_pos.append(pos)
         body_rot.append(rot)
     body_pos = jnp.stack(body_pos)
     body_rot = jnp.stack(body_rot)
     cb = np.asarray(params.capsule_body)
     cap_rot, cap_pos = body_rot[cb], body_pos[cb]
-    cap_a = cap_pos + jnp.einsum("cij,cj->ci", cap_rot, params.capsule_a, precision=_HIGHEST)
-    cap_b = cap_pos + jnp.einsum("cij,cj->ci", cap_rot, params.capsule_b, precision=_HIGHEST)
+    cap_a = cap_pos + sum(cap_rot[:, :, k] * params.capsule_a[:, None, k] for k in range(3))
+    cap_b = cap_pos + sum(cap_rot[:, :, k] * params.capsule_b[:, None, k] for k in range(3))
     return Kinematics(
         body_pos=body_pos,
         body_rot=body_rot,

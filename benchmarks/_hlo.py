@@ -50,7 +50,7 @@ def parse_computations(text: str) -> dict[str, list[tuple[str, str, str]]]:
 
 
 def _called(rest: str, attribute: str) -> list[str]:
-    match = re.search(attribute + r"=\{?([^}]*?)\}?(?:,\s*[a-z_]+=|$)", rest)
+    match = re.search(attribute + r"=\{?([^}]*?)\}?(?:,\s*[a-z_-]+=|$)", rest)
     if not match:
         return []
     return [name.strip().lstrip("%") for name in match.group(1).split(",") if name.strip()]
@@ -104,3 +104,64 @@ def entry_kernels(text: str) -> int:
     if entry is None:
         raise ValueError("no ENTRY computation in the HLO text")
     return kernels(computations, entry)
+
+
+def loop_listing(text: str, trip_count: int) -> list[tuple[str, str, str]]:
+    """(opcode and fusion kind, instruction name, op_name) of every kernel of one iteration of
+    the largest loop with known trip count `trip_count`, in schedule order, nested loops and
+    conditionals expanded once, so each kernel can be traced back to the code that made it."""
+    computations = parse_computations(text)
+    best, best_count = None, -1
+    for instructions in computations.values():
+        for _, opcode, rest in instructions:
+            trip = _TRIP.search(rest) if opcode == "while" else None
+            if trip and int(trip.group(1)) == trip_count:
+                count = sum(kernels(computations, c, {}) for c in _called(rest, "body"))
+                if count > best_count:
+                    best, best_count = _called(rest, "body"), count
+    out: list[tuple[str, str, str]] = []
+
+    def walk(name: str) -> None:
+        for inst, opcode, rest in computations[name]:
+            if opcode in ("while", "conditional", "call"):
+                for attribute in ("body", "branch_computations", "true_computation", "false_computation", "to_apply"):
+                    for called in _called(rest, attribute):
+                        walk(called)
+                continue
+            if opcode in _FREE:
+                continue
+            kind = re.search(r"kind=(k\w+)", rest)
+            source = re.search(r'op_name="([^"]*)"', rest)
+            out.append((opcode + (":" + kind.group(1) if kind else ""), inst, source.group(1) if source else ""))
+
+    for body in best or []:
+        walk(body)
+    return out
+
+
+def main(argv=None) -> None:
+    """`python benchmarks/_hlo.py FILE[.gz] --trip N`: the kernels of one loop iteration."""
+    import argparse
+    import collections
+    import gzip
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("file")
+    parser.add_argument("--trip", type=int, required=True, help="the loop's trip count (e.g. the episode length)")
+    args = parser.parse_args(argv)
+    opener = gzip.open if args.file.endswith(".gz") else open
+    with opener(args.file, "rt", encoding="utf-8") as f:
+        listing = loop_listing(f.read(), args.trip)
+    groups = collections.Counter()
+    for kind, inst, source in listing:
+        print(f"{kind:22s} {inst[:36]:36s} {source[:140]}")
+        parts = [p for p in source.split("/") if p and not p.startswith(("jit(", "vmap(", "while", "body", "closed_call",
+                                                                         "eval_jaxpr"))]
+        groups[" / ".join(parts[:2]) or "(no op_name)"] += 1
+    print(f"\n{len(listing)} kernels per iteration; by op_name:")
+    for name, count in groups.most_common():
+        print(f"{count:5d}  {name}")
+
+
+if __name__ == "__main__":
+    main()

@@ -18,20 +18,10 @@ case "${1:-train}" in
     run timeout 70 python3 benchmarks/vonmises_throughput.py
     run timeout 140 python3 benchmarks/env_throughput.py --max-batch 131072 --max-mjx-batch 16384 --max-c-batch 16 --steps 20
     ;;
-  bench)  # ~8 min cold: the SB3 comparison's arbjax rows (cold compiles ~45 s each), train throughput
-    run timeout 280 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
-    run timeout 200 python3 benchmarks/train_throughput.py --programs 1 12 256 --episodes 5 --unroll 4
-    ;;
-  diag)  # ~8 min: the evaluation program's compile (HLO dumped), the step breakdown, XLA flag variants
-    XLA_FLAGS="--xla_dump_to=/tmp/evaldump --xla_dump_hlo_module_re=.*rollout.*" \
-      run timeout 150 python3 benchmarks/eval_throughput.py --seeds 12 --episodes 100 --no-append
-    mkdir -p "$OUT/evaldump" && find /tmp/evaldump -name '*after_optimizations.txt' -exec gzip -c {} \; > "$OUT/evaldump/after_optimizations.txt.gz"
-    ls -la /tmp/evaldump | head -20
-    run timeout 200 python3 benchmarks/step_breakdown.py --programs 1 12 --episodes 5 --save-hlo "$OUT/hlo" --no-append
-    XLA_FLAGS="--xla_gpu_enable_command_buffer=" \
-      run timeout 80 python3 benchmarks/step_breakdown.py --programs 12 --parts full --no-append
-    XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" \
-      run timeout 80 python3 benchmarks/step_breakdown.py --programs 12 --parts full --no-append
+  bench)  # ~8 min cold: step breakdown, the SB3 comparison's arbjax rows, the evaluation program
+    run timeout 160 python3 benchmarks/step_breakdown.py --programs 1 12 --episodes 5 --save-hlo "$OUT/hlo"
+    run timeout 240 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
+    run timeout 150 python3 benchmarks/eval_throughput.py --seeds 12 --episodes 100 10
     ;;
   pipeline)  # its own call: cold then warm; the cold evaluation compile was > 3 min on an H100
     run timeout 560 python3 benchmarks/pipeline.py

@@ -139,7 +139,11 @@ def test_cached_head_features_give_the_update_of_the_full_networks(arb_env):
     state = jax.jit(trainer.init)(jax.random.PRNGKey(4), jnp.int32(0))
     state, _ = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 2))(state)
     size = int(state.buffer.size)
-    assert size > 0
+    assert size > 0 and int(state.num_updates) > 0
+    # The frozen heads (DDPGNetworks.frozen) skip the Polyak average: targets equal them exactly.
+    for online, target in ((state.actor_params, state.target_actor_params),
+                           (state.critic_params, state.target_critic_params)):
+        chex.assert_trees_all_equal(target["params"]["head"], online["params"]["head"])
     data = jax.tree.map(lambda x: x[:size], state.buffer.data)
     for params, which in ((state.actor_params, 0), (state.critic_params, 1)):
         np.testing.assert_allclose(data.features[which], arbitration.head_features(params, data.obs), atol=1e-6)
