@@ -353,7 +353,7 @@ class FrozenFeatures:
             ``critic.apply(params, obs, action)``.
 
     The target networks read the same cached features: their frozen parameters are the online
-    ones (Polyak averaging of two equal values), up to the rounding of the average.
+    ones (Polyak averaging of two equal values leaves them exactly as they are).
     """
 
     encode: Callable[[Params, Params, jax.Array], tuple[PyTree, PyTree]]
@@ -382,10 +382,10 @@ class DDPGNetworks:
             recomputing the frozen layers (acting still calls ``actor.apply`` on s_t).
         frozen: Optional ``frozen(params) -> pytree of Python bools`` (the structure of
             ``params``), True for the leaves that never learn (their optimiser must zero
-            their updates, as ``optax.set_to_zero`` does). The update then leaves them, and
-            their targets, exactly as they are (no ``p + 0`` step, no Polyak average, no
-            gate): bit-for-bit constant, and a few kernels fewer per leaf on a GPU. Used for
-            both networks.
+            their updates, as ``optax.set_to_zero`` does). The update then passes them, and
+            their targets, through untouched instead of computing ``p + 0``, a Polyak average
+            of two equal values and a gate for each: the same values, a few kernels fewer per
+            leaf on a GPU (benchmarks/step_breakdown.py). Used for both networks.
     """
 
     actor: FeedForwardNetwork

@@ -141,9 +141,13 @@ def make_rollout(arb_env: arbitration.ArbitrationEnv):
 
 @functools.lru_cache(maxsize=8)
 def _compiled_rollout(arb_env: arbitration.ArbitrationEnv):
-    """`jax.jit(jax.vmap(make_rollout(arb_env)))`, one per env, so the calls of an evaluation
-    (the sound protocol, then the paper protocol once per method) share its compile cache."""
-    return jax.jit(jax.vmap(make_rollout(arb_env)))
+    """The rollouts of an evaluation as one program, one per env so that the calls of an
+    evaluation (the sound protocol, then the paper protocol once per method) share its compile
+    cache: vmapped over actors (one per method and seed), and for each actor over its rollouts
+    (users x episodes), which share its parameters, so the actor runs as matrix products over
+    the rollouts rather than one per rollout with per-rollout weights."""
+    rollouts = jax.vmap(make_rollout(arb_env), in_axes=(None, None, 0, 0))
+    return jax.jit(jax.vmap(rollouts, in_axes=(0, 0, 0, 0)))
 
 
 @dataclasses.dataclass
@@ -173,18 +177,25 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
         program.append(variants.index(variant))
     u_n, m_n, s_n = len(users), len(methods), len(seed_index)
     user_ids = np.asarray([arb_env.user_names.index(u) for u in users])
-    grid = np.stack(np.meshgrid(np.arange(u_n), np.arange(m_n), np.arange(s_n), np.arange(episodes),
-                                indexing="ij"), -1).reshape(-1, 4)
-    flat_program = np.asarray(program)[grid[:, 1]] * seeds + seed_index[grid[:, 2]]
+    # Actors: one per (method, seed); rollouts of each: (user, episode).
+    actors = np.stack(np.meshgrid(np.arange(m_n), np.arange(s_n), indexing="ij"), -1).reshape(-1, 2)
+    runs = np.stack(np.meshgrid(np.arange(u_n), np.arange(episodes), indexing="ij"), -1).reshape(-1, 2)
+    flat_program = np.asarray(program)[actors[:, 0]] * seeds + seed_index[actors[:, 1]]
     params = jax.tree_util.tree_map(lambda x: x[flat_program], actor_params)
     # Common random numbers: the key depends on (user, seed, episode), not on the method.
-    keys = jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s), e))(
-        jnp.asarray(grid[:, 0]), jnp.asarray(seed_index[grid[:, 2]]), jnp.asarray(grid[:, 3]))
-    stats, trace = _compiled_rollout(arb_env)(params, jnp.asarray(np.asarray(method_ids)[grid[:, 1]]),
-                      jnp.asarray(user_ids[grid[:, 0]]), keys)
-    shape = (u_n, m_n, s_n, episodes)
-    stats = {k: np.asarray(v).reshape(shape) for k, v in stats.items()}
-    trace = {k: np.asarray(v).reshape(shape + v.shape[1:]) for k, v in trace.items()} if keep_trace else None
+    fold = jax.vmap(jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s), e),
+                             in_axes=(0, None, 0)), in_axes=(None, 0, None))
+    keys = fold(jnp.asarray(runs[:, 0]), jnp.asarray(seed_index[actors[:, 1]]), jnp.asarray(runs[:, 1]))
+    user_grid = jnp.broadcast_to(jnp.asarray(user_ids[runs[:, 0]]), (len(actors), len(runs)))
+    stats, trace = _compiled_rollout(arb_env)(params, jnp.asarray(np.asarray(method_ids)[actors[:, 0]]),
+                                              user_grid, keys)
+
+    def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
+        x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])
+        return np.moveaxis(x, 2, 0)
+
+    stats = {k: arrange(v) for k, v in stats.items()}
+    trace = {k: arrange(v) for k, v in trace.items()} if keep_trace else None
     return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace)
 
 

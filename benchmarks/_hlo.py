@@ -108,8 +108,9 @@ def entry_kernels(text: str) -> int:
 
 def loop_listing(text: str, trip_count: int) -> list[tuple[str, str, str]]:
     """(opcode and fusion kind, instruction name, op_name) of every kernel of one iteration of
-    the largest loop with known trip count `trip_count`, in schedule order, nested loops and
-    conditionals expanded once, so each kernel can be traced back to the code that made it."""
+    the largest loop with known trip count `trip_count` (its body), in schedule order, nested
+    loops listed once and every branch of a conditional listed, so each kernel can be traced
+    back to the code that made it."""
     computations = parse_computations(text)
     best, best_count = None, -1
     for instructions in computations.values():

@@ -140,7 +140,7 @@ def test_cached_head_features_give_the_update_of_the_full_networks(arb_env):
     state, _ = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 2))(state)
     size = int(state.buffer.size)
     assert size > 0 and int(state.num_updates) > 0
-    # The frozen heads (DDPGNetworks.frozen) skip the Polyak average: targets equal them exactly.
+    # The frozen heads' targets are the heads, exactly (what the cached features assume).
     for online, target in ((state.actor_params, state.target_actor_params),
                            (state.critic_params, state.target_critic_params)):
         chex.assert_trees_all_equal(target["params"]["head"], online["params"]["head"])

@@ -533,3 +533,34 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     assert "conditional" in hlo
     with pytest.raises(ValueError, match="start_episode"):
         fns.run_episodes(state, 2, -1)
+
+
+def test_frozen_leaves_pass_through_the_update_with_fewer_instructions():
+    env = PointMass()
+    config = small_config(num_episodes=3, warmup_episodes=1)
+    default = ddpg.make_networks(config, env.observation_size, env.action_size)
+
+    def labels(params):
+        return {"params": {name: jax.tree.map(lambda _: "frozen" if name == "Dense_0" else "train", layer)
+                           for name, layer in params["params"].items()}}
+
+    def optimizer(lr):
+        return optax.multi_transform({"train": optax.adam(lr), "frozen": optax.set_to_zero()}, labels)
+
+    masked = default.replace(actor_optimizer=optimizer(1e-3), critic_optimizer=optimizer(1e-3))
+    frozen = masked.replace(frozen=lambda p: jax.tree.map(lambda label: label == "frozen", labels(p)))
+    fns = ddpg.make_train_fns(config, env, networks=masked)
+    state, _ = jax.jit(fns.train)(jax.random.key(3))
+    batch = ddpg.replay_buffer_sample(state.buffer, jax.random.key(4), config.batch_size)
+    results, sizes = [], []
+    for networks in (masked, frozen):
+        update = jax.jit(ddpg.make_update(config, networks))
+        results.append(update(state, batch))
+        text = update.lower(state, batch).compile().as_text()
+        sizes.append(sum(1 for line in text.splitlines() if " = " in line and "parameter(" not in line))
+    # The same update, values included, from a smaller program.
+    assert_trees_equal(results[0][0].learner(), results[1][0].learner())
+    assert sizes[1] < sizes[0], sizes
+    bad = masked.replace(frozen=lambda p: jax.tree.map(lambda _: 1, p))
+    with pytest.raises(TypeError, match="Python bools"):
+        ddpg.make_update(config, bad)(state, batch)

@@ -1,0 +1,96 @@
+"""The HLO kernel counter of the benchmarks (benchmarks/_hlo.py): golden counts on fixed HLO text."""
+
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+import _hlo  # noqa: E402
+
+# A GPU-style compiled module: an 80-step loop whose body holds two fusions, a cuBLAS call, a
+# copy, bookkeeping, and a conditional of one or two kernels; the while carries the
+# `control-predecessors` attribute GPU schedules add after `body=`.
+MODULE = """HloModule jit_f, is_scheduled=true
+
+%fused_a (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  ROOT %n = f32[4]{0} negate(%p)
+}
+
+%branch_small (x: (f32[4])) -> (f32[4]) {
+  %x = (f32[4]{0}) parameter(0)
+  %g = f32[4]{0} get-tuple-element(%x), index=0
+  %f = f32[4]{0} fusion(%g), kind=kLoop, calls=%fused_a
+  ROOT %t = (f32[4]{0}) tuple(%f)
+}
+
+%branch_big (y: (f32[4])) -> (f32[4]) {
+  %y = (f32[4]{0}) parameter(0)
+  %g2 = f32[4]{0} get-tuple-element(%y), index=0
+  %f1 = f32[4]{0} fusion(%g2), kind=kLoop, calls=%fused_a
+  %f2 = f32[4]{0} fusion(%f1), kind=kLoop, calls=%fused_a
+  ROOT %t2 = (f32[4]{0}) tuple(%f2)
+}
+
+%body (c: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %c = (s32[], f32[4]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%c), index=0
+  %v = f32[4]{0} get-tuple-element(%c), index=1
+  %k = f32[] constant(1)
+  %a = f32[4]{0} fusion(%v), kind=kLoop, calls=%fused_a, metadata={op_name="jit(f)/while/body/neg"}
+  %m = f32[4]{0} custom-call(%a), custom_call_target="__cublas$gemm"
+  %cp = f32[4]{0} copy(%m)
+  %b = f32[4]{0} bitcast(%cp)
+  %pred = s32[] constant(0)
+  %tu = (f32[4]{0}) tuple(%b)
+  %cond = (f32[4]{0}) conditional(%pred, %tu, %tu), branch_computations={%branch_small, %branch_big}
+  %o = f32[4]{0} get-tuple-element(%cond), index=0
+  %z = f32[4]{0} fusion(%o), kind=kLoop, calls=%fused_a
+  ROOT %r = (s32[], f32[4]{0}) tuple(%i, %z)
+}
+
+%condition (d: (s32[], f32[4])) -> pred[] {
+  %d = (s32[], f32[4]{0}) parameter(0)
+  %j = s32[] get-tuple-element(%d), index=0
+  %lim = s32[] constant(80)
+  ROOT %lt = pred[] compare(%j, %lim), direction=LT
+}
+
+ENTRY %main (arg: f32[4]) -> f32[4] {
+  %arg = f32[4]{0} parameter(0)
+  %zero = s32[] constant(0)
+  %init = (s32[], f32[4]{0}) tuple(%zero, %arg)
+  %w = (s32[], f32[4]{0}) while(%init), condition=%condition, body=%body, control-predecessors={%init}, backend_config={"known_trip_count":{"n":"80"}}
+  ROOT %out = f32[4]{0} get-tuple-element(%w), index=1
+}
+"""
+
+
+def test_kernel_counts_of_a_fixed_module():
+    # Body: fusion, custom-call, copy, the conditional (1) + its larger branch (2), fusion = 7;
+    # the condition's compare = 1. So 8 per iteration, 640 for the program.
+    assert _hlo.loop_kernels(MODULE, 80) == 8
+    assert _hlo.loop_kernels(MODULE, 79) == 0
+    assert _hlo.entry_kernels(MODULE) == 640
+    # The listing walks the body, every branch of the conditional included (1 + 2 fusions).
+    listing = _hlo.loop_listing(MODULE, 80)
+    assert [kind for kind, _, _ in listing] == [
+        "fusion:kLoop", "custom-call", "copy", "fusion:kLoop", "fusion:kLoop", "fusion:kLoop", "fusion:kLoop"]
+    assert listing[0][2] == "jit(f)/while/body/neg"
+
+
+def test_a_compiled_scan_has_a_loop_of_its_length():
+    def f(x):
+        return jax.lax.scan(lambda c, _: (jnp.tanh(c) * 2.0 + 1.0, jnp.sum(c)), x, None, length=37)
+
+    text = jax.jit(f).lower(jnp.ones(8)).compile().as_text()
+    assert _hlo.loop_kernels(text, 37) >= 1
+    assert _hlo.loop_kernels(text, 38) == 0
+
+
+def test_bad_text_is_refused():
+    with pytest.raises(ValueError, match="no HLO computations"):
+        _hlo.parse_computations("not an HLO module")
