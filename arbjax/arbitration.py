@@ -234,11 +234,16 @@ class Head(nn.Module):
         return nn.Dense(2)(x)
 
 
+def _join_head(head, s):
+    """[head(s_t \\ a^H), a^H]: the head's output on s_t without a^H (its first two entries),
+    then a^H."""
+    return jnp.concatenate([head(s[..., 2:]), s[..., :2]], -1)
+
+
 def head_features(params, s):
     """[head(s_t \\ a^H), a^H] (..., 4): what the actor's and the critic's layers after the head
     read, from the `params` of either network (their "head" entry)."""
-    h = Head().apply({"params": params["params"]["head"]}, s[..., 2:])
-    return jnp.concatenate([h, s[..., :2]], -1)
+    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s)
 
 
 class Actor(nn.Module):
@@ -249,7 +254,7 @@ class Actor(nn.Module):
     @nn.compact
     def __call__(self, s, features=None):
         if features is None:
-            features = jnp.concatenate([Head(name="head")(s[..., 2:]), s[..., :2]], -1)
+            features = _join_head(Head(name="head"), s)
         x = features
         for _ in range(3):
             x = nn.relu(nn.Dense(16)(x))
@@ -264,7 +269,7 @@ class Critic(nn.Module):
     @nn.compact
     def __call__(self, s, a, features=None):
         if features is None:
-            features = jnp.concatenate([Head(name="head")(s[..., 2:]), s[..., :2]], -1)
+            features = _join_head(Head(name="head"), s)
         x = jnp.concatenate([features, a], -1)
         for _ in range(2):
             x = nn.relu(nn.Dense(128)(x))

@@ -164,11 +164,11 @@ def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
     """a @ b (b a matrix or a vector) in full float32, fastest form per backend.
 
     The chain's products are 3x3 and 5x7. On a GPU a `jnp.matmul` is a separate kernel (~30 per
-    step, in sequence, ~1.3 us each inside a CUDA graph; benchmarks/step_breakdown.py), and its
+    step, in sequence, ~1.2 us each inside a CUDA graph; benchmarks/step_breakdown.py), and its
     default precision there (TF32) moved the tool by up to 0.7 mm; written out as a sum of
     broadcast products over the inner axis they are multiply-adds XLA fuses with the rest of the
-    step. XLA's CPU backend runs the small products faster as dots (45 against 67 us per
-    acting step), so the CPU keeps `matmul` at HIGHEST precision.
+    step. XLA's CPU backend runs the small products faster as dots (the acting part of
+    step_breakdown.py, measured both ways), so the CPU keeps `matmul` at HIGHEST precision.
     """
     return jax.lax.platform_dependent(
         a, b, cpu=lambda x, y: jnp.matmul(x, y, precision=jax.lax.Precision.HIGHEST), default=_mm_unrolled)
@@ -206,8 +206,8 @@ def forward_kinematics(params: ArmParams, qpos: jax.Array) -> Kinematics:
     body_rot = jnp.stack(body_rot)
     cb = np.asarray(params.capsule_body)
     cap_rot, cap_pos = body_rot[cb], body_pos[cb]
-    cap_a = cap_pos + sum(cap_rot[:, :, k] * params.capsule_a[:, None, k] for k in range(3))
-    cap_b = cap_pos + sum(cap_rot[:, :, k] * params.capsule_b[:, None, k] for k in range(3))
+    cap_a = cap_pos + _mm(cap_rot, params.capsule_a[:, :, None])[..., 0]
+    cap_b = cap_pos + _mm(cap_rot, params.capsule_b[:, :, None])[..., 0]
     return Kinematics(
         body_pos=body_pos,
         body_rot=body_rot,

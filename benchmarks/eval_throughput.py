@@ -1,8 +1,9 @@
 """The evaluation program: compile time and rollout throughput of `evaluate.run_evaluation`.
 
 One compiled, vmapped call rolls out evaluation users x methods x seeds x episodes (the
-`paper` preset evaluates 4 users x 4 methods x 12 seeds x 100 episodes = 19,200 rollouts of 80
-steps). The actors here are freshly initialised (the program, not the policy, is measured).
+`paper` preset's sound protocol: 6 users x 4 methods x 12 seeds x 100 episodes = 28,800
+rollouts of 80 steps). The actors here are freshly initialised (the program, not the policy,
+is measured).
 
     python benchmarks/eval_throughput.py [--seeds 12] [--episodes 100 10]
 """
@@ -10,17 +11,15 @@ steps). The actors here are freshly initialised (the program, not the policy, is
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 import jax
 import jax.numpy as jnp
 
 try:
-    from benchmarks import _common, _hlo
+    from benchmarks import _common
 except ImportError:  # run as a script from the benchmarks folder
     import _common
-    import _hlo
 
 from arbjax import arbitration, evaluate, subpolicy
 from arbjax import env as env_lib
@@ -31,7 +30,6 @@ def main(argv=None):
     parser.add_argument("--seeds", type=int, default=12)
     parser.add_argument("--episodes", type=int, nargs="+", default=[100, 10], help="episodes per user and seed")
     parser.add_argument("--keep-trace", action="store_true", help="also return the per-step traces")
-    parser.add_argument("--save-hlo", default=None, help="folder to write the compiled HLO text to")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
     if args.seeds < 1 or min(args.episodes) < 1:
@@ -66,16 +64,6 @@ def main(argv=None):
         rows.append([rollouts, f"{clock.get('compile', float('nan')):.1f}", f"{first:.1f}", f"{second:.2f}",
                      _common.format_rate(rollouts * horizon / second), _common.format_rate(steps / second)])
         print(rows[-1], flush=True)
-        if args.save_hlo:
-            fn = jax.jit(jax.vmap(evaluate.make_rollout(eval_env)))
-            n = rollouts
-            lowered = fn.lower(jax.tree.map(lambda x: jnp.repeat(x[:1], n, 0), params), jnp.zeros(n, jnp.int32),
-                               jnp.zeros(n, jnp.int32), jax.random.split(jax.random.PRNGKey(0), n))
-            text = lowered.compile().as_text()
-            os.makedirs(args.save_hlo, exist_ok=True)
-            with open(os.path.join(args.save_hlo, f"eval_{n}.hlo.txt"), "w", encoding="utf-8") as f:
-                f.write(text)
-            print(f"kernels per step: {_hlo.loop_kernels(text, horizon)}")
     table = _common.markdown_table(
         ["rollouts", "backend compile (s)", "first call, compile included (s)", "second call (s)",
          "scan steps/s", "episode steps/s (before the end)"], rows)

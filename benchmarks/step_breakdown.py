@@ -25,23 +25,19 @@ import jax
 import jax.numpy as jnp
 
 try:
-    from benchmarks import _common, _hlo
+    from benchmarks import _common, _hlo, train_throughput
 except ImportError:  # run as a script from the benchmarks folder
     import _common
     import _hlo
+    import train_throughput
 
-from arbjax import arbitration, ddpg, subpolicy
+from arbjax import arbitration, ddpg
 from arbjax import env as env_lib
 
 
 def build(episodes: int, unroll: int):
-    env = env_lib.BaxterReach()
-    arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
-    horizon = env.config.episode_length
-    cfg = arbitration.default_ddpg_config(horizon).replace(
-        num_episodes=episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=128, buffer_size=20_000,
-        unroll=unroll)
-    trainer = arbitration.make_trainer(arb, cfg, arbitration.PretrainConfig(episodes=4, head_steps=50, actor_steps=50))
+    arb, cfg, trainer = train_throughput.setup(episodes, unroll)
+    horizon = cfg.episode_length
     networks = arbitration.make_networks(cfg, arb.observation_size)
     update = ddpg.make_update(cfg, networks)
     steps = episodes * horizon
