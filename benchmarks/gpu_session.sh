@@ -23,6 +23,23 @@ case "${1:-train}" in
     run timeout 240 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
     run timeout 150 python3 benchmarks/eval_throughput.py --seeds 12 --episodes 100 10
     ;;
+  evaldiag)  # why the evaluation's GPU compile is slow: HLO after every pass (file times = pass times)
+    mkdir -p /tmp/dump
+    ( XLA_FLAGS="--xla_dump_to=/tmp/dump --xla_dump_hlo_pass_re=.* --xla_dump_hlo_module_re=.*rollout.*" \
+        timeout 240 python3 benchmarks/eval_throughput.py --seeds 1 --episodes 1 --no-append ) &
+    pid=$!
+    for t in 60 120 180; do
+      sleep 60; kill -0 $pid 2>/dev/null || break
+      py=$(pgrep -f eval_throughput.py | tail -1)
+      timeout 60 cuda-gdb -p "$py" -batch -ex "thread apply all bt 25" > "$OUT/stack_$t.txt" 2>&1
+      ls -l --time-style=+%s /tmp/dump | tail -5
+    done
+    wait $pid; echo "== exit $?"
+    ls -l --time-style=+%s /tmp/dump | awk '{print $6, $5, $7}' | sort -n > "$OUT/dump_times.txt"
+    # the passes that took longest: seconds between a dump and the one before it
+    awk 'NR>1{print $1-t, $3} {t=$1}' "$OUT/dump_times.txt" | sort -rn | head -25
+    wc -l "$OUT/dump_times.txt"; tar czf "$OUT/dump_last.tgz" -C /tmp/dump $(ls -t /tmp/dump | head -3)
+    ;;
   pipeline)  # its own call: cold then warm; the cold evaluation compile was > 3 min on an H100
     run timeout 560 python3 benchmarks/pipeline.py
     ;;
