@@ -23,6 +23,13 @@ case "${1:-train}" in
     run timeout 240 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
     run timeout 150 python3 benchmarks/eval_throughput.py --seeds 12 --episodes 100 10
     ;;
+  flags)  # ~3 min: the step under XLA's command-buffer scheduling modes (LHS, the default, serialises)
+    XLA_FLAGS=--help python3 -c 'import jax; jax.numpy.zeros(1).block_until_ready()' 2>&1 \
+      | grep -E "command_buffer|graph_|concurren|stream" | cut -c1-200 > "$OUT/xla_gpu_flags.txt"
+    run timeout 150 python3 benchmarks/step_breakdown.py --programs 1 12 --parts full --episodes 5 --label "default (LHS)"
+    XLA_FLAGS=--xla_gpu_command_buffer_scheduling_mode=CONCURRENT \
+      run timeout 150 python3 benchmarks/step_breakdown.py --programs 1 12 --parts full --episodes 5 --label "CONCURRENT"
+    ;;
   evaldiag)  # why the evaluation's GPU compile is slow: HLO after every pass (file times = pass times)
     mkdir -p /tmp/dump
     ( XLA_FLAGS="--xla_dump_to=/tmp/dump --xla_dump_hlo_pass_re=.* --xla_dump_hlo_module_re=.*rollout.*" \
