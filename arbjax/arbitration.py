@@ -125,9 +125,14 @@ class ArbitrationEnv:
         return 2
 
     def _observe(self, base: env_lib.State, user_state, intent_state, user_index, key):
-        sub = self.subpolicy.all_goals(base.obs) / self.max_speed
+        # One batched sub-policy pass for the G goals and the user's own query (the goal the
+        # user steers for, or a biased user's misperceived one), not a second network pass.
+        user, true_goal = self._users(user_index), base.info["true_goal"]
+        queried = jnp.concatenate([base.obs.goal_pos, user.query(base.obs, true_goal, user_state)[None]])
+        every = self.subpolicy.at(base.obs, queried)
+        sub = every[:-1] / self.max_speed
         scores = intent.scores(intent_state, self.intent_config)
-        a_h, user_state = self._users(user_index).act(key, base.obs, base.info["true_goal"], user_state)
+        a_h, user_state = user.act_given(key, base.obs, true_goal, user_state, every[-1])
         a_h = a_h / self.max_speed
         vec = state_vector(a_h, sub, scores, base.obs, self.env.config)
         return a_h, sub, scores, user_state, vec

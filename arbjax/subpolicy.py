@@ -122,7 +122,11 @@ class SubPolicy:
 
     def all_goals(self, obs: env_lib.Observation) -> jax.Array:
         """(G, 2) the sub-policy actions (m/s) for every goal of the scene."""
-        return jax.vmap(lambda g: self(obs, g))(obs.goal_pos)
+        return self.at(obs, obs.goal_pos)
+
+    def at(self, obs: env_lib.Observation, goal_positions: jax.Array) -> jax.Array:
+        """(K, 2) the sub-policy actions (m/s) for K goal positions (K, 2), one batched pass."""
+        return jax.vmap(lambda g: self(obs, g))(goal_positions)
 
 
 def init_params(config: SubPolicyConfig, key: jax.Array):

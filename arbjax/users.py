@@ -120,15 +120,26 @@ class UserState:
 
 
 class User(NamedTuple):
-    """A simulated user as an (init, act) pair of pure functions.
+    """A simulated user as pure functions.
 
     Attributes:
         init: `init(key, obs, true_goal) -> UserState`.
         act: `act(key, obs, true_goal, user_state) -> (action, UserState)`, action (2,) m/s.
+        query: `query(obs, true_goal, user_state) -> goal_pos (2,)`: the one goal position at
+            which `act` evaluates the sub-policy this step (the true goal's, or the biased
+            user's misperceived one; the straight user never uses it).
+        act_given: `act_given(key, obs, true_goal, user_state, sub_action) -> (action,
+            UserState)`: `act` with the sub-policy's action at `query(...)` passed in instead
+            of computed, so a caller that evaluates the sub-policy anyway (for every goal) can
+            fold the user's query into the same batched pass. `act(...) == act_given(...,
+            subpolicy(obs, query(...)))`.
     """
 
     init: Callable[[jax.Array, Any, jax.typing.ArrayLike], UserState]
     act: Callable[[jax.Array, Any, jax.typing.ArrayLike, UserState], tuple[jax.Array, UserState]]
+    query: Callable[[Any, jax.typing.ArrayLike, UserState], jax.Array]
+    act_given: Callable[[jax.Array, Any, jax.typing.ArrayLike, UserState, jax.Array],
+                        tuple[jax.Array, UserState]]
 
 
 def clip_norm(action: jax.typing.ArrayLike, max_norm: jax.typing.ArrayLike) -> jax.Array:
@@ -159,9 +170,8 @@ def _true_goal_pos(obs, true_goal: jax.typing.ArrayLike) -> jax.Array:
     return jnp.asarray(obs.goal_pos)[true_goal]
 
 
-def _noisy_action(key: jax.Array, obs, goal_pos: jax.Array, config: UserConfig, subpolicy):
-    """Sub-policy at `goal_pos` plus N(0, (noise * max_speed)^2 I) noise, before clipping."""
-    mean = subpolicy(obs, goal_pos)
+def _noisy_action(key: jax.Array, mean: jax.Array, config: UserConfig):
+    """`mean` (the sub-policy's action) plus N(0, (noise * max_speed)^2 I) noise, before clipping."""
     noise = jax.random.normal(key, mean.shape, mean.dtype)
     noisy = mean + config.noise * config.max_speed * noise
     if config.keep_speed:
@@ -206,8 +216,12 @@ def make_user(config: UserConfig, subpolicy: SubPolicy) -> User:
             stopped=jnp.zeros((), bool),
         )
 
-    def act(
-        key: jax.Array, obs, true_goal: jax.typing.ArrayLike, state: UserState
+    def query(obs, true_goal: jax.typing.ArrayLike, state: UserState) -> jax.Array:
+        goal_pos = _true_goal_pos(obs, true_goal)
+        return goal_pos + state.offset if mode == "biased" else goal_pos
+
+    def act_given(
+        key: jax.Array, obs, true_goal: jax.typing.ArrayLike, state: UserState, sub_action: jax.Array
     ) -> tuple[jax.Array, UserState]:
         goal_pos = _true_goal_pos(obs, true_goal)
         dtype = state.prev_action.dtype
@@ -217,15 +231,15 @@ def make_user(config: UserConfig, subpolicy: SubPolicy) -> User:
             return clip_norm(action, config.max_speed).astype(dtype)
 
         if mode == "noisy":
-            action = clip(_noisy_action(key, obs, goal_pos, config, subpolicy))
+            action = clip(_noisy_action(key, sub_action, config))
         elif mode == "straight":
             direction = goal_pos - jnp.asarray(obs.gripper_pos)
             action = clip(config.speed_scale * config.max_speed * _unit(direction))
         elif mode == "biased":
-            action = clip(subpolicy(obs, goal_pos + state.offset))
+            action = clip(sub_action)
         elif mode == "laggy":
             key_noise, key_lag = jax.random.split(key)
-            fresh = clip(_noisy_action(key_noise, obs, goal_pos, config, subpolicy))
+            fresh = clip(_noisy_action(key_noise, sub_action, config))
             repeat = jax.random.uniform(key_lag) < config.lag_prob
             # The stored action is already clipped; clipping it again could move it by
             # an ulp, and a repeat should be the very same command.
@@ -234,13 +248,20 @@ def make_user(config: UserConfig, subpolicy: SubPolicy) -> User:
             key_noise, key_switch = jax.random.split(key)
             u = jax.random.uniform(key_switch)
             stopped = jnp.where(state.stopped, u >= config.p_resume, u < config.p_stop)
-            fresh = clip(_noisy_action(key_noise, obs, goal_pos, config, subpolicy))
+            fresh = clip(_noisy_action(key_noise, sub_action, config))
             action = jnp.where(stopped, jnp.zeros_like(fresh), fresh)
         else:  # unreachable: UserConfig validates the mode
             raise ValueError(f"unknown mode {mode!r}")
         return action, state.replace(prev_action=action, stopped=stopped)
 
-    return User(init=init, act=act)
+    def act(
+        key: jax.Array, obs, true_goal: jax.typing.ArrayLike, state: UserState
+    ) -> tuple[jax.Array, UserState]:
+        if mode == "straight":  # needs no sub-policy
+            return act_given(key, obs, true_goal, state, jnp.zeros((2,), state.prev_action.dtype))
+        return act_given(key, obs, true_goal, state, subpolicy(obs, query(obs, true_goal, state)))
+
+    return User(init=init, act=act, query=query, act_given=act_given)
 
 
 def make_user_switch(
@@ -251,7 +272,8 @@ def make_user_switch(
     `make_user_switch(configs, subpolicy)(index)` behaves as `make_user(configs[index],
     subpolicy)` (index clamped to [0, len(configs) - 1]) but `index` may be traced, so one
     compiled program, vmapped over indices, evaluates every mode. Under vmap `lax.switch`
-    runs every branch and selects, so each step evaluates the sub-policy once per config.
+    runs every branch and selects, so `act` evaluates the sub-policy once per config; a caller
+    that calls `query` and then `act_given` evaluates it once (`arbitration.ArbitrationEnv`).
 
     Args:
         configs: one `UserConfig` per branch (modes may repeat with other numbers).
@@ -263,6 +285,8 @@ def make_user_switch(
     users = [make_user(c, subpolicy) for c in configs]
     inits = [u.init for u in users]
     acts = [u.act for u in users]
+    queries = [u.query for u in users]
+    givens = [u.act_given for u in users]
 
     def select(index: jax.typing.ArrayLike) -> User:
         def init(key, obs, true_goal):
@@ -271,7 +295,13 @@ def make_user_switch(
         def act(key, obs, true_goal, state):
             return jax.lax.switch(index, acts, key, obs, true_goal, state)
 
-        return User(init=init, act=act)
+        def query(obs, true_goal, state):
+            return jax.lax.switch(index, queries, obs, true_goal, state)
+
+        def act_given(key, obs, true_goal, state, sub_action):
+            return jax.lax.switch(index, givens, key, obs, true_goal, state, sub_action)
+
+        return User(init=init, act=act, query=query, act_given=act_given)
 
     return select
 

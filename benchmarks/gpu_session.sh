@@ -26,7 +26,7 @@ case "${1:-train}" in
   flags)  # ~3 min: the step under XLA's command-buffer scheduling modes (LHS, the default, serialises)
     XLA_FLAGS=--help python3 -c 'import jax; jax.numpy.zeros(1).block_until_ready()' 2>&1 \
       | grep -E "command_buffer|graph_|concurren|stream" | cut -c1-200 > "$OUT/xla_gpu_flags.txt"
-    run timeout 150 python3 benchmarks/step_breakdown.py --programs 1 12 --parts full --episodes 5 --label "default (LHS)"
+    run timeout 200 python3 benchmarks/step_breakdown.py --programs 1 12 --parts full acting --episodes 5 --label "default (LHS)"
     run env XLA_FLAGS=--xla_gpu_command_buffer_scheduling_mode=CONCURRENT timeout 150 python3 benchmarks/step_breakdown.py --programs 1 12 --parts full --episodes 5 --label "CONCURRENT"
     ;;
   evaldiag)  # why the evaluation's GPU compile is slow: HLO after every pass (file times = pass times)

@@ -102,6 +102,39 @@ def test_step_records_what_algorithm_2_needs(arb_env):
     chex.assert_tree_all_finite(nxt.obs)
 
 
+def _dots_on(jaxpr, shape):
+    """dot_generals in a jaxpr and its sub-jaxprs (branches, loops) with an operand of `shape`."""
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name == "dot_general" and any(
+            getattr(v.aval, "shape", None) == shape for v in eqn.invars)
+        for sub in jax.core.jaxprs_in_params(eqn.params):
+            n += _dots_on(sub, shape)
+    return n
+
+
+def test_user_query_joins_the_goals_sub_policy_pass(arb_env):
+    """Each user's action in the env equals the standalone user's (`users.make_user(...).act`,
+    which runs the sub-policy itself), while the env's step runs the network once, batched over
+    the goals and the user's query: its first layer appears once in the step's program, not once
+    more per user that queries the sub-policy (noisy, biased)."""
+    from arbjax import users
+
+    base = jax.jit(arb_env.env.reset)(jax.random.PRNGKey(5))
+    keys = jax.random.split(jax.random.PRNGKey(6), 3)
+    action = jnp.array([0.3, 0.2])
+    for index, name in enumerate(arb_env.user_names):
+        prev = jax.jit(arb_env.reset_from)(base, index, *keys)
+        nxt = jax.jit(arb_env.step)(prev, action)
+        key_act, _ = jax.random.split(prev.key)  # as ArbitrationEnv.step splits its key
+        alone = users.make_user(arbitration.user_config(name, arb_env.max_speed), arb_env.subpolicy)
+        expected, _ = jax.jit(alone.act)(key_act, nxt.base.obs, nxt.base.info["true_goal"], prev.user_state)
+        np.testing.assert_allclose(nxt.user_action * arb_env.max_speed, expected, atol=1e-6, err_msg=name)
+    first_layer = (13, arb_env.subpolicy.config.hidden[0])
+    step = jax.make_jaxpr(arb_env.step)(prev, action)
+    assert _dots_on(step.jaxpr, first_layer) == 1
+
+
 def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_frozen(arb_env):
     cfg = arbitration.PretrainConfig(episodes=8, head_steps=600, actor_steps=600)
     actor_params, critic_params = jax.jit(lambda k: arbitration.pretrain(arb_env, k, cfg))(jax.random.PRNGKey(2))
