@@ -167,7 +167,20 @@ def shard_programs(tree: Any, mesh: Mesh) -> Any:
     return _place(tree, program_sharding(mesh))
 
 
-def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] = ()) -> Callable:
+LOOP_COMPILER_OPTIONS: Mapping[str, str] = {"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}
+"""XLA options for the training program (`jax.jit(..., compiler_options=...)`).
+
+On a GPU each iteration of the training loop runs as a CUDA graph of a few hundred tiny kernels,
+and XLA's default command-buffer scheduling (`LHS`) chains them one after another. The acting
+half of a step (actor, env, sub-policies, user) and its DDPG update read the same parameters
+and do not depend on each other, so `CONCURRENT` (the graph's edges from the kernels' real
+data dependencies) lets them overlap: one H100 ran a training step in 133 us instead of 189
+(benchmarks/step_breakdown.py, RESULTS.md). The CPU ignores the option; XLA checks the name
+and the value at every compile, on the CPU too."""
+
+
+def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] = (),
+                 compiler_options: Mapping[str, Any] | None = None) -> Callable:
     """`jax.jit(jax.vmap(fn))` with the mapped axis sharded over `mesh`.
 
     Every positional argument not in `static_argnums` is mapped over its leading (program)
@@ -187,6 +200,8 @@ def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] =
             and must be hashable.
         mesh: a mesh from `make_mesh`.
         static_argnums: positions of compile-time arguments (as for `jax.jit`).
+        compiler_options: XLA options for the compile (as for `jax.jit`), e.g.
+            `LOOP_COMPILER_OPTIONS`.
 
     Returns:
         A function of the same arguments with (programs, ...) mapped inputs, returning
@@ -214,8 +229,9 @@ def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] =
         out = jax.vmap(lambda *mapped: fn(*with_mapped(args, positions, mapped)))(*padded)
         return out if num_programs(padded) == length else unpad(out, length)
 
-    divisible = jax.jit(padded_vmap, static_argnums=static, out_shardings=split)
-    uneven = jax.jit(padded_vmap, static_argnums=static, out_shardings=whole)
+    options = dict(compiler_options) if compiler_options else None
+    divisible = jax.jit(padded_vmap, static_argnums=static, out_shardings=split, compiler_options=options)
+    uneven = jax.jit(padded_vmap, static_argnums=static, out_shardings=whole, compiler_options=options)
 
     @functools.wraps(fn)
     def call(*args):

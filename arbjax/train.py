@@ -119,7 +119,8 @@ class Program:
         self.mesh = sharding.make_mesh(devices)
         self.init = sharding.sharded_vmap(self.trainer.init, self.mesh)
         chunk = config.chunk
-        self.run_chunk = sharding.sharded_vmap(lambda s, v: self.trainer.run_episodes(s, v, chunk), self.mesh)
+        self.run_chunk = sharding.sharded_vmap(lambda s, v: self.trainer.run_episodes(s, v, chunk), self.mesh,
+                                               compiler_options=sharding.LOOP_COMPILER_OPTIONS)
 
     def keys(self) -> jax.Array:
         base = jax.random.PRNGKey(self.config.seed)

@@ -7,7 +7,11 @@ many microseconds as it launches kernels, so for each part, alone and together, 
 the time per step and the kernels per loop iteration counted in the compiled HLO
 (`benchmarks/_hlo.py`), vmapped over 1 and 12 programs (seeds).
 
-    python benchmarks/step_breakdown.py [--programs 1 12] [--episodes 5] [--unroll 1]
+    python benchmarks/step_breakdown.py [--programs 1 12] [--episodes 5] [--unroll 1] [--modes LHS CONCURRENT]
+
+`--modes`: XLA's command-buffer scheduling on a GPU (`sharding.LOOP_COMPILER_OPTIONS`, which the
+training program uses, sets CONCURRENT; XLA's default is LHS, which chains the kernels); each
+mode is compiled and timed in the same run. The CPU ignores it.
 
 Parts, each one compiled `lax.scan` over `episodes x episode_length` steps:
 - `full`: `Trainer.run_episodes` (acting + update per step, relabelling per episode);
@@ -31,7 +35,7 @@ except ImportError:  # run as a script from the benchmarks folder
     import _hlo
     import train_throughput
 
-from arbjax import arbitration, ddpg
+from arbjax import arbitration, ddpg, sharding
 from arbjax import env as env_lib
 
 
@@ -83,6 +87,8 @@ def main(argv=None):
     parser.add_argument("--parts", nargs="+", default=["full", "acting", "update"],
                         choices=["full", "acting", "update"])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--modes", nargs="+", default=["CONCURRENT"], choices=["LHS", "CONCURRENT", "SERIALIZE"],
+                        help="command-buffer scheduling modes to compile and time side by side (GPU)")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
     parser.add_argument("--label", default="", help="a note for the table (e.g. the XLA flags of this run)")
     parser.add_argument("--no-append", action="store_true")
@@ -91,14 +97,15 @@ def main(argv=None):
         parser.error("--programs, --episodes, --unroll and --repeats must be >= 1")
     trainer, parts, horizon, steps = build(args.episodes, args.unroll)
     rows = []
-    for n in args.programs:
+    for n, mode in [(n, m) for n in args.programs for m in args.modes]:
+        options = {**sharding.LOOP_COMPILER_OPTIONS, "xla_gpu_command_buffer_scheduling_mode": mode}
         keys = jax.random.split(jax.random.PRNGKey(0), n)
         variants = jnp.arange(n) % 2
         state = jax.jit(jax.vmap(trainer.init))(keys, variants)
         compiled_full = None
         for name in ["full"] + [p for p in args.parts if p != "full"]:
             t0 = time.perf_counter()
-            compiled = jax.jit(jax.vmap(parts[name])).lower(state, variants).compile()
+            compiled = jax.jit(jax.vmap(parts[name]), compiler_options=options).lower(state, variants).compile()
             compile_s = time.perf_counter() - t0
             if compiled_full is None:
                 # Fill the buffer and leave the warm-up behind with one chunk of the full program.
@@ -109,7 +116,7 @@ def main(argv=None):
             text = compiled.as_text()
             if args.save_hlo:
                 os.makedirs(args.save_hlo, exist_ok=True)
-                with open(os.path.join(args.save_hlo, f"{name}_{n}.hlo.txt"), "w", encoding="utf-8") as f:
+                with open(os.path.join(args.save_hlo, f"{name}_{n}_{mode}.hlo.txt"), "w", encoding="utf-8") as f:
                     f.write(text)
             per_iteration = _hlo.loop_kernels(text, steps if name != "full" else horizon)
             jax.block_until_ready(compiled(state, variants))
@@ -119,10 +126,10 @@ def main(argv=None):
                 jax.block_until_ready(compiled(state, variants))
                 times.append(time.perf_counter() - t0)
             seconds = sorted(times)[len(times) // 2]
-            rows.append([name, n, f"{seconds / steps * 1e6:.1f}", per_iteration, f"{compile_s:.1f}"])
+            rows.append([name, n, mode, f"{seconds / steps * 1e6:.1f}", per_iteration, f"{compile_s:.1f}"])
             print(rows[-1], flush=True)
     table = _common.markdown_table(
-        ["part", "programs (seeds)", "us per step", "kernels per loop iteration (compiled HLO)", "compile (s)"], rows)
+        ["part", "programs (seeds)", "scheduling (GPU)", "us per step", "kernels per loop iteration (compiled HLO)", "compile (s)"], rows)
     print(table)
     flags = os.environ.get("XLA_FLAGS", "")
     notes = (f"{args.episodes} episodes x {horizon} steps per timed call, median of {args.repeats} after a warm-up "

@@ -26,7 +26,7 @@ try:
 except ImportError:  # run as a script from the benchmarks folder
     import _common
 
-from arbjax import arbitration, subpolicy
+from arbjax import arbitration, sharding, subpolicy
 from arbjax import env as env_lib
 
 
@@ -48,7 +48,8 @@ def build(programs: int, episodes: int, unroll: int):
     keys = jax.random.split(jax.random.PRNGKey(0), programs)
     variants = jnp.arange(programs) % 2
     init = jax.jit(jax.vmap(trainer.init))
-    run = jax.jit(jax.vmap(lambda s, v: trainer.run_episodes(s, v, episodes)))
+    run = jax.jit(jax.vmap(lambda s, v: trainer.run_episodes(s, v, episodes)),
+                  compiler_options=dict(sharding.LOOP_COMPILER_OPTIONS))
     return init, run, keys, variants, env.config.episode_length
 
 

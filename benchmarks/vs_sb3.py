@@ -144,7 +144,8 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     start = time.perf_counter()
     init_c = jax.jit(init, in_shardings=split, out_shardings=split).lower(keys).compile()
     state_shape = jax.eval_shape(init, keys)
-    run_c = jax.jit(run, in_shardings=split, out_shardings=split).lower(state_shape).compile()
+    run_c = jax.jit(run, in_shardings=split, out_shardings=split,
+                    compiler_options=dict(sharding.LOOP_COMPILER_OPTIONS)).lower(state_shape).compile()
     compile_s = time.perf_counter() - start
     start = time.perf_counter()
     state = jax.block_until_ready(init_c(keys))

@@ -254,6 +254,19 @@ def test_sharded_vmap_on_one_device_equals_jit_and_vmap_combined():
     sharding.barrier("one process: returns at once")
 
 
+def test_sharded_vmap_passes_compiler_options_to_xla():
+    """The training program's XLA options name a real option and value (XLA checks both at
+    every compile, on the CPU too), and sharded_vmap hands its options to the compile: a
+    misspelt one fails there."""
+    mesh = sharding.make_mesh(1)
+    x = jnp.arange(4.0).reshape(2, 2)
+    f = sharding.sharded_vmap(lambda v: 2.0 * v, mesh, compiler_options=sharding.LOOP_COMPILER_OPTIONS)
+    np.testing.assert_array_equal(f(x), 2.0 * x)
+    bad = {"xla_gpu_command_buffer_scheduling_mode": "CONCURENT"}
+    with pytest.raises(Exception, match="CONCURENT"):
+        sharding.sharded_vmap(lambda v: 3.0 * v, mesh, compiler_options=bad)(x)
+
+
 def test_initialize_distributed_from_env(monkeypatch):
     calls = []
     monkeypatch.setattr(jax.distributed, "initialize", lambda **kw: calls.append(kw))
