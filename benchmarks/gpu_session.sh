@@ -18,10 +18,10 @@ case "${1:-train}" in
     run timeout 70 python3 benchmarks/vonmises_throughput.py
     run timeout 140 python3 benchmarks/env_throughput.py --max-batch 131072 --max-mjx-batch 16384 --max-c-batch 16 --steps 20
     ;;
-  bench)  # ~8 min cold: step breakdown, the SB3 comparison's arbjax rows, the evaluation program
-    run timeout 160 python3 benchmarks/step_breakdown.py --programs 1 12 --episodes 5 --save-hlo "$OUT/hlo"
+  bench)  # ~6 min cold: the SB3 comparison's arbjax rows, then the step under both scheduling modes
     run timeout 240 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
-    run timeout 150 python3 benchmarks/eval_throughput.py --seeds 12 --episodes 100 10
+    run timeout 200 python3 benchmarks/step_breakdown.py --programs 12 1 --parts full --modes LHS CONCURRENT --episodes 5 --save-hlo "$OUT/hlo"
+    (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
     ;;
   flags)  # ~3 min: the step under XLA's command-buffer scheduling modes (LHS, the default, serialises)
     XLA_FLAGS=--help python3 -c 'import jax; jax.numpy.zeros(1).block_until_ready()' 2>&1 \
@@ -46,8 +46,8 @@ case "${1:-train}" in
     awk 'NR>1{print $1-t, $3} {t=$1}' "$OUT/dump_times.txt" | sort -rn | head -25
     wc -l "$OUT/dump_times.txt"; tar czf "$OUT/dump_last.tgz" -C /tmp/dump $(ls -t /tmp/dump | head -3)
     ;;
-  pipeline)  # its own call: cold then warm; the cold evaluation compile was > 3 min on an H100
-    run timeout 560 python3 benchmarks/pipeline.py
+  pipeline)  # its own call: cold then warm (the evaluation's compile at 24 rollouts: 32 s)
+    run timeout 545 python3 benchmarks/pipeline.py
     ;;
 esac
 cp benchmarks/RESULTS.md "$OUT/RESULTS.md"
