@@ -711,7 +711,13 @@ def make_train_fns(
             key, key_noise, key_update = jax.random.split(train_state.key, 3)
             train_state = train_state.replace(key=key)
 
-            mu = networks.actor.apply(train_state.actor_params, env_state.obs)
+            # Acting reads the actor's parameters through an optimisation barrier: otherwise XLA
+            # may fuse the actor's last layer with the update's Adam step of the same leaves
+            # (a multi-output fusion over their shared operand), which makes the action, and
+            # the whole env step after it, wait for the update's gradients. With the barrier
+            # acting and updating stay independent and a GPU overlaps them.
+            acting_params, acting_obs = jax.lax.optimization_barrier((train_state.actor_params, env_state.obs))
+            mu = networks.actor.apply(acting_params, acting_obs)
             noise = config.exploration_noise * jax.random.normal(key_noise, mu.shape, mu.dtype)
             action = jnp.clip(mu + noise, -1.0, 1.0)
             next_state = env.step(env_state, action)

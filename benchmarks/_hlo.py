@@ -106,6 +106,67 @@ def entry_kernels(text: str) -> int:
     return kernels(computations, entry)
 
 
+_OPERAND = re.compile(r"%([^\s,(){}=]+)")
+
+
+def _largest_loop_body(computations: dict, trip_count: int) -> list[str]:
+    best, best_count = [], -1
+    for instructions in computations.values():
+        for _, opcode, rest in instructions:
+            trip = _TRIP.search(rest) if opcode == "while" else None
+            if trip and int(trip.group(1)) == trip_count:
+                count = sum(kernels(computations, c, {}) for c in _called(rest, "body"))
+                if count > best_count:
+                    best, best_count = _called(rest, "body"), count
+    return best
+
+
+def critical_path(text: str, trip_count: int) -> tuple[int, list[tuple[str, str]]]:
+    """The longest chain of dependent kernels in one iteration of the largest loop with known
+    trip count `trip_count`: (its length, [(instruction name, op_name)] along it).
+
+    Where a GPU runs the loop body as a CUDA graph whose edges are the kernels' data
+    dependencies (`xla_gpu_command_buffer_scheduling_mode=CONCURRENT`), independent kernels
+    overlap and a step costs about this many kernel latencies, not the kernel count. Edges are
+    operand references inside the body; a nested loop or branch counts as a chain of its own
+    kernel count (`kernels`), bookkeeping instructions as zero."""
+    computations = parse_computations(text)
+    body = _largest_loop_body(computations, trip_count)
+    if not body:
+        return 0, []
+    instructions = computations[body[0]]
+    defined = {inst for inst, _, _ in instructions}
+    depth: dict[str, int] = {}
+    previous: dict[str, str | None] = {}
+    source: dict[str, str] = {}
+    for inst, opcode, rest in instructions:  # HLO text lists operands before their users
+        if opcode in ("while", "conditional", "call"):
+            weight = int(opcode == "conditional")
+            for attribute in ("body", "condition", "branch_computations", "true_computation",
+                              "false_computation", "to_apply"):
+                sub = [kernels(computations, c, {}) for c in _called(rest, attribute)]
+                weight += (max(sub) if attribute == "branch_computations" else sum(sub)) if sub else 0
+        else:
+            weight = 0 if opcode in _FREE else 1
+        # Operands and control predecessors: every name of this computation on the line
+        # (attributes name computations, which are not instructions here).
+        operands = [name for name in _OPERAND.findall(rest) if name in defined and name != inst]
+        best = max(operands, key=lambda name: depth.get(name, 0), default=None)
+        depth[inst] = weight + (depth[best] if best in depth else 0)
+        previous[inst] = best
+        found = re.search(r'op_name="([^"]*)"', rest)
+        if weight:
+            source[inst] = found.group(1) if found else opcode
+    end = max(depth, key=depth.get)
+    chain = []
+    node: str | None = end
+    while node is not None:
+        if node in source:
+            chain.append((node, source[node]))
+        node = previous.get(node)
+    return depth[end], chain[::-1]
+
+
 def loop_listing(text: str, trip_count: int) -> list[tuple[str, str, str]]:
     """(opcode and fusion kind, instruction name, op_name) of every kernel of one iteration of
     the largest loop with known trip count `trip_count` (its body), in schedule order, nested
@@ -141,7 +202,8 @@ def loop_listing(text: str, trip_count: int) -> list[tuple[str, str, str]]:
 
 
 def main(argv=None) -> None:
-    """`python benchmarks/_hlo.py FILE[.gz] --trip N`: the kernels of one loop iteration."""
+    """`python benchmarks/_hlo.py FILE[.gz] --trip N [--critical-path]`: the kernels of one loop
+    iteration, or the longest chain of dependent ones."""
     import argparse
     import collections
     import gzip
@@ -149,10 +211,20 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=main.__doc__)
     parser.add_argument("file")
     parser.add_argument("--trip", type=int, required=True, help="the loop's trip count (e.g. the episode length)")
+    parser.add_argument("--critical-path", action="store_true",
+                        help="list the longest chain of dependent kernels instead of every kernel")
     args = parser.parse_args(argv)
     opener = gzip.open if args.file.endswith(".gz") else open
     with opener(args.file, "rt", encoding="utf-8") as f:
-        listing = loop_listing(f.read(), args.trip)
+        text = f.read()
+    if args.critical_path:
+        length, chain = critical_path(text, args.trip)
+        for inst, source in chain:
+            print(f"{inst[:36]:36s} {source[:140]}")
+        print(f"\n{length} kernels on the longest dependent chain of one iteration "
+              f"(of {loop_kernels(text, args.trip)} kernels)")
+        return
+    listing = loop_listing(text, args.trip)
     groups = collections.Counter()
     for kind, inst, source in listing:
         print(f"{kind:22s} {inst[:36]:36s} {source[:140]}")
