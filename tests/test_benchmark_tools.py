@@ -94,3 +94,62 @@ def test_a_compiled_scan_has_a_loop_of_its_length():
 def test_bad_text_is_refused():
     with pytest.raises(ValueError, match="no HLO computations"):
         _hlo.parse_computations("not an HLO module")
+
+
+# Two independent chains in one loop body (a1 -> a2 -> a3 and b1 -> b2), joined by j.
+PARALLEL = """HloModule jit_g, is_scheduled=true
+
+%fused_b (p: f32[4], q: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  %q = f32[4]{0} parameter(1)
+  ROOT %s = f32[4]{0} add(%p, %q)
+}
+
+%body (c: (s32[], f32[4], f32[4])) -> (s32[], f32[4], f32[4]) {
+  %c = (s32[], f32[4]{0}, f32[4]{0}) parameter(0)
+  %i = s32[] get-tuple-element(%c), index=0
+  %u = f32[4]{0} get-tuple-element(%c), index=1
+  %v = f32[4]{0} get-tuple-element(%c), index=2
+  %a1 = f32[4]{0} fusion(%u, %u), kind=kLoop, calls=%fused_b, metadata={op_name="update/a1"}
+  %a2 = f32[4]{0} fusion(%a1, %a1), kind=kLoop, calls=%fused_b, metadata={op_name="update/a2"}
+  %a3 = f32[4]{0} fusion(%a2, %a2), kind=kLoop, calls=%fused_b, metadata={op_name="update/a3"}
+  %b1 = f32[4]{0} fusion(%v, %v), kind=kLoop, calls=%fused_b, metadata={op_name="acting/b1"}
+  %b2 = f32[4]{0} fusion(%b1, %b1), kind=kLoop, calls=%fused_b, metadata={op_name="acting/b2"}
+  %j = f32[4]{0} fusion(%a3, %b2), kind=kLoop, calls=%fused_b, metadata={op_name="join"}
+  ROOT %r = (s32[], f32[4]{0}, f32[4]{0}) tuple(%i, %j, %b2)
+}
+
+%condition (d: (s32[], f32[4], f32[4])) -> pred[] {
+  %d = (s32[], f32[4]{0}, f32[4]{0}) parameter(0)
+  %k = s32[] get-tuple-element(%d), index=0
+  %lim = s32[] constant(80)
+  ROOT %lt = pred[] compare(%k, %lim), direction=LT
+}
+
+ENTRY %main (x: f32[4]) -> f32[4] {
+  %x = f32[4]{0} parameter(0)
+  %zero = s32[] constant(0)
+  %init = (s32[], f32[4]{0}, f32[4]{0}) tuple(%zero, %x, %x)
+  %w = (s32[], f32[4]{0}, f32[4]{0}) while(%init), condition=%condition, body=%body, backend_config={"known_trip_count":{"n":"80"}}
+  ROOT %out = f32[4]{0} get-tuple-element(%w), index=1
+}
+"""
+
+
+def test_critical_path_of_fixed_modules():
+    # Independent chains overlap: the longest is a1, a2, a3, j (4 of the body's 6 kernels).
+    assert _hlo.loop_kernels(PARALLEL, 80) == 7  # 6 fusions + the condition's compare
+    length, chain = _hlo.critical_path(PARALLEL, 80)
+    assert length == 4
+    assert [name for name, _ in chain] == ["a1", "a2", "a3", "j"]
+    assert chain[0][1] == "update/a1"
+    # A control predecessor is an edge too: b1 after a3 puts every kernel on one chain.
+    ordered = PARALLEL.replace('calls=%fused_b, metadata={op_name="acting/b1"}',
+                               'calls=%fused_b, control-predecessors={%a3}, metadata={op_name="acting/b1"}')
+    length, chain = _hlo.critical_path(ordered, 80)
+    assert length == 6 and [name for name, _ in chain] == ["a1", "a2", "a3", "b1", "b2", "j"]
+    # A serial body: fusion, cuBLAS call, copy, the conditional (1 + its larger branch, 2), fusion.
+    length, chain = _hlo.critical_path(MODULE, 80)
+    assert length == 7
+    assert [name for name, _ in chain] == ["a", "m", "cp", "cond", "z"]
+    assert _hlo.critical_path(MODULE, 79) == (0, [])
