@@ -278,7 +278,17 @@ def replay_buffer_sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) 
     Returns:
         A :class:`Transition` with leading dimension ``batch_size``.
     """
-    index = jax.random.randint(key, (batch_size,), 0, buffer.size)
+    return replay_buffer_gather(buffer, replay_buffer_indices(buffer, key, (batch_size,)))
+
+
+def replay_buffer_indices(buffer: ReplayBuffer, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """Slot indices of filled slots, uniform with replacement, of any (static) ``shape``: the
+    draws of many minibatches at once (e.g. an episode's, from a buffer it does not change)."""
+    return jax.random.randint(key, shape, 0, buffer.size)
+
+
+def replay_buffer_gather(buffer: ReplayBuffer, index: jax.Array) -> Transition:
+    """The transitions at slot ``index`` (any shape), leading dimensions ``index.shape``."""
     return jax.tree.map(lambda x: x[index], buffer.data)
 
 
@@ -688,27 +698,20 @@ def make_train_fns(
         )
 
     def learn(
-        train_state: TrainState, key: jax.Array, actor_gate: jax.Array
+        train_state: TrainState, index: jax.Array, actor_gate: jax.Array
     ) -> tuple[TrainState, dict[str, jax.Array]]:
-        # The key is carried rather than scanned over as split keys: under `vmap`
-        # those would need a transpose, which jax's key-reuse checker (0.10) does
-        # not know and reports as reuse.
-        def one_update(carry: tuple, _: None) -> tuple[tuple, dict]:
-            ts, key = carry
-            key, key_batch = jax.random.split(key)
-            batch = replay_buffer_sample(ts.buffer, key_batch, config.batch_size)
-            ts, metrics = update(ts, batch, actor_gate)
-            return (ts, key), metrics
+        # index: (updates_per_step, batch_size) buffer slots, drawn before the episode.
+        def one_update(ts: TrainState, rows: jax.Array) -> tuple[TrainState, dict]:
+            return update(ts, replay_buffer_gather(ts.buffer, rows), actor_gate)
 
-        (train_state, _), metrics = jax.lax.scan(
-            one_update, (train_state, key), None, length=config.updates_per_step
-        )
+        train_state, metrics = jax.lax.scan(one_update, train_state, index)
         return train_state, jax.tree.map(jnp.mean, metrics)
 
     def make_env_step(episode: jax.Array | None):
-        def env_step(carry: tuple, t: jax.Array) -> tuple[tuple, tuple]:
+        def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
             train_state, env_state, alive = carry
-            key, key_noise, key_update = jax.random.split(train_state.key, 3)
+            t, batch_index = xs
+            key, key_noise = jax.random.split(train_state.key)
             train_state = train_state.replace(key=key)
 
             # Acting reads the actor's parameters through an optimisation barrier: otherwise XLA
@@ -755,7 +758,7 @@ def make_train_fns(
             gate = learning & (transition.valid > 0)
 
             def with_update(ts: TrainState) -> tuple[tuple, dict[str, jax.Array]]:
-                updated, update_metrics = learn(ts, key_update, actor_gate)
+                updated, update_metrics = learn(ts, batch_index, actor_gate)
                 learner = jax.tree.map(lambda new, old: jnp.where(gate, new, old), updated.learner(), ts.learner())
                 return learner, update_metrics
 
@@ -780,13 +783,18 @@ def make_train_fns(
         train_state: TrainState, episode_index: jax.Array | None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
         env_step = make_env_step(episode_index)
-        key, key_reset = jax.random.split(train_state.key)
+        key, key_reset, key_batches = jax.random.split(train_state.key, 3)
         env_state = env.reset(key_reset)
         alive = 1.0 - _as_float(env_state.done)
+        # The replay buffer does not change during the episode (R_E joins R after it), so the
+        # minibatches of all its updates are drawn here at once, and no step's update waits
+        # on drawing its own (a chain of small kernels on a GPU's critical path).
+        batch_index = replay_buffer_indices(
+            train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
         (train_state, env_state, _), (episode, env_metrics, gate, update_metrics) = jax.lax.scan(
             env_step,
             (train_state.replace(key=key), env_state, alive),
-            jnp.arange(horizon),
+            (jnp.arange(horizon), batch_index),
             unroll=config.unroll,
         )
 

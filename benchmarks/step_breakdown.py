@@ -16,7 +16,8 @@ mode is compiled and timed in the same run. The CPU ignores it.
 Parts, each one compiled `lax.scan` over `episodes x episode_length` steps:
 - `full`: `Trainer.run_episodes` (acting + update per step, relabelling per episode);
 - `acting`: actor + noise + `ArbitrationEnv.step` (no update);
-- `update`: buffer sample + `ddpg.make_update`'s update (no env), on the filled buffer.
+- `update`: `ddpg.make_update`'s update (no env) on minibatches of the filled buffer drawn
+  before the loop, as the training program draws an episode's.
 """
 
 from __future__ import annotations
@@ -66,14 +67,15 @@ def build(episodes: int, unroll: int):
 
     def update_only(state, variant):
         del variant
+        # As the training program does: every step's minibatch drawn before the loop.
+        key, key_batches = jax.random.split(state.key)
+        index = ddpg.replay_buffer_indices(state.buffer, key_batches, (steps, cfg.batch_size))
 
-        def body(carry, _):
-            ts, key = carry
-            key, key_batch = jax.random.split(key)
-            ts, metrics = update(ts, ddpg.replay_buffer_sample(ts.buffer, key_batch, cfg.batch_size))
-            return (ts, key), metrics["critic_loss"]
+        def body(ts, rows):
+            ts, metrics = update(ts, ddpg.replay_buffer_gather(ts.buffer, rows))
+            return ts, metrics["critic_loss"]
 
-        (state, key), loss = jax.lax.scan(body, (state, state.key), None, length=steps, unroll=unroll)
+        state, loss = jax.lax.scan(body, state, index, unroll=unroll)
         return state.replace(key=key), jnp.sum(jnp.isfinite(loss))
 
     return trainer, {"full": full, "acting": acting, "update": update_only}, horizon, steps

@@ -230,6 +230,25 @@ def test_replay_buffer_samples_only_filled_slots():
     np.testing.assert_array_equal(batch.next_obs[:, 0], batch.reward + 0.5)
 
 
+def test_an_episodes_minibatches_are_drawn_at_once_from_filled_slots():
+    """The training program draws every minibatch of an episode before it (the buffer does not
+    change during it): indices of any shape, each a filled slot, each slot drawn about equally
+    often; gathering them gives whole rows, as `replay_buffer_sample` does."""
+    example = jax.tree.map(lambda x: x[0], scalar_transitions([0.0], [1.0]))
+    buffer = ddpg.replay_buffer_init(example, capacity=8)
+    buffer = ddpg.replay_buffer_add(buffer, scalar_transitions([1, 2, 3, 4], [1, 1, 1, 1]))
+    index = jax.jit(ddpg.replay_buffer_indices, static_argnums=2)(buffer, jax.random.key(1), (80, 2, 64))
+    chex.assert_shape(index, (80, 2, 64))
+    counts = np.bincount(np.asarray(index).ravel(), minlength=8)
+    assert counts[4:].sum() == 0
+    # 10,240 draws over 4 slots: each near 2,560 (binomial sd ~44).
+    np.testing.assert_allclose(counts[:4], 2560, atol=250)
+    batch = ddpg.replay_buffer_gather(buffer, index[3])
+    chex.assert_shape(batch.obs, (2, 64, 1))
+    np.testing.assert_array_equal(batch.action[..., 0], batch.reward)
+    np.testing.assert_array_equal(batch.reward, np.asarray(index[3]) + 1.0)
+
+
 def test_bandit_learns_optimal_action_and_value():
     env = Bandit(optimum=(0.4, -0.2))
     config = ddpg.default_config().replace(
