@@ -21,6 +21,9 @@ case "${1:-train}" in
   bench)  # ~6 min cold: the SB3 comparison's arbjax rows, then the step under both scheduling modes
     run timeout 240 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
     run timeout 200 python3 benchmarks/step_breakdown.py --programs 12 1 --parts full --modes LHS CONCURRENT --episodes 5 --save-hlo "$OUT/hlo"
+    for f in "$OUT"/hlo/full_*_CONCURRENT.hlo.txt; do
+      echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
+    done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
     ;;
   flags)  # ~3 min: the step under XLA's command-buffer scheduling modes (LHS, the default, serialises)
