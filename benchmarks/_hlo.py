@@ -173,14 +173,7 @@ def loop_listing(text: str, trip_count: int) -> list[tuple[str, str, str]]:
     loops listed once and every branch of a conditional listed, so each kernel can be traced
     back to the code that made it."""
     computations = parse_computations(text)
-    best, best_count = None, -1
-    for instructions in computations.values():
-        for _, opcode, rest in instructions:
-            trip = _TRIP.search(rest) if opcode == "while" else None
-            if trip and int(trip.group(1)) == trip_count:
-                count = sum(kernels(computations, c, {}) for c in _called(rest, "body"))
-                if count > best_count:
-                    best, best_count = _called(rest, "body"), count
+    best = _largest_loop_body(computations, trip_count)
     out: list[tuple[str, str, str]] = []
 
     def walk(name: str) -> None:
@@ -196,7 +189,7 @@ def loop_listing(text: str, trip_count: int) -> list[tuple[str, str, str]]:
             source = re.search(r'op_name="([^"]*)"', rest)
             out.append((opcode + (":" + kind.group(1) if kind else ""), inst, source.group(1) if source else ""))
 
-    for body in best or []:
+    for body in best:
         walk(body)
     return out
 
