@@ -717,8 +717,8 @@ def make_train_fns(
             # Acting reads the actor's parameters through an optimisation barrier: otherwise XLA
             # may fuse the actor's last layer with the update's Adam step of the same leaves
             # (a multi-output fusion over their shared operand), which makes the action, and
-            # the whole env step after it, wait for the update's gradients. With the barrier
-            # acting and updating stay independent and a GPU overlaps them.
+            # the whole env step after it, wait for the update's gradients (seen in an H100
+            # program's HLO). With the barrier the two stay independent, for a GPU to overlap.
             acting_params, acting_obs = jax.lax.optimization_barrier((train_state.actor_params, env_state.obs))
             mu = networks.actor.apply(acting_params, acting_obs)
             noise = config.exploration_noise * jax.random.normal(key_noise, mu.shape, mu.dtype)
