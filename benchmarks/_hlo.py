@@ -63,24 +63,25 @@ def kernels(computations: dict, name: str, _memo: dict | None = None) -> int:
     memo = {} if _memo is None else _memo
     if name in memo:
         return memo[name]
-    total = 0
-    for _, opcode, rest in computations[name]:
-        if opcode == "while":
-            trip = _TRIP.search(rest)
-            n = int(trip.group(1)) if trip else 1
-            body = _called(rest, "body")
-            cond = _called(rest, "condition")
-            total += n * sum(kernels(computations, c, memo) for c in body + cond)
-        elif opcode == "conditional":
-            branches = _called(rest, "branch_computations") or (
-                _called(rest, "true_computation") + _called(rest, "false_computation"))
-            total += 1 + max((kernels(computations, c, memo) for c in branches), default=0)
-        elif opcode == "call":
-            total += sum(kernels(computations, c, memo) for c in _called(rest, "to_apply"))
-        elif opcode not in _FREE:
-            total += 1
-    memo[name] = total
-    return total
+    memo[name] = sum(_instruction_kernels(computations, opcode, rest, memo)
+                     for _, opcode, rest in computations[name])
+    return memo[name]
+
+
+def _instruction_kernels(computations: dict, opcode: str, rest: str, memo: dict) -> int:
+    """Kernels one instruction launches (see `kernels`): 0 for bookkeeping, 1 for a kernel, the
+    called computations' counts for a while (times its trip count), conditional or call."""
+    if opcode == "while":
+        trip = _TRIP.search(rest)
+        n = int(trip.group(1)) if trip else 1
+        return n * sum(kernels(computations, c, memo) for c in _called(rest, "body") + _called(rest, "condition"))
+    if opcode == "conditional":
+        branches = _called(rest, "branch_computations") or (
+            _called(rest, "true_computation") + _called(rest, "false_computation"))
+        return 1 + max((kernels(computations, c, memo) for c in branches), default=0)
+    if opcode == "call":
+        return sum(kernels(computations, c, memo) for c in _called(rest, "to_apply"))
+    return 0 if opcode in _FREE else 1
 
 
 def loop_kernels(text: str, trip_count: int) -> int:
@@ -128,8 +129,8 @@ def critical_path(text: str, trip_count: int) -> tuple[int, list[tuple[str, str]
     Where a GPU runs the loop body as a CUDA graph whose edges are the kernels' data
     dependencies (`xla_gpu_command_buffer_scheduling_mode=CONCURRENT`), independent kernels
     overlap and a step costs about this many kernel latencies, not the kernel count. Edges are
-    operand references inside the body; a nested loop or branch counts as a chain of its own
-    kernel count (`kernels`), bookkeeping instructions as zero."""
+    operand references inside the body; a nested loop, branch or call counts as a chain of its
+    own kernel count (`kernels`), bookkeeping instructions as zero."""
     computations = parse_computations(text)
     body = _largest_loop_body(computations, trip_count)
     if not body:
@@ -139,15 +140,9 @@ def critical_path(text: str, trip_count: int) -> tuple[int, list[tuple[str, str]
     depth: dict[str, int] = {}
     previous: dict[str, str | None] = {}
     source: dict[str, str] = {}
+    memo: dict = {}
     for inst, opcode, rest in instructions:  # HLO text lists operands before their users
-        if opcode in ("while", "conditional", "call"):
-            weight = int(opcode == "conditional")
-            for attribute in ("body", "condition", "branch_computations", "true_computation",
-                              "false_computation", "to_apply"):
-                sub = [kernels(computations, c, {}) for c in _called(rest, attribute)]
-                weight += (max(sub) if attribute == "branch_computations" else sum(sub)) if sub else 0
-        else:
-            weight = 0 if opcode in _FREE else 1
+        weight = _instruction_kernels(computations, opcode, rest, memo)
         # Operands and control predecessors: every name of this computation on the line
         # (attributes name computations, which are not instructions here).
         operands = [name for name in _OPERAND.findall(rest) if name in defined and name != inst]
