@@ -26,28 +26,13 @@ case "${1:-train}" in
     done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
     ;;
-  flags)  # ~3 min: the step under XLA's command-buffer scheduling modes (LHS, the default, serialises)
-    XLA_FLAGS=--help python3 -c 'import jax; jax.numpy.zeros(1).block_until_ready()' 2>&1 \
-      | grep -E "command_buffer|graph_|concurren|stream" | cut -c1-200 > "$OUT/xla_gpu_flags.txt"
-    run timeout 200 python3 benchmarks/step_breakdown.py --programs 1 12 --parts full acting --episodes 5 --label "default (LHS)"
-    run env XLA_FLAGS=--xla_gpu_command_buffer_scheduling_mode=CONCURRENT timeout 150 python3 benchmarks/step_breakdown.py --programs 1 12 --parts full --episodes 5 --label "CONCURRENT"
-    ;;
-  evaldiag)  # why the evaluation's GPU compile is slow: HLO after every pass (file times = pass times)
+  evaldiag)  # where the evaluation's GPU compile goes: HLO after every pass (file times = pass times)
     mkdir -p /tmp/dump
-    ( XLA_FLAGS="--xla_dump_to=/tmp/dump --xla_dump_hlo_pass_re=.* --xla_dump_hlo_module_re=.*rollout.*" \
-        timeout 240 python3 benchmarks/eval_throughput.py --seeds 1 --episodes 1 --no-append ) &
-    pid=$!
-    for t in 60 120 180; do
-      sleep 60; kill -0 $pid 2>/dev/null || break
-      py=$(pgrep -f eval_throughput.py | tail -1)
-      timeout 60 cuda-gdb -p "$py" -batch -ex "thread apply all bt 25" > "$OUT/stack_$t.txt" 2>&1
-      ls -l --time-style=+%s /tmp/dump | tail -5
-    done
-    wait $pid; echo "== exit $?"
+    run env XLA_FLAGS="--xla_dump_to=/tmp/dump --xla_dump_hlo_pass_re=.* --xla_dump_hlo_module_re=.*rollout.*" \
+      timeout 240 python3 benchmarks/eval_throughput.py --seeds 1 --episodes 1 --no-append
     ls -l --time-style=+%s /tmp/dump | awk '{print $6, $5, $7}' | sort -n > "$OUT/dump_times.txt"
     # the passes that took longest: seconds between a dump and the one before it
     awk 'NR>1{print $1-t, $3} {t=$1}' "$OUT/dump_times.txt" | sort -rn | head -25
-    wc -l "$OUT/dump_times.txt"; tar czf "$OUT/dump_last.tgz" -C /tmp/dump $(ls -t /tmp/dump | head -3)
     ;;
   pipeline)  # its own call: cold then warm (the evaluation's compile at 24 rollouts: 32 s)
     run timeout 545 python3 benchmarks/pipeline.py
