@@ -123,9 +123,10 @@ def test_user_query_joins_the_goals_sub_policy_pass(arb_env):
     base = jax.jit(arb_env.env.reset)(jax.random.PRNGKey(5))
     keys = jax.random.split(jax.random.PRNGKey(6), 3)
     action = jnp.array([0.3, 0.2])
+    reset_from, step = jax.jit(arb_env.reset_from), jax.jit(arb_env.step)  # the user index is traced
     for index, name in enumerate(arb_env.user_names):
-        prev = jax.jit(arb_env.reset_from)(base, index, *keys)
-        nxt = jax.jit(arb_env.step)(prev, action)
+        prev = reset_from(base, index, *keys)
+        nxt = step(prev, action)
         key_act, _ = jax.random.split(prev.key)  # as ArbitrationEnv.step splits its key
         alone = users.make_user(arbitration.user_config(name, arb_env.max_speed), arb_env.subpolicy)
         expected, _ = jax.jit(alone.act)(key_act, nxt.base.obs, nxt.base.info["true_goal"], prev.user_state)
