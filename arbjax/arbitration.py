@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from arbjax import ddpg, intent, users, vonmises
+from arbjax import ddpg, fused_update, intent, users, vonmises
 from arbjax import env as env_lib
 from arbjax.subpolicy import SubPolicy
 
@@ -308,6 +308,10 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int) -> ddpg.DDPGNetworks:
         critic_optimizer=frozen_head(config.critic_lr),
         features=features,
         frozen=lambda params: jax.tree.map(lambda label: label == "frozen", _head_labels(params)),
+        # The layers after the heads, for the one-kernel update on a GPU (arbjax.fused_update).
+        fused=fused_update.FusedMLP(actor_layers=("Dense_0", "Dense_1", "Dense_2", "Dense_3"),
+                                    critic_layers=("Dense_0", "Dense_1", "Dense_2"),
+                                    actor_lr=config.actor_lr, critic_lr=config.critic_lr),
     )
 
 

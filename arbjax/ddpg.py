@@ -43,6 +43,8 @@ import numpy as np
 import optax
 from flax import struct
 
+from arbjax import fused_update as fused_lib
+
 Params = Any
 PyTree = Any
 
@@ -86,6 +88,11 @@ class DDPGConfig:
         actor_hidden: Hidden layer widths of the default actor MLP.
         critic_hidden: Hidden layer widths of the default critic MLP.
         unroll: ``unroll`` of the inner (per-step) ``lax.scan``.
+        fused_update: ``"auto"``: on a CUDA GPU, where the networks name their layers for it
+            (:attr:`DDPGNetworks.fused`) and ``batch_size`` is a power of two >= 16, each
+            update runs as one kernel (:mod:`arbjax.fused_update`), elsewhere as XLA's ops;
+            ``"off"``: always XLA's ops; ``"interpret"``: the fused kernel in Pallas'
+            interpreter on any platform (slow; for tests).
         actor_lr: Adam learning rate of the default actor optimiser.
         critic_lr: Adam learning rate of the default critic optimiser.
         gamma: Discount factor in ``[0, 1]``.
@@ -103,6 +110,7 @@ class DDPGConfig:
     actor_hidden: tuple[int, ...] = _static((256, 256))
     critic_hidden: tuple[int, ...] = _static((256, 256))
     unroll: int = _static(1)
+    fused_update: str = _static("auto")
     actor_lr: float = 1e-4
     critic_lr: float = 1e-3
     gamma: float = 0.99
@@ -134,6 +142,11 @@ class DDPGConfig:
             value = getattr(self, name)
             if not _is_int(value) or value < 1:
                 _fail(name, value, "must be an integer >= 1")
+        if self.fused_update not in ("auto", "off", "interpret"):
+            _fail("fused_update", self.fused_update, "must be 'auto', 'off' or 'interpret'")
+        if self.fused_update == "interpret" and not fused_lib.supports_batch(self.batch_size):
+            _fail("fused_update", self.fused_update,
+                  f"needs batch_size a power of two >= 16, got batch_size={self.batch_size}")
         if not _is_int(self.actor_delay_episodes) or self.actor_delay_episodes < 0:
             _fail("actor_delay_episodes", self.actor_delay_episodes, "must be an integer >= 0")
         if self.warmup_episodes > self.num_episodes:
@@ -396,6 +409,10 @@ class DDPGNetworks:
             their targets, through untouched instead of computing ``p + 0``, a Polyak average
             of two equal values and a gate for each: the same values, a few kernels fewer per
             leaf on a GPU (benchmarks/step_breakdown.py). Used for both networks.
+        fused: Optional :class:`arbjax.fused_update.FusedMLP`: the actor's and the critic's
+            trainable layers, for the one-kernel update on a GPU (``DDPGConfig.fused_update``).
+            It restates what the other fields build (ReLU MLPs, Adam at its learning rates),
+            so :meth:`replace` drops it when any of them changes, unless given anew.
     """
 
     actor: FeedForwardNetwork
@@ -406,9 +423,14 @@ class DDPGNetworks:
     critic_optimizer: optax.GradientTransformation | None = None
     features: FrozenFeatures | None = None
     frozen: Callable[[Params], PyTree] | None = None
+    fused: fused_lib.FusedMLP | None = None
 
     def replace(self, **changes: Any) -> DDPGNetworks:
-        """Returns a copy with ``changes`` applied."""
+        """Returns a copy with ``changes`` applied (without ``fused`` where the networks or their
+        optimisers change and no new ``fused`` is given)."""
+        if "fused" not in changes and set(changes) & {"actor", "critic", "actor_optimizer", "critic_optimizer",
+                                                      "features", "frozen"}:
+            changes["fused"] = None
         return dataclasses.replace(self, **changes)
 
 
@@ -454,6 +476,10 @@ def make_networks(config: DDPGConfig, observation_size: int, action_size: int) -
         critic=FeedForwardNetwork(
             init=lambda key: critic.init(key, jnp.concatenate([obs, act])),
             apply=lambda params, o, a: critic.apply(params, jnp.concatenate([o, a], -1))[..., 0],
+        ),
+        fused=fused_lib.FusedMLP(
+            actor_layers=tuple(f"Dense_{i}" for i in range(len(config.actor_hidden) + 1)),
+            critic_layers=tuple(f"Dense_{i}" for i in range(len(config.critic_hidden) + 1)),
         ),
     )
 
@@ -628,6 +654,20 @@ def _as_float(x: jax.typing.ArrayLike) -> jax.Array:
     return jnp.asarray(x, jnp.float32)
 
 
+def _with_learner(train_state: TrainState, learner: tuple) -> TrainState:
+    return train_state.replace(**dict(zip(_LEARNER_FIELDS, learner, strict=True)))
+
+
+class _LearnerOps(NamedTuple):
+    """How an episode's step loop holds and updates the learner fields (`TrainState.learner()`):
+    as they are with XLA's update, or packed for the fused kernel (`arbjax.fused_update`)."""
+
+    pack: Callable[[TrainState], Any]  # the loop's learner state, from the episode's first TrainState
+    unpack: Callable[[TrainState, Any], TrainState]  # the TrainState holding a learner state
+    acting_params: Callable[[TrainState, Any], Params]  # the actor parameters acting reads
+    learn: Callable[[TrainState, Any, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]
+
+
 def make_train_fns(
     config: DDPGConfig,
     env: Environment,
@@ -697,19 +737,57 @@ def make_train_fns(
             num_updates=jnp.int32(0),
         )
 
-    def learn(
-        train_state: TrainState, index: jax.Array, actor_gate: jax.Array
-    ) -> tuple[TrainState, dict[str, jax.Array]]:
+    def xla_learn(train_state: TrainState, learner: tuple, index: jax.Array,
+                  actor_gate: jax.Array) -> tuple[tuple, dict[str, jax.Array]]:
         # index: (updates_per_step, batch_size) buffer slots, drawn before the episode.
         def one_update(ts: TrainState, rows: jax.Array) -> tuple[TrainState, dict]:
             return update(ts, replay_buffer_gather(ts.buffer, rows), actor_gate)
 
-        train_state, metrics = jax.lax.scan(one_update, train_state, index)
-        return train_state, jax.tree.map(jnp.mean, metrics)
+        updated, metrics = jax.lax.scan(one_update, _with_learner(train_state, learner), index)
+        return updated.learner(), jax.tree.map(jnp.mean, metrics)
 
-    def make_env_step(episode: jax.Array | None):
+    xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner,
+                          acting_params=lambda ts, learner: learner[0], learn=xla_learn)
+
+    def fused_ops(interpret: bool) -> _LearnerOps:
+        spec = networks.fused
+        action_size = env.action_size
+        lr = (config.actor_lr if spec.actor_lr is None else spec.actor_lr,
+              config.critic_lr if spec.critic_lr is None else spec.critic_lr)
+
+        def inputs(batch: Transition) -> tuple[jax.Array, ...]:
+            if networks.features is None:
+                x = (batch.obs, batch.next_obs, batch.obs, batch.next_obs)
+            else:
+                x = (batch.features[0], batch.next_features[0], batch.features[1], batch.next_features[1])
+            for name, value in (("actor features", x[0]), ("critic features", x[2])):
+                if getattr(value, "ndim", None) != 2:
+                    raise ValueError(f"fused update: the {name} must be one (batch, n) array, got {jax.tree.map(jnp.shape, value)}")
+            return tuple(fused_lib.pad_inputs(v) for v in (*x, batch.action))
+
+        def learn(train_state: TrainState, packed: fused_lib.PackedLearner, index: jax.Array,
+                  actor_gate: jax.Array) -> tuple[fused_lib.PackedLearner, dict[str, jax.Array]]:
+            def one_update(packed, rows):
+                batch = replay_buffer_gather(train_state.buffer, rows)
+                return fused_lib.update(spec, packed, inputs(batch), batch.reward, batch.terminated,
+                                        (config.gamma, config.tau, lr[1], lr[0]), actor_gate, interpret)
+
+            packed, metrics = jax.lax.scan(one_update, packed, index)
+            return packed, jax.tree.map(jnp.mean, metrics)
+
+        def pack(ts: TrainState) -> fused_lib.PackedLearner:
+            fused_lib.check_networks(spec, networks, ts.actor_params, ts.critic_params, action_size)
+            return fused_lib.pack(spec, ts, action_size)
+
+        return _LearnerOps(
+            pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size),
+            acting_params=lambda ts, packed: fused_lib.actor_params(spec, ts.actor_params, packed), learn=learn)
+
+    def make_env_step(episode: jax.Array | None, ops: _LearnerOps):
         def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
-            train_state, env_state, alive = carry
+            # The learner fields live in `learner` (`ops`' form) during the episode; those of
+            # `train_state` are the episode's first and are not read until `ops.unpack`.
+            train_state, learner, env_state, alive = carry
             t, batch_index = xs
             key, key_noise = jax.random.split(train_state.key)
             train_state = train_state.replace(key=key)
@@ -719,7 +797,8 @@ def make_train_fns(
             # (a multi-output fusion over their shared operand), which makes the action, and
             # the whole env step after it, wait for the update's gradients (seen in an H100
             # program's HLO). With the barrier the two stay independent, for a GPU to overlap.
-            acting_params, acting_obs = jax.lax.optimization_barrier((train_state.actor_params, env_state.obs))
+            acting_params, acting_obs = jax.lax.optimization_barrier(
+                (ops.acting_params(train_state, learner), env_state.obs))
             mu = networks.actor.apply(acting_params, acting_obs)
             noise = config.exploration_noise * jax.random.normal(key_noise, mu.shape, mu.dtype)
             action = jnp.clip(mu + noise, -1.0, 1.0)
@@ -757,32 +836,30 @@ def make_train_fns(
             actor_gate = count >= config.warmup_episodes + config.actor_delay_episodes
             gate = learning & (transition.valid > 0)
 
-            def with_update(ts: TrainState) -> tuple[tuple, dict[str, jax.Array]]:
-                updated, update_metrics = learn(ts, batch_index, actor_gate)
-                learner = jax.tree.map(lambda new, old: jnp.where(gate, new, old), updated.learner(), ts.learner())
-                return learner, update_metrics
+            def with_update(operand: tuple) -> tuple[Any, dict[str, jax.Array]]:
+                ts, old = operand
+                new, update_metrics = ops.learn(ts, old, batch_index, actor_gate)
+                return jax.tree.map(lambda n, o: jnp.where(gate, n, o), new, old), update_metrics
 
-            def without_update(ts: TrainState) -> tuple[tuple, dict[str, jax.Array]]:
+            def without_update(operand: tuple) -> tuple[Any, dict[str, jax.Array]]:
                 zero = jnp.zeros((), jnp.float32)
-                return ts.learner(), {"critic_loss": zero, "actor_loss": zero, "q_mean": zero}
+                return operand[1], {"critic_loss": zero, "actor_loss": zero, "q_mean": zero}
 
             if episode is None:
-                learner, update_metrics = with_update(train_state)
+                learner, update_metrics = with_update((train_state, learner))
             else:
-                learner, update_metrics = jax.lax.cond(learning, with_update, without_update, train_state)
+                learner, update_metrics = jax.lax.cond(learning, with_update, without_update, (train_state, learner))
             train_state = train_state.replace(
-                **dict(zip(_LEARNER_FIELDS, learner, strict=True)),
-                num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step,
-            )
+                num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step)
             step_out = (transition, env_metrics, gate, update_metrics)
-            return (train_state, env_state, alive), step_out
+            return (train_state, learner, env_state, alive), step_out
 
         return env_step
 
-    def episode_fn(
-        train_state: TrainState, episode_index: jax.Array | None
+    def run_episode(
+        train_state: TrainState, episode_index: jax.Array | None, ops: _LearnerOps
     ) -> tuple[TrainState, dict[str, jax.Array]]:
-        env_step = make_env_step(episode_index)
+        env_step = make_env_step(episode_index, ops)
         key, key_reset, key_batches = jax.random.split(train_state.key, 3)
         env_state = env.reset(key_reset)
         alive = 1.0 - _as_float(env_state.done)
@@ -791,12 +868,13 @@ def make_train_fns(
         # on drawing its own (a chain of small kernels on a GPU's critical path).
         batch_index = replay_buffer_indices(
             train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
-        (train_state, env_state, _), (episode, env_metrics, gate, update_metrics) = jax.lax.scan(
+        (train_state, learner, env_state, _), (episode, env_metrics, gate, update_metrics) = jax.lax.scan(
             env_step,
-            (train_state.replace(key=key), env_state, alive),
+            (train_state.replace(key=key), ops.pack(train_state), env_state, alive),
             (jnp.arange(horizon), batch_index),
             unroll=config.unroll,
         )
+        train_state = ops.unpack(train_state, learner)
 
         # Hindsight relabelling (Algorithm 1, after the inner loop): the whole
         # episode buffer R_E at once, then into R. Extras are dropped from R: the
@@ -838,6 +916,21 @@ def make_train_fns(
             env_steps=train_state.env_steps + length,
         )
         return train_state, metrics
+
+    fused = networks.fused if config.fused_update != "off" and fused_lib.supports_batch(config.batch_size) else None
+
+    def episode_fn(
+        train_state: TrainState, episode_index: jax.Array | None
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
+        if fused is None:
+            return run_episode(train_state, episode_index, xla_ops)
+        if config.fused_update == "interpret":
+            return run_episode(train_state, episode_index, fused_ops(interpret=True))
+        # The Pallas (Triton) kernel on CUDA GPUs; XLA's ops on every other platform.
+        return jax.lax.platform_dependent(
+            train_state,
+            default=lambda ts: run_episode(ts, episode_index, xla_ops),
+            cuda=lambda ts: run_episode(ts, episode_index, fused_ops(interpret=False)))
 
     def run_episodes(
         train_state: TrainState, num_episodes: int, start_episode: int | None = None

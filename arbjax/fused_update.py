@@ -1,0 +1,431 @@
+"""One DDPG update as one GPU kernel (Pallas, Triton backend).
+
+On a GPU the sequential training loop is bound by kernel count, not arithmetic: XLA runs one
+update of the paper's small networks as a chain of ~37 dependent kernels (3-4 per dense layer
+and direction, then a fusion per Adam step), ~2 us each, every environment step. This module
+runs the whole update - TD target from the target networks, critic loss and its gradient, the
+critic's Adam step, the actor's loss on the updated critic and its gradient, the actor's Adam
+step, both Polyak averages - in a single ``pallas_call``, one program per seed under ``vmap``.
+
+It applies to actor-critic pairs whose trainable parts are ReLU MLPs in Flax's parameter
+layout (``params["params"][name]["kernel" | "bias"]``), as :class:`FusedMLP` names them:
+
+* actor: ``tanh(MLP(x_a))`` over ``x_a`` = the cached actor features
+  (:class:`arbjax.ddpg.FrozenFeatures`) or the observation;
+* critic: ``MLP(concat(x_c, a))`` with one output, ``x_c`` likewise;
+* Adam (optax's defaults ``b1=0.9, b2=0.999, eps=1e-8``) at the config's learning rates on
+  the named layers; every other leaf frozen (``DDPGNetworks.frozen``).
+
+The step loop carries a :class:`PackedLearner`: every named layer's kernel and bias, online,
+target and both Adam moments, zero-padded to power-of-two widths of at least 16 (what Triton's
+tensors and tensor-core products need), with the critic's first kernel split into its feature
+rows and its action rows (so no concatenation happens in the kernel). Zero padding is exact:
+padded inputs, weights, gradients and moments stay zero. :func:`pack` and :func:`unpack`
+convert at an episode's ends, off the per-step path.
+
+Off a GPU the kernel runs in Pallas' interpreter (``interpret=True``): the same arithmetic, in
+XLA on the CPU, which is how the tests check it against :func:`arbjax.ddpg.make_update`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import lax
+from jax.experimental import pallas as pl
+from optax import tree_utils as otu
+
+# optax.adam's defaults, which the kernel implements (the networks' optimiser must be adam(lr)).
+B1, B2, EPS = 0.9, 0.999, 1e-8
+_SCALARS = 16  # gamma, tau, critic lr, actor lr, 4 bias corrections, actor gate; padded
+
+
+@dataclasses.dataclass(frozen=True)
+class FusedMLP:
+    """Which layers of the actor and the critic the fused update trains.
+
+    Attributes:
+        actor_layers: Names under ``actor_params["params"]`` of the actor's trainable dense
+            layers, input to output: ReLU between them, ``tanh`` after the last.
+        critic_layers: The critic's, likewise; the first reads ``[x_c, action]`` (its kernel's
+            first rows the features, its last ``action_size`` rows the action), the last has
+            one output (Q), no activation.
+        actor_lr, critic_lr: The Adam learning rates the networks' optimisers were built with;
+            ``None``: the training config's (``DDPGConfig.actor_lr``, ``critic_lr``), for
+            networks whose optimisers the config builds.
+        num_warps: Triton warps per program (one program per seed).
+    """
+
+    actor_layers: tuple[str, ...]
+    critic_layers: tuple[str, ...]
+    actor_lr: float | None = None
+    critic_lr: float | None = None
+    num_warps: int = 4
+
+
+def width(n: int) -> int:
+    """The padded width of an ``n``-wide dimension: a power of two, at least 16."""
+    return max(16, 1 << (int(n) - 1).bit_length())
+
+
+def supports_batch(batch_size: int) -> bool:
+    """Whether the kernel takes minibatches of ``batch_size`` rows (a power of two >= 16)."""
+    return batch_size >= 16 and batch_size & (batch_size - 1) == 0
+
+
+@struct.dataclass
+class PackedLearner:
+    """Every field a DDPG update changes, in the kernel's padded layout.
+
+    Each net is a flat tuple ``(W_0, b_0, W_1, b_1, ...)`` of padded arrays; the critic's is
+    ``(W_0 features rows, W_0 action rows, b_0, W_1, b_1, ...)``. The moments have the same
+    layout as the parameters they belong to.
+    """
+
+    actor: tuple[jax.Array, ...]
+    target_actor: tuple[jax.Array, ...]
+    actor_mu: tuple[jax.Array, ...]
+    actor_nu: tuple[jax.Array, ...]
+    actor_count: jax.Array  # () int32, Adam's step count
+    critic: tuple[jax.Array, ...]
+    target_critic: tuple[jax.Array, ...]
+    critic_mu: tuple[jax.Array, ...]
+    critic_nu: tuple[jax.Array, ...]
+    critic_count: jax.Array
+
+
+# ------------------------------------------------------------------ packing (XLA side)
+def _layer(tree: Any, name: str, what: str) -> jax.Array:
+    try:
+        return tree["params"][name][what]
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"FusedMLP: no layer params['params'][{name!r}][{what!r}] in the networks' parameters") from err
+
+
+def _pad(x: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    return jnp.pad(x, [(0, s - d) for s, d in zip(shape, x.shape, strict=True)])
+
+
+def _pack_net(tree: Any, layers: tuple[str, ...], split: int | None) -> tuple[jax.Array, ...]:
+    out = []
+    for i, name in enumerate(layers):
+        kernel, bias = _layer(tree, name, "kernel"), _layer(tree, name, "bias")
+        n_in, n_out = kernel.shape
+        if i == 0 and split is not None:
+            out += [_pad(kernel[:split], (width(split), width(n_out))),
+                    _pad(kernel[split:], (width(n_in - split), width(n_out)))]
+        else:
+            out.append(_pad(kernel, (width(n_in), width(n_out))))
+        out.append(_pad(bias, (width(n_out),)))
+    return tuple(out)
+
+
+def _unpack_net(tree: Any, packed: tuple[jax.Array, ...], layers: tuple[str, ...], split: int | None) -> Any:
+    """``tree`` (a Flax parameter dict, or an Adam moment of one) with the named layers read
+    back from ``packed``; every other entry as it was."""
+    inner = dict(tree["params"])
+    pos = 0
+    for i, name in enumerate(layers):
+        n_in, n_out = _layer(tree, name, "kernel").shape
+        if i == 0 and split is not None:
+            new_kernel = jnp.concatenate([packed[pos][:split, :n_out], packed[pos + 1][: n_in - split, :n_out]])
+            pos += 2
+        else:
+            new_kernel = packed[pos][:n_in, :n_out]
+            pos += 1
+        new_bias = packed[pos][:n_out]
+        pos += 1
+        inner[name] = {**inner[name], "kernel": new_kernel, "bias": new_bias}
+    return {**tree, "params": inner}
+
+
+def _adam_state(opt_state: Any, label: str) -> tuple[jax.Array, Any, Any]:
+    found = {}
+    for field in ("count", "mu", "nu"):
+        hits = otu.tree_get_all_with_path(opt_state, field)
+        if len(hits) != 1:
+            raise ValueError(f"FusedMLP: the {label} optimiser state must hold one Adam state (one {field!r}), "
+                             f"found {len(hits)}; the fused update implements optax.adam")
+        found[field] = hits[0][1]
+    return found["count"], found["mu"], found["nu"]
+
+
+def check_networks(spec: FusedMLP, networks: Any, actor_params: Any, critic_params: Any, action_size: int) -> None:
+    """Raises ValueError unless ``spec`` describes these networks: the named layers exist and
+    chain, the actor ends in ``action_size`` outputs and the critic in one, and every leaf not
+    named is frozen (``networks.frozen``), since the fused update trains only the named ones."""
+    for label, params, layers in (("actor", actor_params, spec.actor_layers), ("critic", critic_params, spec.critic_layers)):
+        if not layers:
+            raise ValueError(f"FusedMLP.{label}_layers is empty")
+        shapes = [(jnp.shape(_layer(params, n, "kernel")), jnp.shape(_layer(params, n, "bias"))) for n in layers]
+        for (k0, _), (k1, _), name in zip(shapes, shapes[1:], layers[1:], strict=False):
+            if k0[1] != k1[0]:
+                raise ValueError(f"FusedMLP.{label}_layers: {name!r} reads {k1[0]} inputs, the layer before gives {k0[1]}")
+        for (kernel, bias), name in zip(shapes, layers, strict=True):
+            if len(kernel) != 2 or bias != (kernel[1],):
+                raise ValueError(f"FusedMLP.{label}_layers: {name!r} is not a dense layer (kernel {kernel}, bias {bias})")
+        out = shapes[-1][0][1]
+        want = action_size if label == "actor" else 1
+        if out != want:
+            raise ValueError(f"FusedMLP.{label}_layers: the last layer {layers[-1]!r} has {out} outputs, expected {want}")
+        frozen = networks.frozen(params) if networks.frozen is not None else None
+        for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]:
+            keys = [getattr(k, "key", None) for k in path]
+            named = len(keys) >= 3 and keys[0] == "params" and keys[1] in layers
+            if named:
+                continue
+            flag = frozen
+            for k in path:
+                flag = flag[k.key] if isinstance(flag, dict) else None
+            if flag is not True:
+                raise ValueError(f"FusedMLP: the {label}'s leaf {jax.tree_util.keystr(path)} is neither one of "
+                                 f"{label}_layers nor frozen (DDPGNetworks.frozen); the fused update would not train it")
+    critic_inputs = jnp.shape(_layer(critic_params, spec.critic_layers[0], "kernel"))[0]
+    if critic_inputs <= action_size:
+        raise ValueError(f"FusedMLP.critic_layers: the first layer reads {critic_inputs} inputs, "
+                         f"not features plus {action_size} action entries")
+
+
+def _critic_split(critic_params: Any, spec: FusedMLP, action_size: int) -> int:
+    return jnp.shape(_layer(critic_params, spec.critic_layers[0], "kernel"))[0] - action_size
+
+
+def pack(spec: FusedMLP, train_state: Any, action_size: int) -> PackedLearner:
+    """The learner fields of a :class:`arbjax.ddpg.TrainState` in the kernel's layout."""
+    split = _critic_split(train_state.critic_params, spec, action_size)
+    a_count, a_mu, a_nu = _adam_state(train_state.actor_opt_state, "actor")
+    c_count, c_mu, c_nu = _adam_state(train_state.critic_opt_state, "critic")
+    actor = lambda t: _pack_net(t, spec.actor_layers, None)  # noqa: E731
+    critic = lambda t: _pack_net(t, spec.critic_layers, split)  # noqa: E731
+    return PackedLearner(
+        actor=actor(train_state.actor_params), target_actor=actor(train_state.target_actor_params),
+        actor_mu=actor(a_mu), actor_nu=actor(a_nu), actor_count=a_count,
+        critic=critic(train_state.critic_params), target_critic=critic(train_state.target_critic_params),
+        critic_mu=critic(c_mu), critic_nu=critic(c_nu), critic_count=c_count)
+
+
+def unpack(spec: FusedMLP, train_state: Any, packed: PackedLearner, action_size: int) -> Any:
+    """``train_state`` with its learner fields read back from ``packed``."""
+    split = _critic_split(train_state.critic_params, spec, action_size)
+    actor = lambda t, p: _unpack_net(t, p, spec.actor_layers, None)  # noqa: E731
+    critic = lambda t, p: _unpack_net(t, p, spec.critic_layers, split)  # noqa: E731
+    _, a_mu, a_nu = _adam_state(train_state.actor_opt_state, "actor")
+    _, c_mu, c_nu = _adam_state(train_state.critic_opt_state, "critic")
+    return train_state.replace(
+        actor_params=actor(train_state.actor_params, packed.actor),
+        target_actor_params=actor(train_state.target_actor_params, packed.target_actor),
+        critic_params=critic(train_state.critic_params, packed.critic),
+        target_critic_params=critic(train_state.target_critic_params, packed.target_critic),
+        actor_opt_state=otu.tree_set(train_state.actor_opt_state, count=packed.actor_count,
+                                     mu=actor(a_mu, packed.actor_mu), nu=actor(a_nu, packed.actor_nu)),
+        critic_opt_state=otu.tree_set(train_state.critic_opt_state, count=packed.critic_count,
+                                      mu=critic(c_mu, packed.critic_mu), nu=critic(c_nu, packed.critic_nu)))
+
+
+def actor_params(spec: FusedMLP, params: Any, packed: PackedLearner) -> Any:
+    """The actor parameters acting reads: ``params`` with the named layers from ``packed``."""
+    return _unpack_net(params, packed.actor, spec.actor_layers, None)
+
+
+def pad_inputs(x: jax.Array) -> jax.Array:
+    """A minibatch's ``(B, n)`` network input, its columns zero-padded to :func:`width`."""
+    return _pad(x, (x.shape[0], width(x.shape[1])))
+
+
+# ------------------------------------------------------------------ the kernel
+def _dot(a: jax.Array, b: jax.Array) -> jax.Array:  # a @ b
+    return jnp.dot(a, b, preferred_element_type=jnp.float32)
+
+
+def _dot_tn(a: jax.Array, b: jax.Array) -> jax.Array:  # a^T @ b
+    return lax.dot_general(a, b, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+
+
+def _dot_nt(a: jax.Array, b: jax.Array) -> jax.Array:  # a @ b^T
+    return lax.dot_general(a, b, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32)
+
+
+def _first_column(x: jax.Array) -> jax.Array:
+    return jnp.sum(jnp.where(lax.broadcasted_iota(jnp.int32, x.shape, 1) == 0, x, 0.0), axis=1)
+
+
+def _on_first_column(v: jax.Array, shape: tuple[int, int]) -> jax.Array:
+    return jnp.where(lax.broadcasted_iota(jnp.int32, shape, 1) == 0, v[:, None], 0.0)
+
+
+def _actor_forward(net, x):
+    """tanh(MLP(x)); returns the output and every layer's input and pre-activation."""
+    inputs, pre = [], []
+    h = x
+    n = len(net) // 2
+    for i in range(n):
+        inputs.append(h)
+        z = _dot(h, net[2 * i]) + net[2 * i + 1][None, :]
+        pre.append(z)
+        h = jnp.tanh(z) if i == n - 1 else jnp.maximum(z, 0.0)
+    return h, inputs, pre
+
+
+def _critic_forward(net, x, a):
+    """MLP([x, a]) -> (q (B,), layer inputs (after the first), pre-activations)."""
+    z = _dot(x, net[0]) + _dot(a, net[1]) + net[2][None, :]
+    inputs, pre = [], [z]
+    for i in range((len(net) - 3) // 2):
+        h = jnp.maximum(z, 0.0)
+        inputs.append(h)
+        z = _dot(h, net[3 + 2 * i]) + net[4 + 2 * i][None, :]
+        pre.append(z)
+    return _first_column(z), inputs, pre
+
+
+def _critic_backward(net, x, a, inputs, pre, dq, with_params: bool):
+    """Back-propagates dL/dq (B,) through the critic: (parameter gradients or None, dL/da)."""
+    dz = _on_first_column(dq, pre[-1].shape)
+    grads = [None] * len(net)
+    for i in reversed(range(len(inputs))):  # the layers after the first
+        if with_params:
+            grads[3 + 2 * i] = _dot_tn(inputs[i], dz)
+            grads[4 + 2 * i] = jnp.sum(dz, axis=0)
+        dz = _dot_nt(dz, net[3 + 2 * i]) * (pre[i] > 0.0)
+    if with_params:
+        grads[0], grads[1], grads[2] = _dot_tn(x, dz), _dot_tn(a, dz), jnp.sum(dz, axis=0)
+    return grads, _dot_nt(dz, net[1])
+
+
+def _actor_backward(net, inputs, pre, out, da):
+    dz = da * (1.0 - out * out)  # tanh'
+    grads = [None] * len(net)
+    for i in reversed(range(len(net) // 2)):
+        grads[2 * i] = _dot_tn(inputs[i], dz)
+        grads[2 * i + 1] = jnp.sum(dz, axis=0)
+        if i:
+            dz = _dot_nt(dz, net[2 * i]) * (pre[i - 1] > 0.0)
+    return grads
+
+
+def _adam(p, g, m, v, lr, bc1, bc2):
+    """optax.adam(lr) then optax.apply_updates, in optax's order of operations."""
+    m = (1.0 - B1) * g + B1 * m
+    v = (1.0 - B2) * (g * g) + B2 * v
+    u = (m / bc1) / (jnp.sqrt(v / bc2) + EPS)
+    return p + u * -lr, m, v
+
+
+def _kernel(n_actor: int, n_critic: int, *refs):
+    n_in = 1 + 7 + 4 * n_actor + 4 * n_critic
+    ins, outs = refs[:n_in], refs[n_in:]
+    scalars, batch = ins[0], ins[1:8]
+    chunks = ins[8:]
+    actor, t_actor, a_mu, a_nu = (chunks[i * n_actor:(i + 1) * n_actor] for i in range(4))
+    chunks = chunks[4 * n_actor:]
+    critic, t_critic, c_mu, c_nu = (chunks[i * n_critic:(i + 1) * n_critic] for i in range(4))
+    o = outs[:-1]
+    o_actor, o_t_actor, o_a_mu, o_a_nu = (o[i * n_actor:(i + 1) * n_actor] for i in range(4))
+    o = o[4 * n_actor:]
+    o_critic, o_t_critic, o_c_mu, o_c_nu = (o[i * n_critic:(i + 1) * n_critic] for i in range(4))
+    o_metrics = outs[-1]
+
+    gamma, tau, critic_lr, actor_lr = scalars[0], scalars[1], scalars[2], scalars[3]
+    c_bc1, c_bc2, a_bc1, a_bc2, gate = scalars[4], scalars[5], scalars[6], scalars[7], scalars[8]
+    xa, xa_next, xc, xc_next, action, reward, terminated = (r[...] for r in batch)
+    load = lambda rs: [r[...] for r in rs]  # noqa: E731
+    crit = load(critic)
+
+    # Critic: y = r + gamma (1 - d) Q'(s', mu'(s')), then one Adam step on mean((Q - y)^2).
+    next_action, _, _ = _actor_forward(load(t_actor), xa_next)
+    next_q, _, _ = _critic_forward(load(t_critic), xc_next, next_action)
+    y = reward + gamma * (1.0 - terminated) * next_q
+    q, inputs, pre = _critic_forward(crit, xc, action)
+    batch_size = q.shape[0]
+    diff = q - y
+    grads, _ = _critic_backward(crit, xc, action, inputs, pre, diff * (2.0 / batch_size), True)
+    new_crit = []
+    for i in range(n_critic):
+        p, m, v = _adam(crit[i], grads[i], c_mu[i][...], c_nu[i][...], critic_lr, c_bc1, c_bc2)
+        new_crit.append(p)
+        o_critic[i][...] = p
+        o_c_mu[i][...] = m
+        o_c_nu[i][...] = v
+        t = t_critic[i][...]
+        o_t_critic[i][...] = t + tau * (p - t)
+
+    # Actor: one Adam step on -mean(Q(s, mu(s))) with the updated critic, kept where `gate`.
+    act = load(actor)
+    mu, a_inputs, a_pre = _actor_forward(act, xa)
+    q_pi, inputs, pre = _critic_forward(new_crit, xc, mu)
+    _, d_mu = _critic_backward(new_crit, xc, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False)
+    grads = _actor_backward(act, a_inputs, a_pre, mu, d_mu)
+    keep = gate > 0.0
+    for i in range(n_actor):
+        p, m, v = _adam(act[i], grads[i], a_mu[i][...], a_nu[i][...], actor_lr, a_bc1, a_bc2)
+        o_actor[i][...] = jnp.where(keep, p, act[i])
+        o_a_mu[i][...] = jnp.where(keep, m, a_mu[i][...])
+        o_a_nu[i][...] = jnp.where(keep, v, a_nu[i][...])
+        t = t_actor[i][...]
+        o_t_actor[i][...] = jnp.where(keep, t + tau * (p - t), t)
+
+    o_metrics[0] = jnp.mean(diff * diff)
+    o_metrics[1] = -jnp.mean(q_pi)
+    o_metrics[2] = jnp.mean(q)
+
+
+def _increment(count: jax.Array) -> jax.Array:
+    return jnp.where(count < jnp.iinfo(jnp.int32).max, count + 1, count)
+
+
+def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...], reward: jax.Array,
+           terminated: jax.Array, hyper: tuple[jax.Array, ...], actor_gate: jax.typing.ArrayLike,
+           interpret: bool = False) -> tuple[PackedLearner, dict[str, jax.Array]]:
+    """One DDPG update (the same as :func:`arbjax.ddpg.make_update`'s) in one kernel.
+
+    Args:
+        spec: The layers it trains (:class:`FusedMLP`).
+        packed: The learner fields (:func:`pack`).
+        inputs: ``(x_a, x_a', x_c, x_c', action)``, each ``(B, n)`` padded by
+            :func:`pad_inputs`; ``B`` a power of two >= 16 (:func:`supports_batch`).
+        reward, terminated: ``(B,)``.
+        hyper: ``(gamma, tau, critic_lr, actor_lr)``, scalars (may be traced).
+        actor_gate: Whether the actor and its target learn (may be traced).
+        interpret: Run the kernel in Pallas' interpreter (any platform; for tests).
+
+    Returns:
+        ``(packed, metrics)``: ``critic_loss`` (before the step), ``actor_loss``, ``q_mean``.
+    """
+    batch_size = inputs[0].shape[0]
+    if not supports_batch(batch_size):
+        raise ValueError(f"fused update: batch size {batch_size} is not a power of two >= 16")
+    gamma, tau, critic_lr, actor_lr = hyper
+    c_count, a_count = _increment(packed.critic_count), _increment(packed.actor_count)
+    gate = jnp.asarray(actor_gate, bool)
+    scalars = jnp.zeros((_SCALARS,), jnp.float32).at[:9].set(jnp.stack([
+        jnp.asarray(x, jnp.float32) for x in (
+            gamma, tau, critic_lr, actor_lr, 1 - B1 ** c_count, 1 - B2 ** c_count, 1 - B1 ** a_count,
+            1 - B2 ** a_count, gate)]))
+    nets = (packed.actor, packed.target_actor, packed.actor_mu, packed.actor_nu,
+            packed.critic, packed.target_critic, packed.critic_mu, packed.critic_nu)
+    flat = [x for net in nets for x in net]
+    out_shape = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in flat] + [jax.ShapeDtypeStruct((_SCALARS,), jnp.float32)]
+    n_actor, n_critic = len(packed.actor), len(packed.critic)
+    kwargs = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as pl_triton
+
+        kwargs["compiler_params"] = pl_triton.CompilerParams(num_warps=spec.num_warps, num_stages=1)
+    outs = pl.pallas_call(
+        lambda *refs: _kernel(n_actor, n_critic, *refs),
+        out_shape=out_shape, interpret=interpret, name="ddpg_fused_update", **kwargs,
+    )(scalars, *inputs, reward, terminated, *flat)
+    nets = []
+    for i, n in enumerate((n_actor,) * 4 + (n_critic,) * 4):
+        start = sum(((n_actor,) * 4 + (n_critic,) * 4)[:i])
+        nets.append(tuple(outs[start:start + n]))
+    metrics = outs[-1]
+    new = PackedLearner(
+        actor=nets[0], target_actor=nets[1], actor_mu=nets[2], actor_nu=nets[3],
+        actor_count=jnp.where(gate, a_count, packed.actor_count),
+        critic=nets[4], target_critic=nets[5], critic_mu=nets[6], critic_nu=nets[7], critic_count=c_count)
+    return new, {"critic_loss": metrics[0], "actor_loss": metrics[1], "q_mean": metrics[2]}

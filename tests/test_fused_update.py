@@ -1,0 +1,180 @@
+"""The one-kernel DDPG update (arbjax.fused_update) against XLA's (ddpg.make_update).
+
+The kernel runs here in Pallas' interpreter (the same arithmetic on the CPU); its Triton
+lowering for a GPU is checked by lowering for CUDA on this machine.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from probe_envs import PointMass
+
+from arbjax import arbitration, ddpg
+from arbjax import fused_update as fu
+
+BATCH = 32
+
+
+def _train_state(networks, config, key, obs_size):
+    k_actor, k_critic, k_key = jax.random.split(key, 3)
+    actor_params, critic_params = networks.actor.init(k_actor), networks.critic.init(k_critic)
+    actor_opt = networks.actor_optimizer or optax.adam(config.actor_lr)
+    critic_opt = networks.critic_optimizer or optax.adam(config.critic_lr)
+    return ddpg.TrainState(
+        actor_params=actor_params, critic_params=critic_params, target_actor_params=actor_params,
+        target_critic_params=critic_params, actor_opt_state=actor_opt.init(actor_params),
+        critic_opt_state=critic_opt.init(critic_params), buffer=jnp.zeros(()), key=k_key,
+        episode=jnp.int32(0), env_steps=jnp.int32(0), num_updates=jnp.int32(0))
+
+
+def _batch(key, obs_size, feature_size):
+    ks = jax.random.split(key, 8)
+    normal = lambda i, n: jax.random.normal(ks[i], (BATCH, n))  # noqa: E731
+    features = {}
+    if feature_size:
+        features = {"features": (normal(3, feature_size), normal(4, feature_size)),
+                    "next_features": (normal(5, feature_size), normal(6, feature_size))}
+    return ddpg.Transition(
+        obs=normal(0, obs_size), action=jnp.tanh(normal(1, 2)), reward=normal(2, 1)[:, 0],
+        next_obs=normal(7, obs_size), terminated=(normal(2, 1)[:, 0] > 1.0).astype(jnp.float32),
+        truncated=jnp.zeros(BATCH), valid=jnp.ones(BATCH), **features)
+
+
+def _networks(kind):
+    if kind == "paper":
+        config = arbitration.default_ddpg_config(80).replace(batch_size=BATCH)
+        return config, arbitration.make_networks(config, 17), 17, 4
+    config = ddpg.default_config().replace(batch_size=BATCH, actor_hidden=(32, 16), critic_hidden=(64, 64))
+    return config, ddpg.make_networks(config, 6, 2), 6, 0
+
+
+def _fused_step(config, networks, obs_size, interpret=True):
+    spec = networks.fused
+    lr = (spec.actor_lr or config.actor_lr, spec.critic_lr or config.critic_lr)
+
+    def step(ts, batch, gate):
+        packed = fu.pack(spec, ts, 2)
+        if networks.features is None:
+            x = (batch.obs, batch.next_obs, batch.obs, batch.next_obs)
+        else:
+            x = (batch.features[0], batch.next_features[0], batch.features[1], batch.next_features[1])
+        inputs = tuple(fu.pad_inputs(v) for v in (*x, batch.action))
+        packed, metrics = fu.update(spec, packed, inputs, batch.reward, batch.terminated,
+                                    (config.gamma, config.tau, lr[1], lr[0]), gate, interpret=interpret)
+        return fu.unpack(spec, ts, packed, 2), metrics
+
+    return step
+
+
+@pytest.mark.parametrize("kind", ["paper", "mlp"])
+def test_fused_update_equals_xla_update(kind):
+    config, networks, obs_size, feature_size = _networks(kind)
+    fu.check_networks(networks.fused, networks, networks.actor.init(jax.random.key(0)),
+                      networks.critic.init(jax.random.key(1)), 2)
+    xla = jax.jit(ddpg.make_update(config, networks))
+    fused = jax.jit(_fused_step(config, networks, obs_size))
+    ts_xla = ts_fused = _train_state(networks, config, jax.random.key(2), obs_size)
+    keys = jax.random.split(jax.random.key(3), 5)
+    for i, key in enumerate(keys):
+        batch = _batch(key, obs_size, feature_size)
+        gate = jnp.asarray(i % 3 != 0)  # the actor held back on some steps (its state kept)
+        ts_xla, m_xla = xla(ts_xla, batch, gate)
+        ts_fused, m_fused = fused(ts_fused, batch, gate)
+        for name in ("critic_loss", "actor_loss", "q_mean"):
+            np.testing.assert_allclose(m_fused[name], m_xla[name], rtol=1e-5, atol=1e-6, err_msg=name)
+    chex.assert_trees_all_equal_structs(ts_fused.learner(), ts_xla.learner())
+    chex.assert_trees_all_close(ts_fused.learner(), ts_xla.learner(), rtol=1e-4, atol=1e-6)
+    # It learned: the critic moved, the actor moved on the gated steps, Adam counted them.
+    assert not np.allclose(ts_fused.critic_params["params"]["Dense_1"]["kernel"],
+                           networks.critic.init(jax.random.split(jax.random.key(2), 3)[1])["params"]["Dense_1"]["kernel"])
+    counts = [leaf for path, leaf in jax.tree_util.tree_flatten_with_path(ts_fused.actor_opt_state)[0]
+              if "count" in jax.tree_util.keystr(path)]
+    assert [int(c) for c in counts] == [3]  # steps 1, 2, 4 of 0..4
+
+
+def test_pack_unpack_round_trip_is_exact():
+    config, networks, obs_size, _ = _networks("paper")
+    ts = _train_state(networks, config, jax.random.key(4), obs_size)
+    spec = networks.fused
+    back = fu.unpack(spec, ts, fu.pack(spec, ts, 2), 2)
+    chex.assert_trees_all_equal(back.learner(), ts.learner())
+    packed = fu.pack(spec, ts, 2)
+    # Power-of-two widths >= 16; the critic's first kernel split into features and action rows.
+    assert [w.shape for w in packed.critic[:3]] == [(16, 128), (16, 128), (128,)]
+    assert packed.actor[-2].shape == (16, 16)
+    assert fu.width(1) == 16 and fu.width(17) == 32 and fu.width(128) == 128
+
+
+@pytest.mark.parametrize("kind", ["paper", "mlp"])
+def test_training_with_fused_kernel_equals_xla(kind):
+    env = PointMass(max_steps=12)
+    base = ddpg.default_config().replace(
+        num_episodes=4, episode_length=env.max_steps, warmup_episodes=1, actor_delay_episodes=1,
+        buffer_size=512, batch_size=16, actor_hidden=(16, 16), critic_hidden=(32, 32))
+    networks = None
+    if kind == "paper":  # the paper's networks with their cached features, on the point mass
+        networks = arbitration.make_networks(base, env.observation_size)
+    runs = {}
+    for mode in ("off", "interpret"):
+        fns = ddpg.make_train_fns(base.replace(fused_update=mode), env, networks=networks)
+        runs[mode] = jax.jit(lambda k, fns=fns: fns.run_episodes(fns.init(k), 4, 0))(jax.random.key(5))
+    (s_off, m_off), (s_fused, m_fused) = runs["off"], runs["interpret"]
+    assert int(s_fused.num_updates) == int(s_off.num_updates) > 0
+    chex.assert_trees_all_close(s_fused.learner(), s_off.learner(), rtol=1e-3, atol=1e-5)
+    chex.assert_trees_all_close(m_fused, m_off, rtol=1e-3, atol=1e-5)
+    assert not np.allclose(m_fused["critic_loss"][1:], 0.0)
+
+
+def test_fused_update_lowers_to_one_triton_kernel_for_cuda():
+    config, networks, obs_size, feature_size = _networks("paper")
+    step = _fused_step(config, networks, obs_size, interpret=False)
+    stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * 3), tree)  # noqa: E731
+    ts = stack(_train_state(networks, config, jax.random.key(6), obs_size))
+    batch = stack(_batch(jax.random.key(7), obs_size, feature_size))
+    text = jax.jit(jax.vmap(step, (0, 0, None))).trace(ts, batch, True).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("xla.gpu.triton") == 1  # one kernel for the three seeds' whole update
+    assert "grid_x = 3" in text
+
+
+def test_training_program_picks_the_kernel_on_cuda_only():
+    env = PointMass(max_steps=8)
+    config = ddpg.default_config().replace(num_episodes=2, episode_length=8, warmup_episodes=1, buffer_size=64,
+                                           batch_size=16, actor_hidden=(16,), critic_hidden=(16,))
+    fns = ddpg.make_train_fns(config, env)
+    traced = jax.jit(lambda k: fns.run_episodes(fns.init(k), 2, 0)).trace(jax.random.key(0))
+    assert "xla.gpu.triton" in traced.lower(lowering_platforms=("cuda",)).as_text()
+    assert "triton" not in traced.lower(lowering_platforms=("cpu",)).as_text()
+    off = ddpg.make_train_fns(config.replace(fused_update="off"), env)
+    text = jax.jit(lambda k: off.run_episodes(off.init(k), 2, 0)).trace(jax.random.key(0)).lower(
+        lowering_platforms=("cuda",)).as_text()
+    assert "triton" not in text
+    # A batch the kernel does not take: XLA's update, also on CUDA.
+    odd = ddpg.make_train_fns(config.replace(batch_size=24), env)
+    text = jax.jit(lambda k: odd.run_episodes(odd.init(k), 2, 0)).trace(jax.random.key(0)).lower(
+        lowering_platforms=("cuda",)).as_text()
+    assert "triton" not in text
+
+
+def test_bad_fused_settings_are_named():
+    with pytest.raises(ValueError, match="fused_update='fast'"):
+        ddpg.default_config().replace(fused_update="fast").validate()
+    with pytest.raises(ValueError, match="batch_size=24"):
+        ddpg.default_config().replace(fused_update="interpret", batch_size=24).validate()
+    config, networks, _, _ = _networks("paper")
+    actor, critic = networks.actor.init(jax.random.key(0)), networks.critic.init(jax.random.key(1))
+    with pytest.raises(ValueError, match="Dense_9"):
+        fu.check_networks(fu.FusedMLP(("Dense_0", "Dense_9"), ("Dense_0",)), networks, actor, critic, 2)
+    with pytest.raises(ValueError, match="Dense_3.*neither"):  # the actor's last layer left out
+        fu.check_networks(fu.FusedMLP(("Dense_0", "Dense_1", "Dense_2"), ("Dense_0", "Dense_1", "Dense_2")),
+                          networks.replace(fused=None), actor, critic, 16)
+    with pytest.raises(ValueError, match="16 outputs, expected 2"):
+        fu.check_networks(fu.FusedMLP(("Dense_0", "Dense_1", "Dense_2"), ("Dense_0", "Dense_1", "Dense_2")),
+                          networks, actor, critic, 2)
+    # Replacing an optimiser drops the spec, which restated it.
+    assert networks.replace(actor_optimizer=optax.sgd(0.1)).fused is None
+    assert networks.replace(actor_params=actor).fused is networks.fused
