@@ -8,16 +8,21 @@ the time per step and the kernels per loop iteration counted in the compiled HLO
 (`benchmarks/_hlo.py`), vmapped over 1 and 12 programs (seeds).
 
     python benchmarks/step_breakdown.py [--programs 1 12] [--episodes 5] [--unroll 1] [--modes LHS CONCURRENT]
+                                        [--fused auto off]
 
 `--modes`: XLA's command-buffer scheduling on a GPU (`sharding.LOOP_COMPILER_OPTIONS`, which the
 training program uses, sets CONCURRENT; XLA's default is LHS, which chains the kernels); each
-mode is compiled and timed in the same run. The CPU ignores it.
+mode is compiled and timed in the same run. The CPU ignores it. `--fused`: `DDPGConfig.fused_update`
+(`auto`: the one-kernel update of `arbjax.fused_update` on a CUDA GPU; `off`: XLA's ops), each
+compiled and timed in the same run; where both run, the update part's final learner fields of
+the two, from the same state and minibatches, are compared and their largest difference printed.
 
 Parts, each one compiled `lax.scan` over `episodes x episode_length` steps:
 - `full`: `Trainer.run_episodes` (acting + update per step, relabelling per episode);
 - `acting`: actor + noise + `ArbitrationEnv.step` (no update);
-- `update`: `ddpg.make_update`'s update (no env) on minibatches of the filled buffer drawn
-  before the loop, as the training program draws an episode's.
+- `update`: the update alone (no env; `ddpg.make_update`'s, or the fused kernel where `--fused
+  auto` picks it) on minibatches of the filled buffer drawn before the loop, as the training
+  program draws an episode's.
 """
 
 from __future__ import annotations
@@ -38,14 +43,36 @@ except ImportError:  # run as a script from the benchmarks folder
 
 from arbjax import arbitration, ddpg, sharding
 from arbjax import env as env_lib
+from arbjax import fused_update as fused_lib
 
 
-def build(episodes: int, unroll: int):
-    arb, cfg, trainer = train_throughput.setup(episodes, unroll)
+def build(episodes: int, unroll: int, fused: str = "auto"):
+    arb, cfg, trainer = train_throughput.setup(episodes, unroll, fused)
     horizon = cfg.episode_length
     networks = arbitration.make_networks(cfg, arb.observation_size)
     update = ddpg.make_update(cfg, networks)
     steps = episodes * horizon
+    spec = networks.fused
+    hyper = (cfg.gamma, cfg.tau, spec.critic_lr, spec.actor_lr)
+
+    def fused_updates(state, index):
+        # As ddpg.make_train_fns' fused path does: the learner packed, one kernel per update.
+        def body(packed, rows):
+            batch = ddpg.replay_buffer_gather(state.buffer, rows)
+            inputs = tuple(fused_lib.pad_inputs(x) for x in (
+                batch.features[0], batch.next_features[0], batch.features[1], batch.next_features[1], batch.action))
+            packed, metrics = fused_lib.update(spec, packed, inputs, batch.reward, batch.terminated, hyper, True)
+            return packed, metrics["critic_loss"]
+
+        packed, loss = jax.lax.scan(body, fused_lib.pack(spec, state, arb.action_size), index, unroll=unroll)
+        return fused_lib.unpack(spec, state, packed, arb.action_size), loss
+
+    def xla_updates(state, index):
+        def body(ts, rows):
+            ts, metrics = update(ts, ddpg.replay_buffer_gather(ts.buffer, rows))
+            return ts, metrics["critic_loss"]
+
+        return jax.lax.scan(body, state, index, unroll=unroll)
 
     def full(state, variant):
         state, metrics = trainer.run_episodes(state, variant, episodes)
@@ -70,15 +97,51 @@ def build(episodes: int, unroll: int):
         # As the training program does: every step's minibatch drawn before the loop.
         key, key_batches = jax.random.split(state.key)
         index = ddpg.replay_buffer_indices(state.buffer, key_batches, (steps, cfg.batch_size))
-
-        def body(ts, rows):
-            ts, metrics = update(ts, ddpg.replay_buffer_gather(ts.buffer, rows))
-            return ts, metrics["critic_loss"]
-
-        state, loss = jax.lax.scan(body, state, index, unroll=unroll)
+        if fused == "off":
+            state, loss = xla_updates(state, index)
+        else:
+            state, loss = jax.lax.platform_dependent(
+                state, index, default=xla_updates, cuda=fused_updates)
         return state.replace(key=key), jnp.sum(jnp.isfinite(loss))
 
     return trainer, {"full": full, "acting": acting, "update": update_only}, horizon, steps
+
+
+def measure(built, n, mode, fused, rows, finals, args):
+    """Compiles and times every part for `n` programs, one scheduling mode and one fused_update value."""
+    trainer, parts, horizon, steps = built
+    options = {**sharding.LOOP_COMPILER_OPTIONS, "xla_gpu_command_buffer_scheduling_mode": mode}
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    variants = jnp.arange(n) % 2
+    state = jax.jit(jax.vmap(trainer.init))(keys, variants)
+    compiled_full = None
+    for name in ["full"] + [p for p in args.parts if p != "full"]:
+        t0 = time.perf_counter()
+        compiled = jax.jit(jax.vmap(parts[name]), compiler_options=options).lower(state, variants).compile()
+        compile_s = time.perf_counter() - t0
+        if compiled_full is None:
+            # Fill the buffer and leave the warm-up behind with one chunk of the full program.
+            compiled_full = compiled
+            state, _ = compiled_full(state, variants)
+            if "full" not in args.parts:
+                continue
+        text = compiled.as_text()
+        if args.save_hlo:
+            os.makedirs(args.save_hlo, exist_ok=True)
+            with open(os.path.join(args.save_hlo, f"{name}_{n}_{mode}_{fused}.hlo.txt"), "w", encoding="utf-8") as f:
+                f.write(text)
+        per_iteration = _hlo.loop_kernels(text, steps if name != "full" else horizon)
+        jax.block_until_ready(compiled(state, variants))
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(state, variants))
+            times.append(time.perf_counter() - t0)
+        seconds = sorted(times)[len(times) // 2]
+        if name == "update":
+            finals[(n, mode, fused)] = (state, compiled(state, variants)[0])
+        rows.append([name, n, mode, fused, f"{seconds / steps * 1e6:.1f}", per_iteration, f"{compile_s:.1f}"])
+        print(rows[-1], flush=True)
 
 
 def main(argv=None):
@@ -91,47 +154,37 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--modes", nargs="+", default=["CONCURRENT"], choices=["LHS", "CONCURRENT", "SERIALIZE"],
                         help="command-buffer scheduling modes to compile and time side by side (GPU)")
+    parser.add_argument("--fused", nargs="+", default=["auto"], choices=["auto", "off"],
+                        help="DDPGConfig.fused_update values to compile and time side by side")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
     parser.add_argument("--label", default="", help="a note for the table (e.g. the XLA flags of this run)")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
     if min(args.programs) < 1 or args.episodes < 1 or args.unroll < 1 or args.repeats < 1:
         parser.error("--programs, --episodes, --unroll and --repeats must be >= 1")
-    trainer, parts, horizon, steps = build(args.episodes, args.unroll)
-    rows = []
-    for n, mode in [(n, m) for n in args.programs for m in args.modes]:
-        options = {**sharding.LOOP_COMPILER_OPTIONS, "xla_gpu_command_buffer_scheduling_mode": mode}
-        keys = jax.random.split(jax.random.PRNGKey(0), n)
-        variants = jnp.arange(n) % 2
-        state = jax.jit(jax.vmap(trainer.init))(keys, variants)
-        compiled_full = None
-        for name in ["full"] + [p for p in args.parts if p != "full"]:
-            t0 = time.perf_counter()
-            compiled = jax.jit(jax.vmap(parts[name]), compiler_options=options).lower(state, variants).compile()
-            compile_s = time.perf_counter() - t0
-            if compiled_full is None:
-                # Fill the buffer and leave the warm-up behind with one chunk of the full program.
-                compiled_full = compiled
-                state, _ = compiled_full(state, variants)
-                if "full" not in args.parts:
-                    continue
-            text = compiled.as_text()
-            if args.save_hlo:
-                os.makedirs(args.save_hlo, exist_ok=True)
-                with open(os.path.join(args.save_hlo, f"{name}_{n}_{mode}.hlo.txt"), "w", encoding="utf-8") as f:
-                    f.write(text)
-            per_iteration = _hlo.loop_kernels(text, steps if name != "full" else horizon)
-            jax.block_until_ready(compiled(state, variants))
-            times = []
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(compiled(state, variants))
-                times.append(time.perf_counter() - t0)
-            seconds = sorted(times)[len(times) // 2]
-            rows.append([name, n, mode, f"{seconds / steps * 1e6:.1f}", per_iteration, f"{compile_s:.1f}"])
-            print(rows[-1], flush=True)
+    built = {f: build(args.episodes, args.unroll, f) for f in args.fused}
+    _, _, horizon, steps = built[args.fused[0]]
+    rows, finals = [], {}
+    for n, mode, fused in [(n, m, f) for n in args.programs for m in args.modes for f in args.fused]:
+        try:
+            measure(built[fused], n, mode, fused, rows, finals, args)
+        except Exception as err:  # noqa: BLE001 - a failed combination is reported, the others still run
+            print(f"programs {n}, {mode}, fused {fused}: FAILED: {type(err).__name__}: {str(err)[:2000]}", flush=True)
+            rows.append(["(all)", n, mode, fused, f"failed: {type(err).__name__}", "-", "-"])
+    for (n, mode, fused), (start, final) in finals.items():
+        if fused == "off" or (n, mode, "off") not in finals:
+            continue
+        other_start, other = finals[(n, mode, "off")]
+        same_start = all(bool(jnp.all(a == b)) for a, b in zip(
+            jax.tree.leaves(start.learner()), jax.tree.leaves(other_start.learner()), strict=True))
+        diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
+            jax.tree.leaves(final.learner()), jax.tree.leaves(other.learner()), strict=True))
+        scale = max(float(jnp.max(jnp.abs(b))) for b in jax.tree.leaves(other.learner()))
+        print(f"update part, {n} programs, {mode}: fused {fused} vs off after {steps} updates from "
+              f"{'the same' if same_start else 'DIFFERENT'} state: largest |difference| of the learner "
+              f"fields {diff:.3g} (largest |value| {scale:.3g})", flush=True)
     table = _common.markdown_table(
-        ["part", "programs (seeds)", "scheduling (GPU)", "us per step", "kernels per loop iteration (compiled HLO)", "compile (s)"], rows)
+        ["part", "programs (seeds)", "scheduling (GPU)", "fused_update", "us per step", "kernels per loop iteration (compiled HLO)", "compile (s)"], rows)
     print(table)
     flags = os.environ.get("XLA_FLAGS", "")
     notes = (f"{args.episodes} episodes x {horizon} steps per timed call, median of {args.repeats} after a warm-up "

@@ -30,14 +30,15 @@ from arbjax import arbitration, sharding, subpolicy
 from arbjax import env as env_lib
 
 
-def setup(episodes: int, unroll: int):
+def setup(episodes: int, unroll: int, fused: str = "auto"):
     """The benchmarked training program: (arbitration env, DDPG config, trainer); shared with
-    step_breakdown.py. One warm-up episode, batch 128, a short pretraining (untimed)."""
+    step_breakdown.py. One warm-up episode, batch 128, a short pretraining (untimed); `fused`:
+    `DDPGConfig.fused_update`."""
     env = env_lib.BaxterReach()
     arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
     cfg = arbitration.default_ddpg_config(env.config.episode_length).replace(
         num_episodes=episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=128, buffer_size=20_000,
-        unroll=unroll)
+        unroll=unroll, fused_update=fused)
     trainer = arbitration.make_trainer(arb, cfg, arbitration.PretrainConfig(episodes=4, head_steps=50, actor_steps=50))
     return arb, cfg, trainer
 
