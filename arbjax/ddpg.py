@@ -88,11 +88,13 @@ class DDPGConfig:
         actor_hidden: Hidden layer widths of the default actor MLP.
         critic_hidden: Hidden layer widths of the default critic MLP.
         unroll: ``unroll`` of the inner (per-step) ``lax.scan``.
-        fused_update: ``"auto"``: on a CUDA GPU, where the networks name their layers for it
-            (:attr:`DDPGNetworks.fused`) and ``batch_size`` is a power of two >= 16, each
-            update runs as one kernel (:mod:`arbjax.fused_update`), elsewhere as XLA's ops;
-            ``"off"``: always XLA's ops; ``"interpret"``: the fused kernel in Pallas'
-            interpreter on any platform (slow; for tests).
+        fused_update: ``"off"``: every update as XLA's ops; ``"on"``: on a CUDA GPU, where the
+            networks name their layers for it (:attr:`DDPGNetworks.fused`) and ``batch_size`` is
+            a power of two >= 16, each update as one Pallas kernel per seed
+            (:mod:`arbjax.fused_update`), elsewhere XLA's ops; ``"interpret"``: that kernel in
+            Pallas' interpreter on any platform (slow; for tests). Off by default: on an H100
+            the kernel (one program, one SM, per seed) took 346 us per update against XLA's
+            71 us for 12 seeds (``benchmarks/RESULTS.md``).
         actor_lr: Adam learning rate of the default actor optimiser.
         critic_lr: Adam learning rate of the default critic optimiser.
         gamma: Discount factor in ``[0, 1]``.
@@ -110,7 +112,7 @@ class DDPGConfig:
     actor_hidden: tuple[int, ...] = _static((256, 256))
     critic_hidden: tuple[int, ...] = _static((256, 256))
     unroll: int = _static(1)
-    fused_update: str = _static("auto")
+    fused_update: str = _static("off")
     actor_lr: float = 1e-4
     critic_lr: float = 1e-3
     gamma: float = 0.99
@@ -142,8 +144,8 @@ class DDPGConfig:
             value = getattr(self, name)
             if not _is_int(value) or value < 1:
                 _fail(name, value, "must be an integer >= 1")
-        if self.fused_update not in ("auto", "off", "interpret"):
-            _fail("fused_update", self.fused_update, "must be 'auto', 'off' or 'interpret'")
+        if self.fused_update not in ("off", "on", "interpret"):
+            _fail("fused_update", self.fused_update, "must be 'off', 'on' or 'interpret'")
         if self.fused_update == "interpret" and not fused_lib.supports_batch(self.batch_size):
             _fail("fused_update", self.fused_update,
                   f"needs batch_size a power of two >= 16, got batch_size={self.batch_size}")

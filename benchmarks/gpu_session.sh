@@ -19,7 +19,7 @@ case "${1:-train}" in
     run timeout 140 python3 benchmarks/env_throughput.py --max-batch 131072 --max-mjx-batch 16384 --max-c-batch 16 --steps 20
     ;;
   bench)  # ~8 min cold: the step with the fused update and without, then the SB3 comparison's arbjax rows
-    run timeout 300 python3 benchmarks/step_breakdown.py --programs 12 1 --parts full update --modes CONCURRENT --fused auto off --episodes 5 --save-hlo "$OUT/hlo"
+    run timeout 300 python3 benchmarks/step_breakdown.py --programs 12 1 --parts full update --modes CONCURRENT --fused off on --episodes 5 --save-hlo "$OUT/hlo"
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done

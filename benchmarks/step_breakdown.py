@@ -8,12 +8,12 @@ the time per step and the kernels per loop iteration counted in the compiled HLO
 (`benchmarks/_hlo.py`), vmapped over 1 and 12 programs (seeds).
 
     python benchmarks/step_breakdown.py [--programs 1 12] [--episodes 5] [--unroll 1] [--modes LHS CONCURRENT]
-                                        [--fused auto off]
+                                        [--fused off on]
 
 `--modes`: XLA's command-buffer scheduling on a GPU (`sharding.LOOP_COMPILER_OPTIONS`, which the
 training program uses, sets CONCURRENT; XLA's default is LHS, which chains the kernels); each
 mode is compiled and timed in the same run. The CPU ignores it. `--fused`: `DDPGConfig.fused_update`
-(`auto`: the one-kernel update of `arbjax.fused_update` on a CUDA GPU; `off`: XLA's ops), each
+(`on`: the one-kernel update of `arbjax.fused_update` on a CUDA GPU; `off`: XLA's ops), each
 compiled and timed in the same run; where both run, the update part's final learner fields of
 the two, from the same state and minibatches, are compared and their largest difference printed.
 
@@ -21,7 +21,7 @@ Parts, each one compiled `lax.scan` over `episodes x episode_length` steps:
 - `full`: `Trainer.run_episodes` (acting + update per step, relabelling per episode);
 - `acting`: actor + noise + `ArbitrationEnv.step` (no update);
 - `update`: the update alone (no env; `ddpg.make_update`'s, or the fused kernel where `--fused
-  auto` picks it) on minibatches of the filled buffer drawn before the loop, as the training
+  on` picks it) on minibatches of the filled buffer drawn before the loop, as the training
   program draws an episode's.
 """
 
@@ -46,7 +46,7 @@ from arbjax import env as env_lib
 from arbjax import fused_update as fused_lib
 
 
-def build(episodes: int, unroll: int, fused: str = "auto"):
+def build(episodes: int, unroll: int, fused: str = "off"):
     arb, cfg, trainer = train_throughput.setup(episodes, unroll, fused)
     horizon = cfg.episode_length
     networks = arbitration.make_networks(cfg, arb.observation_size)
@@ -154,7 +154,7 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--modes", nargs="+", default=["CONCURRENT"], choices=["LHS", "CONCURRENT", "SERIALIZE"],
                         help="command-buffer scheduling modes to compile and time side by side (GPU)")
-    parser.add_argument("--fused", nargs="+", default=["auto"], choices=["auto", "off"],
+    parser.add_argument("--fused", nargs="+", default=["off"], choices=["off", "on"],
                         help="DDPGConfig.fused_update values to compile and time side by side")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
     parser.add_argument("--label", default="", help="a note for the table (e.g. the XLA flags of this run)")

@@ -30,7 +30,7 @@ from arbjax import arbitration, sharding, subpolicy
 from arbjax import env as env_lib
 
 
-def setup(episodes: int, unroll: int, fused: str = "auto"):
+def setup(episodes: int, unroll: int, fused: str = "off"):
     """The benchmarked training program: (arbitration env, DDPG config, trainer); shared with
     step_breakdown.py. One warm-up episode, batch 128, a short pretraining (untimed); `fused`:
     `DDPGConfig.fused_update`."""

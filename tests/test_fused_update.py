@@ -144,7 +144,7 @@ def test_fused_update_lowers_to_one_triton_kernel_for_cuda():
 def test_training_program_picks_the_kernel_on_cuda_only():
     env = PointMass(max_steps=8)
     config = ddpg.default_config().replace(num_episodes=2, episode_length=8, warmup_episodes=1, buffer_size=64,
-                                           batch_size=16, actor_hidden=(16,), critic_hidden=(16,))
+                                           batch_size=16, actor_hidden=(16,), critic_hidden=(16,), fused_update="on")
     fns = ddpg.make_train_fns(config, env)
     traced = jax.jit(lambda k: fns.run_episodes(fns.init(k), 2, 0)).trace(jax.random.key(0))
     assert "xla.gpu.triton" in traced.lower(lowering_platforms=("cuda",)).as_text()
@@ -158,6 +158,12 @@ def test_training_program_picks_the_kernel_on_cuda_only():
     text = jax.jit(lambda k: odd.run_episodes(odd.init(k), 2, 0)).trace(jax.random.key(0)).lower(
         lowering_platforms=("cuda",)).as_text()
     assert "triton" not in text
+
+
+def test_fused_update_is_off_by_default():
+    # XLA's update is the faster one on an H100 (benchmarks/RESULTS.md); the kernel is opt-in.
+    assert ddpg.default_config().fused_update == "off"
+    assert arbitration.default_ddpg_config(80).fused_update == "off"
 
 
 def test_bad_fused_settings_are_named():
