@@ -640,10 +640,10 @@ class TrainFns(NamedTuple):
             compose: two calls of ``k`` episodes equal one of ``2 k``, bit for bit.
             ``start_episode`` (static, optional) is the episode count ``train_state`` is
             at (``train_state.episode``; the caller's promise, not checked): given it, the
-            warm-up episodes' steps skip the update through a ``lax.cond`` on that one
-            count, shared by every seed under ``vmap``, instead of computing it and
-            masking it away per seed (the same program size; on a GPU the cond's
-            predicate is read by the host each step).
+            chunk runs as two scans, its warm-up episodes' (no update in their steps) and
+            the rest's, instead of computing every step's update and masking it away per
+            seed; no step tests a predicate (a ``lax.cond`` per step had a GPU's host read
+            it every step).
         train: ``train(key) = run_episodes(init(key), config.num_episodes)``.
     """
 
@@ -785,7 +785,7 @@ def make_train_fns(
             pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size),
             acting_params=lambda ts, packed: fused_lib.actor_params(spec, ts.actor_params, packed), learn=learn)
 
-    def make_env_step(episode: jax.Array | None, ops: _LearnerOps):
+    def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None):
         def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
             # The learner fields live in `learner` (`ops`' form) during the episode; those of
             # `train_state` are the episode's first and are not read until `ops.unpack`.
@@ -825,18 +825,19 @@ def make_train_fns(
             alive = alive * (1.0 - _as_float(next_state.done))
 
             # Update gating: Algorithm 1 updates on every real step once `n` episodes
-            # are in R. Where the gate is per seed (`episode is None`: it comes from the
+            # are in R. Where the gate is per seed (`learning is None`: it comes from the
             # traced, vmapped `train_state.episode`) a `lax.cond` would run both branches
             # under `vmap` anyway, so the update is always computed and kept with
             # `jnp.where` on the learner fields only (O(params), never O(buffer)); the
             # compute wasted is that of the warm-up episodes and of the masked steps after
             # an episode's end. Where the caller knows the episode (`run_episodes`'
-            # `start_episode`), `episode` is one unbatched scalar for every seed, so a
-            # `lax.cond` on it really skips the warm-up episodes' updates.
+            # `start_episode`), whether it learns is a Python bool (`learning`): a warm-up
+            # episode's steps hold no update at all, and no step tests a predicate (a
+            # `lax.cond` per step made the GPU's host read its predicate every step).
             count = train_state.episode if episode is None else episode
-            learning = count >= config.warmup_episodes
+            learns = count >= config.warmup_episodes if learning is None else learning
             actor_gate = count >= config.warmup_episodes + config.actor_delay_episodes
-            gate = learning & (transition.valid > 0)
+            gate = learns & (transition.valid > 0)
 
             def with_update(operand: tuple) -> tuple[Any, dict[str, jax.Array]]:
                 ts, old = operand
@@ -847,10 +848,10 @@ def make_train_fns(
                 zero = jnp.zeros((), jnp.float32)
                 return operand[1], {"critic_loss": zero, "actor_loss": zero, "q_mean": zero}
 
-            if episode is None:
-                learner, update_metrics = with_update((train_state, learner))
+            if learning is False:
+                learner, update_metrics = without_update((train_state, learner))
             else:
-                learner, update_metrics = jax.lax.cond(learning, with_update, without_update, (train_state, learner))
+                learner, update_metrics = with_update((train_state, learner))
             train_state = train_state.replace(
                 num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step)
             step_out = (transition, env_metrics, gate, update_metrics)
@@ -859,9 +860,9 @@ def make_train_fns(
         return env_step
 
     def run_episode(
-        train_state: TrainState, episode_index: jax.Array | None, ops: _LearnerOps
+        train_state: TrainState, episode_index: jax.Array | None, ops: _LearnerOps, learning: bool | None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
-        env_step = make_env_step(episode_index, ops)
+        env_step = make_env_step(episode_index, ops, learning)
         key, key_reset, key_batches = jax.random.split(train_state.key, 3)
         env_state = env.reset(key_reset)
         alive = 1.0 - _as_float(env_state.done)
@@ -922,17 +923,17 @@ def make_train_fns(
     fused = networks.fused if config.fused_update != "off" and fused_lib.supports_batch(config.batch_size) else None
 
     def episode_fn(
-        train_state: TrainState, episode_index: jax.Array | None
+        train_state: TrainState, episode_index: jax.Array | None, learning: bool | None = None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
         if fused is None:
-            return run_episode(train_state, episode_index, xla_ops)
+            return run_episode(train_state, episode_index, xla_ops, learning)
         if config.fused_update == "interpret":
-            return run_episode(train_state, episode_index, fused_ops(interpret=True))
+            return run_episode(train_state, episode_index, fused_ops(interpret=True), learning)
         # The Pallas (Triton) kernel on CUDA GPUs; XLA's ops on every other platform.
         return jax.lax.platform_dependent(
             train_state,
-            default=lambda ts: run_episode(ts, episode_index, xla_ops),
-            cuda=lambda ts: run_episode(ts, episode_index, fused_ops(interpret=False)))
+            default=lambda ts: run_episode(ts, episode_index, xla_ops, learning),
+            cuda=lambda ts: run_episode(ts, episode_index, fused_ops(interpret=False), learning))
 
     def run_episodes(
         train_state: TrainState, num_episodes: int, start_episode: int | None = None
@@ -941,8 +942,17 @@ def make_train_fns(
             return jax.lax.scan(episode_fn, train_state, None, length=num_episodes)
         if not _is_int(start_episode) or start_episode < 0:
             raise ValueError(f"start_episode={start_episode!r} is invalid: must be an integer >= 0 (or None)")
-        episodes = jnp.arange(start_episode, start_episode + num_episodes, dtype=jnp.int32)
-        return jax.lax.scan(episode_fn, train_state, episodes)
+        # The chunk's warm-up episodes (no update) and the rest, each its own scan.
+        warm = min(max(config.warmup_episodes - start_episode, 0), num_episodes)
+        outputs = []
+        for first, count, learning in ((start_episode, warm, False),
+                                       (start_episode + warm, num_episodes - warm, True)):
+            if count or (learning and not outputs):  # (an empty chunk: one empty scan)
+                train_state, metrics = jax.lax.scan(
+                    lambda ts, ep, learning=learning: episode_fn(ts, ep, learning), train_state,
+                    jnp.arange(first, first + count, dtype=jnp.int32))
+                outputs.append(metrics)
+        return train_state, jax.tree.map(lambda *m: jnp.concatenate(m), *outputs)
 
     def train(key: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
         return run_episodes(init(key), config.num_episodes, 0)

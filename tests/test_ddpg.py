@@ -545,11 +545,12 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
         np.testing.assert_allclose(np.concatenate([m1[name], m2[name]]), want_metrics[name], rtol=1e-5, atol=1e-6,
                                    err_msg=name)
         np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=1e-5, atol=1e-6, err_msg=name)
-    # The warm-up episodes run no update: a cond on the shared episode count, kept a cond
-    # (not a select of both branches) under vmap over seeds.
+    # The warm-up episodes run no update: the chunk is two episode loops (2 warm-up episodes,
+    # then 5), and no step tests a predicate (a per-step cond made a GPU's host read it).
     seeds = jax.vmap(fns.init)(jax.random.split(jax.random.key(12), 3))
     hlo = jax.jit(jax.vmap(lambda s: fns.run_episodes(s, 7, 0))).lower(seeds).compile().as_text()
-    assert "conditional" in hlo
+    assert "conditional" not in hlo
+    assert '"known_trip_count":{"n":"2"}' in hlo and '"known_trip_count":{"n":"5"}' in hlo
     with pytest.raises(ValueError, match="start_episode"):
         fns.run_episodes(state, 2, -1)
 
