@@ -837,7 +837,11 @@ def make_train_fns(
             count = train_state.episode if episode is None else episode
             learns = count >= config.warmup_episodes if learning is None else learning
             actor_gate = count >= config.warmup_episodes + config.actor_delay_episodes
-            gate = learns & (transition.valid > 0)
+            # Through a barrier too: where the learner's gate selects read `alive` themselves, XLA
+            # may fuse them with the new `alive` below (a sibling over their shared operand), so
+            # the updated critic, which the actor's loss reads, waits for the env step (seen in
+            # an H100 program's critical path, benchmarks/results/hlo_h100_session5).
+            gate = jax.lax.optimization_barrier(learns & (transition.valid > 0))
 
             def with_update(operand: tuple) -> tuple[Any, dict[str, jax.Array]]:
                 ts, old = operand
