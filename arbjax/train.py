@@ -51,6 +51,7 @@ class TrainConfig:
     tau: float = 0.005
     exploration_noise: float = 0.1
     unroll: int = 1
+    fused_update: str = "off"  # "on": the one-kernel DDPG update on a CUDA GPU (arbjax.fused_update)
     pretrain_episodes: int = 16
     pretrain_steps: int = 800
     eval_episodes: int = 20
@@ -74,6 +75,8 @@ class TrainConfig:
             raise ValueError(f"--chunk={self.chunk}: must divide --episodes={self.episodes}")
         if not self.variants or any(v not in arbitration.VARIANTS for v in self.variants):
             raise ValueError(f"--variants={','.join(self.variants)}: choose from {arbitration.VARIANTS}")
+        if self.fused_update not in ("off", "on"):
+            raise ValueError(f"--fused-update={self.fused_update!r}: choose from off, on")
         if self.preset not in PRESETS:
             raise ValueError(f"--preset={self.preset!r}: choose from {tuple(PRESETS)}")
         self.ddpg_config(env_lib.default_config().episode_length).validate()
@@ -84,7 +87,8 @@ class TrainConfig:
             num_episodes=self.episodes, warmup_episodes=self.warmup_episodes,
             actor_delay_episodes=self.actor_delay_episodes, batch_size=self.batch_size,
             buffer_size=self.buffer_size, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
-            gamma=self.gamma, tau=self.tau, exploration_noise=self.exploration_noise, unroll=self.unroll)
+            gamma=self.gamma, tau=self.tau, exploration_noise=self.exploration_noise, unroll=self.unroll,
+            fused_update=self.fused_update)
 
     def pretrain_config(self) -> arbitration.PretrainConfig:
         return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,

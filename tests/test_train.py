@@ -24,6 +24,7 @@ TINY = ["--episodes", "4", "--chunk", "2", "--warmup-episodes", "1", "--actor-de
         (["--variants", "combined,bogus"], "--variants=combined,bogus"),
         (["--gamma", "1.5"], "gamma=1.5"),
         (["--warmup-episodes", "500"], "--warmup-episodes=500"),
+        (["--fused-update", "fast"], "--fused-update='fast'"),
     ],
 )
 def test_bad_options_are_rejected_before_compiling(argv, message, tmp_path, capsys):
