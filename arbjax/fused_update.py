@@ -58,6 +58,12 @@ class FusedMLP:
             ``None``: the training config's (``DDPGConfig.actor_lr``, ``critic_lr``), for
             networks whose optimisers the config builds.
         num_warps: Triton warps per program (one program per seed).
+        row_block: ``None``: the whole minibatch's activations at once (a 128-row batch
+            through a 128-wide layer is a 64 KB tensor per activation; with a handful alive
+            at once they spill out of registers). An int (a power of two >= 16 dividing the
+            batch): the batch in blocks of that many rows, each block's gradients summed in a
+            loop and the weights re-read per block, so only the gradient sums stay alive
+            (the same sums, in another order).
     """
 
     actor_layers: tuple[str, ...]
@@ -65,6 +71,7 @@ class FusedMLP:
     actor_lr: float | None = None
     critic_lr: float | None = None
     num_warps: int = 4
+    row_block: int | None = None
 
 
 def width(n: int) -> int:
@@ -315,19 +322,97 @@ def _adam(p, g, m, v, lr, bc1, bc2):
     return p + u * -lr, m, v
 
 
-def _kernel(n_actor: int, n_critic: int, *refs):
+def _split_refs(n_actor: int, n_critic: int, refs):
     n_in = 1 + 7 + 4 * n_actor + 4 * n_critic
     ins, outs = refs[:n_in], refs[n_in:]
-    scalars, batch = ins[0], ins[1:8]
     chunks = ins[8:]
-    actor, t_actor, a_mu, a_nu = (chunks[i * n_actor:(i + 1) * n_actor] for i in range(4))
+    nets = [chunks[i * n_actor:(i + 1) * n_actor] for i in range(4)]
     chunks = chunks[4 * n_actor:]
-    critic, t_critic, c_mu, c_nu = (chunks[i * n_critic:(i + 1) * n_critic] for i in range(4))
+    nets += [chunks[i * n_critic:(i + 1) * n_critic] for i in range(4)]
     o = outs[:-1]
-    o_actor, o_t_actor, o_a_mu, o_a_nu = (o[i * n_actor:(i + 1) * n_actor] for i in range(4))
+    o_nets = [o[i * n_actor:(i + 1) * n_actor] for i in range(4)]
     o = o[4 * n_actor:]
-    o_critic, o_t_critic, o_c_mu, o_c_nu = (o[i * n_critic:(i + 1) * n_critic] for i in range(4))
-    o_metrics = outs[-1]
+    o_nets += [o[i * n_critic:(i + 1) * n_critic] for i in range(4)]
+    return ins[0], ins[1:8], nets, o_nets, outs[-1]
+
+
+def _kernel_blocked(n_actor: int, n_critic: int, rows: int, interpret: bool, *refs):
+    """The update of `_kernel`, the minibatch in blocks of `rows` rows (`FusedMLP.row_block`)."""
+    scalars, batch, nets, o_nets, o_metrics = _split_refs(n_actor, n_critic, refs)
+    actor, t_actor, a_mu, a_nu, critic, t_critic, c_mu, c_nu = nets
+    o_actor, o_t_actor, o_a_mu, o_a_nu, o_critic, o_t_critic, o_c_mu, o_c_nu = o_nets
+    gamma, tau, critic_lr, actor_lr = scalars[0], scalars[1], scalars[2], scalars[3]
+    c_bc1, c_bc2, a_bc1, a_bc2, gate = scalars[4], scalars[5], scalars[6], scalars[7], scalars[8]
+    xa_ref, xa_next_ref, xc_ref, xc_next_ref, action_ref, reward_ref, terminated_ref = batch
+    batch_size = reward_ref.shape[0]
+    load = lambda rs: [r[...] for r in rs]  # noqa: E731
+
+    def block(ref, i):
+        index = pl.ds(i * rows, rows)
+        return ref[index] if len(ref.shape) == 1 else ref[index, :]
+
+    def zeros(rs):
+        return tuple(jnp.zeros(r.shape, jnp.float32) for r in rs)
+
+    # Critic: the gradient of mean((Q - y)^2), summed over the blocks.
+    def critic_block(i, carry):
+        grads, loss_sum, q_sum = carry
+        crit = load(critic)
+        next_action, _, _ = _actor_forward(load(t_actor), block(xa_next_ref, i))
+        next_q, _, _ = _critic_forward(load(t_critic), block(xc_next_ref, i), next_action)
+        y = block(reward_ref, i) + gamma * (1.0 - block(terminated_ref, i)) * next_q
+        xc, action = block(xc_ref, i), block(action_ref, i)
+        q, inputs, pre = _critic_forward(crit, xc, action)
+        diff = q - y
+        g, _ = _critic_backward(crit, xc, action, inputs, pre, diff * (2.0 / batch_size), True)
+        return (tuple(a + b for a, b in zip(grads, g, strict=True)),
+                loss_sum + jnp.sum(diff * diff), q_sum + jnp.sum(q))
+
+    zero = jnp.zeros((), jnp.float32)
+    grads, loss_sum, q_sum = lax.fori_loop(0, batch_size // rows, critic_block, (zeros(critic), zero, zero))
+    for i in range(n_critic):
+        p, m, v = _adam(critic[i][...], grads[i], c_mu[i][...], c_nu[i][...], critic_lr, c_bc1, c_bc2)
+        o_critic[i][...] = p
+        o_c_mu[i][...] = m
+        o_c_nu[i][...] = v
+        t = t_critic[i][...]
+        o_t_critic[i][...] = t + tau * (p - t)
+    if not interpret:  # the updated critic, just written, is read back by every thread below
+        from jax.experimental.pallas import triton as pl_triton
+
+        pl_triton.debug_barrier()
+
+    # Actor: the gradient of -mean(Q(s, mu(s))) through the updated critic, summed likewise.
+    def actor_block(i, carry):
+        grads, q_sum = carry
+        act, crit = load(actor), load(o_critic)
+        xa, xc = block(xa_ref, i), block(xc_ref, i)
+        mu, a_inputs, a_pre = _actor_forward(act, xa)
+        q_pi, inputs, pre = _critic_forward(crit, xc, mu)
+        _, d_mu = _critic_backward(crit, xc, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False)
+        g = _actor_backward(act, a_inputs, a_pre, mu, d_mu)
+        return tuple(a + b for a, b in zip(grads, g, strict=True)), q_sum + jnp.sum(q_pi)
+
+    grads, q_pi_sum = lax.fori_loop(0, batch_size // rows, actor_block, (zeros(actor), zero))
+    keep = gate > 0.0
+    for i in range(n_actor):
+        old = actor[i][...]
+        p, m, v = _adam(old, grads[i], a_mu[i][...], a_nu[i][...], actor_lr, a_bc1, a_bc2)
+        o_actor[i][...] = jnp.where(keep, p, old)
+        o_a_mu[i][...] = jnp.where(keep, m, a_mu[i][...])
+        o_a_nu[i][...] = jnp.where(keep, v, a_nu[i][...])
+        t = t_actor[i][...]
+        o_t_actor[i][...] = jnp.where(keep, t + tau * (p - t), t)
+
+    o_metrics[0] = loss_sum / batch_size
+    o_metrics[1] = -q_pi_sum / batch_size
+    o_metrics[2] = q_sum / batch_size
+
+
+def _kernel(n_actor: int, n_critic: int, *refs):
+    scalars, batch, nets, o_nets, o_metrics = _split_refs(n_actor, n_critic, refs)
+    actor, t_actor, a_mu, a_nu, critic, t_critic, c_mu, c_nu = nets
+    o_actor, o_t_actor, o_a_mu, o_a_nu, o_critic, o_t_critic, o_c_mu, o_c_nu = o_nets
 
     gamma, tau, critic_lr, actor_lr = scalars[0], scalars[1], scalars[2], scalars[3]
     c_bc1, c_bc2, a_bc1, a_bc2, gate = scalars[4], scalars[5], scalars[6], scalars[7], scalars[8]
@@ -415,8 +500,15 @@ def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...],
         from jax.experimental.pallas import triton as pl_triton
 
         kwargs["compiler_params"] = pl_triton.CompilerParams(num_warps=spec.num_warps, num_stages=1)
+    if spec.row_block is None:
+        kernel = lambda *refs: _kernel(n_actor, n_critic, *refs)  # noqa: E731
+    else:
+        if not (supports_batch(spec.row_block) and batch_size % spec.row_block == 0):
+            raise ValueError(f"FusedMLP.row_block={spec.row_block}: must be a power of two >= 16 dividing the "
+                             f"batch size {batch_size}")
+        kernel = lambda *refs: _kernel_blocked(n_actor, n_critic, spec.row_block, interpret, *refs)  # noqa: E731
     outs = pl.pallas_call(
-        lambda *refs: _kernel(n_actor, n_critic, *refs),
+        kernel,
         out_shape=out_shape, interpret=interpret, name="ddpg_fused_update", **kwargs,
     )(scalars, *inputs, reward, terminated, *flat)
     nets = []

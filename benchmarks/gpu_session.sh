@@ -28,8 +28,8 @@ case "${1:-train}" in
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
     run timeout 200 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
     ;;
-  update)  # ~2 min: one update, XLA's ops against the fused kernel at 4, 8 and 16 warps
-    run timeout 300 python3 benchmarks/update_throughput.py
+  update)  # ~5 min: one update, XLA's ops against the fused kernel (warps x row blocks)
+    run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --row-blocks 0 16 32
     ;;
   evaldiag)  # where the evaluation's GPU compile goes: HLO after every pass (file times = pass times)
     mkdir -p /tmp/dump

@@ -1,13 +1,15 @@
 """One DDPG update of the paper's networks: XLA's ops against the fused Pallas kernel.
 
 Times a compiled `lax.scan` of `--updates` updates (`ddpg.make_update`'s, and
-`arbjax.fused_update.update` at each `--num-warps`), vmapped over `--seeds` seeds, on random
+`arbjax.fused_update.update` at each `--num-warps` and `--row-blocks`), vmapped over `--seeds` seeds, on random
 minibatches already on the device (batch 128, the paper's networks with cached head
 features), and prints each one's time per update, its compile time and, for the kernel, the
 largest difference of its learner fields from XLA's after all the updates and both final
 critic losses. The kernel runs on CUDA GPUs only (elsewhere its rows are skipped).
 
-    python benchmarks/update_throughput.py [--seeds 12] [--updates 400] [--num-warps 4 8 16]
+    python benchmarks/update_throughput.py [--seeds 12] [--updates 400] [--num-warps 4 8] [--row-blocks 0 32]
+
+`--row-blocks`: `FusedMLP.row_block` (0: the whole minibatch at once).
 """
 
 from __future__ import annotations
@@ -66,8 +68,8 @@ def xla_run(config, networks):
     return run
 
 
-def fused_run(config, networks, num_warps: int):
-    spec = dataclasses.replace(networks.fused, num_warps=num_warps)
+def fused_run(config, networks, num_warps: int, row_block: int):
+    spec = dataclasses.replace(networks.fused, num_warps=num_warps, row_block=row_block or None)
     hyper = (config.gamma, config.tau, spec.critic_lr, spec.actor_lr)
 
     def run(state, data, reward, terminated):
@@ -87,38 +89,40 @@ def main(argv=None):
     parser.add_argument("--seeds", type=int, default=12)
     parser.add_argument("--updates", type=int, default=400, help="updates per timed call")
     parser.add_argument("--batch", type=int, default=128)
-    parser.add_argument("--num-warps", type=int, nargs="+", default=[4, 8, 16])
+    parser.add_argument("--num-warps", type=int, nargs="+", default=[4, 8])
+    parser.add_argument("--row-blocks", type=int, nargs="+", default=[0, 32])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
     if min(args.seeds, args.updates, args.repeats) < 1 or not fu.supports_batch(args.batch):
         parser.error("--seeds, --updates, --repeats >= 1 and --batch a power of two >= 16")
     config, networks, state, data, reward, terminated = setup(args.seeds, args.updates, args.batch)
-    runs = [("XLA ops (ddpg.make_update)", "-", xla_run(config, networks))]
+    runs = [("XLA ops (ddpg.make_update)", "-", "-", xla_run(config, networks))]
     if jax.default_backend() == "gpu":
-        runs += [("fused kernel (fused_update)", w, fused_run(config, networks, w)) for w in args.num_warps]
+        runs += [("fused kernel (fused_update)", w, r or "whole batch", fused_run(config, networks, w, r))
+                 for r in args.row_blocks for w in args.num_warps]
     else:
         print("not a GPU: the fused kernel's rows are skipped (it runs on CUDA GPUs)")
     rows, outputs = [], {}
-    for name, warps, fn in runs:
+    for name, warps, row_block, fn in runs:
         t0 = time.perf_counter()
         compiled = jax.jit(jax.vmap(fn), compiler_options=dict(sharding.LOOP_COMPILER_OPTIONS)).lower(
             state, data, reward, terminated).compile()
         compile_s = time.perf_counter() - t0
-        outputs[(name, warps)] = jax.block_until_ready(compiled(state, data, reward, terminated))
+        outputs[(name, warps, row_block)] = jax.block_until_ready(compiled(state, data, reward, terminated))
         times = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
             jax.block_until_ready(compiled(state, data, reward, terminated))
             times.append(time.perf_counter() - t0)
-        rows.append([name, warps, f"{min(times) / args.updates * 1e6:.1f}", f"{compile_s:.1f}"])
+        rows.append([name, warps, row_block, f"{min(times) / args.updates * 1e6:.1f}", f"{compile_s:.1f}"])
         print(rows[-1], flush=True)
-    reference = outputs[(runs[0][0], "-")]
+    reference = outputs[(runs[0][0], "-", "-")]
     for row, (final, loss) in zip(rows, outputs.values(), strict=True):
         diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
             jax.tree.leaves(final.learner()), jax.tree.leaves(reference[0].learner()), strict=True))
         row += [f"{diff:.3g}", f"{float(loss[:, -1].mean()):.4f}"]
-    table = markdown_table(["update", "Triton warps", f"us per update ({args.seeds} seeds)", "compile (s)",
+    table = markdown_table(["update", "Triton warps", "row block", f"us per update ({args.seeds} seeds)", "compile (s)",
                             "largest |learner difference| from XLA's", "final critic loss (mean over seeds)"], rows)
     print(table)
     notes = (f"{args.updates} updates per timed call (a compiled `lax.scan`, vmapped over {args.seeds} seeds), best "

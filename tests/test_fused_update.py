@@ -6,6 +6,8 @@ lowering for a GPU is checked by lowering for CUDA on this machine.
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -71,9 +73,11 @@ def _fused_step(config, networks, obs_size, interpret=True):
     return step
 
 
-@pytest.mark.parametrize("kind", ["paper", "mlp"])
-def test_fused_update_equals_xla_update(kind):
+@pytest.mark.parametrize("kind, row_block", [("paper", None), ("mlp", None), ("paper", 16)])
+def test_fused_update_equals_xla_update(kind, row_block):
     config, networks, obs_size, feature_size = _networks(kind)
+    if row_block:  # the minibatch in blocks of 16 rows (FusedMLP.row_block), gradients summed
+        networks = networks.replace(fused=dataclasses.replace(networks.fused, row_block=row_block))
     fu.check_networks(networks.fused, networks, networks.actor.init(jax.random.key(0)),
                       networks.critic.init(jax.random.key(1)), 2)
     xla = jax.jit(ddpg.make_update(config, networks))
@@ -130,8 +134,10 @@ def test_training_with_fused_kernel_equals_xla(kind):
     assert not np.allclose(m_fused["critic_loss"][1:], 0.0)
 
 
-def test_fused_update_lowers_to_one_triton_kernel_for_cuda():
+@pytest.mark.parametrize("row_block", [None, 16])
+def test_fused_update_lowers_to_one_triton_kernel_for_cuda(row_block):
     config, networks, obs_size, feature_size = _networks("paper")
+    networks = networks.replace(fused=dataclasses.replace(networks.fused, row_block=row_block))
     step = _fused_step(config, networks, obs_size, interpret=False)
     stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * 3), tree)  # noqa: E731
     ts = stack(_train_state(networks, config, jax.random.key(6), obs_size))
@@ -181,6 +187,10 @@ def test_bad_fused_settings_are_named():
     with pytest.raises(ValueError, match="16 outputs, expected 2"):
         fu.check_networks(fu.FusedMLP(("Dense_0", "Dense_1", "Dense_2"), ("Dense_0", "Dense_1", "Dense_2")),
                           networks, actor, critic, 2)
+    step = _fused_step(config, networks.replace(fused=dataclasses.replace(networks.fused, row_block=24)), 17)
+    ts = _train_state(networks, config, jax.random.key(2), 17)
+    with pytest.raises(ValueError, match="row_block=24"):
+        step(ts, _batch(jax.random.key(3), 17, 4), True)
     # Replacing an optimiser drops the spec, which restated it.
     assert networks.replace(actor_optimizer=optax.sgd(0.1)).fused is None
     assert networks.replace(actor_params=actor).fused is networks.fused
