@@ -20,13 +20,13 @@ case "${1:-train}" in
     run timeout 70 python3 benchmarks/vonmises_throughput.py
     run timeout 140 python3 benchmarks/env_throughput.py --max-batch 131072 --max-mjx-batch 16384 --max-c-batch 16 --steps 20
     ;;
-  bench)  # ~8 min cold: the step with the fused update and without, then the SB3 comparison's arbjax rows
-    run timeout 300 python3 benchmarks/step_breakdown.py --programs 12 1 --parts full update --modes CONCURRENT --fused off on --episodes 5 --save-hlo "$OUT/hlo"
+  bench)  # ~6 min cold: the step (XLA's update; the fused kernel: the update stage), then the SB3 comparison's arbjax rows
+    run timeout 300 python3 benchmarks/step_breakdown.py --programs 12 1 --parts full update --modes CONCURRENT --fused off --episodes 5 --save-hlo "$OUT/hlo"
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
-    run timeout 200 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
+    run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
     ;;
   update)  # ~5 min: one update, XLA's ops against the fused kernel (warps x row blocks)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --row-blocks 0 16 32
