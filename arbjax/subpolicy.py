@@ -84,6 +84,27 @@ class MLP(nn.Module):
         return nn.Dense(self.out)(x)
 
 
+def _dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """``x @ kernel + bias`` as flax's Dense computes it; on CUDA GPUs written out as a broadcast
+    product and a sum over the inputs: a reduction XLA fuses with the activation before it
+    (one kernel a layer), where the product of the few rows acting passes (the goals of a few
+    seeds) is a GEMM kernel, and the activation another, on the step's critical path."""
+    return jax.lax.platform_dependent(
+        x, kernel, bias,
+        cuda=lambda x, k, b: jnp.sum(x[..., :, None] * k, axis=-2) + b,
+        default=lambda x, k, b: jax.lax.dot_general(x, k, (((x.ndim - 1,), (0,)), ((), ()))) + b)
+
+
+def apply_mlp(params: Any, x: jax.Array, depth: int) -> jax.Array:
+    """``MLP(hidden).apply(params, x)`` for ``depth = len(hidden)`` hidden layers, each through
+    :func:`_dense` (the same values as the flax module off CUDA; on CUDA the products in full
+    float32 instead of XLA's default TF32)."""
+    layers = params["params"]
+    for i in range(depth):
+        x = nn.gelu(_dense(x, layers[f"Dense_{i}"]["kernel"], layers[f"Dense_{i}"]["bias"]))
+    return _dense(x, layers[f"Dense_{depth}"]["kernel"], layers[f"Dense_{depth}"]["bias"])
+
+
 def features(gripper_pos, gripper_vel, rot, obstacle_pos, obstacle_radius, goal_pos,
              env_config: env_lib.EnvConfig) -> jax.Array:
     """The network input for one state and one goal: (13,) float32."""
@@ -112,7 +133,7 @@ class SubPolicy:
         """a^R_g / max_speed for one goal position (2,), norm clipped to 1."""
         x = features(obs.gripper_pos, obs.gripper_vel, obs.rot, obs.obstacle_pos,
                      obs.obstacle_radius, goal_pos, self.env_config)
-        a = MLP(self.config.hidden).apply(self.params, x)
+        a = apply_mlp(self.params, x, len(self.config.hidden))
         norm = jnp.sqrt(jnp.sum(a * a) + 1e-12)
         return a * jnp.minimum(1.0, 1.0 / norm)
 
