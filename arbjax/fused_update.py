@@ -23,8 +23,15 @@ rows and its action rows (so no concatenation happens in the kernel). Zero paddi
 padded inputs, weights, gradients and moments stay zero. :func:`pack` and :func:`unpack`
 convert at an episode's ends, off the per-step path.
 
-Off a GPU the kernel runs in Pallas' interpreter (``interpret=True``): the same arithmetic, in
-XLA on the CPU, which is how the tests check it against :func:`arbjax.ddpg.make_update`.
+``DDPGConfig.fused_update="on"`` uses it on CUDA GPUs (XLA's ops elsewhere); ``"interpret"``
+runs it in Pallas' interpreter on any platform: the same arithmetic, in XLA on the CPU, which
+is how the tests check it against :func:`arbjax.ddpg.make_update`.
+
+Measured on one H100 (``benchmarks/update_throughput.py``, 12 seeds): 346 us per update at 8
+warps against 71 us for XLA's ops, so it is off by default: one program per seed runs the
+whole update on one SM (~13M multiply-adds, six 128x128x128 products), its whole-batch
+activations beyond the registers. ``FusedMLP.row_block`` runs the batch in row blocks instead
+(not yet measured on a GPU).
 """
 
 from __future__ import annotations
