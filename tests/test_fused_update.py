@@ -114,7 +114,7 @@ def test_pack_unpack_round_trip_is_exact():
     assert fu.width(1) == 16 and fu.width(17) == 32 and fu.width(128) == 128
 
 
-@pytest.mark.parametrize("kind", ["paper", "mlp"])
+@pytest.mark.parametrize("kind", ["paper"])  # (the MLP networks' update parity is above)
 def test_training_with_fused_kernel_equals_xla(kind):
     env = PointMass(max_steps=12)
     base = ddpg.default_config().replace(
