@@ -149,7 +149,9 @@ def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_froz
 
     ddpg_cfg = arbitration.default_ddpg_config(arb_env.env.config.episode_length).replace(
         num_episodes=3, warmup_episodes=1, actor_delay_episodes=0, batch_size=32, buffer_size=2000)
-    trainer = arbitration.make_trainer(arb_env, ddpg_cfg, cfg)
+    # A short pretraining for the frozen-head part: what it checks does not need a good one.
+    trainer = arbitration.make_trainer(arb_env, ddpg_cfg, arbitration.PretrainConfig(episodes=2, head_steps=20,
+                                                                                    actor_steps=20))
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(2), jnp.int32(0))
     ts2, metrics = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 3))(ts)
     assert int(ts2.num_updates) > 0

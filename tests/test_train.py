@@ -122,6 +122,9 @@ def test_cpu_devices_shard_the_main_job(tmp_path, how):
     run = tmp_path / "r"
     argv = [sys.executable, "-m", "arbjax.train", *TINY, "--run", str(run), "--devices", "2"]
     env = dict(os.environ)
+    # The test session's compilation cache (conftest.py), for the two variants to share what they can.
+    env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     if how == "XLA_FLAGS":
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
     else:
