@@ -754,25 +754,15 @@ def make_train_fns(
     def fused_ops(interpret: bool) -> _LearnerOps:
         spec = networks.fused
         action_size = env.action_size
-        lr = (config.actor_lr if spec.actor_lr is None else spec.actor_lr,
-              config.critic_lr if spec.critic_lr is None else spec.critic_lr)
-
-        def inputs(batch: Transition) -> tuple[jax.Array, ...]:
-            if networks.features is None:
-                x = (batch.obs, batch.next_obs, batch.obs, batch.next_obs)
-            else:
-                x = (batch.features[0], batch.next_features[0], batch.features[1], batch.next_features[1])
-            for name, value in (("actor features", x[0]), ("critic features", x[2])):
-                if getattr(value, "ndim", None) != 2:
-                    raise ValueError(f"fused update: the {name} must be one (batch, n) array, got {jax.tree.map(jnp.shape, value)}")
-            return tuple(fused_lib.pad_inputs(v) for v in (*x, batch.action))
+        hyper = fused_lib.hyperparameters(spec, config)
 
         def learn(train_state: TrainState, packed: fused_lib.PackedLearner, index: jax.Array,
                   actor_gate: jax.Array) -> tuple[fused_lib.PackedLearner, dict[str, jax.Array]]:
             def one_update(packed, rows):
                 batch = replay_buffer_gather(train_state.buffer, rows)
-                return fused_lib.update(spec, packed, inputs(batch), batch.reward, batch.terminated,
-                                        (config.gamma, config.tau, lr[1], lr[0]), actor_gate, interpret)
+                inputs = fused_lib.minibatch_inputs(batch, networks.features is not None)
+                return fused_lib.update(spec, packed, inputs, batch.reward, batch.terminated, hyper, actor_gate,
+                                        interpret)
 
             packed, metrics = jax.lax.scan(one_update, packed, index)
             return packed, jax.tree.map(jnp.mean, metrics)

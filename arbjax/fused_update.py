@@ -250,6 +250,27 @@ def pad_inputs(x: jax.Array) -> jax.Array:
     return _pad(x, (x.shape[0], width(x.shape[1])))
 
 
+def minibatch_inputs(batch: Any, cached_features: bool) -> tuple[jax.Array, ...]:
+    """:func:`update`'s ``inputs`` from an :class:`arbjax.ddpg.Transition` minibatch: the cached
+    actor and critic features of s and s' (``cached_features``, ``DDPGNetworks.features``) or
+    the observations, and the action, each padded by :func:`pad_inputs`."""
+    if cached_features:
+        x = (batch.features[0], batch.next_features[0], batch.features[1], batch.next_features[1])
+    else:
+        x = (batch.obs, batch.next_obs, batch.obs, batch.next_obs)
+    for name, value in (("actor features", x[0]), ("critic features", x[2])):
+        if getattr(value, "ndim", None) != 2:
+            raise ValueError(f"fused update: the {name} must be one (batch, n) array, got {jax.tree.map(jnp.shape, value)}")
+    return tuple(pad_inputs(v) for v in (*x, batch.action))
+
+
+def hyperparameters(spec: FusedMLP, config: Any) -> tuple[Any, ...]:
+    """:func:`update`'s ``hyper``: ``(gamma, tau, critic_lr, actor_lr)`` of an
+    :class:`arbjax.ddpg.DDPGConfig`, the learning rates the spec's where it names them."""
+    return (config.gamma, config.tau, config.critic_lr if spec.critic_lr is None else spec.critic_lr,
+            config.actor_lr if spec.actor_lr is None else spec.actor_lr)
+
+
 # ------------------------------------------------------------------ the kernel
 def _dot(a: jax.Array, b: jax.Array) -> jax.Array:  # a @ b
     return jnp.dot(a, b, preferred_element_type=jnp.float32)
@@ -343,13 +364,37 @@ def _split_refs(n_actor: int, n_critic: int, refs):
     return ins[0], ins[1:8], nets, o_nets, outs[-1]
 
 
+def _scalars(ref):
+    """(gamma, tau, critic lr, actor lr, critic bias corrections (2), actor's (2), actor gate)."""
+    return tuple(ref[i] for i in range(9))
+
+
+def _step_and_store(params, grads, mu, nu, target, out, lr, bc1, bc2, tau, keep=None):
+    """Adam and the Polyak average for each leaf, written to ``out`` = (params, target, mu, nu)
+    refs; the old values kept where ``keep`` is false (``None``: never kept). Returns the new
+    parameters."""
+    o_params, o_target, o_mu, o_nu = out
+    new = []
+    for i, (old, g) in enumerate(zip(params, grads, strict=True)):
+        m_old, v_old, t_old = mu[i][...], nu[i][...], target[i][...]
+        p, m, v = _adam(old, g, m_old, v_old, lr, bc1, bc2)
+        t = t_old + tau * (p - t_old)
+        if keep is not None:
+            p, m, v, t = (jnp.where(keep, a, b) for a, b in ((p, old), (m, m_old), (v, v_old), (t, t_old)))
+        o_params[i][...] = p
+        o_mu[i][...] = m
+        o_nu[i][...] = v
+        o_target[i][...] = t
+        new.append(p)
+    return new
+
+
 def _kernel_blocked(n_actor: int, n_critic: int, rows: int, interpret: bool, *refs):
     """The update of `_kernel`, the minibatch in blocks of `rows` rows (`FusedMLP.row_block`)."""
     scalars, batch, nets, o_nets, o_metrics = _split_refs(n_actor, n_critic, refs)
     actor, t_actor, a_mu, a_nu, critic, t_critic, c_mu, c_nu = nets
     o_actor, o_t_actor, o_a_mu, o_a_nu, o_critic, o_t_critic, o_c_mu, o_c_nu = o_nets
-    gamma, tau, critic_lr, actor_lr = scalars[0], scalars[1], scalars[2], scalars[3]
-    c_bc1, c_bc2, a_bc1, a_bc2, gate = scalars[4], scalars[5], scalars[6], scalars[7], scalars[8]
+    gamma, tau, critic_lr, actor_lr, c_bc1, c_bc2, a_bc1, a_bc2, gate = _scalars(scalars)
     xa_ref, xa_next_ref, xc_ref, xc_next_ref, action_ref, reward_ref, terminated_ref = batch
     batch_size = reward_ref.shape[0]
     load = lambda rs: [r[...] for r in rs]  # noqa: E731
@@ -377,13 +422,8 @@ def _kernel_blocked(n_actor: int, n_critic: int, rows: int, interpret: bool, *re
 
     zero = jnp.zeros((), jnp.float32)
     grads, loss_sum, q_sum = lax.fori_loop(0, batch_size // rows, critic_block, (zeros(critic), zero, zero))
-    for i in range(n_critic):
-        p, m, v = _adam(critic[i][...], grads[i], c_mu[i][...], c_nu[i][...], critic_lr, c_bc1, c_bc2)
-        o_critic[i][...] = p
-        o_c_mu[i][...] = m
-        o_c_nu[i][...] = v
-        t = t_critic[i][...]
-        o_t_critic[i][...] = t + tau * (p - t)
+    _step_and_store(load(critic), grads, c_mu, c_nu, t_critic, (o_critic, o_t_critic, o_c_mu, o_c_nu),
+                    critic_lr, c_bc1, c_bc2, tau)
     if not interpret:  # the updated critic, just written, is read back by every thread below
         from jax.experimental.pallas import triton as pl_triton
 
@@ -401,15 +441,8 @@ def _kernel_blocked(n_actor: int, n_critic: int, rows: int, interpret: bool, *re
         return tuple(a + b for a, b in zip(grads, g, strict=True)), q_sum + jnp.sum(q_pi)
 
     grads, q_pi_sum = lax.fori_loop(0, batch_size // rows, actor_block, (zeros(actor), zero))
-    keep = gate > 0.0
-    for i in range(n_actor):
-        old = actor[i][...]
-        p, m, v = _adam(old, grads[i], a_mu[i][...], a_nu[i][...], actor_lr, a_bc1, a_bc2)
-        o_actor[i][...] = jnp.where(keep, p, old)
-        o_a_mu[i][...] = jnp.where(keep, m, a_mu[i][...])
-        o_a_nu[i][...] = jnp.where(keep, v, a_nu[i][...])
-        t = t_actor[i][...]
-        o_t_actor[i][...] = jnp.where(keep, t + tau * (p - t), t)
+    _step_and_store(load(actor), grads, a_mu, a_nu, t_actor, (o_actor, o_t_actor, o_a_mu, o_a_nu),
+                    actor_lr, a_bc1, a_bc2, tau, keep=gate > 0.0)
 
     o_metrics[0] = loss_sum / batch_size
     o_metrics[1] = -q_pi_sum / batch_size
@@ -421,8 +454,7 @@ def _kernel(n_actor: int, n_critic: int, *refs):
     actor, t_actor, a_mu, a_nu, critic, t_critic, c_mu, c_nu = nets
     o_actor, o_t_actor, o_a_mu, o_a_nu, o_critic, o_t_critic, o_c_mu, o_c_nu = o_nets
 
-    gamma, tau, critic_lr, actor_lr = scalars[0], scalars[1], scalars[2], scalars[3]
-    c_bc1, c_bc2, a_bc1, a_bc2, gate = scalars[4], scalars[5], scalars[6], scalars[7], scalars[8]
+    gamma, tau, critic_lr, actor_lr, c_bc1, c_bc2, a_bc1, a_bc2, gate = _scalars(scalars)
     xa, xa_next, xc, xc_next, action, reward, terminated = (r[...] for r in batch)
     load = lambda rs: [r[...] for r in rs]  # noqa: E731
     crit = load(critic)
@@ -435,15 +467,8 @@ def _kernel(n_actor: int, n_critic: int, *refs):
     batch_size = q.shape[0]
     diff = q - y
     grads, _ = _critic_backward(crit, xc, action, inputs, pre, diff * (2.0 / batch_size), True)
-    new_crit = []
-    for i in range(n_critic):
-        p, m, v = _adam(crit[i], grads[i], c_mu[i][...], c_nu[i][...], critic_lr, c_bc1, c_bc2)
-        new_crit.append(p)
-        o_critic[i][...] = p
-        o_c_mu[i][...] = m
-        o_c_nu[i][...] = v
-        t = t_critic[i][...]
-        o_t_critic[i][...] = t + tau * (p - t)
+    new_crit = _step_and_store(crit, grads, c_mu, c_nu, t_critic, (o_critic, o_t_critic, o_c_mu, o_c_nu),
+                               critic_lr, c_bc1, c_bc2, tau)
 
     # Actor: one Adam step on -mean(Q(s, mu(s))) with the updated critic, kept where `gate`.
     act = load(actor)
@@ -451,14 +476,8 @@ def _kernel(n_actor: int, n_critic: int, *refs):
     q_pi, inputs, pre = _critic_forward(new_crit, xc, mu)
     _, d_mu = _critic_backward(new_crit, xc, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False)
     grads = _actor_backward(act, a_inputs, a_pre, mu, d_mu)
-    keep = gate > 0.0
-    for i in range(n_actor):
-        p, m, v = _adam(act[i], grads[i], a_mu[i][...], a_nu[i][...], actor_lr, a_bc1, a_bc2)
-        o_actor[i][...] = jnp.where(keep, p, act[i])
-        o_a_mu[i][...] = jnp.where(keep, m, a_mu[i][...])
-        o_a_nu[i][...] = jnp.where(keep, v, a_nu[i][...])
-        t = t_actor[i][...]
-        o_t_actor[i][...] = jnp.where(keep, t + tau * (p - t), t)
+    _step_and_store(act, grads, a_mu, a_nu, t_actor, (o_actor, o_t_actor, o_a_mu, o_a_nu),
+                    actor_lr, a_bc1, a_bc2, tau, keep=gate > 0.0)
 
     o_metrics[0] = jnp.mean(diff * diff)
     o_metrics[1] = -jnp.mean(q_pi)

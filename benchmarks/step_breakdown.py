@@ -53,14 +53,13 @@ def build(episodes: int, unroll: int, fused: str = "off"):
     update = ddpg.make_update(cfg, networks)
     steps = episodes * horizon
     spec = networks.fused
-    hyper = (cfg.gamma, cfg.tau, spec.critic_lr, spec.actor_lr)
+    hyper = fused_lib.hyperparameters(spec, cfg)
 
     def fused_updates(state, index):
         # As ddpg.make_train_fns' fused path does: the learner packed, one kernel per update.
         def body(packed, rows):
             batch = ddpg.replay_buffer_gather(state.buffer, rows)
-            inputs = tuple(fused_lib.pad_inputs(x) for x in (
-                batch.features[0], batch.next_features[0], batch.features[1], batch.next_features[1], batch.action))
+            inputs = fused_lib.minibatch_inputs(batch, cached_features=True)
             packed, metrics = fused_lib.update(spec, packed, inputs, batch.reward, batch.terminated, hyper, True)
             return packed, metrics["critic_loss"]
 

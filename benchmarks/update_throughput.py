@@ -70,7 +70,7 @@ def xla_run(config, networks):
 
 def fused_run(config, networks, num_warps: int, row_block: int):
     spec = dataclasses.replace(networks.fused, num_warps=num_warps, row_block=row_block or None)
-    hyper = (config.gamma, config.tau, spec.critic_lr, spec.actor_lr)
+    hyper = fu.hyperparameters(spec, config)
 
     def run(state, data, reward, terminated):
         def body(packed, x):

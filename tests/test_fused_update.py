@@ -57,17 +57,12 @@ def _networks(kind):
 
 def _fused_step(config, networks, obs_size, interpret=True):
     spec = networks.fused
-    lr = (spec.actor_lr or config.actor_lr, spec.critic_lr or config.critic_lr)
 
     def step(ts, batch, gate):
         packed = fu.pack(spec, ts, 2)
-        if networks.features is None:
-            x = (batch.obs, batch.next_obs, batch.obs, batch.next_obs)
-        else:
-            x = (batch.features[0], batch.next_features[0], batch.features[1], batch.next_features[1])
-        inputs = tuple(fu.pad_inputs(v) for v in (*x, batch.action))
+        inputs = fu.minibatch_inputs(batch, networks.features is not None)
         packed, metrics = fu.update(spec, packed, inputs, batch.reward, batch.terminated,
-                                    (config.gamma, config.tau, lr[1], lr[0]), gate, interpret=interpret)
+                                    fu.hyperparameters(spec, config), gate, interpret=interpret)
         return fu.unpack(spec, ts, packed, 2), metrics
 
     return step
