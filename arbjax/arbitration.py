@@ -311,7 +311,8 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int) -> ddpg.DDPGNetworks:
         # The layers after the heads, for the one-kernel update on a GPU (arbjax.fused_update).
         fused=fused_update.FusedMLP(actor_layers=("Dense_0", "Dense_1", "Dense_2", "Dense_3"),
                                     critic_layers=("Dense_0", "Dense_1", "Dense_2"),
-                                    actor_lr=config.actor_lr, critic_lr=config.critic_lr),
+                                    actor_lr=config.actor_lr, critic_lr=config.critic_lr,
+                                    rows_per_program=fused_update.DEFAULT_ROWS_PER_PROGRAM),
     )
 
 
@@ -427,16 +428,18 @@ class Trainer:
 
 
 def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
-                 pretrain_config: PretrainConfig | None = None) -> Trainer:
+                 pretrain_config: PretrainConfig | None = None,
+                 networks: ddpg.DDPGNetworks | None = None) -> Trainer:
     """Per-seed program: pretraining then DDPG with hindsight relabelling (Algorithms 1, 2).
 
     `init(key, variant) -> TrainState` pretrains and builds the DDPG state; `run_episodes(state,
     variant, n, start_episode=None)` runs n episodes (n and start_episode static; see
     `ddpg.TrainFns`). Both are pure: `jax.vmap` over (keys, variants)
-    trains seeds and reward variants together.
+    trains seeds and reward variants together. `networks`: the paper's (`make_networks`, the
+    default), e.g. with another `fused` spec; pretraining fills their parameters.
     """
     pretrain_config = (PretrainConfig() if pretrain_config is None else pretrain_config).validate()
-    networks = make_networks(config, arb_env.observation_size)
+    networks = make_networks(config, arb_env.observation_size) if networks is None else networks
 
     def fns(variant, actor_params=None, critic_params=None):
         relabel = make_relabel(arb_env.vonmises_config, variant)

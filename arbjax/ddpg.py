@@ -482,6 +482,7 @@ def make_networks(config: DDPGConfig, observation_size: int, action_size: int) -
         fused=fused_lib.FusedMLP(
             actor_layers=tuple(f"Dense_{i}" for i in range(len(config.actor_hidden) + 1)),
             critic_layers=tuple(f"Dense_{i}" for i in range(len(config.critic_hidden) + 1)),
+            rows_per_program=fused_lib.DEFAULT_ROWS_PER_PROGRAM,
         ),
     )
 

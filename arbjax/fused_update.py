@@ -37,10 +37,11 @@ activations beyond the registers. ``FusedMLP.row_block`` runs the batch in row b
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from jax import lax
 from jax.experimental import pallas as pl
@@ -49,6 +50,7 @@ from optax import tree_utils as otu
 # optax.adam's defaults, which the kernel implements (the networks' optimiser must be adam(lr)).
 B1, B2, EPS = 0.9, 0.999, 1e-8
 _SCALARS = 16  # gamma, tau, critic lr, actor lr, 4 bias corrections, actor gate; padded
+DEFAULT_ROWS_PER_PROGRAM = 16  # the networks' specs (`FusedMLP.rows_per_program`): the row-parallel kernels
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +73,13 @@ class FusedMLP:
             batch): the batch in blocks of that many rows, each block's gradients summed in a
             loop and the weights re-read per block, so only the gradient sums stay alive
             (the same sums, in another order).
+        rows_per_program: ``None``: one program per seed does the whole update (above). An
+            int (a power of two >= 16 dividing the batch): the update split over the GPU, as
+            two kernels with ``batch / rows_per_program`` programs per seed, each the
+            gradients of its rows of the minibatch (the critic's loss; then the actor's, on the
+            updated critic), and between them and after them XLA's sum over the programs, Adam
+            step and Polyak average, on one flat matrix per net (:class:`_NetLayout`), so
+            each is one fusion over all the net's parameters. ``row_block`` does not apply.
     """
 
     actor_layers: tuple[str, ...]
@@ -79,6 +88,7 @@ class FusedMLP:
     critic_lr: float | None = None
     num_warps: int = 4
     row_block: int | None = None
+    rows_per_program: int | None = None
 
 
 def width(n: int) -> int:
@@ -110,6 +120,9 @@ class PackedLearner:
     critic_mu: tuple[jax.Array, ...]
     critic_nu: tuple[jax.Array, ...]
     critic_count: jax.Array
+    # Where the spec's `rows_per_program` is set: (actor's, critic's) `_NetLayout`, each net then
+    # a 1-tuple of its flat matrix; otherwise None.
+    layout: Any = struct.field(pytree_node=False, default=None)
 
 
 # ------------------------------------------------------------------ packing (XLA side)
@@ -204,29 +217,123 @@ def check_networks(spec: FusedMLP, networks: Any, actor_params: Any, critic_para
                          f"not features plus {action_size} action entries")
 
 
+class _Slot(NamedTuple):
+    """Where one layer array lies in a net's flat matrix: rows ``[row, row + rows)``, columns
+    ``[0, cols)``; ``transposed``: a kernel stored as (out, in)."""
+
+    row: int
+    rows: int
+    cols: int
+    transposed: bool
+
+
+class _NetLayout(NamedTuple):
+    """A net's trainable layers in one ``(height, width)`` matrix (``rows_per_program``).
+
+    Each kernel, zero-padded to power-of-two widths (:func:`width`), takes a block of rows: as
+    it is, ``(in, out)``, where ``out >= in``, else transposed, ``(out, in)``, so the matrix is
+    as wide as the widest layer and no wider; each bias one row. ``entries`` are the slots in
+    the order of the kernel's net lists (``W_0, b_0, ...``; the critic's first kernel as its
+    feature rows and its action rows); ``shapes`` the layers' true ``(in, out)``. Entries
+    outside every slot are zero in the parameters and the moments (``mask``).
+    """
+
+    height: int
+    width: int
+    entries: tuple[_Slot, ...]
+    shapes: tuple[tuple[int, int], ...]
+
+    @property
+    def trans(self) -> tuple[bool, ...]:
+        return tuple(e.transposed for e in self.entries)
+
+    def mask(self) -> np.ndarray:
+        mask = np.zeros((self.height, self.width), bool)
+        for e in self.entries:
+            mask[e.row:e.row + e.rows, :e.cols] = True
+        return mask
+
+
+def _net_layout(tree: Any, layers: tuple[str, ...], split: int | None) -> _NetLayout:
+    pieces = []  # (padded in, padded out) of each kernel piece, then the bias's (None, out)
+    shapes = []
+    for i, name in enumerate(layers):
+        n_in, n_out = (int(d) for d in jnp.shape(_layer(tree, name, "kernel")))
+        shapes.append((n_in, n_out))
+        parts = [split, n_in - split] if i == 0 and split is not None else [n_in]
+        pieces += [(width(n), width(n_out)) for n in parts] + [(None, width(n_out))]
+    cols = max(max(p, q) if p is not None else q for p, q in pieces)
+    entries, row = [], 0
+    for p, q in pieces:
+        if p is None:
+            entries.append(_Slot(row, 1, q, False))
+            row += 1
+        else:
+            t = p > q
+            entries.append(_Slot(row, q if t else p, p if t else q, t))
+            row += entries[-1].rows
+    return _NetLayout(height=row, width=cols, entries=tuple(entries), shapes=tuple(shapes))
+
+
+def _pack_flat(tree: Any, layout: _NetLayout, layers: tuple[str, ...], split: int | None) -> jax.Array:
+    """The named layers of ``tree`` (parameters or a moment of them) as ``layout``'s matrix."""
+    blocks = []
+    for array, slot in zip(_pack_net(tree, layers, split), layout.entries, strict=True):
+        array = array.T if slot.transposed else (array if array.ndim == 2 else array[None, :])
+        blocks.append(_pad(array, (slot.rows, layout.width)))
+    return jnp.concatenate(blocks)
+
+
+def _unpack_flat(tree: Any, matrix: jax.Array, layout: _NetLayout, layers: tuple[str, ...],
+                 split: int | None) -> Any:
+    padded = []
+    for slot in layout.entries:
+        block = matrix[slot.row:slot.row + slot.rows, :slot.cols]
+        padded.append(block.T if slot.transposed else block)
+    # Back to `_pack_net`'s arrays: biases are the slots of one row that follow each kernel.
+    arrays, pos = [], 0
+    for i, _ in enumerate(layers):
+        n_kernels = 2 if i == 0 and split is not None else 1
+        arrays += padded[pos:pos + n_kernels] + [padded[pos + n_kernels][0]]
+        pos += n_kernels + 1
+    return _unpack_net(tree, tuple(arrays), layers, split)
+
+
 def _critic_split(critic_params: Any, spec: FusedMLP, action_size: int) -> int:
     return jnp.shape(_layer(critic_params, spec.critic_layers[0], "kernel"))[0] - action_size
 
 
+def _codecs(spec: FusedMLP, train_state: Any, action_size: int):
+    """(layout, actor packer, critic packer, actor unpacker, critic unpacker) for ``spec``: the
+    per-layer tuples of the one-program kernels, or the flat matrices of ``rows_per_program``."""
+    split = _critic_split(train_state.critic_params, spec, action_size)
+    a_layers, c_layers = spec.actor_layers, spec.critic_layers
+    if spec.rows_per_program is None:
+        return (None, lambda t: _pack_net(t, a_layers, None), lambda t: _pack_net(t, c_layers, split),
+                lambda t, p: _unpack_net(t, p, a_layers, None), lambda t, p: _unpack_net(t, p, c_layers, split))
+    la = _net_layout(train_state.actor_params, a_layers, None)
+    lc = _net_layout(train_state.critic_params, c_layers, split)
+    return ((la, lc), lambda t: (_pack_flat(t, la, a_layers, None),),
+            lambda t: (_pack_flat(t, lc, c_layers, split),),
+            lambda t, p: _unpack_flat(t, p[0], la, a_layers, None),
+            lambda t, p: _unpack_flat(t, p[0], lc, c_layers, split))
+
+
 def pack(spec: FusedMLP, train_state: Any, action_size: int) -> PackedLearner:
     """The learner fields of a :class:`arbjax.ddpg.TrainState` in the kernel's layout."""
-    split = _critic_split(train_state.critic_params, spec, action_size)
+    layout, actor, critic, _, _ = _codecs(spec, train_state, action_size)
     a_count, a_mu, a_nu = _adam_state(train_state.actor_opt_state, "actor")
     c_count, c_mu, c_nu = _adam_state(train_state.critic_opt_state, "critic")
-    actor = lambda t: _pack_net(t, spec.actor_layers, None)  # noqa: E731
-    critic = lambda t: _pack_net(t, spec.critic_layers, split)  # noqa: E731
     return PackedLearner(
         actor=actor(train_state.actor_params), target_actor=actor(train_state.target_actor_params),
         actor_mu=actor(a_mu), actor_nu=actor(a_nu), actor_count=a_count,
         critic=critic(train_state.critic_params), target_critic=critic(train_state.target_critic_params),
-        critic_mu=critic(c_mu), critic_nu=critic(c_nu), critic_count=c_count)
+        critic_mu=critic(c_mu), critic_nu=critic(c_nu), critic_count=c_count, layout=layout)
 
 
 def unpack(spec: FusedMLP, train_state: Any, packed: PackedLearner, action_size: int) -> Any:
     """``train_state`` with its learner fields read back from ``packed``."""
-    split = _critic_split(train_state.critic_params, spec, action_size)
-    actor = lambda t, p: _unpack_net(t, p, spec.actor_layers, None)  # noqa: E731
-    critic = lambda t, p: _unpack_net(t, p, spec.critic_layers, split)  # noqa: E731
+    _, _, _, actor, critic = _codecs(spec, train_state, action_size)
     _, a_mu, a_nu = _adam_state(train_state.actor_opt_state, "actor")
     _, c_mu, c_nu = _adam_state(train_state.critic_opt_state, "critic")
     return train_state.replace(
@@ -242,6 +349,8 @@ def unpack(spec: FusedMLP, train_state: Any, packed: PackedLearner, action_size:
 
 def actor_params(spec: FusedMLP, params: Any, packed: PackedLearner) -> Any:
     """The actor parameters acting reads: ``params`` with the named layers from ``packed``."""
+    if packed.layout is not None:
+        return _unpack_flat(params, packed.actor[0], packed.layout[0], spec.actor_layers, None)
     return _unpack_net(params, packed.actor, spec.actor_layers, None)
 
 
@@ -292,53 +401,86 @@ def _on_first_column(v: jax.Array, shape: tuple[int, int]) -> jax.Array:
     return jnp.where(lax.broadcasted_iota(jnp.int32, shape, 1) == 0, v[:, None], 0.0)
 
 
-def _actor_forward(net, x):
+# A net is a list of its layers' arrays (W_0, b_0, W_1, b_1, ...; the critic's first kernel in
+# two, its feature rows then its action rows) and `trans`, one flag per entry: the kernel stored
+# transposed, (out, in) (`_NetLayout`; the one-program kernels store none so). A bias is (n,) or
+# a (1, n) row (the row-parallel kernels read it so from their flat matrix).
+def _apply(h, w, transposed):  # h @ W
+    return _dot_nt(h, w) if transposed else _dot(h, w)
+
+
+def _back(dz, w, transposed):  # dz @ W^T
+    return _dot(dz, w) if transposed else _dot_nt(dz, w)
+
+
+def _kernel_grad(h, dz, transposed):  # dL/dW (stored as W is)
+    return _dot_tn(dz, h) if transposed else _dot_tn(h, dz)
+
+
+def _row(b):
+    return b if b.ndim == 2 else b[None, :]
+
+
+def _bias_grad(dz, like):
+    return jnp.sum(dz, axis=0, keepdims=like.ndim == 2)
+
+
+def _plain(net):
+    return (False,) * len(net)
+
+
+def _actor_forward(net, x, trans=None):
     """tanh(MLP(x)); returns the output and every layer's input and pre-activation."""
+    trans = trans or _plain(net)
     inputs, pre = [], []
     h = x
     n = len(net) // 2
     for i in range(n):
         inputs.append(h)
-        z = _dot(h, net[2 * i]) + net[2 * i + 1][None, :]
+        z = _apply(h, net[2 * i], trans[2 * i]) + _row(net[2 * i + 1])
         pre.append(z)
         h = jnp.tanh(z) if i == n - 1 else jnp.maximum(z, 0.0)
     return h, inputs, pre
 
 
-def _critic_forward(net, x, a):
+def _critic_forward(net, x, a, trans=None):
     """MLP([x, a]) -> (q (B,), layer inputs (after the first), pre-activations)."""
-    z = _dot(x, net[0]) + _dot(a, net[1]) + net[2][None, :]
+    trans = trans or _plain(net)
+    z = _apply(x, net[0], trans[0]) + _apply(a, net[1], trans[1]) + _row(net[2])
     inputs, pre = [], [z]
     for i in range((len(net) - 3) // 2):
         h = jnp.maximum(z, 0.0)
         inputs.append(h)
-        z = _dot(h, net[3 + 2 * i]) + net[4 + 2 * i][None, :]
+        z = _apply(h, net[3 + 2 * i], trans[3 + 2 * i]) + _row(net[4 + 2 * i])
         pre.append(z)
     return _first_column(z), inputs, pre
 
 
-def _critic_backward(net, x, a, inputs, pre, dq, with_params: bool):
+def _critic_backward(net, x, a, inputs, pre, dq, with_params: bool, trans=None):
     """Back-propagates dL/dq (B,) through the critic: (parameter gradients or None, dL/da)."""
+    trans = trans or _plain(net)
     dz = _on_first_column(dq, pre[-1].shape)
     grads = [None] * len(net)
     for i in reversed(range(len(inputs))):  # the layers after the first
         if with_params:
-            grads[3 + 2 * i] = _dot_tn(inputs[i], dz)
-            grads[4 + 2 * i] = jnp.sum(dz, axis=0)
-        dz = _dot_nt(dz, net[3 + 2 * i]) * (pre[i] > 0.0)
+            grads[3 + 2 * i] = _kernel_grad(inputs[i], dz, trans[3 + 2 * i])
+            grads[4 + 2 * i] = _bias_grad(dz, net[4 + 2 * i])
+        dz = _back(dz, net[3 + 2 * i], trans[3 + 2 * i]) * (pre[i] > 0.0)
     if with_params:
-        grads[0], grads[1], grads[2] = _dot_tn(x, dz), _dot_tn(a, dz), jnp.sum(dz, axis=0)
-    return grads, _dot_nt(dz, net[1])
+        grads[0], grads[1] = _kernel_grad(x, dz, trans[0]), _kernel_grad(a, dz, trans[1])
+        grads[2] = _bias_grad(dz, net[2])
+    return grads, _back(dz, net[1], trans[1])
 
 
-def _actor_backward(net, inputs, pre, out, da):
+def _actor_backward(net, inputs, pre, out, da, trans=None):
+    trans = trans or _plain(net)
     dz = da * (1.0 - out * out)  # tanh'
     grads = [None] * len(net)
     for i in reversed(range(len(net) // 2)):
-        grads[2 * i] = _dot_tn(inputs[i], dz)
-        grads[2 * i + 1] = jnp.sum(dz, axis=0)
+        grads[2 * i] = _kernel_grad(inputs[i], dz, trans[2 * i])
+        grads[2 * i + 1] = _bias_grad(dz, net[2 * i + 1])
         if i:
-            dz = _dot_nt(dz, net[2 * i]) * (pre[i - 1] > 0.0)
+            dz = _back(dz, net[2 * i], trans[2 * i]) * (pre[i - 1] > 0.0)
     return grads
 
 
@@ -484,6 +626,101 @@ def _kernel(n_actor: int, n_critic: int, *refs):
     o_metrics[2] = jnp.mean(q)
 
 
+def _load_flat(ref, layout: _NetLayout) -> list[jax.Array]:
+    return [ref[pl.ds(e.row, e.rows), pl.ds(0, e.cols)] for e in layout.entries]
+
+
+def _store_flat(ref, layout: _NetLayout, arrays) -> None:
+    for e, x in zip(layout.entries, arrays, strict=True):
+        ref[pl.ds(e.row, e.rows), pl.ds(0, e.cols)] = x
+
+
+def _critic_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, *refs):
+    """One block of rows' part of the critic's gradient of mean((Q - y)^2) (`rows_per_program`)."""
+    scalars, xa_next, xc_next, xc, action, reward, terminated, t_actor, t_critic, critic, o_grad, o_sums = refs
+    next_action, _, _ = _actor_forward(_load_flat(t_actor, la), xa_next[...], la.trans)
+    next_q, _, _ = _critic_forward(_load_flat(t_critic, lc), xc_next[...], next_action, lc.trans)
+    y = reward[...] + scalars[0] * (1.0 - terminated[...]) * next_q
+    crit, x, a = _load_flat(critic, lc), xc[...], action[...]
+    q, inputs, pre = _critic_forward(crit, x, a, lc.trans)
+    diff = q - y
+    grads, _ = _critic_backward(crit, x, a, inputs, pre, diff * (2.0 / batch_size), True, lc.trans)
+    _store_flat(o_grad, lc, grads)
+    o_sums[0] = jnp.sum(diff * diff)
+    o_sums[1] = jnp.sum(q)
+
+
+def _actor_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, *refs):
+    """One block of rows' part of the actor's gradient of -mean(Q(s, mu(s))) (`rows_per_program`)."""
+    xa, xc, actor, critic, o_grad, o_sums = refs
+    act, crit, x = _load_flat(actor, la), _load_flat(critic, lc), xc[...]
+    mu, a_inputs, a_pre = _actor_forward(act, xa[...], la.trans)
+    q_pi, inputs, pre = _critic_forward(crit, x, mu, lc.trans)
+    _, d_mu = _critic_backward(crit, x, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False, lc.trans)
+    _store_flat(o_grad, la, _actor_backward(act, a_inputs, a_pre, mu, d_mu, la.trans))
+    o_sums[0] = jnp.sum(q_pi)
+
+
+def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminated, hyper, gate, counts,
+                 interpret: bool):
+    """`update` with `rows_per_program`: two row-parallel kernels, XLA's Adam and Polyak steps."""
+    la, lc = packed.layout
+    batch_size, rows = inputs[0].shape[0], spec.rows_per_program
+    programs = batch_size // rows
+    gamma, tau, critic_lr, actor_lr = (jnp.asarray(h, jnp.float32) for h in hyper)
+    (c_count, c_bc1, c_bc2), (a_count, a_bc1, a_bc2) = counts
+    kwargs = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as pl_triton
+
+        kwargs["compiler_params"] = pl_triton.CompilerParams(num_warps=spec.num_warps, num_stages=1)
+
+    def rows_of(x):
+        return pl.BlockSpec((rows,) + x.shape[1:], lambda i: (i,) + (0,) * (x.ndim - 1))
+
+    def whole(x):
+        return pl.BlockSpec(x.shape, lambda i: (0,) * x.ndim)
+
+    def call(kernel, name, layout, args, blocked):
+        """The kernel over a grid of `programs`; `args[i]` in blocks of rows where `blocked[i]`."""
+        grad_shape = (programs, layout.height, layout.width)
+        return pl.pallas_call(
+            kernel, grid=(programs,), name=name, interpret=interpret,
+            in_specs=[rows_of(x) if b else whole(x) for x, b in zip(args, blocked, strict=True)],
+            out_specs=[pl.BlockSpec((None, layout.height, layout.width), lambda i: (i, 0, 0)),
+                       pl.BlockSpec((None, _SCALARS), lambda i: (i, 0))],
+            out_shape=[jax.ShapeDtypeStruct(grad_shape, jnp.float32),
+                       jax.ShapeDtypeStruct((programs, _SCALARS), jnp.float32)], **kwargs)(*args)
+
+    def step(layout, params, mu, nu, target, parts, lr, bc1, bc2):
+        # The programs' parts summed (as adds, which XLA fuses with the rest into one kernel);
+        # entries outside the layout's slots, which no program writes, are dropped.
+        grad = jnp.where(layout.mask(), sum(parts[i] for i in range(programs)), 0.0)
+        new, m, v = _adam(params, grad, mu, nu, lr, bc1, bc2)
+        return new, m, v, target + tau * (new - target)
+
+    xa, xa_next, xc, xc_next, action = inputs
+    scalars = jnp.zeros((_SCALARS,), jnp.float32).at[0].set(gamma)
+    parts, sums = call(lambda *r: _critic_rows_kernel(la, lc, batch_size, *r), "ddpg_critic_rows", lc,
+                       (scalars, xa_next, xc_next, xc, action, reward, terminated,
+                        packed.target_actor[0], packed.target_critic[0], packed.critic[0]),
+                       (False,) + (True,) * 6 + (False,) * 3)
+    critic, c_mu, c_nu, t_critic = step(lc, packed.critic[0], packed.critic_mu[0], packed.critic_nu[0],
+                                        packed.target_critic[0], parts, critic_lr, c_bc1, c_bc2)
+    a_parts, a_sums = call(lambda *r: _actor_rows_kernel(la, lc, batch_size, *r), "ddpg_actor_rows", la,
+                           (xa, xc, packed.actor[0], critic), (True, True, False, False))
+    new_actor = step(la, packed.actor[0], packed.actor_mu[0], packed.actor_nu[0], packed.target_actor[0],
+                     a_parts, actor_lr, a_bc1, a_bc2)
+    old_actor = (packed.actor[0], packed.actor_mu[0], packed.actor_nu[0], packed.target_actor[0])
+    actor, a_mu, a_nu, t_actor = (jnp.where(gate, n, o) for n, o in zip(new_actor, old_actor, strict=True))
+    new = PackedLearner(
+        actor=(actor,), target_actor=(t_actor,), actor_mu=(a_mu,), actor_nu=(a_nu,),
+        actor_count=jnp.where(gate, a_count, packed.actor_count), critic=(critic,), target_critic=(t_critic,),
+        critic_mu=(c_mu,), critic_nu=(c_nu,), critic_count=c_count, layout=packed.layout)
+    return new, {"critic_loss": jnp.sum(sums[:, 0]) / batch_size, "actor_loss": -jnp.sum(a_sums[:, 0]) / batch_size,
+                 "q_mean": jnp.sum(sums[:, 1]) / batch_size}
+
+
 def _increment(count: jax.Array) -> jax.Array:
     return jnp.where(count < jnp.iinfo(jnp.int32).max, count + 1, count)
 
@@ -512,6 +749,16 @@ def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...],
     gamma, tau, critic_lr, actor_lr = hyper
     c_count, a_count = _increment(packed.critic_count), _increment(packed.actor_count)
     gate = jnp.asarray(actor_gate, bool)
+    if (spec.rows_per_program is None) != (packed.layout is None):
+        raise ValueError(f"fused update: FusedMLP.rows_per_program={spec.rows_per_program} but the learner was "
+                         f"packed {'without' if packed.layout is None else 'with'} it")
+    if spec.rows_per_program is not None:
+        rows = spec.rows_per_program
+        if not (supports_batch(rows) and batch_size % rows == 0):
+            raise ValueError(f"FusedMLP.rows_per_program={rows}: must be a power of two >= 16 dividing the "
+                             f"batch size {batch_size}")
+        counts = ((c_count, 1 - B1 ** c_count, 1 - B2 ** c_count), (a_count, 1 - B1 ** a_count, 1 - B2 ** a_count))
+        return _update_rows(spec, packed, inputs, reward, terminated, hyper, gate, counts, interpret)
     scalars = jnp.zeros((_SCALARS,), jnp.float32).at[:9].set(jnp.stack([
         jnp.asarray(x, jnp.float32) for x in (
             gamma, tau, critic_lr, actor_lr, 1 - B1 ** c_count, 1 - B2 ** c_count, 1 - B1 ** a_count,

@@ -8,14 +8,15 @@ the time per step and the kernels per loop iteration counted in the compiled HLO
 (`benchmarks/_hlo.py`), vmapped over 1 and 12 programs (seeds).
 
     python benchmarks/step_breakdown.py [--programs 1 12] [--episodes 5] [--unroll 1] [--modes LHS CONCURRENT]
-                                        [--fused off on]
+                                        [--fused off on] [--rows-per-program 16 32] [--num-warps 4]
 
 `--modes`: XLA's command-buffer scheduling on a GPU (`sharding.LOOP_COMPILER_OPTIONS`, which the
 training program uses, sets CONCURRENT; XLA's default is LHS, which chains the kernels); each
 mode is compiled and timed in the same run. The CPU ignores it. `--fused`: `DDPGConfig.fused_update`
-(`on`: the one-kernel update of `arbjax.fused_update` on a CUDA GPU; `off`: XLA's ops), each
-compiled and timed in the same run; where both run, the update part's final learner fields of
-the two, from the same state and minibatches, are compared and their largest difference printed.
+(`on`: the Pallas kernels of `arbjax.fused_update` on a CUDA GPU, at each `--rows-per-program`
+(`FusedMLP.rows_per_program`; 0: the one-program kernel) and `--num-warps`; `off`: XLA's ops),
+each compiled and timed in the same run; where both run, the update part's final learner fields
+of the two, from the same state and minibatches, are compared and their largest difference printed.
 
 Parts, each one compiled `lax.scan` over `episodes x episode_length` steps:
 - `full`: `Trainer.run_episodes` (acting + update per step, relabelling per episode);
@@ -46,10 +47,9 @@ from arbjax import env as env_lib
 from arbjax import fused_update as fused_lib
 
 
-def build(episodes: int, unroll: int, fused: str = "off"):
-    arb, cfg, trainer = train_throughput.setup(episodes, unroll, fused)
+def build(episodes: int, unroll: int, fused: str = "off", spec: dict | None = None):
+    arb, cfg, trainer, networks = train_throughput.setup(episodes, unroll, fused, spec)
     horizon = cfg.episode_length
-    networks = arbitration.make_networks(cfg, arb.observation_size)
     update = ddpg.make_update(cfg, networks)
     steps = episodes * horizon
     spec = networks.fused
@@ -127,7 +127,8 @@ def measure(built, n, mode, fused, rows, finals, args):
         text = compiled.as_text()
         if args.save_hlo:
             os.makedirs(args.save_hlo, exist_ok=True)
-            with open(os.path.join(args.save_hlo, f"{name}_{n}_{mode}_{fused}.hlo.txt"), "w", encoding="utf-8") as f:
+            tag = "".join(c if c.isalnum() else "_" for c in fused).strip("_")
+            with open(os.path.join(args.save_hlo, f"{name}_{n}_{mode}_{tag}.hlo.txt"), "w", encoding="utf-8") as f:
                 f.write(text)
         per_iteration = _hlo.loop_kernels(text, steps if name != "full" else horizon)
         jax.block_until_ready(compiled(state, variants))
@@ -155,16 +156,26 @@ def main(argv=None):
                         help="command-buffer scheduling modes to compile and time side by side (GPU)")
     parser.add_argument("--fused", nargs="+", default=["off"], choices=["off", "on"],
                         help="DDPGConfig.fused_update values to compile and time side by side")
+    parser.add_argument("--rows-per-program", type=int, nargs="+", default=[fused_lib.DEFAULT_ROWS_PER_PROGRAM],
+                        help="with --fused on: FusedMLP.rows_per_program values (0: one program per seed)")
+    parser.add_argument("--num-warps", type=int, nargs="+", default=[4], help="with --fused on: FusedMLP.num_warps")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
     parser.add_argument("--label", default="", help="a note for the table (e.g. the XLA flags of this run)")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
     if min(args.programs) < 1 or args.episodes < 1 or args.unroll < 1 or args.repeats < 1:
         parser.error("--programs, --episodes, --unroll and --repeats must be >= 1")
-    built = {f: build(args.episodes, args.unroll, f) for f in args.fused}
-    _, _, horizon, steps = built[args.fused[0]]
+    variants = []  # (label, DDPGConfig.fused_update, FusedMLP changes)
+    for f in args.fused:
+        if f == "off":
+            variants.append(("off", "off", None))
+        else:
+            variants += [(f"on (rows {r or 'all, 1 program'}, {w} warps)", "on", {"rows_per_program": r or None, "num_warps": w})
+                         for r in args.rows_per_program for w in args.num_warps]
+    built = {label: build(args.episodes, args.unroll, f, spec) for label, f, spec in variants}
+    _, _, horizon, steps = built[variants[0][0]]
     rows, finals = [], {}
-    for n, mode, fused in [(n, m, f) for n in args.programs for m in args.modes for f in args.fused]:
+    for n, mode, fused in [(n, m, v[0]) for n in args.programs for m in args.modes for v in variants]:
         try:
             measure(built[fused], n, mode, fused, rows, finals, args)
         except Exception as err:  # noqa: BLE001 - a failed combination is reported, the others still run

@@ -8,8 +8,11 @@ largest difference of its learner fields from XLA's after all the updates and bo
 critic losses. The kernel runs on CUDA GPUs only (elsewhere its rows are skipped).
 
     python benchmarks/update_throughput.py [--seeds 12] [--updates 400] [--num-warps 4 8] [--row-blocks 0 32]
+                                           [--rows-per-program 16 32]
 
-`--row-blocks`: `FusedMLP.row_block` (0: the whole minibatch at once).
+`--rows-per-program`: the row-parallel kernels (`FusedMLP.rows_per_program`, a grid of programs
+per seed, XLA's Adam between); `--row-blocks`: the one-program kernel's `FusedMLP.row_block`
+(0: the whole minibatch at once).
 """
 
 from __future__ import annotations
@@ -68,8 +71,9 @@ def xla_run(config, networks):
     return run
 
 
-def fused_run(config, networks, num_warps: int, row_block: int):
-    spec = dataclasses.replace(networks.fused, num_warps=num_warps, row_block=row_block or None)
+def fused_run(config, networks, num_warps: int, row_block: int, rows_per_program: int = 0):
+    spec = dataclasses.replace(networks.fused, num_warps=num_warps, row_block=row_block or None,
+                               rows_per_program=rows_per_program or None)
     hyper = fu.hyperparameters(spec, config)
 
     def run(state, data, reward, terminated):
@@ -90,7 +94,10 @@ def main(argv=None):
     parser.add_argument("--updates", type=int, default=400, help="updates per timed call")
     parser.add_argument("--batch", type=int, default=128)
     parser.add_argument("--num-warps", type=int, nargs="+", default=[4, 8])
-    parser.add_argument("--row-blocks", type=int, nargs="+", default=[0, 32])
+    parser.add_argument("--row-blocks", type=int, nargs="*", default=[0, 32],
+                        help="the one-program kernel's FusedMLP.row_block values (0: the whole batch)")
+    parser.add_argument("--rows-per-program", type=int, nargs="*", default=[16, 32],
+                        help="the row-parallel kernels' FusedMLP.rows_per_program values (0: none)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
@@ -99,15 +106,22 @@ def main(argv=None):
     config, networks, state, data, reward, terminated = setup(args.seeds, args.updates, args.batch)
     runs = [("XLA ops (ddpg.make_update)", "-", "-", xla_run(config, networks))]
     if jax.default_backend() == "gpu":
-        runs += [("fused kernel (fused_update)", w, r or "whole batch", fused_run(config, networks, w, r))
+        runs += [(f"row-parallel kernels, {r} rows per program", w, "-", fused_run(config, networks, w, 0, r))
+                 for r in args.rows_per_program if r for w in args.num_warps]
+        runs += [("one-program kernel", w, r or "whole batch", fused_run(config, networks, w, r))
                  for r in args.row_blocks for w in args.num_warps]
     else:
         print("not a GPU: the fused kernel's rows are skipped (it runs on CUDA GPUs)")
     rows, outputs = [], {}
     for name, warps, row_block, fn in runs:
         t0 = time.perf_counter()
-        compiled = jax.jit(jax.vmap(fn), compiler_options=dict(sharding.LOOP_COMPILER_OPTIONS)).lower(
-            state, data, reward, terminated).compile()
+        try:
+            compiled = jax.jit(jax.vmap(fn), compiler_options=dict(sharding.LOOP_COMPILER_OPTIONS)).lower(
+                state, data, reward, terminated).compile()
+        except Exception as err:  # noqa: BLE001 - a failing variant is reported, the others still run
+            print(f"{name}, {warps} warps, row block {row_block}: FAILED: {type(err).__name__}: {str(err)[:1500]}",
+                  flush=True)
+            continue
         compile_s = time.perf_counter() - t0
         outputs[(name, warps, row_block)] = jax.block_until_ready(compiled(state, data, reward, terminated))
         times = []
@@ -127,8 +141,10 @@ def main(argv=None):
     print(table)
     notes = (f"{args.updates} updates per timed call (a compiled `lax.scan`, vmapped over {args.seeds} seeds), best "
              f"of {args.repeats}; batch {args.batch}; the paper's networks (actor 4 -> 3 x 16 -> 2, critic "
-             "[4 features, 2 action] -> 2 x 128 -> 1, cached head features). The kernel is one Pallas (Triton) program "
-             "per seed: the whole update on one SM.")
+             "[4 features, 2 action] -> 2 x 128 -> 1, cached head features). The one-program kernel: one Pallas "
+             "(Triton) program per seed, the whole update on one SM; the row-parallel kernels: two Pallas calls of "
+             "batch / rows programs per seed (the critic's gradient, then the actor's), XLA's sums, Adam and Polyak "
+             "steps between and after.")
     if not args.no_append:
         append_results("One DDPG update: XLA's ops vs the fused kernel (benchmarks/update_throughput.py)",
                        command_line(), table, notes=notes)
