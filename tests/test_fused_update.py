@@ -68,11 +68,17 @@ def _fused_step(config, networks, obs_size, interpret=True):
     return step
 
 
-@pytest.mark.parametrize("kind, row_block", [("paper", None), ("mlp", None), ("paper", 16)])
-def test_fused_update_equals_xla_update(kind, row_block):
+def _with_spec(networks, **changes):
+    return networks.replace(fused=dataclasses.replace(networks.fused, **changes))
+
+
+# (row_block, rows_per_program): the one-program kernel over the whole batch, or in blocks of 16
+# rows (gradients summed in a loop); the row-parallel kernels, 16 rows per program (2 programs).
+@pytest.mark.parametrize("kind, row_block, rows", [("paper", None, None), ("mlp", None, None), ("paper", 16, None),
+                                                   ("paper", None, 16), ("mlp", None, 16)])
+def test_fused_update_equals_xla_update(kind, row_block, rows):
     config, networks, obs_size, feature_size = _networks(kind)
-    if row_block:  # the minibatch in blocks of 16 rows (FusedMLP.row_block), gradients summed
-        networks = networks.replace(fused=dataclasses.replace(networks.fused, row_block=row_block))
+    networks = _with_spec(networks, row_block=row_block, rows_per_program=rows)
     fu.check_networks(networks.fused, networks, networks.actor.init(jax.random.key(0)),
                       networks.critic.init(jax.random.key(1)), 2)
     xla = jax.jit(ddpg.make_update(config, networks))
@@ -99,7 +105,7 @@ def test_fused_update_equals_xla_update(kind, row_block):
 def test_pack_unpack_round_trip_is_exact():
     config, networks, obs_size, _ = _networks("paper")
     ts = _train_state(networks, config, jax.random.key(4), obs_size)
-    spec = networks.fused
+    spec = dataclasses.replace(networks.fused, rows_per_program=None)  # the one-program kernel's layout
     back = fu.unpack(spec, ts, fu.pack(spec, ts, 2), 2)
     chex.assert_trees_all_equal(back.learner(), ts.learner())
     packed = fu.pack(spec, ts, 2)
@@ -107,6 +113,33 @@ def test_pack_unpack_round_trip_is_exact():
     assert [w.shape for w in packed.critic[:3]] == [(16, 128), (16, 128), (128,)]
     assert packed.actor[-2].shape == (16, 16)
     assert fu.width(1) == 16 and fu.width(17) == 32 and fu.width(128) == 128
+
+
+def test_flat_layout_round_trip_is_exact():
+    # The row-parallel kernels' layout: one matrix per net, as wide as its widest layer.
+    config, networks, obs_size, _ = _networks("paper")
+    spec = dataclasses.replace(networks.fused, rows_per_program=16)
+    ts = _train_state(networks, config, jax.random.key(4), obs_size)
+    ts = ts.replace(critic_opt_state=jax.tree.map(lambda x: x + 0.5 if x.dtype == jnp.float32 else x,
+                                                  ts.critic_opt_state))  # nonzero moments, to see them placed
+    packed = fu.pack(spec, ts, 2)
+    chex.assert_trees_all_equal(fu.unpack(spec, ts, packed, 2).learner(), ts.learner())
+    la, lc = packed.layout
+    # Critic: W_x (16 x 128), W_a, b_0, W_1 (128 x 128), b_1, W_2 transposed (1 -> 16 rows x 128), b_2.
+    assert [(e.rows, e.cols, e.transposed) for e in lc.entries] == [
+        (16, 128, False), (16, 128, False), (1, 128, False), (128, 128, False), (1, 128, False),
+        (16, 128, True), (1, 16, False)]
+    assert (lc.height, lc.width) == (179, 128) and packed.critic[0].shape == (179, 128)
+    assert (la.height, la.width) == (68, 16)
+    w2 = ts.critic_params["params"]["Dense_2"]["kernel"]  # (128, 1)
+    np.testing.assert_array_equal(packed.critic[0][162], w2[:, 0])
+    np.testing.assert_array_equal(packed.critic[0][163:178], 0.0)
+    # Nothing outside the slots: the mask covers every nonzero entry of every packed matrix.
+    for layout, mats in ((lc, (packed.critic, packed.critic_mu, packed.critic_nu)), (la, (packed.actor,))):
+        for (m,) in mats:
+            assert not np.any(np.asarray(m)[~layout.mask()])
+    # Acting reads the actor from the matrix as the parameters it came from.
+    chex.assert_trees_all_equal(fu.actor_params(spec, ts.actor_params, packed), ts.actor_params)
 
 
 @pytest.mark.parametrize("kind", ["paper"])  # (the MLP networks' update parity is above)
@@ -129,17 +162,22 @@ def test_training_with_fused_kernel_equals_xla(kind):
     assert not np.allclose(m_fused["critic_loss"][1:], 0.0)
 
 
-@pytest.mark.parametrize("row_block", [None, 16])
-def test_fused_update_lowers_to_one_triton_kernel_for_cuda(row_block):
+@pytest.mark.parametrize("row_block, rows", [(None, None), (16, None), (None, 16)])
+def test_fused_update_lowers_to_triton_kernels_for_cuda(row_block, rows):
     config, networks, obs_size, feature_size = _networks("paper")
-    networks = networks.replace(fused=dataclasses.replace(networks.fused, row_block=row_block))
+    networks = _with_spec(networks, row_block=row_block, rows_per_program=rows)
     step = _fused_step(config, networks, obs_size, interpret=False)
     stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * 3), tree)  # noqa: E731
     ts = stack(_train_state(networks, config, jax.random.key(6), obs_size))
     batch = stack(_batch(jax.random.key(7), obs_size, feature_size))
     text = jax.jit(jax.vmap(step, (0, 0, None))).trace(ts, batch, True).lower(lowering_platforms=("cuda",)).as_text()
-    assert text.count("xla.gpu.triton") == 1  # one kernel for the three seeds' whole update
-    assert "grid_x = 3" in text
+    if rows is None:  # one kernel for the three seeds' whole update, a program per seed
+        assert text.count("xla.gpu.triton") == 1
+        assert "grid_x = 3" in text
+    else:  # the critic's kernel, then the actor's, each BATCH / 16 programs per seed
+        assert text.count("xla.gpu.triton") == 2
+        assert text.count(f"grid_x = {BATCH // rows}") == 2 and text.count("grid_y = 3") == 2
+        assert text.index("ddpg_critic_rows") < text.index("ddpg_actor_rows")
 
 
 def test_training_program_picks_the_kernel_on_cuda_only():
@@ -182,10 +220,18 @@ def test_bad_fused_settings_are_named():
     with pytest.raises(ValueError, match="16 outputs, expected 2"):
         fu.check_networks(fu.FusedMLP(("Dense_0", "Dense_1", "Dense_2"), ("Dense_0", "Dense_1", "Dense_2")),
                           networks, actor, critic, 2)
-    step = _fused_step(config, networks.replace(fused=dataclasses.replace(networks.fused, row_block=24)), 17)
+    step = _fused_step(config, _with_spec(networks, row_block=24, rows_per_program=None), 17)
     ts = _train_state(networks, config, jax.random.key(2), 17)
     with pytest.raises(ValueError, match="row_block=24"):
         step(ts, _batch(jax.random.key(3), 17, 4), True)
+    step = _fused_step(config, _with_spec(networks, rows_per_program=24), 17)
+    with pytest.raises(ValueError, match="rows_per_program=24"):
+        step(ts, _batch(jax.random.key(3), 17, 4), True)
+    rows_spec = dataclasses.replace(networks.fused, rows_per_program=16)
+    inputs = fu.minibatch_inputs(_batch(jax.random.key(3), 17, 4), True)
+    with pytest.raises(ValueError, match="packed without it"):  # a learner packed for the other kernel
+        fu.update(rows_spec, fu.pack(dataclasses.replace(rows_spec, rows_per_program=None), ts, 2), inputs,
+                  jnp.zeros(BATCH), jnp.zeros(BATCH), fu.hyperparameters(rows_spec, config), True, interpret=True)
     # Replacing an optimiser drops the spec, which restated it.
     assert networks.replace(actor_optimizer=optax.sgd(0.1)).fused is None
     assert networks.replace(actor_params=actor).fused is networks.fused
