@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh train | bench | update | pipeline   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh train | bench | update | sb3 | pipeline   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -20,13 +20,17 @@ case "${1:-train}" in
     run timeout 70 python3 benchmarks/vonmises_throughput.py
     run timeout 140 python3 benchmarks/env_throughput.py --max-batch 131072 --max-mjx-batch 16384 --max-c-batch 16 --steps 20
     ;;
-  bench)  # ~6 min cold: the step (XLA's update; the fused kernel: the update stage), then the SB3 comparison's arbjax rows
-    run timeout 300 python3 benchmarks/step_breakdown.py --programs 12 1 --parts full update --modes CONCURRENT --fused off --episodes 5 --save-hlo "$OUT/hlo"
+  bench)  # ~6 min cold: the step with XLA's update and with the row-parallel kernels, their critical paths
+    run timeout 420 python3 benchmarks/step_breakdown.py --programs 12 --parts full update --modes CONCURRENT --fused off on --rows-per-program ${ROWS:-16} --episodes 5 --save-hlo "$OUT/hlo"
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
-    run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --save-json "$OUT/vs_sb3_gpu.json" --no-append
+    ;;
+  sb3)  # ~4 min: the SB3 comparison's arbjax rows, XLA's update and the kernels (FUSED=off|on|both)
+    for f in $([ "${FUSED:-both}" = both ] && echo off on || echo "$FUSED"); do
+      run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
+    done
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --rows-per-program 16 32 --row-blocks

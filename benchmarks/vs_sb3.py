@@ -89,7 +89,8 @@ def ddpg_config(args, episode_length: int) -> ddpg.DDPGConfig:
         num_episodes=args.episodes, warmup_episodes=args.warmup_episodes, actor_delay_episodes=0,
         updates_per_step=1, buffer_size=args.buffer_size, batch_size=args.batch_size,
         actor_hidden=MLP_ACTOR, critic_hidden=MLP_CRITIC, actor_lr=args.actor_lr,
-        critic_lr=args.critic_lr, gamma=args.gamma, tau=args.tau, exploration_noise=args.noise)
+        critic_lr=args.critic_lr, gamma=args.gamma, tau=args.tau, exploration_noise=args.noise,
+        fused_update=args.fused_update, unroll=args.unroll)
 
 
 def make_arbjax(arb_env, args, networks: str):
@@ -155,7 +156,9 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     train_s = time.perf_counter() - start
     success = make_evaluate(arb_env, actor_apply)(state.actor_params, eval_keys(args))
     lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
-    result = Run(name="arbjax (JAX)", networks="paper" if networks == "paper" else "MLP", seeds=seeds, devices=devices,
+    name = "arbjax (JAX)" + (", fused update" if args.fused_update == "on" else "") + (
+        f", unroll {args.unroll}" if args.unroll > 1 else "")
+    result = Run(name=name, networks="paper" if networks == "paper" else "MLP", seeds=seeds, devices=devices,
                  env_steps=np.asarray(state.env_steps),
                  updates=np.asarray(state.num_updates), compile_s=compile_s,
                  pretrain_s=pretrain_s if networks == "paper" else None, train_s=train_s,
@@ -276,6 +279,9 @@ def main(argv=None):
                         help="PyTorch intra-op threads for SB3 (SB3's advice for small nets on a CPU: 1; on a "
                              "shared 2-core host 2 threads made each 128 x 32 linear layer ~40x slower)")
     parser.add_argument("--skip-sb3", action="store_true", help="arbjax rows only (e.g. on a GPU machine)")
+    parser.add_argument("--fused-update", default="off", choices=["off", "on"],
+                        help="arbjax: DDPGConfig.fused_update (on: the Pallas update kernels on a CUDA GPU)")
+    parser.add_argument("--unroll", type=int, default=1, help="arbjax: DDPGConfig.unroll (the step scan's)")
     parser.add_argument("--arbjax-nets", default="paper,mlp", help="comma-separated: paper, mlp")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=10_000)
