@@ -32,6 +32,7 @@ scalars is summed over each episode's steps and reported. Actions live in
 from __future__ import annotations
 
 import dataclasses
+import math
 import numbers
 from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
@@ -657,6 +658,41 @@ def _as_float(x: jax.typing.ArrayLike) -> jax.Array:
     return jnp.asarray(x, jnp.float32)
 
 
+class _Rows:
+    """A pytree of small arrays as one row per dtype (float32 leaves in one vector, every other
+    leaf, exactly, in one int32 vector), and back.
+
+    A scan stacks each output leaf with its own dynamic-update-slice per iteration (on a GPU, a
+    kernel each: ~20 for a step's transition, metrics and gate); rows make that one or two.
+    """
+
+    def __init__(self) -> None:
+        self.spec = None  # (treedef, [(group, offset, shape, dtype)]), set by `pack`
+
+    def pack(self, tree: Any) -> tuple[jax.Array, jax.Array]:
+        leaves, treedef = jax.tree.flatten(tree)
+        groups, spec, sizes = ([], []), [], [0, 0]
+        for leaf in leaves:
+            leaf = jnp.asarray(leaf)
+            if leaf.dtype not in (jnp.float32, jnp.int32, jnp.bool_):
+                raise TypeError(f"_Rows: leaf dtype {leaf.dtype} is not float32, int32 or bool")
+            g = 0 if leaf.dtype == jnp.float32 else 1
+            spec.append((g, sizes[g], leaf.shape, leaf.dtype))
+            sizes[g] += leaf.size
+            groups[g].append(leaf.reshape(-1).astype(jnp.float32 if g == 0 else jnp.int32))
+        self.spec = (treedef, spec)
+        return tuple(jnp.concatenate(x) if x else jnp.zeros((0,), dt)
+                     for x, dt in zip(groups, (jnp.float32, jnp.int32), strict=True))
+
+    def unpack(self, rows: tuple[jax.Array, jax.Array]) -> Any:
+        """The tree of `pack`'s last call, from rows with leading axes (e.g. a scan's (T,))."""
+        treedef, spec = self.spec
+        lead = rows[0].shape[:-1]
+        leaves = [rows[g][..., o:o + math.prod(shape)].reshape(lead + shape).astype(dtype)
+                  for g, o, shape, dtype in spec]
+        return jax.tree.unflatten(treedef, leaves)
+
+
 def _with_learner(train_state: TrainState, learner: tuple) -> TrainState:
     return train_state.replace(**dict(zip(_LEARNER_FIELDS, learner, strict=True)))
 
@@ -857,7 +893,12 @@ def make_train_fns(
     def run_episode(
         train_state: TrainState, episode_index: jax.Array | None, ops: _LearnerOps, learning: bool | None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
-        env_step = make_env_step(episode_index, ops, learning)
+        env_step, rows = make_env_step(episode_index, ops, learning), _Rows()
+
+        def step_in_rows(carry, xs):  # the step's outputs stacked as two rows, not ~20 leaves
+            carry, out = env_step(carry, xs)
+            return carry, rows.pack(out)
+
         key, key_reset, key_batches = jax.random.split(train_state.key, 3)
         env_state = env.reset(key_reset)
         alive = 1.0 - _as_float(env_state.done)
@@ -866,12 +907,13 @@ def make_train_fns(
         # on drawing its own (a chain of small kernels on a GPU's critical path).
         batch_index = replay_buffer_indices(
             train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
-        (train_state, learner, env_state, _), (episode, env_metrics, gate, update_metrics) = jax.lax.scan(
-            env_step,
+        (train_state, learner, env_state, _), stacked = jax.lax.scan(
+            step_in_rows,
             (train_state.replace(key=key), ops.pack(train_state), env_state, alive),
             (jnp.arange(horizon), batch_index),
             unroll=config.unroll,
         )
+        episode, env_metrics, gate, update_metrics = rows.unpack(stacked)
         train_state = ops.unpack(train_state, learner)
 
         # Hindsight relabelling (Algorithm 1, after the inner loop): the whole

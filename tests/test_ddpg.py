@@ -551,8 +551,37 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     hlo = jax.jit(jax.vmap(lambda s: fns.run_episodes(s, 7, 0))).lower(seeds).compile().as_text()
     assert "conditional" not in hlo
     assert '"known_trip_count":{"n":"2"}' in hlo and '"known_trip_count":{"n":"5"}' in hlo
+    # Each step loop stacks its outputs (transition, metrics, gate) as one float row and one
+    # int row (a stacked output costs a dynamic-update-slice per step: 13 of them before).
+    def step_loops(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "scan" and eqn.params["length"] == config.episode_length:
+                yield eqn
+            for sub in jax.core.jaxprs_in_params(eqn.params):
+                yield from step_loops(sub)
+
+    loops = list(step_loops(jax.make_jaxpr(lambda s: fns.run_episodes(s, 7, 0))(state).jaxpr))
+    assert len(loops) == 2
+    for eqn in loops:
+        stacked = eqn.outvars[eqn.params["num_carry"]:]
+        assert [v.aval.dtype for v in stacked] == [jnp.float32, jnp.int32]
     with pytest.raises(ValueError, match="start_episode"):
         fns.run_episodes(state, 2, -1)
+
+
+def test_rows_round_trip_is_exact():
+    rows = ddpg._Rows()
+    tree = {"a": jnp.array([1.5, -2.0]), "b": (jnp.int32(2**30 + 1), jnp.array([True, False])),
+            "c": jnp.zeros((2, 3)) + jnp.arange(3.0), "d": jnp.float32(np.nan)}
+    packed = rows.pack(tree)
+    assert packed[0].shape == (9,) and packed[0].dtype == jnp.float32
+    assert packed[1].shape == (3,) and packed[1].dtype == jnp.int32
+    stacked = jax.tree.map(lambda x: jnp.stack([x, x]), packed)  # as a scan stacks them
+    back = rows.unpack(stacked)
+    chex.assert_trees_all_equal(back, jax.tree.map(lambda x: jnp.stack([x, x]), tree))
+    chex.assert_trees_all_equal_dtypes(back, jax.tree.map(lambda x: jnp.stack([x, x]), tree))
+    with pytest.raises(TypeError, match="uint8"):
+        rows.pack({"x": jnp.zeros(2, jnp.uint8)})
 
 
 def test_frozen_leaves_pass_through_the_update_with_fewer_instructions():
