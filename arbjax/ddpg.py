@@ -91,11 +91,12 @@ class DDPGConfig:
         unroll: ``unroll`` of the inner (per-step) ``lax.scan``.
         fused_update: ``"off"``: every update as XLA's ops; ``"on"``: on a CUDA GPU, where the
             networks name their layers for it (:attr:`DDPGNetworks.fused`) and ``batch_size`` is
-            a power of two >= 16, each update as one Pallas kernel per seed
-            (:mod:`arbjax.fused_update`), elsewhere XLA's ops; ``"interpret"``: that kernel in
-            Pallas' interpreter on any platform (slow; for tests). Off by default: on an H100
-            the kernel (one program, one SM, per seed) took 346 us per update against XLA's
-            71 us for 12 seeds (``benchmarks/RESULTS.md``).
+            a power of two >= 16, each update as the Pallas kernels of
+            :mod:`arbjax.fused_update` (the spec's: row-parallel by default), elsewhere XLA's
+            ops; ``"interpret"``: those kernels in Pallas' interpreter on any platform (slow;
+            for tests). Off by default: on an H100 the one-program kernel took 346 us per
+            update against XLA's 71 us for 12 seeds (``benchmarks/RESULTS.md``); the
+            row-parallel kernels' GPU figures decide whether ``"on"`` becomes the default.
         actor_lr: Adam learning rate of the default actor optimiser.
         critic_lr: Adam learning rate of the default critic optimiser.
         gamma: Discount factor in ``[0, 1]``.
@@ -413,7 +414,7 @@ class DDPGNetworks:
             of two equal values and a gate for each: the same values, a few kernels fewer per
             leaf on a GPU (benchmarks/step_breakdown.py). Used for both networks.
         fused: Optional :class:`arbjax.fused_update.FusedMLP`: the actor's and the critic's
-            trainable layers, for the one-kernel update on a GPU (``DDPGConfig.fused_update``).
+            trainable layers, for the Pallas update on a GPU (``DDPGConfig.fused_update``).
             It restates what the other fields build (ReLU MLPs, Adam at its learning rates),
             so :meth:`replace` drops it when any of them changes, unless given anew.
     """

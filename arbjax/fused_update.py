@@ -1,11 +1,22 @@
-"""One DDPG update as one GPU kernel (Pallas, Triton backend).
+"""The DDPG update as Pallas (Triton) kernels on a GPU.
 
 On a GPU the sequential training loop is bound by kernel count, not arithmetic: XLA runs one
-update of the paper's small networks as a chain of ~37 dependent kernels (3-4 per dense layer
-and direction, then a fusion per Adam step), ~2 us each, every environment step. This module
-runs the whole update - TD target from the target networks, critic loss and its gradient, the
-critic's Adam step, the actor's loss on the updated critic and its gradient, the actor's Adam
-step, both Polyak averages - in a single ``pallas_call``, one program per seed under ``vmap``.
+update of the paper's small networks as a chain of ~57 kernels (3-4 per dense layer and
+direction, a fusion per Adam step), ~1 us each, every environment step. This module runs the
+update - TD target from the target networks, critic loss and its gradient, the critic's Adam
+step, the actor's loss on the updated critic and its gradient, the actor's Adam step, both
+Polyak averages - in a few kernels, two ways:
+
+* row-parallel (``FusedMLP.rows_per_program``, the networks' default spec): a kernel of
+  ``batch / rows_per_program`` programs per seed, each the critic's gradient on its rows of the
+  minibatch; XLA's sum over the programs, Adam step and Polyak average on the critic's one flat
+  matrix (:class:`_NetLayout`, a fusion); a second kernel, the actor's gradient through the
+  updated critic, row block by row block; XLA's step for the actor. About 8 kernels an update.
+* one program per seed (``rows_per_program=None``): the whole update in a single
+  ``pallas_call``. Measured on one H100 (``benchmarks/update_throughput.py``, 12 seeds): 346 us
+  per update at 8 warps against 71 us for XLA's ops: one SM does all of a seed's ~13M
+  multiply-adds, its whole-batch activations beyond the registers (``FusedMLP.row_block`` runs
+  the batch in row blocks instead, not measured on a GPU yet).
 
 It applies to actor-critic pairs whose trainable parts are ReLU MLPs in Flax's parameter
 layout (``params["params"][name]["kernel" | "bias"]``), as :class:`FusedMLP` names them:
@@ -19,19 +30,14 @@ layout (``params["params"][name]["kernel" | "bias"]``), as :class:`FusedMLP` nam
 The step loop carries a :class:`PackedLearner`: every named layer's kernel and bias, online,
 target and both Adam moments, zero-padded to power-of-two widths of at least 16 (what Triton's
 tensors and tensor-core products need), with the critic's first kernel split into its feature
-rows and its action rows (so no concatenation happens in the kernel). Zero padding is exact:
+rows and its action rows (so no concatenation happens in a kernel): per layer for the
+one-program kernel, one matrix per net for the row-parallel ones. Zero padding is exact:
 padded inputs, weights, gradients and moments stay zero. :func:`pack` and :func:`unpack`
 convert at an episode's ends, off the per-step path.
 
-``DDPGConfig.fused_update="on"`` uses it on CUDA GPUs (XLA's ops elsewhere); ``"interpret"``
-runs it in Pallas' interpreter on any platform: the same arithmetic, in XLA on the CPU, which
-is how the tests check it against :func:`arbjax.ddpg.make_update`.
-
-Measured on one H100 (``benchmarks/update_throughput.py``, 12 seeds): 346 us per update at 8
-warps against 71 us for XLA's ops, so it is off by default: one program per seed runs the
-whole update on one SM (~13M multiply-adds, six 128x128x128 products), its whole-batch
-activations beyond the registers. ``FusedMLP.row_block`` runs the batch in row blocks instead
-(not yet measured on a GPU).
+``DDPGConfig.fused_update="on"`` uses the kernels on CUDA GPUs (XLA's ops elsewhere);
+``"interpret"`` runs them in Pallas' interpreter on any platform: the same arithmetic, in XLA
+on the CPU, which is how the tests check them against :func:`arbjax.ddpg.make_update`.
 """
 
 from __future__ import annotations
