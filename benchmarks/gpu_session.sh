@@ -34,7 +34,7 @@ case "${1:-train}" in
     ;;
   quick)  # ~6 min: one update (XLA vs the row-parallel kernels at 4 warps), then the 12-seed step both ways
     run timeout 200 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks
-    run timeout 330 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --rows-per-program ${ROWS:-16} --episodes 5 --save-hlo "$OUT/hlo"
+    run timeout 330 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --rows-per-program ${ROWS:-16} --episodes 5 --save-hlo "$OUT/hlo" --profile /tmp/prof
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done

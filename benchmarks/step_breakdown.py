@@ -36,10 +36,11 @@ import jax
 import jax.numpy as jnp
 
 try:
-    from benchmarks import _common, _hlo, train_throughput
+    from benchmarks import _common, _hlo, _profile, train_throughput
 except ImportError:  # run as a script from the benchmarks folder
     import _common
     import _hlo
+    import _profile
     import train_throughput
 
 from arbjax import arbitration, ddpg, sharding
@@ -138,6 +139,13 @@ def measure(built, n, mode, fused, rows, finals, args):
             jax.block_until_ready(compiled(state, variants))
             times.append(time.perf_counter() - t0)
         seconds = sorted(times)[len(times) // 2]
+        if args.profile:
+            try:  # one more call under the profiler: the kernels' busy time against the wall
+                summary = _profile.profile_call(compiled, state, variants, steps=steps,
+                                                folder=os.path.join(args.profile, f"{name}_{n}_{fused}".replace(" ", "_")))
+                print(f"{name}, {n} programs, {mode}, fused {fused}: " + _profile.format_summary(summary), flush=True)
+            except Exception as err:  # noqa: BLE001 - the timing stands without it
+                print(f"profile of {name} failed: {type(err).__name__}: {str(err)[:500]}", flush=True)
         if name == "update":
             finals[(n, mode, fused)] = (state, compiled(state, variants)[0])
         rows.append([name, n, mode, fused, f"{seconds / steps * 1e6:.1f}", per_iteration, f"{compile_s:.1f}"])
@@ -160,6 +168,9 @@ def main(argv=None):
                         help="with --fused on: FusedMLP.rows_per_program values (0: one program per seed)")
     parser.add_argument("--num-warps", type=int, nargs="+", default=[4], help="with --fused on: FusedMLP.num_warps")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
+    parser.add_argument("--profile", default=None,
+                        help="folder for a profiler trace of one more call of each part; prints the GPU kernels' "
+                             "busy time per step against the wall (benchmarks/_profile.py)")
     parser.add_argument("--label", default="", help="a note for the table (e.g. the XLA flags of this run)")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)

@@ -153,3 +153,26 @@ def test_critical_path_of_fixed_modules():
     assert length == 7
     assert [name for name, _ in chain] == ["a", "m", "cp", "cond", "z"]
     assert _hlo.critical_path(MODULE, 79) == (0, [])
+
+
+def test_profile_summary_of_a_gpu_trace():
+    from benchmarks import _profile
+
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}},
+            {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "name": "thread_name", "pid": 2, "tid": 7, "args": {"name": "Stream #7(compute)"}},
+            {"ph": "M", "name": "thread_name", "pid": 2, "tid": 8, "args": {"name": "Stream #8(compute)"}},
+            {"ph": "M", "name": "thread_name", "pid": 2, "tid": 9, "args": {"name": "XLA Modules"}}]
+    kernel = lambda tid, ts, dur, name: {"ph": "X", "pid": 2, "tid": tid, "ts": ts, "dur": dur, "name": name}  # noqa: E731
+    events = meta + [
+        kernel(7, 0.0, 2.0, "gemm"), kernel(8, 1.0, 2.0, "reduce"),  # overlapping: busy 3 of summed 4
+        kernel(7, 10.0, 1.0, "gemm"),  # after 7 us idle
+        kernel(9, 0.0, 11.0, "jit_step"),  # the module's own track: not a kernel
+        {"ph": "X", "pid": 1, "tid": 1, "ts": 0.0, "dur": 50.0, "name": "host work"}]
+    summary = _profile.summarize({"traceEvents": events}, steps=2)
+    assert summary["kernels"] == 3 and summary["kernels_per_step"] == 1.5
+    assert summary["summed_us_per_step"] == 2.5 and summary["busy_us_per_step"] == 2.0
+    assert summary["span_us_per_step"] == 5.5
+    assert summary["top"][0] == ("gemm", 1.0, 1.5)
+    assert "idle 64%" in _profile.format_summary(summary)
+    assert _profile.summarize({"traceEvents": meta[:1]}, steps=1)["kernels"] == 0
