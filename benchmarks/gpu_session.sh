@@ -32,13 +32,17 @@ case "${1:-train}" in
       run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
     done
     ;;
-  quick)  # ~6 min: one update (XLA vs the row-parallel kernels at 4 warps), then the 12-seed step both ways
-    run timeout 200 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks
-    run timeout 330 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --rows-per-program ${ROWS:-16} --episodes 5 --save-hlo "$OUT/hlo" --profile /tmp/prof
+  quick|all)  # ~6 min: one update (XLA vs the row-parallel kernels at 4 warps), then the 12-seed step both ways
+    # (all: then vs_sb3's arbjax rows with the kernels, ~3 min more)
+    run timeout 150 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks
+    run timeout 250 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --rows-per-program ${ROWS:-16} --episodes 5 --save-hlo "$OUT/hlo" --profile /tmp/prof
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
+    if [ "$1" = all ]; then
+      run timeout 170 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --save-json "$OUT/vs_sb3_gpu_on.json" --no-append
+    fi
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --rows-per-program 16 32 --row-blocks
