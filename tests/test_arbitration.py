@@ -136,10 +136,24 @@ def test_user_query_joins_the_goals_sub_policy_pass(arb_env):
     assert _dots_on(step.jaxpr, first_layer) == 1
 
 
-def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_frozen(arb_env):
+@pytest.fixture(scope="module")
+def short_training(arb_env):
+    """A trainer with a short pretraining (what the tests below check does not need a good one),
+    its initial state and the state and metrics after 3 episodes (1 warm-up, 2 with updates):
+    compiled and run once for the frozen-head and cached-feature tests."""
+    cfg = arbitration.default_ddpg_config(arb_env.env.config.episode_length).replace(
+        num_episodes=3, warmup_episodes=1, actor_delay_episodes=0, batch_size=32, buffer_size=2000)
+    trainer = arbitration.make_trainer(arb_env, cfg, arbitration.PretrainConfig(episodes=2, head_steps=20,
+                                                                               actor_steps=20))
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(2), jnp.int32(0))
+    ts2, metrics = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 3))(ts)
+    return cfg, ts, ts2, metrics
+
+
+def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_frozen(arb_env, short_training):
     cfg = arbitration.PretrainConfig(episodes=8, head_steps=600, actor_steps=600)
     actor_params, critic_params = jax.jit(lambda k: arbitration.pretrain(arb_env, k, cfg))(jax.random.PRNGKey(2))
-    states = arbitration.collect_states(arb_env, jax.random.PRNGKey(3), 4, 0.5)
+    states = jax.jit(lambda k: arbitration.collect_states(arb_env, k, 4, 0.5))(jax.random.PRNGKey(3))
     target = arbitration.predicted_action(states, 3)
     pred = arbitration.Actor().apply(actor_params, states)
     mse = float(jnp.mean(jnp.sum((pred - target) ** 2, -1)))
@@ -147,13 +161,7 @@ def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_froz
     assert mse < 0.05, mse
     chex.assert_trees_all_equal(actor_params["params"]["head"], critic_params["params"]["head"])
 
-    ddpg_cfg = arbitration.default_ddpg_config(arb_env.env.config.episode_length).replace(
-        num_episodes=3, warmup_episodes=1, actor_delay_episodes=0, batch_size=32, buffer_size=2000)
-    # A short pretraining for the frozen-head part: what it checks does not need a good one.
-    trainer = arbitration.make_trainer(arb_env, ddpg_cfg, arbitration.PretrainConfig(episodes=2, head_steps=20,
-                                                                                    actor_steps=20))
-    ts = jax.jit(trainer.init)(jax.random.PRNGKey(2), jnp.int32(0))
-    ts2, metrics = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 3))(ts)
+    _, ts, ts2, metrics = short_training
     assert int(ts2.num_updates) > 0
     chex.assert_trees_all_equal(ts2.actor_params["params"]["head"], ts.actor_params["params"]["head"])
     chex.assert_trees_all_equal(ts2.critic_params["params"]["head"], ts.critic_params["params"]["head"])
@@ -164,16 +172,11 @@ def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_froz
     chex.assert_tree_all_finite(metrics)
 
 
-def test_cached_head_features_give_the_update_of_the_full_networks(arb_env):
+def test_cached_head_features_give_the_update_of_the_full_networks(arb_env, short_training):
     """The replay buffer's cached head features (ddpg.FrozenFeatures) change nothing: one update
     from them equals the update that runs the heads on the stored states, and the stored
     features are the heads' outputs."""
-    cfg = arbitration.default_ddpg_config(arb_env.env.config.episode_length).replace(
-        num_episodes=2, warmup_episodes=1, actor_delay_episodes=0, batch_size=32, buffer_size=2000)
-    trainer = arbitration.make_trainer(arb_env, cfg, arbitration.PretrainConfig(episodes=2, head_steps=20,
-                                                                              actor_steps=20))
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(4), jnp.int32(0))
-    state, _ = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 2))(state)
+    cfg, _, state, _ = short_training
     size = int(state.buffer.size)
     assert size > 0 and int(state.num_updates) > 0
     # The frozen heads' targets are the heads, exactly (what the cached features assume).

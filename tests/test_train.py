@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -41,24 +42,46 @@ def test_existing_run_is_not_overwritten_silently(tmp_path, capsys):
     assert (tmp_path / "r" / "keep.txt").exists()
 
 
-def test_resumed_run_ends_with_the_same_metrics(tmp_path):
-    full, split = tmp_path / "full", tmp_path / "split"
-    assert train.main(TINY + ["--run", str(full)]) == 0
-    assert train.main(TINY + ["--run", str(split), "--stop-after", "2"]) == 0
-    assert len(train.read_metrics(split)) == 2 * 2  # 2 episodes x 2 variants
-    assert train.main(TINY + ["--run", str(split), "--resume"]) == 0
+# The cpu preset for 20 episodes: the very programs of the preset's 100 (the episode count is
+# not compiled in), so the runs below and test_cpu_preset_learns_with_the_combined_reward compile
+# them once and load them from the session's compilation cache (conftest.py) after. Its two
+# chunks straddle the end of the warm-up (5) and of the actor's delay (15).
+SHORT = ["--episodes", "20", "--no-eval"]
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    """An uninterrupted run of SHORT (read-only for the tests)."""
+    run = tmp_path_factory.mktemp("short") / "full"
+    assert train.main(SHORT + ["--run", str(run)]) == 0
+    return run
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory):
+    """SHORT stopped after its first chunk, with its checkpoint (tests resume or damage a copy)."""
+    run = tmp_path_factory.mktemp("stopped") / "split"
+    assert train.main(SHORT + ["--run", str(run), "--stop-after", "10"]) == 0
+    return run
+
+
+def test_resumed_run_ends_with_the_same_metrics(short_run, stopped_run, tmp_path):
+    full, split = short_run, tmp_path / "split"
+    shutil.copytree(stopped_run, split)
+    assert len(train.read_metrics(split)) == 10 * 4  # 10 episodes x 2 seeds x 2 variants
+    assert train.main(SHORT + ["--run", str(split), "--resume"]) == 0
     a, b = train.read_metrics(full), train.read_metrics(split)
-    assert len(a) == len(b) == 4 * 2
+    assert len(a) == len(b) == 20 * 4
     for ra, rb in zip(a, b):
         assert ra == rb
     assert (full / "training_curves.png").exists() and (full / "training_curves.csv").exists()
     # Resuming with other options is refused.
-    assert train.main(TINY + ["--run", str(split), "--resume", "--gamma", "0.5"]) == 2
+    assert train.main(SHORT + ["--run", str(split), "--resume", "--gamma", "0.5"]) == 2
 
 
-def test_corrupt_checkpoint_is_detected(tmp_path):
+def test_corrupt_checkpoint_is_detected(stopped_run, tmp_path):
     run = tmp_path / "r"
-    assert train.main(TINY + ["--run", str(run), "--stop-after", "2"]) == 0
+    shutil.copytree(stopped_run, run)
     ckpt, _ = train.latest_checkpoint(run)
     for f in ckpt.rglob("*"):
         if f.is_file() and f.stat().st_size > 64 and f.name != "DONE":
@@ -68,15 +91,14 @@ def test_corrupt_checkpoint_is_detected(tmp_path):
     with pytest.raises(ValueError, match="checkpoint"):
         train.load_checkpoint(ckpt, program.state_shape())
     # What was written before is still there.
-    assert len(train.read_metrics(run)) == 4
+    assert len(train.read_metrics(run)) == 10 * 4
 
 
-def test_metrics_rows_name_episode_seed_and_variant(tmp_path):
-    run = tmp_path / "r"
-    assert train.main(TINY + ["--run", str(run)]) == 0
-    rows = train.read_metrics(run)
+def test_metrics_rows_name_episode_seed_and_variant(short_run):
+    rows = train.read_metrics(short_run)
+    assert len(rows) == 20 * 2 * 2
     assert {(r["episode"], r["seed"], r["variant"]) for r in rows} == {
-        (e, 0, v) for e in range(1, 5) for v in ("combined", "env")}
+        (e, s, v) for e in range(1, 21) for s in (0, 1) for v in ("combined", "env")}
     assert all(np.isfinite(r["episode_return"]) for r in rows)
 
 
