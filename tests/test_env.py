@@ -7,6 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
+from scipy.spatial.distance import cdist
 
 from arbjax import env as env_lib
 from arbjax import geometry, kinematics
@@ -31,6 +32,13 @@ def env():
 @pytest.fixture(scope="module")
 def params():
     return kinematics.ArmParams.from_model()
+
+
+@pytest.fixture(scope="module")
+def mjx_kinematics():
+    """MJX's own forward kinematics of the arm at `qpos`, compiled once for the tests below."""
+    mx = kinematics.load_mjx_model()
+    return jax.jit(lambda q: mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=q)))
 
 
 def random_qpos(rng, n, params):
@@ -83,11 +91,10 @@ def test_gpu_form_of_the_small_products_equals_matmul(params, monkeypatch):
     chex.assert_trees_all_close(written_out(qs), reference, atol=1e-5)
 
 
-def test_fk_matches_mujoco_c_and_mjx(params):
+def test_fk_matches_mujoco_c_and_mjx(params, mjx_kinematics):
     model = kinematics.load_model()
     data = mujoco.MjData(model)
-    mx = kinematics.load_mjx_model()
-    mjx_kin = jax.jit(lambda q: mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=q)))
+    mjx_kin = mjx_kinematics
     fk = jax.jit(kinematics.forward_kinematics)
     rng = np.random.default_rng(0)
     body_ids = [model.body(n).id for n in kinematics.CHAIN_BODIES]
@@ -110,11 +117,11 @@ def test_fk_matches_mujoco_c_and_mjx(params):
         np.testing.assert_allclose(kin.tool_pos, np.asarray(d.site_xpos)[tool], atol=1e-5)
 
 
-def test_env_data_matches_mjx_kinematics(env):
+def test_env_data_matches_mjx_kinematics(env, mjx_kinematics):
     state = jax.jit(env.reset)(jax.random.PRNGKey(3))
     state = jax.jit(env.step)(state, jnp.array([0.1, 0.05]))
-    mx = env.mjx_model
-    ref = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=state.data.qpos))
+    assert env.mjx_model is kinematics.load_mjx_model()  # the model mjx_kinematics runs
+    ref = mjx_kinematics(state.data.qpos)
     np.testing.assert_allclose(state.data.xpos, ref.xpos, atol=1e-5)
     np.testing.assert_allclose(state.data.xmat, ref.xmat, atol=1e-5)
     np.testing.assert_allclose(state.data.site_xpos, ref.site_xpos, atol=1e-5)
@@ -162,7 +169,7 @@ def test_segment_distance_against_brute_force():
     t = np.linspace(0, 1, 401)
     a = p1[:, None] + (q1 - p1)[:, None] * t[None, :, None]
     b = p2[:, None] + (q2 - p2)[:, None] * t[None, :, None]
-    brute = np.linalg.norm(a[:, :, None] - b[:, None, :], axis=-1).min(axis=(1, 2))
+    brute = np.array([cdist(x, y).min() for x, y in zip(a, b)])  # all 401 x 401 point pairs
     np.testing.assert_allclose(d, brute, atol=5e-3)
     assert np.all(d <= brute + 1e-5)  # the closed form is never above a sampled distance
 
@@ -178,7 +185,7 @@ def _brute_clearance(kin, scene, env):
     out = []
     for c in range(a.shape[0]):
         pts = a[c] + (b[c] - a[c]) * t
-        d = np.linalg.norm(pts[:, None] - axis_pts[None], axis=-1).min()
+        d = cdist(pts, axis_pts).min()
         out.append(d - float(env.arm.capsule_radius[c]) - float(scene.obstacle_radius))
     return np.array(out)
 
