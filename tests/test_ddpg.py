@@ -60,12 +60,6 @@ def success_rate(env: PointMass, policy, key: jax.Array, n: int = 200) -> jax.Ar
     return jnp.mean(jax.vmap(episode)(jax.random.split(key, n)))
 
 
-def unstack(tree) -> list:
-    """Splits a pytree with a leading (seed) axis into a list of pytrees."""
-    n = jax.tree.leaves(tree)[0].shape[0]
-    return [jax.tree.map(lambda x, i=i: x[i], tree) for i in range(n)]
-
-
 def test_config_static_fields_are_not_leaves():
     config = ddpg.default_config()
     leaves = jax.tree.leaves(config)
@@ -308,17 +302,18 @@ def test_point_mass_reaches_goal():
     state, metrics = jax.jit(jax.vmap(fns.train))(keys)
     initial = jax.vmap(fns.init)(keys)
 
-    def greedy(params):
-        return lambda obs, key: networks.actor.apply(params, obs)
-
     key_eval = jax.random.key(123)
-    success = np.array([success_rate(env, greedy(p), key_eval) for p in unstack(state.actor_params)])
-    initial_success = np.array(
-        [success_rate(env, greedy(p), key_eval) for p in unstack(initial.actor_params)]
-    )
-    random_success = success_rate(
-        env, lambda obs, key: jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0), key_eval
-    )
+
+    # One compiled evaluation for the trained and the initial actors of both seeds.
+    @jax.jit
+    @jax.vmap
+    def greedy_success(params):
+        return success_rate(env, lambda obs, key: networks.actor.apply(params, obs), key_eval)
+
+    success = np.asarray(greedy_success(state.actor_params))
+    initial_success = np.asarray(greedy_success(initial.actor_params))
+    random_success = jax.jit(lambda key: success_rate(
+        env, lambda obs, key: jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0), key))(key_eval)
     assert np.all(success >= 0.8), success
     assert np.all(initial_success < 0.2), initial_success
     assert random_success < 0.3, random_success
