@@ -58,7 +58,7 @@ def test_evaluation_is_one_deterministic_program():
     arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config), user_names=arbitration.EVAL_USERS)
     actor = arbitration.Actor()
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    params = jax.vmap(lambda k: actor.init(k, jnp.zeros(17)))(keys)  # 2 programs: variants x 1 seed
+    params = jax.jit(jax.vmap(lambda k: actor.init(k, jnp.zeros(17))))(keys)  # 2 programs: variants x 1 seed
     args = (arb, params, ("combined", "env"), ("straight", "noisy_0.5"), evaluate.METHODS, 1, 3,
             jax.random.PRNGKey(5))
     ev1 = evaluate.run_evaluation(*args)

@@ -51,8 +51,9 @@ def test_per_step_reward_equals_hindsight_relabel(arb_env):
         episode, reward, terms = jax.jit(_rollout, static_argnums=0)(arb_env, jax.random.PRNGKey(3), 1.0)
         _, reward_env, _ = jax.jit(_rollout, static_argnums=0)(arb_env, jax.random.PRNGKey(3), 0.0)
     valid = np.asarray(episode.valid) > 0
-    relabel = {v: arbitration.make_relabel(arb_env.vonmises_config, jnp.int32(i))(episode, None)
-               for i, v in enumerate(arbitration.VARIANTS)}
+    # Training's relabel (one compiled program for both variants: the variant is traced).
+    relabel_fn = jax.jit(lambda episode, i: arbitration.make_relabel(arb_env.vonmises_config, i)(episode, None))
+    relabel = {v: relabel_fn(episode, jnp.int32(i)) for i, v in enumerate(arbitration.VARIANTS)}
     chex.assert_tree_all_finite((reward, relabel))
     np.testing.assert_allclose(np.asarray(reward)[valid], np.asarray(relabel["combined"])[valid], atol=1e-6)
     np.testing.assert_allclose(np.asarray(reward_env)[valid], np.asarray(relabel["env"])[valid], atol=1e-6)
@@ -81,12 +82,13 @@ def test_step_reward_golden_values(arb_env):
     # Three directions 90 and 180 degrees apart, equal scores: no significant peak, multimodal,
     # so R_agree aims at a^H = (1, 0): -(0.4^2 + 0.8^2) = -0.8; r = 10 - 0.8.
     decide = with_step([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]], [1 / 3, 1 / 3, 1 / 3])
+    step_reward = jax.jit(gym_adapter.step_reward)  # one program: the variant weight is traced
     for nxt, multimodal, expected in ((agree, False, 9.6), (decide, True, 9.2)):
-        reward, terms = jax.jit(gym_adapter.step_reward)(nxt, config, 1.0)
+        reward, terms = step_reward(nxt, config, 1.0)
         assert bool(terms["decision_point"]) is multimodal
         assert float(reward) == pytest.approx(expected, abs=1e-5)
         # The env variant pays R_env alone.
-        assert float(gym_adapter.step_reward(nxt, config, 0.0)[0]) == pytest.approx(10.0)
+        assert float(step_reward(nxt, config, 0.0)[0]) == pytest.approx(10.0)
 
 
 def test_seed_keys_use_every_bit_of_the_seed():
