@@ -547,7 +547,7 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     assert "conditional" not in hlo
     assert '"known_trip_count":{"n":"2"}' in hlo and '"known_trip_count":{"n":"5"}' in hlo
     # Each step loop stacks its outputs (transition, metrics, gate) as one float row and one
-    # int row (a stacked output costs a dynamic-update-slice per step: 13 of them before).
+    # int row (each stacked output costs a dynamic-update-slice per step, a kernel on a GPU).
     def step_loops(jaxpr):
         for eqn in jaxpr.eqns:
             if eqn.primitive.name == "scan" and eqn.params["length"] == config.episode_length:
