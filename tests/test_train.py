@@ -1,5 +1,6 @@
 """`python -m arbjax.train`: option checking, exact resume, and a run that learns."""
 
+import concurrent.futures
 import json
 import os
 import shutil
@@ -15,6 +16,43 @@ from arbjax import train
 TINY = ["--episodes", "4", "--chunk", "2", "--warmup-episodes", "1", "--actor-delay-episodes", "0",
         "--seeds", "1", "--pretrain-episodes", "2", "--pretrain-steps", "20", "--batch-size", "16",
         "--buffer-size", "500", "--no-eval"]
+
+SHARDED = ("--cpu-devices", "XLA_FLAGS")  # the two ways test_cpu_devices_shard_the_main_job splits the CPU
+
+
+def _sharded_main_job(run, how):
+    """TINY in a fresh process on 2 CPU devices (`--cpu-devices 2`, or XLA_FLAGS' forced count),
+    `--devices 2` sharding the agents over both."""
+    argv = [sys.executable, "-m", "arbjax.train", *TINY, "--run", str(run), "--devices", "2"]
+    env = dict(os.environ)
+    # The test session's compilation cache (conftest.py), for the two variants to share what they can.
+    env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    if how == "XLA_FLAGS":
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    else:
+        argv += ["--cpu-devices", "2"]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def sharded_runs(request, tmp_path_factory):
+    """The sharded runs test_cpu_devices_shard_the_main_job checks: {how: (run folder, future of
+    the finished process)}, only those of the selected tests.
+
+    They start with the module's first test, in a background thread, one after the other (the
+    second loads the first one's programs from the compilation cache), so that their compiles
+    overlap this process's runs below, which leave one of the 2 cores mostly idle. The module
+    ends when they have.
+    """
+    selected = {item.name for item in request.session.items if item.module is request.module}
+    wanted = [how for how in SHARDED if f"test_cpu_devices_shard_the_main_job[{how}]" in selected]
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        runs = {}
+        for how in wanted:
+            run = tmp_path_factory.mktemp("sharded") / "r"
+            runs[how] = run, pool.submit(_sharded_main_job, run, how)
+        yield runs
 
 
 @pytest.mark.parametrize(
@@ -137,21 +175,12 @@ def test_cpu_devices_option():
     assert train.main(["--cpu-devices", "-2"]) == 2
 
 
-@pytest.mark.parametrize("how", ["--cpu-devices", "XLA_FLAGS"])
-def test_cpu_devices_shard_the_main_job(tmp_path, how):
+@pytest.mark.parametrize("how", SHARDED)
+def test_cpu_devices_shard_the_main_job(sharded_runs, how):
     """In a fresh process, `--cpu-devices 2` or XLA_FLAGS' forced count split the CPU and
     `--devices 2` shards the agents over both devices."""
-    run = tmp_path / "r"
-    argv = [sys.executable, "-m", "arbjax.train", *TINY, "--run", str(run), "--devices", "2"]
-    env = dict(os.environ)
-    # The test session's compilation cache (conftest.py), for the two variants to share what they can.
-    env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
-    if how == "XLA_FLAGS":
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-    else:
-        argv += ["--cpu-devices", "2"]
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env)
+    run, job = sharded_runs[how]
+    proc = job.result()
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "2 agents on 2 cpu device(s)" in proc.stdout, proc.stdout[-2000:]
     rows = train.read_metrics(run)
