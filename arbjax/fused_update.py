@@ -240,14 +240,13 @@ class _NetLayout(NamedTuple):
     it is, ``(in, out)``, where ``out >= in``, else transposed, ``(out, in)``, so the matrix is
     as wide as the widest layer and no wider; each bias one row. ``entries`` are the slots in
     the order of the kernel's net lists (``W_0, b_0, ...``; the critic's first kernel as its
-    feature rows and its action rows); ``shapes`` the layers' true ``(in, out)``. Entries
-    outside every slot are zero in the parameters and the moments (``mask``).
+    feature rows and its action rows). Entries outside every slot are zero in the parameters
+    and the moments (``mask``).
     """
 
     height: int
     width: int
     entries: tuple[_Slot, ...]
-    shapes: tuple[tuple[int, int], ...]
 
     @property
     def trans(self) -> tuple[bool, ...]:
@@ -262,10 +261,8 @@ class _NetLayout(NamedTuple):
 
 def _net_layout(tree: Any, layers: tuple[str, ...], split: int | None) -> _NetLayout:
     pieces = []  # (padded in, padded out) of each kernel piece, then the bias's (None, out)
-    shapes = []
     for i, name in enumerate(layers):
         n_in, n_out = (int(d) for d in jnp.shape(_layer(tree, name, "kernel")))
-        shapes.append((n_in, n_out))
         parts = [split, n_in - split] if i == 0 and split is not None else [n_in]
         pieces += [(width(n), width(n_out)) for n in parts] + [(None, width(n_out))]
     cols = max(max(p, q) if p is not None else q for p, q in pieces)
@@ -278,7 +275,7 @@ def _net_layout(tree: Any, layers: tuple[str, ...], split: int | None) -> _NetLa
             t = p > q
             entries.append(_Slot(row, q if t else p, p if t else q, t))
             row += entries[-1].rows
-    return _NetLayout(height=row, width=cols, entries=tuple(entries), shapes=tuple(shapes))
+    return _NetLayout(height=row, width=cols, entries=tuple(entries))
 
 
 def _pack_flat(tree: Any, layout: _NetLayout, layers: tuple[str, ...], split: int | None) -> jax.Array:

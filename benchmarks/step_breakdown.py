@@ -43,7 +43,7 @@ except ImportError:  # run as a script from the benchmarks folder
     import _profile
     import train_throughput
 
-from arbjax import arbitration, ddpg, sharding
+from arbjax import ddpg, sharding
 from arbjax import env as env_lib
 from arbjax import fused_update as fused_lib
 
