@@ -3,7 +3,7 @@
 The multi-device checks run in subprocesses (`XLA_FLAGS` is read when jax starts, and this
 process already runs jax on 1 device). One has 4 forced host devices: 5 DDPG programs on the
 probe `PointMass` are trained sharded over them, so 3 padding programs are exercised; this
-process then computes the same programs on its single device and compares, and resumes the
+process meanwhile computes the same programs on its single device and compares, and resumes the
 sharded run's checkpoint here. Two more are 2 processes of 2 CPU devices each forming one
 4-device mesh through `jax.distributed` (gloo collectives).
 
@@ -108,15 +108,28 @@ def worker(out_dir: pathlib.Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def sharded_run(tmp_path_factory) -> pathlib.Path:
+def sharded_run(tmp_path_factory) -> tuple[pathlib.Path, dict[str, dict[str, np.ndarray]]]:
+    """The 4-device subprocess's folder, and the same programs run on this process's single
+    device while it runs ({"first": ..., "end": ...}, as its npz files)."""
     out = tmp_path_factory.mktemp("sharded")
     tests = pathlib.Path(__file__).parent
     env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={WORKER_DEVICES}",
            "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.pathsep.join([str(tests), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, str(pathlib.Path(__file__)), "sharded", str(out)], env=env,
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return out
+    proc = subprocess.Popen([sys.executable, str(pathlib.Path(__file__)), "sharded", str(out)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        fns, keys = probe_programs()
+        run = single_device_run(fns)
+        state, first = run(jax.jit(jax.vmap(fns.init))(keys), FIRST)
+        end, second = run(state, SECOND)
+        reference = {"first": flat(first), "end": flat((end, second))}
+        stdout, stderr = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stdout[-3000:] + stderr[-3000:]
+    return out, reference
 
 
 def load_npz(path: pathlib.Path) -> dict[str, np.ndarray]:
@@ -130,24 +143,22 @@ def single_device_run(fns):
 
 
 def test_sharded_run_equals_single_device_run(sharded_run):
-    fns, keys = probe_programs()
-    run = single_device_run(fns)
-    state, first = run(jax.jit(jax.vmap(fns.init))(keys), FIRST)
-    end, second = run(state, SECOND)
-    assert_close(load_npz(sharded_run / "first.npz"), flat(first))
-    assert_close(load_npz(sharded_run / "end.npz"), flat((end, second)))
+    out, reference = sharded_run
+    assert_close(load_npz(out / "first.npz"), reference["first"])
+    assert_close(load_npz(out / "end.npz"), reference["end"])
 
 
 def test_sharded_checkpoint_resumes_on_one_device(sharded_run):
     from arbjax import train
 
+    out, _ = sharded_run
     fns, keys = probe_programs()
-    ckpt, episodes = train.latest_checkpoint(sharded_run)
+    ckpt, episodes = train.latest_checkpoint(out)
     assert episodes == FIRST
     restored = train.load_checkpoint(ckpt, jax.eval_shape(jax.vmap(fns.init), keys))
     run = single_device_run(fns)
     end, second = run(restored, SECOND)
-    assert_close(load_npz(sharded_run / "end.npz"), flat((end, second)))
+    assert_close(load_npz(out / "end.npz"), flat((end, second)))
 
 
 # ------------------------------------------------------------------ two processes, one mesh
