@@ -67,8 +67,9 @@ def dense_clearance(env, scene, qpos, per_segment=8):
     s = jnp.linspace(0.0, 1.0, per_segment, endpoint=False)
     q = (qpos[:-1, None] + s[None, :, None] * (qpos[1:, None] - qpos[:-1, None])).reshape(-1, 7)
     q = jnp.concatenate([q, qpos[-1:]])
-    fk = jax.vmap(lambda x: env.capsule_clearance(kinematics.forward_kinematics(env.arm, x), scene))
-    return np.asarray(fk(q))
+    fk = jax.jit(jax.vmap(lambda x, s: env.capsule_clearance(kinematics.forward_kinematics(env.arm, x), s),
+                          (0, None)))
+    return np.asarray(fk(q, scene))
 
 
 # ---------------------------------------------------------------------------- golden values
@@ -191,7 +192,7 @@ def test_gauss_newton_gives_a_smooth_collision_free_trajectory(env, scene, plann
     assert np.sum(np.diff(q, axis=0) ** 2) < np.sum(np.diff(np.asarray(init), axis=0) ** 2)
     # The env's collision check passes at and between the waypoints (joint-space interpolation).
     assert dense_clearance(env, scene, jnp.asarray(q)).min() > 0
-    kin = jax.vmap(lambda x: kinematics.forward_kinematics(env.arm, x))(jnp.asarray(q))
+    kin = jax.jit(jax.vmap(lambda x: kinematics.forward_kinematics(env.arm, x)))(jnp.asarray(q))
     # On the plane (2 mm), pointing down (2 mrad), from the start to the goal (5 mm).
     assert np.abs(np.asarray(kin.tool_pos[:, 2]) - env.config.plane_height).max() < 2e-3
     assert np.abs(np.asarray(jax.vmap(kinematics.pointing_error)(kin.tool_rot))).max() < 2e-3
