@@ -300,7 +300,7 @@ def test_point_mass_reaches_goal():
     networks = ddpg.make_networks(config, env.observation_size, env.action_size)
     keys = jax.random.split(jax.random.key(1), 2)
     state, metrics = jax.jit(jax.vmap(fns.train))(keys)
-    initial = jax.vmap(fns.init)(keys)
+    initial = jax.jit(jax.vmap(fns.init))(keys)
 
     key_eval = jax.random.key(123)
 
@@ -542,7 +542,7 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
         np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=1e-5, atol=1e-6, err_msg=name)
     # The warm-up episodes run no update: the chunk is two episode loops (2 warm-up episodes,
     # then 5), and no step tests a predicate (a per-step cond made a GPU's host read it).
-    seeds = jax.vmap(fns.init)(jax.random.split(jax.random.key(12), 3))
+    seeds = jax.eval_shape(jax.vmap(fns.init), jax.random.split(jax.random.key(12), 3))  # to lower: shapes only
     hlo = jax.jit(jax.vmap(lambda s: fns.run_episodes(s, 7, 0))).lower(seeds).compile().as_text()
     assert "conditional" not in hlo
     assert '"known_trip_count":{"n":"2"}' in hlo and '"known_trip_count":{"n":"5"}' in hlo
