@@ -34,8 +34,8 @@ case "${1:-train}" in
     ;;
   quick|all)  # ~6 min: one update (XLA vs the row-parallel kernels at 4 warps), then the 12-seed step both ways
     # (all: then vs_sb3's arbjax rows with the kernels, ~3 min more)
-    run timeout 150 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks
-    run timeout 250 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --rows-per-program ${ROWS:-16} --episodes 5 --save-hlo "$OUT/hlo" --profile /tmp/prof
+    run timeout 130 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks --updates 200
+    run timeout 220 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --rows-per-program ${ROWS:-16} --episodes 3 --save-hlo "$OUT/hlo" --profile /tmp/prof
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done
