@@ -32,6 +32,9 @@ case "${1:-train}" in
       run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
     done
     ;;
+  kernel)  # ~2 min: one update alone, XLA vs the row-parallel kernels at 4 warps
+    run timeout 130 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks --updates 200
+    ;;
   quick|all)  # ~6 min: one update (XLA vs the row-parallel kernels at 4 warps), then the 12-seed step both ways
     # (all: then vs_sb3's arbjax rows with the kernels, ~3 min more)
     run timeout 130 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks --updates 200
