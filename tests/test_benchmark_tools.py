@@ -156,7 +156,7 @@ def test_critical_path_of_fixed_modules():
 
 
 def test_profile_summary_of_a_gpu_trace():
-    from benchmarks import _profile
+    import _profile  # benchmarks/, on the path as for _hlo
 
     meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}},
             {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/device:GPU:0"}},
