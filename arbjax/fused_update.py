@@ -672,11 +672,7 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
     programs = batch_size // rows
     gamma, tau, critic_lr, actor_lr = (jnp.asarray(h, jnp.float32) for h in hyper)
     (c_count, c_bc1, c_bc2), (a_count, a_bc1, a_bc2) = counts
-    kwargs = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as pl_triton
-
-        kwargs["compiler_params"] = pl_triton.CompilerParams(num_warps=spec.num_warps, num_stages=1)
+    kwargs = _compiler_params(spec, interpret)
 
     def rows_of(x):
         return pl.BlockSpec((rows,) + x.shape[1:], lambda i: (i,) + (0,) * (x.ndim - 1))
@@ -724,6 +720,15 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
                  "q_mean": jnp.sum(sums[:, 1]) / batch_size}
 
 
+def _compiler_params(spec: FusedMLP, interpret: bool) -> dict[str, Any]:
+    """``pallas_call``'s Triton settings (none for the interpreter)."""
+    if interpret:
+        return {}
+    from jax.experimental.pallas import triton as pl_triton
+
+    return {"compiler_params": pl_triton.CompilerParams(num_warps=spec.num_warps, num_stages=1)}
+
+
 def _increment(count: jax.Array) -> jax.Array:
     return jnp.where(count < jnp.iinfo(jnp.int32).max, count + 1, count)
 
@@ -752,6 +757,8 @@ def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...],
     gamma, tau, critic_lr, actor_lr = hyper
     c_count, a_count = _increment(packed.critic_count), _increment(packed.actor_count)
     gate = jnp.asarray(actor_gate, bool)
+    # Per net: Adam's step count after this update and its two bias corrections.
+    counts = tuple((n, 1 - B1 ** n, 1 - B2 ** n) for n in (c_count, a_count))
     if (spec.rows_per_program is None) != (packed.layout is None):
         raise ValueError(f"fused update: FusedMLP.rows_per_program={spec.rows_per_program} but the learner was "
                          f"packed {'without' if packed.layout is None else 'with'} it")
@@ -760,22 +767,15 @@ def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...],
         if not (supports_batch(rows) and batch_size % rows == 0):
             raise ValueError(f"FusedMLP.rows_per_program={rows}: must be a power of two >= 16 dividing the "
                              f"batch size {batch_size}")
-        counts = ((c_count, 1 - B1 ** c_count, 1 - B2 ** c_count), (a_count, 1 - B1 ** a_count, 1 - B2 ** a_count))
         return _update_rows(spec, packed, inputs, reward, terminated, hyper, gate, counts, interpret)
     scalars = jnp.zeros((_SCALARS,), jnp.float32).at[:9].set(jnp.stack([
-        jnp.asarray(x, jnp.float32) for x in (
-            gamma, tau, critic_lr, actor_lr, 1 - B1 ** c_count, 1 - B2 ** c_count, 1 - B1 ** a_count,
-            1 - B2 ** a_count, gate)]))
+        jnp.asarray(x, jnp.float32) for x in (gamma, tau, critic_lr, actor_lr, *counts[0][1:], *counts[1][1:], gate)]))
     nets = (packed.actor, packed.target_actor, packed.actor_mu, packed.actor_nu,
             packed.critic, packed.target_critic, packed.critic_mu, packed.critic_nu)
     flat = [x for net in nets for x in net]
     out_shape = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in flat] + [jax.ShapeDtypeStruct((_SCALARS,), jnp.float32)]
     n_actor, n_critic = len(packed.actor), len(packed.critic)
-    kwargs = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as pl_triton
-
-        kwargs["compiler_params"] = pl_triton.CompilerParams(num_warps=spec.num_warps, num_stages=1)
+    kwargs = _compiler_params(spec, interpret)
     if spec.row_block is None:
         kernel = lambda *refs: _kernel(n_actor, n_critic, *refs)  # noqa: E731
     else:
