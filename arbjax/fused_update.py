@@ -11,7 +11,8 @@ Polyak averages - in a few kernels, two ways:
   ``batch / rows_per_program`` programs per seed, each the critic's gradient on its rows of the
   minibatch; XLA's sum over the programs, Adam step and Polyak average on the critic's one flat
   matrix (:class:`_NetLayout`, a fusion); a second kernel, the actor's gradient through the
-  updated critic, row block by row block; XLA's step for the actor. About 8 kernels an update.
+  updated critic, row block by row block; XLA's step for the actor (by design two kernels and
+  two fusions an update; the compiled GPU program's count is not yet measured).
 * one program per seed (``rows_per_program=None``): the whole update in a single
   ``pallas_call``. Measured on one H100 (``benchmarks/update_throughput.py``, 12 seeds): 346 us
   per update at 8 warps against 71 us for XLA's ops: one SM does all of a seed's ~13M
