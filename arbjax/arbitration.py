@@ -312,7 +312,10 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int) -> ddpg.DDPGNetworks:
         fused=fused_update.FusedMLP(actor_layers=("Dense_0", "Dense_1", "Dense_2", "Dense_3"),
                                     critic_layers=("Dense_0", "Dense_1", "Dense_2"),
                                     actor_lr=config.actor_lr, critic_lr=config.critic_lr,
-                                    rows_per_program=fused_update.DEFAULT_ROWS_PER_PROGRAM),
+                                    rows_per_program=fused_update.DEFAULT_ROWS_PER_PROGRAM,
+                                    # acting's kernel computes the head's features itself
+                                    acting_head=fused_update.FeatureHead(
+                                        "head", ("Dense_0", "Dense_1", "Dense_2", "Dense_3"), skip=2)),
     )
 
 

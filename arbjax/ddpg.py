@@ -44,6 +44,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from arbjax import fused_forward
 from arbjax import fused_update as fused_lib
 
 Params = Any
@@ -704,7 +705,7 @@ class _LearnerOps(NamedTuple):
 
     pack: Callable[[TrainState], Any]  # the loop's learner state, from the episode's first TrainState
     unpack: Callable[[TrainState, Any], TrainState]  # the TrainState holding a learner state
-    acting_params: Callable[[TrainState, Any], Params]  # the actor parameters acting reads
+    act: Callable[[TrainState, Any, jax.Array], jax.Array]  # mu(obs), the actor's action acting takes
     learn: Callable[[TrainState, Any, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]
 
 
@@ -786,8 +787,16 @@ def make_train_fns(
         updated, metrics = jax.lax.scan(one_update, _with_learner(train_state, learner), index)
         return updated.learner(), jax.tree.map(jnp.mean, metrics)
 
+    def act_with(params: Params, obs: jax.Array) -> jax.Array:
+        # Acting reads the actor's parameters through an optimisation barrier: otherwise XLA
+        # may fuse the actor's last layer with the update's Adam step of the same leaves
+        # (a multi-output fusion over their shared operand), which makes the action, and
+        # the whole env step after it, wait for the update's gradients (seen in an H100
+        # program's HLO). With the barrier the two stay independent, for a GPU to overlap.
+        return networks.actor.apply(*jax.lax.optimization_barrier((params, obs)))
+
     xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner,
-                          acting_params=lambda ts, learner: learner[0], learn=xla_learn)
+                          act=lambda ts, learner, obs: act_with(learner[0], obs), learn=xla_learn)
 
     def fused_ops(interpret: bool) -> _LearnerOps:
         spec = networks.fused
@@ -805,13 +814,25 @@ def make_train_fns(
             packed, metrics = jax.lax.scan(one_update, packed, index)
             return packed, jax.tree.map(jnp.mean, metrics)
 
+        acting_kernel = fused_forward.acts_in_kernel(spec, networks.features is not None)
+
         def pack(ts: TrainState) -> fused_lib.PackedLearner:
             fused_lib.check_networks(spec, networks, ts.actor_params, ts.critic_params, action_size)
-            return fused_lib.pack(spec, ts, action_size)
+            packed = fused_lib.pack(spec, ts, action_size)
+            if acting_kernel:  # the frozen head's stage, once per episode
+                packed = packed.replace(acting_head=fused_forward.pack_head(spec, ts.actor_params, env.observation_size))
+            return packed
+
+        def act(ts: TrainState, packed: fused_lib.PackedLearner, obs: jax.Array) -> jax.Array:
+            if not acting_kernel:
+                return act_with(fused_lib.actor_params(spec, ts.actor_params, packed), obs)
+            # (The barrier as in `act_with`; the kernel reads the learner's actor matrix.)
+            packed, obs = jax.lax.optimization_barrier((packed, obs))
+            return fused_forward.act(spec, packed, obs, action_size, interpret)
 
         return _LearnerOps(
-            pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size),
-            acting_params=lambda ts, packed: fused_lib.actor_params(spec, ts.actor_params, packed), learn=learn)
+            pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act=act,
+            learn=learn)
 
     def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None):
         def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
@@ -822,14 +843,7 @@ def make_train_fns(
             key, key_noise = jax.random.split(train_state.key)
             train_state = train_state.replace(key=key)
 
-            # Acting reads the actor's parameters through an optimisation barrier: otherwise XLA
-            # may fuse the actor's last layer with the update's Adam step of the same leaves
-            # (a multi-output fusion over their shared operand), which makes the action, and
-            # the whole env step after it, wait for the update's gradients (seen in an H100
-            # program's HLO). With the barrier the two stay independent, for a GPU to overlap.
-            acting_params, acting_obs = jax.lax.optimization_barrier(
-                (ops.acting_params(train_state, learner), env_state.obs))
-            mu = networks.actor.apply(acting_params, acting_obs)
+            mu = ops.act(train_state, learner, env_state.obs)
             noise = config.exploration_noise * jax.random.normal(key_noise, mu.shape, mu.dtype)
             action = jnp.clip(mu + noise, -1.0, 1.0)
             next_state = env.step(env_state, action)

@@ -61,6 +61,24 @@ DEFAULT_ROWS_PER_PROGRAM = 16  # the networks' specs (`FusedMLP.rows_per_program
 
 
 @dataclasses.dataclass(frozen=True)
+class FeatureHead:
+    """A frozen head in front of the actor's trainable layers, as acting's kernel computes it:
+    ``[MLP(s[skip:]), s[:skip]]`` from the observation ``s``, ReLU between the head's layers and
+    none after the last (the paper's ``[head(s_t \\ a^H), a^H]``,
+    :func:`arbjax.arbitration.head_features`).
+
+    Attributes:
+        path: The head's entry under ``actor_params["params"]``.
+        layers: Its dense layers' names under that entry, input to output.
+        skip: How many leading observation entries the head skips and the features append.
+    """
+
+    path: str
+    layers: tuple[str, ...]
+    skip: int
+
+
+@dataclasses.dataclass(frozen=True)
 class FusedMLP:
     """Which layers of the actor and the critic the fused update trains.
 
@@ -87,6 +105,12 @@ class FusedMLP:
             updated critic), and between them and after them XLA's sum over the programs, Adam
             step and Polyak average, on one flat matrix per net (:class:`_NetLayout`), so
             each is one fusion over all the net's parameters. ``row_block`` does not apply.
+        acting: With ``rows_per_program``, acting's actor too is one kernel
+            (:mod:`arbjax.fused_forward`) reading the learner's flat matrix, where the actor reads
+            the observation or ``acting_head`` describes the features it reads; else XLA's ops.
+        acting_head: The frozen head acting computes the cached features with
+            (:class:`FeatureHead`); ``None``: the actor reads the observation itself (or,
+            with cached features, acts through XLA's ops).
     """
 
     actor_layers: tuple[str, ...]
@@ -96,6 +120,8 @@ class FusedMLP:
     num_warps: int = 4
     row_block: int | None = None
     rows_per_program: int | None = None
+    acting: bool = True
+    acting_head: FeatureHead | None = None
 
 
 def width(n: int) -> int:
@@ -127,6 +153,8 @@ class PackedLearner:
     critic_mu: tuple[jax.Array, ...]
     critic_nu: tuple[jax.Array, ...]
     critic_count: jax.Array
+    # acting's kernel (`FusedMLP.acting_head`): the frozen head as a `fused_forward.Stage`; else None.
+    acting_head: Any = None
     # Where the spec's `rows_per_program` is set: (actor's, critic's) `_NetLayout`, each net then
     # a 1-tuple of its flat matrix; otherwise None.
     layout: Any = struct.field(pytree_node=False, default=None)
@@ -716,7 +744,8 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
     new = PackedLearner(
         actor=(actor,), target_actor=(t_actor,), actor_mu=(a_mu,), actor_nu=(a_nu,),
         actor_count=jnp.where(gate, a_count, packed.actor_count), critic=(critic,), target_critic=(t_critic,),
-        critic_mu=(c_mu,), critic_nu=(c_nu,), critic_count=c_count, layout=packed.layout)
+        critic_mu=(c_mu,), critic_nu=(c_nu,), critic_count=c_count, acting_head=packed.acting_head,
+        layout=packed.layout)
     return new, {"critic_loss": jnp.sum(sums[:, 0]) / batch_size, "actor_loss": -jnp.sum(a_sums[:, 0]) / batch_size,
                  "q_mean": jnp.sum(sums[:, 1]) / batch_size}
 
@@ -796,5 +825,6 @@ def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...],
     new = PackedLearner(
         actor=nets[0], target_actor=nets[1], actor_mu=nets[2], actor_nu=nets[3],
         actor_count=jnp.where(gate, a_count, packed.actor_count),
-        critic=nets[4], target_critic=nets[5], critic_mu=nets[6], critic_nu=nets[7], critic_count=c_count)
+        critic=nets[4], target_critic=nets[5], critic_mu=nets[6], critic_nu=nets[7], critic_count=c_count,
+        acting_head=packed.acting_head)
     return new, {"critic_loss": metrics[0], "actor_loss": metrics[1], "q_mean": metrics[2]}

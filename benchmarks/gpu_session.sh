@@ -27,24 +27,25 @@ case "${1:-train}" in
     done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
     ;;
-  sb3)  # ~4 min: the SB3 comparison's arbjax rows, XLA's update and the kernels (FUSED=off|on|both)
+  sb3)  # ~4 min: the SB3 comparison's arbjax rows, XLA's ops and the kernels (FUSED=off|on|both; SUB=off|on)
     for f in $([ "${FUSED:-both}" = both ] && echo off on || echo "$FUSED"); do
-      run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
+      run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --subpolicy-kernel $([ $f = on ] && echo ${SUB:-on} || echo off) --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
     done
     ;;
   kernel)  # ~2 min: one update alone, XLA vs the row-parallel kernels at 4 warps
     run timeout 130 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks --updates 200
     ;;
-  quick|all)  # ~6 min: one update (XLA vs the row-parallel kernels at 4 warps), then the 12-seed step both ways
+  quick|all)  # ~8 min: one update (XLA vs the row-parallel kernels), then the 12-seed step: XLA's ops, the
+    # fused update with acting's one-kernel actor, each with and without the sub-policy's kernel
     # (all: then vs_sb3's arbjax rows with the kernels, ~3 min more)
-    run timeout 130 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks --updates 200
-    run timeout 220 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --rows-per-program ${ROWS:-16} --episodes 3 --save-hlo "$OUT/hlo" --profile /tmp/prof
+    run timeout 100 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 --row-blocks --updates 200
+    run timeout 420 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --subpolicy-kernel off on --rows-per-program ${ROWS:-16} --episodes 3 --save-hlo "$OUT/hlo" --profile /tmp/prof
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
     if [ "$1" = all ]; then
-      run timeout 170 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --save-json "$OUT/vs_sb3_gpu_on.json" --no-append
+      run timeout 170 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --subpolicy-kernel on --save-json "$OUT/vs_sb3_gpu_on.json" --no-append
     fi
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)

@@ -48,8 +48,8 @@ from arbjax import env as env_lib
 from arbjax import fused_update as fused_lib
 
 
-def build(episodes: int, unroll: int, fused: str = "off", spec: dict | None = None):
-    arb, cfg, trainer, networks = train_throughput.setup(episodes, unroll, fused, spec)
+def build(episodes: int, unroll: int, fused: str = "off", spec: dict | None = None, subpolicy_kernel: bool = False):
+    arb, cfg, trainer, networks = train_throughput.setup(episodes, unroll, fused, spec, subpolicy_kernel)
     horizon = cfg.episode_length
     update = ddpg.make_update(cfg, networks)
     steps = episodes * horizon
@@ -167,6 +167,10 @@ def main(argv=None):
     parser.add_argument("--rows-per-program", type=int, nargs="+", default=[fused_lib.DEFAULT_ROWS_PER_PROGRAM],
                         help="with --fused on: FusedMLP.rows_per_program values (0: one program per seed)")
     parser.add_argument("--num-warps", type=int, nargs="+", default=[4], help="with --fused on: FusedMLP.num_warps")
+    parser.add_argument("--acting", nargs="+", default=["on"], choices=["on", "off"],
+                        help="with --fused on: FusedMLP.acting (acting's actor as one kernel, arbjax.fused_forward)")
+    parser.add_argument("--subpolicy-kernel", nargs="+", default=["off"], choices=["off", "on"],
+                        help="SubPolicy.kernel: the sub-policy network as one kernel on a GPU")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
     parser.add_argument("--profile", default=None,
                         help="folder for a profiler trace of one more call of each part; prints the GPU kernels' "
@@ -176,14 +180,20 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if min(args.programs) < 1 or args.episodes < 1 or args.unroll < 1 or args.repeats < 1:
         parser.error("--programs, --episodes, --unroll and --repeats must be >= 1")
-    variants = []  # (label, DDPGConfig.fused_update, FusedMLP changes)
-    for f in args.fused:
-        if f == "off":
-            variants.append(("off", "off", None))
-        else:
-            variants += [(f"on (rows {r or 'all, 1 program'}, {w} warps)", "on", {"rows_per_program": r or None, "num_warps": w})
-                         for r in args.rows_per_program for w in args.num_warps]
-    built = {label: build(args.episodes, args.unroll, f, spec) for label, f, spec in variants}
+    variants = []  # (label, DDPGConfig.fused_update, FusedMLP changes, SubPolicy.kernel)
+    for sub in args.subpolicy_kernel:
+        tail = ", sub-policy kernel" if sub == "on" else ""
+        for f in args.fused:
+            if f == "off":
+                variants.append(("off" + tail, "off", None, sub == "on"))
+                continue
+            for r in args.rows_per_program:
+                for w in args.num_warps:
+                    for a in args.acting:
+                        label = f"on (rows {r or 'all, 1 program'}, {w} warps{', acting kernel' if a == 'on' else ''}{tail})"
+                        variants.append((label, "on", {"rows_per_program": r or None, "num_warps": w,
+                                                       "acting": a == "on"}, sub == "on"))
+    built = {label: build(args.episodes, args.unroll, f, spec, sub) for label, f, spec, sub in variants}
     _, _, horizon, steps = built[variants[0][0]]
     rows, finals = [], {}
     for n, mode, fused in [(n, m, v[0]) for n in args.programs for m in args.modes for v in variants]:

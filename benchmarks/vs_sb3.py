@@ -157,6 +157,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     success = make_evaluate(arb_env, actor_apply)(state.actor_params, eval_keys(args))
     lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
     name = "arbjax (JAX)" + (", fused update" if args.fused_update == "on" else "") + (
+        ", sub-policy kernel" if args.subpolicy_kernel == "on" else "") + (
         f", unroll {args.unroll}" if args.unroll > 1 else "")
     result = Run(name=name, networks="paper" if networks == "paper" else "MLP", seeds=seeds, devices=devices,
                  env_steps=np.asarray(state.env_steps),
@@ -282,6 +283,9 @@ def main(argv=None):
     parser.add_argument("--fused-update", default="off", choices=["off", "on"],
                         help="arbjax: DDPGConfig.fused_update (on: the Pallas update kernels on a CUDA GPU)")
     parser.add_argument("--unroll", type=int, default=1, help="arbjax: DDPGConfig.unroll (the step scan's)")
+    parser.add_argument("--subpolicy-kernel", default="off", choices=["off", "on"],
+                        help="SubPolicy.kernel (on: the sub-policy network as one Pallas kernel on a CUDA GPU; "
+                             "the same values, so SB3's rows do not change)")
     parser.add_argument("--arbjax-nets", default="paper,mlp", help="comma-separated: paper, mlp")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=10_000)
@@ -323,6 +327,9 @@ def main(argv=None):
         parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
     arb_env = gym_adapter.default_arb_env()
+    if args.subpolicy_kernel == "on":
+        arb_env = arbitration.ArbitrationEnv(arb_env.env, arb_env.subpolicy.replace(kernel=True), arb_env.user_names,
+                                             arb_env.intent_config, arb_env.vonmises_config)
     runs: list[Run] = []
     warmup_steps = {}
     rows_record = None

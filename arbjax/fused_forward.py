@@ -1,0 +1,258 @@
+"""Small MLPs' forward passes as one Pallas (Triton) kernel each: acting's networks on a GPU.
+
+Every environment step on a GPU runs a chain of dependent kernels, and the networks acting
+evaluates are a link of it per dense layer: XLA writes a layer of a few rows (one observation
+per seed for the actor, the goals and the user's query for the sub-policy) as a reduction, one
+kernel, so the paper's actor (its frozen head and the trainable layers after it) is ~6 kernels
+and the sub-policy 4 on the critical path. Here a whole net is one ``pallas_call``: the rows
+padded to blocks of 16, each block one program (under ``vmap``, one per block and seed), the
+layers one after the other in registers, products in full float32 (``Precision.HIGHEST``: the
+values of XLA's reductions up to summation order, where a tensor-core product would round the
+inputs to TF32).
+
+A net is a chain of :class:`Stage`\\ s, each a flat matrix of dense layers in
+:mod:`arbjax.fused_update`'s layout (``_NetLayout``; the learner's actor matrix is one) with an
+activation after each layer; a stage may add the net's input's first ``skip`` columns to its
+output at column ``skip_at`` (the paper's ``[head(s \\ a^H), a^H]``: :func:`head_stage`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import lax
+from jax.experimental import pallas as pl
+
+from arbjax import fused_update as fu
+
+ROWS = 16  # rows per program: Triton's smallest product tile
+ACTIVATIONS = ("relu", "gelu", "tanh", "none")
+
+
+@struct.dataclass
+class Stage:
+    """Dense layers in one flat matrix, an activation after each.
+
+    Attributes:
+        matrix: ``(layout.height, layout.width)`` float32 (or batched: leading axes under
+            ``vmap``), the layers' padded kernels and bias rows (``fused_update._NetLayout``).
+        layout: Where each layer lies in ``matrix`` (static).
+        activations: One of :data:`ACTIVATIONS` per layer (static).
+        skip, skip_at: After the last layer, the net input's first ``skip`` columns are added
+            to columns ``[skip_at, skip_at + skip)`` of the output (static; 0: none).
+    """
+
+    matrix: jax.Array
+    layout: Any = struct.field(pytree_node=False)
+    activations: tuple[str, ...] = struct.field(pytree_node=False)
+    skip: int = struct.field(pytree_node=False, default=0)
+    skip_at: int = struct.field(pytree_node=False, default=0)
+
+    @property
+    def in_width(self) -> int:
+        return self.layout.entries[0].cols if self.layout.entries[0].transposed else self.layout.entries[0].rows
+
+    @property
+    def out_width(self) -> int:
+        last = self.layout.entries[-1]
+        return last.cols
+
+
+def _check_activations(activations: Sequence[str], layers: int) -> tuple[str, ...]:
+    activations = tuple(activations)
+    bad = [a for a in activations if a not in ACTIVATIONS]
+    if bad or len(activations) != layers:
+        raise ValueError(f"fused forward: activations {activations!r} must be {layers} of {ACTIVATIONS}")
+    return activations
+
+
+def stage(params: Any, layers: Sequence[str], activations: Sequence[str], in_offset: int = 0,
+          skip: int = 0, skip_at: int = 0) -> Stage:
+    """The named dense layers of a Flax parameter dict (``params["params"][name]``) as a stage.
+
+    ``in_offset``: the first layer reads the input's columns from ``in_offset`` on (its
+    kernel is stored after ``in_offset`` zero rows, so the stage takes the whole input).
+    """
+    layers = tuple(layers)
+    activations = _check_activations(activations, len(layers))
+    if in_offset < 0 or skip < 0 or skip_at < 0:
+        raise ValueError(f"fused forward: in_offset={in_offset}, skip={skip}, skip_at={skip_at} must be >= 0")
+    if not layers:
+        raise ValueError("fused forward: a stage needs at least one layer")
+    inner = {}
+    for name in layers:
+        for what in ("kernel", "bias"):
+            try:
+                params["params"][name][what]
+            except (KeyError, TypeError) as err:
+                raise ValueError(f"fused forward: no params['params'][{name!r}][{what!r}]") from err
+        inner[name] = dict(params["params"][name])
+    if in_offset:
+        k = inner[layers[0]]["kernel"]
+        inner[layers[0]]["kernel"] = jnp.concatenate([jnp.zeros((in_offset, k.shape[1]), k.dtype), k])
+    tree = {"params": inner}
+    layout = fu._net_layout(tree, layers, None)
+    out = int(jnp.shape(inner[layers[-1]]["kernel"])[1])
+    if skip and skip_at < out:
+        raise ValueError(f"fused forward: skip_at={skip_at} overlaps the last layer's {out} outputs")
+    if skip and fu.width(skip_at + skip) > layout.entries[-1].cols:
+        raise ValueError(f"fused forward: skip columns [{skip_at}, {skip_at + skip}) beyond the output's padded "
+                         f"width {layout.entries[-1].cols}")
+    return Stage(matrix=fu._pack_flat(tree, layout, layers, None), layout=layout, activations=activations,
+                 skip=skip, skip_at=skip_at)
+
+
+def head_stage(head_params: Any, layers: Sequence[str], skip: int) -> Stage:
+    """The paper's frozen head as a stage: ``[MLP(x[skip:]), x[:skip]]`` with ReLU between the
+    layers and none after the last (:func:`arbjax.arbitration.head_features`, ``skip=2``)."""
+    layers = tuple(layers)
+    out = int(jnp.shape(head_params["params"][layers[-1]]["kernel"])[1])
+    return stage(head_params, layers, ("relu",) * (len(layers) - 1) + ("none",), in_offset=skip,
+                 skip=skip, skip_at=out)
+
+
+def _activate(z: jax.Array, name: str) -> jax.Array:
+    if name == "relu":
+        return jnp.maximum(z, 0.0)
+    if name == "gelu":  # jax.nn.gelu(approximate=True), flax's nn.gelu
+        return z * (0.5 * (1.0 + jnp.tanh(0.7978845608028654 * (z + 0.044715 * (z * z * z)))))
+    if name == "tanh":
+        return jnp.tanh(z)
+    return z
+
+
+def _dot_hi(a, b, transposed: bool):
+    dims = (((1,), (1,)) if transposed else ((1,), (0,)), ((), ()))
+    return lax.dot_general(a, b, dims, precision=lax.Precision.HIGHEST, preferred_element_type=jnp.float32)
+
+
+def _columns_moved(x: jax.Array, count: int, at: int, width: int) -> jax.Array:
+    """x's first ``count`` columns at columns ``[at, at + count)`` of a ``width``-wide zero
+    tensor, as a product with a 0/1 matrix (exact at HIGHEST precision)."""
+    shape = (x.shape[1], width)
+    i, j = lax.broadcasted_iota(jnp.int32, shape, 0), lax.broadcasted_iota(jnp.int32, shape, 1)
+    move = jnp.where((i < count) & (j == i + at), 1.0, 0.0)
+    return _dot_hi(x, move, False)
+
+
+def _run_stages(stages: Sequence[Stage], x: jax.Array, nets: Sequence[list[jax.Array]]) -> jax.Array:
+    h = x
+    for st, net in zip(stages, nets, strict=True):
+        for i, act in enumerate(st.activations):
+            w, b = net[2 * i], net[2 * i + 1]
+            h = _activate(_dot_hi(h, w, st.layout.entries[2 * i].transposed) + b, act)
+        if st.skip:
+            h = h + _columns_moved(x, st.skip, st.skip_at, h.shape[1])
+    return h
+
+
+def _kernel(stages: tuple[Stage, ...], x_ref, *refs):
+    *net_refs, o_ref = refs
+    nets = [fu._load_flat(r, st.layout) for r, st in zip(net_refs, stages, strict=True)]
+    o_ref[...] = _run_stages(stages, x_ref[...], nets)
+
+
+def _check_chain(stages: Sequence[Stage], n_in: int) -> None:
+    if not stages:
+        raise ValueError("fused forward: no stages")
+    if fu.width(n_in) != stages[0].in_width:
+        raise ValueError(f"fused forward: the input has {n_in} columns, the first stage reads {stages[0].in_width} "
+                         f"(padded)")
+    for a, b in zip(stages, stages[1:], strict=False):
+        if a.out_width != b.in_width:
+            raise ValueError(f"fused forward: a stage gives {a.out_width} columns (padded), the next reads "
+                             f"{b.in_width}")
+
+
+def forward(stages: Sequence[Stage], x: jax.Array, out_size: int, *, num_warps: int = 4,
+            interpret: bool = False) -> jax.Array:
+    """The chain of ``stages`` on ``x`` (``(..., n)``): ``(..., out_size)``, one kernel.
+
+    The rows (``x``'s leading axes, flattened) are padded to blocks of :data:`ROWS`, each block
+    a program; a stage's matrix with leading axes under ``vmap`` gives one grid axis more.
+    ``interpret``: Pallas' interpreter (any platform; for tests).
+    """
+    stages = tuple(stages)
+    x = jnp.asarray(x, jnp.float32)
+    _check_chain(stages, x.shape[-1])
+    lead = x.shape[:-1]
+    rows = 1
+    for d in lead:
+        rows *= int(d)
+    padded_rows = max(ROWS, -(-rows // ROWS) * ROWS)
+    xp = fu._pad(x.reshape(rows, x.shape[-1]), (padded_rows, stages[0].in_width))
+    width_out = stages[-1].out_width
+    if out_size > width_out:
+        raise ValueError(f"fused forward: out_size={out_size} beyond the last stage's {width_out} columns")
+    kwargs = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as pl_triton
+
+        kwargs["compiler_params"] = pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)
+    out = pl.pallas_call(
+        lambda *refs: _kernel(stages, *refs), grid=(padded_rows // ROWS,), name="mlp_forward",
+        in_specs=[pl.BlockSpec((ROWS, xp.shape[1]), lambda i: (i, 0))]
+        + [pl.BlockSpec(st.matrix.shape, lambda i: (0, 0)) for st in stages],
+        out_specs=pl.BlockSpec((ROWS, width_out), lambda i: (i, 0)),
+        out_shape=jax.ShapeDtypeStruct((padded_rows, width_out), jnp.float32),
+        interpret=interpret, **kwargs)(xp, *(st.matrix for st in stages))
+    return out[:rows, :out_size].reshape(lead + (out_size,))
+
+
+def reference(stages: Sequence[Stage], x: jax.Array, out_size: int) -> jax.Array:
+    """:func:`forward` in XLA's ops on the same matrices (for tests and other platforms)."""
+    stages = tuple(stages)
+    x = jnp.asarray(x, jnp.float32)
+    _check_chain(stages, x.shape[-1])
+    flat = x.reshape(-1, x.shape[-1])
+    xp = fu._pad(flat, (flat.shape[0], stages[0].in_width))
+    nets = [[st.matrix[e.row:e.row + e.rows, :e.cols] for e in st.layout.entries] for st in stages]
+    return _run_stages(stages, xp, nets)[:, :out_size].reshape(x.shape[:-1] + (out_size,))
+
+
+# ------------------------------------------------------------------ acting's actor (DDPG)
+ACTOR_WARPS = 4
+
+
+def acts_in_kernel(spec: fu.FusedMLP, cached_features: bool) -> bool:
+    """Whether acting's actor is one kernel for networks with this spec (``FusedMLP.acting``)."""
+    return spec.acting and spec.rows_per_program is not None and (not cached_features or spec.acting_head is not None)
+
+
+def pack_head(spec: fu.FusedMLP, actor_params: Any, obs_size: int) -> Stage | None:
+    """The spec's ``acting_head`` of ``actor_params`` as a stage (``None`` without one); raises
+    ValueError where the head does not read ``obs_size - skip`` entries or does not give what
+    the actor's first trainable layer reads."""
+    head = spec.acting_head
+    if head is None:
+        return None
+    try:
+        params = {"params": actor_params["params"][head.path]}
+        kernels = [jnp.shape(params["params"][name]["kernel"]) for name in head.layers]
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"FusedMLP.acting_head: no layers {head.layers} under actor_params['params'][{head.path!r}]"
+                         ) from err
+    if not 0 <= head.skip < obs_size or kernels[0][0] != obs_size - head.skip:
+        raise ValueError(f"FusedMLP.acting_head: its first layer reads {kernels[0][0]} entries, the observation "
+                         f"has {obs_size} of which it skips {head.skip}")
+    reads = jnp.shape(fu._layer(actor_params, spec.actor_layers[0], "kernel"))[0]
+    if kernels[-1][1] + head.skip != reads:
+        raise ValueError(f"FusedMLP.acting_head: gives {kernels[-1][1]} + {head.skip} features, the actor's layer "
+                         f"{spec.actor_layers[0]!r} reads {reads}")
+    return head_stage(params, head.layers, head.skip)
+
+
+def act(spec: fu.FusedMLP, packed: fu.PackedLearner, obs: jax.Array, action_size: int,
+        interpret: bool = False) -> jax.Array:
+    """The actor's action on ``obs`` from the learner's flat matrix (``rows_per_program``'s
+    layout), through the packed head where there is one: one kernel."""
+    if packed.layout is None:
+        raise ValueError("fused forward: acting's kernel needs the row-parallel layout (FusedMLP.rows_per_program)")
+    n = len(spec.actor_layers)
+    actor = Stage(matrix=packed.actor[0], layout=packed.layout[0], activations=("relu",) * (n - 1) + ("tanh",))
+    stages = [actor] if packed.acting_head is None else [packed.acting_head, actor]
+    return forward(stages, obs, action_size, num_warps=ACTOR_WARPS, interpret=interpret)
