@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh train | bench | update | sb3 | pipeline   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh quick | train | bench | kernel | update | sb3 | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -35,18 +35,14 @@ case "${1:-train}" in
   kernel)  # ~2 min: one update alone, XLA vs the row-parallel kernels at 4 warps
     run timeout 130 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks --updates 200
     ;;
-  quick|all)  # ~8 min: one update (XLA vs the row-parallel kernels), then the 12-seed step: XLA's ops, the
-    # fused update with acting's one-kernel actor, each with and without the sub-policy's kernel
-    # (all: then vs_sb3's arbjax rows with the kernels, ~3 min more)
-    run timeout 100 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 --row-blocks --updates 200
-    run timeout 420 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --subpolicy-kernel off on --rows-per-program ${ROWS:-16} --episodes 3 --save-hlo "$OUT/hlo" --profile /tmp/prof
+  quick)  # ~6 min: the 12-seed step four ways (XLA's ops / the fused update with acting's one-kernel
+    # actor, each with and without the sub-policy's kernel), then vs_sb3's arbjax row with the kernels
+    run timeout 330 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --subpolicy-kernel off on --rows-per-program ${ROWS:-16} --episodes 3 --save-hlo "$OUT/hlo" --profile /tmp/prof
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
-    if [ "$1" = all ]; then
-      run timeout 170 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --subpolicy-kernel on --save-json "$OUT/vs_sb3_gpu_on.json" --no-append
-    fi
+    run timeout 200 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --subpolicy-kernel on --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_on.json" --no-append
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --rows-per-program 16 32 --row-blocks
