@@ -35,14 +35,22 @@ case "${1:-train}" in
   kernel)  # ~2 min: one update alone, XLA vs the row-parallel kernels at 4 warps
     run timeout 130 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks --updates 200
     ;;
-  quick)  # ~6 min: the 12-seed step four ways (XLA's ops / the fused update with acting's one-kernel
-    # actor, each with and without the sub-policy's kernel), then vs_sb3's arbjax row with the kernels
-    run timeout 330 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --subpolicy-kernel off on --rows-per-program ${ROWS:-16} --episodes 3 --save-hlo "$OUT/hlo" --profile /tmp/prof
+  quick)  # ~7 min: the 12-seed step two ways (XLA's ops; the fused update with acting's one-kernel actor
+    # and the sub-policy's kernel), then vs_sb3's arbjax rows with whichever was faster
+    run timeout 270 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --subpolicy-kernel fused --rows-per-program ${ROWS:-16} --episodes 3 --save-hlo "$OUT/hlo" --profile /tmp/prof | tee /tmp/step.log
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
-    run timeout 200 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --subpolicy-kernel on --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_on.json" --no-append
+    best=$(python3 - <<'PY'
+import ast
+rows = [ast.literal_eval(l) for l in open("/tmp/step.log") if l.startswith("['full'")]
+us = {r[3].split(" ")[0]: float(r[4]) for r in rows if r[4].replace(".", "").isdigit()}
+print("on" if "on" in us and us["on"] < us.get("off", float("inf")) else "off")
+PY
+)
+    echo "== vs_sb3 with fused update: $best"
+    run timeout 200 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $best --subpolicy-kernel $best --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --rows-per-program 16 32 --row-blocks

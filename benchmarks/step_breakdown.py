@@ -169,8 +169,9 @@ def main(argv=None):
     parser.add_argument("--num-warps", type=int, nargs="+", default=[4], help="with --fused on: FusedMLP.num_warps")
     parser.add_argument("--acting", nargs="+", default=["on"], choices=["on", "off"],
                         help="with --fused on: FusedMLP.acting (acting's actor as one kernel, arbjax.fused_forward)")
-    parser.add_argument("--subpolicy-kernel", nargs="+", default=["off"], choices=["off", "on"],
-                        help="SubPolicy.kernel: the sub-policy network as one kernel on a GPU")
+    parser.add_argument("--subpolicy-kernel", nargs="+", default=["off"], choices=["off", "on", "fused"],
+                        help="SubPolicy.kernel: the sub-policy network as one kernel on a GPU (fused: with "
+                             "--fused on only)")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
     parser.add_argument("--profile", default=None,
                         help="folder for a profiler trace of one more call of each part; prints the GPU kernels' "
@@ -181,18 +182,21 @@ def main(argv=None):
     if min(args.programs) < 1 or args.episodes < 1 or args.unroll < 1 or args.repeats < 1:
         parser.error("--programs, --episodes, --unroll and --repeats must be >= 1")
     variants = []  # (label, DDPGConfig.fused_update, FusedMLP changes, SubPolicy.kernel)
-    for sub in args.subpolicy_kernel:
-        tail = ", sub-policy kernel" if sub == "on" else ""
+    for sub_arg in args.subpolicy_kernel:
         for f in args.fused:
+            sub = sub_arg == "on" or (sub_arg == "fused" and f == "on")
+            tail = ", sub-policy kernel" if sub else ""
             if f == "off":
-                variants.append(("off" + tail, "off", None, sub == "on"))
+                variants.append(("off" + tail, "off", None, sub))
                 continue
             for r in args.rows_per_program:
                 for w in args.num_warps:
                     for a in args.acting:
-                        label = f"on (rows {r or 'all, 1 program'}, {w} warps{', acting kernel' if a == 'on' else ''}{tail})"
+                        acting = ", acting kernel" if a == "on" else ""
+                        label = f"on (rows {r or 'all, 1 program'}, {w} warps{acting}{tail})"
                         variants.append((label, "on", {"rows_per_program": r or None, "num_warps": w,
-                                                       "acting": a == "on"}, sub == "on"))
+                                                       "acting": a == "on"}, sub))
+    variants = list(dict((v[0], v) for v in variants).values())  # (repeats dropped)
     built = {label: build(args.episodes, args.unroll, f, spec, sub) for label, f, spec, sub in variants}
     _, _, horizon, steps = built[variants[0][0]]
     rows, finals = [], {}
