@@ -37,7 +37,7 @@ case "${1:-train}" in
     ;;
   quick)  # ~7 min: the 12-seed step two ways (XLA's ops; the fused update with acting's one-kernel actor
     # and the sub-policy's kernel), then vs_sb3's arbjax rows with whichever was faster
-    run timeout 270 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --subpolicy-kernel fused --rows-per-program ${ROWS:-16} --episodes 3 --save-hlo "$OUT/hlo" --profile /tmp/prof | tee /tmp/step.log
+    run timeout 240 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --subpolicy-kernel fused --rows-per-program ${ROWS:-16} --episodes 2 --repeats 2 --save-hlo "$OUT/hlo" --profile /tmp/prof | tee /tmp/step.log
     for f in "$OUT"/hlo/full_*.hlo.txt; do
       echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
     done
@@ -50,7 +50,7 @@ print("on" if "on" in us and us["on"] < us.get("off", float("inf")) else "off")
 PY
 )
     echo "== vs_sb3 with fused update: $best"
-    run timeout 200 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $best --subpolicy-kernel $best --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
+    run timeout 180 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $best --subpolicy-kernel $best --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --rows-per-program 16 32 --row-blocks
