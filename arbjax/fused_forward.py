@@ -125,9 +125,12 @@ def _activate(z: jax.Array, name: str) -> jax.Array:
     return z
 
 
-def _dot_hi(a, b, transposed: bool):
+PRECISIONS = {"highest": lax.Precision.HIGHEST, "default": lax.Precision.DEFAULT}  # float32 / TF32 products
+
+
+def _dot(a, b, transposed: bool, precision):
     dims = (((1,), (1,)) if transposed else ((1,), (0,)), ((), ()))
-    return lax.dot_general(a, b, dims, precision=lax.Precision.HIGHEST, preferred_element_type=jnp.float32)
+    return lax.dot_general(a, b, dims, precision=precision, preferred_element_type=jnp.float32)
 
 
 def _columns_moved(x: jax.Array, count: int, at: int, width: int) -> jax.Array:
@@ -136,24 +139,25 @@ def _columns_moved(x: jax.Array, count: int, at: int, width: int) -> jax.Array:
     shape = (x.shape[1], width)
     i, j = lax.broadcasted_iota(jnp.int32, shape, 0), lax.broadcasted_iota(jnp.int32, shape, 1)
     move = jnp.where((i < count) & (j == i + at), 1.0, 0.0)
-    return _dot_hi(x, move, False)
+    return _dot(x, move, False, lax.Precision.HIGHEST)
 
 
-def _run_stages(stages: Sequence[Stage], x: jax.Array, nets: Sequence[list[jax.Array]]) -> jax.Array:
+def _run_stages(stages: Sequence[Stage], x: jax.Array, nets: Sequence[list[jax.Array]],
+                precision=lax.Precision.HIGHEST) -> jax.Array:
     h = x
     for st, net in zip(stages, nets, strict=True):
         for i, act in enumerate(st.activations):
             w, b = net[2 * i], net[2 * i + 1]
-            h = _activate(_dot_hi(h, w, st.layout.entries[2 * i].transposed) + b, act)
+            h = _activate(_dot(h, w, st.layout.entries[2 * i].transposed, precision) + b, act)
         if st.skip:
             h = h + _columns_moved(x, st.skip, st.skip_at, h.shape[1])
     return h
 
 
-def _kernel(stages: tuple[Stage, ...], x_ref, *refs):
+def _kernel(stages: tuple[Stage, ...], precision, x_ref, *refs):
     *net_refs, o_ref = refs
     nets = [fu._load_flat(r, st.layout) for r, st in zip(net_refs, stages, strict=True)]
-    o_ref[...] = _run_stages(stages, x_ref[...], nets)
+    o_ref[...] = _run_stages(stages, x_ref[...], nets, precision)
 
 
 def _check_chain(stages: Sequence[Stage], n_in: int) -> None:
@@ -169,13 +173,16 @@ def _check_chain(stages: Sequence[Stage], n_in: int) -> None:
 
 
 def forward(stages: Sequence[Stage], x: jax.Array, out_size: int, *, num_warps: int = 4,
-            interpret: bool = False) -> jax.Array:
+            precision: str = "highest", interpret: bool = False) -> jax.Array:
     """The chain of ``stages`` on ``x`` (``(..., n)``): ``(..., out_size)``, one kernel.
 
     The rows (``x``'s leading axes, flattened) are padded to blocks of :data:`ROWS`, each block
     a program; a stage's matrix with leading axes under ``vmap`` gives one grid axis more.
-    ``interpret``: Pallas' interpreter (any platform; for tests).
+    ``precision``: the layers' products, ``"highest"`` (float32) or ``"default"`` (TF32 on a
+    GPU's tensor cores). ``interpret``: Pallas' interpreter (any platform; for tests).
     """
+    if precision not in PRECISIONS:
+        raise ValueError(f"fused forward: precision={precision!r} must be one of {tuple(PRECISIONS)}")
     stages = tuple(stages)
     x = jnp.asarray(x, jnp.float32)
     _check_chain(stages, x.shape[-1])
@@ -194,7 +201,7 @@ def forward(stages: Sequence[Stage], x: jax.Array, out_size: int, *, num_warps: 
 
         kwargs["compiler_params"] = pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)
     out = pl.pallas_call(
-        lambda *refs: _kernel(stages, *refs), grid=(padded_rows // ROWS,), name="mlp_forward",
+        lambda *refs: _kernel(stages, PRECISIONS[precision], *refs), grid=(padded_rows // ROWS,), name="mlp_forward",
         in_specs=[pl.BlockSpec((ROWS, xp.shape[1]), lambda i: (i, 0))]
         + [pl.BlockSpec(st.matrix.shape, lambda i: (0, 0)) for st in stages],
         out_specs=pl.BlockSpec((ROWS, width_out), lambda i: (i, 0)),

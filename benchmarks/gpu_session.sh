@@ -32,6 +32,9 @@ case "${1:-train}" in
       run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --subpolicy-kernel $([ $f = on ] && echo ${SUB:-on} || echo off) --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
     done
     ;;
+  kernels)  # ~3 min: each Pallas kernel alone, its GPU time from a profile (warps, rows, precision)
+    run timeout 240 python3 benchmarks/kernel_profile.py --num-warps 4 8 --rows-per-program 16 32 --precision highest default
+    ;;
   kernel)  # ~2 min: one update alone, XLA vs the row-parallel kernels at 4 warps
     run timeout 130 python3 benchmarks/update_throughput.py --num-warps 4 --rows-per-program 16 32 --row-blocks --updates 200
     ;;
