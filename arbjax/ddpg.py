@@ -883,7 +883,12 @@ def make_train_fns(
             # may fuse them with the new `alive` below (a sibling over their shared operand), so
             # the updated critic, which the actor's loss reads, waits for the env step (seen in
             # an H100 program's critical path, benchmarks/results/hlo_h100_session5).
-            gate = jax.lax.optimization_barrier(learns & (transition.valid > 0))
+            # The gate reads `alive` through a barrier of its own as well: XLA merged `alive > 0`
+            # with `alive * (1 - done)` below into one multi-output fusion over their shared
+            # operand, so the gate, and the critic's Adam step that selects with it, waited
+            # for the env step after all (benchmarks/results/hlo_h100_session7).
+            valid = jax.lax.optimization_barrier(transition.valid)
+            gate = jax.lax.optimization_barrier(learns & (valid > 0))
 
             def with_update(operand: tuple) -> tuple[Any, dict[str, jax.Array]]:
                 ts, old = operand

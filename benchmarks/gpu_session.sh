@@ -32,6 +32,14 @@ case "${1:-train}" in
       run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --subpolicy-kernel $([ $f = on ] && echo ${SUB:-on} || echo off) --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
     done
     ;;
+  xla)  # ~4 min: the 12-seed step with XLA's ops (profile, critical path), then vs_sb3's arbjax rows with it
+    run timeout 120 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off --episodes 2 --repeats 2 --save-hlo "$OUT/hlo" --profile /tmp/prof
+    for f in "$OUT"/hlo/full_*.hlo.txt; do
+      echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
+    done
+    (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
+    run timeout 170 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --save-json "$OUT/vs_sb3_gpu_off.json" --no-append
+    ;;
   kernels)  # ~3 min: each Pallas kernel alone, its GPU time from a profile (warps, rows, precision)
     run timeout 240 python3 benchmarks/kernel_profile.py --num-warps 4 8 --rows-per-program 16 32 --precision highest default
     ;;

@@ -560,6 +560,23 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     for eqn in loops:
         stacked = eqn.outvars[eqn.params["num_carry"]:]
         assert [v.aval.dtype for v in stacked] == [jnp.float32, jnp.int32]
+    # The learning loop's update gate compares `alive` read through a barrier of its own and
+    # goes through one itself: XLA fused a plain `alive > 0` with the env's `alive * (1 - done)`
+    # (a sibling over their shared operand), which made the update wait for the env step.
+    body = loops[1].params["jaxpr"].jaxpr
+    barrier_out = {v for e in body.eqns if e.primitive.name == "optimization_barrier" for v in e.outvars}
+    barrier_in = {v for e in body.eqns if e.primitive.name == "optimization_barrier" for v in e.invars}
+    gate_compares = [e for e in body.eqns if e.primitive.name == "gt" and e.invars[0] in barrier_out]
+    produced = {v: e for e in body.eqns for v in e.outvars}
+
+    def reaches_barrier(v, depth=3):
+        users = [e for e in body.eqns if v in e.invars]
+        return v in barrier_in or (depth > 0 and any(reaches_barrier(o, depth - 1) for e in users
+                                                     if e.primitive.name in ("and", "convert_element_type")
+                                                     for o in e.outvars))
+
+    assert any(reaches_barrier(e.outvars[0]) for e in gate_compares), "the gate's `alive > 0` is not behind a barrier"
+    assert all(produced.get(e.invars[0]) is not None for e in gate_compares)
     with pytest.raises(ValueError, match="start_episode"):
         fns.run_episodes(state, 2, -1)
 
