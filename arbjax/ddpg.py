@@ -826,9 +826,9 @@ def make_train_fns(
         def act(ts: TrainState, packed: fused_lib.PackedLearner, obs: jax.Array) -> jax.Array:
             if not acting_kernel:
                 return act_with(fused_lib.actor_params(spec, ts.actor_params, packed), obs)
-            # (The barrier as in `act_with`; the kernel reads the learner's actor matrix.)
-            packed, obs = jax.lax.optimization_barrier((packed, obs))
-            return fused_forward.act(spec, packed, obs, action_size, interpret)
+            # (The barrier as in `act_with`, on what the kernel reads: the actor's matrix, the head.)
+            actor, head, obs = jax.lax.optimization_barrier((packed.actor, packed.acting_head, obs))
+            return fused_forward.act(spec, packed.replace(actor=actor, acting_head=head), obs, action_size, interpret)
 
         return _LearnerOps(
             pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act=act,

@@ -57,9 +57,8 @@ class Stage:
         return self.layout.entries[0].cols if self.layout.entries[0].transposed else self.layout.entries[0].rows
 
     @property
-    def out_width(self) -> int:
-        last = self.layout.entries[-1]
-        return last.cols
+    def out_width(self) -> int:  # the last entry is the last layer's bias row
+        return self.layout.entries[-1].cols
 
 
 def _check_activations(activations: Sequence[str], layers: int) -> tuple[str, ...]:
@@ -195,18 +194,13 @@ def forward(stages: Sequence[Stage], x: jax.Array, out_size: int, *, num_warps: 
     width_out = stages[-1].out_width
     if out_size > width_out:
         raise ValueError(f"fused forward: out_size={out_size} beyond the last stage's {width_out} columns")
-    kwargs = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as pl_triton
-
-        kwargs["compiler_params"] = pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)
     out = pl.pallas_call(
         lambda *refs: _kernel(stages, PRECISIONS[precision], *refs), grid=(padded_rows // ROWS,), name="mlp_forward",
         in_specs=[pl.BlockSpec((ROWS, xp.shape[1]), lambda i: (i, 0))]
         + [pl.BlockSpec(st.matrix.shape, lambda i: (0, 0)) for st in stages],
         out_specs=pl.BlockSpec((ROWS, width_out), lambda i: (i, 0)),
         out_shape=jax.ShapeDtypeStruct((padded_rows, width_out), jnp.float32),
-        interpret=interpret, **kwargs)(xp, *(st.matrix for st in stages))
+        interpret=interpret, **fu.compiler_params(num_warps, interpret))(xp, *(st.matrix for st in stages))
     return out[:rows, :out_size].reshape(lead + (out_size,))
 
 

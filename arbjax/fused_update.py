@@ -11,8 +11,11 @@ Polyak averages - in a few kernels, two ways:
   ``batch / rows_per_program`` programs per seed, each the critic's gradient on its rows of the
   minibatch; XLA's sum over the programs, Adam step and Polyak average on the critic's one flat
   matrix (:class:`_NetLayout`, a fusion); a second kernel, the actor's gradient through the
-  updated critic, row block by row block; XLA's step for the actor (by design two kernels and
-  two fusions an update; the compiled GPU program's count is not yet measured).
+  updated critic, row block by row block; XLA's step for the actor (two kernels and two
+  fusions an update). On one H100 (12 seeds, ``benchmarks/RESULTS.md`` session 7) the training
+  step with them and acting's kernels was 66 kernels against XLA's 120, but the actor's kernel
+  alone took 334 us a step against the critic's 24: slower than XLA's whole update, not yet
+  understood (``benchmarks/kernel_profile.py`` times each kernel alone).
 * one program per seed (``rows_per_program=None``): the whole update in a single
   ``pallas_call``. Measured on one H100 (``benchmarks/update_throughput.py``, 12 seeds): 346 us
   per update at 8 warps against 71 us for XLA's ops: one SM does all of a seed's ~13M
@@ -701,7 +704,7 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
     programs = batch_size // rows
     gamma, tau, critic_lr, actor_lr = (jnp.asarray(h, jnp.float32) for h in hyper)
     (c_count, c_bc1, c_bc2), (a_count, a_bc1, a_bc2) = counts
-    kwargs = _compiler_params(spec, interpret)
+    kwargs = compiler_params(spec.num_warps, interpret)
 
     def rows_of(x):
         return pl.BlockSpec((rows,) + x.shape[1:], lambda i: (i,) + (0,) * (x.ndim - 1))
@@ -750,13 +753,14 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
                  "q_mean": jnp.sum(sums[:, 1]) / batch_size}
 
 
-def _compiler_params(spec: FusedMLP, interpret: bool) -> dict[str, Any]:
-    """``pallas_call``'s Triton settings (none for the interpreter)."""
+def compiler_params(num_warps: int, interpret: bool) -> dict[str, Any]:
+    """``pallas_call``'s Triton settings (none for the interpreter); also
+    :mod:`arbjax.fused_forward`'s."""
     if interpret:
         return {}
     from jax.experimental.pallas import triton as pl_triton
 
-    return {"compiler_params": pl_triton.CompilerParams(num_warps=spec.num_warps, num_stages=1)}
+    return {"compiler_params": pl_triton.CompilerParams(num_warps=num_warps, num_stages=1)}
 
 
 def _increment(count: jax.Array) -> jax.Array:
@@ -805,7 +809,7 @@ def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...],
     flat = [x for net in nets for x in net]
     out_shape = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in flat] + [jax.ShapeDtypeStruct((_SCALARS,), jnp.float32)]
     n_actor, n_critic = len(packed.actor), len(packed.critic)
-    kwargs = _compiler_params(spec, interpret)
+    kwargs = compiler_params(spec.num_warps, interpret)
     if spec.row_block is None:
         kernel = lambda *refs: _kernel(n_actor, n_critic, *refs)  # noqa: E731
     else:

@@ -101,8 +101,9 @@ def apply_mlp(params: Any, x: jax.Array, depth: int, kernel: bool = False) -> ja
     """``MLP(hidden).apply(params, x)`` for ``depth = len(hidden)`` hidden layers, each through
     :func:`_dense` (the same values as the flax module off CUDA; on CUDA the products in full
     float32 instead of XLA's default TF32). ``kernel``: on CUDA GPUs the whole net as one Pallas
-    kernel instead (:mod:`arbjax.fused_forward`, full float32 too), one link of the step's
-    critical path where the layers' reductions are one each; elsewhere as without it."""
+    kernel instead (:mod:`arbjax.fused_forward`, full float32 too), one kernel where the layers'
+    reductions are one each (measured slower on an H100 so far: off by default); elsewhere as
+    without it."""
     layers = params["params"]
 
     def xla(x):

@@ -567,7 +567,6 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     barrier_out = {v for e in body.eqns if e.primitive.name == "optimization_barrier" for v in e.outvars}
     barrier_in = {v for e in body.eqns if e.primitive.name == "optimization_barrier" for v in e.invars}
     gate_compares = [e for e in body.eqns if e.primitive.name == "gt" and e.invars[0] in barrier_out]
-    produced = {v: e for e in body.eqns for v in e.outvars}
 
     def reaches_barrier(v, depth=3):
         users = [e for e in body.eqns if v in e.invars]
@@ -576,7 +575,6 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
                                                      for o in e.outvars))
 
     assert any(reaches_barrier(e.outvars[0]) for e in gate_compares), "the gate's `alive > 0` is not behind a barrier"
-    assert all(produced.get(e.invars[0]) is not None for e in gate_compares)
     with pytest.raises(ValueError, match="start_episode"):
         fns.run_episodes(state, 2, -1)
 
