@@ -153,9 +153,9 @@ def _run_stages(stages: Sequence[Stage], x: jax.Array, nets: Sequence[list[jax.A
     return h
 
 
-def _kernel(stages: tuple[Stage, ...], precision, x_ref, *refs):
+def _kernel(stages: tuple[Stage, ...], precision, reload: bool, x_ref, *refs):
     *net_refs, o_ref = refs
-    nets = [fu._load_flat(r, st.layout) for r, st in zip(net_refs, stages, strict=True)]
+    nets = [fu._load_flat(r, st.layout, reload) for r, st in zip(net_refs, stages, strict=True)]
     o_ref[...] = _run_stages(stages, x_ref[...], nets, precision)
 
 
@@ -172,13 +172,15 @@ def _check_chain(stages: Sequence[Stage], n_in: int) -> None:
 
 
 def forward(stages: Sequence[Stage], x: jax.Array, out_size: int, *, num_warps: int = 4,
-            precision: str = "highest", interpret: bool = False) -> jax.Array:
+            precision: str = "highest", reload_weights: bool = True, interpret: bool = False) -> jax.Array:
     """The chain of ``stages`` on ``x`` (``(..., n)``): ``(..., out_size)``, one kernel.
 
     The rows (``x``'s leading axes, flattened) are padded to blocks of :data:`ROWS`, each block
     a program; a stage's matrix with leading axes under ``vmap`` gives one grid axis more.
     ``precision``: the layers' products, ``"highest"`` (float32) or ``"default"`` (TF32 on a
-    GPU's tensor cores). ``interpret``: Pallas' interpreter (any platform; for tests).
+    GPU's tensor cores). ``reload_weights``: each weight read where its product uses it
+    (``False``: all at the kernel's start; :attr:`arbjax.fused_update.FusedMLP.reload_weights`).
+    ``interpret``: Pallas' interpreter (any platform; for tests).
     """
     if precision not in PRECISIONS:
         raise ValueError(f"fused forward: precision={precision!r} must be one of {tuple(PRECISIONS)}")
@@ -195,7 +197,7 @@ def forward(stages: Sequence[Stage], x: jax.Array, out_size: int, *, num_warps: 
     if out_size > width_out:
         raise ValueError(f"fused forward: out_size={out_size} beyond the last stage's {width_out} columns")
     out = pl.pallas_call(
-        lambda *refs: _kernel(stages, PRECISIONS[precision], *refs), grid=(padded_rows // ROWS,), name="mlp_forward",
+        lambda *refs: _kernel(stages, PRECISIONS[precision], reload_weights, *refs), grid=(padded_rows // ROWS,), name="mlp_forward",
         in_specs=[pl.BlockSpec((ROWS, xp.shape[1]), lambda i: (i, 0))]
         + [pl.BlockSpec(st.matrix.shape, lambda i: (0, 0)) for st in stages],
         out_specs=pl.BlockSpec((ROWS, width_out), lambda i: (i, 0)),

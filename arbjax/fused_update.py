@@ -114,6 +114,9 @@ class FusedMLP:
         acting_head: The frozen head acting computes the cached features with
             (:class:`FeatureHead`); ``None``: the actor reads the observation itself (or,
             with cached features, acts through XLA's ops).
+        reload_weights: The row-parallel kernels read each weight from the flat matrix where a
+            product uses it, again in the backward pass (:class:`_Reloaded`); ``False``: every
+            weight once, at the kernel's start, all of them alive through the kernel.
     """
 
     actor_layers: tuple[str, ...]
@@ -125,6 +128,7 @@ class FusedMLP:
     rows_per_program: int | None = None
     acting: bool = True
     acting_head: FeatureHead | None = None
+    reload_weights: bool = True
 
 
 def width(n: int) -> int:
@@ -661,7 +665,27 @@ def _kernel(n_actor: int, n_critic: int, *refs):
     o_metrics[2] = jnp.mean(q)
 
 
-def _load_flat(ref, layout: _NetLayout) -> list[jax.Array]:
+class _Reloaded:
+    """A net's layer arrays as a sequence that reads entry ``i`` from the kernel's flat-matrix
+    ref each time it is indexed, so a weight is loaded where a product uses it (and again in
+    the backward pass) instead of every weight at the kernel's start, all of them alive in
+    registers at once (``FusedMLP.reload_weights``)."""
+
+    def __init__(self, ref, layout: _NetLayout):
+        self._ref, self._layout = ref, layout
+
+    def __len__(self) -> int:
+        return len(self._layout.entries)
+
+    def __getitem__(self, i: int) -> jax.Array:
+        e = self._layout.entries[i]
+        return self._ref[pl.ds(e.row, e.rows), pl.ds(0, e.cols)]
+
+
+def _load_flat(ref, layout: _NetLayout, reload: bool = False):
+    """The layout's arrays from a kernel's ref: all read now, or (``reload``) read at each use."""
+    if reload:
+        return _Reloaded(ref, layout)
     return [ref[pl.ds(e.row, e.rows), pl.ds(0, e.cols)] for e in layout.entries]
 
 
@@ -670,13 +694,13 @@ def _store_flat(ref, layout: _NetLayout, arrays) -> None:
         ref[pl.ds(e.row, e.rows), pl.ds(0, e.cols)] = x
 
 
-def _critic_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, *refs):
+def _critic_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload: bool, *refs):
     """One block of rows' part of the critic's gradient of mean((Q - y)^2) (`rows_per_program`)."""
     scalars, xa_next, xc_next, xc, action, reward, terminated, t_actor, t_critic, critic, o_grad, o_sums = refs
-    next_action, _, _ = _actor_forward(_load_flat(t_actor, la), xa_next[...], la.trans)
-    next_q, _, _ = _critic_forward(_load_flat(t_critic, lc), xc_next[...], next_action, lc.trans)
+    next_action, _, _ = _actor_forward(_load_flat(t_actor, la, reload), xa_next[...], la.trans)
+    next_q, _, _ = _critic_forward(_load_flat(t_critic, lc, reload), xc_next[...], next_action, lc.trans)
     y = reward[...] + scalars[0] * (1.0 - terminated[...]) * next_q
-    crit, x, a = _load_flat(critic, lc), xc[...], action[...]
+    crit, x, a = _load_flat(critic, lc, reload), xc[...], action[...]
     q, inputs, pre = _critic_forward(crit, x, a, lc.trans)
     diff = q - y
     grads, _ = _critic_backward(crit, x, a, inputs, pre, diff * (2.0 / batch_size), True, lc.trans)
@@ -685,10 +709,10 @@ def _critic_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, *refs):
     o_sums[1] = jnp.sum(q)
 
 
-def _actor_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, *refs):
+def _actor_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload: bool, *refs):
     """One block of rows' part of the actor's gradient of -mean(Q(s, mu(s))) (`rows_per_program`)."""
     xa, xc, actor, critic, o_grad, o_sums = refs
-    act, crit, x = _load_flat(actor, la), _load_flat(critic, lc), xc[...]
+    act, crit, x = _load_flat(actor, la, reload), _load_flat(critic, lc, reload), xc[...]
     mu, a_inputs, a_pre = _actor_forward(act, xa[...], la.trans)
     q_pi, inputs, pre = _critic_forward(crit, x, mu, lc.trans)
     _, d_mu = _critic_backward(crit, x, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False, lc.trans)
@@ -732,13 +756,13 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
 
     xa, xa_next, xc, xc_next, action = inputs
     scalars = jnp.zeros((_SCALARS,), jnp.float32).at[0].set(gamma)
-    parts, sums = call(lambda *r: _critic_rows_kernel(la, lc, batch_size, *r), "ddpg_critic_rows", lc,
+    parts, sums = call(lambda *r: _critic_rows_kernel(la, lc, batch_size, spec.reload_weights, *r), "ddpg_critic_rows", lc,
                        (scalars, xa_next, xc_next, xc, action, reward, terminated,
                         packed.target_actor[0], packed.target_critic[0], packed.critic[0]),
                        (False,) + (True,) * 6 + (False,) * 3)
     critic, c_mu, c_nu, t_critic = step(lc, packed.critic[0], packed.critic_mu[0], packed.critic_nu[0],
                                         packed.target_critic[0], parts, critic_lr, c_bc1, c_bc2)
-    a_parts, a_sums = call(lambda *r: _actor_rows_kernel(la, lc, batch_size, *r), "ddpg_actor_rows", la,
+    a_parts, a_sums = call(lambda *r: _actor_rows_kernel(la, lc, batch_size, spec.reload_weights, *r), "ddpg_actor_rows", la,
                            (xa, xc, packed.actor[0], critic), (True, True, False, False))
     new_actor = step(la, packed.actor[0], packed.actor_mu[0], packed.actor_nu[0], packed.target_actor[0],
                      a_parts, actor_lr, a_bc1, a_bc2)

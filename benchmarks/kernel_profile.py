@@ -1,13 +1,16 @@
 """Each Pallas kernel of the training step alone on a GPU: its time per call, from a profile.
 
     python benchmarks/kernel_profile.py [--seeds 12] [--calls 100] [--num-warps 4 8] [--rows-per-program 16 32]
-                                        [--precision highest default]
+                                        [--forward-warps 1 2 4] [--precision highest default]
+                                        [--reload on off] [--cuts 0 1 2 3]
 
 Kernels: the fused update's two row-parallel kernels (`ddpg_critic_rows`, `ddpg_actor_rows`;
 `arbjax.fused_update`) at each rows per program and warps, on random minibatches of 128 rows;
 the forward kernel (`mlp_forward`, `arbjax.fused_forward`) of the sub-policy (4 rows a seed:
 the goals and the user's query) and of acting's actor with the paper's head (1 row a seed) at
-each warps and product precision. Each is a compiled `lax.scan` of `--calls` calls vmapped over
+each warps and product precision; each with its weights read where they are used or all at the
+start (`--reload`); and the actor's update kernel cut short after each of its parts (`--cuts`),
+to find the part that makes it slow. Each is a compiled `lax.scan` of `--calls` calls vmapped over
 `--seeds` seeds, run once warm and once under the profiler (`benchmarks/_profile.py`); the
 table gives each kernel's GPU time per call and the scan's wall time per call, beside the same
 work in XLA's ops. Off a GPU the kernels run in Pallas' interpreter (a check that the script
@@ -17,12 +20,14 @@ runs; no profile, times meaningless).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(1, str(Path(__file__).resolve().parent))
@@ -63,20 +68,20 @@ def forward_cases(seeds: int, calls: int, interpret: bool):
     sub_stage = ff.stage(policy.params, [f"Dense_{i}" for i in range(depth + 1)], ("gelu",) * depth + ("none",))
     x_sub = jax.random.normal(jax.random.key(0), (seeds, calls, 4, 13))
 
-    def sub(warps, precision):
+    def sub(warps, precision, reload):
         if warps is None:  # XLA's reductions (the sub-policy's CUDA path without its kernel)
             return jax.vmap(lambda x: jax.lax.scan(
                 lambda c, xt: (c, subpolicy.apply_mlp(policy.params, xt, depth)), 0.0, x)[1])
         return jax.vmap(lambda x: jax.lax.scan(
             lambda c, xt: (c, ff.forward([sub_stage], xt, 2, num_warps=warps, precision=precision,
-                                         interpret=interpret)), 0.0, x)[1])
+                                         reload_weights=reload, interpret=interpret)), 0.0, x)[1])
 
     config = arbitration.default_ddpg_config(80)
     networks = arbitration.make_networks(config, 17)
     params = jax.vmap(networks.actor.init)(jax.random.split(jax.random.key(1), seeds))
     x_act = jax.random.normal(jax.random.key(2), (seeds, calls, 17))
 
-    def actor(warps, precision):
+    def actor(warps, precision, reload):
         if warps is None:
             return jax.vmap(lambda p, x: jax.lax.scan(lambda c, xt: (c, networks.actor.apply(p, xt)), 0.0, x)[1])
 
@@ -84,7 +89,7 @@ def forward_cases(seeds: int, calls: int, interpret: bool):
             stages = [ff.head_stage({"params": p["params"]["head"]}, HEAD, 2),
                       ff.stage(p, HEAD, ("relu", "relu", "relu", "tanh"))]
             return jax.lax.scan(lambda c, xt: (c, ff.forward(stages, xt, 2, num_warps=warps, precision=precision,
-                                                             interpret=interpret)), 0.0, x)[1]
+                                                             reload_weights=reload, interpret=interpret)), 0.0, x)[1]
 
         return jax.vmap(one)
 
@@ -92,13 +97,70 @@ def forward_cases(seeds: int, calls: int, interpret: bool):
             ("acting actor forward with head (1 row a seed)", actor, (params, x_act))]
 
 
+ACTOR_CUTS = ("actor forward", "+ critic forward", "+ critic backward to the action", "+ actor backward (all)")
+
+
+def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool):
+    """The row-parallel actor kernel (`fused_update._actor_rows_kernel`) stopped after its
+    `cut`-th part (`ACTOR_CUTS`), writing a sum of what it computed so nothing is dead: which
+    part makes the kernel slow. A scan over the calls, to vmap over seeds."""
+    from jax.experimental import pallas as pl
+
+    from arbjax import fused_update as fu
+
+    spec = dataclasses.replace(networks.fused, rows_per_program=rows, reload_weights=reload)
+
+    def kernel(la, lc, batch_size, xa, xc, actor, critic, o_sums):
+        act, crit, x = fu._load_flat(actor, la, reload), fu._load_flat(critic, lc, reload), xc[...]
+        mu, a_inputs, a_pre = fu._actor_forward(act, xa[...], la.trans)
+        total = jnp.sum(mu)
+        if cut >= 1:
+            q_pi, inputs, pre = fu._critic_forward(crit, x, mu, lc.trans)
+            total += jnp.sum(q_pi)
+            if cut >= 2:
+                dq = jnp.full_like(q_pi, -1.0 / batch_size)
+                _, d_mu = fu._critic_backward(crit, x, mu, inputs, pre, dq, False, lc.trans)
+                total += jnp.sum(d_mu)
+                if cut >= 3:
+                    total += sum(jnp.sum(g) for g in fu._actor_backward(act, a_inputs, a_pre, mu, d_mu, la.trans))
+        o_sums[0] = total
+
+    def run(state, data):
+        packed = fu.pack(spec, state, 2)
+        la, lc = packed.layout
+
+        def body(c, x):
+            xa, _, xc, _, _ = (fu.pad_inputs(v) for v in x)
+            batch_size = xa.shape[0]
+            programs = batch_size // rows
+            rows_of = lambda v: pl.BlockSpec((rows, v.shape[1]), lambda i: (i, 0))  # noqa: E731
+            whole = lambda v: pl.BlockSpec(v.shape, lambda i: (0, 0))  # noqa: E731
+            out = pl.pallas_call(
+                lambda *r: kernel(la, lc, batch_size, *r), grid=(programs,), name="ddpg_actor_cut",
+                in_specs=[rows_of(xa), rows_of(xc), whole(packed.actor[0]), whole(packed.critic[0])],
+                out_specs=pl.BlockSpec((None, fu._SCALARS), lambda i: (i, 0)),
+                out_shape=jax.ShapeDtypeStruct((programs, fu._SCALARS), jnp.float32), interpret=interpret,
+                **fu.compiler_params(spec.num_warps, interpret))(xa, xc, packed.actor[0], packed.critic[0])
+            return c + jnp.sum(out[:, 0]), None
+
+        return jax.lax.scan(body, jnp.float32(0.0), data)[0]
+
+    return run
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=12)
     parser.add_argument("--calls", type=int, default=100)
-    parser.add_argument("--num-warps", type=int, nargs="+", default=[4, 8])
+    parser.add_argument("--num-warps", type=int, nargs="+", default=[4, 8], help="the update kernels' warps")
+    parser.add_argument("--forward-warps", type=int, nargs="+", default=[1, 2, 4], help="the forward kernels' warps")
     parser.add_argument("--rows-per-program", type=int, nargs="*", default=[16, 32])
     parser.add_argument("--precision", nargs="+", default=["highest", "default"], choices=sorted(ff.PRECISIONS))
+    parser.add_argument("--reload", nargs="+", default=["on", "off"], choices=["on", "off"],
+                        help="weights read at each use (FusedMLP.reload_weights) or all at a kernel's start")
+    parser.add_argument("--cuts", type=int, nargs="*", default=list(range(len(ACTOR_CUTS))),
+                        help=f"the actor kernel stopped after these parts (0-{len(ACTOR_CUTS) - 1}: "
+                             f"{'; '.join(ACTOR_CUTS)}), at the first rows per program and warps")
     parser.add_argument("--profile", default="/tmp/kernel_profile", help="folder for the profiler's traces")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
@@ -132,14 +194,26 @@ def main(argv=None):
     if gpu:
         for r in args.rows_per_program:
             for w in args.num_warps:
-                record("DDPG update", f"row-parallel kernels, {r} rows per program, {w} warps", update_args,
-                       jax.vmap(update_throughput.fused_run(config, networks, w, 0, r)), ("ddpg_",))
+                for reload in args.reload:
+                    fn = update_throughput.fused_run(config, networks, w, 0, r, reload_weights=reload == "on")
+                    record("DDPG update", f"row-parallel kernels, {r} rows per program, {w} warps, reload {reload}",
+                           update_args, jax.vmap(fn), ("ddpg_",))
+    if args.cuts and args.rows_per_program:
+        r, w = args.rows_per_program[0], args.num_warps[0]
+        cut_networks = dataclasses.replace(networks, fused=dataclasses.replace(networks.fused, num_warps=w))
+        for cut in args.cuts:
+            for reload in args.reload:
+                fn = actor_cut_run(cut_networks, r, reload == "on", cut, interpret=not gpu)
+                record("actor kernel, cut", f"{ACTOR_CUTS[cut]}; {r} rows, {w} warps, reload {reload}",
+                       (state, data), jax.vmap(fn), ("ddpg_",))
     # The forward kernels.
     for what, make, fargs in forward_cases(args.seeds, args.calls, interpret=not gpu):
-        record(what, "XLA ops", fargs, make(None, None), None)
-        for w in args.num_warps:
+        record(what, "XLA ops", fargs, make(None, None, None), None)
+        for w in args.forward_warps:
             for p in args.precision:
-                record(what, f"kernel, {w} warps, precision {p}", fargs, make(w, p), ("mlp_forward",))
+                for reload in args.reload:
+                    record(what, f"kernel, {w} warps, precision {p}, reload {reload}", fargs,
+                           make(w, p, reload == "on"), ("mlp_forward",))
     table = markdown_table(["work", "variant", f"wall us per call ({args.seeds} seeds)",
                             "its kernels' GPU us per call (profile)", "compile (s)"], rows)
     print(table)

@@ -71,9 +71,10 @@ def xla_run(config, networks):
     return run
 
 
-def fused_run(config, networks, num_warps: int, row_block: int, rows_per_program: int = 0):
+def fused_run(config, networks, num_warps: int, row_block: int, rows_per_program: int = 0,
+              reload_weights: bool = True):
     spec = dataclasses.replace(networks.fused, num_warps=num_warps, row_block=row_block or None,
-                               rows_per_program=rows_per_program or None)
+                               rows_per_program=rows_per_program or None, reload_weights=reload_weights)
     hyper = fu.hyperparameters(spec, config)
 
     def run(state, data, reward, terminated):
