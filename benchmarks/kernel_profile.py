@@ -100,10 +100,12 @@ def forward_cases(seeds: int, calls: int, interpret: bool):
 ACTOR_CUTS = ("actor forward", "+ critic forward", "+ critic backward to the action", "+ actor backward (all)")
 
 
-def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool):
+def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool, loaded_action: bool = False):
     """The row-parallel actor kernel (`fused_update._actor_rows_kernel`) stopped after its
     `cut`-th part (`ACTOR_CUTS`), writing a sum of what it computed so nothing is dead: which
-    part makes the kernel slow. A scan over the calls, to vmap over seeds."""
+    part makes the kernel slow. `loaded_action`: the critic reads an action loaded from memory
+    (the actor input's block) instead of the actor's output, and the actor forward is skipped
+    (with `cut` 1 or 2). A scan over the calls, to vmap over seeds."""
     from jax.experimental import pallas as pl
 
     from arbjax import fused_update as fu
@@ -112,8 +114,12 @@ def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool):
 
     def kernel(la, lc, batch_size, xa, xc, actor, critic, o_sums):
         act, crit, x = fu._load_flat(actor, la, reload), fu._load_flat(critic, lc, reload), xc[...]
-        mu, a_inputs, a_pre = fu._actor_forward(act, xa[...], la.trans)
-        total = jnp.sum(mu)
+        if loaded_action:
+            mu = xa[...]
+            total = jnp.float32(0.0)
+        else:
+            mu, a_inputs, a_pre = fu._actor_forward(act, xa[...], la.trans)
+            total = jnp.sum(mu)
         if cut >= 1:
             q_pi, inputs, pre = fu._critic_forward(crit, x, mu, lc.trans)
             total += jnp.sum(q_pi)
@@ -161,6 +167,10 @@ def main(argv=None):
     parser.add_argument("--cuts", type=int, nargs="*", default=list(range(len(ACTOR_CUTS))),
                         help=f"the actor kernel stopped after these parts (0-{len(ACTOR_CUTS) - 1}: "
                              f"{'; '.join(ACTOR_CUTS)}), at the first rows per program and warps")
+    parser.add_argument("--cut-warps", type=int, nargs="*", default=[],
+                        help="more warps for the actor kernel cut after the critic forward")
+    parser.add_argument("--update", choices=["on", "off"], default="on", help="the whole update's kernels")
+    parser.add_argument("--forward", choices=["on", "off"], default="on", help="the forward kernels")
     parser.add_argument("--profile", default="/tmp/kernel_profile", help="folder for the profiler's traces")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
@@ -191,7 +201,7 @@ def main(argv=None):
     config, networks, state, data, reward, terminated = update_throughput.setup(args.seeds, args.calls, 128)
     update_args = (state, data, reward, terminated)
     record("DDPG update", "XLA ops", update_args, jax.vmap(update_throughput.xla_run(config, networks)), None)
-    if gpu:
+    if gpu and args.update == "on":
         for r in args.rows_per_program:
             for w in args.num_warps:
                 for reload in args.reload:
@@ -206,8 +216,17 @@ def main(argv=None):
                 fn = actor_cut_run(cut_networks, r, reload == "on", cut, interpret=not gpu)
                 record("actor kernel, cut", f"{ACTOR_CUTS[cut]}; {r} rows, {w} warps, reload {reload}",
                        (state, data), jax.vmap(fn), ("ddpg_",))
+            if cut in (1, 2):  # the critic on an action read from memory, not the actor's output
+                fn = actor_cut_run(cut_networks, r, True, cut, interpret=not gpu, loaded_action=True)
+                record("actor kernel, cut", f"{ACTOR_CUTS[cut]}, the critic on a loaded action (no actor); "
+                       f"{r} rows, {w} warps, reload on", (state, data), jax.vmap(fn), ("ddpg_",))
+    for w in args.cut_warps:
+        cut_networks = dataclasses.replace(networks, fused=dataclasses.replace(networks.fused, num_warps=w))
+        fn = actor_cut_run(cut_networks, args.rows_per_program[0], True, 1, interpret=not gpu)
+        record("actor kernel, cut", f"{ACTOR_CUTS[1]}; {args.rows_per_program[0]} rows, {w} warps, reload on",
+               (state, data), jax.vmap(fn), ("ddpg_",))
     # The forward kernels.
-    for what, make, fargs in forward_cases(args.seeds, args.calls, interpret=not gpu):
+    for what, make, fargs in forward_cases(args.seeds, args.calls, interpret=not gpu) if args.forward == "on" else []:
         record(what, "XLA ops", fargs, make(None, None, None), None)
         for w in args.forward_warps:
             for p in args.precision:
