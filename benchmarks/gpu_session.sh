@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | cuts | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | cuts | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -45,7 +45,10 @@ case "${1:-train}" in
     run timeout 300 python3 benchmarks/kernel_profile.py --num-warps 4 8 --rows-per-program 16 32 --precision highest default
     ;;
   cuts)  # ~1.5 min: the actor kernel cut short (where its time goes), on a loaded action, at more warps
-    run timeout 150 python3 benchmarks/kernel_profile.py --update off --forward off --num-warps 4 --rows-per-program 16 --reload on --cuts 0 1 2 3 --cut-warps 1 2 8
+    run timeout 170 python3 benchmarks/kernel_profile.py --forward off --num-warps 4 --rows-per-program 16 --reload on --cuts 0 1 2 3 --cut-warps 1 2 8
+    ;;
+  sb3off)  # ~4.5 min: vs_sb3's arbjax rows with XLA's ops
+    run timeout 320 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --save-json "$OUT/vs_sb3_gpu_off.json" --no-append
     ;;
   step)  # ~3 min: the 12-seed step with XLA's ops and with the fused update, acting's and the sub-policy's kernels
     run timeout 240 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --subpolicy-kernel fused --rows-per-program ${ROWS:-16} --episodes 2 --repeats 2 --profile /tmp/prof

@@ -100,19 +100,22 @@ def forward_cases(seeds: int, calls: int, interpret: bool):
 ACTOR_CUTS = ("actor forward", "+ critic forward", "+ critic backward to the action", "+ actor backward (all)")
 
 
-def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool, loaded_action: bool = False):
+def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool, loaded_action: bool = False,
+                  through_memory: bool = False):
     """The row-parallel actor kernel (`fused_update._actor_rows_kernel`) stopped after its
     `cut`-th part (`ACTOR_CUTS`), writing a sum of what it computed so nothing is dead: which
     part makes the kernel slow. `loaded_action`: the critic reads an action loaded from memory
     (the actor input's block) instead of the actor's output, and the actor forward is skipped
-    (with `cut` 1 or 2). A scan over the calls, to vmap over seeds."""
+    (with `cut` 1 or 2). `through_memory`: the actor's output stored to an output block and
+    read back (after a barrier) before the critic reads it. A scan over the calls, to vmap over
+    seeds."""
     from jax.experimental import pallas as pl
 
     from arbjax import fused_update as fu
 
     spec = dataclasses.replace(networks.fused, rows_per_program=rows, reload_weights=reload)
 
-    def kernel(la, lc, batch_size, xa, xc, actor, critic, o_sums):
+    def kernel(la, lc, batch_size, xa, xc, actor, critic, o_sums, o_mu):
         act, crit, x = fu._load_flat(actor, la, reload), fu._load_flat(critic, lc, reload), xc[...]
         if loaded_action:
             mu = xa[...]
@@ -120,6 +123,13 @@ def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool, 
         else:
             mu, a_inputs, a_pre = fu._actor_forward(act, xa[...], la.trans)
             total = jnp.sum(mu)
+        o_mu[...] = mu
+        if through_memory:
+            if not interpret:
+                from jax.experimental.pallas import triton as pl_triton
+
+                pl_triton.debug_barrier()
+            mu = o_mu[...]
         if cut >= 1:
             q_pi, inputs, pre = fu._critic_forward(crit, x, mu, lc.trans)
             total += jnp.sum(q_pi)
@@ -141,13 +151,15 @@ def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool, 
             programs = batch_size // rows
             rows_of = lambda v: pl.BlockSpec((rows, v.shape[1]), lambda i: (i, 0))  # noqa: E731
             whole = lambda v: pl.BlockSpec(v.shape, lambda i: (0, 0))  # noqa: E731
-            out = pl.pallas_call(
+            out, mu = pl.pallas_call(
                 lambda *r: kernel(la, lc, batch_size, *r), grid=(programs,), name="ddpg_actor_cut",
                 in_specs=[rows_of(xa), rows_of(xc), whole(packed.actor[0]), whole(packed.critic[0])],
-                out_specs=pl.BlockSpec((None, fu._SCALARS), lambda i: (i, 0)),
-                out_shape=jax.ShapeDtypeStruct((programs, fu._SCALARS), jnp.float32), interpret=interpret,
+                out_specs=[pl.BlockSpec((None, fu._SCALARS), lambda i: (i, 0)),
+                           pl.BlockSpec((rows, xa.shape[1]), lambda i: (i, 0))],
+                out_shape=[jax.ShapeDtypeStruct((programs, fu._SCALARS), jnp.float32),
+                           jax.ShapeDtypeStruct(xa.shape, jnp.float32)], interpret=interpret,
                 **fu.compiler_params(spec.num_warps, interpret))(xa, xc, packed.actor[0], packed.critic[0])
-            return c + jnp.sum(out[:, 0]), None
+            return c + jnp.sum(out[:, 0]) + mu[0, 0], None
 
         return jax.lax.scan(body, jnp.float32(0.0), data)[0]
 
@@ -219,6 +231,9 @@ def main(argv=None):
             if cut in (1, 2):  # the critic on an action read from memory, not the actor's output
                 fn = actor_cut_run(cut_networks, r, True, cut, interpret=not gpu, loaded_action=True)
                 record("actor kernel, cut", f"{ACTOR_CUTS[cut]}, the critic on a loaded action (no actor); "
+                       f"{r} rows, {w} warps, reload on", (state, data), jax.vmap(fn), ("ddpg_",))
+                fn = actor_cut_run(cut_networks, r, True, cut, interpret=not gpu, through_memory=True)
+                record("actor kernel, cut", f"{ACTOR_CUTS[cut]}, the actor's output through memory; "
                        f"{r} rows, {w} warps, reload on", (state, data), jax.vmap(fn), ("ddpg_",))
     for w in args.cut_warps:
         cut_networks = dataclasses.replace(networks, fused=dataclasses.replace(networks.fused, num_warps=w))
