@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | cuts | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | cuts | flags | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -46,6 +46,19 @@ case "${1:-train}" in
     ;;
   cuts)  # ~1.5 min: the actor kernel cut short (where its time goes), on a loaded action, at more warps
     run timeout 170 python3 benchmarks/kernel_profile.py --forward off --num-warps 4 --rows-per-program 16 --reload on --cuts 0 1 2 3 --cut-warps 1 2 8
+    ;;
+  flags)  # ~3.5 min: the 12-seed step (XLA's ops) under XLA flags that may drop its loop-carried copies
+    XLA_FLAGS=--help python3 -c 'import jax; jax.numpy.zeros(1).block_until_ready()' 2>&1 \
+      | grep -E "copy_insertion|double_buffer|while_loop" | cut -c1-220 | tee "$OUT/xla_gpu_loop_flags.txt"
+    run timeout 100 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off --episodes 2 --repeats 2 --label baseline
+    for flag in --xla_gpu_copy_insertion_use_region_analysis=true --xla_gpu_enable_while_loop_double_buffering=true \
+                --xla_gpu_enable_while_loop_unrolling=WHILE_LOOP_UNROLLING_DOUBLE_BUFFER; do
+      if grep -q -- "${flag%%=*}" "$OUT/xla_gpu_loop_flags.txt"; then
+        run env XLA_FLAGS=$flag timeout 100 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off --episodes 2 --repeats 2 --profile /tmp/prof_flag --label "$flag"
+      else
+        echo "== no flag ${flag%%=*} in this XLA"
+      fi
+    done
     ;;
   sb3off)  # ~4.5 min: vs_sb3's arbjax rows with XLA's ops
     run timeout 320 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --save-json "$OUT/vs_sb3_gpu_off.json" --no-append
