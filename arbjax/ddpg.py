@@ -95,9 +95,12 @@ class DDPGConfig:
             a power of two >= 16, each update as the Pallas kernels of
             :mod:`arbjax.fused_update` (the spec's: row-parallel by default), elsewhere XLA's
             ops; ``"interpret"``: those kernels in Pallas' interpreter on any platform (slow;
-            for tests). Off by default: on an H100 the one-program kernel took 346 us per
-            update against XLA's 71 us for 12 seeds (``benchmarks/RESULTS.md``); the
-            row-parallel kernels' GPU figures decide whether ``"on"`` becomes the default.
+            for tests); ``"packed"``: no kernel, the row-parallel kernels' arithmetic as XLA's
+            ops on any platform, the learner carried as the kernels' flat matrices (one per
+            net: one Adam fusion a net instead of one a leaf; acting through XLA's ops on the
+            same matrix). Off by default: on an H100 the row-parallel kernels' actor half took
+            328 us per update against XLA's 85 us for its whole update (12 seeds,
+            ``benchmarks/RESULTS.md``, session 8).
         actor_lr: Adam learning rate of the default actor optimiser.
         critic_lr: Adam learning rate of the default critic optimiser.
         gamma: Discount factor in ``[0, 1]``.
@@ -147,9 +150,9 @@ class DDPGConfig:
             value = getattr(self, name)
             if not _is_int(value) or value < 1:
                 _fail(name, value, "must be an integer >= 1")
-        if self.fused_update not in ("off", "on", "interpret"):
-            _fail("fused_update", self.fused_update, "must be 'off', 'on' or 'interpret'")
-        if self.fused_update == "interpret" and not fused_lib.supports_batch(self.batch_size):
+        if self.fused_update not in ("off", "on", "interpret", "packed"):
+            _fail("fused_update", self.fused_update, "must be 'off', 'on', 'interpret' or 'packed'")
+        if self.fused_update in ("interpret", "packed") and not fused_lib.supports_batch(self.batch_size):
             _fail("fused_update", self.fused_update,
                   f"needs batch_size a power of two >= 16, got batch_size={self.batch_size}")
         if not _is_int(self.actor_delay_episodes) or self.actor_delay_episodes < 0:
@@ -798,7 +801,7 @@ def make_train_fns(
     xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner,
                           act=lambda ts, learner, obs: act_with(learner[0], obs), learn=xla_learn)
 
-    def fused_ops(interpret: bool) -> _LearnerOps:
+    def fused_ops(interpret: bool, xla_ops: bool = False) -> _LearnerOps:
         spec = networks.fused
         action_size = env.action_size
         hyper = fused_lib.hyperparameters(spec, config)
@@ -809,7 +812,7 @@ def make_train_fns(
                 batch = replay_buffer_gather(train_state.buffer, rows)
                 inputs = fused_lib.minibatch_inputs(batch, networks.features is not None)
                 return fused_lib.update(spec, packed, inputs, batch.reward, batch.terminated, hyper, actor_gate,
-                                        interpret)
+                                        interpret, xla_ops)
 
             packed, metrics = jax.lax.scan(one_update, packed, index)
             return packed, jax.tree.map(jnp.mean, metrics)
@@ -828,7 +831,8 @@ def make_train_fns(
                 return act_with(fused_lib.actor_params(spec, ts.actor_params, packed), obs)
             # (The barrier as in `act_with`, on what the kernel reads: the actor's matrix, the head.)
             actor, head, obs = jax.lax.optimization_barrier((packed.actor, packed.acting_head, obs))
-            return fused_forward.act(spec, packed.replace(actor=actor, acting_head=head), obs, action_size, interpret)
+            return fused_forward.act(spec, packed.replace(actor=actor, acting_head=head), obs, action_size, interpret,
+                                     xla_ops)
 
         return _LearnerOps(
             pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act=act,
@@ -986,6 +990,8 @@ def make_train_fns(
             return run_episode(train_state, episode_index, xla_ops, learning)
         if config.fused_update == "interpret":
             return run_episode(train_state, episode_index, fused_ops(interpret=True), learning)
+        if config.fused_update == "packed":
+            return run_episode(train_state, episode_index, fused_ops(interpret=False, xla_ops=True), learning)
         # The Pallas (Triton) kernel on CUDA GPUs; XLA's ops on every other platform.
         return jax.lax.platform_dependent(
             train_state,

@@ -250,12 +250,15 @@ def pack_head(spec: fu.FusedMLP, actor_params: Any, obs_size: int) -> Stage | No
 
 
 def act(spec: fu.FusedMLP, packed: fu.PackedLearner, obs: jax.Array, action_size: int,
-        interpret: bool = False) -> jax.Array:
+        interpret: bool = False, xla_ops: bool = False) -> jax.Array:
     """The actor's action on ``obs`` from the learner's flat matrix (``rows_per_program``'s
-    layout), through the packed head where there is one: one kernel."""
+    layout), through the packed head where there is one: one kernel (``xla_ops``: the same as
+    XLA's ops, :func:`reference`)."""
     if packed.layout is None:
         raise ValueError("fused forward: acting's kernel needs the row-parallel layout (FusedMLP.rows_per_program)")
     n = len(spec.actor_layers)
     actor = Stage(matrix=packed.actor[0], layout=packed.layout[0], activations=("relu",) * (n - 1) + ("tanh",))
     stages = [actor] if packed.acting_head is None else [packed.acting_head, actor]
+    if xla_ops:
+        return reference(stages, obs, action_size)
     return forward(stages, obs, action_size, num_warps=ACTOR_WARPS, interpret=interpret)

@@ -694,35 +694,63 @@ def _store_flat(ref, layout: _NetLayout, arrays) -> None:
         ref[pl.ds(e.row, e.rows), pl.ds(0, e.cols)] = x
 
 
-def _critic_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload: bool, *refs):
-    """One block of rows' part of the critic's gradient of mean((Q - y)^2) (`rows_per_program`)."""
-    scalars, xa_next, xc_next, xc, action, reward, terminated, t_actor, t_critic, critic, o_grad, o_sums = refs
-    next_action, _, _ = _actor_forward(_load_flat(t_actor, la, reload), xa_next[...], la.trans)
-    next_q, _, _ = _critic_forward(_load_flat(t_critic, lc, reload), xc_next[...], next_action, lc.trans)
-    y = reward[...] + scalars[0] * (1.0 - terminated[...]) * next_q
-    crit, x, a = _load_flat(critic, lc, reload), xc[...], action[...]
-    q, inputs, pre = _critic_forward(crit, x, a, lc.trans)
+def _critic_grad(la: _NetLayout, lc: _NetLayout, batch_size: int, gamma, xa_next, xc_next, xc, action, reward,
+                 terminated, t_actor, t_critic, critic):
+    """Rows' part of the critic's gradient of mean((Q - y)^2): (gradients in ``critic``'s
+    entries, sum of squared TD errors, sum of Q). Nets are sequences of layer arrays; the rest
+    arrays of the rows. A row-parallel kernel's body, and XLA's on the whole batch."""
+    next_action, _, _ = _actor_forward(t_actor, xa_next, la.trans)
+    next_q, _, _ = _critic_forward(t_critic, xc_next, next_action, lc.trans)
+    y = reward + gamma * (1.0 - terminated) * next_q
+    q, inputs, pre = _critic_forward(critic, xc, action, lc.trans)
     diff = q - y
-    grads, _ = _critic_backward(crit, x, a, inputs, pre, diff * (2.0 / batch_size), True, lc.trans)
+    grads, _ = _critic_backward(critic, xc, action, inputs, pre, diff * (2.0 / batch_size), True, lc.trans)
+    return grads, jnp.sum(diff * diff), jnp.sum(q)
+
+
+def _actor_grad(la: _NetLayout, lc: _NetLayout, batch_size: int, xa, xc, actor, critic):
+    """Rows' part of the actor's gradient of -mean(Q(s, mu(s))): (gradients, sum of Q(s, mu(s)))."""
+    mu, a_inputs, a_pre = _actor_forward(actor, xa, la.trans)
+    q_pi, inputs, pre = _critic_forward(critic, xc, mu, lc.trans)
+    _, d_mu = _critic_backward(critic, xc, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False, lc.trans)
+    return _actor_backward(actor, a_inputs, a_pre, mu, d_mu, la.trans), jnp.sum(q_pi)
+
+
+def _critic_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload: bool, *refs):
+    """One block of rows' part of the critic's gradient (`rows_per_program`)."""
+    scalars, xa_next, xc_next, xc, action, reward, terminated, t_actor, t_critic, critic, o_grad, o_sums = refs
+    grads, loss_sum, q_sum = _critic_grad(
+        la, lc, batch_size, scalars[0], xa_next[...], xc_next[...], xc[...], action[...], reward[...],
+        terminated[...], _load_flat(t_actor, la, reload), _load_flat(t_critic, lc, reload),
+        _load_flat(critic, lc, reload))
     _store_flat(o_grad, lc, grads)
-    o_sums[0] = jnp.sum(diff * diff)
-    o_sums[1] = jnp.sum(q)
+    o_sums[0] = loss_sum
+    o_sums[1] = q_sum
 
 
 def _actor_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload: bool, *refs):
-    """One block of rows' part of the actor's gradient of -mean(Q(s, mu(s))) (`rows_per_program`)."""
+    """One block of rows' part of the actor's gradient (`rows_per_program`)."""
     xa, xc, actor, critic, o_grad, o_sums = refs
-    act, crit, x = _load_flat(actor, la, reload), _load_flat(critic, lc, reload), xc[...]
-    mu, a_inputs, a_pre = _actor_forward(act, xa[...], la.trans)
-    q_pi, inputs, pre = _critic_forward(crit, x, mu, lc.trans)
-    _, d_mu = _critic_backward(crit, x, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False, lc.trans)
-    _store_flat(o_grad, la, _actor_backward(act, a_inputs, a_pre, mu, d_mu, la.trans))
-    o_sums[0] = jnp.sum(q_pi)
+    grads, q_sum = _actor_grad(la, lc, batch_size, xa[...], xc[...], _load_flat(actor, la, reload),
+                               _load_flat(critic, lc, reload))
+    _store_flat(o_grad, la, grads)
+    o_sums[0] = q_sum
+
+
+def _slots(matrix: jax.Array, layout: _NetLayout) -> list[jax.Array]:
+    """A net's layer arrays, sliced from its flat matrix (as the kernels read them)."""
+    return [matrix[e.row:e.row + e.rows, :e.cols] for e in layout.entries]
+
+
+def _flat(layout: _NetLayout, arrays) -> jax.Array:
+    """The layer arrays (as :func:`_slots` gives them) back in one flat matrix, zeros elsewhere."""
+    return jnp.concatenate([_pad(a, (e.rows, layout.width)) for e, a in zip(layout.entries, arrays, strict=True)])
 
 
 def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminated, hyper, gate, counts,
-                 interpret: bool):
-    """`update` with `rows_per_program`: two row-parallel kernels, XLA's Adam and Polyak steps."""
+                 interpret: bool, xla_ops: bool = False):
+    """`update` with `rows_per_program`: two row-parallel kernels, XLA's Adam and Polyak steps
+    (``xla_ops``: the kernels' arithmetic as XLA's ops instead, on the whole batch)."""
     la, lc = packed.layout
     batch_size, rows = inputs[0].shape[0], spec.rows_per_program
     programs = batch_size // rows
@@ -755,15 +783,27 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
         return new, m, v, target + tau * (new - target)
 
     xa, xa_next, xc, xc_next, action = inputs
-    scalars = jnp.zeros((_SCALARS,), jnp.float32).at[0].set(gamma)
-    parts, sums = call(lambda *r: _critic_rows_kernel(la, lc, batch_size, spec.reload_weights, *r), "ddpg_critic_rows", lc,
-                       (scalars, xa_next, xc_next, xc, action, reward, terminated,
-                        packed.target_actor[0], packed.target_critic[0], packed.critic[0]),
-                       (False,) + (True,) * 6 + (False,) * 3)
+    if xla_ops:  # the same arithmetic on the whole batch, as XLA's ops: one "program"
+        programs = 1
+        grads, loss_sum, q_sum = _critic_grad(
+            la, lc, batch_size, gamma, xa_next, xc_next, xc, action, reward, terminated,
+            _slots(packed.target_actor[0], la), _slots(packed.target_critic[0], lc), _slots(packed.critic[0], lc))
+        parts, sums = _flat(lc, grads)[None], jnp.stack([loss_sum, q_sum])[None]
+    else:
+        scalars = jnp.zeros((_SCALARS,), jnp.float32).at[0].set(gamma)
+        parts, sums = call(lambda *r: _critic_rows_kernel(la, lc, batch_size, spec.reload_weights, *r),
+                           "ddpg_critic_rows", lc,
+                           (scalars, xa_next, xc_next, xc, action, reward, terminated,
+                            packed.target_actor[0], packed.target_critic[0], packed.critic[0]),
+                           (False,) + (True,) * 6 + (False,) * 3)
     critic, c_mu, c_nu, t_critic = step(lc, packed.critic[0], packed.critic_mu[0], packed.critic_nu[0],
                                         packed.target_critic[0], parts, critic_lr, c_bc1, c_bc2)
-    a_parts, a_sums = call(lambda *r: _actor_rows_kernel(la, lc, batch_size, spec.reload_weights, *r), "ddpg_actor_rows", la,
-                           (xa, xc, packed.actor[0], critic), (True, True, False, False))
+    if xla_ops:
+        grads, q_sum = _actor_grad(la, lc, batch_size, xa, xc, _slots(packed.actor[0], la), _slots(critic, lc))
+        a_parts, a_sums = _flat(la, grads)[None], q_sum[None, None]
+    else:
+        a_parts, a_sums = call(lambda *r: _actor_rows_kernel(la, lc, batch_size, spec.reload_weights, *r),
+                               "ddpg_actor_rows", la, (xa, xc, packed.actor[0], critic), (True, True, False, False))
     new_actor = step(la, packed.actor[0], packed.actor_mu[0], packed.actor_nu[0], packed.target_actor[0],
                      a_parts, actor_lr, a_bc1, a_bc2)
     old_actor = (packed.actor[0], packed.actor_mu[0], packed.actor_nu[0], packed.target_actor[0])
@@ -793,7 +833,7 @@ def _increment(count: jax.Array) -> jax.Array:
 
 def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...], reward: jax.Array,
            terminated: jax.Array, hyper: tuple[jax.Array, ...], actor_gate: jax.typing.ArrayLike,
-           interpret: bool = False) -> tuple[PackedLearner, dict[str, jax.Array]]:
+           interpret: bool = False, xla_ops: bool = False) -> tuple[PackedLearner, dict[str, jax.Array]]:
     """One DDPG update (the same as :func:`arbjax.ddpg.make_update`'s) in one kernel.
 
     Args:
@@ -805,6 +845,9 @@ def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...],
         hyper: ``(gamma, tau, critic_lr, actor_lr)``, scalars (may be traced).
         actor_gate: Whether the actor and its target learn (may be traced).
         interpret: Run the kernel in Pallas' interpreter (any platform; for tests).
+        xla_ops: No kernel: the row-parallel kernels' arithmetic as XLA's ops on the whole
+            batch, on the same flat matrices (``DDPGConfig.fused_update="packed"``; any
+            platform). Needs ``FusedMLP.rows_per_program``'s layout.
 
     Returns:
         ``(packed, metrics)``: ``critic_loss`` (before the step), ``actor_loss``, ``q_mean``.
@@ -825,7 +868,9 @@ def update(spec: FusedMLP, packed: PackedLearner, inputs: tuple[jax.Array, ...],
         if not (supports_batch(rows) and batch_size % rows == 0):
             raise ValueError(f"FusedMLP.rows_per_program={rows}: must be a power of two >= 16 dividing the "
                              f"batch size {batch_size}")
-        return _update_rows(spec, packed, inputs, reward, terminated, hyper, gate, counts, interpret)
+        return _update_rows(spec, packed, inputs, reward, terminated, hyper, gate, counts, interpret, xla_ops)
+    if xla_ops:
+        raise ValueError("fused update: xla_ops needs the row-parallel layout (FusedMLP.rows_per_program)")
     scalars = jnp.zeros((_SCALARS,), jnp.float32).at[:9].set(jnp.stack([
         jnp.asarray(x, jnp.float32) for x in (gamma, tau, critic_lr, actor_lr, *counts[0][1:], *counts[1][1:], gate)]))
     nets = (packed.actor, packed.target_actor, packed.actor_mu, packed.actor_nu,

@@ -51,7 +51,8 @@ class TrainConfig:
     tau: float = 0.005
     exploration_noise: float = 0.1
     unroll: int = 1
-    fused_update: str = "off"  # "on": the one-kernel DDPG update on a CUDA GPU (arbjax.fused_update)
+    fused_update: str = "off"  # "on": the DDPG update's Pallas kernels on a CUDA GPU; "packed": their flat
+    # matrices through XLA's ops (arbjax.fused_update; DDPGConfig.fused_update)
     pretrain_episodes: int = 16
     pretrain_steps: int = 800
     eval_episodes: int = 20
@@ -75,8 +76,8 @@ class TrainConfig:
             raise ValueError(f"--chunk={self.chunk}: must divide --episodes={self.episodes}")
         if not self.variants or any(v not in arbitration.VARIANTS for v in self.variants):
             raise ValueError(f"--variants={','.join(self.variants)}: choose from {arbitration.VARIANTS}")
-        if self.fused_update not in ("off", "on"):
-            raise ValueError(f"--fused-update={self.fused_update!r}: choose from off, on")
+        if self.fused_update not in ("off", "on", "packed"):
+            raise ValueError(f"--fused-update={self.fused_update!r}: choose from off, on, packed")
         if self.preset not in PRESETS:
             raise ValueError(f"--preset={self.preset!r}: choose from {tuple(PRESETS)}")
         self.ddpg_config(env_lib.default_config().episode_length).validate()

@@ -8,13 +8,14 @@ the time per step and the kernels per loop iteration counted in the compiled HLO
 (`benchmarks/_hlo.py`), vmapped over 1 and 12 programs (seeds).
 
     python benchmarks/step_breakdown.py [--programs 1 12] [--episodes 5] [--unroll 1] [--modes LHS CONCURRENT]
-                                        [--fused off on] [--rows-per-program 16 32] [--num-warps 4]
+                                        [--fused off on packed] [--rows-per-program 16 32] [--num-warps 4]
 
 `--modes`: XLA's command-buffer scheduling on a GPU (`sharding.LOOP_COMPILER_OPTIONS`, which the
 training program uses, sets CONCURRENT; XLA's default is LHS, which chains the kernels); each
 mode is compiled and timed in the same run. The CPU ignores it. `--fused`: `DDPGConfig.fused_update`
 (`on`: the Pallas kernels of `arbjax.fused_update` on a CUDA GPU, at each `--rows-per-program`
-(`FusedMLP.rows_per_program`; 0: the one-program kernel) and `--num-warps`; `off`: XLA's ops),
+(`FusedMLP.rows_per_program`; 0: the one-program kernel) and `--num-warps`; `off`: XLA's ops;
+`packed`: XLA's ops on the kernels' flat matrices, one per net, on any platform),
 each compiled and timed in the same run; where both run, the update part's final learner fields
 of the two, from the same state and minibatches, are compared and their largest difference printed.
 
@@ -61,7 +62,8 @@ def build(episodes: int, unroll: int, fused: str = "off", spec: dict | None = No
         def body(packed, rows):
             batch = ddpg.replay_buffer_gather(state.buffer, rows)
             inputs = fused_lib.minibatch_inputs(batch, cached_features=True)
-            packed, metrics = fused_lib.update(spec, packed, inputs, batch.reward, batch.terminated, hyper, True)
+            packed, metrics = fused_lib.update(spec, packed, inputs, batch.reward, batch.terminated, hyper, True,
+                                               xla_ops=fused == "packed")
             return packed, metrics["critic_loss"]
 
         packed, loss = jax.lax.scan(body, fused_lib.pack(spec, state, arb.action_size), index, unroll=unroll)
@@ -99,6 +101,8 @@ def build(episodes: int, unroll: int, fused: str = "off", spec: dict | None = No
         index = ddpg.replay_buffer_indices(state.buffer, key_batches, (steps, cfg.batch_size))
         if fused == "off":
             state, loss = xla_updates(state, index)
+        elif fused == "packed":
+            state, loss = fused_updates(state, index)
         else:
             state, loss = jax.lax.platform_dependent(
                 state, index, default=xla_updates, cuda=fused_updates)
@@ -162,7 +166,7 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--modes", nargs="+", default=["CONCURRENT"], choices=["LHS", "CONCURRENT", "SERIALIZE"],
                         help="command-buffer scheduling modes to compile and time side by side (GPU)")
-    parser.add_argument("--fused", nargs="+", default=["off"], choices=["off", "on"],
+    parser.add_argument("--fused", nargs="+", default=["off"], choices=["off", "on", "packed"],
                         help="DDPGConfig.fused_update values to compile and time side by side")
     parser.add_argument("--rows-per-program", type=int, nargs="+", default=[fused_lib.DEFAULT_ROWS_PER_PROGRAM],
                         help="with --fused on: FusedMLP.rows_per_program values (0: one program per seed)")
@@ -186,8 +190,8 @@ def main(argv=None):
         for f in args.fused:
             sub = sub_arg == "on" or (sub_arg == "fused" and f == "on")
             tail = ", sub-policy kernel" if sub else ""
-            if f == "off":
-                variants.append(("off" + tail, "off", None, sub))
+            if f in ("off", "packed"):
+                variants.append((f + tail, f, None, sub))
                 continue
             for r in args.rows_per_program:
                 for w in args.num_warps:

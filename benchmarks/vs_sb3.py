@@ -156,7 +156,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     train_s = time.perf_counter() - start
     success = make_evaluate(arb_env, actor_apply)(state.actor_params, eval_keys(args))
     lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
-    name = "arbjax (JAX)" + (", fused update" if args.fused_update == "on" else "") + (
+    name = "arbjax (JAX)" + {"on": ", fused update", "packed": ", packed learner"}.get(args.fused_update, "") + (
         ", sub-policy kernel" if args.subpolicy_kernel == "on" else "") + (
         f", unroll {args.unroll}" if args.unroll > 1 else "")
     result = Run(name=name, networks="paper" if networks == "paper" else "MLP", seeds=seeds, devices=devices,
@@ -280,8 +280,9 @@ def main(argv=None):
                         help="PyTorch intra-op threads for SB3 (SB3's advice for small nets on a CPU: 1; on a "
                              "shared 2-core host 2 threads made each 128 x 32 linear layer ~40x slower)")
     parser.add_argument("--skip-sb3", action="store_true", help="arbjax rows only (e.g. on a GPU machine)")
-    parser.add_argument("--fused-update", default="off", choices=["off", "on"],
-                        help="arbjax: DDPGConfig.fused_update (on: the Pallas update kernels on a CUDA GPU)")
+    parser.add_argument("--fused-update", default="off", choices=["off", "on", "packed"],
+                        help="arbjax: DDPGConfig.fused_update (on: the Pallas update kernels on a CUDA GPU; "
+                             "packed: their flat matrices through XLA's ops)")
     parser.add_argument("--unroll", type=int, default=1, help="arbjax: DDPGConfig.unroll (the step scan's)")
     parser.add_argument("--subpolicy-kernel", default="off", choices=["off", "on"],
                         help="SubPolicy.kernel (on: the sub-policy network as one Pallas kernel on a CUDA GPU; "

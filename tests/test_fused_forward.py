@@ -98,8 +98,10 @@ def test_act_reads_the_learners_matrix(kind):
     packed = fu.pack(spec, ts, 2).replace(acting_head=ff.pack_head(spec, params, obs_size))
     assert (packed.acting_head is None) == (kind == "mlp")
     obs = jax.random.normal(jax.random.key(8), (obs_size,))
-    got = ff.act(spec, packed, obs, 2, interpret=True)
-    np.testing.assert_allclose(got, networks.actor.apply(params, obs), rtol=1e-5, atol=1e-6)
+    want = networks.actor.apply(params, obs)
+    np.testing.assert_allclose(ff.act(spec, packed, obs, 2, interpret=True), want, rtol=1e-5, atol=1e-6)
+    # fused_update="packed": the same matrix through XLA's ops
+    np.testing.assert_allclose(ff.act(spec, packed, obs, 2, xla_ops=True), want, rtol=1e-5, atol=1e-6)
 
 
 def test_acting_kernel_needs_a_head_where_features_are_cached():

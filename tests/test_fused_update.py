@@ -55,14 +55,14 @@ def _networks(kind):
     return config, ddpg.make_networks(config, 6, 2), 6, 0
 
 
-def _fused_step(config, networks, obs_size, interpret=True):
+def _fused_step(config, networks, obs_size, interpret=True, xla_ops=False):
     spec = networks.fused
 
     def step(ts, batch, gate):
         packed = fu.pack(spec, ts, 2)
         inputs = fu.minibatch_inputs(batch, networks.features is not None)
         packed, metrics = fu.update(spec, packed, inputs, batch.reward, batch.terminated,
-                                    fu.hyperparameters(spec, config), gate, interpret=interpret)
+                                    fu.hyperparameters(spec, config), gate, interpret=interpret, xla_ops=xla_ops)
         return fu.unpack(spec, ts, packed, 2), metrics
 
     return step
@@ -73,16 +73,18 @@ def _with_spec(networks, **changes):
 
 
 # (row_block, rows_per_program): the one-program kernel over the whole batch, or in blocks of 16
-# rows (gradients summed in a loop); the row-parallel kernels, 16 rows per program (2 programs).
-@pytest.mark.parametrize("kind, row_block, rows", [("paper", None, None), ("mlp", None, None), ("paper", 16, None),
-                                                   ("paper", None, 16), ("mlp", None, 16)])
-def test_fused_update_equals_xla_update(kind, row_block, rows):
+# rows (gradients summed in a loop); the row-parallel kernels, 16 rows per program (2 programs);
+# `xla_ops`: their arithmetic as XLA's ops on the flat matrices (`fused_update="packed"`).
+@pytest.mark.parametrize("kind, row_block, rows, xla_ops", [
+    ("paper", None, None, False), ("mlp", None, None, False), ("paper", 16, None, False),
+    ("paper", None, 16, False), ("mlp", None, 16, False), ("paper", None, 16, True), ("mlp", None, 16, True)])
+def test_fused_update_equals_xla_update(kind, row_block, rows, xla_ops):
     config, networks, obs_size, feature_size = _networks(kind)
     networks = _with_spec(networks, row_block=row_block, rows_per_program=rows)
     fu.check_networks(networks.fused, networks, networks.actor.init(jax.random.key(0)),
                       networks.critic.init(jax.random.key(1)), 2)
     xla = jax.jit(ddpg.make_update(config, networks))
-    fused = jax.jit(_fused_step(config, networks, obs_size))
+    fused = jax.jit(_fused_step(config, networks, obs_size, xla_ops=xla_ops))
     ts_xla = ts_fused = _train_state(networks, config, jax.random.key(2), obs_size)
     keys = jax.random.split(jax.random.key(3), 5)
     for i, key in enumerate(keys):
@@ -152,14 +154,16 @@ def test_training_with_fused_kernel_equals_xla(kind):
     if kind == "paper":  # the paper's networks with their cached features, on the point mass
         networks = arbitration.make_networks(base, env.observation_size)
     runs = {}
-    for mode in ("off", "interpret"):
+    for mode in ("off", "interpret", "packed"):
         fns = ddpg.make_train_fns(base.replace(fused_update=mode), env, networks=networks)
         runs[mode] = jax.jit(lambda k, fns=fns: fns.run_episodes(fns.init(k), 4, 0))(jax.random.key(5))
-    (s_off, m_off), (s_fused, m_fused) = runs["off"], runs["interpret"]
-    assert int(s_fused.num_updates) == int(s_off.num_updates) > 0
-    chex.assert_trees_all_close(s_fused.learner(), s_off.learner(), rtol=1e-3, atol=1e-5)
-    chex.assert_trees_all_close(m_fused, m_off, rtol=1e-3, atol=1e-5)
-    assert not np.allclose(m_fused["critic_loss"][1:], 0.0)
+    s_off, m_off = runs["off"]
+    for mode in ("interpret", "packed"):
+        s_fused, m_fused = runs[mode]
+        assert int(s_fused.num_updates) == int(s_off.num_updates) > 0
+        chex.assert_trees_all_close(s_fused.learner(), s_off.learner(), rtol=1e-3, atol=1e-5)
+        chex.assert_trees_all_close(m_fused, m_off, rtol=1e-3, atol=1e-5)
+        assert not np.allclose(m_fused["critic_loss"][1:], 0.0)
 
 
 @pytest.mark.parametrize("row_block, rows", [(None, None), (16, None), (None, 16)])
@@ -192,6 +196,10 @@ def test_training_program_picks_the_kernel_on_cuda_only():
     text = jax.jit(lambda k: off.run_episodes(off.init(k), 2, 0)).trace(jax.random.key(0)).lower(
         lowering_platforms=("cuda",)).as_text()
     assert "triton" not in text
+    # "packed": the kernels' flat matrices through XLA's ops, no kernel on any platform.
+    packed = ddpg.make_train_fns(config.replace(fused_update="packed"), env)
+    traced = jax.jit(lambda k: packed.run_episodes(packed.init(k), 2, 0)).trace(jax.random.key(0))
+    assert "triton" not in traced.lower(lowering_platforms=("cuda",)).as_text()
     # A batch the kernel does not take: XLA's update, also on CUDA.
     odd = ddpg.make_train_fns(config.replace(batch_size=24), env)
     text = jax.jit(lambda k: odd.run_episodes(odd.init(k), 2, 0)).trace(jax.random.key(0)).lower(
@@ -208,8 +216,9 @@ def test_fused_update_is_off_by_default():
 def test_bad_fused_settings_are_named():
     with pytest.raises(ValueError, match="fused_update='fast'"):
         ddpg.default_config().replace(fused_update="fast").validate()
-    with pytest.raises(ValueError, match="batch_size=24"):
-        ddpg.default_config().replace(fused_update="interpret", batch_size=24).validate()
+    for mode in ("interpret", "packed"):
+        with pytest.raises(ValueError, match="batch_size=24"):
+            ddpg.default_config().replace(fused_update=mode, batch_size=24).validate()
     config, networks, _, _ = _networks("paper")
     actor, critic = networks.actor.init(jax.random.key(0)), networks.critic.init(jax.random.key(1))
     with pytest.raises(ValueError, match="Dense_9"):
@@ -226,6 +235,9 @@ def test_bad_fused_settings_are_named():
         step(ts, _batch(jax.random.key(3), 17, 4), True)
     step = _fused_step(config, _with_spec(networks, rows_per_program=24), 17)
     with pytest.raises(ValueError, match="rows_per_program=24"):
+        step(ts, _batch(jax.random.key(3), 17, 4), True)
+    step = _fused_step(config, _with_spec(networks, rows_per_program=None), 17, xla_ops=True)
+    with pytest.raises(ValueError, match="xla_ops needs the row-parallel layout"):
         step(ts, _batch(jax.random.key(3), 17, 4), True)
     rows_spec = dataclasses.replace(networks.fused, rows_per_program=16)
     inputs = fu.minibatch_inputs(_batch(jax.random.key(3), 17, 4), True)
