@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | cuts | flags | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | cuts | flags | packed | ptx | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -59,6 +59,27 @@ case "${1:-train}" in
         echo "== no flag ${flag%%=*} in this XLA"
       fi
     done
+    ;;
+  packed)  # ~4 min: the 12-seed step: XLA's ops, the packed learner through XLA's ops, the fused update at 8 warps
+    run timeout 300 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off packed on --num-warps 8 --episodes 2 --repeats 2 --save-hlo "$OUT/hlo" --profile /tmp/prof
+    for f in "$OUT"/hlo/full_*.hlo.txt; do
+      echo "$f: $(python3 benchmarks/_hlo.py "$f" --trip 80 --critical-path | tail -1)"
+    done
+    (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
+    ;;
+  ptx)  # ~2 min: the PTX of the actor kernel cut after the critic forward / backward (and the update's
+    # kernels), with ptxas' register and spill counts where the image has ptxas
+    mkdir -p /tmp/dump
+    run env XLA_FLAGS=--xla_dump_to=/tmp/dump timeout 150 python3 benchmarks/kernel_profile.py --forward off --num-warps 4 8 --rows-per-program 16 --reload on --cuts 1 2 --no-append
+    ptxas=$(python3 -c "import os, nvidia.cuda_nvcc as n; print(os.path.join(os.path.dirname(n.__file__), 'bin', 'ptxas'))" 2>/dev/null)
+    [ -x "$ptxas" ] || ptxas=$(command -v ptxas || find / -name ptxas -type f 2>/dev/null | head -1)
+    echo "== ptxas: ${ptxas:-none}"
+    mkdir -p "$OUT/ptx"
+    for f in $(grep -l -E "ddpg_|mlp_forward" /tmp/dump/*.ptx 2>/dev/null); do
+      cp "$f" "$OUT/ptx/"
+      [ -n "$ptxas" ] && "$ptxas" -arch=sm_90a -v "$f" -o /dev/null 2>&1 | grep -E -A1 "Compiling entry function '(ddpg_|mlp_forward)" | grep -E "entry|registers|spill" | cut -c1-200
+    done
+    (cd "$OUT" && tar czf ptx.tgz ptx && rm -rf ptx)
     ;;
   sb3off)  # ~4.5 min: vs_sb3's arbjax rows with XLA's ops
     run timeout 320 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --save-json "$OUT/vs_sb3_gpu_off.json" --no-append

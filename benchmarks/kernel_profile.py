@@ -100,23 +100,51 @@ def forward_cases(seeds: int, calls: int, interpret: bool):
 ACTOR_CUTS = ("actor forward", "+ critic forward", "+ critic backward to the action", "+ actor backward (all)")
 
 
+def _oriented(matrix, layout, transposed: bool):
+    """A net's flat matrix laid out again with every kernel (in, out) (`transposed` False) or
+    (out, in): (matrix, layout). A product with it then needs no transpose in the kernel."""
+    from arbjax import fused_update as fu
+
+    blocks, entries, row = [], [], 0
+    for e, a in zip(layout.entries, fu._slots(matrix, layout), strict=True):
+        if e.rows > 1:  # a kernel (a bias is one row)
+            a = a.T if e.transposed != transposed else a
+        entries.append(fu._Slot(row, a.shape[0], a.shape[1], transposed and e.rows > 1))
+        blocks.append(a)
+        row += a.shape[0]
+    width = max(e.cols for e in entries)
+    out = fu._NetLayout(height=row, width=width, entries=tuple(entries))
+    return fu._flat(out, blocks), out
+
+
 def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool, loaded_action: bool = False,
-                  through_memory: bool = False):
+                  through_memory: bool = False, no_transposes: bool = False):
     """The row-parallel actor kernel (`fused_update._actor_rows_kernel`) stopped after its
     `cut`-th part (`ACTOR_CUTS`), writing a sum of what it computed so nothing is dead: which
     part makes the kernel slow. `loaded_action`: the critic reads an action loaded from memory
     (the actor input's block) instead of the actor's output, and the actor forward is skipped
     (with `cut` 1 or 2). `through_memory`: the actor's output stored to an output block and
-    read back (after a barrier) before the critic reads it. A scan over the calls, to vmap over
-    seeds."""
+    read back (after a barrier) before the critic reads it. `no_transposes`: the critic read
+    from two more matrices (`_oriented`), its kernels (in, out) for the forward pass and (out,
+    in) for the backward one, so no product transposes an operand. A scan over the calls, to
+    vmap over seeds."""
     from jax.experimental import pallas as pl
 
     from arbjax import fused_update as fu
 
     spec = dataclasses.replace(networks.fused, rows_per_program=rows, reload_weights=reload)
 
-    def kernel(la, lc, batch_size, xa, xc, actor, critic, o_sums, o_mu):
-        act, crit, x = fu._load_flat(actor, la, reload), fu._load_flat(critic, lc, reload), xc[...]
+    def kernel(la, lc, batch_size, xa, xc, actor, critic, *refs):
+        if no_transposes:
+            (c_fwd, lf), (c_bwd, lb) = refs[0:2], refs[2:4]
+            o_sums, o_mu = refs[4:]
+            fwd, f_trans = fu._load_flat(c_fwd, lf, reload), lf.trans
+            bwd, b_trans = fu._load_flat(c_bwd, lb, reload), lb.trans
+        else:
+            o_sums, o_mu = refs
+            fwd = bwd = fu._load_flat(critic, lc, reload)
+            f_trans = b_trans = lc.trans
+        act, x = fu._load_flat(actor, la, reload), xc[...]
         if loaded_action:
             mu = xa[...]
             total = jnp.float32(0.0)
@@ -131,11 +159,11 @@ def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool, 
                 pl_triton.debug_barrier()
             mu = o_mu[...]
         if cut >= 1:
-            q_pi, inputs, pre = fu._critic_forward(crit, x, mu, lc.trans)
+            q_pi, inputs, pre = fu._critic_forward(fwd, x, mu, f_trans)
             total += jnp.sum(q_pi)
             if cut >= 2:
                 dq = jnp.full_like(q_pi, -1.0 / batch_size)
-                _, d_mu = fu._critic_backward(crit, x, mu, inputs, pre, dq, False, lc.trans)
+                _, d_mu = fu._critic_backward(bwd, x, mu, inputs, pre, dq, False, b_trans)
                 total += jnp.sum(d_mu)
                 if cut >= 3:
                     total += sum(jnp.sum(g) for g in fu._actor_backward(act, a_inputs, a_pre, mu, d_mu, la.trans))
@@ -144,6 +172,10 @@ def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool, 
     def run(state, data):
         packed = fu.pack(spec, state, 2)
         la, lc = packed.layout
+        extra, layouts = (), ()
+        if no_transposes:
+            (m_f, l_f), (m_b, l_b) = _oriented(packed.critic[0], lc, False), _oriented(packed.critic[0], lc, True)
+            extra, layouts = (m_f, m_b), (l_f, l_b)
 
         def body(c, x):
             xa, _, xc, _, _ = (fu.pad_inputs(v) for v in x)
@@ -151,14 +183,21 @@ def actor_cut_run(networks, rows: int, reload: bool, cut: int, interpret: bool, 
             programs = batch_size // rows
             rows_of = lambda v: pl.BlockSpec((rows, v.shape[1]), lambda i: (i, 0))  # noqa: E731
             whole = lambda v: pl.BlockSpec(v.shape, lambda i: (0, 0))  # noqa: E731
+            def body_kernel(*r):
+                if not no_transposes:
+                    return kernel(la, lc, batch_size, *r)
+                xa_r, xc_r, a_r, c_r, f_r, b_r, *outs = r
+                return kernel(la, lc, batch_size, xa_r, xc_r, a_r, c_r, f_r, layouts[0], b_r, layouts[1], *outs)
+
             out, mu = pl.pallas_call(
-                lambda *r: kernel(la, lc, batch_size, *r), grid=(programs,), name="ddpg_actor_cut",
-                in_specs=[rows_of(xa), rows_of(xc), whole(packed.actor[0]), whole(packed.critic[0])],
+                body_kernel, grid=(programs,), name="ddpg_actor_cut",
+                in_specs=[rows_of(xa), rows_of(xc), whole(packed.actor[0]), whole(packed.critic[0])]
+                + [whole(m) for m in extra],
                 out_specs=[pl.BlockSpec((None, fu._SCALARS), lambda i: (i, 0)),
                            pl.BlockSpec((rows, xa.shape[1]), lambda i: (i, 0))],
                 out_shape=[jax.ShapeDtypeStruct((programs, fu._SCALARS), jnp.float32),
                            jax.ShapeDtypeStruct(xa.shape, jnp.float32)], interpret=interpret,
-                **fu.compiler_params(spec.num_warps, interpret))(xa, xc, packed.actor[0], packed.critic[0])
+                **fu.compiler_params(spec.num_warps, interpret))(xa, xc, packed.actor[0], packed.critic[0], *extra)
             return c + jnp.sum(out[:, 0]) + mu[0, 0], None
 
         return jax.lax.scan(body, jnp.float32(0.0), data)[0]
@@ -234,6 +273,9 @@ def main(argv=None):
                        f"{r} rows, {w} warps, reload on", (state, data), jax.vmap(fn), ("ddpg_",))
                 fn = actor_cut_run(cut_networks, r, True, cut, interpret=not gpu, through_memory=True)
                 record("actor kernel, cut", f"{ACTOR_CUTS[cut]}, the actor's output through memory; "
+                       f"{r} rows, {w} warps, reload on", (state, data), jax.vmap(fn), ("ddpg_",))
+                fn = actor_cut_run(cut_networks, r, True, cut, interpret=not gpu, no_transposes=True)
+                record("actor kernel, cut", f"{ACTOR_CUTS[cut]}, no transposed operands; "
                        f"{r} rows, {w} warps, reload on", (state, data), jax.vmap(fn), ("ddpg_",))
     for w in args.cut_warps:
         cut_networks = dataclasses.replace(networks, fused=dataclasses.replace(networks.fused, num_warps=w))

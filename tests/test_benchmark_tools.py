@@ -176,3 +176,26 @@ def test_profile_summary_of_a_gpu_trace():
     assert summary["top"][0] == ("gemm", 1.0, 1.5)
     assert "idle 64%" in _profile.format_summary(summary)
     assert _profile.summarize({"traceEvents": meta[:1]}, steps=1)["kernels"] == 0
+
+
+def test_kernel_profile_actor_cut_variants_compute_the_same():
+    # benchmarks/kernel_profile.py times the actor kernel's parts with the critic's operands
+    # moved around (a loaded action aside): each variant must compute what the plain one does,
+    # or its GPU time compares nothing. In Pallas' interpreter, 2 seeds, 2 calls.
+    import dataclasses
+
+    import numpy as np
+
+    import kernel_profile
+    import update_throughput
+
+    _, networks, state, data, _, _ = update_throughput.setup(2, 2, 32)
+    networks = dataclasses.replace(networks, fused=dataclasses.replace(networks.fused, num_warps=4))
+    for cut in (1, 2):
+        plain = jax.jit(jax.vmap(kernel_profile.actor_cut_run(networks, 16, True, cut, True)))(state, data)
+        assert np.all(np.isfinite(plain)) and not np.allclose(plain, 0.0)
+        for variant in ({"through_memory": True}, {"no_transposes": True}, {"reload": False}):
+            kwargs = {"reload": variant.pop("reload", True)}
+            got = jax.jit(jax.vmap(kernel_profile.actor_cut_run(networks, 16, kwargs["reload"], cut, True,
+                                                                **variant)))(state, data)
+            np.testing.assert_allclose(got, plain, rtol=1e-5, err_msg=f"cut {cut}, {variant}")
