@@ -184,9 +184,8 @@ def test_kernel_profile_actor_cut_variants_compute_the_same():
     # or its GPU time compares nothing. In Pallas' interpreter, 2 seeds, 2 calls.
     import dataclasses
 
-    import numpy as np
-
     import kernel_profile
+    import numpy as np
     import update_throughput
 
     _, networks, state, data, _, _ = update_throughput.setup(2, 2, 32)
@@ -199,3 +198,17 @@ def test_kernel_profile_actor_cut_variants_compute_the_same():
             got = jax.jit(jax.vmap(kernel_profile.actor_cut_run(networks, 16, kwargs["reload"], cut, True,
                                                                 **variant)))(state, data)
             np.testing.assert_allclose(got, plain, rtol=1e-5, err_msg=f"cut {cut}, {variant}")
+
+
+def test_triton_ir_of_the_two_update_kernels():
+    # benchmarks/triton_ir.py backs RESULTS.md's reading of the H100 profile: the actor
+    # kernel's critic forward pass is, op for op, a pass the critic kernel also makes.
+    import triton_ir
+
+    modules = triton_ir.kernel_modules(16)
+    assert set(modules) == {"ddpg_critic_rows", "ddpg_actor_rows"}
+    actor, critic = (triton_ir.normalized(modules[k]) for k in ("ddpg_actor_rows", "ddpg_critic_rows"))
+    block = triton_ir.critic_forward_block(actor)
+    assert sum("tt.dot" in line for line in block) == 4  # x, action, hidden, output layers
+    assert triton_ir.contains(critic, block)
+    assert not triton_ir.contains(critic, actor[-120:-20])  # the actor's own backward pass is its own
