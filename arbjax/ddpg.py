@@ -98,9 +98,9 @@ class DDPGConfig:
             for tests); ``"packed"``: no kernel, the row-parallel kernels' arithmetic as XLA's
             ops on any platform, the learner carried as the kernels' flat matrices (one per
             net: one Adam fusion a net instead of one a leaf; acting through XLA's ops on the
-            same matrix). Off by default: on an H100 the row-parallel kernels' actor half took
-            328 us per update against XLA's 85 us for its whole update (12 seeds,
-            ``benchmarks/RESULTS.md``, session 8).
+            same matrix; its GPU step not measured yet). Off by default: on an H100 the
+            row-parallel kernels' actor half took 328 us per update against about 90 us for
+            XLA's whole update (12 seeds, ``benchmarks/RESULTS.md``, session 8).
         actor_lr: Adam learning rate of the default actor optimiser.
         critic_lr: Adam learning rate of the default critic optimiser.
         gamma: Discount factor in ``[0, 1]``.

@@ -14,8 +14,12 @@ Polyak averages - in a few kernels, two ways:
   updated critic, row block by row block; XLA's step for the actor (two kernels and two
   fusions an update). On one H100 (12 seeds, ``benchmarks/RESULTS.md`` session 7) the training
   step with them and acting's kernels was 66 kernels against XLA's 120, but the actor's kernel
-  alone took 334 us a step against the critic's 24: slower than XLA's whole update, not yet
-  understood (``benchmarks/kernel_profile.py`` times each kernel alone).
+  alone took 334 us a step against the critic's 24: slower than XLA's whole update. Session 8
+  (``benchmarks/kernel_profile.py``, the kernel cut short after each part): its time is in the
+  critic half, whose forward pass the critic kernel also makes, op for op in the Triton IR
+  (``benchmarks/triton_ir.py``), in far less time: Triton's code generation, not the work.
+  ``update(..., xla_ops=True)`` (``DDPGConfig.fused_update="packed"``) runs the same
+  arithmetic as XLA's ops on the flat matrices instead.
 * one program per seed (``rows_per_program=None``): the whole update in a single
   ``pallas_call``. Measured on one H100 (``benchmarks/update_throughput.py``, 12 seeds): 346 us
   per update at 8 warps against 71 us for XLA's ops: one SM does all of a seed's ~13M
