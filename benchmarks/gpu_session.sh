@@ -44,8 +44,9 @@ case "${1:-train}" in
     # weights reloaded or not, the actor kernel cut after each part)
     run timeout 300 python3 benchmarks/kernel_profile.py --num-warps 4 8 --rows-per-program 16 32 --precision highest default
     ;;
-  cuts)  # ~1.5 min: the actor kernel cut short (where its time goes), on a loaded action, at more warps
-    run timeout 170 python3 benchmarks/kernel_profile.py --forward off --num-warps 4 --rows-per-program 16 --reload on --cuts 0 1 2 3 --cut-warps 1 2 8
+  cuts)  # ~2.5 min: the actor kernel cut short (where its time goes): on a loaded action, through memory, with
+    # no transposed operand, TF32 or float32 products; the whole update at both precisions
+    run timeout 240 python3 benchmarks/kernel_profile.py --forward off --num-warps 4 --rows-per-program 16 --reload on --cuts 1 2 --cut-warps 8 --update-precision default highest
     ;;
   flags)  # ~3.5 min: the 12-seed step (XLA's ops) under XLA flags that may drop its loop-carried copies
     XLA_FLAGS=--help python3 -c 'import jax; jax.numpy.zeros(1).block_until_ready()' 2>&1 \

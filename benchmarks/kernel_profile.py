@@ -2,7 +2,7 @@
 
     python benchmarks/kernel_profile.py [--seeds 12] [--calls 100] [--num-warps 4 8] [--rows-per-program 16 32]
                                         [--forward-warps 1 2 4] [--precision highest default]
-                                        [--reload on off] [--cuts 0 1 2 3]
+                                        [--reload on off] [--cuts 0 1 2 3] [--update-precision default highest]
 
 Kernels: the fused update's two row-parallel kernels (`ddpg_critic_rows`, `ddpg_actor_rows`;
 `arbjax.fused_update`) at each rows per program and warps, on random minibatches of 128 rows;
@@ -20,6 +20,7 @@ runs; no profile, times meaningless).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import sys
@@ -218,6 +219,8 @@ def main(argv=None):
     parser.add_argument("--cuts", type=int, nargs="*", default=list(range(len(ACTOR_CUTS))),
                         help=f"the actor kernel stopped after these parts (0-{len(ACTOR_CUTS) - 1}: "
                              f"{'; '.join(ACTOR_CUTS)}), at the first rows per program and warps")
+    parser.add_argument("--update-precision", nargs="+", default=["default"], choices=["default", "highest"],
+                        help="the update kernels' and the cut kernels' products: TF32 (default) or float32")
     parser.add_argument("--cut-warps", type=int, nargs="*", default=[],
                         help="more warps for the actor kernel cut after the critic forward")
     parser.add_argument("--update", choices=["on", "off"], default="on", help="the whole update's kernels")
@@ -232,10 +235,15 @@ def main(argv=None):
         print("not a GPU: the kernels run in Pallas' interpreter, without a profile (times meaningless)")
     rows = []
 
-    def record(what, variant, compiled_args, fn, names):
+    def record(what, variant, compiled_args, fn, names, products="default"):
+        # products: the update kernels' products as traced (their `jnp.dot`s take JAX's default
+        # matmul precision: "default" lowers to TF32 in Triton, "highest" to float32).
+        if products != "default":
+            variant += f", {products} precision products"
         try:
             t0 = time.perf_counter()
-            compiled = _compile(fn, *compiled_args)
+            with jax.default_matmul_precision(products) if products != "default" else contextlib.nullcontext():
+                compiled = _compile(fn, *compiled_args)
             compile_s = time.perf_counter() - t0
             tag = "".join(c if c.isalnum() else "_" for c in f"{what}_{variant}")
             wall, kernels = _time(compiled, compiled_args, args.calls, gpu, os.path.join(args.profile, tag))
@@ -256,17 +264,19 @@ def main(argv=None):
         for r in args.rows_per_program:
             for w in args.num_warps:
                 for reload in args.reload:
-                    fn = update_throughput.fused_run(config, networks, w, 0, r, reload_weights=reload == "on")
-                    record("DDPG update", f"row-parallel kernels, {r} rows per program, {w} warps, reload {reload}",
-                           update_args, jax.vmap(fn), ("ddpg_",))
+                    for p in args.update_precision:
+                        fn = update_throughput.fused_run(config, networks, w, 0, r, reload_weights=reload == "on")
+                        record("DDPG update", f"row-parallel kernels, {r} rows per program, {w} warps, "
+                               f"reload {reload}", update_args, jax.vmap(fn), ("ddpg_",), p)
     if args.cuts and args.rows_per_program:
         r, w = args.rows_per_program[0], args.num_warps[0]
         cut_networks = dataclasses.replace(networks, fused=dataclasses.replace(networks.fused, num_warps=w))
         for cut in args.cuts:
             for reload in args.reload:
-                fn = actor_cut_run(cut_networks, r, reload == "on", cut, interpret=not gpu)
-                record("actor kernel, cut", f"{ACTOR_CUTS[cut]}; {r} rows, {w} warps, reload {reload}",
-                       (state, data), jax.vmap(fn), ("ddpg_",))
+                for p in args.update_precision:
+                    fn = actor_cut_run(cut_networks, r, reload == "on", cut, interpret=not gpu)
+                    record("actor kernel, cut", f"{ACTOR_CUTS[cut]}; {r} rows, {w} warps, reload {reload}",
+                           (state, data), jax.vmap(fn), ("ddpg_",), p)
             if cut in (1, 2):  # the critic on an action read from memory, not the actor's output
                 fn = actor_cut_run(cut_networks, r, True, cut, interpret=not gpu, loaded_action=True)
                 record("actor kernel, cut", f"{ACTOR_CUTS[cut]}, the critic on a loaded action (no actor); "
