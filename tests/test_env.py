@@ -88,7 +88,12 @@ def test_gpu_form_of_the_small_products_equals_matmul(params, monkeypatch):
     monkeypatch.setattr(kinematics, "_mm", kinematics._mm_unrolled)
     written_out = jax.jit(jax.vmap(lambda q: chain(q)))  # a new function: traced again, patched
     assert "dot_general" not in written_out.lower(qs).as_text()
-    chex.assert_trees_all_close(written_out(qs), reference, atol=1e-5)
+    (kin, dq), (kin_ref, dq_ref) = written_out(qs), reference
+    chex.assert_trees_all_close(kin, kin_ref, atol=1e-5)
+    # The DLS solve amplifies float32 rounding of the two summation orders: 1.3e-5 on an AMD
+    # EPYC CPU, below 1e-5 on Intel Xeons; a wrong product would differ by O(1).
+    chex.assert_trees_all_close(dq, dq_ref, atol=1e-4, rtol=1e-4)
+    assert float(jnp.abs(dq_ref).max()) > 0.1
 
 
 def test_fk_matches_mujoco_c_and_mjx(params, mjx_kinematics):
