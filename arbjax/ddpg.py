@@ -679,12 +679,15 @@ class _Rows:
         groups, spec, sizes = ([], []), [], [0, 0]
         for leaf in leaves:
             leaf = jnp.asarray(leaf)
-            if leaf.dtype not in (jnp.float32, jnp.int32, jnp.bool_):
-                raise TypeError(f"_Rows: leaf dtype {leaf.dtype} is not float32, int32 or bool")
+            if leaf.dtype not in (jnp.float32, jnp.int32, jnp.uint32, jnp.bool_):
+                raise TypeError(f"_Rows: leaf dtype {leaf.dtype} is not float32, int32, uint32 or bool")
             g = 0 if leaf.dtype == jnp.float32 else 1
             spec.append((g, sizes[g], leaf.shape, leaf.dtype))
             sizes[g] += leaf.size
-            groups[g].append(leaf.reshape(-1).astype(jnp.float32 if g == 0 else jnp.int32))
+            flat = leaf.reshape(-1)
+            if leaf.dtype == jnp.uint32:  # (PRNG keys) the same bits
+                flat = jax.lax.bitcast_convert_type(flat, jnp.int32)
+            groups[g].append(flat.astype(jnp.float32 if g == 0 else jnp.int32))
         self.spec = (treedef, spec)
         return tuple(jnp.concatenate(x) if x else jnp.zeros((0,), dt)
                      for x, dt in zip(groups, (jnp.float32, jnp.int32), strict=True))
@@ -693,9 +696,16 @@ class _Rows:
         """The tree of `pack`'s last call, from rows with leading axes (e.g. a scan's (T,))."""
         treedef, spec = self.spec
         lead = rows[0].shape[:-1]
-        leaves = [rows[g][..., o:o + math.prod(shape)].reshape(lead + shape).astype(dtype)
+        leaves = [self._leaf(rows[g][..., o:o + math.prod(shape)].reshape(lead + shape), dtype)
                   for g, o, shape, dtype in spec]
         return jax.tree.unflatten(treedef, leaves)
+
+
+    @staticmethod
+    def _leaf(x: jax.Array, dtype) -> jax.Array:
+        if dtype == jnp.uint32:
+            return jax.lax.bitcast_convert_type(x, jnp.uint32)
+        return x.astype(dtype)
 
 
 def _with_learner(train_state: TrainState, learner: tuple) -> TrainState:
@@ -838,11 +848,15 @@ def make_train_fns(
             pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act=act,
             learn=learn)
 
-    def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None):
+    def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None, env_rows: _Rows):
         def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
             # The learner fields live in `learner` (`ops`' form) during the episode; those of
-            # `train_state` are the episode's first and are not read until `ops.unpack`.
-            train_state, learner, env_state, alive = carry
+            # `train_state` are the episode's first and are not read until `ops.unpack`. The
+            # env state is carried as `env_rows`' two rows: a GPU program then freezes it with
+            # one select and carries two buffers, where per leaf it took a select kernel and a
+            # loop-carry copy for many of its ~150 leaves (benchmarks/aot_kernels.py).
+            train_state, learner, env_packed, alive = carry
+            env_state = env_rows.unpack(env_packed)
             t, batch_index = xs
             key, key_noise = jax.random.split(train_state.key)
             train_state = train_state.replace(key=key)
@@ -867,7 +881,8 @@ def make_train_fns(
             env_metrics = getattr(next_state, "metrics", None) or {}
             # Once the episode is over the env state is frozen (steps of a finished
             # episode may return anything; `where`, unlike a multiply, drops NaNs).
-            env_state = jax.tree.map(lambda new, old: jnp.where(alive > 0, new, old), next_state, env_state)
+            env_packed = tuple(jnp.where(alive > 0, new, old)
+                               for new, old in zip(env_rows.pack(next_state), env_packed, strict=True))
             alive = alive * (1.0 - _as_float(next_state.done))
 
             # Update gating: Algorithm 1 updates on every real step once `n` episodes
@@ -910,14 +925,15 @@ def make_train_fns(
             train_state = train_state.replace(
                 num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step)
             step_out = (transition, env_metrics, gate, update_metrics)
-            return (train_state, learner, env_state, alive), step_out
+            return (train_state, learner, env_packed, alive), step_out
 
         return env_step
 
     def run_episode(
         train_state: TrainState, episode_index: jax.Array | None, ops: _LearnerOps, learning: bool | None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
-        env_step, rows = make_env_step(episode_index, ops, learning), _Rows()
+        rows, env_rows = _Rows(), _Rows()
+        env_step = make_env_step(episode_index, ops, learning, env_rows)
 
         def step_in_rows(carry, xs):  # the step's outputs stacked as two rows, not ~20 leaves
             carry, out = env_step(carry, xs)
@@ -933,10 +949,11 @@ def make_train_fns(
             train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
         (train_state, learner, env_state, _), stacked = jax.lax.scan(
             step_in_rows,
-            (train_state.replace(key=key), ops.pack(train_state), env_state, alive),
+            (train_state.replace(key=key), ops.pack(train_state), env_rows.pack(env_state), alive),
             (jnp.arange(horizon), batch_index),
             unroll=config.unroll,
         )
+        env_state = env_rows.unpack(env_state)
         episode, env_metrics, gate, update_metrics = rows.unpack(stacked)
         train_state = ops.unpack(train_state, learner)
 

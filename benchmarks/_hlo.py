@@ -189,6 +189,54 @@ def loop_listing(text: str, trip_count: int) -> list[tuple[str, str, str]]:
     return out
 
 
+_TABLE_ROW = re.compile(r"^(\d+) (.*)$")
+
+
+def stack_frames(text: str) -> dict[int, str]:
+    """{stack_frame_id: "file:line function"} from the module's source tables (JAX writes
+    FileNames, FunctionNames, FileLocations and StackFrames after the computations), naming
+    each frame's own location: the line of Python that made the instruction. Empty where the
+    text has no tables."""
+    tables: dict[str, dict[int, str]] = {}
+    current = None
+    for line in text.splitlines():
+        if line in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            current = tables.setdefault(line, {})
+            continue
+        match = _TABLE_ROW.match(line) if current is not None else None
+        if match:
+            current[int(match.group(1))] = match.group(2)
+        elif current is not None and line.strip():
+            current = None
+    files, functions = tables.get("FileNames", {}), tables.get("FunctionNames", {})
+    locations = {}
+    for i, row in tables.get("FileLocations", {}).items():
+        fields = dict(re.findall(r"(\w+)=(\d+)", row))
+        path = files.get(int(fields.get("file_name_id", 0)), '"?"').strip('"')
+        function = functions.get(int(fields.get("function_name_id", 0)), '"?"').strip('"')
+        short = "/".join(path.split("/")[-2:])
+        locations[i] = f"{short}:{fields.get('line', '?')} {function}"
+    frames = {}
+    for i, row in tables.get("StackFrames", {}).items():
+        loc = re.search(r"file_location_id=(\d+)", row)
+        if loc:
+            frames[i] = locations.get(int(loc.group(1)), "?")
+    return frames
+
+
+def loop_sources(text: str, trip_count: int) -> list[str]:
+    """The source line ("file:line function", :func:`stack_frames`) of each kernel of
+    :func:`loop_listing`, in the same order ("" where the instruction names no frame)."""
+    frames = stack_frames(text)
+    computations = parse_computations(text)
+    rests = {inst: rest for body in computations.values() for inst, _, rest in body}
+    out = []
+    for _, inst, _ in loop_listing(text, trip_count):
+        frame = re.search(r"stack_frame_id=(\d+)", rests.get(inst, ""))
+        out.append(frames.get(int(frame.group(1)), "") if frame else "")
+    return out
+
+
 def main(argv=None) -> None:
     """`python benchmarks/_hlo.py FILE[.gz] --trip N [--critical-path]`: the kernels of one loop
     iteration, or the longest chain of dependent ones."""
@@ -201,6 +249,8 @@ def main(argv=None) -> None:
     parser.add_argument("--trip", type=int, required=True, help="the loop's trip count (e.g. the episode length)")
     parser.add_argument("--critical-path", action="store_true",
                         help="list the longest chain of dependent kernels instead of every kernel")
+    parser.add_argument("--sources", action="store_true",
+                        help="name each kernel's line of Python (the module's stack frames) and count by line")
     args = parser.parse_args(argv)
     opener = gzip.open if args.file.endswith(".gz") else open
     with opener(args.file, "rt", encoding="utf-8") as f:
@@ -213,6 +263,14 @@ def main(argv=None) -> None:
               f"(of {loop_kernels(text, args.trip)} kernels)")
         return
     listing = loop_listing(text, args.trip)
+    if args.sources:
+        lines = loop_sources(text, args.trip)
+        for (kind, inst, _), line in zip(listing, lines, strict=True):
+            print(f"{kind:22s} {inst[:36]:36s} {line or '(no frame)'}")
+        print(f"\n{len(listing)} kernels per iteration; by line of Python:")
+        for name, count in collections.Counter(line or "(no frame)" for line in lines).most_common():
+            print(f"{count:5d}  {name}")
+        return
     groups = collections.Counter()
     for kind, inst, source in listing:
         print(f"{kind:22s} {inst[:36]:36s} {source[:140]}")

@@ -212,3 +212,63 @@ def test_triton_ir_of_the_two_update_kernels():
     assert sum("tt.dot" in line for line in block) == 4  # x, action, hidden, output layers
     assert triton_ir.contains(critic, block)
     assert not triton_ir.contains(critic, actor[-120:-20])  # the actor's own backward pass is its own
+
+
+def test_kernel_sources_from_the_modules_stack_frames():
+    # JAX writes its source tables after the computations; `--sources` names each kernel's line.
+    tables = """
+FileNames
+1 "/repo/arbjax/ddpg.py"
+2 "/site-packages/flax/linen/linear.py"
+
+FunctionNames
+1 "update"
+2 "Dense.__call__"
+
+FileLocations
+1 {file_name_id=1 function_name_id=1 line=42 end_line=42 column=3 end_column=9}
+2 {file_name_id=2 function_name_id=2 line=287 end_line=287 column=1 end_column=5}
+
+StackFrames
+1 {file_location_id=1 parent_frame_id=1}
+2 {file_location_id=2 parent_frame_id=2}
+"""
+    text = MODULE.replace('op_name="jit(f)/while/body/neg"', 'op_name="jit(f)/while/body/neg" stack_frame_id=2')
+    text = text.replace("%z = f32[4]{0} fusion(%o), kind=kLoop, calls=%fused_a",
+                        "%z = f32[4]{0} fusion(%o), kind=kLoop, calls=%fused_a, metadata={stack_frame_id=1}")
+    text += tables
+    assert _hlo.stack_frames(text) == {1: "arbjax/ddpg.py:42 update", 2: "linen/linear.py:287 Dense.__call__"}
+    sources = _hlo.loop_sources(text, 80)
+    assert len(sources) == len(_hlo.loop_listing(text, 80)) == 7
+    assert sources[0] == "linen/linear.py:287 Dense.__call__" and sources[-1] == "arbjax/ddpg.py:42 update"
+    assert sources[1] == ""  # the cuBLAS call names no frame
+    assert _hlo.stack_frames(MODULE) == {}  # no tables: no frames
+
+
+def test_aot_kernels_compiles_for_an_h100_or_names_the_plugin_it_needs():
+    # benchmarks/aot_kernels.py counts an H100 program's kernels on a machine with no GPU. With
+    # JAX's CUDA plugin installed it compiles a small loop for the H100 target (its fusion, the
+    # loop's compare and counter: 3 kernels an iteration with jax 0.10.2); without it, it says
+    # which plugin to install. A
+    # fresh interpreter: the plugin must be set up before JAX first loads its backends.
+    import importlib.util
+    import subprocess
+
+    script = ("import aot_kernels, jax, jax.numpy as jnp, _hlo\n"
+              "t = aot_kernels.h100_sharding()\n"
+              "x = aot_kernels.on_target(jax.ShapeDtypeStruct((12, 128), jnp.float32), t)\n"
+              "f = lambda x: jax.lax.scan(lambda c, _: (jnp.tanh(c) * 2.0, None), x, None, length=80)[0]\n"
+              "c = jax.jit(f).lower(x).compile()\n"
+              "print('KERNELS', _hlo.loop_kernels(c.as_text(), 80), c.as_text().count('fusion('))\n")
+    bench = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
+    run = subprocess.run([sys.executable, "-c", script], cwd=bench, capture_output=True, text=True, timeout=600,
+                         env={**__import__("os").environ, "PYTHONPATH": str(bench.parent)})
+    has_plugin = any(importlib.util.find_spec(f"jax_plugins.xla_cuda{v}") for v in (12, 13)) \
+        if importlib.util.find_spec("jax_plugins") else False
+    if has_plugin:
+        assert run.returncode == 0, run.stderr[-3000:]
+        line = [x for x in run.stdout.splitlines() if x.startswith("KERNELS")][0]
+        assert 1 <= int(line.split()[1]) <= 4 and int(line.split()[2]) >= 1, line
+    else:
+        assert run.returncode != 0
+        assert "jax-cuda13-plugin==" in run.stderr and jax.__version__ in run.stderr, run.stderr[-2000:]
