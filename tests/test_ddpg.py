@@ -582,10 +582,11 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
 def test_rows_round_trip_is_exact():
     rows = ddpg._Rows()
     tree = {"a": jnp.array([1.5, -2.0]), "b": (jnp.int32(2**30 + 1), jnp.array([True, False])),
-            "c": jnp.zeros((2, 3)) + jnp.arange(3.0), "d": jnp.float32(np.nan)}
+            "c": jnp.zeros((2, 3)) + jnp.arange(3.0), "d": jnp.float32(np.nan),
+            "key": jnp.array([0xFFFFFFFF, 2**31], jnp.uint32)}  # a PRNG key's bits, the sign bit set
     packed = rows.pack(tree)
     assert packed[0].shape == (9,) and packed[0].dtype == jnp.float32
-    assert packed[1].shape == (3,) and packed[1].dtype == jnp.int32
+    assert packed[1].shape == (5,) and packed[1].dtype == jnp.int32
     stacked = jax.tree.map(lambda x: jnp.stack([x, x]), packed)  # as a scan stacks them
     back = rows.unpack(stacked)
     chex.assert_trees_all_equal(back, jax.tree.map(lambda x: jnp.stack([x, x]), tree))
