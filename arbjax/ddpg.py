@@ -98,7 +98,9 @@ class DDPGConfig:
             for tests); ``"packed"``: no kernel, the row-parallel kernels' arithmetic as XLA's
             ops on any platform, the learner carried as the kernels' flat matrices (one per
             net: one Adam fusion a net instead of one a leaf; acting through XLA's ops on the
-            same matrix; its GPU step not measured yet). Off by default: on an H100 the
+            same matrix; compiled for an H100 its step has more kernels than XLA's own,
+            ``benchmarks/aot_kernels.py``: the matrices' slices that feed the products are
+            kernels of their own). Off by default: on an H100 the
             row-parallel kernels' actor half took 328 us per update against about 90 us for
             XLA's whole update (12 seeds, ``benchmarks/RESULTS.md``, session 8).
         actor_lr: Adam learning rate of the default actor optimiser.
@@ -852,11 +854,12 @@ def make_train_fns(
         def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
             # The learner fields live in `learner` (`ops`' form) during the episode; those of
             # `train_state` are the episode's first and are not read until `ops.unpack`. The
-            # env state is carried as `env_rows`' two rows: a GPU program then freezes it with
-            # one select and carries two buffers, where per leaf it took a select kernel and a
-            # loop-carry copy for many of its ~150 leaves (benchmarks/aot_kernels.py).
-            train_state, learner, env_packed, alive = carry
-            env_state = env_rows.unpack(env_packed)
+            # env state and `alive` are carried as `env_rows`' two rows: a GPU program then
+            # freezes them with one select and carries two buffers, where per leaf it took a
+            # select kernel and a loop-carry copy for many of the ~150 leaves (120 -> 112
+            # kernels a step compiled for an H100, benchmarks/aot_kernels.py).
+            train_state, learner, env_packed = carry
+            env_state, alive = env_rows.unpack(env_packed)
             t, batch_index = xs
             key, key_noise = jax.random.split(train_state.key)
             train_state = train_state.replace(key=key)
@@ -881,9 +884,9 @@ def make_train_fns(
             env_metrics = getattr(next_state, "metrics", None) or {}
             # Once the episode is over the env state is frozen (steps of a finished
             # episode may return anything; `where`, unlike a multiply, drops NaNs).
+            alive_next = alive * (1.0 - _as_float(next_state.done))  # (0 where `alive` is)
             env_packed = tuple(jnp.where(alive > 0, new, old)
-                               for new, old in zip(env_rows.pack(next_state), env_packed, strict=True))
-            alive = alive * (1.0 - _as_float(next_state.done))
+                               for new, old in zip(env_rows.pack((next_state, alive_next)), env_packed, strict=True))
 
             # Update gating: Algorithm 1 updates on every real step once `n` episodes
             # are in R. Where the gate is per seed (`learning is None`: it comes from the
@@ -925,7 +928,7 @@ def make_train_fns(
             train_state = train_state.replace(
                 num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step)
             step_out = (transition, env_metrics, gate, update_metrics)
-            return (train_state, learner, env_packed, alive), step_out
+            return (train_state, learner, env_packed), step_out
 
         return env_step
 
@@ -947,13 +950,13 @@ def make_train_fns(
         # on drawing its own (a chain of small kernels on a GPU's critical path).
         batch_index = replay_buffer_indices(
             train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
-        (train_state, learner, env_state, _), stacked = jax.lax.scan(
+        (train_state, learner, env_packed), stacked = jax.lax.scan(
             step_in_rows,
-            (train_state.replace(key=key), ops.pack(train_state), env_rows.pack(env_state), alive),
+            (train_state.replace(key=key), ops.pack(train_state), env_rows.pack((env_state, alive))),
             (jnp.arange(horizon), batch_index),
             unroll=config.unroll,
         )
-        env_state = env_rows.unpack(env_state)
+        env_state, _ = env_rows.unpack(env_packed)
         episode, env_metrics, gate, update_metrics = rows.unpack(stacked)
         train_state = ops.unpack(train_state, learner)
 

@@ -25,6 +25,7 @@ see `benchmarks/RESULTS.md`.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import time
 
@@ -106,8 +107,9 @@ def on_target(tree, target: jax.sharding.Sharding):
 
 
 def count_part(built, name: str, programs: int, target, mode: str = "CONCURRENT", save_hlo: str | None = None,
-               tag: str = "") -> tuple[int, int, float]:
-    """(kernels per loop iteration, critical-path kernels, compile seconds) of one part for ``target``."""
+               tag: str = "", unroll: int = 1) -> tuple[int, int, float]:
+    """(kernels per loop iteration, critical-path kernels, compile seconds) of one part for
+    ``target``; with the step scan unrolled ``unroll`` times an iteration is that many steps."""
     trainer, parts, horizon, steps = built
     keys = jax.random.split(jax.random.PRNGKey(0), programs)
     variants = jnp.arange(programs) % 2
@@ -121,7 +123,7 @@ def count_part(built, name: str, programs: int, target, mode: str = "CONCURRENT"
         os.makedirs(save_hlo, exist_ok=True)
         with open(os.path.join(save_hlo, f"{name}_{programs}_{tag}.hlo.txt"), "w", encoding="utf-8") as f:
             f.write(text)
-    trip = steps if name != "full" else horizon
+    trip = (steps if name != "full" else horizon) // unroll
     return _hlo.loop_kernels(text, trip), _hlo.critical_path(text, trip)[0], seconds
 
 
@@ -134,34 +136,35 @@ def main(argv=None):
                         help="DDPGConfig.fused_update values (on: step_breakdown's default kernels, acting kernel)")
     parser.add_argument("--subpolicy-kernel", nargs="+", default=["off"], choices=["off", "on"])
     parser.add_argument("--modes", nargs="+", default=["CONCURRENT"], choices=["LHS", "CONCURRENT", "SERIALIZE"])
+    parser.add_argument("--unroll", type=int, nargs="+", default=[1],
+                        help="unroll of every part's step scan (DDPGConfig.unroll); must divide the episode length")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
     parser.add_argument("--label", default="", help="a note for the table (e.g. the change being counted)")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
-    if min(args.programs) < 1:
-        parser.error("--programs must be >= 1")
+    if min(args.programs) < 1 or min(args.unroll) < 1:
+        parser.error("--programs and --unroll must be >= 1")
     target = h100_sharding()
     rows = []
-    for sub in args.subpolicy_kernel:
-        for fused in args.fused:
-            label = fused + (", sub-policy kernel" if sub == "on" else "")
-            built = step_breakdown.build(1, 1, fused, None, sub == "on")
-            for n in args.programs:
-                for mode in args.modes:
-                    for name in args.parts:
-                        tag = "".join(c if c.isalnum() else "_" for c in f"{label}_{mode}")
-                        try:
-                            kernels, chain, seconds = count_part(built, name, n, target, mode, args.save_hlo, tag)
-                        except Exception as err:  # noqa: BLE001 - a failed combination is reported, the others run
-                            print(f"{name}, {n} programs, {label}: FAILED: {type(err).__name__}: {str(err)[:2000]}",
-                                  flush=True)
-                            rows.append([name, n, mode, label, f"failed: {type(err).__name__}", "-", "-"])
-                            continue
-                        rows.append([name, n, mode, label, kernels, chain, f"{seconds:.1f}"])
-                        print(rows[-1], flush=True)
+    for sub, fused, unroll in itertools.product(args.subpolicy_kernel, args.fused, args.unroll):
+        label = fused + (", sub-policy kernel" if sub == "on" else "") + (f", unroll {unroll}" if unroll > 1 else "")
+        built = step_breakdown.build(1, unroll, fused, None, sub == "on")
+        if built[2] % unroll:
+            parser.error(f"--unroll {unroll} does not divide the episode length {built[2]}")
+        for n, mode, name in itertools.product(args.programs, args.modes, args.parts):
+            tag = "".join(c if c.isalnum() else "_" for c in f"{label}_{mode}")
+            try:
+                kernels, chain, seconds = count_part(built, name, n, target, mode, args.save_hlo, tag, unroll)
+            except Exception as err:  # noqa: BLE001 - a failed combination is reported, the others still run
+                print(f"{name}, {n} programs, {label}: FAILED: {type(err).__name__}: {str(err)[:2000]}", flush=True)
+                rows.append([name, n, mode, label, f"failed: {type(err).__name__}", "-", "-", "-"])
+                continue
+            per_step = f"{kernels / unroll:.1f}" if unroll > 1 else kernels
+            rows.append([name, n, mode, label, kernels, per_step, chain, f"{seconds:.1f}"])
+            print(rows[-1], flush=True)
     table = _common.markdown_table(
         ["part", "programs (seeds)", "scheduling", "fused_update", "H100 kernels per loop iteration",
-         "longest dependent chain (kernels)", "compile on the CPU (s)"], rows)
+         "per step", "longest dependent chain (kernels, one iteration)", "compile on the CPU (s)"], rows)
     print(table)
     notes = ("Compiled for an NVIDIA H100 80GB HBM3 (compute capability 9.0) on this CPU machine, with no GPU: "
              "deviceless ahead-of-time compilation through JAX's CUDA plugin (`benchmarks/aot_kernels.py`). "
