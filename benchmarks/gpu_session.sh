@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | cuts | flags | packed | ptx | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -81,6 +81,13 @@ case "${1:-train}" in
       [ -n "$ptxas" ] && "$ptxas" -arch=sm_90a -v "$f" -o /dev/null 2>&1 | grep -E -A1 "Compiling entry function '(ddpg_|mlp_forward)" | grep -E "entry|registers|spill" | cut -c1-200
     done
     (cd "$OUT" && tar czf ptx.tgz ptx && rm -rf ptx)
+    ;;
+  unroll)  # ~8 min: the 12-seed step (XLA's ops) with its scan unrolled 1, 2 and 4 times (aot_kernels.py: 112,
+    # 104.5 and 102 kernels a step), then vs_sb3's arbjax rows unrolled UNROLL (default 2) times
+    for u in 1 2 4; do
+      run timeout 110 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off --episodes 2 --repeats 2 --unroll $u
+    done
+    run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --unroll ${UNROLL:-2} --save-json "$OUT/vs_sb3_gpu_unroll.json" --no-append
     ;;
   sb3off)  # ~4.5 min: vs_sb3's arbjax rows with XLA's ops
     run timeout 320 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --save-json "$OUT/vs_sb3_gpu_off.json" --no-append
