@@ -702,12 +702,29 @@ class _Rows:
                   for g, o, shape, dtype in spec]
         return jax.tree.unflatten(treedef, leaves)
 
-
     @staticmethod
     def _leaf(x: jax.Array, dtype) -> jax.Array:
         if dtype == jnp.uint32:
             return jax.lax.bitcast_convert_type(x, jnp.uint32)
         return x.astype(dtype)
+
+    @staticmethod
+    def takes(tree: Any) -> bool:
+        """Whether every leaf has a dtype `pack` takes (float32, int32, uint32, bool)."""
+        return all(jnp.asarray(x).dtype in (jnp.float32, jnp.int32, jnp.uint32, jnp.bool_)
+                   for x in jax.tree.leaves(tree))
+
+
+class _AsIs:
+    """`_Rows`' interface that keeps a pytree as it is (for leaves of other dtypes)."""
+
+    @staticmethod
+    def pack(tree: Any) -> Any:
+        return tree
+
+    @staticmethod
+    def unpack(tree: Any) -> Any:
+        return tree
 
 
 def _with_learner(train_state: TrainState, learner: tuple) -> TrainState:
@@ -850,14 +867,16 @@ def make_train_fns(
             pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act=act,
             learn=learn)
 
-    def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None, env_rows: _Rows):
+    def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None,
+                      env_rows: _Rows | _AsIs):
         def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
             # The learner fields live in `learner` (`ops`' form) during the episode; those of
             # `train_state` are the episode's first and are not read until `ops.unpack`. The
             # env state and `alive` are carried as `env_rows`' two rows: a GPU program then
             # freezes them with one select and carries two buffers, where per leaf it took a
             # select kernel and a loop-carry copy for many of the ~150 leaves (120 -> 112
-            # kernels a step compiled for an H100, benchmarks/aot_kernels.py).
+            # kernels a step compiled for an H100, benchmarks/aot_kernels.py). An env state
+            # with leaves of other dtypes (typed PRNG keys, float16, ...) is carried as it is.
             train_state, learner, env_packed = carry
             env_state, alive = env_rows.unpack(env_packed)
             t, batch_index = xs
@@ -885,8 +904,8 @@ def make_train_fns(
             # Once the episode is over the env state is frozen (steps of a finished
             # episode may return anything; `where`, unlike a multiply, drops NaNs).
             alive_next = alive * (1.0 - _as_float(next_state.done))  # (0 where `alive` is)
-            env_packed = tuple(jnp.where(alive > 0, new, old)
-                               for new, old in zip(env_rows.pack((next_state, alive_next)), env_packed, strict=True))
+            env_packed = jax.tree.map(lambda new, old: jnp.where(alive > 0, new, old),
+                                      env_rows.pack((next_state, alive_next)), env_packed)
 
             # Update gating: Algorithm 1 updates on every real step once `n` episodes
             # are in R. Where the gate is per seed (`learning is None`: it comes from the
@@ -935,16 +954,16 @@ def make_train_fns(
     def run_episode(
         train_state: TrainState, episode_index: jax.Array | None, ops: _LearnerOps, learning: bool | None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
-        rows, env_rows = _Rows(), _Rows()
+        key, key_reset, key_batches = jax.random.split(train_state.key, 3)
+        env_state = env.reset(key_reset)
+        alive = 1.0 - _as_float(env_state.done)
+        rows, env_rows = _Rows(), (_Rows() if _Rows.takes((env_state, alive)) else _AsIs())
         env_step = make_env_step(episode_index, ops, learning, env_rows)
 
         def step_in_rows(carry, xs):  # the step's outputs stacked as two rows, not ~20 leaves
             carry, out = env_step(carry, xs)
             return carry, rows.pack(out)
 
-        key, key_reset, key_batches = jax.random.split(train_state.key, 3)
-        env_state = env.reset(key_reset)
-        alive = 1.0 - _as_float(env_state.done)
         # The replay buffer does not change during the episode (R_E joins R after it), so the
         # minibatches of all its updates are drawn here at once, and no step's update waits
         # on drawing its own (a chain of small kernels on a GPU's critical path).

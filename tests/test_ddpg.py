@@ -595,6 +595,28 @@ def test_rows_round_trip_is_exact():
         rows.pack({"x": jnp.zeros(2, jnp.uint8)})
 
 
+def test_env_state_of_other_dtypes_is_carried_as_it_is():
+    # The episode loop carries the env state as _Rows' two rows where it can; a state with a
+    # leaf _Rows does not take (float16 here) runs as before, leaf for leaf, frozen at the end.
+    class HalfCounter(PointMass):
+        def reset(self, key):
+            state = super().reset(key)
+            return state.replace(data={**state.data, "half": jnp.zeros((), jnp.float16)})
+
+        def step(self, state, action):
+            nxt = super().step(state, action)
+            return nxt.replace(data={**nxt.data, "half": state.data["half"] + jnp.float16(1)})
+
+    env = HalfCounter()
+    assert ddpg._Rows.takes(PointMass().reset(jax.random.key(0))) and not ddpg._Rows.takes(env.reset(jax.random.key(0)))
+    config = small_config(num_episodes=3, warmup_episodes=1)
+    fns = ddpg.make_train_fns(config, env)
+    state, metrics = jax.jit(lambda k: fns.run_episodes(fns.init(k), 3, 0))(jax.random.key(1))
+    lengths = np.asarray(metrics["episode_length"])
+    assert lengths.shape == (3,) and np.all(lengths >= 1) and int(state.num_updates) > 0
+    assert int(state.env_steps) == int(lengths.sum())
+
+
 def test_frozen_leaves_pass_through_the_update_with_fewer_instructions():
     env = PointMass()
     config = small_config(num_episodes=3, warmup_episodes=1)
