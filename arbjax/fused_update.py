@@ -19,7 +19,9 @@ Polyak averages - in a few kernels, two ways:
   critic half, whose forward pass the critic kernel also makes, op for op in the Triton IR
   (``benchmarks/triton_ir.py``), in far less time: Triton's code generation, not the work.
   ``update(..., xla_ops=True)`` (``DDPGConfig.fused_update="packed"``) runs the same
-  arithmetic as XLA's ops on the flat matrices instead.
+  arithmetic as XLA's ops on the flat matrices instead. Session 9 (``benchmarks/aot_ptxas.py``,
+  ptxas without a GPU): the actor kernel ran on 32 registers a thread with ~24 KB of spills;
+  its backward pass's product onto the action (:func:`_back_narrow` now) set that off.
 * one program per seed (``rows_per_program=None``): the whole update in a single
   ``pallas_call``. Measured on one H100 (``benchmarks/update_throughput.py``, 12 seeds): 346 us
   per update at 8 warps against 71 us for XLA's ops: one SM does all of a seed's ~13M
@@ -456,6 +458,23 @@ def _back(dz, w, transposed):  # dz @ W^T
     return _dot(dz, w) if transposed else _dot_nt(dz, w)
 
 
+def _back_narrow(dz, w, transposed):  # dz @ W^T for a narrow W^T (n outputs): a row reduction each
+    """``_back`` one output column at a time, each a sum over ``dz``'s row: for the critic's
+    action rows (n = the action's padded width). As one product, in the actor's update kernel,
+    Triton's code for it made ptxas drop to 32 registers a thread with ~22 KB of spills at every
+    warp count (``benchmarks/aot_ptxas.py``), where the same kernel without it used 255 and
+    spilled ~0.2 KB."""
+    axis = 1 if transposed else 0  # the stored matrix's `in` axis
+    n = w.shape[axis]
+    slot = lax.broadcasted_iota(jnp.int32, w.shape, axis)
+    cols = lax.broadcasted_iota(jnp.int32, (dz.shape[0], n), 1)
+    out = jnp.zeros((dz.shape[0], n), jnp.float32)
+    for j in range(n):
+        w_j = jnp.sum(jnp.where(slot == j, w, 0.0), axis=axis)  # W^T's column j, (H,)
+        out = jnp.where(cols == j, jnp.sum(dz * w_j[None, :], axis=1)[:, None], out)
+    return out
+
+
 def _kernel_grad(h, dz, transposed):  # dL/dW (stored as W is)
     return _dot_tn(dz, h) if transposed else _dot_tn(h, dz)
 
@@ -512,7 +531,7 @@ def _critic_backward(net, x, a, inputs, pre, dq, with_params: bool, trans=None):
     if with_params:
         grads[0], grads[1] = _kernel_grad(x, dz, trans[0]), _kernel_grad(a, dz, trans[1])
         grads[2] = _bias_grad(dz, net[2])
-    return grads, _back(dz, net[1], trans[1])
+    return grads, _back_narrow(dz, net[1], trans[1])
 
 
 def _actor_backward(net, inputs, pre, out, da, trans=None):

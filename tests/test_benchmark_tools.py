@@ -272,3 +272,24 @@ def test_aot_kernels_compiles_for_an_h100_or_names_the_plugin_it_needs():
     else:
         assert run.returncode != 0
         assert "jax-cuda13-plugin==" in run.stderr and jax.__version__ in run.stderr, run.stderr[-2000:]
+
+
+def test_ptxas_report_is_read_per_entry():
+    # benchmarks/aot_ptxas.py reads `ptxas -v` (CUDA 13.0's wording) for one entry of several.
+    import aot_ptxas
+
+    text = """ptxas info    : 0 bytes gmem
+ptxas info    : Compiling entry function 'ddpg_critic_rows' for 'sm_90a'
+ptxas info    : Function properties for ddpg_critic_rows
+    568 bytes stack frame, 560 bytes spill stores, 560 bytes spill loads
+ptxas info    : Used 255 registers, used 1 barriers, 568 bytes cumulative stack size
+ptxas info    : Compiling entry function 'ddpg_actor_rows' for 'sm_90a'
+ptxas info    : Function properties for ddpg_actor_rows
+    11880 bytes stack frame, 23468 bytes spill stores, 26100 bytes spill loads
+ptxas info    : Used 32 registers, used 1 barriers, 11880 bytes cumulative stack size
+"""
+    assert aot_ptxas.parse_report(text, "ddpg_actor_rows") == {
+        "registers": 32, "stack": 11880, "spill_stores": 23468, "spill_loads": 26100}
+    assert aot_ptxas.parse_report(text, "ddpg_critic_rows")["registers"] == 255
+    with pytest.raises(RuntimeError, match="no entry 'mlp_forward'"):
+        aot_ptxas.parse_report(text, "mlp_forward")
