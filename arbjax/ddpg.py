@@ -665,6 +665,9 @@ def _as_float(x: jax.typing.ArrayLike) -> jax.Array:
     return jnp.asarray(x, jnp.float32)
 
 
+_ROW_DTYPES = (jnp.float32, jnp.int32, jnp.uint32, jnp.bool_)  # what `_Rows` packs
+
+
 class _Rows:
     """A pytree of small arrays as one row per dtype (float32 leaves in one vector, every other
     leaf, exactly, in one int32 vector), and back.
@@ -681,7 +684,7 @@ class _Rows:
         groups, spec, sizes = ([], []), [], [0, 0]
         for leaf in leaves:
             leaf = jnp.asarray(leaf)
-            if leaf.dtype not in (jnp.float32, jnp.int32, jnp.uint32, jnp.bool_):
+            if leaf.dtype not in _ROW_DTYPES:
                 raise TypeError(f"_Rows: leaf dtype {leaf.dtype} is not float32, int32, uint32 or bool")
             g = 0 if leaf.dtype == jnp.float32 else 1
             spec.append((g, sizes[g], leaf.shape, leaf.dtype))
@@ -711,8 +714,7 @@ class _Rows:
     @staticmethod
     def takes(tree: Any) -> bool:
         """Whether every leaf has a dtype `pack` takes (float32, int32, uint32, bool)."""
-        return all(jnp.asarray(x).dtype in (jnp.float32, jnp.int32, jnp.uint32, jnp.bool_)
-                   for x in jax.tree.leaves(tree))
+        return all(jnp.asarray(x).dtype in _ROW_DTYPES for x in jax.tree.leaves(tree))
 
 
 class _AsIs:

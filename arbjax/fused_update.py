@@ -462,8 +462,8 @@ def _back_narrow(dz, w, transposed):  # dz @ W^T for a narrow W^T (n outputs): a
     """``_back`` one output column at a time, each a sum over ``dz``'s row: for the critic's
     action rows (n = the action's padded width). As one product, in the actor's update kernel,
     Triton's code for it made ptxas drop to 32 registers a thread with ~22 KB of spills at every
-    warp count (``benchmarks/aot_ptxas.py``), where the same kernel without it used 255 and
-    spilled ~0.2 KB."""
+    warp count (``benchmarks/aot_ptxas.py``); this way the kernel cut after that pass keeps 255
+    registers at 4 warps and spills nothing at 8."""
     axis = 1 if transposed else 0  # the stored matrix's `in` axis
     n = w.shape[axis]
     slot = lax.broadcasted_iota(jnp.int32, w.shape, axis)
@@ -518,8 +518,9 @@ def _critic_forward(net, x, a, trans=None):
     return _first_column(z), inputs, pre
 
 
-def _critic_backward(net, x, a, inputs, pre, dq, with_params: bool, trans=None):
-    """Back-propagates dL/dq (B,) through the critic: (parameter gradients or None, dL/da)."""
+def _critic_backward(net, x, a, inputs, pre, dq, with_params: bool, trans=None, narrow: bool = True):
+    """Back-propagates dL/dq (B,) through the critic: (parameter gradients or None, dL/da);
+    ``narrow``: dL/da by :func:`_back_narrow` (in kernels), else as one product (XLA's ops)."""
     trans = trans or _plain(net)
     dz = _on_first_column(dq, pre[-1].shape)
     grads = [None] * len(net)
@@ -531,7 +532,7 @@ def _critic_backward(net, x, a, inputs, pre, dq, with_params: bool, trans=None):
     if with_params:
         grads[0], grads[1] = _kernel_grad(x, dz, trans[0]), _kernel_grad(a, dz, trans[1])
         grads[2] = _bias_grad(dz, net[2])
-    return grads, _back_narrow(dz, net[1], trans[1])
+    return grads, (_back_narrow if narrow else _back)(dz, net[1], trans[1])
 
 
 def _actor_backward(net, inputs, pre, out, da, trans=None):
@@ -731,11 +732,12 @@ def _critic_grad(la: _NetLayout, lc: _NetLayout, batch_size: int, gamma, xa_next
     return grads, jnp.sum(diff * diff), jnp.sum(q)
 
 
-def _actor_grad(la: _NetLayout, lc: _NetLayout, batch_size: int, xa, xc, actor, critic):
+def _actor_grad(la: _NetLayout, lc: _NetLayout, batch_size: int, xa, xc, actor, critic, narrow: bool = True):
     """Rows' part of the actor's gradient of -mean(Q(s, mu(s))): (gradients, sum of Q(s, mu(s)))."""
     mu, a_inputs, a_pre = _actor_forward(actor, xa, la.trans)
     q_pi, inputs, pre = _critic_forward(critic, xc, mu, lc.trans)
-    _, d_mu = _critic_backward(critic, xc, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False, lc.trans)
+    _, d_mu = _critic_backward(critic, xc, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False, lc.trans,
+                               narrow)
     return _actor_backward(actor, a_inputs, a_pre, mu, d_mu, la.trans), jnp.sum(q_pi)
 
 
@@ -822,7 +824,8 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
     critic, c_mu, c_nu, t_critic = step(lc, packed.critic[0], packed.critic_mu[0], packed.critic_nu[0],
                                         packed.target_critic[0], parts, critic_lr, c_bc1, c_bc2)
     if xla_ops:
-        grads, q_sum = _actor_grad(la, lc, batch_size, xa, xc, _slots(packed.actor[0], la), _slots(critic, lc))
+        grads, q_sum = _actor_grad(la, lc, batch_size, xa, xc, _slots(packed.actor[0], la), _slots(critic, lc),
+                                   narrow=False)
         a_parts, a_sums = _flat(la, grads)[None], q_sum[None, None]
     else:
         a_parts, a_sums = call(lambda *r: _actor_rows_kernel(la, lc, batch_size, spec.reload_weights, *r),

@@ -107,7 +107,7 @@ def on_target(tree, target: jax.sharding.Sharding):
 
 
 def count_part(built, name: str, programs: int, target, mode: str = "CONCURRENT", save_hlo: str | None = None,
-               tag: str = "", unroll: int = 1) -> tuple[int, int, float]:
+               tag: str = "", unroll: int = 1, extra_options: dict | None = None) -> tuple[int, int, float]:
     """(kernels per loop iteration, critical-path kernels, compile seconds) of one part for
     ``target``; with the step scan unrolled ``unroll`` times an iteration is that many steps."""
     trainer, parts, horizon, steps = built
@@ -115,7 +115,7 @@ def count_part(built, name: str, programs: int, target, mode: str = "CONCURRENT"
     variants = jnp.arange(programs) % 2
     state = jax.eval_shape(jax.vmap(trainer.init), keys, variants)
     state, variants = on_target(state, target), on_target(jax.eval_shape(lambda: variants), target)
-    options = {**sharding.LOOP_COMPILER_OPTIONS, "xla_gpu_command_buffer_scheduling_mode": mode}
+    options = {**sharding.LOOP_COMPILER_OPTIONS, "xla_gpu_command_buffer_scheduling_mode": mode, **(extra_options or {})}
     start = time.perf_counter()
     text = jax.jit(jax.vmap(parts[name]), compiler_options=options).lower(state, variants).compile().as_text()
     seconds = time.perf_counter() - start
@@ -138,12 +138,20 @@ def main(argv=None):
     parser.add_argument("--modes", nargs="+", default=["CONCURRENT"], choices=["LHS", "CONCURRENT", "SERIALIZE"])
     parser.add_argument("--unroll", type=int, nargs="+", default=[1],
                         help="unroll of every part's step scan (DDPGConfig.unroll); must divide the episode length")
+    parser.add_argument("--compiler-option", action="append", default=[], metavar="NAME=VALUE",
+                        help="an XLA option for every program (e.g. xla_gpu_enable_triton_gemm=false); repeatable")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
     parser.add_argument("--label", default="", help="a note for the table (e.g. the change being counted)")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
     if min(args.programs) < 1 or min(args.unroll) < 1:
         parser.error("--programs and --unroll must be >= 1")
+    extra = {}
+    for option in args.compiler_option:
+        name, sep, value = option.partition("=")
+        if not sep or not name:
+            parser.error(f"--compiler-option {option!r}: expected NAME=VALUE")
+        extra[name] = {"true": True, "false": False}.get(value.lower(), value)
     target = h100_sharding()
     rows = []
     for sub, fused, unroll in itertools.product(args.subpolicy_kernel, args.fused, args.unroll):
@@ -154,7 +162,7 @@ def main(argv=None):
         for n, mode, name in itertools.product(args.programs, args.modes, args.parts):
             tag = "".join(c if c.isalnum() else "_" for c in f"{label}_{mode}")
             try:
-                kernels, chain, seconds = count_part(built, name, n, target, mode, args.save_hlo, tag, unroll)
+                kernels, chain, seconds = count_part(built, name, n, target, mode, args.save_hlo, tag, unroll, extra)
             except Exception as err:  # noqa: BLE001 - a failed combination is reported, the others still run
                 print(f"{name}, {n} programs, {label}: FAILED: {type(err).__name__}: {str(err)[:2000]}", flush=True)
                 rows.append([name, n, mode, label, f"failed: {type(err).__name__}", "-", "-", "-"])
@@ -169,7 +177,9 @@ def main(argv=None):
     notes = ("Compiled for an NVIDIA H100 80GB HBM3 (compute capability 9.0) on this CPU machine, with no GPU: "
              "deviceless ahead-of-time compilation through JAX's CUDA plugin (`benchmarks/aot_kernels.py`). "
              "Kernels are counted as `step_breakdown.py` counts them; nothing is timed. "
-             f"The paper's networks, batch 128. {args.label}".strip())
+             "The paper's networks, batch 128. "
+             + (f"Compiler options: {', '.join(args.compiler_option)}. " if args.compiler_option else "")
+             + args.label).strip()
     if not args.no_append:
         _common.append_results("H100 kernels per step, compiled without a GPU (benchmarks/aot_kernels.py)",
                                _common.command_line(), table, notes)

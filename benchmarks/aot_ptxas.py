@@ -66,15 +66,25 @@ def parse_report(text: str, entry: str) -> dict[str, int]:
             "spill_loads": int(info.group(3))}
 
 
-def new_ptx(seen: set[str], entry: str) -> str:
-    """The PTX file, among those dumped since `seen`, that defines `entry`."""
-    files = sorted(f for f in os.listdir(_DUMP) if f.endswith(".ptx") and f not in seen)
-    seen.update(files)
-    for f in files:
+def _dumped() -> set[str]:
+    return {f for f in os.listdir(_DUMP) if f.endswith(".ptx")}
+
+
+def compile_and_report(ptxas: str, compile_fn, entries: tuple[str, ...]) -> list[dict[str, int]]:
+    """Compiles (`compile_fn()`), then ptxas' report of each entry from the PTX the compile dumped."""
+    before = _dumped()
+    compile_fn()
+    texts = {}
+    for f in sorted(_dumped() - before):
         with open(os.path.join(_DUMP, f), encoding="utf-8") as handle:
-            if f".entry {entry}(" in handle.read():
-                return os.path.join(_DUMP, f)
-    raise RuntimeError(f"no dumped PTX defines {entry!r} (dumped: {files[:10]})")
+            texts[f] = handle.read()
+    reports = []
+    for entry in entries:
+        found = [f for f, text in texts.items() if f".entry {entry}(" in text]
+        if not found:
+            raise RuntimeError(f"no dumped PTX defines {entry!r} (dumped: {sorted(texts)[:10]})")
+        reports.append(ptxas_report(ptxas, os.path.join(_DUMP, found[0]), entry))
+    return reports
 
 
 def main(argv=None):
@@ -91,33 +101,24 @@ def main(argv=None):
     if ptxas is None:
         sys.exit("aot_ptxas: no ptxas on the PATH (a CUDA toolkit's bin folder)")
     target = aot_kernels.h100_sharding()
-    seen: set[str] = set()
     rows = []
 
-    def record(what, warps, entry, compile_fn):
-        compile_fn()
-        report = ptxas_report(ptxas, new_ptx(seen, entry), entry)
-        rows.append([what, warps, report["registers"], report["stack"], report["spill_stores"], report["spill_loads"]])
-        print(rows[-1], flush=True)
+    def record(whats, warps, entries, compile_fn):
+        for what, r in zip(whats, compile_and_report(ptxas, compile_fn, entries), strict=True):
+            rows.append([what, warps, r["registers"], r["stack"], r["spill_stores"], r["spill_loads"]])
+            print(rows[-1], flush=True)
 
     _, networks, state, data, _, _ = update_throughput.setup(12, 2, 128)
     shapes = aot_kernels.on_target(jax.eval_shape(lambda: (state, data)), target)
     for warps in args.num_warps:
         spec = {"rows_per_program": args.rows_per_program, "num_warps": warps, "acting": False}
         built = step_breakdown.build(1, 1, "on", spec)
-        for entry in ("ddpg_critic_rows", "ddpg_actor_rows"):
-            if entry == "ddpg_critic_rows":
-                record("update: critic kernel (whole)", warps, entry,
-                       lambda b=built: aot_kernels.count_part(b, "update", 12, target))
-            else:  # the same compiled module holds both kernels
-                report = ptxas_report(ptxas, _file_with(entry), entry)
-                rows.append(["update: actor kernel (whole)", warps, report["registers"], report["stack"],
-                             report["spill_stores"], report["spill_loads"]])
-                print(rows[-1], flush=True)
+        record(("update: critic kernel (whole)", "update: actor kernel (whole)"), warps,
+               ("ddpg_critic_rows", "ddpg_actor_rows"), lambda b=built: aot_kernels.count_part(b, "update", 12, target))
         cut_networks = dataclasses.replace(networks, fused=dataclasses.replace(networks.fused, num_warps=warps))
         for cut in args.cuts:
             fn = kernel_profile.actor_cut_run(cut_networks, args.rows_per_program, True, cut, False)
-            record(f"actor kernel to '{kernel_profile.ACTOR_CUTS[cut]}'", warps, "ddpg_actor_cut",
+            record((f"actor kernel to '{kernel_profile.ACTOR_CUTS[cut]}'",), warps, ("ddpg_actor_cut",),
                    lambda fn=fn: jax.jit(jax.vmap(fn)).lower(*shapes).compile())
     table = _common.markdown_table(
         ["kernel", "warps", "registers per thread", "stack frame (bytes per thread)", "spill stores (bytes)",
@@ -129,17 +130,6 @@ def main(argv=None):
     if not args.no_append:
         _common.append_results("Pallas update kernels' registers and spills for an H100 (benchmarks/aot_ptxas.py)",
                                _common.command_line(), table, notes)
-
-
-def _file_with(entry: str) -> str:
-    """The newest dumped PTX file that defines `entry`."""
-    files = sorted((f for f in os.listdir(_DUMP) if f.endswith(".ptx")),
-                   key=lambda f: os.path.getmtime(os.path.join(_DUMP, f)), reverse=True)
-    for f in files:
-        with open(os.path.join(_DUMP, f), encoding="utf-8") as handle:
-            if f".entry {entry}(" in handle.read():
-                return os.path.join(_DUMP, f)
-    raise RuntimeError(f"no dumped PTX defines {entry!r}")
 
 
 if __name__ == "__main__":
