@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | narrow | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -88,6 +88,11 @@ case "${1:-train}" in
       run timeout 110 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off --episodes 2 --repeats 2 --unroll $u
     done
     run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --unroll ${UNROLL:-2} --save-json "$OUT/vs_sb3_gpu_unroll.json" --no-append
+    ;;
+  narrow)  # ~5 min: the update's kernels with _back_narrow alone (4, 8, 16 warps; 16 and 32 rows), then the
+    # 12-seed step with XLA's ops and with the fused update at WARPS (default 4 and 8) warps
+    run timeout 170 python3 benchmarks/kernel_profile.py --forward off --num-warps 4 8 16 --rows-per-program 16 32 --reload on --cuts
+    run timeout 330 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps ${WARPS:-4 8} --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof
     ;;
   sb3off)  # ~4.5 min: vs_sb3's arbjax rows with XLA's ops
     run timeout 320 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --save-json "$OUT/vs_sb3_gpu_off.json" --no-append

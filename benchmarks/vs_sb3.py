@@ -100,7 +100,10 @@ def make_arbjax(arb_env, args, networks: str):
     if networks == "paper":
         pretrain = arbitration.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
                                               actor_steps=args.pretrain_steps)
-        trainer = arbitration.make_trainer(arb_env, config, pretrain)
+        nets = arbitration.make_networks(config, arb_env.observation_size)
+        if args.num_warps is not None:
+            nets = nets.replace(fused=dataclasses.replace(nets.fused, num_warps=args.num_warps))
+        trainer = arbitration.make_trainer(arb_env, config, pretrain, networks=nets)
         init = jax.vmap(lambda key: trainer.init(key, combined))
         run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=0))
         return init, run, arbitration.Actor().apply
@@ -158,7 +161,8 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
     name = "arbjax (JAX)" + {"on": ", fused update", "packed": ", packed learner"}.get(args.fused_update, "") + (
         ", sub-policy kernel" if args.subpolicy_kernel == "on" else "") + (
-        f", unroll {args.unroll}" if args.unroll > 1 else "")
+        f", unroll {args.unroll}" if args.unroll > 1 else "") + (
+        f", {args.num_warps} warps" if args.num_warps is not None and args.fused_update == "on" else "")
     result = Run(name=name, networks="paper" if networks == "paper" else "MLP", seeds=seeds, devices=devices,
                  env_steps=np.asarray(state.env_steps),
                  updates=np.asarray(state.num_updates), compile_s=compile_s,
@@ -284,6 +288,8 @@ def main(argv=None):
                         help="arbjax: DDPGConfig.fused_update (on: the Pallas update kernels on a CUDA GPU; "
                              "packed: their flat matrices through XLA's ops)")
     parser.add_argument("--unroll", type=int, default=1, help="arbjax: DDPGConfig.unroll (the step scan's)")
+    parser.add_argument("--num-warps", type=int, default=None,
+                        help="arbjax, paper networks, --fused-update on: FusedMLP.num_warps of the update kernels")
     parser.add_argument("--subpolicy-kernel", default="off", choices=["off", "on"],
                         help="SubPolicy.kernel (on: the sub-policy network as one Pallas kernel on a CUDA GPU; "
                              "the same values, so SB3's rows do not change)")
@@ -319,6 +325,8 @@ def main(argv=None):
         parser.error(f"--arbjax-nets={args.arbjax_nets!r}: choose from paper, mlp")
     if (not args.skip_sb3 and not 1 <= args.sb3_seeds <= args.seeds) or args.warmup_episodes > args.episodes:
         parser.error("need 1 <= --sb3-seeds <= --seeds and --warmup-episodes <= --episodes")
+    if args.num_warps is not None and args.num_warps not in (1, 2, 4, 8, 16):
+        parser.error(f"--num-warps={args.num_warps}: choose from 1, 2, 4, 8, 16")
 
     if args.devices > 1:  # on a CPU: one JAX device per core, made before JAX starts its backend
         train.set_cpu_devices(args.devices, explicit=False)
