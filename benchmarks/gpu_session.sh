@@ -27,9 +27,10 @@ case "${1:-train}" in
     done
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
     ;;
-  sb3)  # ~4 min: the SB3 comparison's arbjax rows, XLA's ops and the kernels (FUSED=off|on|both; SUB=off|on; UNROLL=N)
+  sb3)  # ~4 min: the SB3 comparison's arbjax rows, XLA's ops and the kernels (FUSED=off|on|both; SUB=off|on; UNROLL=N;
+    # WARPS=N: the update kernels' warps)
     for f in $([ "${FUSED:-both}" = both ] && echo off on || echo "$FUSED"); do
-      run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --subpolicy-kernel $([ $f = on ] && echo ${SUB:-on} || echo off) --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
+      run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --subpolicy-kernel $([ $f = on ] && echo ${SUB:-on} || echo off) --unroll ${UNROLL:-1} $([ $f = on ] && echo ${WARPS:+--num-warps $WARPS}) --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
     done
     ;;
   xla)  # ~4 min: the 12-seed step with XLA's ops (profile, critical path), then vs_sb3's arbjax rows with it
