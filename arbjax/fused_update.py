@@ -123,6 +123,12 @@ class FusedMLP:
         reload_weights: The row-parallel kernels read each weight from the flat matrix where a
             product uses it, again in the backward pass (:class:`_Reloaded`); ``False``: every
             weight once, at the kernel's start, all of them alive through the kernel.
+        split_actor: With ``rows_per_program``, the actor's gradient as two kernels: the
+            critic's gradient with respect to the action (``ddpg_actor_dq``, the actor's output
+            through memory), then the actor's forward pass again and its backward pass
+            (``ddpg_actor_back``). As one kernel, ptxas (CUDA 13.0, ``-O3``) compiles it with 32
+            registers a thread and ~24 KB of spills at 4 and 16 warps
+            (``benchmarks/aot_ptxas.py``); each half alone compiles without that cliff.
     """
 
     actor_layers: tuple[str, ...]
@@ -135,6 +141,7 @@ class FusedMLP:
     acting: bool = True
     acting_head: FeatureHead | None = None
     reload_weights: bool = True
+    split_actor: bool = False
 
 
 def width(n: int) -> int:
@@ -753,6 +760,26 @@ def _critic_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload:
     o_sums[1] = q_sum
 
 
+def _actor_dq_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload: bool, *refs):
+    """``split_actor``'s first kernel: one block of rows' dL/dmu through the critic."""
+    xa, xc, actor, critic, o_dmu, o_sums = refs
+    mu, _, _ = _actor_forward(_load_flat(actor, la, reload), xa[...], la.trans)
+    critic_net = _load_flat(critic, lc, reload)
+    q_pi, inputs, pre = _critic_forward(critic_net, xc[...], mu, lc.trans)
+    _, d_mu = _critic_backward(critic_net, xc[...], mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False,
+                               lc.trans)
+    o_dmu[...] = d_mu
+    o_sums[0] = jnp.sum(q_pi)
+
+
+def _actor_back_rows_kernel(la: _NetLayout, reload: bool, *refs):
+    """``split_actor``'s second kernel: the actor's forward pass again, then its gradient."""
+    xa, d_mu, actor, o_grad = refs
+    net = _load_flat(actor, la, reload)
+    mu, a_inputs, a_pre = _actor_forward(net, xa[...], la.trans)
+    _store_flat(o_grad, la, _actor_backward(net, a_inputs, a_pre, mu, d_mu[...], la.trans))
+
+
 def _actor_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload: bool, *refs):
     """One block of rows' part of the actor's gradient (`rows_per_program`)."""
     xa, xc, actor, critic, o_grad, o_sums = refs
@@ -827,6 +854,24 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
         grads, q_sum = _actor_grad(la, lc, batch_size, xa, xc, _slots(packed.actor[0], la), _slots(critic, lc),
                                    narrow=False)
         a_parts, a_sums = _flat(la, grads)[None], q_sum[None, None]
+    elif spec.split_actor:
+        e = lc.entries[1]  # the critic's action rows: the action's padded width
+        d_mu, a_sums = pl.pallas_call(
+            lambda *r: _actor_dq_rows_kernel(la, lc, batch_size, spec.reload_weights, *r), grid=(programs,),
+            name="ddpg_actor_dq", interpret=interpret,
+            in_specs=[rows_of(xa), rows_of(xc), whole(packed.actor[0]), whole(critic)],
+            out_specs=[pl.BlockSpec((rows, e.cols if e.transposed else e.rows), lambda i: (i, 0)),
+                       pl.BlockSpec((None, _SCALARS), lambda i: (i, 0))],
+            out_shape=[jax.ShapeDtypeStruct((batch_size, e.cols if e.transposed else e.rows), jnp.float32),
+                       jax.ShapeDtypeStruct((programs, _SCALARS), jnp.float32)], **kwargs)(
+            xa, xc, packed.actor[0], critic)
+        a_parts = pl.pallas_call(
+            lambda *r: _actor_back_rows_kernel(la, spec.reload_weights, *r), grid=(programs,),
+            name="ddpg_actor_back", interpret=interpret,
+            in_specs=[rows_of(xa), rows_of(d_mu), whole(packed.actor[0])],
+            out_specs=pl.BlockSpec((None, la.height, la.width), lambda i: (i, 0, 0)),
+            out_shape=jax.ShapeDtypeStruct((programs, la.height, la.width), jnp.float32), **kwargs)(
+            xa, d_mu, packed.actor[0])
     else:
         a_parts, a_sums = call(lambda *r: _actor_rows_kernel(la, lc, batch_size, spec.reload_weights, *r),
                                "ddpg_actor_rows", la, (xa, xc, packed.actor[0], critic), (True, True, False, False))

@@ -93,6 +93,8 @@ def main(argv=None):
     parser.add_argument("--cuts", type=int, nargs="*", default=[1, 2, 3],
                         help=f"actor kernel cut after part k: {dict(enumerate(kernel_profile.ACTOR_CUTS))}")
     parser.add_argument("--rows-per-program", type=int, default=16)
+    parser.add_argument("--split-actor", action="store_true",
+                        help="also FusedMLP.split_actor's two actor kernels")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
     if _DUMP is None:
@@ -115,6 +117,11 @@ def main(argv=None):
         built = step_breakdown.build(1, 1, "on", spec)
         record(("update: critic kernel (whole)", "update: actor kernel (whole)"), warps,
                ("ddpg_critic_rows", "ddpg_actor_rows"), lambda b=built: aot_kernels.count_part(b, "update", 12, target))
+        if args.split_actor:
+            built = step_breakdown.build(1, 1, "on", {**spec, "split_actor": True})
+            record(("update, split actor: dL/da kernel", "update, split actor: actor backward kernel"), warps,
+                   ("ddpg_actor_dq", "ddpg_actor_back"),
+                   lambda b=built: aot_kernels.count_part(b, "update", 12, target))
         cut_networks = dataclasses.replace(networks, fused=dataclasses.replace(networks.fused, num_warps=warps))
         for cut in args.cuts:
             fn = kernel_profile.actor_cut_run(cut_networks, args.rows_per_program, True, cut, False)

@@ -28,9 +28,9 @@ case "${1:-train}" in
     (cd "$OUT" && tar czf hlo.tgz hlo && rm -rf hlo)
     ;;
   sb3)  # ~4 min: the SB3 comparison's arbjax rows, XLA's ops and the kernels (FUSED=off|on|both; SUB=off|on; UNROLL=N;
-    # WARPS=N: the update kernels' warps)
+    # WARPS=N: the update kernels' warps; SPLIT=1: FusedMLP.split_actor)
     for f in $([ "${FUSED:-both}" = both ] && echo off on || echo "$FUSED"); do
-      run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --subpolicy-kernel $([ $f = on ] && echo ${SUB:-on} || echo off) --unroll ${UNROLL:-1} $([ $f = on ] && echo ${WARPS:+--num-warps $WARPS}) --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
+      run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $f --subpolicy-kernel $([ $f = on ] && echo ${SUB:-on} || echo off) --unroll ${UNROLL:-1} $([ $f = on ] && echo ${WARPS:+--num-warps $WARPS} ${SPLIT:+--split-actor}) --save-json "$OUT/vs_sb3_gpu_$f.json" --no-append
     done
     ;;
   xla)  # ~4 min: the 12-seed step with XLA's ops (profile, critical path), then vs_sb3's arbjax rows with it
@@ -90,10 +90,9 @@ case "${1:-train}" in
     done
     run timeout 260 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --unroll ${UNROLL:-2} --save-json "$OUT/vs_sb3_gpu_unroll.json" --no-append
     ;;
-  narrow)  # ~5 min: the update's kernels with _back_narrow alone (4, 8, 16 warps; 16 and 32 rows), then the
-    # 12-seed step with XLA's ops and with the fused update at WARPS (default 4 and 8) warps
-    run timeout 170 python3 benchmarks/kernel_profile.py --forward off --num-warps 4 8 16 --rows-per-program 16 32 --reload on --cuts
-    run timeout 330 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps ${WARPS:-4 8} --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof
+  narrow)  # ~6 min: the 12-seed step with XLA's ops and with the fused update (with _back_narrow) at WARPS
+    # (default 4 and 8) warps, its actor gradient as one kernel and split in two (FusedMLP.split_actor)
+    run timeout 520 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps ${WARPS:-4 8} --split-actor off on --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof
     ;;
   sb3off)  # ~4.5 min: vs_sb3's arbjax rows with XLA's ops
     run timeout 320 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update off --save-json "$OUT/vs_sb3_gpu_off.json" --no-append

@@ -171,6 +171,8 @@ def main(argv=None):
     parser.add_argument("--rows-per-program", type=int, nargs="+", default=[fused_lib.DEFAULT_ROWS_PER_PROGRAM],
                         help="with --fused on: FusedMLP.rows_per_program values (0: one program per seed)")
     parser.add_argument("--num-warps", type=int, nargs="+", default=[4], help="with --fused on: FusedMLP.num_warps")
+    parser.add_argument("--split-actor", nargs="+", default=["off"], choices=["on", "off"],
+                        help="with --fused on: FusedMLP.split_actor (the actor's gradient as two kernels)")
     parser.add_argument("--acting", nargs="+", default=["on"], choices=["on", "off"],
                         help="with --fused on: FusedMLP.acting (acting's actor as one kernel, arbjax.fused_forward)")
     parser.add_argument("--subpolicy-kernel", nargs="+", default=["off"], choices=["off", "on", "fused"],
@@ -196,10 +198,12 @@ def main(argv=None):
             for r in args.rows_per_program:
                 for w in args.num_warps:
                     for a in args.acting:
-                        acting = ", acting kernel" if a == "on" else ""
-                        label = f"on (rows {r or 'all, 1 program'}, {w} warps{acting}{tail})"
-                        variants.append((label, "on", {"rows_per_program": r or None, "num_warps": w,
-                                                       "acting": a == "on"}, sub))
+                        for split in args.split_actor:
+                            acting = ", acting kernel" if a == "on" else ""
+                            cut = ", actor split" if split == "on" else ""
+                            label = f"on (rows {r or 'all, 1 program'}, {w} warps{cut}{acting}{tail})"
+                            variants.append((label, "on", {"rows_per_program": r or None, "num_warps": w,
+                                                           "acting": a == "on", "split_actor": split == "on"}, sub))
     variants = list(dict((v[0], v) for v in variants).values())  # (repeats dropped)
     built = {label: build(args.episodes, args.unroll, f, spec, sub) for label, f, spec, sub in variants}
     _, _, horizon, steps = built[variants[0][0]]

@@ -103,6 +103,8 @@ def make_arbjax(arb_env, args, networks: str):
         nets = arbitration.make_networks(config, arb_env.observation_size)
         if args.num_warps is not None:
             nets = nets.replace(fused=dataclasses.replace(nets.fused, num_warps=args.num_warps))
+        if args.split_actor:
+            nets = nets.replace(fused=dataclasses.replace(nets.fused, split_actor=True))
         trainer = arbitration.make_trainer(arb_env, config, pretrain, networks=nets)
         init = jax.vmap(lambda key: trainer.init(key, combined))
         run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=0))
@@ -162,7 +164,8 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     name = "arbjax (JAX)" + {"on": ", fused update", "packed": ", packed learner"}.get(args.fused_update, "") + (
         ", sub-policy kernel" if args.subpolicy_kernel == "on" else "") + (
         f", unroll {args.unroll}" if args.unroll > 1 else "") + (
-        f", {args.num_warps} warps" if args.num_warps is not None and args.fused_update == "on" else "")
+        f", {args.num_warps} warps" if args.num_warps is not None and args.fused_update == "on" else "") + (
+        ", actor split" if args.split_actor and args.fused_update == "on" else "")
     result = Run(name=name, networks="paper" if networks == "paper" else "MLP", seeds=seeds, devices=devices,
                  env_steps=np.asarray(state.env_steps),
                  updates=np.asarray(state.num_updates), compile_s=compile_s,
@@ -290,6 +293,8 @@ def main(argv=None):
     parser.add_argument("--unroll", type=int, default=1, help="arbjax: DDPGConfig.unroll (the step scan's)")
     parser.add_argument("--num-warps", type=int, default=None,
                         help="arbjax, paper networks, --fused-update on: FusedMLP.num_warps of the update kernels")
+    parser.add_argument("--split-actor", action="store_true",
+                        help="arbjax, paper networks, --fused-update on: FusedMLP.split_actor")
     parser.add_argument("--subpolicy-kernel", default="off", choices=["off", "on"],
                         help="SubPolicy.kernel (on: the sub-policy network as one Pallas kernel on a CUDA GPU; "
                              "the same values, so SB3's rows do not change)")

@@ -74,13 +74,15 @@ def _with_spec(networks, **changes):
 
 # (row_block, rows_per_program): the one-program kernel over the whole batch, or in blocks of 16
 # rows (gradients summed in a loop); the row-parallel kernels, 16 rows per program (2 programs);
-# `xla_ops`: their arithmetic as XLA's ops on the flat matrices (`fused_update="packed"`).
-@pytest.mark.parametrize("kind, row_block, rows, xla_ops", [
-    ("paper", None, None, False), ("mlp", None, None, False), ("paper", 16, None, False),
-    ("paper", None, 16, False), ("mlp", None, 16, False), ("paper", None, 16, True), ("mlp", None, 16, True)])
-def test_fused_update_equals_xla_update(kind, row_block, rows, xla_ops):
+# `xla_ops`: their arithmetic as XLA's ops on the flat matrices (`fused_update="packed"`);
+# `split`: the actor's gradient as two row-parallel kernels (`FusedMLP.split_actor`).
+@pytest.mark.parametrize("kind, row_block, rows, xla_ops, split", [
+    ("paper", None, None, False, False), ("mlp", None, None, False, False), ("paper", 16, None, False, False),
+    ("paper", None, 16, False, False), ("mlp", None, 16, False, False), ("paper", None, 16, True, False),
+    ("mlp", None, 16, True, False), ("paper", None, 16, False, True), ("mlp", None, 16, False, True)])
+def test_fused_update_equals_xla_update(kind, row_block, rows, xla_ops, split):
     config, networks, obs_size, feature_size = _networks(kind)
-    networks = _with_spec(networks, row_block=row_block, rows_per_program=rows)
+    networks = _with_spec(networks, row_block=row_block, rows_per_program=rows, split_actor=split)
     fu.check_networks(networks.fused, networks, networks.actor.init(jax.random.key(0)),
                       networks.critic.init(jax.random.key(1)), 2)
     xla = jax.jit(ddpg.make_update(config, networks))
@@ -166,10 +168,11 @@ def test_training_with_fused_kernel_equals_xla(kind):
         assert not np.allclose(m_fused["critic_loss"][1:], 0.0)
 
 
-@pytest.mark.parametrize("row_block, rows", [(None, None), (16, None), (None, 16)])
-def test_fused_update_lowers_to_triton_kernels_for_cuda(row_block, rows):
+@pytest.mark.parametrize("row_block, rows, split", [(None, None, False), (16, None, False), (None, 16, False),
+                                                   (None, 16, True)])
+def test_fused_update_lowers_to_triton_kernels_for_cuda(row_block, rows, split):
     config, networks, obs_size, feature_size = _networks("paper")
-    networks = _with_spec(networks, row_block=row_block, rows_per_program=rows)
+    networks = _with_spec(networks, row_block=row_block, rows_per_program=rows, split_actor=split)
     step = _fused_step(config, networks, obs_size, interpret=False)
     stack = lambda tree: jax.tree.map(lambda x: jnp.stack([x] * 3), tree)  # noqa: E731
     ts = stack(_train_state(networks, config, jax.random.key(6), obs_size))
@@ -178,6 +181,10 @@ def test_fused_update_lowers_to_triton_kernels_for_cuda(row_block, rows):
     if rows is None:  # one kernel for the three seeds' whole update, a program per seed
         assert text.count("xla.gpu.triton") == 1
         assert "grid_x = 3" in text
+    elif split:  # the critic's kernel, then the actor's two, each BATCH / 16 programs per seed
+        assert text.count("xla.gpu.triton") == 3
+        assert text.count(f"grid_x = {BATCH // rows}") == 3 and text.count("grid_y = 3") == 3
+        assert text.index("ddpg_critic_rows") < text.index("ddpg_actor_dq") < text.index("ddpg_actor_back")
     else:  # the critic's kernel, then the actor's, each BATCH / 16 programs per seed
         assert text.count("xla.gpu.triton") == 2
         assert text.count(f"grid_x = {BATCH // rows}") == 2 and text.count("grid_y = 3") == 2
