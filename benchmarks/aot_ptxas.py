@@ -44,10 +44,11 @@ _INFO = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) by
 _REGS = re.compile(r"Used (\d+) registers")
 
 
-def ptxas_report(ptxas: str, ptx_file: str, entry: str) -> dict[str, int]:
-    """{registers, stack, spill_stores, spill_loads} of `entry` in `ptx_file` (bytes per thread)."""
-    out = subprocess.run([ptxas, "-arch=sm_90a", "-v", ptx_file, "-o", os.devnull], capture_output=True, text=True,
-                         timeout=600)
+def ptxas_report(ptxas: str, ptx_file: str, entry: str, opt: int = 3) -> dict[str, int]:
+    """{registers, stack, spill_stores, spill_loads} of `entry` in `ptx_file` (bytes per thread),
+    compiled at ptxas' `-O{opt}` (XLA's: 3; 0 with `--xla_gpu_disable_gpuasm_optimizations`)."""
+    out = subprocess.run([ptxas, "-arch=sm_90a", "-v", f"-O{opt}", ptx_file, "-o", os.devnull], capture_output=True,
+                         text=True, timeout=600)
     if out.returncode != 0:
         raise RuntimeError(f"ptxas failed on {ptx_file}: {out.stderr[-1000:]}")
     return parse_report(out.stderr + out.stdout, entry)
@@ -70,8 +71,10 @@ def _dumped() -> set[str]:
     return {f for f in os.listdir(_DUMP) if f.endswith(".ptx")}
 
 
-def compile_and_report(ptxas: str, compile_fn, entries: tuple[str, ...]) -> list[dict[str, int]]:
-    """Compiles (`compile_fn()`), then ptxas' report of each entry from the PTX the compile dumped."""
+def compile_and_report(ptxas: str, compile_fn, entries: tuple[str, ...], opts: tuple[int, ...] = (3,)
+                       ) -> list[list[dict[str, int]]]:
+    """Compiles (`compile_fn()`), then ptxas' report of each entry from the PTX the compile dumped,
+    at each `-O` level of `opts` (per entry, a report per level)."""
     before = _dumped()
     compile_fn()
     texts = {}
@@ -83,7 +86,7 @@ def compile_and_report(ptxas: str, compile_fn, entries: tuple[str, ...]) -> list
         found = [f for f, text in texts.items() if f".entry {entry}(" in text]
         if not found:
             raise RuntimeError(f"no dumped PTX defines {entry!r} (dumped: {sorted(texts)[:10]})")
-        reports.append(ptxas_report(ptxas, os.path.join(_DUMP, found[0]), entry))
+        reports.append([ptxas_report(ptxas, os.path.join(_DUMP, found[0]), entry, o) for o in opts])
     return reports
 
 
@@ -93,6 +96,8 @@ def main(argv=None):
     parser.add_argument("--cuts", type=int, nargs="*", default=[1, 2, 3],
                         help=f"actor kernel cut after part k: {dict(enumerate(kernel_profile.ACTOR_CUTS))}")
     parser.add_argument("--rows-per-program", type=int, default=16)
+    parser.add_argument("--opt-levels", type=int, nargs="+", default=[3], choices=[0, 1, 2, 3],
+                        help="ptxas -O levels to report (XLA runs 3)")
     parser.add_argument("--split-actor", action="store_true",
                         help="also FusedMLP.split_actor's two actor kernels")
     parser.add_argument("--no-append", action="store_true")
@@ -103,12 +108,13 @@ def main(argv=None):
     if ptxas is None:
         sys.exit("aot_ptxas: no ptxas on the PATH (a CUDA toolkit's bin folder)")
     target = aot_kernels.h100_sharding()
-    rows = []
+    rows, opts = [], tuple(args.opt_levels)
 
     def record(whats, warps, entries, compile_fn):
-        for what, r in zip(whats, compile_and_report(ptxas, compile_fn, entries), strict=True):
-            rows.append([what, warps, r["registers"], r["stack"], r["spill_stores"], r["spill_loads"]])
-            print(rows[-1], flush=True)
+        for what, by_opt in zip(whats, compile_and_report(ptxas, compile_fn, entries, opts), strict=True):
+            for o, r in zip(opts, by_opt, strict=True):
+                rows.append([what, warps, f"-O{o}", r["registers"], r["stack"], r["spill_stores"], r["spill_loads"]])
+                print(rows[-1], flush=True)
 
     _, networks, state, data, _, _ = update_throughput.setup(12, 2, 128)
     shapes = aot_kernels.on_target(jax.eval_shape(lambda: (state, data)), target)
@@ -128,7 +134,7 @@ def main(argv=None):
             record((f"actor kernel to '{kernel_profile.ACTOR_CUTS[cut]}'",), warps, ("ddpg_actor_cut",),
                    lambda fn=fn: jax.jit(jax.vmap(fn)).lower(*shapes).compile())
     table = _common.markdown_table(
-        ["kernel", "warps", "registers per thread", "stack frame (bytes per thread)", "spill stores (bytes)",
+        ["kernel", "warps", "ptxas", "registers per thread", "stack frame (bytes per thread)", "spill stores (bytes)",
          "spill loads (bytes)"], rows)
     print(table)
     version = subprocess.run([ptxas, "--version"], capture_output=True, text=True).stdout.strip().splitlines()[-1]
