@@ -135,6 +135,8 @@ def main(argv=None):
     parser.add_argument("--fused", nargs="+", default=["off", "packed", "on"], choices=["off", "on", "packed"],
                         help="DDPGConfig.fused_update values (on: step_breakdown's default kernels, acting kernel)")
     parser.add_argument("--subpolicy-kernel", nargs="+", default=["off"], choices=["off", "on"])
+    parser.add_argument("--split-actor", nargs="+", default=["off"], choices=["off", "on"],
+                        help="with --fused on: FusedMLP.split_actor")
     parser.add_argument("--modes", nargs="+", default=["CONCURRENT"], choices=["LHS", "CONCURRENT", "SERIALIZE"])
     parser.add_argument("--unroll", type=int, nargs="+", default=[1],
                         help="unroll of every part's step scan (DDPGConfig.unroll); must divide the episode length")
@@ -154,9 +156,13 @@ def main(argv=None):
         extra[name] = {"true": True, "false": False}.get(value.lower(), value)
     target = h100_sharding()
     rows = []
-    for sub, fused, unroll in itertools.product(args.subpolicy_kernel, args.fused, args.unroll):
-        label = fused + (", sub-policy kernel" if sub == "on" else "") + (f", unroll {unroll}" if unroll > 1 else "")
-        built = step_breakdown.build(1, unroll, fused, None, sub == "on")
+    combos = [(sub, fused, unroll, split) for sub, fused, unroll, split
+              in itertools.product(args.subpolicy_kernel, args.fused, args.unroll, args.split_actor)
+              if fused == "on" or split == "off"]
+    for sub, fused, unroll, split in combos:
+        label = fused + (", actor split" if split == "on" else "") + (", sub-policy kernel" if sub == "on" else "") + (
+            f", unroll {unroll}" if unroll > 1 else "")
+        built = step_breakdown.build(1, unroll, fused, {"split_actor": True} if split == "on" else None, sub == "on")
         if built[2] % unroll:
             parser.error(f"--unroll {unroll} does not divide the episode length {built[2]}")
         for n, mode, name in itertools.product(args.programs, args.modes, args.parts):
