@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | narrow | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | narrow | best | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -119,6 +119,25 @@ PY
 )
     echo "== vs_sb3 with fused update: $best"
     run timeout 180 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $best --subpolicy-kernel $best --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
+    ;;
+  best)  # ~8 min: the 12-seed step with XLA's ops and with the fused update at 8 warps, its actor gradient as
+    # one kernel and split in two (FusedMLP.split_actor); then vs_sb3's arbjax rows with the fastest (UNROLL=N)
+    run timeout 300 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps 8 --split-actor off on --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof | tee /tmp/step.log
+    best=$(python3 - <<'PY'
+import ast
+rows = [ast.literal_eval(l) for l in open("/tmp/step.log") if l.startswith("['full'")]
+us = {r[3]: float(r[4]) for r in rows if r[4].replace(".", "").isdigit()}
+best = min(us, key=us.get) if us else "off"
+print("off" if best == "off" else ("split" if "actor split" in best else "on"))
+PY
+)
+    echo "== vs_sb3 with: $best"
+    case $best in
+      off) flags="--fused-update off" ;;
+      on) flags="--fused-update on --num-warps 8" ;;
+      split) flags="--fused-update on --num-warps 8 --split-actor" ;;
+    esac
+    run timeout 270 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper $flags --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --rows-per-program 16 32 --row-blocks
