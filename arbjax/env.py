@@ -286,7 +286,10 @@ class BaxterReach:
         action = action * jnp.minimum(1.0, c.max_speed / speed)
 
         qpos = state.data.qpos
-        kin = kinematics.forward_kinematics(self.arm, qpos)
+        # The chain's poses at qpos are the ones the last step (or the reset) wrote into the MJX
+        # data (`_sync_data`): read back, not computed again.
+        data = state.data
+        kin = kinematics.from_poses(self.arm, data.xpos[1:], data.xmat[1:], data.site_xpos[0], data.site_xmat[0])
         dq = kinematics.dls_joint_velocity(
             self.arm, kin, qpos, action, jnp.float32(c.plane_height), state.info["home_qpos"], c.gains())
         qpos_next = kinematics.integrate(self.arm, qpos, dq, c.dt)

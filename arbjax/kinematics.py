@@ -220,6 +220,21 @@ def forward_kinematics(params: ArmParams, qpos: jax.Array) -> Kinematics:
     )
 
 
+def from_poses(params: ArmParams, body_pos: jax.Array, body_rot: jax.Array, tool_pos: jax.Array,
+               tool_rot: jax.Array) -> Kinematics:
+    """The `Kinematics` that `forward_kinematics` returned with these body and tool poses,
+    rebuilt from them without the chain (the same values): a hinge turns its body about the
+    body's own z axis, so joint j's world axis is its body's z column and its origin the body's
+    origin. The capsules are left out (zero-length, at the origin): the Jacobian and the DLS
+    step do not read them.
+    """
+    bodies = np.asarray([i for i, j in enumerate(params.body_joint) if j >= 0])  # as forward_kinematics lists them
+    caps = jnp.zeros((len(params.capsule_body), 3), body_pos.dtype)
+    return Kinematics(body_pos=body_pos, body_rot=body_rot, joint_axis=body_rot[bodies, :, 2],
+                      joint_pos=body_pos[bodies], tool_pos=tool_pos, tool_rot=tool_rot, capsule_a=caps,
+                      capsule_b=caps)
+
+
 def task_jacobian(kin: Kinematics) -> jax.Array:
     """The (5, 7) Jacobian of [tool linear velocity (x, y, z), angular velocity (x, y)].
 

@@ -132,6 +132,32 @@ def test_env_data_matches_mjx_kinematics(env, mjx_kinematics):
     np.testing.assert_allclose(state.data.site_xpos, ref.site_xpos, atol=1e-5)
 
 
+def test_step_reads_the_chain_poses_back_from_the_data(env, params):
+    # BaxterReach.step rebuilds the start pose's kinematics from the MJX data the last step
+    # wrote (kinematics.from_poses) instead of running the chain again: the same joint axes,
+    # origins and Jacobian as forward_kinematics, and the same step as one that runs it.
+    rng = np.random.default_rng(5)
+    fk = jax.jit(kinematics.forward_kinematics)
+    for q in random_qpos(rng, 5, params):
+        kin = fk(params, jnp.asarray(q))
+        back = kinematics.from_poses(params, kin.body_pos, kin.body_rot, kin.tool_pos, kin.tool_rot)
+        for name in ("joint_axis", "joint_pos", "tool_pos", "tool_rot"):
+            np.testing.assert_array_equal(getattr(back, name), getattr(kin, name), err_msg=name)
+        np.testing.assert_array_equal(kinematics.task_jacobian(back), kinematics.task_jacobian(kin))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(4))
+    for action in (jnp.array([0.1, 0.05]), jnp.array([-0.2, 0.1])):
+        nxt = jax.jit(env.step)(state, action)
+        # The reference: the DLS step from the chain run at the state's qpos.
+        kin = fk(params, state.data.qpos)
+        c = env.config
+        dq = kinematics.dls_joint_velocity(params, kin, state.data.qpos, action * jnp.minimum(
+            1.0, c.max_speed / jnp.sqrt(jnp.sum(action * action) + 1e-12)), jnp.float32(c.plane_height),
+            state.info["home_qpos"], c.gains())
+        np.testing.assert_allclose(nxt.data.qpos, kinematics.integrate(params, state.data.qpos, dq, c.dt),
+                                   atol=1e-6)
+        state = nxt
+
+
 def test_ik_reaches_the_whole_workspace_pointing_down(params):
     cfg = env_lib.default_config()
     (x0, y0), (x1, y1) = cfg.workspace_bounds()
