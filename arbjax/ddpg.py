@@ -669,46 +669,46 @@ _ROW_DTYPES = (jnp.float32, jnp.int32, jnp.uint32, jnp.bool_)  # what `_Rows` pa
 
 
 class _Rows:
-    """A pytree of small arrays as one row per dtype (float32 leaves in one vector, every other
-    leaf, exactly, in one int32 vector), and back.
+    """A pytree of small arrays as one int32 row (float32 and uint32 leaves bitcast, int32 and
+    bool leaves as they are), and back, bit for bit.
 
     A scan stacks each output leaf with its own dynamic-update-slice per iteration (on a GPU, a
-    kernel each: ~20 for a step's transition, metrics and gate); rows make that one or two.
+    kernel each: ~20 for a step's transition, metrics and gate), and a carried pytree costs a
+    select and a loop-carry copy per leaf; one row makes each of those one kernel.
     """
 
     def __init__(self) -> None:
-        self.spec = None  # (treedef, [(group, offset, shape, dtype)]), set by `pack`
+        self.spec = None  # (treedef, [(offset, shape, dtype)]), set by `pack`
 
-    def pack(self, tree: Any) -> tuple[jax.Array, jax.Array]:
+    def pack(self, tree: Any) -> tuple[jax.Array]:
         leaves, treedef = jax.tree.flatten(tree)
-        groups, spec, sizes = ([], []), [], [0, 0]
+        parts, spec, size = [], [], 0
         for leaf in leaves:
             leaf = jnp.asarray(leaf)
             if leaf.dtype not in _ROW_DTYPES:
                 raise TypeError(f"_Rows: leaf dtype {leaf.dtype} is not float32, int32, uint32 or bool")
-            g = 0 if leaf.dtype == jnp.float32 else 1
-            spec.append((g, sizes[g], leaf.shape, leaf.dtype))
-            sizes[g] += leaf.size
+            spec.append((size, leaf.shape, leaf.dtype))
+            size += leaf.size
             flat = leaf.reshape(-1)
-            if leaf.dtype == jnp.uint32:  # (PRNG keys) the same bits
+            if leaf.dtype in (jnp.float32, jnp.uint32):  # the same bits
                 flat = jax.lax.bitcast_convert_type(flat, jnp.int32)
-            groups[g].append(flat.astype(jnp.float32 if g == 0 else jnp.int32))
+            parts.append(flat.astype(jnp.int32))
         self.spec = (treedef, spec)
-        return tuple(jnp.concatenate(x) if x else jnp.zeros((0,), dt)
-                     for x, dt in zip(groups, (jnp.float32, jnp.int32), strict=True))
+        return (jnp.concatenate(parts) if parts else jnp.zeros((0,), jnp.int32),)
 
-    def unpack(self, rows: tuple[jax.Array, jax.Array]) -> Any:
-        """The tree of `pack`'s last call, from rows with leading axes (e.g. a scan's (T,))."""
+    def unpack(self, rows: tuple[jax.Array]) -> Any:
+        """The tree of `pack`'s last call, from the row with leading axes (e.g. a scan's (T,))."""
         treedef, spec = self.spec
-        lead = rows[0].shape[:-1]
-        leaves = [self._leaf(rows[g][..., o:o + math.prod(shape)].reshape(lead + shape), dtype)
-                  for g, o, shape, dtype in spec]
+        row = rows[0]
+        lead = row.shape[:-1]
+        leaves = [self._leaf(row[..., o:o + math.prod(shape)].reshape(lead + shape), dtype)
+                  for o, shape, dtype in spec]
         return jax.tree.unflatten(treedef, leaves)
 
     @staticmethod
     def _leaf(x: jax.Array, dtype) -> jax.Array:
-        if dtype == jnp.uint32:
-            return jax.lax.bitcast_convert_type(x, jnp.uint32)
+        if dtype in (jnp.float32, jnp.uint32):
+            return jax.lax.bitcast_convert_type(x, dtype)
         return x.astype(dtype)
 
     @staticmethod
@@ -874,10 +874,11 @@ def make_train_fns(
         def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
             # The learner fields live in `learner` (`ops`' form) during the episode; those of
             # `train_state` are the episode's first and are not read until `ops.unpack`. The
-            # env state and `alive` are carried as `env_rows`' two rows: a GPU program then
-            # freezes them with one select and carries two buffers, where per leaf it took a
+            # env state and `alive` are carried as `env_rows`' one row: a GPU program then
+            # freezes them with one select and carries one buffer, where per leaf it took a
             # select kernel and a loop-carry copy for many of the ~150 leaves (120 -> 112
-            # kernels a step compiled for an H100, benchmarks/aot_kernels.py). An env state
+            # kernels a step compiled for an H100 as two rows, one per dtype, 109 -> 106 as one
+            # row with the step's outputs one row too, benchmarks/aot_kernels.py). An env state
             # with leaves of other dtypes (typed PRNG keys, float16, ...) is carried as it is.
             train_state, learner, env_packed = carry
             env_state, alive = env_rows.unpack(env_packed)
@@ -962,7 +963,7 @@ def make_train_fns(
         rows, env_rows = _Rows(), (_Rows() if _Rows.takes((env_state, alive)) else _AsIs())
         env_step = make_env_step(episode_index, ops, learning, env_rows)
 
-        def step_in_rows(carry, xs):  # the step's outputs stacked as two rows, not ~20 leaves
+        def step_in_rows(carry, xs):  # the step's outputs stacked as one row, not ~20 leaves
             carry, out = env_step(carry, xs)
             return carry, rows.pack(out)
 

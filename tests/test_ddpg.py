@@ -546,8 +546,8 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     hlo = jax.jit(jax.vmap(lambda s: fns.run_episodes(s, 7, 0))).lower(seeds).compile().as_text()
     assert "conditional" not in hlo
     assert '"known_trip_count":{"n":"2"}' in hlo and '"known_trip_count":{"n":"5"}' in hlo
-    # Each step loop stacks its outputs (transition, metrics, gate) as one float row and one
-    # int row (each stacked output costs a dynamic-update-slice per step, a kernel on a GPU).
+    # Each step loop stacks its outputs (transition, metrics, gate) as one int32 row (each
+    # stacked output costs a dynamic-update-slice per step, a kernel on a GPU).
     def step_loops(jaxpr):
         for eqn in jaxpr.eqns:
             if eqn.primitive.name == "scan" and eqn.params["length"] == config.episode_length:
@@ -559,7 +559,7 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     assert len(loops) == 2
     for eqn in loops:
         stacked = eqn.outvars[eqn.params["num_carry"]:]
-        assert [v.aval.dtype for v in stacked] == [jnp.float32, jnp.int32]
+        assert [v.aval.dtype for v in stacked] == [jnp.int32]
     # The learning loop's update gate compares `alive` read through a barrier of its own and
     # goes through one itself: XLA fused a plain `alive > 0` with the env's `alive * (1 - done)`
     # (a sibling over their shared operand), which made the update wait for the env step.
@@ -585,8 +585,7 @@ def test_rows_round_trip_is_exact():
             "c": jnp.zeros((2, 3)) + jnp.arange(3.0), "d": jnp.float32(np.nan),
             "key": jnp.array([0xFFFFFFFF, 2**31], jnp.uint32)}  # a PRNG key's bits, the sign bit set
     packed = rows.pack(tree)
-    assert packed[0].shape == (9,) and packed[0].dtype == jnp.float32
-    assert packed[1].shape == (5,) and packed[1].dtype == jnp.int32
+    assert len(packed) == 1 and packed[0].shape == (14,) and packed[0].dtype == jnp.int32  # one row
     stacked = jax.tree.map(lambda x: jnp.stack([x, x]), packed)  # as a scan stacks them
     back = rows.unpack(stacked)
     chex.assert_trees_all_equal(back, jax.tree.map(lambda x: jnp.stack([x, x]), tree))
@@ -596,7 +595,7 @@ def test_rows_round_trip_is_exact():
 
 
 def test_env_state_of_other_dtypes_is_carried_as_it_is():
-    # The episode loop carries the env state as _Rows' two rows where it can; a state with a
+    # The episode loop carries the env state as _Rows' one row where it can; a state with a
     # leaf _Rows does not take (float16 here) runs as before, leaf for leaf, frozen at the end.
     class HalfCounter(PointMass):
         def reset(self, key):
