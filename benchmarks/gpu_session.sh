@@ -120,9 +120,9 @@ PY
     echo "== vs_sb3 with fused update: $best"
     run timeout 180 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $best --subpolicy-kernel $best --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
     ;;
-  best)  # ~8 min: the 12-seed step with XLA's ops and with the fused update at 8 warps, its actor gradient as
-    # one kernel and split in two (FusedMLP.split_actor); then vs_sb3's arbjax rows with the fastest (UNROLL=N)
-    run timeout 250 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps 8 --split-actor off on --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof | tee /tmp/step.log
+  best)  # ~6 min: the 12-seed step with XLA's ops and with the fused update at 8 warps, its actor gradient
+    # split in two (FusedMLP.split_actor; SPLITS="off on": also as one kernel); then vs_sb3's arbjax rows with the fastest (UNROLL=N)
+    run timeout 250 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps 8 --split-actor ${SPLITS:-on} --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof | tee /tmp/step.log
     best=$(python3 - <<'PY'
 import ast
 rows = [ast.literal_eval(l) for l in open("/tmp/step.log") if l.startswith("['full'")]
