@@ -122,7 +122,7 @@ PY
     ;;
   best)  # ~6 min: the 12-seed step with XLA's ops and with the fused update at 8 warps, its actor gradient
     # split in two (FusedMLP.split_actor; SPLITS="off on": also as one kernel); then vs_sb3's arbjax rows with the fastest (UNROLL=N)
-    run timeout 250 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps 8 --split-actor ${SPLITS:-on} --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof | tee /tmp/step.log
+    run timeout 210 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps 8 --split-actor ${SPLITS:-on} --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof | tee /tmp/step.log
     best=$(python3 - <<'PY'
 import ast
 rows = [ast.literal_eval(l) for l in open("/tmp/step.log") if l.startswith("['full'")]
@@ -137,7 +137,7 @@ PY
       on) flags="--fused-update on --num-warps 8" ;;
       split) flags="--fused-update on --num-warps 8 --split-actor" ;;
     esac
-    run timeout 230 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper $flags --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
+    run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper $flags --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --rows-per-program 16 32 --row-blocks
