@@ -131,6 +131,7 @@ best = min(us, key=us.get) if us else "off"
 print("off" if best == "off" else ("split" if "actor split" in best else "on"))
 PY
 )
+    cp benchmarks/RESULTS.md "$OUT/RESULTS.md"  # (in case the call's limit ends the next run)
     echo "== vs_sb3 with: $best"
     case $best in
       off) flags="--fused-update off" ;;
