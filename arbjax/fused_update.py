@@ -739,13 +739,21 @@ def _critic_grad(la: _NetLayout, lc: _NetLayout, batch_size: int, gamma, xa_next
     return grads, jnp.sum(diff * diff), jnp.sum(q)
 
 
-def _actor_grad(la: _NetLayout, lc: _NetLayout, batch_size: int, xa, xc, actor, critic, narrow: bool = True):
-    """Rows' part of the actor's gradient of -mean(Q(s, mu(s))): (gradients, sum of Q(s, mu(s)))."""
-    mu, a_inputs, a_pre = _actor_forward(actor, xa, la.trans)
+def _action_grad(la: _NetLayout, lc: _NetLayout, batch_size: int, xa, xc, actor, critic, narrow: bool = True):
+    """Rows' dL/dmu of -mean(Q(s, mu(s))) through the critic: (the actor's forward pass as
+    ``_actor_forward`` returns it, dL/dmu, sum of Q(s, mu(s)))."""
+    forward = _actor_forward(actor, xa, la.trans)
+    mu = forward[0]
     q_pi, inputs, pre = _critic_forward(critic, xc, mu, lc.trans)
     _, d_mu = _critic_backward(critic, xc, mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False, lc.trans,
                                narrow)
-    return _actor_backward(actor, a_inputs, a_pre, mu, d_mu, la.trans), jnp.sum(q_pi)
+    return forward, d_mu, jnp.sum(q_pi)
+
+
+def _actor_grad(la: _NetLayout, lc: _NetLayout, batch_size: int, xa, xc, actor, critic, narrow: bool = True):
+    """Rows' part of the actor's gradient of -mean(Q(s, mu(s))): (gradients, sum of Q(s, mu(s)))."""
+    (mu, a_inputs, a_pre), d_mu, q_sum = _action_grad(la, lc, batch_size, xa, xc, actor, critic, narrow)
+    return _actor_backward(actor, a_inputs, a_pre, mu, d_mu, la.trans), q_sum
 
 
 def _critic_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload: bool, *refs):
@@ -763,13 +771,8 @@ def _critic_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload:
 def _actor_dq_rows_kernel(la: _NetLayout, lc: _NetLayout, batch_size: int, reload: bool, *refs):
     """``split_actor``'s first kernel: one block of rows' dL/dmu through the critic."""
     xa, xc, actor, critic, o_dmu, o_sums = refs
-    mu, _, _ = _actor_forward(_load_flat(actor, la, reload), xa[...], la.trans)
-    critic_net = _load_flat(critic, lc, reload)
-    q_pi, inputs, pre = _critic_forward(critic_net, xc[...], mu, lc.trans)
-    _, d_mu = _critic_backward(critic_net, xc[...], mu, inputs, pre, jnp.full_like(q_pi, -1.0 / batch_size), False,
-                               lc.trans)
-    o_dmu[...] = d_mu
-    o_sums[0] = jnp.sum(q_pi)
+    _, o_dmu[...], o_sums[0] = _action_grad(la, lc, batch_size, xa[...], xc[...], _load_flat(actor, la, reload),
+                                            _load_flat(critic, lc, reload))
 
 
 def _actor_back_rows_kernel(la: _NetLayout, reload: bool, *refs):
@@ -855,14 +858,15 @@ def _update_rows(spec: FusedMLP, packed: PackedLearner, inputs, reward, terminat
                                    narrow=False)
         a_parts, a_sums = _flat(la, grads)[None], q_sum[None, None]
     elif spec.split_actor:
-        e = lc.entries[1]  # the critic's action rows: the action's padded width
+        e = lc.entries[1]  # the critic's action rows
+        action_width = e.cols if e.transposed else e.rows  # the action's padded width
         d_mu, a_sums = pl.pallas_call(
             lambda *r: _actor_dq_rows_kernel(la, lc, batch_size, spec.reload_weights, *r), grid=(programs,),
             name="ddpg_actor_dq", interpret=interpret,
             in_specs=[rows_of(xa), rows_of(xc), whole(packed.actor[0]), whole(critic)],
-            out_specs=[pl.BlockSpec((rows, e.cols if e.transposed else e.rows), lambda i: (i, 0)),
+            out_specs=[pl.BlockSpec((rows, action_width), lambda i: (i, 0)),
                        pl.BlockSpec((None, _SCALARS), lambda i: (i, 0))],
-            out_shape=[jax.ShapeDtypeStruct((batch_size, e.cols if e.transposed else e.rows), jnp.float32),
+            out_shape=[jax.ShapeDtypeStruct((batch_size, action_width), jnp.float32),
                        jax.ShapeDtypeStruct((programs, _SCALARS), jnp.float32)], **kwargs)(
             xa, xc, packed.actor[0], critic)
         a_parts = pl.pallas_call(

@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | narrow | split | best | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | narrow | best | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -119,9 +119,6 @@ PY
 )
     echo "== vs_sb3 with fused update: $best"
     run timeout 180 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $best --subpolicy-kernel $best --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
-    ;;
-  split)  # ~3 min: the 12-seed step with XLA's ops and with the fused update at 8 warps, the actor split
-    run timeout 240 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps 8 --split-actor on --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof
     ;;
   best)  # ~6 min: the 12-seed step with XLA's ops and with the fused update at 8 warps, its actor gradient
     # split in two (FusedMLP.split_actor; SPLITS="off on": also as one kernel); then vs_sb3's arbjax rows with the fastest (UNROLL=N)

@@ -101,10 +101,8 @@ def make_arbjax(arb_env, args, networks: str):
         pretrain = arbitration.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
                                               actor_steps=args.pretrain_steps)
         nets = arbitration.make_networks(config, arb_env.observation_size)
-        if args.num_warps is not None:
-            nets = nets.replace(fused=dataclasses.replace(nets.fused, num_warps=args.num_warps))
-        if args.split_actor:
-            nets = nets.replace(fused=dataclasses.replace(nets.fused, split_actor=True))
+        warps = {} if args.num_warps is None else {"num_warps": args.num_warps}
+        nets = nets.replace(fused=dataclasses.replace(nets.fused, split_actor=args.split_actor, **warps))
         trainer = arbitration.make_trainer(arb_env, config, pretrain, networks=nets)
         init = jax.vmap(lambda key: trainer.init(key, combined))
         run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=0))
