@@ -70,6 +70,10 @@ class EnvConfig:
     orientation_gain: float = 5.0
     posture_gain: float = 0.5
     max_joint_speed: float = 2.0
+    # The arm's part of the step (DLS, integration, FK, clearance, the observation's geometry):
+    # "off" XLA's ops; "on" one Pallas kernel on CUDA GPUs (XLA's ops elsewhere); "interpret"
+    # that kernel in Pallas' interpreter on any platform (tests). `arbjax.fused_env`.
+    fused_step: str = "off"
 
     def replace(self, **kwargs: Any) -> EnvConfig:
         return dataclasses.replace(self, **kwargs)
@@ -93,6 +97,8 @@ class EnvConfig:
             raise ValueError(
                 f"EnvConfig.max_speed={self.max_speed!r} moves {self.dt * self.max_speed:.3f} m a "
                 f"step, more than twice goal_tolerance={self.goal_tolerance!r}: goals could be skipped")
+        if self.fused_step not in ("off", "on", "interpret"):
+            raise ValueError(f"EnvConfig.fused_step={self.fused_step!r} must be 'off', 'on' or 'interpret'")
         if self.plane_height <= self.table_height:
             raise ValueError(f"EnvConfig.plane_height={self.plane_height!r} must be above table_height")
         lo, hi = self.workspace_bounds()
@@ -261,7 +267,7 @@ class BaxterReach:
         kin = kinematics.forward_kinematics(self.arm, qpos)
         zero = jnp.zeros((), jnp.float32)
         obs = self._observe(kin, jnp.zeros(2, jnp.float32), scene)
-        metrics = self._events(kin, obs, scene, jnp.asarray(true_goal))
+        metrics = self._events(obs, jnp.asarray(true_goal))
         metrics = {k: zero for k in metrics}
         info = {
             "scene": scene,
@@ -271,15 +277,26 @@ class BaxterReach:
             "truncated": zero,
             "home_qpos": qpos,
         }
-        return State(
-            data=self._sync_data(self._data0, qpos, jnp.zeros(7, jnp.float32), kin),
-            obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
+        data = self._sync_data(self._data0, qpos, jnp.zeros(7, jnp.float32), kin)
+        if c.fused_step != "off":  # the one row the fused step reads
+            from arbjax import fused_env
+
+            info["arm"] = fused_env.pack_row(self, data, qpos, scene)
+        return State(data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
     # ---------------------------------------------------------------- step
     def step(self, state: State, action: jax.Array) -> State:
         """Moves the gripper with planar velocity `action` (m/s) for one control period."""
-        c = self.config
         action = jnp.asarray(action, jnp.float32)
+        if self.config.fused_step == "interpret":
+            return self._step_fused(state, action, interpret=True)
+        if self.config.fused_step == "on":  # the kernel on CUDA GPUs, XLA's ops elsewhere
+            return jax.lax.platform_dependent(
+                state, action, default=self._step_xla, cuda=lambda s, a: self._step_fused(s, a, interpret=False))
+        return self._step_xla(state, action)
+
+    def _step_xla(self, state: State, action: jax.Array) -> State:
+        c = self.config
         finite = jnp.isfinite(action)
         action = jnp.where(finite, action, 0.0)
         speed = jnp.sqrt(jnp.sum(action * action) + 1e-12)
@@ -297,7 +314,33 @@ class BaxterReach:
         scene = state.info["scene"]
         vel = (kin_next.tool_pos[:2] - kin.tool_pos[:2]) / c.dt
         obs = self._observe(kin_next, vel, scene)
-        metrics = self._events(kin_next, obs, scene, state.info["true_goal"])
+        data = self._sync_data(state.data, qpos_next, dq, kin_next)
+        if "arm" in state.info:  # fused_step "on" off a GPU: the row the kernel would have written
+            from arbjax import fused_env
+
+            state = state.replace(info={**state.info, "arm": fused_env.pack_row(
+                self, data, state.info["home_qpos"], scene)})
+        return self._finish(state, data, obs, finite)
+
+    def _step_fused(self, state: State, action: jax.Array, interpret: bool) -> State:
+        """`_step_xla` with its arm's part as one kernel (`arbjax.fused_env`)."""
+        from arbjax import fused_env
+
+        scene = state.info["scene"]
+        out = fused_env.arm_step(self, state.info["arm"], action, interpret=interpret)
+        obs = Observation(
+            gripper_pos=out.gripper_pos, gripper_vel=out.gripper_vel, rot=out.rot, obstacle_pos=scene.obstacle_pos,
+            obstacle_radius=scene.obstacle_radius, goal_pos=scene.goal_pos, goal_dist=out.goal_dist,
+            obstacle_dist=out.obstacle_dist[0], arm_clearance=out.arm_clearance[0])
+        data = state.data.replace(qpos=out.qpos, qvel=out.qvel, xpos=out.xpos, xmat=out.xmat,
+                                  site_xpos=out.site_xpos, site_xmat=out.site_xmat)
+        state = state.replace(info={**state.info, "arm": out.row})
+        return self._finish(state, data, obs, jnp.isfinite(action))
+
+    def _finish(self, state: State, data: mjx.Data, obs: Observation, finite: jax.Array) -> State:
+        """The step's events, reward and episode end from its observation."""
+        c = self.config
+        metrics = self._events(obs, state.info["true_goal"])
         metrics["nonfinite_action"] = 1.0 - jnp.all(finite).astype(jnp.float32)
         reward = metrics["reward_collision"] + metrics["reward_boundary"] + metrics["reward_goal"]
         step = state.info["step"] + 1
@@ -306,8 +349,7 @@ class BaxterReach:
         truncated = (1.0 - terminated) * (step >= c.episode_length).astype(jnp.float32)
         info = {**state.info, "step": step, "terminated": terminated, "truncated": truncated}
         return state.replace(
-            data=self._sync_data(state.data, qpos_next, dq, kin_next),
-            obs=obs, reward=reward, done=jnp.maximum(terminated, truncated), metrics=metrics, info=info)
+            data=data, obs=obs, reward=reward, done=jnp.maximum(terminated, truncated), metrics=metrics, info=info)
 
     # ---------------------------------------------------------------- pieces
     def _observe(self, kin: kinematics.Kinematics, vel: jax.Array, scene: Scene) -> Observation:
@@ -335,7 +377,7 @@ class BaxterReach:
         dist = geometry.segment_segment_distance(kin.capsule_a, kin.capsule_b, base, top)
         return dist - self.arm.capsule_radius - scene.obstacle_radius
 
-    def _events(self, kin, obs: Observation, scene: Scene, true_goal: jax.Array) -> dict[str, jax.Array]:
+    def _events(self, obs: Observation, true_goal: jax.Array) -> dict[str, jax.Array]:
         c = self.config
         (x0, y0), (x1, y1) = c.workspace_bounds()
         p = obs.gripper_pos

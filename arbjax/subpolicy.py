@@ -346,7 +346,8 @@ def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvCon
         raise ValueError(f"{directory}: checkpoint version {meta.get('version')!r}, expected {CHECKPOINT_VERSION}")
     config = SubPolicyConfig(**_tuples(meta["subpolicy"]))
     saved_env = env_lib.EnvConfig(**_tuples(meta["env"]))
-    if env_config is not None and saved_env != env_config:
+    # How the step is compiled (EnvConfig.fused_step) does not change the task.
+    if env_config is not None and saved_env.replace(fused_step=env_config.fused_step) != env_config:
         diff = {k: (getattr(saved_env, k), getattr(env_config, k)) for k in dataclasses.asdict(env_config)
                 if getattr(saved_env, k) != getattr(env_config, k)}
         raise ValueError(f"{directory}: trained for another environment config (saved, asked): {diff}")

@@ -53,6 +53,7 @@ class TrainConfig:
     unroll: int = 1
     fused_update: str = "off"  # "on": the DDPG update's Pallas kernels on a CUDA GPU; "packed": their flat
     # matrices through XLA's ops (arbjax.fused_update; DDPGConfig.fused_update)
+    fused_step: str = "off"  # "on": the env step's arm as one Pallas kernel on a CUDA GPU (EnvConfig.fused_step)
     pretrain_episodes: int = 16
     pretrain_steps: int = 800
     eval_episodes: int = 20
@@ -78,6 +79,8 @@ class TrainConfig:
             raise ValueError(f"--variants={','.join(self.variants)}: choose from {arbitration.VARIANTS}")
         if self.fused_update not in ("off", "on", "packed"):
             raise ValueError(f"--fused-update={self.fused_update!r}: choose from off, on, packed")
+        if self.fused_step not in ("off", "on"):
+            raise ValueError(f"--fused-step={self.fused_step!r}: choose from off, on")
         if self.preset not in PRESETS:
             raise ValueError(f"--preset={self.preset!r}: choose from {tuple(PRESETS)}")
         self.ddpg_config(env_lib.default_config().episode_length).validate()
@@ -109,7 +112,7 @@ class Program:
 
     def __init__(self, config: TrainConfig, devices: int | None = None):
         self.config = config
-        self.env = env_lib.BaxterReach()
+        self.env = env_lib.BaxterReach(env_lib.default_config().replace(fused_step=config.fused_step))
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
         self.arb_env = arbitration.ArbitrationEnv(self.env, self.policy)
         self.ddpg_config = config.ddpg_config(self.env.config.episode_length)

@@ -16,7 +16,7 @@ the PATH for the Pallas kernels (`--fused on`). The plugin's CUDA-library versio
 skipped (no cuDNN is needed to compile these programs). The runtime stays on the CPU.
 
     python benchmarks/aot_kernels.py [--programs 12] [--parts full acting update] [--fused off packed on]
-                                     [--subpolicy-kernel off on] [--save-hlo DIR]
+                                     [--subpolicy-kernel off on] [--fused-step off on] [--save-hlo DIR]
 
 Checked against programs compiled on an H100 (jax 0.11.2; `benchmarks/results/hlo_h100_session7/`):
 see `benchmarks/RESULTS.md`.
@@ -135,6 +135,8 @@ def main(argv=None):
     parser.add_argument("--fused", nargs="+", default=["off", "packed", "on"], choices=["off", "on", "packed"],
                         help="DDPGConfig.fused_update values (on: step_breakdown's default kernels, acting kernel)")
     parser.add_argument("--subpolicy-kernel", nargs="+", default=["off"], choices=["off", "on"])
+    parser.add_argument("--fused-step", nargs="+", default=["off"], choices=["off", "on"],
+                        help="EnvConfig.fused_step (the env step's arm as one kernel, arbjax.fused_env)")
     parser.add_argument("--split-actor", nargs="+", default=["off"], choices=["off", "on"],
                         help="with --fused on: FusedMLP.split_actor")
     parser.add_argument("--modes", nargs="+", default=["CONCURRENT"], choices=["LHS", "CONCURRENT", "SERIALIZE"])
@@ -156,13 +158,14 @@ def main(argv=None):
         extra[name] = {"true": True, "false": False}.get(value.lower(), value)
     target = h100_sharding()
     rows = []
-    combos = [(sub, fused, unroll, split) for sub, fused, unroll, split
-              in itertools.product(args.subpolicy_kernel, args.fused, args.unroll, args.split_actor)
+    combos = [(sub, fused, unroll, split, fs) for sub, fused, unroll, split, fs
+              in itertools.product(args.subpolicy_kernel, args.fused, args.unroll, args.split_actor, args.fused_step)
               if fused == "on" or split == "off"]
-    for sub, fused, unroll, split in combos:
+    for sub, fused, unroll, split, fs in combos:
         label = fused + (", actor split" if split == "on" else "") + (", sub-policy kernel" if sub == "on" else "") + (
-            f", unroll {unroll}" if unroll > 1 else "")
-        built = step_breakdown.build(1, unroll, fused, {"split_actor": True} if split == "on" else None, sub == "on")
+            ", fused env step" if fs == "on" else "") + (f", unroll {unroll}" if unroll > 1 else "")
+        built = step_breakdown.build(1, unroll, fused, {"split_actor": True} if split == "on" else None, sub == "on",
+                                     fs)
         if built[2] % unroll:
             parser.error(f"--unroll {unroll} does not divide the episode length {built[2]}")
         for n, mode, name in itertools.product(args.programs, args.modes, args.parts):

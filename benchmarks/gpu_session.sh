@@ -120,25 +120,24 @@ PY
     echo "== vs_sb3 with fused update: $best"
     run timeout 180 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update $best --subpolicy-kernel $best --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
     ;;
-  best)  # ~6 min: the 12-seed step with XLA's ops and with the fused update at 8 warps, its actor gradient
-    # split in two (FusedMLP.split_actor; SPLITS="off on": also as one kernel); then vs_sb3's arbjax rows with the fastest (UNROLL=N)
-    run timeout 210 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps 8 --split-actor ${SPLITS:-on} --rows-per-program 16 --episodes 2 --repeats 2 --profile /tmp/prof | tee /tmp/step.log
-    best=$(python3 - <<'PY'
+  best)  # ~9 min: the 12-seed step with XLA's ops and with the fused update at 8 warps, its actor gradient
+    # split in two (FusedMLP.split_actor; SPLITS="off on": also as one kernel), each with and without the env
+    # step's arm as one kernel (EnvConfig.fused_step; STEPS="off on"); then vs_sb3's arbjax rows with the fastest (UNROLL=N)
+    run timeout 330 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused off on --num-warps 8 --split-actor ${SPLITS:-on} --fused-step ${STEPS:-off on} --rows-per-program 16 --episodes 2 --repeats 2 | tee /tmp/step.log
+    flags=$(python3 - <<'PY'
 import ast
 rows = [ast.literal_eval(l) for l in open("/tmp/step.log") if l.startswith("['full'")]
 us = {r[3]: float(r[4]) for r in rows if r[4].replace(".", "").isdigit()}
 best = min(us, key=us.get) if us else "off"
-print("off" if best == "off" else ("split" if "actor split" in best else "on"))
+flags = "--fused-update off" if best.startswith("off") else "--fused-update on --num-warps 8"
+flags += " --split-actor" if "actor split" in best else ""
+flags += " --fused-step on" if "fused env step" in best else ""
+print(flags)
 PY
 )
     cp benchmarks/RESULTS.md "$OUT/RESULTS.md"  # (in case the call's limit ends the next run)
-    echo "== vs_sb3 with: $best"
-    case $best in
-      off) flags="--fused-update off" ;;
-      on) flags="--fused-update on --num-warps 8" ;;
-      split) flags="--fused-update on --num-warps 8 --split-actor" ;;
-    esac
-    run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper $flags --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_$best.json" --no-append
+    echo "== vs_sb3 with: $flags"
+    run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper $flags --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_best.json" --no-append
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --rows-per-program 16 32 --row-blocks

@@ -49,8 +49,9 @@ from arbjax import env as env_lib
 from arbjax import fused_update as fused_lib
 
 
-def build(episodes: int, unroll: int, fused: str = "off", spec: dict | None = None, subpolicy_kernel: bool = False):
-    arb, cfg, trainer, networks = train_throughput.setup(episodes, unroll, fused, spec, subpolicy_kernel)
+def build(episodes: int, unroll: int, fused: str = "off", spec: dict | None = None, subpolicy_kernel: bool = False,
+          fused_step: str = "off"):
+    arb, cfg, trainer, networks = train_throughput.setup(episodes, unroll, fused, spec, subpolicy_kernel, fused_step)
     horizon = cfg.episode_length
     update = ddpg.make_update(cfg, networks)
     steps = episodes * horizon
@@ -178,6 +179,8 @@ def main(argv=None):
     parser.add_argument("--subpolicy-kernel", nargs="+", default=["off"], choices=["off", "on", "fused"],
                         help="SubPolicy.kernel: the sub-policy network as one kernel on a GPU (fused: with "
                              "--fused on only)")
+    parser.add_argument("--fused-step", nargs="+", default=["off"], choices=["off", "on"],
+                        help="EnvConfig.fused_step: the env step's arm as one kernel on a GPU (arbjax.fused_env)")
     parser.add_argument("--save-hlo", default=None, help="folder to write each compiled program's HLO text to")
     parser.add_argument("--profile", default=None,
                         help="folder for a profiler trace of one more call of each part; prints the GPU kernels' "
@@ -204,8 +207,10 @@ def main(argv=None):
                             label = f"on (rows {r or 'all, 1 program'}, {w} warps{cut}{acting}{tail})"
                             variants.append((label, "on", {"rows_per_program": r or None, "num_warps": w,
                                                            "acting": a == "on", "split_actor": split == "on"}, sub))
+    variants = [(label + (", fused env step" if fs == "on" else ""), f, spec, sub, fs)
+                for fs in args.fused_step for label, f, spec, sub in variants]
     variants = list(dict((v[0], v) for v in variants).values())  # (repeats dropped)
-    built = {label: build(args.episodes, args.unroll, f, spec, sub) for label, f, spec, sub in variants}
+    built = {label: build(args.episodes, args.unroll, f, spec, sub, fs) for label, f, spec, sub, fs in variants}
     _, _, horizon, steps = built[variants[0][0]]
     rows, finals = [], {}
     for n, mode, fused in [(n, m, v[0]) for n in args.programs for m in args.modes for v in variants]:

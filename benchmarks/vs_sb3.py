@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax import arbitration, ddpg, gym_adapter, sharding, train
+from arbjax import env as env_lib
 
 try:
     from benchmarks import _common
@@ -161,6 +162,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
     name = "arbjax (JAX)" + {"on": ", fused update", "packed": ", packed learner"}.get(args.fused_update, "") + (
         ", sub-policy kernel" if args.subpolicy_kernel == "on" else "") + (
+        ", fused env step" if args.fused_step == "on" else "") + (
         f", unroll {args.unroll}" if args.unroll > 1 else "") + (
         f", {args.num_warps} warps" if args.num_warps is not None and args.fused_update == "on" else "") + (
         ", actor split" if args.split_actor and args.fused_update == "on" else "")
@@ -293,6 +295,9 @@ def main(argv=None):
                         help="arbjax, paper networks, --fused-update on: FusedMLP.num_warps of the update kernels")
     parser.add_argument("--split-actor", action="store_true",
                         help="arbjax, paper networks, --fused-update on: FusedMLP.split_actor")
+    parser.add_argument("--fused-step", default="off", choices=["off", "on"],
+                        help="arbjax: EnvConfig.fused_step (on: the env step's arm as one Pallas kernel on a CUDA "
+                             "GPU; SB3's env keeps XLA's ops)")
     parser.add_argument("--subpolicy-kernel", default="off", choices=["off", "on"],
                         help="SubPolicy.kernel (on: the sub-policy network as one Pallas kernel on a CUDA GPU; "
                              "the same values, so SB3's rows do not change)")
@@ -339,9 +344,12 @@ def main(argv=None):
         parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
     arb_env = gym_adapter.default_arb_env()
-    if args.subpolicy_kernel == "on":
-        arb_env = arbitration.ArbitrationEnv(arb_env.env, arb_env.subpolicy.replace(kernel=True), arb_env.user_names,
-                                             arb_env.intent_config, arb_env.vonmises_config)
+    if args.subpolicy_kernel == "on" or args.fused_step == "on":
+        base = arb_env.env
+        if args.fused_step == "on":
+            base = env_lib.BaxterReach(base.config.replace(fused_step="on"))
+        arb_env = arbitration.ArbitrationEnv(base, arb_env.subpolicy.replace(kernel=args.subpolicy_kernel == "on"),
+                                             arb_env.user_names, arb_env.intent_config, arb_env.vonmises_config)
     runs: list[Run] = []
     warmup_steps = {}
     rows_record = None

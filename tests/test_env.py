@@ -263,7 +263,7 @@ def test_only_the_elbow_touches(params):
         assert gap[c] > 0.1 and brute[c] > 0.1
     # And the environment reports it as a collision.
     obs = env._observe(kin, jnp.zeros(2), scene)
-    assert float(env._events(kin, obs, scene, jnp.int32(0))["collision"]) == 1.0
+    assert float(env._events(obs, jnp.int32(0))["collision"]) == 1.0
 
 
 def test_vmap_shapes_finite_and_no_retrace(env):

@@ -64,6 +64,7 @@ def sharded_runs(request, tmp_path_factory):
         (["--gamma", "1.5"], "gamma=1.5"),
         (["--warmup-episodes", "500"], "--warmup-episodes=500"),
         (["--fused-update", "fast"], "--fused-update='fast'"),
+        (["--fused-step", "fast"], "--fused-step='fast'"),
     ],
 )
 def test_bad_options_are_rejected_before_compiling(argv, message, tmp_path, capsys):
