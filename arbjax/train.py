@@ -99,6 +99,10 @@ class TrainConfig:
                                           actor_steps=self.pretrain_steps)
 
 
+# `--fused-update on`: the update kernels' settings that ran fastest on one H100 (12 seeds: 102.5 us a
+# step against 119.2 for XLA's update; `bash benchmarks/gpu_session.sh best`, benchmarks/RESULTS.md).
+FUSED_KERNELS = {"num_warps": 8, "split_actor": True}
+
 PRESETS = {
     "cpu": TrainConfig(),
     "paper": TrainConfig(preset="paper", seeds=12, episodes=200, chunk=20, batch_size=128,
@@ -116,7 +120,11 @@ class Program:
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
         self.arb_env = arbitration.ArbitrationEnv(self.env, self.policy)
         self.ddpg_config = config.ddpg_config(self.env.config.episode_length)
-        self.trainer = arbitration.make_trainer(self.arb_env, self.ddpg_config, config.pretrain_config())
+        networks = arbitration.make_networks(self.ddpg_config, self.arb_env.observation_size)
+        if config.fused_update == "on":  # the kernels' fastest build on one H100 (session 11, step_breakdown.py)
+            networks = networks.replace(fused=dataclasses.replace(networks.fused, **FUSED_KERNELS))
+        self.trainer = arbitration.make_trainer(self.arb_env, self.ddpg_config, config.pretrain_config(),
+                                                networks=networks)
         variants = jnp.asarray([arbitration.VARIANTS.index(v) for v in config.variants], jnp.int32)
         # Programs: variant-major, seeds inner; the same seed keys for both variants so the
         # variants differ only in their reward.
