@@ -559,8 +559,10 @@ def load(path: str | os.PathLike,
     if digest != head.get("sha256"):
         raise ValueError(f"{path}: checksum mismatch (arrays hash to {digest}, header says "
                          f"{head.get('sha256')}): the file is corrupt")
-    if expected_env_config is not None and _config_dict(expected_env_config) != head["env_config"]:
-        want, got = _config_dict(expected_env_config), head["env_config"]
+    # How the env step is compiled (EnvConfig.fused_step) does not change the task or its data.
+    task = lambda d: {k: v for k, v in d.items() if k != "fused_step"}  # noqa: E731
+    if expected_env_config is not None and task(_config_dict(expected_env_config)) != task(head["env_config"]):
+        want, got = task(_config_dict(expected_env_config)), task(head["env_config"])
         diff = {k: (got.get(k), want.get(k)) for k in sorted(set(want) | set(got))
                 if got.get(k) != want.get(k)}
         raise ValueError(f"{path}: generated with another env config; (file, expected) differ "
