@@ -185,18 +185,10 @@ def _dot3(a, b):
 
 def segment_distance(p1, q1, p2, q2):
     """`geometry.segment_segment_distance` on scalars (three per point; the same clamps)."""
-    eps = geometry._EPS
     d1 = [_sub(b, a) for a, b in zip(p1, q1)]
     d2 = [_sub(b, a) for a, b in zip(p2, q2)]
     r = [_sub(a, b) for a, b in zip(p1, p2)]
-    a, e, f, c, b = _dot3(d1, d1), _dot3(d2, d2), _dot3(d2, r), _dot3(d1, r), _dot3(d1, d2)
-    denom = a * e - b * b
-    s = jnp.where(denom > eps * jnp.maximum(a * e, eps), (b * f - c * e) / jnp.maximum(denom, eps), 0.0)
-    s = jnp.where(e > eps, s, -c / jnp.maximum(a, eps))
-    s = jnp.where(a > eps, jnp.clip(s, 0.0, 1.0), 0.0)
-    t = jnp.where(e > eps, (b * s + f) / jnp.maximum(e, eps), 0.0)
-    t_clamped = jnp.clip(t, 0.0, 1.0)
-    s = jnp.where((t != t_clamped) & (a > eps), jnp.clip((t_clamped * b - c) / jnp.maximum(a, eps), 0.0, 1.0), s)
+    s, t_clamped = geometry.closest_parameters(_dot3(d1, d1), _dot3(d1, d2), _dot3(d1, r), _dot3(d2, d2), _dot3(d2, r))
     delta = [_sub(_add(x1, _mul(u1, s)), _add(x2, _mul(u2, t_clamped))) for x1, u1, x2, u2 in zip(p1, d1, p2, d2)]
     return jnp.sqrt(_dot3(delta, delta) + 1e-18)
 

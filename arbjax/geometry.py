@@ -25,11 +25,16 @@ def segment_segment_distance(p1: jax.Array, q1: jax.Array, p2: jax.Array, q2: ja
     d1 = q1 - p1
     d2 = q2 - p2
     r = p1 - p2
-    a = jnp.sum(d1 * d1, -1)
-    e = jnp.sum(d2 * d2, -1)
-    f = jnp.sum(d2 * r, -1)
-    c = jnp.sum(d1 * r, -1)
-    b = jnp.sum(d1 * d2, -1)
+    s, t = closest_parameters(jnp.sum(d1 * d1, -1), jnp.sum(d1 * d2, -1), jnp.sum(d1 * r, -1),
+                              jnp.sum(d2 * d2, -1), jnp.sum(d2 * r, -1))
+    delta = (p1 + d1 * s[..., None]) - (p2 + d2 * t[..., None])
+    return jnp.sqrt(jnp.sum(delta * delta, -1) + 1e-18)
+
+
+def closest_parameters(a, b, c, e, f):
+    """(s, t) in [0, 1]: where on segments p1 + s d1 and p2 + t d2 their closest points lie,
+    from a = d1.d1, b = d1.d2, c = d1.r, e = d2.d2, f = d2.r with r = p1 - p2 (elementwise, so
+    `arbjax.fused_env` shares it on scalars)."""
     denom = a * e - b * b
     # s on the first segment for the closest points of the lines (0 for parallel lines).
     s = jnp.where(denom > _EPS * jnp.maximum(a * e, _EPS), (b * f - c * e) / jnp.maximum(denom, _EPS), 0.0)
@@ -39,14 +44,8 @@ def segment_segment_distance(p1: jax.Array, q1: jax.Array, p2: jax.Array, q2: ja
     t = jnp.where(e > _EPS, (b * s + f) / jnp.maximum(e, _EPS), 0.0)
     # If t left [0, 1], clamp it and recompute s for the clamped t.
     t_clamped = jnp.clip(t, 0.0, 1.0)
-    s = jnp.where(
-        (t != t_clamped) & (a > _EPS),
-        jnp.clip((t_clamped * b - c) / jnp.maximum(a, _EPS), 0.0, 1.0),
-        s,
-    )
-    t = t_clamped
-    delta = (p1 + d1 * s[..., None]) - (p2 + d2 * t[..., None])
-    return jnp.sqrt(jnp.sum(delta * delta, -1) + 1e-18)
+    s = jnp.where((t != t_clamped) & (a > _EPS), jnp.clip((t_clamped * b - c) / jnp.maximum(a, _EPS), 0.0, 1.0), s)
+    return s, t_clamped
 
 
 def point_segment_distance(x: jax.Array, p: jax.Array, q: jax.Array) -> jax.Array:
