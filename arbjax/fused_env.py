@@ -133,23 +133,6 @@ def forward_kinematics(chain: _Chain, q: list) -> dict[str, Any]:
     return {"bodies": bodies, "tool_pos": tool, "tool_rot": rot, "capsules": caps}
 
 
-def _spd_solve(a, b):
-    """`kinematics.spd_solve` on scalars (the same unrolled Cholesky)."""
-    n = len(b)
-    low = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1):
-            acc = _sub(a[i][j], _sum(_mul(low[i][k], low[j][k]) for k in range(j)))
-            low[i][j] = jnp.sqrt(jnp.maximum(acc, 1e-12)) if i == j else acc / low[j][j]
-    y = [None] * n
-    for i in range(n):
-        y[i] = _sub(b[i], _sum(_mul(low[i][k], y[k]) for k in range(i))) / low[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = _sub(y[i], _sum(_mul(low[k][i], x[k]) for k in range(i + 1, n))) / low[i][i]
-    return x
-
-
 def dls_joint_velocity(chain: _Chain, axes, origins, tool_pos, tool_rot, q, v, plane_height: float, home,
                        gains: kin_lib.DLSGains) -> list:
     """`kinematics.dls_joint_velocity` on scalars, from the joints' world axes and origins."""
@@ -166,7 +149,7 @@ def dls_joint_velocity(chain: _Chain, axes, origins, tool_pos, tool_rot, q, v, p
     rhs = [_sub(target[i], _sum(_mul(jac[i][j], posture[j]) for j in range(len(q)))) for i in range(5)]
     gram = [[_add(_sum(_mul(jac[i][j], jac[k][j]) for j in range(len(q))), gains.damping**2 if i == k else 0.0)
              for k in range(5)] for i in range(5)]
-    x = _spd_solve(gram, rhs)
+    x = kin_lib.cholesky_solve(gram, rhs)
     dq = [_add(posture[j], _sum(_mul(jac[i][j], x[i]) for i in range(5))) for j in range(len(q))]
     out, peak = [], 0.0
     for j, (lo, hi) in enumerate(chain.joint_range):

@@ -307,11 +307,17 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     Written out element by element so that XLA fuses it into the surrounding step (a
     `jnp.linalg.solve` is a separate LU library call, several kernels on the GPU).
     """
-    n = a.shape[-1]
+    return jnp.stack(cholesky_solve(a, b))
+
+
+def cholesky_solve(a, b) -> list:
+    """`spd_solve`'s unrolled Cholesky on anything indexed ``a[i][j]``, ``b[i]`` (arrays, or
+    nested lists of scalars as `arbjax.fused_env`'s kernel holds them); x as a list."""
+    n = len(b)
     low = [[None] * n for _ in range(n)]
     for i in range(n):
         for j in range(i + 1):
-            acc = a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))
+            acc = a[i][j] - sum(low[i][k] * low[j][k] for k in range(j))
             low[i][j] = jnp.sqrt(jnp.maximum(acc, 1e-12)) if i == j else acc / low[j][j]
     y = [None] * n
     for i in range(n):
@@ -319,7 +325,7 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
     x = [None] * n
     for i in reversed(range(n)):
         x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
-    return jnp.stack(x)
+    return x
 
 
 def integrate(params: ArmParams, qpos: jax.Array, dq: jax.Array, dt: float) -> jax.Array:
