@@ -739,7 +739,11 @@ class _LearnerOps(NamedTuple):
 
     pack: Callable[[TrainState], Any]  # the loop's learner state, from the episode's first TrainState
     unpack: Callable[[TrainState, Any], TrainState]  # the TrainState holding a learner state
-    act: Callable[[TrainState, Any, jax.Array], jax.Array]  # mu(obs), the actor's action acting takes
+    # The observation in the form `act` reads it (padded for acting's kernel), carried through the
+    # step loop as its own leaf: a kernel reads it as it is, where slicing it out of the env
+    # state's row and padding it were two kernels on the step's critical chain.
+    act_input: Callable[[Any, jax.Array], Any]
+    act: Callable[[TrainState, Any, Any], jax.Array]  # mu(obs) from `act_input`'s form
     learn: Callable[[TrainState, Any, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]
 
 
@@ -829,7 +833,7 @@ def make_train_fns(
         # program's HLO). With the barrier the two stay independent, for a GPU to overlap.
         return networks.actor.apply(*jax.lax.optimization_barrier((params, obs)))
 
-    xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner,
+    xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner, act_input=lambda learner, obs: obs,
                           act=lambda ts, learner, obs: act_with(learner[0], obs), learn=xla_learn)
 
     def fused_ops(interpret: bool, xla_ops: bool = False) -> _LearnerOps:
@@ -857,17 +861,20 @@ def make_train_fns(
                 packed = packed.replace(acting_head=fused_forward.pack_head(spec, ts.actor_params, env.observation_size))
             return packed
 
+        def act_input(packed: fused_lib.PackedLearner, obs: jax.Array) -> jax.Array:
+            return fused_forward.act_input(spec, packed, obs) if acting_kernel else obs
+
         def act(ts: TrainState, packed: fused_lib.PackedLearner, obs: jax.Array) -> jax.Array:
             if not acting_kernel:
                 return act_with(fused_lib.actor_params(spec, ts.actor_params, packed), obs)
             # (The barrier as in `act_with`, on what the kernel reads: the actor's matrix, the head.)
             actor, head, obs = jax.lax.optimization_barrier((packed.actor, packed.acting_head, obs))
-            return fused_forward.act(spec, packed.replace(actor=actor, acting_head=head), obs, action_size, interpret,
-                                     xla_ops)
+            return fused_forward.act_padded(spec, packed.replace(actor=actor, acting_head=head), obs, action_size,
+                                            interpret, xla_ops)
 
         return _LearnerOps(
-            pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act=act,
-            learn=learn)
+            pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act_input=act_input,
+            act=act, learn=learn)
 
     def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None,
                       env_rows: _Rows | _AsIs):
@@ -880,13 +887,13 @@ def make_train_fns(
             # kernels a step compiled for an H100 as two rows, one per dtype, 109 -> 106 as one
             # row with the step's outputs one row too, benchmarks/aot_kernels.py). An env state
             # with leaves of other dtypes (typed PRNG keys, float16, ...) is carried as it is.
-            train_state, learner, env_packed = carry
+            train_state, learner, env_packed, obs_in = carry
             env_state, alive = env_rows.unpack(env_packed)
             t, batch_index = xs
             key, key_noise = jax.random.split(train_state.key)
             train_state = train_state.replace(key=key)
 
-            mu = ops.act(train_state, learner, env_state.obs)
+            mu = ops.act(train_state, learner, obs_in)
             noise = config.exploration_noise * jax.random.normal(key_noise, mu.shape, mu.dtype)
             action = jnp.clip(mu + noise, -1.0, 1.0)
             next_state = env.step(env_state, action)
@@ -909,6 +916,8 @@ def make_train_fns(
             alive_next = alive * (1.0 - _as_float(next_state.done))  # (0 where `alive` is)
             env_packed = jax.tree.map(lambda new, old: jnp.where(alive > 0, new, old),
                                       env_rows.pack((next_state, alive_next)), env_packed)
+            obs_in = jax.tree.map(lambda new, old: jnp.where(alive > 0, new, old),
+                                  ops.act_input(learner, next_state.obs), obs_in)
 
             # Update gating: Algorithm 1 updates on every real step once `n` episodes
             # are in R. Where the gate is per seed (`learning is None`: it comes from the
@@ -950,7 +959,7 @@ def make_train_fns(
             train_state = train_state.replace(
                 num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step)
             step_out = (transition, env_metrics, gate, update_metrics)
-            return (train_state, learner, env_packed), step_out
+            return (train_state, learner, env_packed, obs_in), step_out
 
         return env_step
 
@@ -960,26 +969,32 @@ def make_train_fns(
         key, key_reset, key_batches = jax.random.split(train_state.key, 3)
         env_state = env.reset(key_reset)
         alive = 1.0 - _as_float(env_state.done)
-        rows, env_rows = _Rows(), (_Rows() if _Rows.takes((env_state, alive)) else _AsIs())
+        rows, update_rows = _Rows(), _Rows()
+        env_rows = _Rows() if _Rows.takes((env_state, alive)) else _AsIs()
         env_step = make_env_step(episode_index, ops, learning, env_rows)
 
-        def step_in_rows(carry, xs):  # the step's outputs stacked as one row, not ~20 leaves
-            carry, out = env_step(carry, xs)
-            return carry, rows.pack(out)
+        def step_in_rows(carry, xs):
+            # The step's outputs stacked as rows, not ~20 leaves; the update's losses in a row of
+            # their own, so that writing the env step's row does not wait for the update.
+            carry, (transition, env_metrics, gate, update_metrics) = env_step(carry, xs)
+            return carry, (rows.pack((transition, env_metrics, gate)), update_rows.pack(update_metrics))
 
         # The replay buffer does not change during the episode (R_E joins R after it), so the
         # minibatches of all its updates are drawn here at once, and no step's update waits
         # on drawing its own (a chain of small kernels on a GPU's critical path).
         batch_index = replay_buffer_indices(
             train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
-        (train_state, learner, env_packed), stacked = jax.lax.scan(
+        learner = ops.pack(train_state)
+        (train_state, learner, env_packed, _), stacked = jax.lax.scan(
             step_in_rows,
-            (train_state.replace(key=key), ops.pack(train_state), env_rows.pack((env_state, alive))),
+            (train_state.replace(key=key), learner, env_rows.pack((env_state, alive)),
+             ops.act_input(learner, env_state.obs)),
             (jnp.arange(horizon), batch_index),
             unroll=config.unroll,
         )
         env_state, _ = env_rows.unpack(env_packed)
-        episode, env_metrics, gate, update_metrics = rows.unpack(stacked)
+        episode, env_metrics, gate = rows.unpack(stacked[0])
+        update_metrics = update_rows.unpack(stacked[1])
         train_state = ops.unpack(train_state, learner)
 
         # Hindsight relabelling (Algorithm 1, after the inner loop): the whole

@@ -18,6 +18,7 @@ output at column ``skip_at`` (the paper's ``[head(s \\ a^H), a^H]``: :func:`head
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -171,6 +172,18 @@ def _check_chain(stages: Sequence[Stage], n_in: int) -> None:
                              f"{b.in_width}")
 
 
+def pad_input(stages: Sequence[Stage], x: jax.Array) -> jax.Array:
+    """``x`` (``(..., n)``) as :func:`forward_padded` reads it: its rows (the leading axes,
+    flattened) padded with zero rows to a multiple of :data:`ROWS` (at least one block), its
+    columns with zeros to the first stage's padded width."""
+    stages = tuple(stages)
+    x = jnp.asarray(x, jnp.float32)
+    _check_chain(stages, x.shape[-1])
+    rows = math.prod(int(d) for d in x.shape[:-1])
+    padded_rows = max(ROWS, -(-rows // ROWS) * ROWS)
+    return fu._pad(x.reshape(rows, x.shape[-1]), (padded_rows, stages[0].in_width))
+
+
 def forward(stages: Sequence[Stage], x: jax.Array, out_size: int, *, num_warps: int = 4,
             precision: str = "highest", reload_weights: bool = True, interpret: bool = False) -> jax.Array:
     """The chain of ``stages`` on ``x`` (``(..., n)``): ``(..., out_size)``, one kernel.
@@ -182,17 +195,27 @@ def forward(stages: Sequence[Stage], x: jax.Array, out_size: int, *, num_warps: 
     (``False``: all at the kernel's start; :attr:`arbjax.fused_update.FusedMLP.reload_weights`).
     ``interpret``: Pallas' interpreter (any platform; for tests).
     """
+    lead = jnp.shape(x)[:-1]
+    out = forward_padded(stages, pad_input(stages, x), out_size, num_warps=num_warps, precision=precision,
+                         reload_weights=reload_weights, interpret=interpret)
+    rows = math.prod(int(d) for d in lead)
+    return out[:rows].reshape(lead + (out_size,))
+
+
+def forward_padded(stages: Sequence[Stage], xp: jax.Array, out_size: int, *, num_warps: int = 4,
+                   precision: str = "highest", reload_weights: bool = True, interpret: bool = False) -> jax.Array:
+    """:func:`forward` on an input :func:`pad_input` padded: ``(padded rows, out_size)``, the
+    padding rows' outputs included (a caller that carries its input padded, e.g. acting's
+    observation through a training loop, spares the padding's kernel on every call)."""
     if precision not in PRECISIONS:
         raise ValueError(f"fused forward: precision={precision!r} must be one of {tuple(PRECISIONS)}")
     stages = tuple(stages)
-    x = jnp.asarray(x, jnp.float32)
-    _check_chain(stages, x.shape[-1])
-    lead = x.shape[:-1]
-    rows = 1
-    for d in lead:
-        rows *= int(d)
-    padded_rows = max(ROWS, -(-rows // ROWS) * ROWS)
-    xp = fu._pad(x.reshape(rows, x.shape[-1]), (padded_rows, stages[0].in_width))
+    xp = jnp.asarray(xp, jnp.float32)
+    if xp.ndim != 2 or xp.shape[0] % ROWS or xp.shape[1] != stages[0].in_width:
+        raise ValueError(f"fused forward: a padded input is (a multiple of {ROWS} rows, {stages[0].in_width}), "
+                         f"got {xp.shape}")
+    _check_chain(stages, xp.shape[-1])
+    padded_rows = xp.shape[0]
     width_out = stages[-1].out_width
     if out_size > width_out:
         raise ValueError(f"fused forward: out_size={out_size} beyond the last stage's {width_out} columns")
@@ -203,7 +226,7 @@ def forward(stages: Sequence[Stage], x: jax.Array, out_size: int, *, num_warps: 
         out_specs=pl.BlockSpec((ROWS, width_out), lambda i: (i, 0)),
         out_shape=jax.ShapeDtypeStruct((padded_rows, width_out), jnp.float32),
         interpret=interpret, **fu.compiler_params(num_warps, interpret))(xp, *(st.matrix for st in stages))
-    return out[:rows, :out_size].reshape(lead + (out_size,))
+    return out[:, :out_size]
 
 
 def reference(stages: Sequence[Stage], x: jax.Array, out_size: int) -> jax.Array:
@@ -249,16 +272,34 @@ def pack_head(spec: fu.FusedMLP, actor_params: Any, obs_size: int) -> Stage | No
     return head_stage(params, head.layers, head.skip)
 
 
+def _acting_stages(spec: fu.FusedMLP, packed: fu.PackedLearner) -> list[Stage]:
+    if packed.layout is None:
+        raise ValueError("fused forward: acting's kernel needs the row-parallel layout (FusedMLP.rows_per_program)")
+    n = len(spec.actor_layers)
+    actor = Stage(matrix=packed.actor[0], layout=packed.layout[0], activations=("relu",) * (n - 1) + ("tanh",))
+    return [actor] if packed.acting_head is None else [packed.acting_head, actor]
+
+
 def act(spec: fu.FusedMLP, packed: fu.PackedLearner, obs: jax.Array, action_size: int,
         interpret: bool = False, xla_ops: bool = False) -> jax.Array:
     """The actor's action on ``obs`` from the learner's flat matrix (``rows_per_program``'s
     layout), through the packed head where there is one: one kernel (``xla_ops``: the same as
     XLA's ops, :func:`reference`)."""
-    if packed.layout is None:
-        raise ValueError("fused forward: acting's kernel needs the row-parallel layout (FusedMLP.rows_per_program)")
-    n = len(spec.actor_layers)
-    actor = Stage(matrix=packed.actor[0], layout=packed.layout[0], activations=("relu",) * (n - 1) + ("tanh",))
-    stages = [actor] if packed.acting_head is None else [packed.acting_head, actor]
+    stages = _acting_stages(spec, packed)
     if xla_ops:
         return reference(stages, obs, action_size)
     return forward(stages, obs, action_size, num_warps=ACTOR_WARPS, interpret=interpret)
+
+
+def act_input(spec: fu.FusedMLP, packed: fu.PackedLearner, obs: jax.Array) -> jax.Array:
+    """One observation ``obs`` (``(n,)``) as :func:`act_padded` reads it (:func:`pad_input`)."""
+    return pad_input(_acting_stages(spec, packed), obs)
+
+
+def act_padded(spec: fu.FusedMLP, packed: fu.PackedLearner, padded_obs: jax.Array, action_size: int,
+               interpret: bool = False, xla_ops: bool = False) -> jax.Array:
+    """:func:`act` of one observation carried as :func:`act_input` gives it: ``(action_size,)``."""
+    stages = _acting_stages(spec, packed)
+    if xla_ops:
+        return reference(stages, padded_obs, action_size)[0]
+    return forward_padded(stages, padded_obs, action_size, num_warps=ACTOR_WARPS, interpret=interpret)[0]

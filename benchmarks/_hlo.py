@@ -71,17 +71,32 @@ def kernels(computations: dict, name: str, _memo: dict | None = None) -> int:
 def _instruction_kernels(computations: dict, opcode: str, rest: str, memo: dict) -> int:
     """Kernels one instruction launches (see `kernels`): 0 for bookkeeping, 1 for a kernel, the
     called computations' counts for a while (times its trip count), conditional or call."""
+    return _instruction_cost(computations, "", opcode, rest, memo, None)
+
+
+def _instruction_cost(computations: dict, inst: str, opcode: str, rest: str, memo: dict, cost) -> float:
+    """`_instruction_kernels` with each kernel weighted by `cost(instruction, opcode, rest)`
+    (1 each where `cost` is None); nested loops, branches and calls by their kernels' costs."""
+    def nested(name: str) -> float:
+        key = (name, cost is None)
+        if key not in memo:
+            memo[key] = sum(_instruction_cost(computations, i, o, r, memo, cost) for i, o, r in computations[name])
+        return memo[key]
+
     if opcode == "while":
         trip = _TRIP.search(rest)
         n = int(trip.group(1)) if trip else 1
-        return n * sum(kernels(computations, c, memo) for c in _called(rest, "body") + _called(rest, "condition"))
+        return n * sum(nested(c) for c in _called(rest, "body") + _called(rest, "condition"))
     if opcode == "conditional":
         branches = _called(rest, "branch_computations") or (
             _called(rest, "true_computation") + _called(rest, "false_computation"))
-        return 1 + max((kernels(computations, c, memo) for c in branches), default=0)
+        own = 1 if cost is None else cost(inst, opcode, rest)
+        return own + max((nested(c) for c in branches), default=0)
     if opcode == "call":
-        return sum(kernels(computations, c, memo) for c in _called(rest, "to_apply"))
-    return 0 if opcode in _FREE else 1
+        return sum(nested(c) for c in _called(rest, "to_apply"))
+    if opcode in _FREE:
+        return 0
+    return 1 if cost is None else cost(inst, opcode, rest)
 
 
 def loop_kernels(text: str, trip_count: int) -> int:
@@ -122,9 +137,11 @@ def _largest_loop_body(computations: dict, trip_count: int) -> list[str]:
     return best
 
 
-def critical_path(text: str, trip_count: int) -> tuple[int, list[tuple[str, str]]]:
+def critical_path(text: str, trip_count: int, cost=None) -> tuple[float, list[tuple[str, str]]]:
     """The longest chain of dependent kernels in one iteration of the largest loop with known
-    trip count `trip_count`: (its length, [(instruction name, op_name)] along it).
+    trip count `trip_count`: (its length, [(instruction name, op_name)] along it). With `cost`
+    (`cost(instruction, opcode, rest of its line) -> us`, e.g. `profile_cost`'s), the chain
+    whose kernels take the longest in all, and its length in that unit.
 
     Where a GPU runs the loop body as a CUDA graph whose edges are the kernels' data
     dependencies (`xla_gpu_command_buffer_scheduling_mode=CONCURRENT`), independent kernels
@@ -142,7 +159,7 @@ def critical_path(text: str, trip_count: int) -> tuple[int, list[tuple[str, str]
     source: dict[str, str] = {}
     memo: dict = {}
     for inst, opcode, rest in instructions:  # HLO text lists operands before their users
-        weight = _instruction_kernels(computations, opcode, rest, memo)
+        weight = _instruction_cost(computations, inst, opcode, rest, memo, cost)
         # Operands and control predecessors: every name of this computation on the line
         # (attributes name computations, which are not instructions here).
         operands = [name for name in _OPERAND.findall(rest) if name in defined and name != inst]
@@ -160,6 +177,55 @@ def critical_path(text: str, trip_count: int) -> tuple[int, list[tuple[str, str]
             chain.append((node, source[node]))
         node = previous.get(node)
     return depth[end], chain[::-1]
+
+
+def trace_name(inst: str, opcode: str, rest: str) -> str:
+    """The name a profiler trace gives the kernel of an instruction: a Pallas call's kernel name
+    (the op_name's part before `/pallas_call`), else the instruction's name with `_` for `.`
+    (XLA names a fusion's kernel so)."""
+    if opcode == "custom-call":
+        found = re.search(r'op_name="[^"]*?([A-Za-z0-9_]+)/pallas_call"', rest)
+        if found:
+            return found.group(1)
+    return inst.replace(".", "_")
+
+
+_DEDUPLICATED = re.compile(r'deduplicated_name="([^"]+)"')
+
+
+def profile_cost(by_name: dict[str, tuple[float, float]], text: str | None = None):
+    """A `cost` for `critical_path` from a profile's kernels (`{trace name: (launches per step,
+    us per step)}`, `_profile.summarize`'s `by_name`): each kernel's mean us per launch.
+
+    XLA compiles identical fusions once (their `deduplicated_name` is one instruction's) and
+    the trace names their launches after one of them, so with the module's `text` an
+    instruction also takes the time found under any name of its group. A copy the trace names
+    only as a memcpy costs the memcpys' mean; a kernel the trace lacks the median kernel's."""
+    per_launch = {name: us / count for name, (count, us) in by_name.items() if count > 0}
+    if not per_launch:
+        raise ValueError("profile_cost: the profile has no kernels")
+    copies = [us for name, us in per_launch.items() if "memcpy" in name.lower()]
+    ordered = sorted(per_launch.values())
+    median = ordered[len(ordered) // 2]
+    copy_us = sum(copies) / len(copies) if copies else median
+    groups: dict[str, list[str]] = {}
+    if text is not None:
+        for body in parse_computations(text).values():
+            for inst, _, rest in body:
+                found = _DEDUPLICATED.search(rest)
+                if found:
+                    groups.setdefault(found.group(1), []).append(inst)
+
+    def cost(inst: str, opcode: str, rest: str) -> float:
+        found = _DEDUPLICATED.search(rest)
+        names = [trace_name(inst, opcode, rest)]
+        names += [m.replace(".", "_") for m in groups.get(found.group(1), [])] if found else []
+        for name in names:
+            if name in per_launch:
+                return per_launch[name]
+        return copy_us if opcode == "copy" else median
+
+    return cost
 
 
 def loop_listing(text: str, trip_count: int) -> list[tuple[str, str, str]]:

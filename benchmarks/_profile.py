@@ -63,6 +63,8 @@ def summarize(trace: dict, steps: int, top: int = 12) -> dict[str, Any]:
         "busy_us_per_step": busy / steps,
         "span_us_per_step": (intervals[-1][1] - intervals[0][0]) / steps,
         "top": [(name, count / steps, total / steps) for name, (count, total) in ranked],
+        # Every kernel's launches and us per step (for `_hlo.profile_cost`).
+        "by_name": {name: (count / steps, total / steps) for name, (count, total) in by_name.items()},
     }
 
 

@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh quick | train | bench | kernels | narrow | best | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh ab | paperab | quick | train | bench | kernels | narrow | best | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -138,6 +138,20 @@ PY
     cp benchmarks/RESULTS.md "$OUT/RESULTS.md"  # (in case the call's limit ends the next run)
     echo "== vs_sb3 with: $flags"
     run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper $flags --unroll ${UNROLL:-1} --save-json "$OUT/vs_sb3_gpu_best.json" --no-append
+    ;;
+  ab)  # ~7 min: the 12-seed step of the tree in BASE (default ../.gpu_base: `git archive` of an earlier
+    # commit) and of this tree, side by side, with the fused kernels at train.FUSED_KERNELS' settings and the
+    # fused env step, profiled (this tree's step_breakdown also weights the critical path by the kernels'
+    # times); then vs_sb3's arbjax rows of this tree with them
+    for tree in "${BASE:-../.gpu_base}" .; do
+      (cd "$tree" && export PYTHONPATH=/tmp/site:$PWD && run timeout 200 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused on --num-warps 8 --split-actor on --fused-step on --rows-per-program 16 --episodes 2 --repeats 3 --profile /tmp/prof_$(basename "$tree") $([ "$tree" = . ] || echo --no-append) --label "tree $tree $(cat "$tree/COMMIT" 2>/dev/null)")
+    done
+    run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --num-warps 8 --split-actor --fused-step on --save-json "$OUT/vs_sb3_gpu_ab.json" --no-append
+    ;;
+  paperab)  # ~8 min: the paper preset cold (an empty compilation cache each), with XLA's ops, then with the
+    # fused update and env step kernels
+    run env JAX_COMPILATION_CACHE_DIR=/tmp/jc_off timeout ${OFF_S:-200} python3 -m arbjax.train --preset paper --run runs/paper_off --overwrite
+    run env JAX_COMPILATION_CACHE_DIR=/tmp/jc_on timeout ${ON_S:-300} python3 -m arbjax.train --preset paper --run runs/paper_on --overwrite --fused-update on --fused-step on
     ;;
   update)  # ~5 min: one update, XLA's ops against the row-parallel kernels (warps x rows per program)
     run timeout 400 python3 benchmarks/update_throughput.py --num-warps 4 8 --rows-per-program 16 32 --row-blocks

@@ -112,6 +112,24 @@ def build(episodes: int, unroll: int, fused: str = "off", spec: dict | None = No
     return trainer, {"full": full, "acting": acting, "update": update_only}, horizon, steps
 
 
+def critical_path_report(text: str, trip: int, summary: dict, top: int = 40) -> str:
+    """The step loop's chain of dependent kernels that takes the longest, each kernel weighted by
+    its mean time in the profile (`_hlo.profile_cost`): with the kernels of independent chains
+    overlapping (CONCURRENT), this chain, not the kernels' sum, is what a step costs."""
+    if not summary.get("by_name"):
+        return "critical path: no kernels in the profile"
+    cost = _hlo.profile_cost(summary["by_name"], text)
+    computations = _hlo.parse_computations(text)
+    length, chain = _hlo.critical_path(text, trip, cost)
+    opcodes = {inst: (opcode, rest) for body in computations.values() for inst, opcode, rest in body}
+    lines = [f"critical path weighted by the profile: {length:.1f} us per iteration over {len(chain)} kernels "
+             f"(busy {summary['busy_us_per_step']:.1f} us per step):"]
+    for inst, source in chain[:top]:
+        opcode, rest = opcodes.get(inst, ("?", ""))
+        lines.append(f"    {cost(inst, opcode, rest):7.2f}  {inst:36s} {_hlo.trace_name(inst, opcode, rest):28s} {source[-70:]}")
+    return "\n".join(lines)
+
+
 def measure(built, n, mode, fused, rows, finals, args):
     """Compiles and times every part for `n` programs, one scheduling mode and one fused_update value."""
     trainer, parts, horizon, steps = built
@@ -149,6 +167,7 @@ def measure(built, n, mode, fused, rows, finals, args):
                 summary = _profile.profile_call(compiled, state, variants, steps=steps,
                                                 folder=os.path.join(args.profile, f"{name}_{n}_{fused}".replace(" ", "_")))
                 print(f"{name}, {n} programs, {mode}, fused {fused}: " + _profile.format_summary(summary), flush=True)
+                print(critical_path_report(text, steps if name != "full" else horizon, summary), flush=True)
             except Exception as err:  # noqa: BLE001 - the timing stands without it
                 print(f"profile of {name} failed: {type(err).__name__}: {str(err)[:500]}", flush=True)
         if name == "update":

@@ -155,6 +155,33 @@ def test_critical_path_of_fixed_modules():
     assert _hlo.critical_path(MODULE, 79) == (0, [])
 
 
+def test_critical_path_weighted_by_a_profile():
+    # The kernel count's longest chain (a1, a2, a3, j) is not the longest in time when b1 is slow:
+    # b1 10 us + b2 + j beats the a-chain's 1 us kernels.
+    by_name = {"a1": (1.0, 1.0), "a2": (1.0, 1.0), "a3": (2.0, 2.0), "b1": (1.0, 10.0), "b2": (0.5, 1.0),
+               "memcpy32_post": (2.0, 3.0)}
+    cost = _hlo.profile_cost(by_name)
+    length, chain = _hlo.critical_path(PARALLEL, 80, cost)
+    assert [name for name, _ in chain] == ["b1", "b2", "j"]
+    # j is missing from the profile: the median of the per-launch means (1, 1, 1, 10, 2, 1.5) -> 1.5.
+    assert length == pytest.approx(10.0 + 2.0 + 1.5)
+    # Costs of 1 reproduce the kernel count; a copy not in the trace costs the memcpys' mean.
+    assert _hlo.critical_path(PARALLEL, 80, lambda *_: 1.0)[0] == 4
+    assert cost("cp", "copy", "") == 1.5
+    # A Pallas call's kernel is named by its op_name; a fusion by its name, `.` as `_`.
+    rest = 'custom_call_target="__gpu$xla.gpu.triton", metadata={op_name="jit(f)/while/body/arm_step/pallas_call"}'
+    assert _hlo.trace_name("pallas_call.30", "custom-call", rest) == "arm_step"
+    assert _hlo.trace_name("fusion.1692", "fusion", "") == "fusion_1692"
+    # Fusions XLA compiled once share the trace name of one of them (`deduplicated_name`).
+    twins = PARALLEL.replace('metadata={op_name="acting/b2"}', 'metadata={op_name="acting/b2" deduplicated_name="a2"}')
+    twins = twins.replace('metadata={op_name="update/a2"}', 'metadata={op_name="update/a2" deduplicated_name="a2"}')
+    shared = _hlo.profile_cost({"a2": (2.0, 8.0)}, twins)
+    b2_rest = next(rest for inst, _, rest in _hlo.parse_computations(twins)["body"] if inst == "b2")
+    assert shared("b2", "fusion", b2_rest) == 4.0
+    with pytest.raises(ValueError, match="no kernels"):
+        _hlo.profile_cost({})
+
+
 def test_profile_summary_of_a_gpu_trace():
     import _profile  # benchmarks/, on the path as for _hlo
 
@@ -174,6 +201,7 @@ def test_profile_summary_of_a_gpu_trace():
     assert summary["summed_us_per_step"] == 2.5 and summary["busy_us_per_step"] == 2.0
     assert summary["span_us_per_step"] == 5.5
     assert summary["top"][0] == ("gemm", 1.0, 1.5)
+    assert summary["by_name"] == {"gemm": (1.0, 1.5), "reduce": (0.5, 1.0)}
     assert "idle 64%" in _profile.format_summary(summary)
     assert _profile.summarize({"traceEvents": meta[:1]}, steps=1)["kernels"] == 0
 

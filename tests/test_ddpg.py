@@ -546,8 +546,9 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     hlo = jax.jit(jax.vmap(lambda s: fns.run_episodes(s, 7, 0))).lower(seeds).compile().as_text()
     assert "conditional" not in hlo
     assert '"known_trip_count":{"n":"2"}' in hlo and '"known_trip_count":{"n":"5"}' in hlo
-    # Each step loop stacks its outputs (transition, metrics, gate) as one int32 row (each
-    # stacked output costs a dynamic-update-slice per step, a kernel on a GPU).
+    # Each step loop stacks its outputs as two int32 rows, the env step's (transition, metrics,
+    # gate) and the update's losses (each stacked output costs a dynamic-update-slice per step,
+    # a kernel on a GPU; the env step's row does not wait for the update).
     def step_loops(jaxpr):
         for eqn in jaxpr.eqns:
             if eqn.primitive.name == "scan" and eqn.params["length"] == config.episode_length:
@@ -559,7 +560,7 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
     assert len(loops) == 2
     for eqn in loops:
         stacked = eqn.outvars[eqn.params["num_carry"]:]
-        assert [v.aval.dtype for v in stacked] == [jnp.int32]
+        assert [v.aval.dtype for v in stacked] == [jnp.int32, jnp.int32]
     # The learning loop's update gate compares `alive` read through a barrier of its own and
     # goes through one itself: XLA fused a plain `alive > 0` with the env's `alive * (1 - done)`
     # (a sibling over their shared operand), which made the update wait for the env step.

@@ -10,7 +10,6 @@ import pytest
 from arbjax import env as env_lib
 from arbjax import fused_env, kinematics
 
-
 BATCH = 32  # every test steps this many environments: the interpreted kernel compiles once (~30 s)
 
 

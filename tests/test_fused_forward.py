@@ -102,6 +102,15 @@ def test_act_reads_the_learners_matrix(kind):
     np.testing.assert_allclose(ff.act(spec, packed, obs, 2, interpret=True), want, rtol=1e-5, atol=1e-6)
     # fused_update="packed": the same matrix through XLA's ops
     np.testing.assert_allclose(ff.act(spec, packed, obs, 2, xla_ops=True), want, rtol=1e-5, atol=1e-6)
+    # The observation carried padded (the training loop's form): one block of zero-padded rows and
+    # columns, and the same action from it, bit for bit in the kernel.
+    padded = ff.act_input(spec, packed, obs)
+    assert padded.shape[0] == ff.ROWS and padded.shape[1] >= obs_size
+    np.testing.assert_array_equal(padded[0, :obs_size], obs)
+    assert not np.any(padded[1:]) and not np.any(padded[0, obs_size:])
+    np.testing.assert_array_equal(ff.act_padded(spec, packed, padded, 2, interpret=True),
+                                  ff.act(spec, packed, obs, 2, interpret=True))
+    np.testing.assert_allclose(ff.act_padded(spec, packed, padded, 2, xla_ops=True), want, rtol=1e-5, atol=1e-6)
 
 
 def test_acting_kernel_needs_a_head_where_features_are_cached():
@@ -160,6 +169,8 @@ def test_bad_forward_inputs_are_named(policy):
         ff.forward([st], jnp.zeros((2, 40)), 2, interpret=True)
     with pytest.raises(ValueError, match="out_size=20"):
         ff.forward([st], jnp.zeros((2, 13)), 20, interpret=True)
+    with pytest.raises(ValueError, match="a padded input is .* got \\(2, 16\\)"):
+        ff.forward_padded([st], jnp.zeros((2, 16)), 2, interpret=True)
     _, networks, params = _paper_actor(jax.random.key(0))
     bad = dataclasses.replace(networks.fused, acting_head=fu.FeatureHead("head", HEAD, skip=3))
     with pytest.raises(ValueError, match="skips 3"):
