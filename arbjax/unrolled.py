@@ -8,11 +8,13 @@ the user's unit vectors, the intent filter's distances and normaliser), each a d
 kernel launch of a few microseconds for a sum of two or three numbers. Written here as
 ``x[..., 0] + x[..., 1] + ...`` they are elementwise ops that fuse with their neighbours.
 
-The values are those of the ``jnp`` reductions they replace: a sum runs in index order from
-the first element, which is XLA's order for these lengths (``(0 + x0) + x1 == x0 + x1``), and
+Only on CUDA GPUs: elsewhere each function is the ``jnp``/``jax.nn`` reduction itself
+(``lax.platform_dependent``), so a CPU program, and the CPU's training runs and their tested
+learning curves, are what they were bit for bit. On a GPU the values are those of the
+reductions up to rounding: a sum runs in index order from the first element, and
 ``softmax``/``logsumexp`` subtract the maximum the way ``jax.nn`` does. Gradients are those of
-the same expressions. Use them for axes of a handful of elements; for long axes the
-``jnp`` reduction is the better program.
+the same expressions. Use them for axes of a handful of elements; for long axes the reduction
+is the better program.
 """
 
 from __future__ import annotations
@@ -25,41 +27,44 @@ import jax.numpy as jnp
 MAX_UNROLLED = 16  # longer axes are a programming error here: use the jnp reduction
 
 
+def _check(shape: tuple[int, ...]) -> None:
+    if not shape:
+        raise ValueError("unrolled reductions need at least one axis, got a scalar")
+    if not 1 <= shape[-1] <= MAX_UNROLLED:
+        raise ValueError(f"unrolled reductions take a last axis of 1..{MAX_UNROLLED} elements, got {shape[-1]}")
+
+
 def _columns(x: jax.typing.ArrayLike) -> list[jax.Array]:
     x = jnp.asarray(x)
-    if x.ndim == 0:
-        raise ValueError("unrolled reductions need at least one axis, got a scalar")
-    n = x.shape[-1]
-    if not 1 <= n <= MAX_UNROLLED:
-        raise ValueError(f"unrolled reductions take a last axis of 1..{MAX_UNROLLED} elements, got {n}")
-    return [x[..., i] for i in range(n)]
+    _check(x.shape)
+    return [x[..., i] for i in range(x.shape[-1])]
 
 
 def _keep(y: jax.Array, keepdims: bool) -> jax.Array:
     return y[..., None] if keepdims else y
 
 
-def sum_last(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
+def _sum(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
     """``jnp.sum(x, axis=-1, keepdims=keepdims)``, added in index order."""
     return _keep(functools.reduce(jnp.add, _columns(x)), keepdims)
 
 
-def max_last(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
+def _max(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
     """``jnp.max(x, axis=-1, keepdims=keepdims)`` (NaN if any element is NaN)."""
     return _keep(functools.reduce(jnp.maximum, _columns(x)), keepdims)
 
 
-def min_last(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
+def _min(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
     """``jnp.min(x, axis=-1, keepdims=keepdims)`` (NaN if any element is NaN)."""
     return _keep(functools.reduce(jnp.minimum, _columns(x)), keepdims)
 
 
-def all_last(x: jax.typing.ArrayLike) -> jax.Array:
+def _all(x: jax.typing.ArrayLike) -> jax.Array:
     """``jnp.all(x, axis=-1)`` of a boolean array."""
     return functools.reduce(jnp.logical_and, _columns(jnp.asarray(x, bool)))
 
 
-def argmax_last(x: jax.typing.ArrayLike) -> jax.Array:
+def _argmax(x: jax.typing.ArrayLike) -> jax.Array:
     """``jnp.argmax(x, axis=-1)`` as int32: the first index of the largest value, a NaN's index
     counting as the largest (the first NaN's)."""
     columns = _columns(x)
@@ -71,24 +76,73 @@ def argmax_last(x: jax.typing.ArrayLike) -> jax.Array:
     return index
 
 
-def norm_last(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
+def _norm(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
     """``jnp.linalg.norm(x, axis=-1, keepdims=keepdims)``: the square root of the sum of squares
     (no overflow guard: for velocities and positions of a table-top scene)."""
     x = jnp.asarray(x)
-    return jnp.sqrt(sum_last(x * x, keepdims))
+    return jnp.sqrt(_sum(x * x, keepdims))
 
 
-def logsumexp_last(x: jax.typing.ArrayLike) -> jax.Array:
+def _logsumexp(x: jax.typing.ArrayLike) -> jax.Array:
     """``jax.nn.logsumexp(x, axis=-1)``: the maximum subtracted (a non-finite maximum as 0, with
     no gradient through it), then log of the sum of exponentials."""
     x = jnp.asarray(x)
-    top = max_last(x, keepdims=True)
+    top = _max(x, keepdims=True)
     top = jax.lax.stop_gradient(jnp.where(jnp.isfinite(top), top, jnp.zeros_like(top)))
-    return jnp.log(sum_last(jnp.exp(x - top))) + top[..., 0]
+    return jnp.log(_sum(jnp.exp(x - top))) + top[..., 0]
+
+
+def _softmax(x: jax.typing.ArrayLike) -> jax.Array:
+    """``jax.nn.softmax(x, axis=-1)``: exp(x - max) over its sum."""
+    x = jnp.asarray(x)
+    e = jnp.exp(x - jax.lax.stop_gradient(_max(x, keepdims=True)))
+    return e / _sum(e, keepdims=True)
+
+
+def _on_cuda(unrolled_fn, reference_fn, x, *args):
+    _check(jnp.shape(x))  # on every platform
+    return jax.lax.platform_dependent(
+        jnp.asarray(x), cuda=lambda x: unrolled_fn(x, *args), default=lambda x: reference_fn(x, *args))
+
+
+def sum_last(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
+    """``jnp.sum(x, axis=-1, keepdims=keepdims)``; on CUDA added in index order."""
+    return _on_cuda(_sum, lambda x, k: jnp.sum(x, axis=-1, keepdims=k), x, keepdims)
+
+
+def max_last(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
+    """``jnp.max(x, axis=-1, keepdims=keepdims)`` (NaN if any element is NaN)."""
+    return _on_cuda(_max, lambda x, k: jnp.max(x, axis=-1, keepdims=k), x, keepdims)
+
+
+def min_last(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
+    """``jnp.min(x, axis=-1, keepdims=keepdims)`` (NaN if any element is NaN)."""
+    return _on_cuda(_min, lambda x, k: jnp.min(x, axis=-1, keepdims=k), x, keepdims)
+
+
+def all_last(x: jax.typing.ArrayLike) -> jax.Array:
+    """``jnp.all(x, axis=-1)`` of a boolean array."""
+    return _on_cuda(_all, lambda x: jnp.all(x, axis=-1), jnp.asarray(x, bool))
+
+
+def argmax_last(x: jax.typing.ArrayLike) -> jax.Array:
+    """``jnp.argmax(x, axis=-1)`` as int32: the first index of the largest value, a NaN's index
+    counting as the largest (the first NaN's)."""
+    return _on_cuda(_argmax, lambda x: jnp.argmax(x, axis=-1).astype(jnp.int32), x)
+
+
+def norm_last(x: jax.typing.ArrayLike, keepdims: bool = False) -> jax.Array:
+    """``jnp.linalg.norm(x, axis=-1, keepdims=keepdims)``; on CUDA the square root of the sum of
+    squares (no overflow guard: for velocities and positions of a table-top scene)."""
+    return _on_cuda(_norm, lambda x, k: jnp.linalg.norm(x, axis=-1, keepdims=k), x, keepdims)
+
+
+def logsumexp_last(x: jax.typing.ArrayLike) -> jax.Array:
+    """``jax.nn.logsumexp(x, axis=-1)``; on CUDA the maximum subtracted (a non-finite maximum as
+    0, with no gradient through it), then the log of the sum of exponentials."""
+    return _on_cuda(_logsumexp, lambda x: jax.nn.logsumexp(x, axis=-1), x)
 
 
 def softmax_last(x: jax.typing.ArrayLike) -> jax.Array:
-    """``jax.nn.softmax(x, axis=-1)``: exp(x - max) over its sum."""
-    x = jnp.asarray(x)
-    e = jnp.exp(x - jax.lax.stop_gradient(max_last(x, keepdims=True)))
-    return e / sum_last(e, keepdims=True)
+    """``jax.nn.softmax(x, axis=-1)``; on CUDA exp(x - max) over its sum."""
+    return _on_cuda(_softmax, lambda x: jax.nn.softmax(x, axis=-1), x)
