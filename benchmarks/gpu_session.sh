@@ -146,7 +146,8 @@ PY
     for tree in "${BASE:-../.gpu_base}" .; do
       (cd "$tree" && export PYTHONPATH=/tmp/site:$PWD && run timeout 200 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused on --num-warps 8 --split-actor on --fused-step on --rows-per-program 16 --episodes 2 --repeats 3 --profile /tmp/prof_$(basename "$tree") $([ "$tree" = . ] || echo --no-append) --label "tree $tree $(cat "$tree/COMMIT" 2>/dev/null)")
     done
-    run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --num-warps 8 --split-actor --fused-step on --save-json "$OUT/vs_sb3_gpu_ab.json" --no-append
+    # (SB3=0: the two steps only)
+    [ "${SB3:-1}" = 0 ] || run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --num-warps 8 --split-actor --fused-step on --save-json "$OUT/vs_sb3_gpu_ab.json" --no-append
     ;;
   paperab)  # ~8 min: the paper preset cold (an empty compilation cache each), with XLA's ops, then with the
     # fused update and env step kernels
