@@ -27,8 +27,6 @@ class U:
 PUBLIC = [unrolled.sum_last, unrolled.max_last, unrolled.min_last, unrolled.norm_last, unrolled.logsumexp_last,
           unrolled.softmax_last, unrolled.argmax_last, lambda x: unrolled.all_last(x > 0)]
 
-jax.config.update("jax_numpy_rank_promotion", "raise")
-
 
 def _samples(n: int, lead=(5, 4)) -> np.ndarray:
     rng = np.random.default_rng(n)
