@@ -24,7 +24,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-MAX_UNROLLED = 16  # longer axes are a programming error here: use the jnp reduction
+MAX_UNROLLED = 16  # longer (or empty) axes take the jnp reduction on every platform
 
 
 def _check(shape: tuple[int, ...]) -> None:
@@ -100,7 +100,11 @@ def _softmax(x: jax.typing.ArrayLike) -> jax.Array:
 
 
 def _on_cuda(unrolled_fn, reference_fn, x, *args):
-    _check(jnp.shape(x))  # on every platform
+    shape = jnp.shape(x)
+    if not shape:
+        raise ValueError("unrolled reductions need at least one axis, got a scalar")
+    if not 1 <= shape[-1] <= MAX_UNROLLED:  # (e.g. a scene of many goals): the reduction itself
+        return reference_fn(jnp.asarray(x), *args)
     return jax.lax.platform_dependent(
         jnp.asarray(x), cuda=lambda x: unrolled_fn(x, *args), default=lambda x: reference_fn(x, *args))
 

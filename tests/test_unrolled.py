@@ -95,11 +95,16 @@ def test_no_reduction_is_left_when_lowered_for_cuda_and_the_reduction_elsewhere(
     chex.assert_trees_all_equal(jax.jit(unrolled.norm_last)(y), jax.jit(lambda y: jnp.linalg.norm(y, axis=-1))(y))
 
 
-def test_bad_shapes_are_named():
+def test_long_axes_take_the_reduction_and_bad_shapes_are_named():
+    # A scene of many goals: the reduction itself, on every platform (no unrolled chain of 20).
+    x = jnp.asarray(_samples(20))
+    chex.assert_trees_all_equal(unrolled.sum_last(x), jnp.sum(x, axis=-1))
+    chex.assert_trees_all_equal(unrolled.argmax_last(x), jnp.argmax(x, axis=-1).astype(jnp.int32))
+    cuda = jax.jit(unrolled.sum_last).trace(x).lower(lowering_platforms=("cuda",)).as_text()
+    assert "reduce" in cuda
+    chex.assert_trees_all_equal(unrolled.sum_last(jnp.ones((2, 0))), jnp.zeros(2))
     for fn in (unrolled.sum_last, U.sum):
         with pytest.raises(ValueError, match="scalar"):
             fn(jnp.float32(1.0))
-        with pytest.raises(ValueError, match="got 17"):
-            fn(jnp.ones((2, 17)))
-    with pytest.raises(ValueError, match="got 0"):
-        unrolled.max_last(jnp.ones((2, 0)))
+    with pytest.raises(ValueError, match="got 17"):
+        U.sum(jnp.ones((2, 17)))
