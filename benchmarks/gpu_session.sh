@@ -144,7 +144,7 @@ PY
     # fused env step, profiled (this tree's step_breakdown also weights the critical path by the kernels'
     # times); then vs_sb3's arbjax rows of this tree with them
     for tree in "${BASE:-../.gpu_base}" .; do
-      (cd "$tree" && export PYTHONPATH=/tmp/site:$PWD && run timeout 200 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused on --num-warps 8 --split-actor on --fused-step on --rows-per-program 16 --episodes 2 --repeats 3 --profile /tmp/prof_$(basename "$tree") $([ "$tree" = . ] || echo --no-append) --label "tree $tree $(cat "$tree/COMMIT" 2>/dev/null)")
+      (cd "$tree" && export PYTHONPATH=/tmp/site:$PWD && run timeout 200 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused on --num-warps 8 --split-actor on --fused-step on --rows-per-program 16 --episodes 2 --repeats 3 --profile /tmp/prof_$(basename "$tree") $([ "$tree" = . ] || echo --no-append) --label "tree $tree $(cat COMMIT 2>/dev/null)")
     done
     # (SB3=0: the two steps only)
     [ "${SB3:-1}" = 0 ] || run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --num-warps 8 --split-actor --fused-step on --save-json "$OUT/vs_sb3_gpu_ab.json" --no-append
