@@ -321,3 +321,18 @@ ptxas info    : Used 32 registers, used 1 barriers, 11880 bytes cumulative stack
     assert aot_ptxas.parse_report(text, "ddpg_critic_rows")["registers"] == 255
     with pytest.raises(RuntimeError, match="no entry 'mlp_forward'"):
         aot_ptxas.parse_report(text, "mlp_forward")
+
+
+def test_step_breakdowns_critical_path_report():
+    import step_breakdown  # benchmarks/, on the path as for _hlo
+
+    def f(x):
+        return jax.lax.scan(lambda c, _: (jnp.tanh(c) * 2.0 + jnp.sum(c), None), x, None, length=80)[0]
+
+    text = jax.jit(f).lower(jnp.ones(8)).compile().as_text()
+    report = step_breakdown.critical_path_report(text, 80, {"by_name": {"x": (1.0, 2.0)}, "busy_us_per_step": 3.0})
+    # Every kernel of the loop is missing from this profile: each at the median launch, 2 us.
+    length, chain = _hlo.critical_path(text, 80)
+    assert report.startswith(f"critical path weighted by the profile: {2.0 * length:.1f} us per iteration over "
+                             f"{len(chain)} kernels")
+    assert step_breakdown.critical_path_report(text, 80, {"kernels": 0}) == "critical path: no kernels in the profile"
