@@ -914,10 +914,11 @@ def make_train_fns(
             # Once the episode is over the env state is frozen (steps of a finished
             # episode may return anything; `where`, unlike a multiply, drops NaNs).
             alive_next = alive * (1.0 - _as_float(next_state.done))  # (0 where `alive` is)
-            env_packed = jax.tree.map(lambda new, old: jnp.where(alive > 0, new, old),
-                                      env_rows.pack((next_state, alive_next)), env_packed)
-            obs_in = jax.tree.map(lambda new, old: jnp.where(alive > 0, new, old),
-                                  ops.act_input(learner, next_state.obs), obs_in)
+            def frozen(new, old):
+                return jax.tree.map(lambda n, o: jnp.where(alive > 0, n, o), new, old)
+
+            env_packed = frozen(env_rows.pack((next_state, alive_next)), env_packed)
+            obs_in = frozen(ops.act_input(learner, next_state.obs), obs_in)
 
             # Update gating: Algorithm 1 updates on every real step once `n` episodes
             # are in R. Where the gate is per seed (`learning is None`: it comes from the

@@ -27,16 +27,17 @@ import jax.numpy as jnp
 MAX_UNROLLED = 16  # longer (or empty) axes take the jnp reduction on every platform
 
 
-def _check(shape: tuple[int, ...]) -> None:
+def _unrollable(shape: tuple[int, ...]) -> bool:
+    """Whether a last axis is short enough to unroll (ValueError for a scalar)."""
     if not shape:
         raise ValueError("unrolled reductions need at least one axis, got a scalar")
-    if not 1 <= shape[-1] <= MAX_UNROLLED:
-        raise ValueError(f"unrolled reductions take a last axis of 1..{MAX_UNROLLED} elements, got {shape[-1]}")
+    return 1 <= shape[-1] <= MAX_UNROLLED
 
 
 def _columns(x: jax.typing.ArrayLike) -> list[jax.Array]:
     x = jnp.asarray(x)
-    _check(x.shape)
+    if not _unrollable(x.shape):
+        raise ValueError(f"unrolled reductions take a last axis of 1..{MAX_UNROLLED} elements, got {x.shape[-1]}")
     return [x[..., i] for i in range(x.shape[-1])]
 
 
@@ -100,10 +101,7 @@ def _softmax(x: jax.typing.ArrayLike) -> jax.Array:
 
 
 def _on_cuda(unrolled_fn, reference_fn, x, *args):
-    shape = jnp.shape(x)
-    if not shape:
-        raise ValueError("unrolled reductions need at least one axis, got a scalar")
-    if not 1 <= shape[-1] <= MAX_UNROLLED:  # (e.g. a scene of many goals): the reduction itself
+    if not _unrollable(jnp.shape(x)):  # (e.g. a scene of many goals): the reduction itself
         return reference_fn(jnp.asarray(x), *args)
     return jax.lax.platform_dependent(
         jnp.asarray(x), cuda=lambda x: unrolled_fn(x, *args), default=lambda x: reference_fn(x, *args))
