@@ -336,3 +336,17 @@ def test_step_breakdowns_critical_path_report():
     assert report.startswith(f"critical path weighted by the profile: {2.0 * length:.1f} us per iteration over "
                              f"{len(chain)} kernels")
     assert step_breakdown.critical_path_report(text, 80, {"kernels": 0}) == "critical path: no kernels in the profile"
+
+
+def test_aot_compile_options_are_checked_before_compiling(capsys):
+    # benchmarks/aot_compile.py compiles the main job's programs for an H100 (minutes each), so a
+    # bad option must stop it at once, naming the value.
+    import aot_compile
+
+    args = aot_compile.parse_args([])
+    assert (args.preset, args.programs, args.flags) == ("paper", ["init", "chunk"], ["off", "on"])
+    assert aot_compile.FLAGS["on"] == {"fused_update": "on", "fused_step": "on"}
+    for bad in (["--programs", "train"], ["--flags", "fused"], ["--preset", "huge"]):
+        with pytest.raises(SystemExit):
+            aot_compile.parse_args(bad)
+        assert repr(bad[1]) in capsys.readouterr().err
