@@ -51,16 +51,15 @@ def parse_args(argv=None) -> argparse.Namespace:
 def compile_program(program: train.Program, name: str, target) -> tuple[float, float, int]:
     """(lowering seconds, compile seconds, Pallas kernels) of one of ``program``'s programs for
     ``target``, vmapped over its agents as the main job runs them on one device."""
-    keys, variants = program.keys(), program.variant_ids
-    keys_t, variants_t = (aot_kernels.on_target(jax.eval_shape(lambda x=x: x), target) for x in (keys, variants))
+    keys, variants = (aot_kernels.on_target(x, target) for x in (program.keys(), program.variant_ids))
     start = time.perf_counter()
     if name == "init":
-        lowered = jax.jit(jax.vmap(program.trainer.init)).lower(keys_t, variants_t)
+        lowered = jax.jit(jax.vmap(program.trainer.init)).lower(keys, variants)
     else:
-        state = aot_kernels.on_target(jax.eval_shape(jax.vmap(program.trainer.init), keys, variants), target)
+        state = aot_kernels.on_target(program.state_shape(), target)
         chunk = program.config.chunk
         lowered = jax.jit(jax.vmap(lambda s, v: program.trainer.run_episodes(s, v, chunk)),
-                          compiler_options=sharding.LOOP_COMPILER_OPTIONS).lower(state, variants_t)
+                          compiler_options=sharding.LOOP_COMPILER_OPTIONS).lower(state, variants)
     lowered_at = time.perf_counter()
     text = lowered.compile().as_text()
     return lowered_at - start, time.perf_counter() - lowered_at, text.count(TRITON)
