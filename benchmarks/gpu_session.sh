@@ -3,7 +3,7 @@
 # the paper preset end to end and the hot-path benchmarks, in three calls of under 10 minutes.
 # Everything that must come back goes under $OUT: a tarball of the run folder, JSON records,
 # logs, and the benchmark sections appended to a copy of RESULTS.md.
-#   bash benchmarks/gpu_session.sh ab | paperab | quick | train | bench | kernels | narrow | best | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
+#   bash benchmarks/gpu_session.sh ab | target | paperab | quick | train | bench | kernels | narrow | best | cuts | flags | packed | ptx | unroll | sb3off | step | kernel | update | sb3 | xla | pipeline | evaldiag   (one call each, on one warm machine)
 # Filter its output with `grep --line-buffered -v '^Failed to import'` (mujoco's optional warp
 # backend; a block-buffered pipe loses everything when a `timeout` ends the call).
 set -uo pipefail
@@ -148,6 +148,15 @@ PY
     done
     # (SB3=0: the two steps only)
     [ "${SB3:-1}" = 0 ] || run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --num-warps 8 --split-actor --fused-step on --save-json "$OUT/vs_sb3_gpu_ab.json" --no-append
+    ;;
+  target)  # ~7 min, the target first: vs_sb3's arbjax rows of this tree with the fused kernels (as `ab`), then
+    # the 12-seed step of this tree profiled, then of the tree in BASE (default ../.gpu_base) while time is left
+    run timeout 230 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --num-warps 8 --split-actor --fused-step on --save-json "$OUT/vs_sb3_gpu_ab.json" --no-append
+    cp benchmarks/RESULTS.md "$OUT/RESULTS.md"
+    for tree in . "${BASE:-../.gpu_base}"; do
+      (cd "$tree" && export PYTHONPATH=/tmp/site:$PWD && run timeout 150 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused on --num-warps 8 --split-actor on --fused-step on --rows-per-program 16 --episodes 2 --repeats 3 --profile /tmp/prof_$(basename "$tree") $([ "$tree" = . ] || echo --no-append) --label "tree $tree $(cat COMMIT 2>/dev/null)")
+      cp benchmarks/RESULTS.md "$OUT/RESULTS.md"
+    done
     ;;
   paperab)  # ~8 min: the paper preset cold (an empty compilation cache each), with XLA's ops, then with the
     # fused update and env step kernels
