@@ -13,6 +13,15 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c 'import jax; print(jax.__version__, jax.devices())'
 run() { echo "== $*"; local t=$(date +%s); "$@"; echo "== exit $? after $(( $(date +%s) - t )) s"; }
+# For `ab` and `target`: `step_of_tree TREE SECONDS`, the 12-seed step of TREE (this tree's section appended
+# to RESULTS.md, another tree's not) with the fused kernels at train.FUSED_KERNELS' settings and the fused env
+# step, profiled; `fused_vs_sb3 SECONDS`, vs_sb3's arbjax rows of this tree with them
+step_of_tree() {
+  (cd "$1" && export PYTHONPATH=/tmp/site:$PWD && run timeout "$2" python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused on --num-warps 8 --split-actor on --fused-step on --rows-per-program 16 --episodes 2 --repeats 3 --profile /tmp/prof_$(basename "$1") $([ "$1" = . ] || echo --no-append) --label "tree $1 $(cat COMMIT 2>/dev/null)")
+}
+fused_vs_sb3() {
+  run timeout "$1" python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --num-warps 8 --split-actor --fused-step on --save-json "$OUT/vs_sb3_gpu_ab.json" --no-append
+}
 case "${1:-train}" in
   train)  # ~9 min: the paper preset (docs/results), then the env and von Mises throughput
     run timeout 330 python3 -m arbjax.train --preset paper --run runs/paper --overwrite
@@ -143,20 +152,13 @@ PY
     # commit) and of this tree, side by side, with the fused kernels at train.FUSED_KERNELS' settings and the
     # fused env step, profiled (this tree's step_breakdown also weights the critical path by the kernels'
     # times); then vs_sb3's arbjax rows of this tree with them
-    for tree in "${BASE:-../.gpu_base}" .; do
-      (cd "$tree" && export PYTHONPATH=/tmp/site:$PWD && run timeout 200 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused on --num-warps 8 --split-actor on --fused-step on --rows-per-program 16 --episodes 2 --repeats 3 --profile /tmp/prof_$(basename "$tree") $([ "$tree" = . ] || echo --no-append) --label "tree $tree $(cat COMMIT 2>/dev/null)")
-    done
-    # (SB3=0: the two steps only)
-    [ "${SB3:-1}" = 0 ] || run timeout 210 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --num-warps 8 --split-actor --fused-step on --save-json "$OUT/vs_sb3_gpu_ab.json" --no-append
+    for tree in "${BASE:-../.gpu_base}" .; do step_of_tree "$tree" 200; done
+    [ "${SB3:-1}" = 0 ] || fused_vs_sb3 210  # (SB3=0: the two steps only)
     ;;
-  target)  # ~7 min, the target first: vs_sb3's arbjax rows of this tree with the fused kernels (as `ab`), then
-    # the 12-seed step of this tree profiled, then of the tree in BASE (default ../.gpu_base) while time is left
-    run timeout 230 python3 benchmarks/vs_sb3.py --skip-sb3 --arbjax-nets paper --fused-update on --num-warps 8 --split-actor --fused-step on --save-json "$OUT/vs_sb3_gpu_ab.json" --no-append
-    cp benchmarks/RESULTS.md "$OUT/RESULTS.md"
-    for tree in . "${BASE:-../.gpu_base}"; do
-      (cd "$tree" && export PYTHONPATH=/tmp/site:$PWD && run timeout 150 python3 benchmarks/step_breakdown.py --programs 12 --parts full --modes CONCURRENT --fused on --num-warps 8 --split-actor on --fused-step on --rows-per-program 16 --episodes 2 --repeats 3 --profile /tmp/prof_$(basename "$tree") $([ "$tree" = . ] || echo --no-append) --label "tree $tree $(cat COMMIT 2>/dev/null)")
-      cp benchmarks/RESULTS.md "$OUT/RESULTS.md"
-    done
+  target)  # ~5 min, the target first: `ab`'s vs_sb3 rows, then its profiled steps of this tree and of the
+    # tree in BASE (default ../.gpu_base); RESULTS.md copied to $OUT after each, for a call cut short
+    fused_vs_sb3 230
+    for tree in . "${BASE:-../.gpu_base}"; do step_of_tree "$tree" 150; cp benchmarks/RESULTS.md "$OUT/RESULTS.md"; done
     ;;
   paperab)  # ~8 min: the paper preset cold (an empty compilation cache each), with XLA's ops, then with the
     # fused update and env step kernels
