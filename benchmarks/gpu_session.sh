@@ -155,10 +155,11 @@ PY
     for tree in "${BASE:-../.gpu_base}" .; do step_of_tree "$tree" 200; done
     [ "${SB3:-1}" = 0 ] || fused_vs_sb3 210  # (SB3=0: the two steps only)
     ;;
-  target)  # ~5 min, the target first: `ab`'s vs_sb3 rows, then its profiled steps of this tree and of the
-    # tree in BASE (default ../.gpu_base); RESULTS.md copied to $OUT after each, for a call cut short
+  target)  # ~5 min, the target first: `ab`'s vs_sb3 rows, then its profiled steps of this tree, of the
+    # tree in BASE (default ../.gpu_base) and of any trees in EXTRA (space-separated); RESULTS.md copied to
+    # $OUT after each, for a call cut short
     fused_vs_sb3 230
-    for tree in . "${BASE:-../.gpu_base}"; do step_of_tree "$tree" 150; cp benchmarks/RESULTS.md "$OUT/RESULTS.md"; done
+    for tree in . "${BASE:-../.gpu_base}" ${EXTRA:-}; do step_of_tree "$tree" 150; cp benchmarks/RESULTS.md "$OUT/RESULTS.md"; done
     ;;
   paperab)  # ~8 min: the paper preset cold (an empty compilation cache each), with XLA's ops, then with the
     # fused update and env step kernels
