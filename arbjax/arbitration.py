@@ -180,7 +180,7 @@ class ArbitrationEnv:
 
     def step(self, state: ArbState, action: jax.Array) -> ArbState:
         a_s = users.clip_norm(jnp.where(jnp.isfinite(action), action, 0.0), 1.0)
-        base = self.env.step(state.base, self.max_speed * a_s)
+        base = self.env.step_unit(state.base, action)  # the velocity max_speed * a_s
         travel = unrolled.norm_last(base.obs.gripper_pos - state.base.obs.gripper_pos)
         intent_state = intent.update(state.intent_state, base.obs.gripper_pos, self.intent_config)
         key_act, key = jax.random.split(state.key)

@@ -745,6 +745,11 @@ class _LearnerOps(NamedTuple):
     act_input: Callable[[Any, jax.Array], Any]
     act: Callable[[TrainState, Any, Any], jax.Array]  # mu(obs) from `act_input`'s form
     learn: Callable[[TrainState, Any, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]
+    # The exploring action clip(mu(obs) + noise, -1, 1); where `noise_ahead`, the step's noise is
+    # drawn in the step before and carried (the same keys, so the same values up to rounding), so
+    # that acting's kernel, which adds it, does not wait for the draw's kernel.
+    explore: Callable[[TrainState, Any, Any, jax.Array], jax.Array]
+    noise_ahead: bool = False
 
 
 def make_train_fns(
@@ -833,8 +838,12 @@ def make_train_fns(
         # program's HLO). With the barrier the two stay independent, for a GPU to overlap.
         return networks.actor.apply(*jax.lax.optimization_barrier((params, obs)))
 
+    def explore_with(act: Callable[[TrainState, Any, Any], jax.Array]):
+        return lambda ts, learner, obs, noise: jnp.clip(act(ts, learner, obs) + noise, -1.0, 1.0)
+
+    xla_act = lambda ts, learner, obs: act_with(learner[0], obs)  # noqa: E731
     xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner, act_input=lambda learner, obs: obs,
-                          act=lambda ts, learner, obs: act_with(learner[0], obs), learn=xla_learn)
+                          act=xla_act, learn=xla_learn, explore=explore_with(xla_act))
 
     def fused_ops(interpret: bool, xla_ops: bool = False) -> _LearnerOps:
         spec = networks.fused
@@ -872,9 +881,17 @@ def make_train_fns(
             return fused_forward.act_padded(spec, packed.replace(actor=actor, acting_head=head), obs, action_size,
                                             interpret, xla_ops)
 
+        def explore(ts: TrainState, packed: fused_lib.PackedLearner, obs: jax.Array, noise: jax.Array) -> jax.Array:
+            # The noise and the clip in acting's kernel: the env step's arm kernel reads its output
+            # directly (`BaxterReach.step_unit`).
+            actor, head, obs = jax.lax.optimization_barrier((packed.actor, packed.acting_head, obs))
+            return fused_forward.explore_padded(spec, packed.replace(actor=actor, acting_head=head), obs, noise,
+                                                action_size, interpret, xla_ops)
+
+        in_kernel = acting_kernel and not xla_ops
         return _LearnerOps(
             pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act_input=act_input,
-            act=act, learn=learn)
+            act=act, learn=learn, explore=explore if in_kernel else explore_with(act), noise_ahead=in_kernel)
 
     def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None,
                       env_rows: _Rows | _AsIs):
@@ -887,15 +904,12 @@ def make_train_fns(
             # kernels a step compiled for an H100 as two rows, one per dtype, 109 -> 106 as one
             # row with the step's outputs one row too, benchmarks/aot_kernels.py). An env state
             # with leaves of other dtypes (typed PRNG keys, float16, ...) is carried as it is.
-            train_state, learner, env_packed, obs_in = carry
+            train_state, learner, env_packed, obs_in, ahead = carry
             env_state, alive = env_rows.unpack(env_packed)
             t, batch_index = xs
-            key, key_noise = jax.random.split(train_state.key)
+            key, noise = ahead if ops.noise_ahead else draw_noise(train_state.key)
             train_state = train_state.replace(key=key)
-
-            mu = ops.act(train_state, learner, obs_in)
-            noise = config.exploration_noise * jax.random.normal(key_noise, mu.shape, mu.dtype)
-            action = jnp.clip(mu + noise, -1.0, 1.0)
+            action = ops.explore(train_state, learner, obs_in, noise)
             next_state = env.step(env_state, action)
             terminated = _as_float(next_state.info["terminated"])
             # The end of the inner scan is a time limit too, so it counts as truncation.
@@ -960,9 +974,15 @@ def make_train_fns(
             train_state = train_state.replace(
                 num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step)
             step_out = (transition, env_metrics, gate, update_metrics)
-            return (train_state, learner, env_packed, obs_in), step_out
+            ahead = draw_noise(train_state.key) if ops.noise_ahead else ()
+            return (train_state, learner, env_packed, obs_in, ahead), step_out
 
         return env_step
+
+    def draw_noise(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        # A step's exploration noise: (the key after the step, the noise).
+        key, key_noise = jax.random.split(key)
+        return key, config.exploration_noise * jax.random.normal(key_noise, (env.action_size,), jnp.float32)
 
     def run_episode(
         train_state: TrainState, episode_index: jax.Array | None, ops: _LearnerOps, learning: bool | None
@@ -986,10 +1006,10 @@ def make_train_fns(
         batch_index = replay_buffer_indices(
             train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
         learner = ops.pack(train_state)
-        (train_state, learner, env_packed, _), stacked = jax.lax.scan(
+        (train_state, learner, env_packed, _, _), stacked = jax.lax.scan(
             step_in_rows,
             (train_state.replace(key=key), learner, env_rows.pack((env_state, alive)),
-             ops.act_input(learner, env_state.obs)),
+             ops.act_input(learner, env_state.obs), draw_noise(key) if ops.noise_ahead else ()),
             (jnp.arange(horizon), batch_index),
             unroll=config.unroll,
         )

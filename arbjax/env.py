@@ -26,7 +26,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from arbjax import geometry, kinematics, unrolled
+from arbjax import geometry, kinematics, unrolled, users
 
 # Baxter's "untucked" right-arm posture (s0, s1, e0, e1, w0, w1, w2), which holds the gripper
 # pointing down over the table; the IK of `reset` starts here and the controller's
@@ -295,6 +295,28 @@ class BaxterReach:
                 state, action, default=self._step_xla, cuda=lambda s, a: self._step_fused(s, a, interpret=False))
         return self._step_xla(state, action)
 
+    def step_unit(self, state: State, action: jax.Array) -> State:
+        """`step` with velocity `max_speed * action`, `action` a normalised command: non-finite
+        entries 0, its norm clipped to 1 (`ArbitrationEnv`'s a^S).
+
+        The same as ``step(state, max_speed * users.clip_norm(where(isfinite(action), action, 0), 1))``;
+        the fused step (`EnvConfig.fused_step`) applies the clip and the scale in its kernel, so
+        that a kernel that computes `action` (acting's, `arbjax.fused_forward.explore_padded`)
+        feeds the arm's kernel directly, with no kernel of XLA's between the two.
+        """
+        action = jnp.asarray(action, jnp.float32)
+        if self.config.fused_step == "interpret":
+            return self._step_fused(state, action, interpret=True, unit=True)
+
+        def xla(state, action):
+            return self._step_xla(state, self.config.max_speed * users.clip_norm(
+                jnp.where(jnp.isfinite(action), action, 0.0), 1.0))
+
+        if self.config.fused_step == "on":
+            return jax.lax.platform_dependent(
+                state, action, default=xla, cuda=lambda s, a: self._step_fused(s, a, interpret=False, unit=True))
+        return xla(state, action)
+
     def _step_xla(self, state: State, action: jax.Array) -> State:
         c = self.config
         finite = jnp.isfinite(action)
@@ -322,12 +344,13 @@ class BaxterReach:
                 self, data, state.info["home_qpos"], scene)})
         return self._finish(state, data, obs, finite)
 
-    def _step_fused(self, state: State, action: jax.Array, interpret: bool) -> State:
-        """`_step_xla` with its arm's part as one kernel (`arbjax.fused_env`)."""
+    def _step_fused(self, state: State, action: jax.Array, interpret: bool, unit: bool = False) -> State:
+        """`_step_xla` with its arm's part as one kernel (`arbjax.fused_env`); `unit`: `action`
+        is `step_unit`'s normalised command."""
         from arbjax import fused_env
 
         scene = state.info["scene"]
-        out = fused_env.arm_step(self, state.info["arm"], action, interpret=interpret)
+        out = fused_env.arm_step(self, state.info["arm"], action, interpret=interpret, unit=unit)
         obs = Observation(
             gripper_pos=out.gripper_pos, gripper_vel=out.gripper_vel, rot=out.rot, obstacle_pos=scene.obstacle_pos,
             obstacle_radius=scene.obstacle_radius, goal_pos=scene.goal_pos, goal_dist=out.goal_dist,
@@ -335,7 +358,8 @@ class BaxterReach:
         data = state.data.replace(qpos=out.qpos, qvel=out.qvel, xpos=out.xpos, xmat=out.xmat,
                                   site_xpos=out.site_xpos, site_xmat=out.site_xmat)
         state = state.replace(info={**state.info, "arm": out.row})
-        return self._finish(state, data, obs, jnp.isfinite(action))
+        # (`step_unit`'s command has had its non-finite entries zeroed before the step, as there.)
+        return self._finish(state, data, obs, jnp.ones_like(action, bool) if unit else jnp.isfinite(action))
 
     def _finish(self, state: State, data: mjx.Data, obs: Observation, finite: jax.Array) -> State:
         """The step's events, reward and episode end from its observation."""

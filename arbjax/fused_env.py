@@ -241,7 +241,7 @@ def _value(x):
     return jnp.float32(x) if isinstance(x, float) else x
 
 
-def _kernel(env, chain: _Chain, layout: RowLayout, row_ref, action_ref, row_out, q_out, dq_out, xpos_out, xmat_out,
+def _kernel(env, chain: _Chain, layout: RowLayout, unit: bool, row_ref, action_ref, row_out, q_out, dq_out, xpos_out, xmat_out,
             tool_pos_out, tool_rot_out, pos_out, vel_out, rot_out, goal_dist_out, obstacle_dist_out, clearance_out):
     c = env.config
     n_joints, n_goals = layout.joints, layout.goals
@@ -255,6 +255,11 @@ def _kernel(env, chain: _Chain, layout: RowLayout, row_ref, action_ref, row_out,
     q = [read("qpos", j) for j in range(n_joints)]
     # The action, clipped as BaxterReach.step clips it (non-finite entries are 0).
     v = [jnp.where(jnp.abs(x) < jnp.inf, x, 0.0) for x in (action_ref[0], action_ref[1])]
+    if unit:  # `step_unit`'s command: its norm clipped to 1 (users.clip_norm), then max_speed * it
+        sq = v[0] * v[0] + v[1] * v[1]
+        over = sq > 1.0
+        scale = jnp.where(over, jax.lax.rsqrt(jnp.where(over, sq, 1.0)), 1.0)
+        v = [_const(c.max_speed) * (x * scale) for x in v]
     speed = jnp.sqrt(v[0] * v[0] + v[1] * v[1] + 1e-12)
     v = [x * jnp.minimum(1.0, c.max_speed / speed) for x in v]
     # The joints' axes and origins at qpos: the bodies' z columns and origins the last step wrote.
@@ -317,13 +322,15 @@ def _kernel(env, chain: _Chain, layout: RowLayout, row_ref, action_ref, row_out,
         goal_dist_out[g] = jnp.sqrt((gx - px) * (gx - px) + (gy - py) * (gy - py) + 1e-12)
 
 
-def arm_step(env, row: jax.Array, action: jax.Array, *, interpret: bool = False, num_warps: int = 1) -> StepOut:
+def arm_step(env, row: jax.Array, action: jax.Array, *, interpret: bool = False, num_warps: int = 1,
+             unit: bool = False) -> StepOut:
     """The arm's part of `BaxterReach.step` for one environment (batch it with `vmap`).
 
     Args:
       env: the `BaxterReach` (its config and arm, closed over).
       row: the (layout.size,) row the reset or the last step wrote (:func:`pack_row`).
-      action: (2,) planar velocity, before the step's clip.
+      action: (2,) planar velocity, before the step's clip; with `unit`, `BaxterReach.step_unit`'s
+        normalised command (its norm clipped to 1 and scaled by `max_speed` in the kernel).
     """
     from arbjax import fused_update as fu
 
@@ -340,7 +347,7 @@ def arm_step(env, row: jax.Array, action: jax.Array, *, interpret: bool = False,
         gripper_pos=jax.ShapeDtypeStruct((2,), f32), gripper_vel=jax.ShapeDtypeStruct((2,), f32),
         rot=jax.ShapeDtypeStruct((2,), f32), goal_dist=jax.ShapeDtypeStruct((layout.goals,), f32),
         obstacle_dist=jax.ShapeDtypeStruct((1,), f32), arm_clearance=jax.ShapeDtypeStruct((1,), f32))
-    kernel = lambda *refs: _kernel(env, chain, layout, *refs)  # noqa: E731
+    kernel = lambda *refs: _kernel(env, chain, layout, unit, *refs)  # noqa: E731
     out = pl.pallas_call(kernel, out_shape=tuple(out_shape), interpret=interpret, name="arm_step",
                          **fu.compiler_params(num_warps, interpret))(jnp.asarray(row, f32), jnp.asarray(action, f32))
     return StepOut(*out)

@@ -160,6 +160,19 @@ def _kernel(stages: tuple[Stage, ...], precision, reload: bool, x_ref, *refs):
     o_ref[...] = _run_stages(stages, x_ref[...], nets, precision)
 
 
+def _explore_kernel(stages: tuple[Stage, ...], action_size: int, x_ref, noise_ref, *refs):
+    """:func:`_kernel` on one observation (row 0 of the block), then ``clip(mu + noise, -1, 1)``
+    stored as ``(action_size,)``: each entry of row 0 picked by a masked sum (Triton slices no
+    register tensor), so that the output needs no slice of XLA's after the kernel."""
+    *net_refs, o_ref = refs
+    nets = [fu._load_flat(r, st.layout, True) for r, st in zip(net_refs, stages, strict=True)]
+    h = _run_stages(stages, x_ref[...], nets, PRECISIONS["highest"])
+    row, col = lax.broadcasted_iota(jnp.int32, h.shape, 0), lax.broadcasted_iota(jnp.int32, h.shape, 1)
+    for j in range(action_size):
+        mu = jnp.sum(jnp.where((row == 0) & (col == j), h, 0.0))
+        o_ref[j] = jnp.clip(mu + noise_ref[j], -1.0, 1.0)
+
+
 def _check_chain(stages: Sequence[Stage], n_in: int) -> None:
     if not stages:
         raise ValueError("fused forward: no stages")
@@ -303,3 +316,36 @@ def act_padded(spec: fu.FusedMLP, packed: fu.PackedLearner, padded_obs: jax.Arra
     if xla_ops:
         return reference(stages, padded_obs, action_size)[0]
     return forward_padded(stages, padded_obs, action_size, num_warps=ACTOR_WARPS, interpret=interpret)[0]
+
+
+def explore_padded(spec: fu.FusedMLP, packed: fu.PackedLearner, padded_obs: jax.Array, noise: jax.Array,
+                   action_size: int, interpret: bool = False, xla_ops: bool = False) -> jax.Array:
+    """The exploring action ``clip(mu + noise, -1, 1)`` of one observation carried as
+    :func:`act_input` gives it, ``mu`` :func:`act_padded`'s: ``(action_size,)``, one kernel.
+
+    The noise's add and the clip in acting's kernel, its output the action itself: with
+    ``act_padded`` they were a kernel of XLA's between the actor's and the env step's (the arm's,
+    ``BaxterReach.step_unit``) on the training step's critical chain. ``noise``: ``(action_size,)``.
+    ``xla_ops``: the same with XLA's ops (:func:`reference`).
+    """
+    stages = tuple(_acting_stages(spec, packed))
+    noise = jnp.asarray(noise, jnp.float32)
+    if noise.shape != (action_size,):
+        raise ValueError(f"fused forward: noise of shape {noise.shape}, expected ({action_size},)")
+    if xla_ops:
+        return jnp.clip(reference(stages, padded_obs, action_size)[0] + noise, -1.0, 1.0)
+    xp = jnp.asarray(padded_obs, jnp.float32)
+    if xp.shape != (ROWS, stages[0].in_width):
+        raise ValueError(f"fused forward: one observation carried padded is ({ROWS}, {stages[0].in_width}), "
+                         f"got {xp.shape}")
+    _check_chain(stages, xp.shape[-1])
+    if action_size > stages[-1].out_width:
+        raise ValueError(f"fused forward: action_size={action_size} beyond the last stage's "
+                         f"{stages[-1].out_width} columns")
+    return pl.pallas_call(
+        lambda *refs: _explore_kernel(stages, action_size, *refs), grid=(1,), name="mlp_explore",
+        in_specs=[pl.BlockSpec(xp.shape, lambda i: (0, 0)), pl.BlockSpec((action_size,), lambda i: (0,))]
+        + [pl.BlockSpec(st.matrix.shape, lambda i: (0, 0)) for st in stages],
+        out_specs=pl.BlockSpec((action_size,), lambda i: (0,)),
+        out_shape=jax.ShapeDtypeStruct((action_size,), jnp.float32),
+        interpret=interpret, **fu.compiler_params(ACTOR_WARPS, interpret))(xp, noise, *(st.matrix for st in stages))

@@ -21,6 +21,13 @@ def envs():
     return xla, kernel, jax.jit(jax.vmap(xla.step)), jax.jit(jax.vmap(kernel.step))
 
 
+@pytest.fixture(scope="module")
+def unit_steps(envs):
+    """XLA's and the kernel's jitted batched `step_unit` (the normalised command ArbitrationEnv passes)."""
+    xla, kernel, _, _ = envs
+    return jax.jit(jax.vmap(xla.step_unit)), jax.jit(jax.vmap(kernel.step_unit))
+
+
 def _states(env, key, n):
     """n states at random joint angles (some joints exactly at a limit), home postures, scenes
     and goals, their poses the chain's own (as a reset or a step writes them)."""
@@ -76,6 +83,26 @@ def test_kernel_step_equals_xla_step(envs):
     assert float(got.metrics["nonfinite_action"][0]) == 1.0 and float(got.metrics["nonfinite_action"][3]) == 0.0
 
 
+def test_unit_command_is_clipped_and_scaled_as_the_arbitration_env_did(envs, unit_steps):
+    """`step_unit(s, a)` is `step(s, max_speed * clip_norm(a with non-finite entries 0, 1))`, with
+    XLA's ops (up to the rounding of XLA's fusions: the command's clip is in the step's program
+    here) and in the kernel, which clips and scales the command itself."""
+    from arbjax import users
+
+    xla, _, xla_step, _ = envs
+    xla_unit, kernel_unit = unit_steps
+    states = _states(xla, jax.random.PRNGKey(5), BATCH)
+    commands = _actions(jax.random.PRNGKey(6), BATCH) * 8.0  # many of norm > 1; NaN and inf entries
+    assert np.sum(np.linalg.norm(np.nan_to_num(commands, posinf=0, neginf=0), axis=-1) > 1) > BATCH // 2
+    velocity = xla.config.max_speed * users.clip_norm(jnp.where(jnp.isfinite(commands), commands, 0.0), 1.0)
+    want = xla_step(states, velocity)
+    _close(xla_unit(states, commands), want, "one unit step, XLA's ops")
+    got = kernel_unit(states, commands)
+    _close(got, want, "one unit step")
+    # The command's non-finite entries were zeroed before the step, as in ArbitrationEnv: none counted.
+    assert not np.any(got.metrics["nonfinite_action"]) and not np.any(want.metrics["nonfinite_action"])
+
+
 def test_kernel_dls_is_as_close_to_float64_as_xla(envs):
     """An independent reference: the DLS step in float64 numpy from the same poses."""
     xla, _, xla_step, kernel_step = envs
@@ -107,12 +134,14 @@ def test_kernel_dls_is_as_close_to_float64_as_xla(envs):
     assert err_kernel < 1e-4 and err_kernel <= 2 * err_xla + 1e-6, (err_kernel, err_xla)
 
 
-def test_episode_with_the_kernel_follows_xla(envs):
-    """20-step rollouts: the same events, poses within float32 drift."""
-    xla, _, xla_step, kernel_step = envs
+def test_episode_with_the_kernel_follows_xla(envs, unit_steps):
+    """20-step rollouts, with the normalised commands the arbitration env passes (`step_unit`):
+    the same events, poses within float32 drift."""
+    xla, _, _, _ = envs
+    xla_step, kernel_step = unit_steps
     states = [_states(xla, jax.random.PRNGKey(4), BATCH)] * 2
     for t in range(20):
-        a = [0.15 * jnp.stack([jnp.cos(0.2 * t + 3 * s.obs.gripper_pos[:, 1]), jnp.sin(0.1 * t + s.obs.rot[:, 0])], -1)
+        a = [1.2 * jnp.stack([jnp.cos(0.2 * t + 3 * s.obs.gripper_pos[:, 1]), jnp.sin(0.1 * t + s.obs.rot[:, 0])], -1)
              for s in states]
         states = [xla_step(states[0], a[0]), kernel_step(states[1], a[1])]
         np.testing.assert_allclose(states[1].data.qpos, states[0].data.qpos, atol=2e-4, err_msg=f"step {t}")

@@ -111,6 +111,19 @@ def test_act_reads_the_learners_matrix(kind):
     np.testing.assert_array_equal(ff.act_padded(spec, packed, padded, 2, interpret=True),
                                   ff.act(spec, packed, obs, 2, interpret=True))
     np.testing.assert_allclose(ff.act_padded(spec, packed, padded, 2, xla_ops=True), want, rtol=1e-5, atol=1e-6)
+    # Exploring (the training loop's acting): clip(mu + noise, -1, 1) from the kernel, each entry
+    # on either side of a bound, bit for bit the kernel's mu plus the noise.
+    mu = ff.act_padded(spec, packed, padded, 2, interpret=True)
+    for noise in (jnp.array([0.05, -0.02]), jnp.sign(mu) * 1.5 - mu + jnp.array([0.0, -3.0]) * jnp.sign(mu)):
+        got = ff.explore_padded(spec, packed, padded, noise, 2, interpret=True)
+        np.testing.assert_array_equal(got, jnp.clip(mu + noise, -1.0, 1.0))
+        np.testing.assert_allclose(ff.explore_padded(spec, packed, padded, noise, 2, xla_ops=True),
+                                   jnp.clip(want + noise, -1.0, 1.0), rtol=1e-5, atol=1e-6)
+    assert np.all(np.abs(got) == 1.0)  # the second noise pushed both entries past a bound
+    with pytest.raises(ValueError, match=r"noise of shape \(3,\), expected \(2,\)"):
+        ff.explore_padded(spec, packed, padded, jnp.zeros(3), 2, interpret=True)
+    with pytest.raises(ValueError, match=r"carried padded is \(16, \d+\), got \(32, "):
+        ff.explore_padded(spec, packed, jnp.zeros((32, padded.shape[1])), jnp.zeros(2), 2, interpret=True)
 
 
 def test_acting_kernel_needs_a_head_where_features_are_cached():
@@ -151,12 +164,13 @@ def test_training_program_acts_in_one_kernel_on_cuda():
     keys = jax.random.split(jax.random.key(0), 3)
     text = jax.jit(jax.vmap(lambda k: fns.run_episodes(fns.init(k), 2, 0))).trace(keys).lower(
         lowering_platforms=("cuda",)).as_text()
-    assert text.count("mlp_forward") >= 1 and "ddpg_critic_rows" in text
+    # (The step's acting: the exploring action from one kernel, noise and clip included.)
+    assert text.count("mlp_explore") >= 1 and "ddpg_critic_rows" in text
     no_acting = ddpg.make_train_fns(config, env, networks=networks.replace(
         fused=dataclasses.replace(networks.fused, acting=False)))
     text = jax.jit(jax.vmap(lambda k: no_acting.run_episodes(no_acting.init(k), 2, 0))).trace(keys).lower(
         lowering_platforms=("cuda",)).as_text()
-    assert "mlp_forward" not in text and "ddpg_critic_rows" in text
+    assert "mlp_forward" not in text and "mlp_explore" not in text and "ddpg_critic_rows" in text
 
 
 def test_bad_forward_inputs_are_named(policy):

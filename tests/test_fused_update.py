@@ -166,6 +166,11 @@ def test_training_with_fused_kernel_equals_xla(kind):
         chex.assert_trees_all_close(s_fused.learner(), s_off.learner(), rtol=1e-3, atol=1e-5)
         chex.assert_trees_all_close(m_fused, m_off, rtol=1e-3, atol=1e-5)
         assert not np.allclose(m_fused["critic_loss"][1:], 0.0)
+        # The same exploration: the kernel's noise (drawn a step ahead, "interpret") comes from the
+        # same keys, so every stored action matches and the key ends where XLA's run left it.
+        chex.assert_trees_all_equal(jax.random.key_data(s_fused.key), jax.random.key_data(s_off.key))
+        np.testing.assert_allclose(s_fused.buffer.data.action, s_off.buffer.data.action, rtol=0, atol=1e-4)
+        assert int(s_fused.buffer.size) == int(s_off.buffer.size) > 0
 
 
 @pytest.mark.parametrize("row_block, rows, split", [(None, None, False), (16, None, False), (None, 16, False),
