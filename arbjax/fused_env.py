@@ -241,8 +241,9 @@ def _value(x):
     return jnp.float32(x) if isinstance(x, float) else x
 
 
-def _kernel(env, chain: _Chain, layout: RowLayout, unit: bool, row_ref, action_ref, row_out, q_out, dq_out, xpos_out, xmat_out,
-            tool_pos_out, tool_rot_out, pos_out, vel_out, rot_out, goal_dist_out, obstacle_dist_out, clearance_out):
+def _kernel(env, chain: _Chain, layout: RowLayout, unit: bool, row_ref, action_ref, row_out, q_out, dq_out,
+            xpos_out, xmat_out, tool_pos_out, tool_rot_out, pos_out, vel_out, rot_out, goal_dist_out,
+            obstacle_dist_out, clearance_out):
     c = env.config
     n_joints, n_goals = layout.joints, layout.goals
 

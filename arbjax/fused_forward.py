@@ -168,7 +168,7 @@ def _explore_kernel(stages: tuple[Stage, ...], action_size: int, x_ref, noise_re
     nets = [fu._load_flat(r, st.layout, True) for r, st in zip(net_refs, stages, strict=True)]
     h = _run_stages(stages, x_ref[...], nets, PRECISIONS["highest"])
     row, col = lax.broadcasted_iota(jnp.int32, h.shape, 0), lax.broadcasted_iota(jnp.int32, h.shape, 1)
-    for j in range(action_size):
+    for j in range(action_size):  # (the output's padding entries, if any, are not written)
         mu = jnp.sum(jnp.where((row == 0) & (col == j), h, 0.0))
         o_ref[j] = jnp.clip(mu + noise_ref[j], -1.0, 1.0)
 
@@ -342,10 +342,15 @@ def explore_padded(spec: fu.FusedMLP, packed: fu.PackedLearner, padded_obs: jax.
     if action_size > stages[-1].out_width:
         raise ValueError(f"fused forward: action_size={action_size} beyond the last stage's "
                          f"{stages[-1].out_width} columns")
-    return pl.pallas_call(
+    # Triton's blocks are powers of two: the noise and the output padded to one (no pad or slice
+    # kernel for the arbitration task's two actions).
+    width = 1 << (action_size - 1).bit_length()
+    out = pl.pallas_call(
         lambda *refs: _explore_kernel(stages, action_size, *refs), grid=(1,), name="mlp_explore",
-        in_specs=[pl.BlockSpec(xp.shape, lambda i: (0, 0)), pl.BlockSpec((action_size,), lambda i: (0,))]
+        in_specs=[pl.BlockSpec(xp.shape, lambda i: (0, 0)), pl.BlockSpec((width,), lambda i: (0,))]
         + [pl.BlockSpec(st.matrix.shape, lambda i: (0, 0)) for st in stages],
-        out_specs=pl.BlockSpec((action_size,), lambda i: (0,)),
-        out_shape=jax.ShapeDtypeStruct((action_size,), jnp.float32),
-        interpret=interpret, **fu.compiler_params(ACTOR_WARPS, interpret))(xp, noise, *(st.matrix for st in stages))
+        out_specs=pl.BlockSpec((width,), lambda i: (0,)),
+        out_shape=jax.ShapeDtypeStruct((width,), jnp.float32),
+        interpret=interpret, **fu.compiler_params(ACTOR_WARPS, interpret))(
+            xp, fu._pad(noise, (width,)), *(st.matrix for st in stages))
+    return out[:action_size]

@@ -120,6 +120,11 @@ def test_act_reads_the_learners_matrix(kind):
         np.testing.assert_allclose(ff.explore_padded(spec, packed, padded, noise, 2, xla_ops=True),
                                    jnp.clip(want + noise, -1.0, 1.0), rtol=1e-5, atol=1e-6)
     assert np.all(np.abs(got) == 1.0)  # the second noise pushed both entries past a bound
+    # An action size that is no power of two: noise and output padded for Triton's blocks (here a
+    # third column of the actor's padded output, which is zero).
+    noise3 = jnp.array([0.05, -0.02, 0.3])
+    np.testing.assert_array_equal(ff.explore_padded(spec, packed, padded, noise3, 3, interpret=True),
+                                  jnp.clip(jnp.append(mu, 0.0) + noise3, -1.0, 1.0))
     with pytest.raises(ValueError, match=r"noise of shape \(3,\), expected \(2,\)"):
         ff.explore_padded(spec, packed, padded, jnp.zeros(3), 2, interpret=True)
     with pytest.raises(ValueError, match=r"carried padded is \(16, \d+\), got \(32, "):
