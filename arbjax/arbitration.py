@@ -179,7 +179,7 @@ class ArbitrationEnv:
         }
 
     def step(self, state: ArbState, action: jax.Array) -> ArbState:
-        a_s = users.clip_norm(jnp.where(jnp.isfinite(action), action, 0.0), 1.0)
+        a_s = users.unit_command(action)
         base = self.env.step_unit(state.base, action)  # the velocity max_speed * a_s
         travel = unrolled.norm_last(base.obs.gripper_pos - state.base.obs.gripper_pos)
         intent_state = intent.update(state.intent_state, base.obs.gripper_pos, self.intent_config)

@@ -299,7 +299,7 @@ class BaxterReach:
         """`step` with velocity `max_speed * action`, `action` a normalised command: non-finite
         entries 0, its norm clipped to 1 (`ArbitrationEnv`'s a^S).
 
-        The same as ``step(state, max_speed * users.clip_norm(where(isfinite(action), action, 0), 1))``;
+        The same as ``step(state, max_speed * users.unit_command(action))``;
         the fused step (`EnvConfig.fused_step`) applies the clip and the scale in its kernel, so
         that a kernel that computes `action` (acting's, `arbjax.fused_forward.explore_padded`)
         feeds the arm's kernel directly, with no kernel of XLA's between the two.
@@ -309,8 +309,7 @@ class BaxterReach:
             return self._step_fused(state, action, interpret=True, unit=True)
 
         def xla(state, action):
-            return self._step_xla(state, self.config.max_speed * users.clip_norm(
-                jnp.where(jnp.isfinite(action), action, 0.0), 1.0))
+            return self._step_xla(state, self.config.max_speed * users.unit_command(action))
 
         if self.config.fused_step == "on":
             return jax.lax.platform_dependent(

@@ -154,10 +154,14 @@ def _run_stages(stages: Sequence[Stage], x: jax.Array, nets: Sequence[list[jax.A
     return h
 
 
+def _stages_in_kernel(stages: tuple[Stage, ...], precision, reload: bool, x_ref, net_refs) -> jax.Array:
+    nets = [fu._load_flat(r, st.layout, reload) for r, st in zip(net_refs, stages, strict=True)]
+    return _run_stages(stages, x_ref[...], nets, precision)
+
+
 def _kernel(stages: tuple[Stage, ...], precision, reload: bool, x_ref, *refs):
     *net_refs, o_ref = refs
-    nets = [fu._load_flat(r, st.layout, reload) for r, st in zip(net_refs, stages, strict=True)]
-    o_ref[...] = _run_stages(stages, x_ref[...], nets, precision)
+    o_ref[...] = _stages_in_kernel(stages, precision, reload, x_ref, net_refs)
 
 
 def _explore_kernel(stages: tuple[Stage, ...], action_size: int, x_ref, noise_ref, *refs):
@@ -165,8 +169,7 @@ def _explore_kernel(stages: tuple[Stage, ...], action_size: int, x_ref, noise_re
     stored as ``(action_size,)``: each entry of row 0 picked by a masked sum (Triton slices no
     register tensor), so that the output needs no slice of XLA's after the kernel."""
     *net_refs, o_ref = refs
-    nets = [fu._load_flat(r, st.layout, True) for r, st in zip(net_refs, stages, strict=True)]
-    h = _run_stages(stages, x_ref[...], nets, PRECISIONS["highest"])
+    h = _stages_in_kernel(stages, PRECISIONS["highest"], True, x_ref, net_refs)
     row, col = lax.broadcasted_iota(jnp.int32, h.shape, 0), lax.broadcasted_iota(jnp.int32, h.shape, 1)
     for j in range(action_size):  # (the output's padding entries, if any, are not written)
         mu = jnp.sum(jnp.where((row == 0) & (col == j), h, 0.0))
@@ -183,6 +186,25 @@ def _check_chain(stages: Sequence[Stage], n_in: int) -> None:
         if a.out_width != b.in_width:
             raise ValueError(f"fused forward: a stage gives {a.out_width} columns (padded), the next reads "
                              f"{b.in_width}")
+
+
+def _checked_padded(stages: tuple[Stage, ...], xp: jax.Array, out_size: int, size_name: str,
+                    one_block: bool) -> jax.Array:
+    """``xp`` as float32 where it is a padded input of ``stages`` (``one_block``: exactly one block
+    of rows) and they give ``out_size`` columns (``size_name``: that argument's name); else raises
+    ValueError naming what is wrong."""
+    xp = jnp.asarray(xp, jnp.float32)
+    width = stages[0].in_width
+    rows_ok = xp.ndim == 2 and (xp.shape[0] == ROWS if one_block else xp.shape[0] % ROWS == 0)
+    if not rows_ok or xp.shape[1] != width:
+        what = f"one observation carried padded is ({ROWS}, {width})" if one_block else \
+            f"a padded input is (a multiple of {ROWS} rows, {width})"
+        raise ValueError(f"fused forward: {what}, got {xp.shape}")
+    _check_chain(stages, xp.shape[-1])
+    if out_size > stages[-1].out_width:
+        raise ValueError(f"fused forward: {size_name}={out_size} beyond the last stage's {stages[-1].out_width} "
+                         f"columns")
+    return xp
 
 
 def pad_input(stages: Sequence[Stage], x: jax.Array) -> jax.Array:
@@ -223,15 +245,9 @@ def forward_padded(stages: Sequence[Stage], xp: jax.Array, out_size: int, *, num
     if precision not in PRECISIONS:
         raise ValueError(f"fused forward: precision={precision!r} must be one of {tuple(PRECISIONS)}")
     stages = tuple(stages)
-    xp = jnp.asarray(xp, jnp.float32)
-    if xp.ndim != 2 or xp.shape[0] % ROWS or xp.shape[1] != stages[0].in_width:
-        raise ValueError(f"fused forward: a padded input is (a multiple of {ROWS} rows, {stages[0].in_width}), "
-                         f"got {xp.shape}")
-    _check_chain(stages, xp.shape[-1])
+    xp = _checked_padded(stages, xp, out_size, "out_size", one_block=False)
     padded_rows = xp.shape[0]
     width_out = stages[-1].out_width
-    if out_size > width_out:
-        raise ValueError(f"fused forward: out_size={out_size} beyond the last stage's {width_out} columns")
     out = pl.pallas_call(
         lambda *refs: _kernel(stages, PRECISIONS[precision], reload_weights, *refs), grid=(padded_rows // ROWS,), name="mlp_forward",
         in_specs=[pl.BlockSpec((ROWS, xp.shape[1]), lambda i: (i, 0))]
@@ -334,14 +350,7 @@ def explore_padded(spec: fu.FusedMLP, packed: fu.PackedLearner, padded_obs: jax.
         raise ValueError(f"fused forward: noise of shape {noise.shape}, expected ({action_size},)")
     if xla_ops:
         return jnp.clip(reference(stages, padded_obs, action_size)[0] + noise, -1.0, 1.0)
-    xp = jnp.asarray(padded_obs, jnp.float32)
-    if xp.shape != (ROWS, stages[0].in_width):
-        raise ValueError(f"fused forward: one observation carried padded is ({ROWS}, {stages[0].in_width}), "
-                         f"got {xp.shape}")
-    _check_chain(stages, xp.shape[-1])
-    if action_size > stages[-1].out_width:
-        raise ValueError(f"fused forward: action_size={action_size} beyond the last stage's "
-                         f"{stages[-1].out_width} columns")
+    xp = _checked_padded(stages, padded_obs, action_size, "action_size", one_block=True)
     # Triton's blocks are powers of two: the noise and the output padded to one (no pad or slice
     # kernel for the arbitration task's two actions).
     width = 1 << (action_size - 1).bit_length()

@@ -160,6 +160,13 @@ def clip_norm(action: jax.typing.ArrayLike, max_norm: jax.typing.ArrayLike) -> j
     return action * scale
 
 
+def unit_command(action: jax.typing.ArrayLike) -> jax.Array:
+    """A normalised command as the arbitration env executes it: non-finite entries 0, then the
+    norm clipped to 1 (:func:`clip_norm`)."""
+    action = jnp.asarray(action)
+    return clip_norm(jnp.where(jnp.isfinite(action), action, 0.0), 1.0)
+
+
 def _unit(x: jax.Array) -> jax.Array:
     """x / ||x||, and zero for x = 0 (no NaN value or gradient)."""
     sq = unrolled.sum_last(jnp.square(x), keepdims=True)

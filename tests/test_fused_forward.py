@@ -114,7 +114,7 @@ def test_act_reads_the_learners_matrix(kind):
     # Exploring (the training loop's acting): clip(mu + noise, -1, 1) from the kernel, each entry
     # on either side of a bound, bit for bit the kernel's mu plus the noise.
     mu = ff.act_padded(spec, packed, padded, 2, interpret=True)
-    for noise in (jnp.array([0.05, -0.02]), jnp.sign(mu) * 1.5 - mu + jnp.array([0.0, -3.0]) * jnp.sign(mu)):
+    for noise in (jnp.array([0.05, -0.02]), jnp.array([1.5, -1.5]) - mu):
         got = ff.explore_padded(spec, packed, padded, noise, 2, interpret=True)
         np.testing.assert_array_equal(got, jnp.clip(mu + noise, -1.0, 1.0))
         np.testing.assert_allclose(ff.explore_padded(spec, packed, padded, noise, 2, xla_ops=True),

@@ -99,15 +99,15 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
         return reset_to(env.sample_scene(key), true_goal)
 
     def step(actor_params, state: TeleopState, human_action, method):
-        a_h = jnp.asarray(human_action, jnp.float32)
-        a_h = users.clip_norm(jnp.where(jnp.isfinite(a_h), a_h, 0.0), 1.0)
+        a_h = users.unit_command(jnp.asarray(human_action, jnp.float32))
         method = jnp.asarray(method, jnp.int32)
         s_t = arbitration.state_vector(a_h, state.sub_actions, state.scores, state.base.obs, env.config)
         params = jax.tree_util.tree_map(lambda x: x[jnp.clip(method, 0, 1)], actor_params)
-        a_s = method_action(method, actor.apply(params, s_t), s_t, a_h, g)
-        # As ArbitrationEnv.step: non-finite parts to 0, norm clipped to 1.
-        a_s = users.clip_norm(jnp.where(jnp.isfinite(a_s), a_s, 0.0), 1.0)
-        base = env.step(state.base, max_speed * a_s)
+        command = method_action(method, actor.apply(params, s_t), s_t, a_h, g)
+        # As ArbitrationEnv.step: the executed a^S, the command with non-finite parts 0, norm clipped
+        # to 1, and the env step's velocity max_speed * a^S.
+        a_s = users.unit_command(command)
+        base = env.step_unit(state.base, command)
         nxt = observe(base, intent.update(state.intent_state, base.obs.gripper_pos, intent_config))
         predicted = jnp.argmax(state.scores)
         record = {
