@@ -739,15 +739,15 @@ class _LearnerOps(NamedTuple):
 
     pack: Callable[[TrainState], Any]  # the loop's learner state, from the episode's first TrainState
     unpack: Callable[[TrainState, Any], TrainState]  # the TrainState holding a learner state
-    # The observation in the form `act` reads it (padded for acting's kernel), carried through the
-    # step loop as its own leaf: a kernel reads it as it is, where slicing it out of the env
+    # The observation in the form `explore` reads it (padded for acting's kernel), carried through
+    # the step loop as its own leaf: a kernel reads it as it is, where slicing it out of the env
     # state's row and padding it were two kernels on the step's critical chain.
     act_input: Callable[[Any, jax.Array], Any]
-    act: Callable[[TrainState, Any, Any], jax.Array]  # mu(obs) from `act_input`'s form
     learn: Callable[[TrainState, Any, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]
-    # The exploring action clip(mu(obs) + noise, -1, 1); where `noise_ahead`, the step's noise is
-    # drawn in the step before and carried (the same keys, so the same values up to rounding), so
-    # that acting's kernel, which adds it, does not wait for the draw's kernel.
+    # The exploring action clip(mu(obs) + noise, -1, 1) from `act_input`'s form of the observation;
+    # where `noise_ahead`, the step's noise is drawn in the step before and carried (the same keys,
+    # so the same values up to rounding), so that acting's kernel, which adds it, does not wait for
+    # the draw's kernel.
     explore: Callable[[TrainState, Any, Any, jax.Array], jax.Array]
     noise_ahead: bool = False
 
@@ -838,12 +838,12 @@ def make_train_fns(
         # program's HLO). With the barrier the two stay independent, for a GPU to overlap.
         return networks.actor.apply(*jax.lax.optimization_barrier((params, obs)))
 
-    def explore_with(act: Callable[[TrainState, Any, Any], jax.Array]):
-        return lambda ts, learner, obs, noise: jnp.clip(act(ts, learner, obs) + noise, -1.0, 1.0)
+    def explore_with(actor_params: Callable[[TrainState, Any], Params]):
+        # clip(mu(obs) + noise, -1, 1) with XLA's ops, mu the actor at `actor_params(ts, learner)`
+        return lambda ts, learner, obs, noise: jnp.clip(act_with(actor_params(ts, learner), obs) + noise, -1.0, 1.0)
 
-    xla_act = lambda ts, learner, obs: act_with(learner[0], obs)  # noqa: E731
     xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner, act_input=lambda learner, obs: obs,
-                          act=xla_act, learn=xla_learn, explore=explore_with(xla_act))
+                          learn=xla_learn, explore=explore_with(lambda ts, learner: learner[0]))
 
     def fused_ops(interpret: bool, xla_ops: bool = False) -> _LearnerOps:
         spec = networks.fused
@@ -873,25 +873,20 @@ def make_train_fns(
         def act_input(packed: fused_lib.PackedLearner, obs: jax.Array) -> jax.Array:
             return fused_forward.act_input(spec, packed, obs) if acting_kernel else obs
 
-        def act(ts: TrainState, packed: fused_lib.PackedLearner, obs: jax.Array) -> jax.Array:
-            if not acting_kernel:
-                return act_with(fused_lib.actor_params(spec, ts.actor_params, packed), obs)
-            # (The barrier as in `act_with`, on what the kernel reads: the actor's matrix, the head.)
-            actor, head, obs = jax.lax.optimization_barrier((packed.actor, packed.acting_head, obs))
-            return fused_forward.act_padded(spec, packed.replace(actor=actor, acting_head=head), obs, action_size,
-                                            interpret, xla_ops)
-
         def explore(ts: TrainState, packed: fused_lib.PackedLearner, obs: jax.Array, noise: jax.Array) -> jax.Array:
             # The noise and the clip in acting's kernel: the env step's arm kernel reads its output
-            # directly (`BaxterReach.step_unit`).
+            # directly (`BaxterReach.step_unit`). (The barrier as in `act_with`, on what the kernel
+            # reads: the actor's matrix, the head.)
             actor, head, obs = jax.lax.optimization_barrier((packed.actor, packed.acting_head, obs))
             return fused_forward.explore_padded(spec, packed.replace(actor=actor, acting_head=head), obs, noise,
                                                 action_size, interpret, xla_ops)
 
-        in_kernel = acting_kernel and not xla_ops
         return _LearnerOps(
             pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act_input=act_input,
-            act=act, learn=learn, explore=explore if in_kernel else explore_with(act), noise_ahead=in_kernel)
+            learn=learn,
+            explore=explore if acting_kernel else explore_with(
+                lambda ts, packed: fused_lib.actor_params(spec, ts.actor_params, packed)),
+            noise_ahead=acting_kernel and not xla_ops)
 
     def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None,
                       env_rows: _Rows | _AsIs):

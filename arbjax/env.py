@@ -287,13 +287,7 @@ class BaxterReach:
     # ---------------------------------------------------------------- step
     def step(self, state: State, action: jax.Array) -> State:
         """Moves the gripper with planar velocity `action` (m/s) for one control period."""
-        action = jnp.asarray(action, jnp.float32)
-        if self.config.fused_step == "interpret":
-            return self._step_fused(state, action, interpret=True)
-        if self.config.fused_step == "on":  # the kernel on CUDA GPUs, XLA's ops elsewhere
-            return jax.lax.platform_dependent(
-                state, action, default=self._step_xla, cuda=lambda s, a: self._step_fused(s, a, interpret=False))
-        return self._step_xla(state, action)
+        return self._step(state, action, unit=False)
 
     def step_unit(self, state: State, action: jax.Array) -> State:
         """`step` with velocity `max_speed * action`, `action` a normalised command: non-finite
@@ -304,16 +298,17 @@ class BaxterReach:
         that a kernel that computes `action` (acting's, `arbjax.fused_forward.explore_padded`)
         feeds the arm's kernel directly, with no kernel of XLA's between the two.
         """
+        return self._step(state, action, unit=True)
+
+    def _step(self, state: State, action: jax.Array, unit: bool) -> State:
         action = jnp.asarray(action, jnp.float32)
         if self.config.fused_step == "interpret":
-            return self._step_fused(state, action, interpret=True, unit=True)
-
-        def xla(state, action):
-            return self._step_xla(state, self.config.max_speed * users.unit_command(action))
-
-        if self.config.fused_step == "on":
+            return self._step_fused(state, action, interpret=True, unit=unit)
+        xla = (lambda s, a: self._step_xla(s, self.config.max_speed * users.unit_command(a))) if unit \
+            else self._step_xla
+        if self.config.fused_step == "on":  # the kernel on CUDA GPUs, XLA's ops elsewhere
             return jax.lax.platform_dependent(
-                state, action, default=xla, cuda=lambda s, a: self._step_fused(s, a, interpret=False, unit=True))
+                state, action, default=xla, cuda=lambda s, a: self._step_fused(s, a, interpret=False, unit=unit))
         return xla(state, action)
 
     def _step_xla(self, state: State, action: jax.Array) -> State:
