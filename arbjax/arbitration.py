@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from arbjax import ddpg, fused_update, intent, unrolled, users, vonmises
+from arbjax import ddpg, fused_update, intent, users, vonmises
 from arbjax import env as env_lib
 from arbjax.subpolicy import SubPolicy
 
@@ -170,18 +170,18 @@ class ArbitrationEnv:
         }
 
     def _metrics(self, env_metrics, travel, a_s, a_h, sub, scores):
-        predicted = sub[unrolled.argmax_last(scores)]
+        predicted = sub[jnp.argmax(scores, axis=-1)]
         return {
             **env_metrics,
             "travel": travel,
-            "dist_to_human": unrolled.norm_last(a_s - a_h),
-            "dist_to_predicted": unrolled.norm_last(a_s - predicted),
+            "dist_to_human": jnp.linalg.norm(a_s - a_h, axis=-1),
+            "dist_to_predicted": jnp.linalg.norm(a_s - predicted, axis=-1),
         }
 
     def step(self, state: ArbState, action: jax.Array) -> ArbState:
         a_s = users.unit_command(action)
         base = self.env.step_unit(state.base, action)  # the velocity max_speed * a_s
-        travel = unrolled.norm_last(base.obs.gripper_pos - state.base.obs.gripper_pos)
+        travel = jnp.linalg.norm(base.obs.gripper_pos - state.base.obs.gripper_pos, axis=-1)
         intent_state = intent.update(state.intent_state, base.obs.gripper_pos, self.intent_config)
         key_act, key = jax.random.split(state.key)
         a_h, sub, scores, user_state, vec = self._observe(base, state.user_state, intent_state,

@@ -26,7 +26,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from arbjax import geometry, kinematics, unrolled, users
+from arbjax import geometry, kinematics, users
 
 # Baxter's "untucked" right-arm posture (s0, s1, e0, e1, w0, w1, w2), which holds the gripper
 # pointing down over the table; the IK of `reset` starts here and the controller's
@@ -359,7 +359,7 @@ class BaxterReach:
         """The step's events, reward and episode end from its observation."""
         c = self.config
         metrics = self._events(obs, state.info["true_goal"])
-        metrics["nonfinite_action"] = 1.0 - unrolled.all_last(finite).astype(jnp.float32)
+        metrics["nonfinite_action"] = 1.0 - jnp.all(finite, axis=-1).astype(jnp.float32)
         reward = metrics["reward_collision"] + metrics["reward_boundary"] + metrics["reward_goal"]
         step = state.info["step"] + 1
         # The user grasps the object they meant: passing by another goal does not end the episode.
@@ -407,7 +407,7 @@ class BaxterReach:
             "collision": collision,
             "boundary": outside,
             "goal_reached": goal_reached,
-            "any_goal_reached": unrolled.max_last(reached),
+            "any_goal_reached": jnp.max(reached, axis=-1),
             "reward_collision": c.reward_collision * collision,
             "reward_boundary": c.reward_boundary * outside,
             "reward_goal": c.reward_goal * goal_reached,

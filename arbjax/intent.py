@@ -50,7 +50,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from arbjax import unrolled
 from arbjax._validate import check
 
 _check = check
@@ -104,7 +103,7 @@ class IntentState:
 
 def _safe_norm(x: jax.Array) -> jax.Array:
     """Euclidean norm over the last axis, with a zero (not NaN) gradient at the origin."""
-    sq = unrolled.sum_last(jnp.square(x))
+    sq = jnp.sum(jnp.square(x), axis=-1)
     positive = sq > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
@@ -140,8 +139,8 @@ def trajectory_cost(trajectory: jax.typing.ArrayLike, config: IntentConfig) -> j
 
 
 def _clipped_probs(log_p: jax.Array, eps: jax.typing.ArrayLike) -> jax.Array:
-    p = jnp.clip(unrolled.softmax_last(log_p), eps, 1.0 - eps)
-    return p / unrolled.sum_last(p, keepdims=True)
+    p = jnp.clip(jax.nn.softmax(log_p, axis=-1), eps, 1.0 - eps)
+    return p / jnp.sum(p, axis=-1, keepdims=True)
 
 
 def _log_prior(prior: jax.typing.ArrayLike | None, num_goals: int) -> jax.Array:
@@ -195,7 +194,7 @@ def update(state: IntentState, new_pos: jax.typing.ArrayLike, config: IntentConf
     new_pos = jnp.asarray(new_pos, dtype=state.pos.dtype)
     delta_v = cost_to_go(new_pos, state.goals) - cost_to_go(state.pos, state.goals)
     log_p = state.log_posterior - config.beta * delta_v
-    return state.replace(log_posterior=log_p - unrolled.logsumexp_last(log_p)[..., None], pos=new_pos)
+    return state.replace(log_posterior=log_p - jax.nn.logsumexp(log_p, axis=-1)[..., None], pos=new_pos)
 
 
 def scores(state: IntentState, config: IntentConfig) -> jax.Array:

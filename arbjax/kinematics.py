@@ -153,25 +153,10 @@ class Kinematics:
     capsule_b: jax.Array  # (C, 3)
 
 
-def _mm_unrolled(a: jax.Array, b: jax.Array) -> jax.Array:
-    n = a.shape[-1]
-    if b.ndim == 1:
-        return sum(a[..., :, k] * b[k] for k in range(n))
-    return sum(a[..., :, k:k + 1] * b[..., k:k + 1, :] for k in range(n))
-
-
 def _mm(a: jax.Array, b: jax.Array) -> jax.Array:
-    """a @ b (b a matrix or a vector) in full float32, fastest form per backend.
-
-    The chain's products are 3x3 and 5x7. On a GPU a `jnp.matmul` is a separate kernel (~30 per
-    step, in sequence, ~1.2 us each inside a CUDA graph; benchmarks/step_breakdown.py), and its
-    default precision there (TF32) moved the tool by up to 0.7 mm; written out as a sum of
-    broadcast products over the inner axis they are multiply-adds XLA fuses with the rest of the
-    step. XLA's CPU backend runs the small products faster as dots (the acting part of
-    step_breakdown.py, measured both ways), so the CPU keeps `matmul` at HIGHEST precision.
-    """
-    return jax.lax.platform_dependent(
-        a, b, cpu=lambda x, y: jnp.matmul(x, y, precision=jax.lax.Precision.HIGHEST), default=_mm_unrolled)
+    """a @ b (b a matrix or a vector) in full float32 on every platform (a GPU's default TF32
+    moved the tool by up to 0.7 mm)."""
+    return jnp.matmul(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
 def _turn_z(rot: jax.Array, angle: jax.Array) -> jax.Array:

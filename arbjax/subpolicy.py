@@ -31,10 +31,8 @@ import optax
 from flax import struct
 
 from arbjax import env as env_lib
-from arbjax import fused_forward
 
 CHECKPOINT_VERSION = 1
-KERNEL_WARPS = 8  # Triton warps of the one-kernel network (`SubPolicy.kernel`): 3 layers of 128 x 128
 PACKAGED_CHECKPOINT = pathlib.Path(__file__).parent / "data" / "subpolicy"
 
 
@@ -86,37 +84,16 @@ class MLP(nn.Module):
         return nn.Dense(self.out)(x)
 
 
-def _dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
-    """``x @ kernel + bias`` as flax's Dense computes it; on CUDA GPUs written out as a broadcast
-    product and a sum over the inputs: a reduction XLA fuses with the activation before it
-    (one kernel a layer), where the product of the few rows acting passes (the goals of a few
-    seeds) is a GEMM kernel, and the activation another, on the step's critical path."""
-    return jax.lax.platform_dependent(
-        x, kernel, bias,
-        cuda=lambda x, k, b: jnp.sum(x[..., :, None] * k, axis=-2) + b,
-        default=lambda x, k, b: jax.lax.dot_general(x, k, (((x.ndim - 1,), (0,)), ((), ()))) + b)
-
-
-def apply_mlp(params: Any, x: jax.Array, depth: int, kernel: bool = False) -> jax.Array:
-    """``MLP(hidden).apply(params, x)`` for ``depth = len(hidden)`` hidden layers, each through
-    :func:`_dense` (the same values as the flax module off CUDA; on CUDA the products in full
-    float32 instead of XLA's default TF32). ``kernel``: on CUDA GPUs the whole net as one Pallas
-    kernel instead (:mod:`arbjax.fused_forward`, full float32 too), one kernel where the layers'
-    reductions are one each (measured slower on an H100 so far: off by default); elsewhere as
-    without it."""
+def apply_mlp(params: Any, x: jax.Array, depth: int) -> jax.Array:
+    """``MLP(hidden).apply(params, x)`` for ``depth = len(hidden)`` hidden layers, its products
+    in full float32 on every platform (a GPU's default is TF32)."""
     layers = params["params"]
-
-    def xla(x):
-        for i in range(depth):
-            x = nn.gelu(_dense(x, layers[f"Dense_{i}"]["kernel"], layers[f"Dense_{i}"]["bias"]))
-        return _dense(x, layers[f"Dense_{depth}"]["kernel"], layers[f"Dense_{depth}"]["bias"])
-
-    if not kernel:
-        return xla(x)
-    net = fused_forward.stage(params, [f"Dense_{i}" for i in range(depth + 1)], ("gelu",) * depth + ("none",))
-    out = int(jnp.shape(layers[f"Dense_{depth}"]["bias"])[0])
-    return jax.lax.platform_dependent(
-        x, cuda=lambda x: fused_forward.forward([net], x, out, num_warps=KERNEL_WARPS), default=xla)
+    for i in range(depth + 1):
+        x = jnp.matmul(x, layers[f"Dense_{i}"]["kernel"], precision=jax.lax.Precision.HIGHEST) \
+            + layers[f"Dense_{i}"]["bias"]
+        if i < depth:
+            x = nn.gelu(x)
+    return x
 
 
 def features(gripper_pos, gripper_vel, rot, obstacle_pos, obstacle_radius, goal_pos,
@@ -142,8 +119,6 @@ class SubPolicy:
     params: Any
     config: SubPolicyConfig = struct.field(pytree_node=False)
     env_config: env_lib.EnvConfig = struct.field(pytree_node=False)
-    # On CUDA GPUs the network as one Pallas kernel (`apply_mlp`'s `kernel`); same values.
-    kernel: bool = struct.field(pytree_node=False, default=False)
 
     def normalised(self, obs: env_lib.Observation, goal_pos: jax.Array) -> jax.Array:
         """a^R_g / max_speed for one goal position (2,), norm clipped to 1."""
@@ -153,7 +128,7 @@ class SubPolicy:
         # The K goals' inputs, then the network once on the (K, 13) rows.
         x = jax.vmap(lambda g: features(obs.gripper_pos, obs.gripper_vel, obs.rot, obs.obstacle_pos,
                                         obs.obstacle_radius, g, self.env_config))(goal_positions)
-        a = apply_mlp(self.params, x, len(self.config.hidden), self.kernel)
+        a = apply_mlp(self.params, x, len(self.config.hidden))
         norm = jnp.sqrt(jnp.sum(a * a, axis=-1, keepdims=True) + 1e-12)
         return a * jnp.minimum(1.0, 1.0 / norm)
 

@@ -42,7 +42,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from arbjax import unrolled
 from arbjax._validate import check
 
 MODES = ("noisy", "straight", "biased", "laggy", "noop")
@@ -154,7 +153,7 @@ def clip_norm(action: jax.typing.ArrayLike, max_norm: jax.typing.ArrayLike) -> j
         The clipped action; zero stays zero, with finite gradients.
     """
     action = jnp.asarray(action)
-    sq = unrolled.sum_last(jnp.square(action), keepdims=True)
+    sq = jnp.sum(jnp.square(action), axis=-1, keepdims=True)
     over = sq > jnp.square(max_norm)
     scale = jnp.where(over, max_norm * jax.lax.rsqrt(jnp.where(over, sq, 1.0)), 1.0)
     return action * scale
@@ -169,7 +168,7 @@ def unit_command(action: jax.typing.ArrayLike) -> jax.Array:
 
 def _unit(x: jax.Array) -> jax.Array:
     """x / ||x||, and zero for x = 0 (no NaN value or gradient)."""
-    sq = unrolled.sum_last(jnp.square(x), keepdims=True)
+    sq = jnp.sum(jnp.square(x), axis=-1, keepdims=True)
     positive = sq > 0
     return jnp.where(positive, x * jax.lax.rsqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
@@ -183,7 +182,7 @@ def _noisy_action(key: jax.Array, mean: jax.Array, config: UserConfig):
     noise = jax.random.normal(key, mean.shape, mean.dtype)
     noisy = mean + config.noise * config.max_speed * noise
     if config.keep_speed:
-        speed = jnp.sqrt(unrolled.sum_last(jnp.square(mean), keepdims=True))
+        speed = jnp.sqrt(jnp.sum(jnp.square(mean), axis=-1, keepdims=True))
         return _unit(noisy) * speed
     return noisy
 

@@ -51,7 +51,8 @@ from arbjax import fused_update as fused_lib
 
 def build(episodes: int, unroll: int, fused: str = "off", spec: dict | None = None, subpolicy_kernel: bool = False,
           fused_step: str = "off"):
-    arb, cfg, trainer, networks = train_throughput.setup(episodes, unroll, fused, spec, subpolicy_kernel, fused_step)
+    del subpolicy_kernel  # the sub-policy runs as XLA's ops on every platform
+    arb, cfg, trainer, networks = train_throughput.setup(episodes, unroll, fused, spec, fused_step=fused_step)
     horizon = cfg.episode_length
     update = ddpg.make_update(cfg, networks)
     steps = episodes * horizon

@@ -32,13 +32,13 @@ from arbjax import env as env_lib
 
 
 def setup(episodes: int, unroll: int, fused: str = "off", fused_spec: dict | None = None,
-          subpolicy_kernel: bool = False, fused_step: str = "off"):
+          fused_step: str = "off"):
     """The benchmarked training program: (arbitration env, DDPG config, trainer); shared with
     step_breakdown.py. One warm-up episode, batch 128, a short pretraining (untimed); `fused`:
     `DDPGConfig.fused_update`; `fused_spec`: changes to the networks' `FusedMLP`;
-    `subpolicy_kernel`: `SubPolicy.kernel`; `fused_step`: `EnvConfig.fused_step`."""
+    `fused_step`: `EnvConfig.fused_step`."""
     env = env_lib.BaxterReach(env_lib.default_config().replace(fused_step=fused_step))
-    arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config).replace(kernel=subpolicy_kernel))
+    arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
     cfg = arbitration.default_ddpg_config(env.config.episode_length).replace(
         num_episodes=episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=128, buffer_size=20_000,
         unroll=unroll, fused_update=fused)

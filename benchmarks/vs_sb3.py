@@ -161,7 +161,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     success = make_evaluate(arb_env, actor_apply)(state.actor_params, eval_keys(args))
     lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
     name = "arbjax (JAX)" + {"on": ", fused update", "packed": ", packed learner"}.get(args.fused_update, "") + (
-        ", sub-policy kernel" if args.subpolicy_kernel == "on" else "") + (
+        "") + (
         ", fused env step" if args.fused_step == "on" else "") + (
         f", unroll {args.unroll}" if args.unroll > 1 else "") + (
         f", {args.num_warps} warps" if args.num_warps is not None and args.fused_update == "on" else "") + (
@@ -298,9 +298,6 @@ def main(argv=None):
     parser.add_argument("--fused-step", default="off", choices=["off", "on"],
                         help="arbjax: EnvConfig.fused_step (on: the env step's arm as one Pallas kernel on a CUDA "
                              "GPU; SB3's env keeps XLA's ops)")
-    parser.add_argument("--subpolicy-kernel", default="off", choices=["off", "on"],
-                        help="SubPolicy.kernel (on: the sub-policy network as one Pallas kernel on a CUDA GPU; "
-                             "the same values, so SB3's rows do not change)")
     parser.add_argument("--arbjax-nets", default="paper,mlp", help="comma-separated: paper, mlp")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=10_000)
@@ -344,11 +341,9 @@ def main(argv=None):
         parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
     arb_env = gym_adapter.default_arb_env()
-    if args.subpolicy_kernel == "on" or args.fused_step == "on":
-        base = arb_env.env
-        if args.fused_step == "on":
-            base = env_lib.BaxterReach(base.config.replace(fused_step="on"))
-        arb_env = arbitration.ArbitrationEnv(base, arb_env.subpolicy.replace(kernel=args.subpolicy_kernel == "on"),
+    if args.fused_step == "on":
+        base = env_lib.BaxterReach(arb_env.env.config.replace(fused_step="on"))
+        arb_env = arbitration.ArbitrationEnv(base, arb_env.subpolicy,
                                              arb_env.user_names, arb_env.intent_config, arb_env.vonmises_config)
     runs: list[Run] = []
     warmup_steps = {}

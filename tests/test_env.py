@@ -64,38 +64,6 @@ def test_chain_has_baxter_dh_lengths(params):
     np.testing.assert_allclose(lengths, [0.069, 0.0, 0.069, 0.0, 0.010, 0.0], atol=1e-6)
 
 
-def test_gpu_form_of_the_small_products_equals_matmul(params, monkeypatch):
-    """`kinematics._mm` runs `matmul` on the CPU and the written-out sum elsewhere (GPUs): the
-    written-out form, which CPU runs never reach, gives the same chain and DLS velocity."""
-    rng = np.random.default_rng(1)
-    a, m, v = rng.normal(size=(5, 7)), rng.normal(size=(7, 5)), rng.normal(size=7)
-    np.testing.assert_allclose(kinematics._mm_unrolled(jnp.asarray(a), jnp.asarray(m)), a @ m, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(kinematics._mm_unrolled(jnp.asarray(a), jnp.asarray(v)), a @ v, rtol=1e-5, atol=1e-5)
-    batched = rng.normal(size=(8, 3, 3)), rng.normal(size=(8, 3, 1))
-    np.testing.assert_allclose(kinematics._mm_unrolled(*map(jnp.asarray, batched)), batched[0] @ batched[1],
-                               rtol=1e-5, atol=1e-5)
-
-    def chain(q):
-        kin = kinematics.forward_kinematics(params, q)
-        dq = kinematics.dls_joint_velocity(params, kin, q, jnp.array([0.1, -0.05]), kin.tool_pos[2] + 0.01,
-                                           jnp.zeros(7), kinematics.DLSGains())
-        return kin, dq
-
-    qs = jnp.asarray(random_qpos(rng, 5, params))
-    cpu_form = jax.jit(jax.vmap(chain))
-    assert "dot_general" in cpu_form.lower(qs).as_text()
-    reference = cpu_form(qs)
-    monkeypatch.setattr(kinematics, "_mm", kinematics._mm_unrolled)
-    written_out = jax.jit(jax.vmap(lambda q: chain(q)))  # a new function: traced again, patched
-    assert "dot_general" not in written_out.lower(qs).as_text()
-    (kin, dq), (kin_ref, dq_ref) = written_out(qs), reference
-    chex.assert_trees_all_close(kin, kin_ref, atol=1e-5)
-    # The DLS solve amplifies float32 rounding of the two summation orders: 1.3e-5 on an AMD
-    # EPYC CPU, below 1e-5 on Intel Xeons; a wrong product would differ by O(1).
-    chex.assert_trees_all_close(dq, dq_ref, atol=1e-4, rtol=1e-4)
-    assert float(jnp.abs(dq_ref).max()) > 0.1
-
-
 def test_fk_matches_mujoco_c_and_mjx(params, mjx_kinematics):
     model = kinematics.load_model()
     data = mujoco.MjData(model)

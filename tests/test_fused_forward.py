@@ -139,23 +139,6 @@ def test_acting_kernel_needs_a_head_where_features_are_cached():
     assert ff.acts_in_kernel(dataclasses.replace(networks.fused, acting_head=None), False)
 
 
-def test_subpolicy_kernel_flag(policy):
-    obs = env_lib.BaxterReach().reset(jax.random.key(3)).obs
-    goals = obs.goal_pos + 0.01
-    plain = jax.jit(policy.at)(obs, goals)
-    # The batched pass equals one goal at a time.
-    one_by_one = jnp.stack([policy(obs, g) for g in goals])
-    np.testing.assert_allclose(plain, one_by_one, rtol=1e-6, atol=1e-7)
-    # Off CUDA the flag changes nothing (XLA's ops); on CUDA it is one Triton kernel.
-    with_kernel = policy.replace(kernel=True)
-    np.testing.assert_array_equal(jax.jit(with_kernel.at)(obs, goals), plain)
-    for p, n in ((with_kernel, 1), (policy, 0)):
-        text = jax.jit(jax.vmap(p.at, (None, 0))).trace(obs, jnp.stack([goals] * 3)).lower(
-            lowering_platforms=("cuda",)).as_text()
-        assert text.count("xla.gpu.triton") == n
-    assert "triton" not in jax.jit(with_kernel.at).trace(obs, goals).lower(lowering_platforms=("cpu",)).as_text()
-
-
 def test_training_program_acts_in_one_kernel_on_cuda():
     # The paper's networks with the fused update: the critic's and the actor's update kernels
     # and acting's one kernel (a program per seed) in the step loop.

@@ -39,18 +39,16 @@ def test_all_goals_at_once_and_norm_clipped(env, policy):
     assert np.linalg.norm(np.asarray(actions[0] - actions[2])) > 1e-3
 
 
-def test_inference_network_equals_the_flax_module_and_has_no_products_on_cuda(env, policy):
+def test_inference_network_equals_the_flax_module_and_is_one_program_everywhere(env, policy):
     x = jax.random.normal(jax.random.PRNGKey(3), (5, 13))
     depth = len(policy.config.hidden)
     want = jax.jit(lambda x: subpolicy.MLP(policy.config.hidden).apply(policy.params, x))(x)
     np.testing.assert_array_equal(jax.jit(lambda x: subpolicy.apply_mlp(policy.params, x, depth))(x), want)
-    # On CUDA the layers are broadcast products and sums (reductions XLA fuses with the
-    # activations), no dot_general: the step's critical path loses a kernel a layer.
+    # The GPU is given the program the CPU compiles (no per-platform branch): a layer a product.
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))
-    cuda = jax.jit(policy.all_goals).trace(state.obs).lower(lowering_platforms=("cuda",)).as_text()
-    cpu = jax.jit(policy.all_goals).trace(state.obs).lower(lowering_platforms=("cpu",)).as_text()
-    assert "dot_general" not in cuda
-    assert cpu.count("dot_general") == depth + 1
+    for platform in ("cuda", "cpu"):
+        text = jax.jit(policy.all_goals).trace(state.obs).lower(lowering_platforms=(platform,)).as_text()
+        assert text.count("dot_general") == depth + 1, platform
 
 
 def test_checkpoint_round_trip_and_refusals(tmp_path, env, policy):
