@@ -38,13 +38,23 @@ EVAL_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased", "laggy", "noop")
 VARIANTS = ("combined", "env")  # reward variants: R_agree + R_speed + R_env, and R_env only
 
 
-def user_config(name: str, max_speed: float) -> users.UserConfig:
-    """The simulated user of a Table 1 row name (plus the extra users of this project)."""
+USER_SETS = ("paper", "legacy")  # "legacy": the Biased user's offset in any direction (ablation)
+
+
+def user_config(name: str, max_speed: float, user_set: str = "paper") -> users.UserConfig:
+    """The simulated user of a Table 1 row name (plus the extra users of this project).
+
+    `user_set` "paper": the Biased user perceives the goal up to 8 cm short of where it is,
+    toward the gripper's start (Sec. IV-E, `arbjax.users`); "legacy": 8 cm in any direction.
+    """
+    if user_set not in USER_SETS:
+        raise ValueError(f"user set {user_set!r}: choose from {USER_SETS}")
     table = {
         "noisy_0.5": users.UserConfig(mode="noisy", noise=0.5, keep_speed=True, max_speed=max_speed),
         "noisy_1.0": users.UserConfig(mode="noisy", noise=1.0, keep_speed=True, max_speed=max_speed),
         "straight": users.UserConfig(mode="straight", max_speed=max_speed),
-        "biased": users.UserConfig(mode="biased", bias=0.08, noise=0.0, max_speed=max_speed),
+        "biased": users.UserConfig(mode="biased", bias=0.08, noise=0.0, max_speed=max_speed,
+                                   bias_toward_user=user_set == "paper"),
         "laggy": users.UserConfig(mode="laggy", noise=0.5, lag_prob=0.5, keep_speed=True, max_speed=max_speed),
         "noop": users.UserConfig(mode="noop", noise=0.5, keep_speed=True, max_speed=max_speed),
     }
@@ -101,15 +111,17 @@ class ArbitrationEnv:
     def __init__(self, env: env_lib.BaxterReach, subpolicy: SubPolicy,
                  user_names: tuple[str, ...] = TRAIN_USERS,
                  intent_config: intent.IntentConfig | None = None,
-                 vonmises_config: vonmises.VonMisesConfig | None = None):
+                 vonmises_config: vonmises.VonMisesConfig | None = None,
+                 user_set: str = "paper"):
         self.env = env
         self.subpolicy = subpolicy
         self.user_names = tuple(user_names)
+        self.user_set = user_set
         self.max_speed = env.config.max_speed
         self.intent_config = intent.default_config() if intent_config is None else intent_config
         self.vonmises_config = vonmises.default_config() if vonmises_config is None else vonmises_config
         self._users = users.make_user_switch(
-            [user_config(n, self.max_speed) for n in self.user_names], subpolicy)
+            [user_config(n, self.max_speed, user_set) for n in self.user_names], subpolicy)
 
     @property
     def num_goals(self) -> int:

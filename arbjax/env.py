@@ -8,9 +8,18 @@ height and its straight-down orientation, leaving its yaw free. Collisions are d
 simulated: every arm capsule against the obstacle, the gripper against the workspace boundary.
 
 `R_env` (Sec. IV-A): -10 per step in collision with the obstacle, -2 per step outside the
-boundary, +10 on reaching the true goal. Reaching the true goal terminates the episode
-(`info["terminated"]`; the gripper may pass by the other goals); the time limit truncates it
-(`info["truncated"]`).
+boundary, +10 on reaching the true goal. Reaching any object ends the episode (the gripper
+grasps what it reaches; `info["terminated"]`), and it is a success only if that object is the
+true goal (`metrics["goal_reached"]`); the time limit truncates it (`info["truncated"]`).
+
+Scenes (`SCENES`). The paper leaves the obstacle's height open ("one obstacle near the
+middle"); it says the sub-policies must avoid it with the whole arm and that the first
+decision point is "which direction to get around the obstacle" (Fig. 2e). `"paper"` (the
+default) makes that true: a 12 cm obstacle, low enough that the forearm clears it, so the arm
+can pass it on either side, and the left and right goals are reached around opposite sides
+(`tests/test_task_structure.py`). `"tall"` is the earlier scene, kept for the ablation: a 50
+cm obstacle, as tall as the arm's reach, which the forearm hits on the +y side, so every goal
+is reached around the -y side; there an episode ends only at the true goal.
 """
 
 from __future__ import annotations
@@ -58,9 +67,12 @@ class EnvConfig:
     obstacle_x_range: tuple[float, float] = (0.43, 0.48)
     obstacle_y_range: tuple[float, float] = (-0.39, -0.31)
     obstacle_radius_range: tuple[float, float] = (0.035, 0.045)
-    obstacle_height: float = 0.50  # the cylinder stands on the table up to this height
+    obstacle_height: float = 0.12  # the cylinder stands on the table up to this height
     start_x_range: tuple[float, float] = (0.22, 0.27)
     start_y_range: tuple[float, float] = (-0.40, -0.30)
+    # Reaching any object ends the episode (a failure unless it is the true goal); False: the
+    # episode ends only at the true goal (the "tall" scene's rule), passing by the others.
+    end_at_any_goal: bool = True
     reward_collision: float = -10.0
     reward_boundary: float = -2.0
     reward_goal: float = 10.0
@@ -131,6 +143,20 @@ class EnvConfig:
 def default_config() -> EnvConfig:
     """The scene of the paper: three goals, one obstacle, 50 cm x 50 cm workspace."""
     return EnvConfig()
+
+
+# Named scenes (module docstring): "paper", the default, and "tall", the earlier one.
+SCENES = {
+    "paper": EnvConfig(),
+    "tall": EnvConfig(obstacle_height=0.50, end_at_any_goal=False),
+}
+
+
+def scene_config(name: str) -> EnvConfig:
+    """The `EnvConfig` of a named scene (`SCENES`)."""
+    if name not in SCENES:
+        raise ValueError(f"scene {name!r}: choose from {tuple(SCENES)}")
+    return SCENES[name]
 
 
 def _positive(cfg: EnvConfig, *names: str) -> None:
@@ -362,8 +388,9 @@ class BaxterReach:
         metrics["nonfinite_action"] = 1.0 - jnp.all(finite, axis=-1).astype(jnp.float32)
         reward = metrics["reward_collision"] + metrics["reward_boundary"] + metrics["reward_goal"]
         step = state.info["step"] + 1
-        # The user grasps the object they meant: passing by another goal does not end the episode.
-        terminated = metrics["goal_reached"]
+        # Reaching an object grasps it (a failure if it is not the true goal); the "tall" scene's
+        # rule: only the true goal ends the episode.
+        terminated = metrics["any_goal_reached"] if c.end_at_any_goal else metrics["goal_reached"]
         truncated = (1.0 - terminated) * (step >= c.episode_length).astype(jnp.float32)
         info = {**state.info, "step": step, "terminated": terminated, "truncated": truncated}
         return state.replace(

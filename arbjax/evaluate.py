@@ -78,6 +78,19 @@ def method_action(method: jax.Array, learned: jax.Array, obs_vec: jax.Array, use
     return jnp.where(method < 2, learned, jnp.where(method == 2, user_action, blend))
 
 
+def score_entropy(scores: jax.Array) -> jax.Array:
+    """Entropy of the goal scores over the last axis, divided by log G (1: uniform, 0: certain)."""
+    p = jnp.clip(scores, 1e-12, 1.0)
+    return -jnp.sum(p * jnp.log(p), -1) / np.log(scores.shape[-1])
+
+
+def subpolicy_spread(sub_actions: jax.Array) -> jax.Array:
+    """Largest angle (degrees) between two goals' sub-policy directions: (..., G, 2) -> (...)."""
+    u = sub_actions / jnp.maximum(jnp.linalg.norm(sub_actions, axis=-1, keepdims=True), 1e-9)
+    cos = jnp.einsum("...gi,...hi->...gh", u, u)
+    return jnp.degrees(jnp.arccos(jnp.clip(jnp.min(cos, (-2, -1)), -1.0, 1.0)))
+
+
 def episode_stats(trace: dict[str, jax.Array], success: jax.Array, dt: float) -> dict[str, jax.Array]:
     """Table 1 metrics of one episode from its per-step trace (pure).
 
@@ -131,8 +144,10 @@ def make_rollout(arb_env: arbitration.ArbitrationEnv):
         final, trace = jax.lax.scan(body, s, None, length=horizon)
         # The FVMM verdict at every s_t, for the whole episode at once after the loop (as the
         # training program's relabelling does), not on the sequential path of each step.
-        trace["multimodal"] = vonmises.is_decision_point(trace.pop("sub_actions"), trace.pop("scores"),
-                                                         arb_env.vonmises_config)
+        sub, scores = trace.pop("sub_actions"), trace.pop("scores")
+        trace["multimodal"] = vonmises.is_decision_point(sub, scores, arb_env.vonmises_config)
+        trace["score_entropy"] = score_entropy(scores)
+        trace["spread_deg"] = subpolicy_spread(sub)
         success = final.base.metrics["goal_reached"] * final.base.info["terminated"]
         return episode_stats(trace, success, dt), trace
 
@@ -547,7 +562,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     program = train_lib.Program(config)
     state = train_lib.load_checkpoint(found[0], program.state_shape())
-    eval_env = arbitration.ArbitrationEnv(program.env, program.policy, user_names=arbitration.EVAL_USERS)
+    eval_env = program.arbitration_env(arbitration.EVAL_USERS)
     methods = tuple(m for m in METHODS if m in config.variants or m in ("direct", "blend"))
     key = jax.random.PRNGKey(args.seed)
     out = run_dir / "eval"

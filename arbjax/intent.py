@@ -28,14 +28,18 @@ speed C + V_g(U) - V_g(S) >= 0 is its detour in metres against going straight to
 steps cost less than their length; that shifts every goal's score alike.)
 
 Temperature. `beta` (1/m) is the evidence in nats against a goal per metre of detour. The
-default 250 / m (one nat per 4 mm) was set on the scene's geometry: three goals 15-20 cm apart
-along the far edge of the 50 cm table, a start 30-40 cm from them, 1.5 cm steps. Moving 10 cm
-straight at any one goal from 35 cm away gives it at least 0.83 (12.5 cm from 40 cm: 0.85),
-while the most telling single step, a sideways 1.5 cm, gives at most 0.86 from 35 cm away
-(0.90 from 30 cm). Goals seen at a narrow angle from far away are the hard case: going
-straight at the middle goal gains on a side goal only the difference in path lengths.
-Probabilities are then clipped to [eps, 1 - eps] and renormalised so no score is exactly 0
-or 1.
+paper gives no value; its Fig. 2 does give scores, and the default 30 / m is set to them. Fig.
+2e, at the obstacle, has the two leading goals at 0.445 and 0.524, and Fig. 2f, between two
+goals near the far edge, 0.503 and 0.362; only next to an object (Fig. 2c) does one score reach
+0.973. In our scene the start is about 40 cm from the middle goal and 44 cm from the side
+goals (18 cm to either side). Going straight at the middle goal, at the obstacle (21 cm on)
+a side goal has accrued a detour of 3.2 cm, so beta = 30 / m gives the middle goal
+1 / (1 + 2 exp(-0.96)) = 0.57; 5 cm before it, 9.4 cm of detour, 0.89; at the object 0.97. A
+path that bends around the obstacle, as the sub-policies' do, stays more ambiguous still.
+`tests/test_task_structure.py` checks these levels on the sub-policy's own paths. (The
+earlier default, 250 / m, pushed the top score past 0.9 within a median of 6 steps, so every
+mixture was unimodal from the start.) Probabilities are then clipped to [eps, 1 - eps] and
+renormalised so no score is exactly 0 or 1.
 
 Recursion. C is a sum over steps and the V_g terms telescope, so the posterior after step t is
 the posterior after step t - 1 times the one-step likelihood exp(-beta * [c_t + V_g(x_{t+1}) -
@@ -69,7 +73,7 @@ class IntentConfig:
         dt: environment step (s), > 0.
     """
 
-    beta: float = 250.0
+    beta: float = 30.0
     eps: float = 1e-3
     max_speed: float = 0.15
     dt: float = 0.1

@@ -1,8 +1,16 @@
 """Robot sub-policies (Sec. IV-B): one goal-conditioned network pi(s~, g) -> a^R_g by imitation.
 
-The sub-policy state s~ of the paper is the gripper position and velocity, `[cos phi, sin phi]`
-and the obstacle position (with its radius); the network is conditioned on the goal's position.
+The sub-policy state s~ of Sec. IV-B is the gripper position, `[cos phi, sin phi]` and the
+obstacle position (with its radius); the network is conditioned on the goal's position.
 Evaluating it for every goal of the scene with `vmap` gives the paper's "sub-policies".
+
+`SubPolicyConfig.inputs` picks the state: `"position"` (the default, Sec. IV-B's list) or
+`"position_velocity"`, which adds the gripper's velocity over the last step (the paper's
+"In the training phase, we only consider the end-effector state (i.e., position and
+velocity)" read literally). With the velocity the network learns mostly to continue the
+motion it is given (its output follows the velocity input about one for one), so the three
+goals' sub-policies barely differ and a noisy user's noise is integrated; it is kept for the
+ablation in docs/results.md.
 
 Inputs are expressed in the workspace frame (centred on the table, scaled by half its side) and
 the goal and obstacle also relative to the gripper, which are functions of s~ and g; the output
@@ -33,7 +41,21 @@ from flax import struct
 from arbjax import env as env_lib
 
 CHECKPOINT_VERSION = 1
+NUM_FEATURES = {"position": 11, "position_velocity": 13}  # network inputs per `SubPolicyConfig.inputs`
 PACKAGED_CHECKPOINT = pathlib.Path(__file__).parent / "data" / "subpolicy"
+# The checkpoint shipped for each named scene (`arbjax.env.SCENES`).
+PACKAGED_CHECKPOINTS = {"paper": PACKAGED_CHECKPOINT, "tall": PACKAGED_CHECKPOINT.with_name("subpolicy_tall")}
+
+
+def packaged_checkpoint(env_config: env_lib.EnvConfig | None = None) -> pathlib.Path:
+    """The shipped checkpoint for `env_config`'s scene (the "paper" scene's for None)."""
+    if env_config is None:
+        return PACKAGED_CHECKPOINT
+    for name, scene in env_lib.SCENES.items():
+        if scene == env_config.replace(fused_step=scene.fused_step):
+            return PACKAGED_CHECKPOINTS[name]
+    raise ValueError("no sub-policy ships for this env config (only for the scenes "
+                     f"{tuple(env_lib.SCENES)}): train one (python -m arbjax.subpolicy) and pass its folder")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +70,11 @@ class SubPolicyConfig:
     holdout_fraction: float = 0.05
     weight_decay: float = 1e-5
     seed: int = 0
+    inputs: str = "position"  # "position" (Sec. IV-B) or "position_velocity" (module docstring)
+
+    @property
+    def num_features(self) -> int:
+        return NUM_FEATURES[self.inputs]
 
     def replace(self, **kwargs: Any) -> SubPolicyConfig:
         return dataclasses.replace(self, **kwargs)
@@ -64,6 +91,8 @@ class SubPolicyConfig:
                 raise ValueError(f"SubPolicyConfig.{name}={getattr(self, name)!r} must be > 0")
         if not 0 < self.holdout_fraction < 0.5:
             raise ValueError(f"SubPolicyConfig.holdout_fraction={self.holdout_fraction!r} must be in (0, 0.5)")
+        if self.inputs not in NUM_FEATURES:
+            raise ValueError(f"SubPolicyConfig.inputs={self.inputs!r} must be one of {tuple(NUM_FEATURES)}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"SubPolicyConfig.weight_decay={self.weight_decay!r} must be >= 0")
         return self
@@ -97,13 +126,15 @@ def apply_mlp(params: Any, x: jax.Array, depth: int) -> jax.Array:
 
 
 def features(gripper_pos, gripper_vel, rot, obstacle_pos, obstacle_radius, goal_pos,
-             env_config: env_lib.EnvConfig) -> jax.Array:
-    """The network input for one state and one goal: (13,) float32."""
+             env_config: env_lib.EnvConfig, inputs: str = "position") -> jax.Array:
+    """The network input for one state and one goal: (NUM_FEATURES[inputs],) float32
+    (`gripper_vel` is read only for "position_velocity")."""
     centre = jnp.asarray(env_config.workspace_center, jnp.float32)
     scale = 0.5 * env_config.workspace_size
+    velocity = [gripper_vel / env_config.max_speed] if inputs == "position_velocity" else []
     return jnp.concatenate([
         (gripper_pos - centre) / scale,
-        gripper_vel / env_config.max_speed,
+        *velocity,
         rot,
         (obstacle_pos - gripper_pos) / scale,
         jnp.reshape(obstacle_radius, (1,)) / 0.05,
@@ -125,9 +156,9 @@ class SubPolicy:
         return self._normalised_at(obs, goal_pos[None])[0]
 
     def _normalised_at(self, obs: env_lib.Observation, goal_positions: jax.Array) -> jax.Array:
-        # The K goals' inputs, then the network once on the (K, 13) rows.
+        # The K goals' inputs, then the network once on the (K, features) rows.
         x = jax.vmap(lambda g: features(obs.gripper_pos, obs.gripper_vel, obs.rot, obs.obstacle_pos,
-                                        obs.obstacle_radius, g, self.env_config))(goal_positions)
+                                        obs.obstacle_radius, g, self.env_config, self.config.inputs))(goal_positions)
         a = apply_mlp(self.params, x, len(self.config.hidden))
         norm = jnp.sqrt(jnp.sum(a * a, axis=-1, keepdims=True) + 1e-12)
         return a * jnp.minimum(1.0, 1.0 / norm)
@@ -146,11 +177,11 @@ class SubPolicy:
 
 
 def init_params(config: SubPolicyConfig, key: jax.Array):
-    return MLP(config.hidden).init(key, jnp.zeros(13, jnp.float32))
+    return MLP(config.hidden).init(key, jnp.zeros(config.num_features, jnp.float32))
 
 
-def _sample_arrays(samples: dict[str, np.ndarray], env_config: env_lib.EnvConfig):
-    x = jax.vmap(lambda p, v, r, o, orad, g: features(p, v, r, o, orad, g, env_config))(
+def _sample_arrays(samples: dict[str, np.ndarray], env_config: env_lib.EnvConfig, inputs: str):
+    x = jax.vmap(lambda p, v, r, o, orad, g: features(p, v, r, o, orad, g, env_config, inputs))(
         *(jnp.asarray(samples[k], jnp.float32) for k in
           ("gripper_pos", "gripper_vel", "rot", "obstacle_pos", "obstacle_radius", "goal")))
     y = jnp.asarray(samples["action"], jnp.float32) / env_config.max_speed
@@ -173,7 +204,7 @@ def train(samples: dict[str, np.ndarray], env_config: env_lib.EnvConfig, config:
     ids = np.unique(traj)
     held = rng.choice(ids, size=max(1, int(len(ids) * config.holdout_fraction)), replace=False)
     is_held = np.isin(traj, held)
-    x, y = _sample_arrays(samples, env_config)
+    x, y = _sample_arrays(samples, env_config, config.inputs)
     x_tr, y_tr = x[~is_held], y[~is_held]
     x_te, y_te = x[is_held], y[is_held]
     model = MLP(config.hidden)
@@ -301,7 +332,7 @@ def _tuples(d: dict[str, Any]) -> dict[str, Any]:
 
 
 def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvConfig | None = None) -> SubPolicy:
-    """Loads a sub-policy checkpoint; default: the one shipped in the package.
+    """Loads a sub-policy checkpoint; default: the one shipped for `env_config`'s scene.
 
     Raises:
       ValueError: the checkpoint is missing or damaged, of another version, or was trained for
@@ -309,7 +340,7 @@ def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvCon
     """
     import orbax.checkpoint as ocp
 
-    directory = pathlib.Path(PACKAGED_CHECKPOINT if directory is None else directory)
+    directory = pathlib.Path(packaged_checkpoint(env_config) if directory is None else directory)
     meta_path = directory / "config.json"
     if not meta_path.exists():
         raise ValueError(f"{directory}: no sub-policy checkpoint (config.json missing)")
@@ -319,7 +350,8 @@ def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvCon
         raise ValueError(f"{meta_path}: damaged config ({err})") from err
     if meta.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{directory}: checkpoint version {meta.get('version')!r}, expected {CHECKPOINT_VERSION}")
-    config = SubPolicyConfig(**_tuples(meta["subpolicy"]))
+    # A checkpoint written before `inputs` existed read the velocity.
+    config = SubPolicyConfig(**{"inputs": "position_velocity", **_tuples(meta["subpolicy"])})
     saved_env = env_lib.EnvConfig(**_tuples(meta["env"]))
     # How the step is compiled (EnvConfig.fused_step) does not change the task.
     if env_config is not None and saved_env.replace(fused_step=env_config.fused_step) != env_config:
@@ -348,13 +380,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=default_config().batch_size)
     parser.add_argument("--hidden", type=int, nargs="+", default=list(default_config().hidden))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--inputs", default=default_config().inputs, choices=tuple(NUM_FEATURES),
+                        help="the network's state: position (Sec. IV-B) or position_velocity (ablation)")
     parser.add_argument("--eval-episodes", type=int, default=1000)
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     from arbjax import rrt_dataset
 
     config = default_config().replace(steps=args.steps, batch_size=args.batch_size,
-                                      hidden=tuple(args.hidden), seed=args.seed).validate()
+                                      hidden=tuple(args.hidden), seed=args.seed,
+                                      inputs=args.inputs).validate()
     dataset = rrt_dataset.load(args.dataset)
     env_config = dataset.meta.env_config
     policy, metrics = train(dataset.samples(), env_config, config, progress=True)

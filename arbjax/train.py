@@ -28,8 +28,12 @@ import numpy as np
 
 from arbjax import arbitration, ddpg, sharding, subpolicy
 from arbjax import env as env_lib
+from arbjax import intent as intent_lib
 
-RUN_VERSION = 1
+RUN_VERSION = 2
+# A version-1 run folder predates the task fields: it ran the "tall" scene with beta 250 / m and
+# the legacy users (its sub-policy folder, if any, is kept).
+_V1_TASK = {"scene": "tall", "intent_beta": 250.0, "user_set": "legacy"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +62,11 @@ class TrainConfig:
     pretrain_steps: int = 800
     eval_episodes: int = 20
     seed: int = 0
-    subpolicy: str | None = None  # checkpoint directory; None: the one shipped in the package
+    subpolicy: str | None = None  # checkpoint directory; None: the one shipped for the scene
+    # The task (docs/results.md's ablation turns these back one at a time):
+    scene: str = "paper"  # arbjax.env.SCENES: "paper", or "tall" (the earlier 50 cm obstacle)
+    intent_beta: float = intent_lib.IntentConfig().beta  # Dragan-Srinivasa temperature (1/m)
+    user_set: str = "paper"  # arbitration.USER_SETS: "paper", or "legacy" (Biased offset any way)
 
     def replace(self, **kw: Any) -> TrainConfig:
         return dataclasses.replace(self, **kw)
@@ -81,9 +89,16 @@ class TrainConfig:
             raise ValueError(f"--fused-update={self.fused_update!r}: choose from off, on, packed")
         if self.fused_step not in ("off", "on"):
             raise ValueError(f"--fused-step={self.fused_step!r}: choose from off, on")
+        if self.scene not in env_lib.SCENES:
+            raise ValueError(f"--scene={self.scene!r}: choose from {tuple(env_lib.SCENES)}")
+        if self.user_set not in arbitration.USER_SETS:
+            raise ValueError(f"--user-set={self.user_set!r}: choose from {arbitration.USER_SETS}")
+        if not (isinstance(self.intent_beta, (int, float)) and np.isfinite(self.intent_beta)
+                and self.intent_beta >= 0):
+            raise ValueError(f"--intent-beta={self.intent_beta!r}: must be a finite number >= 0")
         if self.preset not in PRESETS:
             raise ValueError(f"--preset={self.preset!r}: choose from {tuple(PRESETS)}")
-        self.ddpg_config(env_lib.default_config().episode_length).validate()
+        self.ddpg_config(env_lib.scene_config(self.scene).episode_length).validate()
         return self
 
     def ddpg_config(self, episode_length: int) -> ddpg.DDPGConfig:
@@ -116,9 +131,9 @@ class Program:
 
     def __init__(self, config: TrainConfig, devices: int | None = None):
         self.config = config
-        self.env = env_lib.BaxterReach(env_lib.default_config().replace(fused_step=config.fused_step))
+        self.env = env_lib.BaxterReach(env_lib.scene_config(config.scene).replace(fused_step=config.fused_step))
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
-        self.arb_env = arbitration.ArbitrationEnv(self.env, self.policy)
+        self.arb_env = self.arbitration_env(arbitration.TRAIN_USERS)
         self.ddpg_config = config.ddpg_config(self.env.config.episode_length)
         networks = arbitration.make_networks(self.ddpg_config, self.arb_env.observation_size)
         if config.fused_update == "on":  # the kernels' fastest build on one H100 (session 11, step_breakdown.py)
@@ -137,6 +152,13 @@ class Program:
         chunk = config.chunk
         self.run_chunk = sharding.sharded_vmap(lambda s, v: self.trainer.run_episodes(s, v, chunk), self.mesh,
                                                compiler_options=sharding.LOOP_COMPILER_OPTIONS)
+
+    def arbitration_env(self, user_names: tuple[str, ...]) -> arbitration.ArbitrationEnv:
+        """The run's task (scene, sub-policy, intent, user set) with these users."""
+        c = self.env.config
+        return arbitration.ArbitrationEnv(
+            self.env, self.policy, user_names=user_names, user_set=self.config.user_set,
+            intent_config=intent_lib.IntentConfig(beta=float(self.config.intent_beta), max_speed=c.max_speed, dt=c.dt))
 
     def keys(self) -> jax.Array:
         base = jax.random.PRNGKey(self.config.seed)
@@ -157,7 +179,9 @@ def _config_to_json(config: TrainConfig) -> dict[str, Any]:
 def _config_from_json(data: dict[str, Any]) -> TrainConfig:
     data = dict(data)
     version = data.pop("version", None)
-    if version != RUN_VERSION:
+    if version == 1:
+        data = {**_V1_TASK, **data}
+    elif version != RUN_VERSION:
         raise ValueError(f"run config version {version!r}, expected {RUN_VERSION}")
     data["variants"] = tuple(data["variants"])
     return TrainConfig(**data)

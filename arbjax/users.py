@@ -10,8 +10,12 @@ norm to `max_speed`. The paper's three users:
   of `arbjax.arbitration` work this way, so that a noisy user is slowed by no clipping).
 - ``straight``: straight at the true goal at `speed_scale * max_speed`, ignoring the obstacle.
 - ``biased``: the sub-policy for a misperceived goal, the true goal shifted by an offset drawn
-  at `init`, uniform in a disc of radius `bias` (m), and kept for the whole episode; no
-  per-step noise.
+  at `init` and kept for the whole episode; no per-step noise. The paper's user "misperceives
+  the goal location ... perceiving the goal closer than it actually is" and "adds a random
+  offset to the goal position": with `bias_toward_user` (the default) the offset is uniform
+  over the sector of radius `bias` (m) and half-angle `bias_spread` (rad) that points from the
+  goal back toward where the gripper starts, so the perceived goal lies short of the real one;
+  without it, uniform over the whole disc (an earlier reading, kept for the ablation).
 
 Beyond the paper:
 
@@ -69,7 +73,10 @@ class UserConfig:
         max_speed: top speed (m/s), > 0; every action is clipped to this norm.
         noise: noisy/laggy/noop users: per-axis noise std as a multiple of `max_speed`, >= 0.
         speed_scale: straight user: speed as a multiple of `max_speed`, >= 0.
-        bias: biased user: radius (m) of the disc the goal offset is drawn from, >= 0.
+        bias: biased user: radius (m) of the sector (or disc) the goal offset is drawn from, >= 0.
+        bias_spread: biased user: half-angle (rad) of that sector, in [0, pi].
+        bias_toward_user: biased user: the sector faces the gripper's start (static; module
+            docstring); False: the whole disc.
         lag_prob: laggy user: probability of repeating the previous action, in [0, 1].
         p_stop: noop user: probability per responding step of stopping, in [0, 1].
         p_resume: noop user: probability per stopped step of resuming, in [0, 1].
@@ -79,10 +86,12 @@ class UserConfig:
 
     mode: str = struct.field(pytree_node=False, default="noisy")
     keep_speed: bool = struct.field(pytree_node=False, default=False)
+    bias_toward_user: bool = struct.field(pytree_node=False, default=True)
     max_speed: float = 0.15
     noise: float = 0.5
     speed_scale: float = 1.0
     bias: float = 0.05
+    bias_spread: float = 0.7854
     lag_prob: float = 0.3
     p_stop: float = 0.05
     p_resume: float = 0.2
@@ -94,6 +103,7 @@ class UserConfig:
         _check("noise", self.noise, lambda x: x >= 0, ">= 0")
         _check("speed_scale", self.speed_scale, lambda x: x >= 0, ">= 0")
         _check("bias", self.bias, lambda x: x >= 0, ">= 0")
+        _check("bias_spread", self.bias_spread, lambda x: (x >= 0) & (x <= 3.1416), "in [0, pi]")
         _check("lag_prob", self.lag_prob, _probability, "in [0, 1]")
         _check("p_stop", self.p_stop, _probability, "in [0, 1]")
         _check("p_resume", self.p_resume, _probability, "in [0, 1]")
@@ -189,9 +199,16 @@ def _noisy_action(key: jax.Array, mean: jax.Array, config: UserConfig):
 
 def _disc_sample(key: jax.Array, radius: jax.typing.ArrayLike, dtype) -> jax.Array:
     """Uniform in the disc of `radius`: r = radius * sqrt(u1), angle = 2 pi u2."""
+    return _sector_sample(key, radius, jnp.pi, jnp.asarray([1.0, 0.0], dtype), dtype)
+
+
+def _sector_sample(key: jax.Array, radius: jax.typing.ArrayLike, half_angle: jax.typing.ArrayLike,
+                   direction: jax.Array, dtype) -> jax.Array:
+    """Uniform in the sector of `radius` and `half_angle` around the unit vector `direction`:
+    r = radius * sqrt(u1), angle = atan2(direction) + half_angle * (2 u2 - 1)."""
     u = jax.random.uniform(key, (2,), dtype)
     r = radius * jnp.sqrt(u[0])
-    angle = 2.0 * jnp.pi * u[1]
+    angle = jnp.arctan2(direction[1], direction[0]) + half_angle * (2.0 * u[1] - 1.0)
     return r * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
 
 
@@ -211,9 +228,11 @@ def make_user(config: UserConfig, subpolicy: SubPolicy) -> User:
     mode = config.mode
 
     def init(key: jax.Array, obs, true_goal: jax.typing.ArrayLike) -> UserState:
-        del true_goal  # the biased user's offset is drawn independently of the goal
         dtype = jnp.asarray(obs.gripper_pos).dtype
-        if mode == "biased":
+        if mode == "biased" and config.bias_toward_user:
+            back = _unit(jnp.asarray(obs.gripper_pos) - _true_goal_pos(obs, true_goal)).astype(dtype)
+            offset = _sector_sample(key, config.bias, config.bias_spread, back, dtype)
+        elif mode == "biased":
             offset = _disc_sample(key, config.bias, dtype)
         else:
             offset = jnp.zeros((2,), dtype)

@@ -170,7 +170,7 @@ def child(args) -> int:
     record["train_success_last_chunk"] = float(successes[:, -config.chunk:].mean())
 
     def run_eval():
-        eval_env = arbitration.ArbitrationEnv(program.env, program.policy, user_names=arbitration.EVAL_USERS)
+        eval_env = program.arbitration_env(arbitration.EVAL_USERS)
         return evaluate.run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS,
                                        evaluate.METHODS, config.seeds, config.eval_episodes,
                                        jax.random.PRNGKey(1234), keep_trace=False)

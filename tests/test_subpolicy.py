@@ -40,7 +40,7 @@ def test_all_goals_at_once_and_norm_clipped(env, policy):
 
 
 def test_inference_network_equals_the_flax_module_and_is_one_program_everywhere(env, policy):
-    x = jax.random.normal(jax.random.PRNGKey(3), (5, 13))
+    x = jax.random.normal(jax.random.PRNGKey(3), (5, policy.config.num_features))
     depth = len(policy.config.hidden)
     want = jax.jit(lambda x: subpolicy.MLP(policy.config.hidden).apply(policy.params, x))(x)
     np.testing.assert_array_equal(jax.jit(lambda x: subpolicy.apply_mlp(policy.params, x, depth))(x), want)
@@ -118,3 +118,20 @@ def test_straight_user_hits_the_obstacle_where_the_line_crosses_it(env, policy):
     crossing = np.asarray(gap) < 0.03  # the gripper capsule (3 cm) overlaps the obstacle
     assert crossing.sum() > 10
     assert np.all(np.asarray(collisions)[crossing] > 0)
+
+
+def test_the_paper_state_has_no_velocity_and_each_scene_ships_its_own(env, policy):
+    """Sec. IV-B's state (position, rotation, obstacle): the shipped sub-policy ignores the
+    gripper's velocity; the "tall" scene's (the earlier one) reads it; other scenes ship none."""
+    state = env.reset(jax.random.PRNGKey(4))
+    moving = state.obs.replace(gripper_vel=jnp.asarray([0.1, -0.1]))
+    assert policy.config.inputs == "position"
+    np.testing.assert_array_equal(policy.all_goals(moving), policy.all_goals(state.obs))
+    tall_env = env_lib.BaxterReach(env_lib.scene_config("tall"))
+    tall = subpolicy.load(None, tall_env.config)
+    assert tall.config.inputs == "position_velocity"
+    still = tall_env.reset(jax.random.PRNGKey(4)).obs
+    assert float(jnp.abs(tall.all_goals(still.replace(gripper_vel=jnp.asarray([0.1, -0.1])))
+                         - tall.all_goals(still)).max()) > 1e-3
+    with pytest.raises(ValueError, match="no sub-policy ships"):
+        subpolicy.load(None, env.config.replace(obstacle_height=0.3))

@@ -128,10 +128,11 @@ def test_straight_points_at_the_goal_at_the_configured_speed():
     np.testing.assert_array_equal(at_goal, jnp.zeros(2))
 
 
-def test_biased_offset_is_fixed_in_an_episode_and_varies_across_episodes():
+@pytest.mark.parametrize("toward_user", [False, True])
+def test_biased_offset_is_fixed_in_an_episode_and_varies_across_episodes(toward_user):
     bias = 0.05
     sub = towards(MAX_SPEED)
-    user = users.make_user(config("biased", bias=bias), sub)
+    user = users.make_user(config("biased", bias=bias, bias_toward_user=toward_user), sub)
     num_episodes = 4000
     actions, states = rollout(user, jax.random.key(5), num_episodes, 10)
     offsets = states.offset  # (E, T + 1, 2)
@@ -139,13 +140,24 @@ def test_biased_offset_is_fixed_in_an_episode_and_varies_across_episodes():
     # The action is the sub-policy for the misperceived goal, every step.
     expected = jax.vmap(lambda o: sub(OBS, OBS.goal_pos[1] + o))(offsets[:, 0])
     np.testing.assert_allclose(actions, jnp.broadcast_to(expected[:, None], actions.shape), atol=1e-6)
-    # Across episodes: uniform in the disc of radius 5 cm, so mean 0 and
+    # Across episodes: uniform in the disc (or the sector) of radius 5 cm, so
     # E ||o||^2 = int_0^R r^2 (2 r / R^2) dr = R^2 / 2.
     first = offsets[:, 0]
     assert float(jnp.max(jnp.linalg.norm(first, axis=1))) <= bias
-    np.testing.assert_allclose(jnp.mean(first, axis=0), [0.0, 0.0], atol=0.002)
     np.testing.assert_allclose(jnp.mean(jnp.sum(first**2, axis=1)), bias**2 / 2, rtol=0.03)
     assert len(np.unique(np.asarray(first[:, 0]))) == num_episodes
+    if not toward_user:  # the disc: mean 0
+        np.testing.assert_allclose(jnp.mean(first, axis=0), [0.0, 0.0], atol=0.002)
+        return
+    # The sector of half-angle a = pi/4 facing the start (here straight down, -y): every
+    # perceived goal is nearer the start than the goal, and E[o] = (2R/3) (sin a / a) (0, -1).
+    back = np.array([0.0, -1.0])
+    unit = np.asarray(first) / np.linalg.norm(np.asarray(first), axis=1, keepdims=True)
+    assert (unit @ back >= np.cos(np.pi / 4) - 1e-5).all()
+    start, goal = np.asarray(OBS.gripper_pos), np.asarray(OBS.goal_pos[1])
+    assert (np.linalg.norm(goal + np.asarray(first) - start, axis=1) < np.linalg.norm(goal - start)).all()
+    a = np.pi / 4
+    np.testing.assert_allclose(jnp.mean(first, axis=0), 2 * bias / 3 * np.sin(a) / a * back, atol=0.002)
 
 
 @pytest.mark.parametrize("lag_prob", [0.0, 0.3, 1.0])

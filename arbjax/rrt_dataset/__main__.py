@@ -40,6 +40,12 @@ def main(argv: list[str] | None = None) -> int:
                              "the dataset does not depend on it")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing dataset in --out")
+    parser.add_argument("--scene", default="paper", choices=tuple(env_lib.SCENES),
+                        help="the env scene the problems are drawn in (arbjax.env.SCENES)")
+    parser.add_argument("--replay-noise", type=float, default=DatasetConfig().replay_noise,
+                        help="DART noise of the replay, per-axis std as a multiple of max_speed (0: none)")
+    parser.add_argument("--env-starts", action="store_true",
+                        help="start problems in the env's own start box, not over the workspace")
     args = parser.parse_args(argv)
 
     path = args.out / FILE_NAME
@@ -48,13 +54,16 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     batch_size = default_batch_size() if args.batch_size is None else args.batch_size
     try:
-        config = DatasetConfig(batch_size=batch_size).validate()
+        config = DatasetConfig(batch_size=batch_size, replay_noise=args.replay_noise)
+        if args.env_starts:
+            config = config.replace(start_x_range=None, start_y_range=None)
+        config.validate()
         if args.num_trajectories < 1:
             raise ValueError(f"--num-trajectories={args.num_trajectories} must be >= 1")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    env = env_lib.BaxterReach()
+    env = env_lib.BaxterReach(env_lib.scene_config(args.scene))
     print(f"devices: {jax.devices()}; batch size {batch_size}", flush=True)
 
     bar = tqdm.tqdm(total=args.num_trajectories, unit="traj", desc="rrt_dataset")

@@ -51,6 +51,13 @@ class DatasetConfig:
       damping_down: Factor on lambda after an accepted step (in (0, 1)).
       speed: Gripper speed of the replayed trajectory; consecutive samples are
         `speed * env.config.dt` apart along the path. Must not exceed the env's max_speed.
+      start_x_range, start_y_range: Where problems start (the paper's "random starting
+        positions"): uniform over this box, which covers the workspace short of the goals, so
+        that the sub-policy sees states off the env's own start box. None: the env's start box.
+      replay_noise: DART (Laskey et al., 2017): the replay executes the tracking action plus
+        Gaussian noise of this per-axis std (a multiple of the env's max_speed), and records
+        the clean tracking action from the state the noise led to, so the data hold the
+        expert's corrections from states around its path. 0: no noise.
     """
 
     batch_size: int = 256
@@ -77,6 +84,9 @@ class DatasetConfig:
     damping_up: float = 4.0
     damping_down: float = 0.3
     speed: float = 0.135
+    start_x_range: tuple[float, float] | None = (0.21, 0.56)
+    start_y_range: tuple[float, float] | None = (-0.59, -0.11)
+    replay_noise: float = 0.3
 
     def replace(self, **kwargs: Any) -> DatasetConfig:
         return dataclasses.replace(self, **kwargs)
@@ -96,11 +106,17 @@ class DatasetConfig:
                      "weight_endpoint", "damping_init", "speed"):
             _number(self, name, lambda v: v > 0, "must be finite and > 0")
         for name in ("rrt_margin", "rrt_goal_margin", "goal_margin", "sample_margin",
-                     "clearance_margin", "weight_posture"):
+                     "clearance_margin", "weight_posture", "replay_noise"):
             _number(self, name, lambda v: v >= 0, "must be finite and >= 0")
         _number(self, "goal_bias", lambda v: 0 < v <= 1, "must be in (0, 1]")
         _number(self, "damping_up", lambda v: v > 1, "must be > 1")
         _number(self, "damping_down", lambda v: 0 < v < 1, "must be in (0, 1)")
+        for name in ("start_x_range", "start_y_range"):
+            r = getattr(self, name)
+            if r is not None and not (isinstance(r, tuple) and len(r) == 2
+                                      and all(isinstance(v, numbers.Real) and math.isfinite(v) for v in r)
+                                      and r[0] <= r[1]):
+                raise ValueError(f"DatasetConfig.{name}={r!r} is invalid: must be None or a finite (low, high) pair")
         return self
 
     def check_env(self, env_config: Any) -> DatasetConfig:
@@ -119,6 +135,11 @@ class DatasetConfig:
                 f"DatasetConfig.speed={self.speed!r} moves {self.speed * env_config.dt:.3f} m a "
                 f"step, not less than EnvConfig.goal_tolerance={env_config.goal_tolerance!r}")
         half = env_config.workspace_size / 2
+        (x0, y0), (x1, y1) = env_config.workspace_bounds()
+        for name, lo, hi in (("start_x_range", x0, x1), ("start_y_range", y0, y1)):
+            r = getattr(self, name)
+            if r is not None and (r[0] < lo or r[1] > hi):
+                raise ValueError(f"DatasetConfig.{name}={r!r} leaves the workspace range {(lo, hi)}")
         if self.sample_margin >= half:
             raise ValueError(
                 f"DatasetConfig.sample_margin={self.sample_margin!r} leaves no workspace to "

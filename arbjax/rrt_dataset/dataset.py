@@ -161,42 +161,57 @@ class Replay:
     done: jax.Array  # (L,) float32 episode over after the step
 
 
-def replay(env: env_lib.BaxterReach, state: env_lib.State, reference: jax.Array) -> Replay:
+def replay(env: env_lib.BaxterReach, state: env_lib.State, reference: jax.Array,
+           key: jax.Array | None = None, noise: float = 0.0) -> Replay:
     """Drives the env along `reference` points, one step per point, recording what it saw.
 
     Action at step t: a_t = clip((p*_{t+1} - p_t) / dt) with p_t the gripper's position and
-    the clip to `max_speed` in norm; the env applies exactly this action. The feedback on p_t
-    keeps the gripper on the path despite the controller's small tracking error, and makes
-    each recorded (observation, action) pair one the env really produced.
+    the clip to `max_speed` in norm. The feedback on p_t keeps the gripper on the path despite
+    the controller's small tracking error. Without `noise` the env applies exactly a_t, so
+    each recorded (observation, action) pair is one the env really produced; with it (DART)
+    the env applies clip(a_t + noise * max_speed * N(0, I)) and a_t, the correction back to
+    the path from where the noise led, is recorded.
 
     Args:
       env: the environment.
       state: the state after `env.reset_to`.
       reference: (L + 1, 2) points, the first at the start.
+      key: PRNG key of the injected noise (needed when `noise` > 0).
+      noise: per-axis std of the injected noise, a multiple of max_speed.
 
     Returns:
       The L steps. The env keeps stepping after the episode ends; `done` says where it did.
     """
     c = env.config
+    steps = reference.shape[0] - 1
+    kicks = (jnp.zeros((steps, 2), jnp.float32) if key is None or noise == 0
+             else noise * c.max_speed * jax.random.normal(key, (steps, 2), jnp.float32))
 
-    def act(state, target):
-        delta = (target - state.obs.gripper_pos) / c.dt
-        speed = jnp.sqrt(jnp.sum(delta * delta) + 1e-12)
-        action = delta * jnp.minimum(1.0, c.max_speed / speed)
-        nxt = env.step(state, action)
+    def clip(a):
+        speed = jnp.sqrt(jnp.sum(a * a) + 1e-12)
+        return a * jnp.minimum(1.0, c.max_speed / speed)
+
+    def act(state, step):
+        target, kick = step
+        action = clip((target - state.obs.gripper_pos) / c.dt)
+        nxt = env.step(state, clip(action + kick))
         return nxt, Replay(obs=state.obs, qpos=state.data.qpos, action=action, metrics=nxt.metrics,
                            next_gripper_pos=nxt.obs.gripper_pos,
                            next_clearance=nxt.obs.arm_clearance, done=nxt.done)
 
-    return jax.lax.scan(act, state, reference[1:])[1]
+    return jax.lax.scan(act, state, (reference[1:], kicks))[1]
 
 
 def solve_problem(env: env_lib.BaxterReach, config: DatasetConfig, key: jax.Array) -> Batch:
     """Draws one problem from `key` and runs plan, optimise and replay (unbatched `Batch`)."""
     c = env.config
     cfg = config
-    key_scene, key_goal, key_plan = jax.random.split(key, 3)
+    key_scene, key_goal, key_plan, key_start, key_noise = jax.random.split(key, 5)
     scene = env.sample_scene(key_scene)
+    if cfg.start_x_range is not None or cfg.start_y_range is not None:
+        lo = jnp.asarray([(cfg.start_x_range or c.start_x_range)[0], (cfg.start_y_range or c.start_y_range)[0]])
+        hi = jnp.asarray([(cfg.start_x_range or c.start_x_range)[1], (cfg.start_y_range or c.start_y_range)[1]])
+        scene = scene.replace(start_pos=jax.random.uniform(key_start, (2,), minval=lo, maxval=hi))
     goal_index = jax.random.randint(key_goal, (), 0, c.num_goals)
     goal_xy = scene.goal_pos[goal_index]
     state = env.reset_to(scene, goal_index)
@@ -213,7 +228,7 @@ def solve_problem(env: env_lib.BaxterReach, config: DatasetConfig, key: jax.Arra
     path = jnp.concatenate([start_xy[None], tool_xy[1:-1], goal_xy[None]], axis=0)
     steps = c.episode_length
     reference = rrt.points_at_arclength(path, jnp.arange(steps + 1) * (cfg.speed * c.dt))
-    run = replay(env, state, reference)
+    run = replay(env, state, reference, key_noise, cfg.replay_noise)
     obs, metrics = run.obs, run.metrics
 
     # Step t is a sample iff the episode had not ended before it.
@@ -570,7 +585,8 @@ def load(path: str | os.PathLike,
     try:
         env_config = env_lib.EnvConfig(**{k: tuple(v) if isinstance(v, list) else v
                                           for k, v in head["env_config"].items()})
-        config = DatasetConfig(**head["dataset_config"])
+        config = DatasetConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                  for k, v in head["dataset_config"].items()})
     except TypeError as e:
         raise ValueError(f"{path}: its configs do not match this arbjax's fields ({e})") from e
     meta = DatasetMeta(env_config=env_config, config=config, seed=head.get("seed"),

@@ -1,0 +1,188 @@
+"""`python -m arbjax.diagnostics`: why a run (or a task) is good or bad, without writing code.
+
+For every simulated user and assistance method it rolls out held-out episodes and reports,
+over five phases of the episode (0-20%, ..., 80-100% of its duration):
+
+- the fraction of steps at decision points (the FVMM multimodal, `arbjax.vonmises`);
+- the goal scores' entropy, divided by log G (1: uniform scores, 0: certain);
+- the spread of the sub-policies' directions: the largest angle (degrees) between two goals'
+  sub-policy actions;
+- the authority: the L2 distance of a^S to a^H and to the predicted (highest-score)
+  sub-policy, as in Fig. 3's last two panels.
+
+`--run DIR` diagnoses a trained run (the learned methods beside Direct control and Linear
+blending). Without `--run` it diagnoses the task alone, for the scene, sub-policy, intent and
+user set given by the options (Direct control and Linear blending, which need no training),
+so the effect of a task change can be seen in seconds. It writes `diagnostics.json`,
+`diagnostics.md` and `diagnostics.png` to `--out` (default: `<run>/diagnostics`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arbjax import arbitration, evaluate
+
+PHASES = 5
+
+
+def phase_means(values: np.ndarray, alive: np.ndarray, phases: int = PHASES) -> np.ndarray:
+    """Mean of `values` (..., T) over the alive steps of each phase of each episode's duration,
+    then over episodes: (..., E, T) -> (..., phases). A phase no episode reaches is NaN."""
+    steps = alive.sum(-1, keepdims=True)
+    t = np.arange(values.shape[-1])
+    phase = np.minimum((t / np.maximum(steps, 1) * phases).astype(int), phases - 1)
+    out = []
+    for k in range(phases):
+        w = alive * (phase == k)
+        total = w.sum((-2, -1))
+        out.append(np.where(total > 0, (values * w).sum((-2, -1)) / np.maximum(total, 1), np.nan))
+    return np.stack(out, -1)
+
+
+def summarise(ev: evaluate.Evaluation) -> dict[str, Any]:
+    """The diagnostics of an evaluation with traces: per user and method, overall and by phase."""
+    tr = ev.trace
+    alive = tr["alive"]
+    series = {
+        "decision_fraction": tr["multimodal"].astype(np.float64),
+        "score_entropy": tr["score_entropy"],
+        "spread_deg": tr["spread_deg"],
+        "dist_to_human": tr["dist_human"],
+        "dist_to_predicted": tr["dist_predicted"],
+    }
+    out: dict[str, Any] = {"users": list(ev.users), "methods": list(ev.methods), "seeds": ev.seeds,
+                           "episodes": ev.episodes, "phases": PHASES, "rows": []}
+    for ui, user in enumerate(ev.users):
+        for mi, method in enumerate(ev.methods):
+            a = alive[ui, mi].reshape(-1, alive.shape[-1])
+            row = {"user": user, "method": method,
+                   "success": float(ev.stats["success"][ui, mi].mean()),
+                   "collision": float(ev.stats["collision"][ui, mi].mean())}
+            for name, v in series.items():
+                v = v[ui, mi].reshape(a.shape)
+                row[name] = float((v * a).sum() / max(a.sum(), 1))
+                row[f"{name}_by_phase"] = [float(x) for x in phase_means(v, a)]
+            out["rows"].append(row)
+    return out
+
+
+def markdown(summary: dict[str, Any]) -> str:
+    head = ("| User | Method | Success | Collisions | Decision points | by phase (5 x 20%) | Score entropy "
+            "| by phase | Spread (deg) | a^S to a^H | a^S to predicted |\n|---|---|---|---|---|---|---|---|---|---|---|\n")
+    lines = []
+    for r in summary["rows"]:
+        fmt = lambda xs, pct=False: " ".join("-" if np.isnan(x) else (f"{100 * x:.0f}" if pct else f"{x:.2f}")  # noqa: E731
+                                             for x in xs)
+        lines.append(
+            f"| {evaluate.USER_LABELS[r['user']]} | {evaluate.METHOD_LABELS[r['method']]} | {100 * r['success']:.1f}% "
+            f"| {100 * r['collision']:.1f}% | {100 * r['decision_fraction']:.1f}% "
+            f"| {fmt(r['decision_fraction_by_phase'], True)} | {r['score_entropy']:.2f} "
+            f"| {fmt(r['score_entropy_by_phase'])} | {r['spread_deg']:.0f} | {r['dist_to_human']:.2f} "
+            f"| {r['dist_to_predicted']:.2f} |")
+    return head + "\n".join(lines) + "\n"
+
+
+def plot(summary: dict[str, Any], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = (np.arange(PHASES) + 0.5) / PHASES * 100
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    panels = (("decision_fraction_by_phase", "decision points (fraction of steps)"),
+              ("score_entropy_by_phase", "score entropy / log G"),
+              ("spread_deg_by_phase", "sub-policy spread (deg)"),
+              (None, "authority: |a^S - a^H| (solid), |a^S - a^R_pred| (dashed)"))
+    for ax, (key, title) in zip(axes, panels):
+        for r in summary["rows"]:
+            label = f"{r['user']} / {r['method']}"
+            if key is None:
+                line, = ax.plot(x, r["dist_to_human_by_phase"], label=label)
+                ax.plot(x, r["dist_to_predicted_by_phase"], "--", color=line.get_color())
+            else:
+                ax.plot(x, r[key], label=label)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("episode duration (%)")
+    axes[0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from arbjax import train as train_lib
+
+    parser = argparse.ArgumentParser(prog="python -m arbjax.diagnostics", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", default=None, help="a run folder of python -m arbjax.train (default: the task alone)")
+    parser.add_argument("--out", default=None, help="output folder (default: <run>/diagnostics, or runs/diagnostics)")
+    parser.add_argument("--episodes", type=int, default=50, help="episodes per user (and seed, for a run)")
+    parser.add_argument("--seed", type=int, default=4321, help="PRNG seed of the diagnosed episodes")
+    parser.add_argument("--users", default=",".join(arbitration.EVAL_USERS), help="comma-separated users")
+    defaults = train_lib.TrainConfig()
+    parser.add_argument("--scene", default=defaults.scene, help="without --run: the scene")
+    parser.add_argument("--intent-beta", type=float, default=defaults.intent_beta, help="without --run: beta (1/m)")
+    parser.add_argument("--user-set", default=defaults.user_set, help="without --run: the user set")
+    parser.add_argument("--subpolicy", default=None, help="without --run: a sub-policy checkpoint folder")
+    args = parser.parse_args(argv)
+    try:
+        if args.episodes < 1:
+            raise ValueError(f"--episodes={args.episodes}: must be >= 1")
+        user_names = tuple(u for u in args.users.split(",") if u)
+        bad = [u for u in user_names if u not in arbitration.EVAL_USERS]
+        if bad or not user_names:
+            raise ValueError(f"--users={args.users}: choose from {arbitration.EVAL_USERS}")
+        if args.run is not None:
+            run_dir = pathlib.Path(args.run)
+            if not (run_dir / "config.json").exists():
+                raise ValueError(f"--run={args.run}: no config.json (not a training run folder)")
+            config = train_lib._config_from_json(json.loads((run_dir / "config.json").read_text()))
+            found = train_lib.latest_checkpoint(run_dir)
+            if found is None:
+                raise ValueError(f"--run={args.run}: no finished checkpoint")
+        else:
+            config = defaults.replace(scene=args.scene, intent_beta=args.intent_beta, user_set=args.user_set,
+                                      subpolicy=args.subpolicy, seeds=1, variants=("combined",)).validate()
+        program = train_lib.Program(config)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    t0 = time.time()
+    eval_env = program.arbitration_env(arbitration.EVAL_USERS)
+    if args.run is not None:
+        actor_params = train_lib.load_checkpoint(found[0], program.state_shape()).actor_params
+        methods = tuple(m for m in evaluate.METHODS if m in config.variants or m in ("direct", "blend"))
+        seeds, variants = config.seeds, config.variants
+        out = pathlib.Path(args.out or run_dir / "diagnostics")
+    else:  # the task alone: no actor is read (Direct control and blending)
+        actor = arbitration.Actor().init(jax.random.PRNGKey(0), jnp.zeros(eval_env.observation_size))
+        actor_params = jax.tree_util.tree_map(lambda x: x[None], actor)
+        methods, seeds, variants = ("direct", "blend"), 1, ("combined",)
+        out = pathlib.Path(args.out or "runs/diagnostics")
+    ev = evaluate.run_evaluation(eval_env, actor_params, variants, user_names, methods, seeds, args.episodes,
+                                 jax.random.PRNGKey(args.seed))
+    summary = summarise(ev)
+    summary["task"] = {"scene": config.scene, "intent_beta": config.intent_beta, "user_set": config.user_set,
+                       "subpolicy": str(config.subpolicy or "packaged")}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "diagnostics.json").write_text(json.dumps(summary, indent=2))
+    table = markdown(summary)
+    (out / "diagnostics.md").write_text(table)
+    plot(summary, out / "diagnostics.png")
+    print(table)
+    print(f"wrote {out} ({time.time() - t0:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
