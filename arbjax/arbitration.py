@@ -194,7 +194,9 @@ class ArbitrationEnv:
         a_s = users.unit_command(action)
         base = self.env.step_unit(state.base, action)  # the velocity max_speed * a_s
         travel = jnp.linalg.norm(base.obs.gripper_pos - state.base.obs.gripper_pos, axis=-1)
-        intent_state = intent.update(state.intent_state, base.obs.gripper_pos, self.intent_config)
+        # The user's command of step t (a^H_t, normalised), as a displacement, for the predictor.
+        user_step = self.env.config.dt * self.max_speed * state.user_action
+        intent_state = intent.update_step(state.intent_state, base.obs.gripper_pos, user_step, self.intent_config)
         key_act, key = jax.random.split(state.key)
         a_h, sub, scores, user_state, vec = self._observe(base, state.user_state, intent_state,
                                                           state.user_index, key_act)

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, evaluate
+from arbjax import arbitration, compilation, evaluate
 
 PHASES = 5
 
@@ -131,7 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--users", default=",".join(arbitration.EVAL_USERS), help="comma-separated users")
     defaults = train_lib.TrainConfig()
     parser.add_argument("--scene", default=defaults.scene, help="without --run: the scene")
+    parser.add_argument("--episode-end", default=defaults.episode_end, help="without --run: the ending rule")
     parser.add_argument("--intent-beta", type=float, default=defaults.intent_beta, help="without --run: beta (1/m)")
+    parser.add_argument("--intent-evidence", default=defaults.intent_evidence, help="without --run: user or path")
     parser.add_argument("--user-set", default=defaults.user_set, help="without --run: the user set")
     parser.add_argument("--subpolicy", default=None, help="without --run: a sub-policy checkpoint folder")
     args = parser.parse_args(argv)
@@ -151,12 +153,14 @@ def main(argv: list[str] | None = None) -> int:
             if found is None:
                 raise ValueError(f"--run={args.run}: no finished checkpoint")
         else:
-            config = defaults.replace(scene=args.scene, intent_beta=args.intent_beta, user_set=args.user_set,
+            config = defaults.replace(scene=args.scene, episode_end=args.episode_end, intent_beta=args.intent_beta,
+                                      intent_evidence=args.intent_evidence, user_set=args.user_set,
                                       subpolicy=args.subpolicy, seeds=1, variants=("combined",)).validate()
         program = train_lib.Program(config)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    compilation.enable_cache()
     t0 = time.time()
     eval_env = program.arbitration_env(arbitration.EVAL_USERS)
     if args.run is not None:
@@ -172,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     ev = evaluate.run_evaluation(eval_env, actor_params, variants, user_names, methods, seeds, args.episodes,
                                  jax.random.PRNGKey(args.seed))
     summary = summarise(ev)
-    summary["task"] = {"scene": config.scene, "intent_beta": config.intent_beta, "user_set": config.user_set,
+    summary["task"] = {"scene": config.scene, "episode_end": config.episode_end, "intent_beta": config.intent_beta,
+                       "intent_evidence": config.intent_evidence, "user_set": config.user_set,
                        "subpolicy": str(config.subpolicy or "packaged")}
     out.mkdir(parents=True, exist_ok=True)
     (out / "diagnostics.json").write_text(json.dumps(summary, indent=2))

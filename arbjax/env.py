@@ -19,7 +19,8 @@ default) makes that true: a 12 cm obstacle, low enough that the forearm clears i
 can pass it on either side, and the left and right goals are reached around opposite sides
 (`tests/test_task_structure.py`). `"tall"` is the earlier scene, kept for the ablation: a 50
 cm obstacle, as tall as the arm's reach, which the forearm hits on the +y side, so every goal
-is reached around the -y side; there an episode ends only at the true goal.
+is reached around the -y side. The ending rule (`EnvConfig.end_at_any_goal`) is set apart from
+the scene; the earlier task ended an episode only at the true goal.
 """
 
 from __future__ import annotations
@@ -148,15 +149,18 @@ def default_config() -> EnvConfig:
 # Named scenes (module docstring): "paper", the default, and "tall", the earlier one.
 SCENES = {
     "paper": EnvConfig(),
-    "tall": EnvConfig(obstacle_height=0.50, end_at_any_goal=False),
+    "tall": EnvConfig(obstacle_height=0.50),
 }
+EPISODE_ENDS = ("any_object", "true_goal")  # EnvConfig.end_at_any_goal True / False
 
 
-def scene_config(name: str) -> EnvConfig:
-    """The `EnvConfig` of a named scene (`SCENES`)."""
+def scene_config(name: str, episode_end: str = "any_object") -> EnvConfig:
+    """The `EnvConfig` of a named scene (`SCENES`) with an ending rule (`EPISODE_ENDS`)."""
     if name not in SCENES:
         raise ValueError(f"scene {name!r}: choose from {tuple(SCENES)}")
-    return SCENES[name]
+    if episode_end not in EPISODE_ENDS:
+        raise ValueError(f"episode end {episode_end!r}: choose from {EPISODE_ENDS}")
+    return SCENES[name].replace(end_at_any_goal=episode_end == "any_object")
 
 
 def _positive(cfg: EnvConfig, *names: str) -> None:

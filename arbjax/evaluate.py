@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, users, vonmises
+from arbjax import arbitration, compilation, users, vonmises
 from arbjax import env as env_lib
 from arbjax import intent as intent_lib
 
@@ -165,6 +165,23 @@ def _compiled_rollout(arb_env: arbitration.ArbitrationEnv):
     return jax.jit(jax.vmap(rollouts, in_axes=(0, 0, 0, 0)))
 
 
+_EXECUTABLES: dict[Any, Any] = {}
+
+
+def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple) -> Any:
+    """The evaluation program compiled for these arguments' shapes, once per env and shapes,
+    with a line saying so (`arbjax.compilation`)."""
+    shapes = jax.tree_util.tree_map(lambda x: (jnp.shape(x), jnp.result_type(x)), args)
+    key = (arb_env, str(jax.tree_util.tree_structure(args)), str(shapes))
+    if key not in _EXECUTABLES:
+        if len(_EXECUTABLES) > 16:
+            _EXECUTABLES.clear()
+        rollouts = args[2].size
+        _EXECUTABLES[key] = compilation.compile_program(
+            f"evaluation program ({rollouts} rollouts)", lambda: _compiled_rollout(arb_env).lower(*args))
+    return _EXECUTABLES[key]
+
+
 @dataclasses.dataclass
 class Evaluation:
     users: tuple[str, ...]
@@ -184,6 +201,31 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
       variants: the run's variant names, the order of `actor_params`.
       seed_index: which trained seeds to evaluate (default all `seeds`).
     """
+    args, (m_n, s_n, u_n) = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key,
+                                             seed_index)
+    stats, trace = _executable(arb_env, args)(*args)
+
+    def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
+        x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])
+        return np.moveaxis(x, 2, 0)
+
+    stats = {k: arrange(v) for k, v in stats.items()}
+    trace = {k: arrange(v) for k, v in trace.items()} if keep_trace else None
+    return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace)
+
+
+def lower_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes,
+                     platforms: tuple[str, ...] | None = None):
+    """`run_evaluation`'s program, lowered (`jax.stages.Lowered`) for `platforms`; `actor_params`
+    may be shapes (`jax.ShapeDtypeStruct`)."""
+    args, _ = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes,
+                               jax.random.PRNGKey(0), None)
+    jitted = _compiled_rollout(arb_env)
+    return jitted.lower(*args) if platforms is None else jitted.trace(*args).lower(lowering_platforms=platforms)
+
+
+def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index):
+    """The evaluation program's arguments and (methods, seeds, users) counts."""
     seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
     method_ids, program = [], []
     for m in methods:
@@ -196,22 +238,15 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
     actors = np.stack(np.meshgrid(np.arange(m_n), np.arange(s_n), indexing="ij"), -1).reshape(-1, 2)
     runs = np.stack(np.meshgrid(np.arange(u_n), np.arange(episodes), indexing="ij"), -1).reshape(-1, 2)
     flat_program = np.asarray(program)[actors[:, 0]] * seeds + seed_index[actors[:, 1]]
-    params = jax.tree_util.tree_map(lambda x: x[flat_program], actor_params)
+    params = jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct((len(flat_program),) + x.shape[1:], x.dtype)
+        if isinstance(x, jax.ShapeDtypeStruct) else x[flat_program], actor_params)
     # Common random numbers: the key depends on (user, seed, episode), not on the method.
     fold = jax.vmap(jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s), e),
                              in_axes=(0, None, 0)), in_axes=(None, 0, None))
     keys = fold(jnp.asarray(runs[:, 0]), jnp.asarray(seed_index[actors[:, 1]]), jnp.asarray(runs[:, 1]))
     user_grid = jnp.broadcast_to(jnp.asarray(user_ids[runs[:, 0]]), (len(actors), len(runs)))
-    stats, trace = _compiled_rollout(arb_env)(params, jnp.asarray(np.asarray(method_ids)[actors[:, 0]]),
-                                              user_grid, keys)
-
-    def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
-        x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])
-        return np.moveaxis(x, 2, 0)
-
-    stats = {k: arrange(v) for k, v in stats.items()}
-    trace = {k: arrange(v) for k, v in trace.items()} if keep_trace else None
-    return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace)
+    return (params, jnp.asarray(np.asarray(method_ids)[actors[:, 0]]), user_grid, keys), (m_n, s_n, u_n)
 
 
 def make_recorded_rollout(env: env_lib.BaxterReach, policy):
@@ -539,6 +574,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--recorded", default=None, metavar="DIR",
                         help="evaluate on episodes recorded by python -m arbjax.teleop (folder of episode_*.npz) "
                              "instead of the simulated users")
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not keep compiled programs in the persistent cache (arbjax.compilation)")
     parser.add_argument("--include-aborted", action="store_true",
                         help="with --recorded: keep the episodes the person abandoned (left out by default)")
     args = parser.parse_args(argv)
@@ -547,6 +584,10 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = pathlib.Path(args.run)
     if not (run_dir / "config.json").exists():
         parser.error(f"--run={args.run}: no config.json (not a training run folder)")
+    try:
+        compilation.enable_cache(not args.no_compile_cache)
+    except ValueError as err:
+        parser.error(str(err))
     config = train_lib._config_from_json(json.loads((run_dir / "config.json").read_text()))
     episodes = config.eval_episodes if args.episodes is None else args.episodes
     if episodes < 2 or args.paper_episodes < 2:

@@ -41,6 +41,15 @@ earlier default, 250 / m, pushed the top score past 0.9 within a median of 6 ste
 mixture was unimodal from the start.) Probabilities are then clipped to [eps, 1 - eps] and
 renormalised so no score is exactly 0 or 1.
 
+Evidence. Whose motion is the path xi_{S->U}? Under Direct control the gripper goes where the
+user points, so the question does not arise. Under assistance it does: the executed path is
+partly the robot's, and a predictor that reads it confirms its own guess (the robot leans toward
+the goal it predicts, the path bends that way, the score rises). The paper's predictor is there
+to infer the *user's* goal (Sec. IV-C), so by default (`evidence="user"`) each step's evidence is
+the step the user commanded, from where the gripper is: x_t + dt * v^H_t in place of x_{t+1}
+(`update_step`). `evidence="path"` reads the executed path (an earlier reading, kept for the
+ablation).
+
 Recursion. C is a sum over steps and the V_g terms telescope, so the posterior after step t is
 the posterior after step t - 1 times the one-step likelihood exp(-beta * [c_t + V_g(x_{t+1}) -
 V_g(x_t)]), renormalised. The step cost c_t is the same for every goal and cancels in the
@@ -59,11 +68,16 @@ from arbjax._validate import check
 _check = check
 
 
+EVIDENCE = ("user", "path")
+
+
 @struct.dataclass
 class IntentConfig:
     """Configuration of the goal predictor. Every field is a traced pytree leaf.
 
     Attributes:
+        evidence: "user" (the user's commanded steps) or "path" (the executed path); module
+            docstring. Static.
         beta: temperature, nats of evidence per metre of detour (1/m), >= 0. Zero ignores the
             motion and keeps the prior.
         eps: probabilities are clipped to [eps, 1 - eps] and renormalised; in (0, 0.5).
@@ -73,12 +87,15 @@ class IntentConfig:
         dt: environment step (s), > 0.
     """
 
+    evidence: str = struct.field(pytree_node=False, default="user")
     beta: float = 30.0
     eps: float = 1e-3
     max_speed: float = 0.15
     dt: float = 0.1
 
     def __post_init__(self):
+        if self.evidence not in EVIDENCE:
+            raise ValueError(f"evidence must be one of {EVIDENCE}, got {self.evidence!r}")
         _check("beta", self.beta, lambda x: x >= 0, ">= 0")
         _check("eps", self.eps, lambda x: (x > 0) & (x < 0.5), "in (0, 0.5)")
         _check("max_speed", self.max_speed, lambda x: x > 0, "> 0")
@@ -199,6 +216,21 @@ def update(state: IntentState, new_pos: jax.typing.ArrayLike, config: IntentConf
     delta_v = cost_to_go(new_pos, state.goals) - cost_to_go(state.pos, state.goals)
     log_p = state.log_posterior - config.beta * delta_v
     return state.replace(log_posterior=log_p - jax.nn.logsumexp(log_p, axis=-1)[..., None], pos=new_pos)
+
+
+def update_step(state: IntentState, new_pos: jax.typing.ArrayLike, user_step: jax.typing.ArrayLike,
+                config: IntentConfig) -> IntentState:
+    """The filter after one environment step that moved the gripper to `new_pos` while the user
+    commanded the displacement `user_step` (m, velocity times dt).
+
+    `config.evidence` "user": the evidence is the commanded step from the last position,
+    `update` to `pos + user_step`, and the filter then stands at `new_pos`; "path": `update` to
+    `new_pos`.
+    """
+    if config.evidence == "path":
+        return update(state, new_pos, config)
+    moved = update(state, state.pos + jnp.asarray(user_step, state.pos.dtype), config)
+    return moved.replace(pos=jnp.asarray(new_pos, state.pos.dtype))
 
 
 def scores(state: IntentState, config: IntentConfig) -> jax.Array:

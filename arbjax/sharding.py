@@ -134,6 +134,8 @@ def _place(tree: Any, sharding: NamedSharding) -> Any:
     def place(x):
         if isinstance(x, jax.core.Tracer):  # under jax.eval_shape or an outer jit
             return jax.device_put(x, sharding)
+        if isinstance(x, jax.ShapeDtypeStruct):  # lowering on shapes alone
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
         if isinstance(x, jax.Array) and x.sharding == sharding:
             return x
         if multi_process and not (isinstance(x, jax.Array) and not x.is_fully_addressable):
@@ -233,14 +235,31 @@ def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] =
     divisible = jax.jit(padded_vmap, static_argnums=static, out_shardings=split, compiler_options=options)
     uneven = jax.jit(padded_vmap, static_argnums=static, out_shardings=whole, compiler_options=options)
 
-    @functools.wraps(fn)
-    def call(*args):
+    def placed(args):
         positions = mapped_positions(args)
         mapped = [args[i] for i in positions]
         if num_programs(mapped) % mesh.size:
-            return uneven(*with_mapped(args, positions, _place(mapped, whole)))
-        return divisible(*with_mapped(args, positions, shard_programs(mapped, mesh)))
+            return uneven, with_mapped(args, positions, _place(mapped, whole))
+        return divisible, with_mapped(args, positions, shard_programs(mapped, mesh))
 
+    @functools.wraps(fn)
+    def call(*args):
+        jitted, full = placed(args)
+        return jitted(*full)
+
+    def lower(*args, platforms: tuple[str, ...] | None = None):
+        """The program for these arguments (arrays or `jax.ShapeDtypeStruct`s), lowered
+        (`jax.stages.Lowered`), for `platforms` (default: the devices')."""
+        jitted, full = placed(args)
+        return jitted.lower(*full) if platforms is None else jitted.trace(*full).lower(lowering_platforms=platforms)
+
+    def bind(compiled):
+        """`call` through an executable compiled from `lower(...)` (no static arguments)."""
+        if static:
+            raise ValueError("bind: a program with static arguments")
+        return lambda *args: compiled(*placed(args)[1])
+
+    call.lower, call.bind = lower, bind
     return call
 
 

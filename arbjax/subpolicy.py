@@ -52,10 +52,17 @@ def packaged_checkpoint(env_config: env_lib.EnvConfig | None = None) -> pathlib.
     if env_config is None:
         return PACKAGED_CHECKPOINT
     for name, scene in env_lib.SCENES.items():
-        if scene == env_config.replace(fused_step=scene.fused_step):
+        if _task_fields(scene) == _task_fields(env_config):
             return PACKAGED_CHECKPOINTS[name]
     raise ValueError("no sub-policy ships for this env config (only for the scenes "
                      f"{tuple(env_lib.SCENES)}): train one (python -m arbjax.subpolicy) and pass its folder")
+
+
+def _task_fields(env_config: env_lib.EnvConfig) -> env_lib.EnvConfig:
+    """`env_config` without what does not change a sub-policy's demonstrations: how the step
+    compiles (`fused_step`) and the ending rule (`end_at_any_goal`; the dataset discards every
+    trajectory that reaches another object, under either rule)."""
+    return env_config.replace(fused_step="off", end_at_any_goal=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -353,8 +360,7 @@ def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvCon
     # A checkpoint written before `inputs` existed read the velocity.
     config = SubPolicyConfig(**{"inputs": "position_velocity", **_tuples(meta["subpolicy"])})
     saved_env = env_lib.EnvConfig(**_tuples(meta["env"]))
-    # How the step is compiled (EnvConfig.fused_step) does not change the task.
-    if env_config is not None and saved_env.replace(fused_step=env_config.fused_step) != env_config:
+    if env_config is not None and _task_fields(saved_env) != _task_fields(env_config):
         diff = {k: (getattr(saved_env, k), getattr(env_config, k)) for k in dataclasses.asdict(env_config)
                 if getattr(saved_env, k) != getattr(env_config, k)}
         raise ValueError(f"{directory}: trained for another environment config (saved, asked): {diff}")

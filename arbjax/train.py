@@ -26,14 +26,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, ddpg, sharding, subpolicy
+from arbjax import arbitration, compilation, ddpg, sharding, subpolicy
 from arbjax import env as env_lib
 from arbjax import intent as intent_lib
 
 RUN_VERSION = 2
-# A version-1 run folder predates the task fields: it ran the "tall" scene with beta 250 / m and
-# the legacy users (its sub-policy folder, if any, is kept).
-_V1_TASK = {"scene": "tall", "intent_beta": 250.0, "user_set": "legacy"}
+# A version-1 run folder predates the task fields: it ran the "tall" scene, ending only at the
+# true goal, with beta 250 / m read off the executed path and the legacy users (its sub-policy folder, if any, is kept).
+_V1_TASK = {"scene": "tall", "episode_end": "true_goal", "intent_beta": 250.0, "intent_evidence": "path",
+            "user_set": "legacy"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +66,9 @@ class TrainConfig:
     subpolicy: str | None = None  # checkpoint directory; None: the one shipped for the scene
     # The task (docs/results.md's ablation turns these back one at a time):
     scene: str = "paper"  # arbjax.env.SCENES: "paper", or "tall" (the earlier 50 cm obstacle)
+    episode_end: str = "any_object"  # arbjax.env.EPISODE_ENDS: "any_object", or "true_goal" (earlier)
     intent_beta: float = intent_lib.IntentConfig().beta  # Dragan-Srinivasa temperature (1/m)
+    intent_evidence: str = "user"  # arbjax.intent.EVIDENCE: the user's commands, or "path" (earlier)
     user_set: str = "paper"  # arbitration.USER_SETS: "paper", or "legacy" (Biased offset any way)
 
     def replace(self, **kw: Any) -> TrainConfig:
@@ -91,8 +94,12 @@ class TrainConfig:
             raise ValueError(f"--fused-step={self.fused_step!r}: choose from off, on")
         if self.scene not in env_lib.SCENES:
             raise ValueError(f"--scene={self.scene!r}: choose from {tuple(env_lib.SCENES)}")
+        if self.episode_end not in env_lib.EPISODE_ENDS:
+            raise ValueError(f"--episode-end={self.episode_end!r}: choose from {env_lib.EPISODE_ENDS}")
         if self.user_set not in arbitration.USER_SETS:
             raise ValueError(f"--user-set={self.user_set!r}: choose from {arbitration.USER_SETS}")
+        if self.intent_evidence not in intent_lib.EVIDENCE:
+            raise ValueError(f"--intent-evidence={self.intent_evidence!r}: choose from {intent_lib.EVIDENCE}")
         if not (isinstance(self.intent_beta, (int, float)) and np.isfinite(self.intent_beta)
                 and self.intent_beta >= 0):
             raise ValueError(f"--intent-beta={self.intent_beta!r}: must be a finite number >= 0")
@@ -121,8 +128,7 @@ FUSED_KERNELS = {"num_warps": 8, "split_actor": True}
 PRESETS = {
     "cpu": TrainConfig(),
     "paper": TrainConfig(preset="paper", seeds=12, episodes=200, chunk=20, batch_size=128,
-                         buffer_size=50_000, pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100,
-                         unroll=4),
+                         buffer_size=50_000, pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100),
 }
 
 
@@ -131,7 +137,8 @@ class Program:
 
     def __init__(self, config: TrainConfig, devices: int | None = None):
         self.config = config
-        self.env = env_lib.BaxterReach(env_lib.scene_config(config.scene).replace(fused_step=config.fused_step))
+        self.env = env_lib.BaxterReach(env_lib.scene_config(config.scene, config.episode_end).replace(
+            fused_step=config.fused_step))
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
         self.arb_env = self.arbitration_env(arbitration.TRAIN_USERS)
         self.ddpg_config = config.ddpg_config(self.env.config.episode_length)
@@ -158,7 +165,25 @@ class Program:
         c = self.env.config
         return arbitration.ArbitrationEnv(
             self.env, self.policy, user_names=user_names, user_set=self.config.user_set,
-            intent_config=intent_lib.IntentConfig(beta=float(self.config.intent_beta), max_speed=c.max_speed, dt=c.dt))
+            intent_config=intent_lib.IntentConfig(evidence=self.config.intent_evidence, beta=float(self.config.intent_beta),
+                                                  max_speed=c.max_speed, dt=c.dt))
+
+    def lowered(self, platforms: tuple[str, ...] | None = None) -> dict[str, Any]:
+        """The main job's programs lowered on shapes alone, nothing run: "set-up" (pretraining
+        and replay buffers), "training chunk" and "evaluation" (the sound protocol's), each a
+        `jax.stages.Lowered` for `platforms` (default: the devices')."""
+        from arbjax import evaluate
+
+        state = self.state_shape()
+        eval_env = self.arbitration_env(arbitration.EVAL_USERS)
+        methods = tuple(m for m in evaluate.METHODS if m in self.config.variants or m in ("direct", "blend"))
+        return {
+            "set-up": self.init.lower(self.keys(), self.variant_ids, platforms=platforms),
+            "training chunk": self.run_chunk.lower(state, self.variant_ids, platforms=platforms),
+            "evaluation": evaluate.lower_evaluation(eval_env, state.actor_params, self.config.variants,
+                                                    arbitration.EVAL_USERS, methods, self.config.seeds,
+                                                    self.config.eval_episodes, platforms=platforms),
+        }
 
     def keys(self) -> jax.Array:
         base = jax.random.PRNGKey(self.config.seed)
@@ -342,6 +367,9 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
                              "to shard the agents over: faster on several cores, but the numbers then differ from "
                              "a 1-device run in the last bits, and RL amplifies that. 0: one per core. Default: "
                              "JAX's (one device, or the count XLA_FLAGS forces). No effect on a GPU's devices")
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not keep compiled programs in the persistent cache (default: "
+                             "$ARBJAX_CACHE_DIR, else ~/.cache/arbjax/jax; the next run then loads them)")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after this many episodes (a checkpoint is written; --resume continues)")
     for f in dataclasses.fields(TrainConfig):
@@ -427,9 +455,17 @@ def main(argv: list[str] | None = None) -> int:
 
     from tqdm import tqdm
 
+    try:
+        cache = compilation.enable_cache(not args.no_compile_cache)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if cache is not None:
+        print(f"compilation cache: {cache}")
     t0 = time.time()
     program = Program(config, args.devices)
     found = latest_checkpoint(run_dir) if args.resume else None
+    keys = program.keys()
     if found:
         state = load_checkpoint(found[0], program.state_shape())
         done = found[1]
@@ -437,18 +473,22 @@ def main(argv: list[str] | None = None) -> int:
             truncate_metrics(run_dir, done)
         print(f"resumed {run_dir} at episode {done}")
     else:
-        state = program.initial_state()
+        init = program.init.bind(compilation.compile_program(
+            "set-up program (pretraining, replay buffers)", lambda: program.init.lower(keys, program.variant_ids)))
+        state = init(keys, program.variant_ids)
         done = 0
         if sharding.is_primary():
             (run_dir / "metrics.jsonl").unlink(missing_ok=True)
     stop = config.episodes if args.stop_after is None else min(config.episodes, args.stop_after)
     programs = config.seeds * len(config.variants)
     print(f"{programs} agents on {program.mesh.size} {program.mesh.devices.flat[0].platform} device(s)")
-    bar = tqdm(total=config.episodes, initial=done, desc=f"{programs} agents", unit="ep")
+    run_chunk = program.run_chunk.bind(compilation.compile_program(
+        f"training program ({config.chunk} episodes a call)", lambda: program.run_chunk.lower(state, program.variant_ids)))
     timings = {"setup_s": time.time() - t0}
+    bar = tqdm(total=config.episodes, initial=done, desc=f"{programs} agents", unit="ep")
     t_train = time.time()
     while done < stop:
-        state, metrics = program.run_chunk(state, program.variant_ids)
+        state, metrics = run_chunk(state, program.variant_ids)
         metrics = sharding.unshard(metrics)
         if sharding.is_primary():
             append_metrics(run_dir, config, metrics, done)

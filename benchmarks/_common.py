@@ -147,6 +147,25 @@ def command_line() -> str:
     return shlex.join(["python", str(script), *sys.argv[1:]])
 
 
+def commit() -> str:
+    """The checkout's short commit, with "+changes" if the tracked files differ from it."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "arbjax", "benchmarks"], cwd=root).returncode
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+changes" if dirty else "")
+
+
+def utc_date() -> str:
+    """Now, as 'YYYY-MM-DD HH:MM UTC'."""
+    return datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+
+
 def environment_lines() -> list[str]:
     """Markdown bullet lines: device, JAX and Python versions, date (UTC)."""
     import jaxlib

@@ -52,8 +52,8 @@ def test_reaching_any_object_ends_the_episode_success_only_at_the_true_goal(env,
     assert float(state.reward) == (env.config.reward_goal if true_goal == reached else 0.0)
 
 
-def test_tall_scene_ends_only_at_the_true_goal():
-    env = env_lib.BaxterReach(env_lib.scene_config("tall"))
+def test_the_earlier_rule_ends_only_at_the_true_goal():
+    env = env_lib.BaxterReach(env_lib.scene_config("tall", "true_goal"))
     state, goal = _near_goal_state(env, 0, 1)
     step = jax.jit(env.step)
     for _ in range(6):

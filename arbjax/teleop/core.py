@@ -6,7 +6,7 @@
     s_t  = [a^H_t, a^R_{t,1..G}, b_{t,1..G}, gripper position, goal and obstacle distances]
     a^S_t = Combined / Environment-reward actor(s_t), a^H_t (Direct), or
             alpha a^R_pred + (1 - alpha) a^H_t (Linear blending): `evaluate.method_action`
-    x_{t+1} = BaxterReach.step(x_t, max_speed * a^S_t),  b_{t+1} = intent update at x_{t+1}
+    x_{t+1} = BaxterReach.step(x_t, max_speed * a^S_t),  b_{t+1} = intent update (`intent.update_step`)
 
 with a^R and b of the state carried in `TeleopState`, so each state's sub-policies, scores and
 decision-point verdict are computed once. The step is pure: the server jits it once and calls
@@ -108,7 +108,8 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
         # to 1, and the env step's velocity max_speed * a^S.
         a_s = users.unit_command(command)
         base = env.step_unit(state.base, command)
-        nxt = observe(base, intent.update(state.intent_state, base.obs.gripper_pos, intent_config))
+        user_step = env.config.dt * env.config.max_speed * a_h
+        nxt = observe(base, intent.update_step(state.intent_state, base.obs.gripper_pos, user_step, intent_config))
         predicted = jnp.argmax(state.scores)
         record = {
             "user_action": a_h,

@@ -1,0 +1,103 @@
+"""Compiling the programs: the persistent compilation cache and what the CLIs say meanwhile.
+
+Compile time, not step time, is what a user of the main job waits for: the paper preset's
+12-seed training runs in well under a second once compiled, and its programs take from
+seconds (CPU) to minutes (GPU) to compile. So every CLI
+
+- keeps XLA's executables in a persistent cache in the user's cache folder (`cache_dir`:
+  `$ARBJAX_CACHE_DIR`, else `$XDG_CACHE_HOME/arbjax/jax`, else `~/.cache/arbjax/jax`), so the
+  second run of a preset loads them instead of compiling (`--no-compile-cache` opts out);
+- compiles each program ahead of its first call and says so: ``compiling the training program
+  ... done in 12.3 s (cached next time)``, or ``... (from the cache)``;
+- lowers JAX's threefry PRNG on GPUs to its one-kernel form (`jax_threefry_gpu_kernel_lowering`,
+  the same bits) instead of the rounds unrolled into XLA ops: the CPU's lowering is a loop, so
+  without it a GPU compiles 10-40% more ops than the CPU for the same program
+  (`tests/test_compile_size.py` pins both).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+_HIT, _MISS = "/jax/compilation_cache/cache_hits", "/jax/compilation_cache/cache_misses"
+_counts = {_HIT: 0, _MISS: 0}
+_lock = threading.Lock()
+_listening = False
+
+
+def cache_dir() -> pathlib.Path:
+    """The persistent cache's folder (module docstring)."""
+    if os.environ.get("ARBJAX_CACHE_DIR"):
+        return pathlib.Path(os.environ["ARBJAX_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache"
+    return pathlib.Path(base) / "arbjax" / "jax"
+
+
+def _listen(event: str, **_: Any) -> None:
+    if event in _counts:
+        with _lock:
+            _counts[event] += 1
+
+
+def configure() -> None:
+    """The compile settings every program of arbjax is built with (module docstring)."""
+    jax.config.update("jax_threefry_gpu_kernel_lowering", True)
+
+
+def enable_cache(enabled: bool = True) -> pathlib.Path | None:
+    """Turns the persistent cache on in `cache_dir()` unless this process already set one (a
+    test session's, or JAX_COMPILATION_CACHE_DIR); returns the folder in use, or None.
+
+    Raises ValueError naming the folder if it cannot be created.
+    """
+    global _listening
+    configure()
+    if not _listening:
+        jax.monitoring.register_event_listener(_listen)
+        _listening = True
+    if not enabled:
+        return None
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return pathlib.Path(current)
+    path = cache_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"compilation cache {path}: cannot create it ({err.strerror}); set ARBJAX_CACHE_DIR "
+                         "or pass --no-compile-cache") from None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
+def compile_program(label: str, lower: Callable[[], Any], out=sys.stdout) -> Any:
+    """Compiles `lower()` (a `jax.stages.Lowered`), saying what it does and how long it took.
+
+    Returns the compiled executable.
+    """
+    print(f"compiling the {label} ...", end=" ", file=out, flush=True)
+    with _lock:
+        before = dict(_counts)
+    start = time.perf_counter()
+    compiled = lower().compile()
+    seconds = time.perf_counter() - start
+    with _lock:
+        hits, misses = _counts[_HIT] - before[_HIT], _counts[_MISS] - before[_MISS]
+    if hits and not misses:
+        how = " (from the cache)"
+    elif jax.config.jax_compilation_cache_dir and seconds >= jax.config.jax_persistent_cache_min_compile_time_secs:
+        how = " (cached next time)"
+    else:
+        how = ""
+    print(f"done in {seconds:.1f} s{how}", file=out, flush=True)
+    return compiled

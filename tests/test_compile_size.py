@@ -1,0 +1,55 @@
+"""The main job's programs keep their size: a deterministic stand-in for compile time.
+
+A GPU compile that grew from 3 to more than 9 minutes went unseen for a week because nothing
+measured what XLA is given. Here the paper preset's programs are lowered on shapes alone, for
+the CPU and for CUDA (no GPU needed), and their StableHLO op counts are pinned within a margin.
+Pinned: `python benchmarks/compile_time.py --presets paper --sizes-only` (that command's
+table is in benchmarks/results/compile_time_cpu.json). A change that moves a count past the
+margin must say why, and update the pin.
+"""
+
+import pathlib
+import sys
+
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+import compile_time  # noqa: E402
+
+from arbjax import train  # noqa: E402
+
+PINNED = {  # program: (ops for the CPU, ops for CUDA)
+    "set-up": (8390, 6886),
+    "training chunk": (9190, 8762),
+    "evaluation": (6596, 6240),
+}
+MARGIN = 0.05
+
+
+@pytest.fixture(scope="module")
+def sizes():
+    return compile_time.sizes(train.PRESETS["paper"])
+
+
+@pytest.mark.parametrize("program", sorted(PINNED))
+def test_program_size_is_pinned(sizes, program):
+    for platform, pinned in zip(("cpu", "cuda"), PINNED[program]):
+        got = sizes[program][platform]
+        assert abs(got - pinned) <= MARGIN * pinned, f"{program} for {platform}: {got} ops, pinned {pinned}"
+
+
+def test_the_gpu_is_given_no_more_than_the_cpu(sizes):
+    # No per-platform branch of arbjax's own: what CUDA compiles is the CPU's program (its
+    # PRNG as one kernel, arbjax.compilation), so the CPU-side pins cover the GPU.
+    for program, size in sizes.items():
+        assert size["cuda"] <= size["cpu"], (program, size)
+
+
+def test_op_count_counts_ops():
+    import jax
+    import jax.numpy as jnp
+
+    lowered = jax.jit(lambda x: jnp.sin(x) + 1.0).lower(jnp.zeros(3))
+    assert compile_time.op_count(lowered) >= 3  # sine, add, return (and the function)
+    bigger = jax.jit(lambda x: jnp.cos(jnp.sin(x) + 1.0) * 2.0).lower(jnp.zeros(3))
+    assert compile_time.op_count(bigger) > compile_time.op_count(lowered)
