@@ -96,10 +96,12 @@ def test_posterior_concentrates_when_heading_straight_at_a_goal(spacing, goal):
     belief = probs[:, goal]
     # Rising until it meets the clip at 1 - eps.
     assert bool(jnp.all(jnp.diff(belief) >= 0)), belief
-    # 7 steps = 10.5 cm: already convinced, but not saturated after the first step.
-    assert float(belief[7]) > 0.8, belief[7]
-    assert float(belief[1]) < 0.6, belief[1]
-    assert float(belief[-1]) > 0.99
+    # Fig. 2's levels (arbjax.intent, Temperature): after 7 steps (10.5 cm) still open, about
+    # even at half way (0.50-0.81 here), confident at the object.
+    assert float(belief[1]) < 0.4, belief[1]
+    assert float(belief[7]) < 0.6, belief[7]
+    assert 0.45 < float(belief[len(belief) // 2]) < 0.85, belief[len(belief) // 2]
+    assert float(belief[-1]) > 0.9
     assert bool(jnp.all(jnp.argmax(probs[1:], axis=1) == goal))
 
 
@@ -111,8 +113,8 @@ def test_no_single_step_saturates():
     state = intent.init(goals, START, config)
     probs = jax.vmap(lambda p: intent.scores(intent.update(state, p, config), config))(ends)
     # Worst case is a sideways step, which gains 1.5 cm * sin(23 deg) = 5.9 mm towards one
-    # side goal and loses as much to the other.
-    assert float(jnp.max(probs)) < 0.9
+    # side goal and loses as much to the other: 0.39 at beta = 30 / m.
+    assert float(jnp.max(probs)) < 0.45
 
 
 def test_coincident_start_and_goal_and_zero_motion_are_finite():
@@ -215,3 +217,28 @@ def test_config_validation_names_the_bad_value(kwargs, name):
         intent.IntentConfig(**kwargs)
     with pytest.raises(ValueError, match=name):
         intent.default_config().replace(**kwargs)
+
+
+def test_user_evidence_reads_the_command_not_the_executed_step():
+    """`update_step`: with evidence "user" a step the user commanded toward goal 0 is evidence
+    for goal 0 even where the gripper was held still (the robot led elsewhere); with "path"
+    only the executed step counts."""
+    goals = scene_goals(0.18)
+    user, path = intent.IntentConfig(evidence="user"), intent.IntentConfig(evidence="path")
+    toward_0 = STEP * (goals[0] - START) / jnp.linalg.norm(goals[0] - START)
+    for config in (user, path):
+        state = intent.init(goals, START, config)
+        held = intent.update_step(state, START, toward_0, config)
+        np.testing.assert_array_equal(held.pos, START)
+        b = intent.scores(held, config)
+        if config.evidence == "user":
+            np.testing.assert_allclose(b, intent.scores(intent.update(state, START + toward_0, config), config))
+            assert b[0] > b[1] > b[2]
+        else:
+            np.testing.assert_allclose(b, jnp.full(3, 1 / 3), atol=1e-6)
+    # Where the gripper goes where it is told, the two readings agree.
+    moved_user = intent.update_step(intent.init(goals, START, user), START + toward_0, toward_0, user)
+    moved_path = intent.update_step(intent.init(goals, START, path), START + toward_0, toward_0, path)
+    np.testing.assert_allclose(intent.scores(moved_user, user), intent.scores(moved_path, path), atol=1e-6)
+    with pytest.raises(ValueError, match="evidence"):
+        intent.IntentConfig(evidence="gaze")

@@ -20,7 +20,9 @@ from arbjax.rrt_dataset import optimise, rrt
 from arbjax.rrt_dataset.config import DatasetConfig
 
 # Smaller than the defaults so that the whole file runs in a few minutes on 2 CPU cores.
-CONFIG = DatasetConfig(batch_size=8, tree_size=128, rrt_iterations=192, gn_iterations=15)
+# Without DART's noise, so that the stored actions replay open loop (test below); the noise has
+# its own test.
+CONFIG = DatasetConfig(batch_size=8, tree_size=128, rrt_iterations=192, gn_iterations=15, replay_noise=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -251,6 +253,28 @@ def test_kept_trajectories_replay_collision_free_to_their_goal(env, dataset):
     np.testing.assert_allclose(np.linalg.norm(s["rot"], axis=-1), 1.0, atol=1e-5)
     meta = d.meta
     assert meta.attempted == d.num_trajectories + sum(v for _, v in meta.discarded)
+    # Problems start over the configured box, not the env's start box alone.
+    (x0, x1), (y0, y1) = CONFIG.start_x_range, CONFIG.start_y_range
+    assert np.all((d.start_pos[:, 0] >= x0) & (d.start_pos[:, 0] <= x1))
+    assert np.all((d.start_pos[:, 1] >= y0) & (d.start_pos[:, 1] <= y1))
+
+
+def test_dart_replay_records_the_correction_from_where_the_noise_led(env, scene):
+    """With noise the env executes the tracking action plus noise, and the recorded action is
+    the clean correction toward the next reference point from the gripper's actual position."""
+    c = env.config
+    state = env.reset_to(scene, jnp.asarray(1))
+    goal = scene.goal_pos[1]
+    reference = state.obs.gripper_pos + jnp.linspace(0.0, 1.0, 12)[:, None] * 0.12 * (goal - state.obs.gripper_pos)
+    clean = jax.jit(lambda s, r: ds.replay(env, s, r))(state, reference)
+    noisy = jax.jit(lambda s, r, k: ds.replay(env, s, r, k, 0.5))(state, reference, jax.random.PRNGKey(2))
+    want = (reference[1:] - noisy.obs.gripper_pos) / c.dt
+    want = want * np.minimum(1.0, c.max_speed / np.linalg.norm(want, axis=-1, keepdims=True))
+    np.testing.assert_allclose(noisy.action, want, atol=1e-5)
+    # The noise moved the gripper off the clean replay's path, and the labels steer back.
+    assert float(jnp.abs(noisy.next_gripper_pos - clean.next_gripper_pos).max()) > 2e-3
+    executed = (noisy.next_gripper_pos - noisy.obs.gripper_pos) / c.dt
+    assert float(jnp.linalg.norm(executed - noisy.action, axis=-1).mean()) > 0.02
 
 
 def test_generate_does_not_depend_on_the_batch_size(env, dataset):

@@ -1,6 +1,8 @@
 """`python -m arbjax.train`: option checking, exact resume, and a run that learns."""
 
 import concurrent.futures
+import contextlib
+import io
 import json
 import os
 import shutil
@@ -65,6 +67,11 @@ def sharded_runs(request, tmp_path_factory):
         (["--warmup-episodes", "500"], "--warmup-episodes=500"),
         (["--fused-update", "fast"], "--fused-update='fast'"),
         (["--fused-step", "fast"], "--fused-step='fast'"),
+        (["--scene", "moon"], "--scene='moon'"),
+        (["--episode-end", "never"], "--episode-end='never'"),
+        (["--intent-evidence", "gaze"], "--intent-evidence='gaze'"),
+        (["--intent-beta", "-1"], "--intent-beta=-1.0"),
+        (["--user-set", "robots"], "--user-set='robots'"),
     ],
 )
 def test_bad_options_are_rejected_before_compiling(argv, message, tmp_path, capsys):
@@ -92,7 +99,10 @@ SHORT = ["--episodes", "20", "--no-eval"]
 def short_run(tmp_path_factory):
     """An uninterrupted run of SHORT (read-only for the tests)."""
     run = tmp_path_factory.mktemp("short") / "full"
-    assert train.main(SHORT + ["--run", str(run)]) == 0
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert train.main(SHORT + ["--run", str(run)]) == 0
+    (run / "stdout.txt").write_text(out.getvalue())
     return run
 
 
@@ -102,6 +112,21 @@ def stopped_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("stopped") / "split"
     assert train.main(SHORT + ["--run", str(run), "--stop-after", "10"]) == 0
     return run
+
+
+def test_a_run_folder_of_version_1_reads_as_the_earlier_task():
+    old = {"version": 1, **{k: v for k, v in train._config_to_json(train.TrainConfig()).items()
+                             if k not in ("version", "scene", "episode_end", "intent_beta", "intent_evidence", "user_set")}}
+    config = train._config_from_json(old)
+    assert (config.scene, config.episode_end, config.intent_beta, config.intent_evidence, config.user_set) == (
+        "tall", "true_goal", 250.0, "path", "legacy")
+    assert train._config_from_json(train._config_to_json(train.TrainConfig())) == train.TrainConfig()
+
+
+def test_main_job_says_what_it_compiles(short_run):
+    out = (short_run / "stdout.txt").read_text()
+    for program in ("set-up program", "training program (10 episodes a call)"):
+        assert f"compiling the {program} ... done in" in out, out
 
 
 def test_resumed_run_ends_with_the_same_metrics(short_run, stopped_run, tmp_path):

@@ -1,0 +1,42 @@
+"""`python -m arbjax.diagnostics`: phase statistics with known answers, and the command itself."""
+
+import json
+
+import numpy as np
+
+from arbjax import diagnostics, evaluate
+
+
+def test_phase_means_of_hand_made_episodes():
+    # Episode 0 lives 10 steps, values = step index; episode 1 lives 5 steps, all ones.
+    values = np.stack([np.arange(10.0), np.ones(10)])
+    alive = np.stack([np.ones(10), np.r_[np.ones(5), np.zeros(5)]])
+    got = diagnostics.phase_means(values, alive, phases=5)
+    # Phases of episode 0: steps {0,1}, {2,3}, ...; of episode 1: one step each; pooled per phase.
+    want = [(0 + 1 + 1) / 3, (2 + 3 + 1) / 3, (4 + 5 + 1) / 3, (6 + 7 + 1) / 3, (8 + 9 + 1) / 3]
+    np.testing.assert_allclose(got, want)
+    # A phase nobody reaches is NaN, not zero.
+    assert np.isnan(diagnostics.phase_means(values[:1], np.zeros((1, 10)))).all()
+
+
+def test_entropy_and_spread_golden():
+    np.testing.assert_allclose(evaluate.score_entropy(np.full((1, 3), 1 / 3)), [1.0], atol=1e-6)
+    assert float(evaluate.score_entropy(np.array([[1.0, 0.0, 0.0]]))[0]) < 1e-6
+    sub = np.array([[[1.0, 0.0], [0.0, 2.0], [1.0, 1.0]]])  # 90 degrees between the first two
+    np.testing.assert_allclose(evaluate.subpolicy_spread(sub), [90.0], atol=1e-4)
+
+
+def test_task_diagnostics_command(tmp_path, capsys):
+    out = tmp_path / "diag"
+    assert diagnostics.main(["--episodes", "3", "--users", "straight,noisy_0.5", "--out", str(out)]) == 0
+    summary = json.loads((out / "diagnostics.json").read_text())
+    assert (out / "diagnostics.md").exists() and (out / "diagnostics.png").exists()
+    rows = {(r["user"], r["method"]): r for r in summary["rows"]}
+    assert set(rows) == {(u, m) for u in ("straight", "noisy_0.5") for m in ("direct", "blend")}
+    direct = rows[("straight", "direct")]
+    assert direct["dist_to_human"] < 1e-6  # Direct control executes a^H
+    assert 0 <= direct["decision_fraction"] <= 1 and len(direct["decision_fraction_by_phase"]) == 5
+    # Scores start uniform: the first phase's entropy is near 1.
+    assert direct["score_entropy_by_phase"][0] > 0.8
+    assert "Decision points" in capsys.readouterr().out
+    assert diagnostics.main(["--users", "nobody"]) == 2
