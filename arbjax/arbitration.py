@@ -38,25 +38,36 @@ EVAL_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased", "laggy", "noop")
 VARIANTS = ("combined", "env")  # reward variants: R_agree + R_speed + R_env, and R_env only
 
 
-USER_SETS = ("paper", "legacy")  # "legacy": the Biased user's offset in any direction (ablation)
+USER_SETS = ("paper", "legacy")  # "legacy": the earlier readings (ablation)
 
 
 def user_config(name: str, max_speed: float, user_set: str = "paper") -> users.UserConfig:
     """The simulated user of a Table 1 row name (plus the extra users of this project).
 
-    `user_set` "paper": the Biased user perceives the goal up to 8 cm short of where it is,
-    toward the gripper's start (Sec. IV-E, `arbjax.users`); "legacy": 8 cm in any direction.
+    `user_set` "paper" reads Sec. IV-E against Table 1's Direct control rows: the noise of the
+    Noisy users ("noise size" 0.5 and 1.0) is uniform in +-size times the top speed per axis,
+    which lengthens Direct control's path by 1.14x and 1.52x the Straight user's (the paper's
+    59.12 and 71.16 cm against 49.19: 1.20x and 1.45x); Gaussian noise of that std, the
+    earlier reading, gives 1.34x and 2.14x and collides in 17% of Noisy 1.0's episodes, where
+    the paper's collided in 0 of 15 (measured on 300 episodes of PRNG key 99, not the
+    evaluation's). The Biased user perceives the goal up to 8 cm short of where it is, toward
+    the gripper's start (`arbjax.users`); "legacy": 8 cm in any direction.
     """
     if user_set not in USER_SETS:
         raise ValueError(f"user set {user_set!r}: choose from {USER_SETS}")
+    noise_kind = "uniform" if user_set == "paper" else "gaussian"
     table = {
-        "noisy_0.5": users.UserConfig(mode="noisy", noise=0.5, keep_speed=True, max_speed=max_speed),
-        "noisy_1.0": users.UserConfig(mode="noisy", noise=1.0, keep_speed=True, max_speed=max_speed),
+        "noisy_0.5": users.UserConfig(mode="noisy", noise=0.5, keep_speed=True, max_speed=max_speed,
+                                      noise_kind=noise_kind),
+        "noisy_1.0": users.UserConfig(mode="noisy", noise=1.0, keep_speed=True, max_speed=max_speed,
+                                      noise_kind=noise_kind),
         "straight": users.UserConfig(mode="straight", max_speed=max_speed),
         "biased": users.UserConfig(mode="biased", bias=0.08, noise=0.0, max_speed=max_speed,
                                    bias_toward_user=user_set == "paper"),
-        "laggy": users.UserConfig(mode="laggy", noise=0.5, lag_prob=0.5, keep_speed=True, max_speed=max_speed),
-        "noop": users.UserConfig(mode="noop", noise=0.5, keep_speed=True, max_speed=max_speed),
+        "laggy": users.UserConfig(mode="laggy", noise=0.5, lag_prob=0.5, keep_speed=True, max_speed=max_speed,
+                                  noise_kind=noise_kind),
+        "noop": users.UserConfig(mode="noop", noise=0.5, keep_speed=True, max_speed=max_speed,
+                                 noise_kind=noise_kind),
     }
     if name not in table:
         raise ValueError(f"unknown user {name!r}; choose from {tuple(table)}")

@@ -3,9 +3,10 @@
 A user maps the observation and its true goal to a planar gripper velocity (m/s), clipped in
 norm to `max_speed`. The paper's three users:
 
-- ``noisy``: the robot's sub-policy for the true goal plus Gaussian noise each step. The noise
-  size is relative to the top speed: `noise` = 0.5 or 1.0 (Table 1) means a per-axis standard
-  deviation of 0.5 or 1.0 times `max_speed` before clipping. With `keep_speed` the noisy
+- ``noisy``: the robot's sub-policy for the true goal plus noise each step. The noise size is
+  relative to the top speed: `noise` = 0.5 or 1.0 (Table 1) means, per axis, a Gaussian of
+  standard deviation `noise * max_speed` (`noise_kind="gaussian"`) or a uniform draw in
+  +-`noise * max_speed` (`"uniform"`, the paper's users in `arbjax.arbitration`) before clipping. With `keep_speed` the noisy
   command is rescaled to the sub-policy's speed: the noise turns the direction only (the users
   of `arbjax.arbitration` work this way, so that a noisy user is slowed by no clipping).
 - ``straight``: straight at the true goal at `speed_scale * max_speed`, ignoring the obstacle.
@@ -80,12 +81,14 @@ class UserConfig:
         lag_prob: laggy user: probability of repeating the previous action, in [0, 1].
         p_stop: noop user: probability per responding step of stopping, in [0, 1].
         p_resume: noop user: probability per stopped step of resuming, in [0, 1].
+        noise_kind: noisy/laggy/noop users: "gaussian" or "uniform" (static; module docstring).
         keep_speed: noisy/laggy/noop users: rescale the noisy command to the sub-policy's own
             speed, so the noise turns the direction but does not change the speed (static).
     """
 
     mode: str = struct.field(pytree_node=False, default="noisy")
     keep_speed: bool = struct.field(pytree_node=False, default=False)
+    noise_kind: str = struct.field(pytree_node=False, default="gaussian")
     bias_toward_user: bool = struct.field(pytree_node=False, default=True)
     max_speed: float = 0.15
     noise: float = 0.5
@@ -99,6 +102,8 @@ class UserConfig:
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.noise_kind not in ("gaussian", "uniform"):
+            raise ValueError(f"noise_kind must be 'gaussian' or 'uniform', got {self.noise_kind!r}")
         _check("max_speed", self.max_speed, lambda x: x > 0, "> 0")
         _check("noise", self.noise, lambda x: x >= 0, ">= 0")
         _check("speed_scale", self.speed_scale, lambda x: x >= 0, ">= 0")
@@ -188,8 +193,12 @@ def _true_goal_pos(obs, true_goal: jax.typing.ArrayLike) -> jax.Array:
 
 
 def _noisy_action(key: jax.Array, mean: jax.Array, config: UserConfig):
-    """`mean` (the sub-policy's action) plus N(0, (noise * max_speed)^2 I) noise, before clipping."""
-    noise = jax.random.normal(key, mean.shape, mean.dtype)
+    """`mean` (the sub-policy's action) plus noise * max_speed times N(0, I) noise
+    (`noise_kind` "gaussian") or U(-1, 1) per axis ("uniform"), before clipping."""
+    if config.noise_kind == "uniform":
+        noise = jax.random.uniform(key, mean.shape, mean.dtype, -1.0, 1.0)
+    else:
+        noise = jax.random.normal(key, mean.shape, mean.dtype)
     noisy = mean + config.noise * config.max_speed * noise
     if config.keep_speed:
         speed = jnp.sqrt(jnp.sum(jnp.square(mean), axis=-1, keepdims=True))

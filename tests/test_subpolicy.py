@@ -115,9 +115,13 @@ def test_straight_user_hits_the_obstacle_where_the_line_crosses_it(env, policy):
         return col.sum(), miss - scene.obstacle_radius
 
     collisions, gap = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(7), 200))
-    crossing = np.asarray(gap) < 0.03  # the gripper capsule (3 cm) overlaps the obstacle
-    assert crossing.sum() > 10
+    # The hand's capsules reach 2 cm past the line over the 12 cm obstacle's rounded top
+    # (3 cm beside its upright part): every line within 2 cm of its surface collides, and
+    # lines well clear of it do not.
+    crossing, clear = np.asarray(gap) < 0.02, np.asarray(gap) > 0.04
+    assert crossing.sum() > 10 and clear.sum() > 10
     assert np.all(np.asarray(collisions)[crossing] > 0)
+    assert np.all(np.asarray(collisions)[clear] == 0)
 
 
 def test_the_paper_state_has_no_velocity_and_each_scene_ships_its_own(env, policy):

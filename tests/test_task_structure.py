@@ -129,16 +129,17 @@ def test_fvmm_multimodal_before_the_obstacle_and_between_goals_unimodal_at_the_g
     assert multi[grasp].mean() < 0.1, f"multimodal in {multi[grasp].mean():.0%} of steps near the grasp"
 
 
-def test_scores_ambiguous_at_the_obstacle_confident_at_the_object():
-    """Fig. 2: the top score about 0.5 where the gripper passes the obstacle, above 0.9 at the
-    object; on the robot's own paths to each goal."""
+def test_scores_ambiguous_approaching_the_obstacle_confident_at_the_object():
+    """Fig. 2: the top score about even approaching the obstacle (Fig. 2e: 0.524; here 10 cm
+    before its centre, about 5 cm before its edge), above 0.85 at the object; on the robot's own
+    paths to each goal (measured medians 0.55-0.61 and 0.91-0.99)."""
     for goal in range(3):
         pos, _, scores, alive, dist, scene = _verdicts(goal)
         at_obstacle, at_object = [], []
         for e in range(len(pos)):
             idx = np.nonzero(alive[e])[0]
-            i = idx[np.argmin(np.abs(pos[e, idx, 0] - scene.obstacle_pos[e, 0]))]
+            i = idx[np.argmin(np.abs(pos[e, idx, 0] - (scene.obstacle_pos[e, 0] - 0.10)))]
             at_obstacle.append(scores[e, i].max())
             at_object.append(scores[e, idx[-1], goal])
-        assert 0.4 < np.median(at_obstacle) < 0.75, (goal, np.median(at_obstacle))
+        assert 0.4 < np.median(at_obstacle) < 0.7, (goal, np.median(at_obstacle))
         assert np.median(at_object) > 0.85, (goal, np.median(at_object))

@@ -85,6 +85,22 @@ def test_noisy_noise_std_is_noise_times_max_speed(noise):
     assert abs(float(lag1)) < 0.03
 
 
+def test_uniform_noise_fills_its_box_with_a_third_of_its_square():
+    # Sub-policy 0.2 v toward +y; noise uniform in +-0.5 v per axis: the action stays inside
+    # norm sqrt(0.7^2 + 0.5^2) v = 0.86 v < v, so nothing clips; per axis var = (0.5 v)^2 / 3.
+    sub = towards(0.2 * MAX_SPEED)
+    user = users.make_user(config("noisy", noise=0.5, noise_kind="uniform"), sub)
+    actions, _ = rollout(user, jax.random.key(6), 200, 200)
+    residual = np.asarray(actions.reshape(-1, 2) - sub(OBS, OBS.goal_pos[1]))
+    half = 0.5 * MAX_SPEED
+    assert np.abs(residual).max() <= half * (1 + 1e-5)
+    assert np.abs(residual).max() > 0.99 * half  # it reaches the box's edges
+    np.testing.assert_allclose(residual.std(axis=0), [half / np.sqrt(3)] * 2, rtol=0.02)
+    np.testing.assert_allclose(residual.mean(axis=0), [0.0, 0.0], atol=4 * half / 200)
+    with pytest.raises(ValueError, match="noise_kind"):
+        config("noisy", noise_kind="laplace")
+
+
 @pytest.mark.parametrize("noise", [0.5, 1.0])
 def test_noisy_paper_noise_sizes_clip_as_derived(noise):
     # With a zero sub-policy the action is the noise n ~ N(0, s^2 I), s = noise * v, clipped
