@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from arbjax import ddpg, fused_update, intent, users, vonmises
+from arbjax import ddpg, intent, users, vonmises
 from arbjax import env as env_lib
 from arbjax.subpolicy import SubPolicy
 
@@ -333,14 +333,6 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int) -> ddpg.DDPGNetworks:
         critic_optimizer=frozen_head(config.critic_lr),
         features=features,
         frozen=lambda params: jax.tree.map(lambda label: label == "frozen", _head_labels(params)),
-        # The layers after the heads, for the one-kernel update on a GPU (arbjax.fused_update).
-        fused=fused_update.FusedMLP(actor_layers=("Dense_0", "Dense_1", "Dense_2", "Dense_3"),
-                                    critic_layers=("Dense_0", "Dense_1", "Dense_2"),
-                                    actor_lr=config.actor_lr, critic_lr=config.critic_lr,
-                                    rows_per_program=fused_update.DEFAULT_ROWS_PER_PROGRAM,
-                                    # acting's kernel computes the head's features itself
-                                    acting_head=fused_update.FeatureHead(
-                                        "head", ("Dense_0", "Dense_1", "Dense_2", "Dense_3"), skip=2)),
     )
 
 
@@ -464,7 +456,7 @@ def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
     variant, n, start_episode=None)` runs n episodes (n and start_episode static; see
     `ddpg.TrainFns`). Both are pure: `jax.vmap` over (keys, variants)
     trains seeds and reward variants together. `networks`: the paper's (`make_networks`, the
-    default), e.g. with another `fused` spec; pretraining fills their parameters.
+    default); pretraining fills their parameters.
     """
     pretrain_config = (PretrainConfig() if pretrain_config is None else pretrain_config).validate()
     networks = make_networks(config, arb_env.observation_size) if networks is None else networks

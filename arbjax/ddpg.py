@@ -44,9 +44,6 @@ import numpy as np
 import optax
 from flax import struct
 
-from arbjax import fused_forward
-from arbjax import fused_update as fused_lib
-
 Params = Any
 PyTree = Any
 
@@ -90,19 +87,6 @@ class DDPGConfig:
         actor_hidden: Hidden layer widths of the default actor MLP.
         critic_hidden: Hidden layer widths of the default critic MLP.
         unroll: ``unroll`` of the inner (per-step) ``lax.scan``.
-        fused_update: ``"off"``: every update as XLA's ops; ``"on"``: on a CUDA GPU, where the
-            networks name their layers for it (:attr:`DDPGNetworks.fused`) and ``batch_size`` is
-            a power of two >= 16, each update as the Pallas kernels of
-            :mod:`arbjax.fused_update` (the spec's: row-parallel by default), elsewhere XLA's
-            ops; ``"interpret"``: those kernels in Pallas' interpreter on any platform (slow;
-            for tests); ``"packed"``: no kernel, the row-parallel kernels' arithmetic as XLA's
-            ops on any platform, the learner carried as the kernels' flat matrices (one per
-            net: one Adam fusion a net instead of one a leaf; acting through XLA's ops on the
-            same matrix; compiled for an H100 its step has more kernels than XLA's own,
-            ``benchmarks/aot_kernels.py``: the matrices' slices that feed the products are
-            kernels of their own). Off by default: on an H100 the
-            row-parallel kernels' actor half took 328 us per update against about 90 us for
-            XLA's whole update (12 seeds, ``benchmarks/RESULTS.md``, session 8).
         actor_lr: Adam learning rate of the default actor optimiser.
         critic_lr: Adam learning rate of the default critic optimiser.
         gamma: Discount factor in ``[0, 1]``.
@@ -120,7 +104,6 @@ class DDPGConfig:
     actor_hidden: tuple[int, ...] = _static((256, 256))
     critic_hidden: tuple[int, ...] = _static((256, 256))
     unroll: int = _static(1)
-    fused_update: str = _static("off")
     actor_lr: float = 1e-4
     critic_lr: float = 1e-3
     gamma: float = 0.99
@@ -152,11 +135,6 @@ class DDPGConfig:
             value = getattr(self, name)
             if not _is_int(value) or value < 1:
                 _fail(name, value, "must be an integer >= 1")
-        if self.fused_update not in ("off", "on", "interpret", "packed"):
-            _fail("fused_update", self.fused_update, "must be 'off', 'on', 'interpret' or 'packed'")
-        if self.fused_update in ("interpret", "packed") and not fused_lib.supports_batch(self.batch_size):
-            _fail("fused_update", self.fused_update,
-                  f"needs batch_size a power of two >= 16, got batch_size={self.batch_size}")
         if not _is_int(self.actor_delay_episodes) or self.actor_delay_episodes < 0:
             _fail("actor_delay_episodes", self.actor_delay_episodes, "must be an integer >= 0")
         if self.warmup_episodes > self.num_episodes:
@@ -417,12 +395,8 @@ class DDPGNetworks:
             ``params``), True for the leaves that never learn (their optimiser must zero
             their updates, as ``optax.set_to_zero`` does). The update then passes them, and
             their targets, through untouched instead of computing ``p + 0``, a Polyak average
-            of two equal values and a gate for each: the same values, a few kernels fewer per
-            leaf on a GPU (benchmarks/step_breakdown.py). Used for both networks.
-        fused: Optional :class:`arbjax.fused_update.FusedMLP`: the actor's and the critic's
-            trainable layers, for the Pallas update on a GPU (``DDPGConfig.fused_update``).
-            It restates what the other fields build (ReLU MLPs, Adam at its learning rates),
-            so :meth:`replace` drops it when any of them changes, unless given anew.
+            of two equal values and a gate for each: the same values, less work per leaf.
+            Used for both networks.
     """
 
     actor: FeedForwardNetwork
@@ -433,14 +407,9 @@ class DDPGNetworks:
     critic_optimizer: optax.GradientTransformation | None = None
     features: FrozenFeatures | None = None
     frozen: Callable[[Params], PyTree] | None = None
-    fused: fused_lib.FusedMLP | None = None
 
     def replace(self, **changes: Any) -> DDPGNetworks:
-        """Returns a copy with ``changes`` applied (without ``fused`` where the networks or their
-        optimisers change and no new ``fused`` is given)."""
-        if "fused" not in changes and set(changes) & {"actor", "critic", "actor_optimizer", "critic_optimizer",
-                                                      "features", "frozen"}:
-            changes["fused"] = None
+        """Returns a copy with ``changes`` applied."""
         return dataclasses.replace(self, **changes)
 
 
@@ -486,11 +455,6 @@ def make_networks(config: DDPGConfig, observation_size: int, action_size: int) -
         critic=FeedForwardNetwork(
             init=lambda key: critic.init(key, jnp.concatenate([obs, act])),
             apply=lambda params, o, a: critic.apply(params, jnp.concatenate([o, a], -1))[..., 0],
-        ),
-        fused=fused_lib.FusedMLP(
-            actor_layers=tuple(f"Dense_{i}" for i in range(len(config.actor_hidden) + 1)),
-            critic_layers=tuple(f"Dense_{i}" for i in range(len(config.critic_hidden) + 1)),
-            rows_per_program=fused_lib.DEFAULT_ROWS_PER_PROGRAM,
         ),
     )
 
@@ -734,22 +698,13 @@ def _with_learner(train_state: TrainState, learner: tuple) -> TrainState:
 
 
 class _LearnerOps(NamedTuple):
-    """How an episode's step loop holds and updates the learner fields (`TrainState.learner()`):
-    as they are with XLA's update, or packed for the fused kernel (`arbjax.fused_update`)."""
+    """How an episode's step loop holds and updates the learner fields (`TrainState.learner()`)."""
 
     pack: Callable[[TrainState], Any]  # the loop's learner state, from the episode's first TrainState
     unpack: Callable[[TrainState, Any], TrainState]  # the TrainState holding a learner state
-    # The observation in the form `explore` reads it (padded for acting's kernel), carried through
-    # the step loop as its own leaf: a kernel reads it as it is, where slicing it out of the env
-    # state's row and padding it were two kernels on the step's critical chain.
-    act_input: Callable[[Any, jax.Array], Any]
     learn: Callable[[TrainState, Any, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]
-    # The exploring action clip(mu(obs) + noise, -1, 1) from `act_input`'s form of the observation;
-    # where `noise_ahead`, the step's noise is drawn in the step before and carried (the same keys,
-    # so the same values up to rounding), so that acting's kernel, which adds it, does not wait for
-    # the draw's kernel.
+    # The exploring action clip(mu(obs) + noise, -1, 1).
     explore: Callable[[TrainState, Any, Any, jax.Array], jax.Array]
-    noise_ahead: bool = False
 
 
 def make_train_fns(
@@ -842,69 +797,22 @@ def make_train_fns(
         # clip(mu(obs) + noise, -1, 1) with XLA's ops, mu the actor at `actor_params(ts, learner)`
         return lambda ts, learner, obs, noise: jnp.clip(act_with(actor_params(ts, learner), obs) + noise, -1.0, 1.0)
 
-    xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner, act_input=lambda learner, obs: obs,
-                          learn=xla_learn, explore=explore_with(lambda ts, learner: learner[0]))
-
-    def fused_ops(interpret: bool, xla_ops: bool = False) -> _LearnerOps:
-        spec = networks.fused
-        action_size = env.action_size
-        hyper = fused_lib.hyperparameters(spec, config)
-
-        def learn(train_state: TrainState, packed: fused_lib.PackedLearner, index: jax.Array,
-                  actor_gate: jax.Array) -> tuple[fused_lib.PackedLearner, dict[str, jax.Array]]:
-            def one_update(packed, rows):
-                batch = replay_buffer_gather(train_state.buffer, rows)
-                inputs = fused_lib.minibatch_inputs(batch, networks.features is not None)
-                return fused_lib.update(spec, packed, inputs, batch.reward, batch.terminated, hyper, actor_gate,
-                                        interpret, xla_ops)
-
-            packed, metrics = jax.lax.scan(one_update, packed, index)
-            return packed, jax.tree.map(jnp.mean, metrics)
-
-        acting_kernel = fused_forward.acts_in_kernel(spec, networks.features is not None)
-
-        def pack(ts: TrainState) -> fused_lib.PackedLearner:
-            fused_lib.check_networks(spec, networks, ts.actor_params, ts.critic_params, action_size)
-            packed = fused_lib.pack(spec, ts, action_size)
-            if acting_kernel:  # the frozen head's stage, once per episode
-                packed = packed.replace(acting_head=fused_forward.pack_head(spec, ts.actor_params, env.observation_size))
-            return packed
-
-        def act_input(packed: fused_lib.PackedLearner, obs: jax.Array) -> jax.Array:
-            return fused_forward.act_input(spec, packed, obs) if acting_kernel else obs
-
-        def explore(ts: TrainState, packed: fused_lib.PackedLearner, obs: jax.Array, noise: jax.Array) -> jax.Array:
-            # The noise and the clip in acting's kernel: the env step's arm kernel reads its output
-            # directly (`BaxterReach.step_unit`). (The barrier as in `act_with`, on what the kernel
-            # reads: the actor's matrix, the head.)
-            actor, head, obs = jax.lax.optimization_barrier((packed.actor, packed.acting_head, obs))
-            return fused_forward.explore_padded(spec, packed.replace(actor=actor, acting_head=head), obs, noise,
-                                                action_size, interpret, xla_ops)
-
-        return _LearnerOps(
-            pack=pack, unpack=lambda ts, packed: fused_lib.unpack(spec, ts, packed, action_size), act_input=act_input,
-            learn=learn,
-            explore=explore if acting_kernel else explore_with(
-                lambda ts, packed: fused_lib.actor_params(spec, ts.actor_params, packed)),
-            noise_ahead=acting_kernel and not xla_ops)
+    xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner, learn=xla_learn,
+                          explore=explore_with(lambda ts, learner: learner[0]))
 
     def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None,
                       env_rows: _Rows | _AsIs):
         def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
-            # The learner fields live in `learner` (`ops`' form) during the episode; those of
-            # `train_state` are the episode's first and are not read until `ops.unpack`. The
-            # env state and `alive` are carried as `env_rows`' one row: a GPU program then
-            # freezes them with one select and carries one buffer, where per leaf it took a
-            # select kernel and a loop-carry copy for many of the ~150 leaves (120 -> 112
-            # kernels a step compiled for an H100 as two rows, one per dtype, 109 -> 106 as one
-            # row with the step's outputs one row too, benchmarks/aot_kernels.py). An env state
-            # with leaves of other dtypes (typed PRNG keys, float16, ...) is carried as it is.
-            train_state, learner, env_packed, obs_in, ahead = carry
+            # The learner fields live in `learner` during the episode; those of `train_state`
+            # are the episode's first and are not read until `ops.unpack`. The env state and
+            # `alive` are carried as `env_rows`' one row, frozen with one select (an env state
+            # with leaves of other dtypes, typed PRNG keys, float16, ..., is carried as it is).
+            train_state, learner, env_packed = carry
             env_state, alive = env_rows.unpack(env_packed)
             t, batch_index = xs
-            key, noise = ahead if ops.noise_ahead else draw_noise(train_state.key)
+            key, noise = draw_noise(train_state.key)
             train_state = train_state.replace(key=key)
-            action = ops.explore(train_state, learner, obs_in, noise)
+            action = ops.explore(train_state, learner, env_state.obs, noise)
             next_state = env.step(env_state, action)
             terminated = _as_float(next_state.info["terminated"])
             # The end of the inner scan is a time limit too, so it counts as truncation.
@@ -927,7 +835,6 @@ def make_train_fns(
                 return jax.tree.map(lambda n, o: jnp.where(alive > 0, n, o), new, old)
 
             env_packed = frozen(env_rows.pack((next_state, alive_next)), env_packed)
-            obs_in = frozen(ops.act_input(learner, next_state.obs), obs_in)
 
             # Update gating: Algorithm 1 updates on every real step once `n` episodes
             # are in R. Where the gate is per seed (`learning is None`: it comes from the
@@ -969,8 +876,7 @@ def make_train_fns(
             train_state = train_state.replace(
                 num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step)
             step_out = (transition, env_metrics, gate, update_metrics)
-            ahead = draw_noise(train_state.key) if ops.noise_ahead else ()
-            return (train_state, learner, env_packed, obs_in, ahead), step_out
+            return (train_state, learner, env_packed), step_out
 
         return env_step
 
@@ -1001,10 +907,9 @@ def make_train_fns(
         batch_index = replay_buffer_indices(
             train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
         learner = ops.pack(train_state)
-        (train_state, learner, env_packed, _, _), stacked = jax.lax.scan(
+        (train_state, learner, env_packed), stacked = jax.lax.scan(
             step_in_rows,
-            (train_state.replace(key=key), learner, env_rows.pack((env_state, alive)),
-             ops.act_input(learner, env_state.obs), draw_noise(key) if ops.noise_ahead else ()),
+            (train_state.replace(key=key), learner, env_rows.pack((env_state, alive))),
             (jnp.arange(horizon), batch_index),
             unroll=config.unroll,
         )
@@ -1054,22 +959,10 @@ def make_train_fns(
         )
         return train_state, metrics
 
-    fused = networks.fused if config.fused_update != "off" and fused_lib.supports_batch(config.batch_size) else None
-
     def episode_fn(
         train_state: TrainState, episode_index: jax.Array | None, learning: bool | None = None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
-        if fused is None:
-            return run_episode(train_state, episode_index, xla_ops, learning)
-        if config.fused_update == "interpret":
-            return run_episode(train_state, episode_index, fused_ops(interpret=True), learning)
-        if config.fused_update == "packed":
-            return run_episode(train_state, episode_index, fused_ops(interpret=False, xla_ops=True), learning)
-        # The Pallas (Triton) kernel on CUDA GPUs; XLA's ops on every other platform.
-        return jax.lax.platform_dependent(
-            train_state,
-            default=lambda ts: run_episode(ts, episode_index, xla_ops, learning),
-            cuda=lambda ts: run_episode(ts, episode_index, fused_ops(interpret=False), learning))
+        return run_episode(train_state, episode_index, xla_ops, learning)
 
     def run_episodes(
         train_state: TrainState, num_episodes: int, start_episode: int | None = None

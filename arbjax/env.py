@@ -83,10 +83,6 @@ class EnvConfig:
     orientation_gain: float = 5.0
     posture_gain: float = 0.5
     max_joint_speed: float = 2.0
-    # The arm's part of the step (DLS, integration, FK, clearance, the observation's geometry):
-    # "off" XLA's ops; "on" one Pallas kernel on CUDA GPUs (XLA's ops elsewhere); "interpret"
-    # that kernel in Pallas' interpreter on any platform (tests). `arbjax.fused_env`.
-    fused_step: str = "off"
 
     def replace(self, **kwargs: Any) -> EnvConfig:
         return dataclasses.replace(self, **kwargs)
@@ -110,8 +106,6 @@ class EnvConfig:
             raise ValueError(
                 f"EnvConfig.max_speed={self.max_speed!r} moves {self.dt * self.max_speed:.3f} m a "
                 f"step, more than twice goal_tolerance={self.goal_tolerance!r}: goals could be skipped")
-        if self.fused_step not in ("off", "on", "interpret"):
-            raise ValueError(f"EnvConfig.fused_step={self.fused_step!r} must be 'off', 'on' or 'interpret'")
         if self.plane_height <= self.table_height:
             raise ValueError(f"EnvConfig.plane_height={self.plane_height!r} must be above table_height")
         lo, hi = self.workspace_bounds()
@@ -144,6 +138,14 @@ class EnvConfig:
 def default_config() -> EnvConfig:
     """The scene of the paper: three goals, one obstacle, 50 cm x 50 cm workspace."""
     return EnvConfig()
+
+
+def config_from_dict(data: dict[str, Any]) -> EnvConfig:
+    """An `EnvConfig` from its JSON form (lists for tuples), as checkpoints and datasets store
+    it; `fused_step`, which files of earlier versions hold and which never changed the task, is
+    dropped."""
+    data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k != "fused_step"}
+    return EnvConfig(**data)
 
 
 # Named scenes (module docstring): "paper", the default, and "tall", the earlier one.
@@ -308,41 +310,13 @@ class BaxterReach:
             "home_qpos": qpos,
         }
         data = self._sync_data(self._data0, qpos, jnp.zeros(7, jnp.float32), kin)
-        if c.fused_step != "off":  # the one row the fused step reads
-            from arbjax import fused_env
-
-            info["arm"] = fused_env.pack_row(self, data, qpos, scene)
         return State(data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
     # ---------------------------------------------------------------- step
     def step(self, state: State, action: jax.Array) -> State:
         """Moves the gripper with planar velocity `action` (m/s) for one control period."""
-        return self._step(state, action, unit=False)
-
-    def step_unit(self, state: State, action: jax.Array) -> State:
-        """`step` with velocity `max_speed * action`, `action` a normalised command: non-finite
-        entries 0, its norm clipped to 1 (`ArbitrationEnv`'s a^S).
-
-        The same as ``step(state, max_speed * users.unit_command(action))``;
-        the fused step (`EnvConfig.fused_step`) applies the clip and the scale in its kernel, so
-        that a kernel that computes `action` (acting's, `arbjax.fused_forward.explore_padded`)
-        feeds the arm's kernel directly, with no kernel of XLA's between the two.
-        """
-        return self._step(state, action, unit=True)
-
-    def _step(self, state: State, action: jax.Array, unit: bool) -> State:
-        action = jnp.asarray(action, jnp.float32)
-        if self.config.fused_step == "interpret":
-            return self._step_fused(state, action, interpret=True, unit=unit)
-        xla = (lambda s, a: self._step_xla(s, self.config.max_speed * users.unit_command(a))) if unit \
-            else self._step_xla
-        if self.config.fused_step == "on":  # the kernel on CUDA GPUs, XLA's ops elsewhere
-            return jax.lax.platform_dependent(
-                state, action, default=xla, cuda=lambda s, a: self._step_fused(s, a, interpret=False, unit=unit))
-        return xla(state, action)
-
-    def _step_xla(self, state: State, action: jax.Array) -> State:
         c = self.config
+        action = jnp.asarray(action, jnp.float32)
         finite = jnp.isfinite(action)
         action = jnp.where(finite, action, 0.0)
         speed = jnp.sqrt(jnp.sum(action * action) + 1e-12)
@@ -361,29 +335,13 @@ class BaxterReach:
         vel = (kin_next.tool_pos[:2] - kin.tool_pos[:2]) / c.dt
         obs = self._observe(kin_next, vel, scene)
         data = self._sync_data(state.data, qpos_next, dq, kin_next)
-        if "arm" in state.info:  # fused_step "on" off a GPU: the row the kernel would have written
-            from arbjax import fused_env
-
-            state = state.replace(info={**state.info, "arm": fused_env.pack_row(
-                self, data, state.info["home_qpos"], scene)})
         return self._finish(state, data, obs, finite)
 
-    def _step_fused(self, state: State, action: jax.Array, interpret: bool, unit: bool = False) -> State:
-        """`_step_xla` with its arm's part as one kernel (`arbjax.fused_env`); `unit`: `action`
-        is `step_unit`'s normalised command."""
-        from arbjax import fused_env
-
-        scene = state.info["scene"]
-        out = fused_env.arm_step(self, state.info["arm"], action, interpret=interpret, unit=unit)
-        obs = Observation(
-            gripper_pos=out.gripper_pos, gripper_vel=out.gripper_vel, rot=out.rot, obstacle_pos=scene.obstacle_pos,
-            obstacle_radius=scene.obstacle_radius, goal_pos=scene.goal_pos, goal_dist=out.goal_dist,
-            obstacle_dist=out.obstacle_dist[0], arm_clearance=out.arm_clearance[0])
-        data = state.data.replace(qpos=out.qpos, qvel=out.qvel, xpos=out.xpos, xmat=out.xmat,
-                                  site_xpos=out.site_xpos, site_xmat=out.site_xmat)
-        state = state.replace(info={**state.info, "arm": out.row})
-        # (`step_unit`'s command has had its non-finite entries zeroed before the step, as there.)
-        return self._finish(state, data, obs, jnp.ones_like(action, bool) if unit else jnp.isfinite(action))
+    def step_unit(self, state: State, action: jax.Array) -> State:
+        """`step` with velocity `max_speed * action`, `action` a normalised command: non-finite
+        entries 0, its norm clipped to 1 (`ArbitrationEnv`'s a^S); the same as
+        ``step(state, max_speed * users.unit_command(action))``."""
+        return self.step(state, self.config.max_speed * users.unit_command(jnp.asarray(action, jnp.float32)))
 
     def _finish(self, state: State, data: mjx.Data, obs: Observation, finite: jax.Array) -> State:
         """The step's events, reward and episode end from its observation."""

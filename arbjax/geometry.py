@@ -33,8 +33,7 @@ def segment_segment_distance(p1: jax.Array, q1: jax.Array, p2: jax.Array, q2: ja
 
 def closest_parameters(a, b, c, e, f):
     """(s, t) in [0, 1]: where on segments p1 + s d1 and p2 + t d2 their closest points lie,
-    from a = d1.d1, b = d1.d2, c = d1.r, e = d2.d2, f = d2.r with r = p1 - p2 (elementwise, so
-    `arbjax.fused_env` shares it on scalars)."""
+    from a = d1.d1, b = d1.d2, c = d1.r, e = d2.d2, f = d2.r with r = p1 - p2 (elementwise)."""
     denom = a * e - b * b
     # s on the first segment for the closest points of the lines (0 for parallel lines).
     s = jnp.where(denom > _EPS * jnp.maximum(a * e, _EPS), (b * f - c * e) / jnp.maximum(denom, _EPS), 0.0)

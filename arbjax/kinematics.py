@@ -297,7 +297,7 @@ def spd_solve(a: jax.Array, b: jax.Array) -> jax.Array:
 
 def cholesky_solve(a, b) -> list:
     """`spd_solve`'s unrolled Cholesky on anything indexed ``a[i][j]``, ``b[i]`` (arrays, or
-    nested lists of scalars as `arbjax.fused_env`'s kernel holds them); x as a list."""
+    nested lists of scalars); x as a list."""
     n = len(b)
     low = [[None] * n for _ in range(n)]
     for i in range(n):

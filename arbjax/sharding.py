@@ -177,7 +177,7 @@ and XLA's default command-buffer scheduling (`LHS`) chains them one after anothe
 half of a step (actor, env, sub-policies, user) and its DDPG update read the same parameters
 and do not depend on each other, so `CONCURRENT` (the graph's edges from the kernels' real
 data dependencies) lets them overlap: one H100 ran a training step in 133 us instead of 189
-(benchmarks/step_breakdown.py, RESULTS.md). The CPU ignores the option; XLA checks the name
+(measured on an H100 before the Pallas kernels were removed; git history). The CPU ignores the option; XLA checks the name
 and the value at every compile, on the CPU too."""
 
 

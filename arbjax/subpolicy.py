@@ -59,10 +59,10 @@ def packaged_checkpoint(env_config: env_lib.EnvConfig | None = None) -> pathlib.
 
 
 def _task_fields(env_config: env_lib.EnvConfig) -> env_lib.EnvConfig:
-    """`env_config` without what does not change a sub-policy's demonstrations: how the step
-    compiles (`fused_step`) and the ending rule (`end_at_any_goal`; the dataset discards every
-    trajectory that reaches another object, under either rule)."""
-    return env_config.replace(fused_step="off", end_at_any_goal=True)
+    """`env_config` without what does not change a sub-policy's demonstrations: the ending rule
+    (`end_at_any_goal`; the dataset discards every trajectory that reaches another object,
+    under either rule)."""
+    return env_config.replace(end_at_any_goal=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -359,7 +359,7 @@ def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvCon
         raise ValueError(f"{directory}: checkpoint version {meta.get('version')!r}, expected {CHECKPOINT_VERSION}")
     # A checkpoint written before `inputs` existed read the velocity.
     config = SubPolicyConfig(**{"inputs": "position_velocity", **_tuples(meta["subpolicy"])})
-    saved_env = env_lib.EnvConfig(**_tuples(meta["env"]))
+    saved_env = env_lib.config_from_dict(meta["env"])
     if env_config is not None and _task_fields(saved_env) != _task_fields(env_config):
         diff = {k: (getattr(saved_env, k), getattr(env_config, k)) for k in dataclasses.asdict(env_config)
                 if getattr(saved_env, k) != getattr(env_config, k)}

@@ -56,9 +56,6 @@ class TrainConfig:
     tau: float = 0.005
     exploration_noise: float = 0.1
     unroll: int = 1
-    fused_update: str = "off"  # "on": the DDPG update's Pallas kernels on a CUDA GPU; "packed": their flat
-    # matrices through XLA's ops (arbjax.fused_update; DDPGConfig.fused_update)
-    fused_step: str = "off"  # "on": the env step's arm as one Pallas kernel on a CUDA GPU (EnvConfig.fused_step)
     pretrain_episodes: int = 16
     pretrain_steps: int = 800
     eval_episodes: int = 20
@@ -88,10 +85,6 @@ class TrainConfig:
             raise ValueError(f"--chunk={self.chunk}: must divide --episodes={self.episodes}")
         if not self.variants or any(v not in arbitration.VARIANTS for v in self.variants):
             raise ValueError(f"--variants={','.join(self.variants)}: choose from {arbitration.VARIANTS}")
-        if self.fused_update not in ("off", "on", "packed"):
-            raise ValueError(f"--fused-update={self.fused_update!r}: choose from off, on, packed")
-        if self.fused_step not in ("off", "on"):
-            raise ValueError(f"--fused-step={self.fused_step!r}: choose from off, on")
         if self.scene not in env_lib.SCENES:
             raise ValueError(f"--scene={self.scene!r}: choose from {tuple(env_lib.SCENES)}")
         if self.episode_end not in env_lib.EPISODE_ENDS:
@@ -113,17 +106,12 @@ class TrainConfig:
             num_episodes=self.episodes, warmup_episodes=self.warmup_episodes,
             actor_delay_episodes=self.actor_delay_episodes, batch_size=self.batch_size,
             buffer_size=self.buffer_size, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
-            gamma=self.gamma, tau=self.tau, exploration_noise=self.exploration_noise, unroll=self.unroll,
-            fused_update=self.fused_update)
+            gamma=self.gamma, tau=self.tau, exploration_noise=self.exploration_noise, unroll=self.unroll)
 
     def pretrain_config(self) -> arbitration.PretrainConfig:
         return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
                                           actor_steps=self.pretrain_steps)
 
-
-# `--fused-update on`: the update kernels' settings that ran fastest on one H100 (12 seeds: 102.5 us a
-# step against 119.2 for XLA's update; `bash benchmarks/gpu_session.sh best`, benchmarks/RESULTS.md).
-FUSED_KERNELS = {"num_warps": 8, "split_actor": True}
 
 PRESETS = {
     "cpu": TrainConfig(),
@@ -137,16 +125,11 @@ class Program:
 
     def __init__(self, config: TrainConfig, devices: int | None = None):
         self.config = config
-        self.env = env_lib.BaxterReach(env_lib.scene_config(config.scene, config.episode_end).replace(
-            fused_step=config.fused_step))
+        self.env = env_lib.BaxterReach(env_lib.scene_config(config.scene, config.episode_end))
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
         self.arb_env = self.arbitration_env(arbitration.TRAIN_USERS)
         self.ddpg_config = config.ddpg_config(self.env.config.episode_length)
-        networks = arbitration.make_networks(self.ddpg_config, self.arb_env.observation_size)
-        if config.fused_update == "on":  # the kernels' fastest build on one H100 (session 11, step_breakdown.py)
-            networks = networks.replace(fused=dataclasses.replace(networks.fused, **FUSED_KERNELS))
-        self.trainer = arbitration.make_trainer(self.arb_env, self.ddpg_config, config.pretrain_config(),
-                                                networks=networks)
+        self.trainer = arbitration.make_trainer(self.arb_env, self.ddpg_config, config.pretrain_config())
         variants = jnp.asarray([arbitration.VARIANTS.index(v) for v in config.variants], jnp.int32)
         # Programs: variant-major, seeds inner; the same seed keys for both variants so the
         # variants differ only in their reward.
@@ -204,6 +187,12 @@ def _config_to_json(config: TrainConfig) -> dict[str, Any]:
 def _config_from_json(data: dict[str, Any]) -> TrainConfig:
     data = dict(data)
     version = data.pop("version", None)
+    # Folders written while the GPU kernels existed name them; "off" was the only CPU setting.
+    for gone in ("fused_update", "fused_step"):
+        value = data.pop(gone, "off")
+        if value != "off":
+            raise ValueError(f"run config {gone}={value!r}: the Pallas kernels are gone from arbjax; "
+                             "this run cannot be continued here")
     if version == 1:
         data = {**_V1_TASK, **data}
     elif version != RUN_VERSION:

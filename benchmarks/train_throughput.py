@@ -11,7 +11,6 @@ with JAX's persistent compilation cache (a second process reading the cache).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import subprocess
@@ -31,19 +30,15 @@ from arbjax import arbitration, sharding, subpolicy
 from arbjax import env as env_lib
 
 
-def setup(episodes: int, unroll: int, fused: str = "off", fused_spec: dict | None = None,
-          fused_step: str = "off"):
-    """The benchmarked training program: (arbitration env, DDPG config, trainer); shared with
-    step_breakdown.py. One warm-up episode, batch 128, a short pretraining (untimed); `fused`:
-    `DDPGConfig.fused_update`; `fused_spec`: changes to the networks' `FusedMLP`;
-    `fused_step`: `EnvConfig.fused_step`."""
-    env = env_lib.BaxterReach(env_lib.default_config().replace(fused_step=fused_step))
+def setup(episodes: int, unroll: int):
+    """The benchmarked training program: (arbitration env, DDPG config, trainer, networks). One
+    warm-up episode, batch 128, a short pretraining (untimed)."""
+    env = env_lib.BaxterReach()
     arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
     cfg = arbitration.default_ddpg_config(env.config.episode_length).replace(
         num_episodes=episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=128, buffer_size=20_000,
-        unroll=unroll, fused_update=fused)
+        unroll=unroll)
     networks = arbitration.make_networks(cfg, arb.observation_size)
-    networks = networks.replace(fused=dataclasses.replace(networks.fused, **(fused_spec or {})))
     trainer = arbitration.make_trainer(arb, cfg, arbitration.PretrainConfig(episodes=4, head_steps=50, actor_steps=50),
                                        networks=networks)
     return arb, cfg, trainer, networks

@@ -44,7 +44,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax import arbitration, ddpg, gym_adapter, sharding, train
-from arbjax import env as env_lib
 
 try:
     from benchmarks import _common
@@ -91,7 +90,7 @@ def ddpg_config(args, episode_length: int) -> ddpg.DDPGConfig:
         updates_per_step=1, buffer_size=args.buffer_size, batch_size=args.batch_size,
         actor_hidden=MLP_ACTOR, critic_hidden=MLP_CRITIC, actor_lr=args.actor_lr,
         critic_lr=args.critic_lr, gamma=args.gamma, tau=args.tau, exploration_noise=args.noise,
-        fused_update=args.fused_update, unroll=args.unroll)
+        unroll=args.unroll)
 
 
 def make_arbjax(arb_env, args, networks: str):
@@ -101,10 +100,7 @@ def make_arbjax(arb_env, args, networks: str):
     if networks == "paper":
         pretrain = arbitration.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
                                               actor_steps=args.pretrain_steps)
-        nets = arbitration.make_networks(config, arb_env.observation_size)
-        warps = {} if args.num_warps is None else {"num_warps": args.num_warps}
-        nets = nets.replace(fused=dataclasses.replace(nets.fused, split_actor=args.split_actor, **warps))
-        trainer = arbitration.make_trainer(arb_env, config, pretrain, networks=nets)
+        trainer = arbitration.make_trainer(arb_env, config, pretrain)
         init = jax.vmap(lambda key: trainer.init(key, combined))
         run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=0))
         return init, run, arbitration.Actor().apply
@@ -160,12 +156,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     train_s = time.perf_counter() - start
     success = make_evaluate(arb_env, actor_apply)(state.actor_params, eval_keys(args))
     lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
-    name = "arbjax (JAX)" + {"on": ", fused update", "packed": ", packed learner"}.get(args.fused_update, "") + (
-        "") + (
-        ", fused env step" if args.fused_step == "on" else "") + (
-        f", unroll {args.unroll}" if args.unroll > 1 else "") + (
-        f", {args.num_warps} warps" if args.num_warps is not None and args.fused_update == "on" else "") + (
-        ", actor split" if args.split_actor and args.fused_update == "on" else "")
+    name = "arbjax (JAX)" + (f", unroll {args.unroll}" if args.unroll > 1 else "")
     result = Run(name=name, networks="paper" if networks == "paper" else "MLP", seeds=seeds, devices=devices,
                  env_steps=np.asarray(state.env_steps),
                  updates=np.asarray(state.num_updates), compile_s=compile_s,
@@ -287,17 +278,7 @@ def main(argv=None):
                         help="PyTorch intra-op threads for SB3 (SB3's advice for small nets on a CPU: 1; on a "
                              "shared 2-core host 2 threads made each 128 x 32 linear layer ~40x slower)")
     parser.add_argument("--skip-sb3", action="store_true", help="arbjax rows only (e.g. on a GPU machine)")
-    parser.add_argument("--fused-update", default="off", choices=["off", "on", "packed"],
-                        help="arbjax: DDPGConfig.fused_update (on: the Pallas update kernels on a CUDA GPU; "
-                             "packed: their flat matrices through XLA's ops)")
     parser.add_argument("--unroll", type=int, default=1, help="arbjax: DDPGConfig.unroll (the step scan's)")
-    parser.add_argument("--num-warps", type=int, default=None,
-                        help="arbjax, paper networks, --fused-update on: FusedMLP.num_warps of the update kernels")
-    parser.add_argument("--split-actor", action="store_true",
-                        help="arbjax, paper networks, --fused-update on: FusedMLP.split_actor")
-    parser.add_argument("--fused-step", default="off", choices=["off", "on"],
-                        help="arbjax: EnvConfig.fused_step (on: the env step's arm as one Pallas kernel on a CUDA "
-                             "GPU; SB3's env keeps XLA's ops)")
     parser.add_argument("--arbjax-nets", default="paper,mlp", help="comma-separated: paper, mlp")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=10_000)
@@ -341,10 +322,6 @@ def main(argv=None):
         parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
     arb_env = gym_adapter.default_arb_env()
-    if args.fused_step == "on":
-        base = env_lib.BaxterReach(arb_env.env.config.replace(fused_step="on"))
-        arb_env = arbitration.ArbitrationEnv(base, arb_env.subpolicy,
-                                             arb_env.user_names, arb_env.intent_config, arb_env.vonmises_config)
     runs: list[Run] = []
     warmup_steps = {}
     rows_record = None

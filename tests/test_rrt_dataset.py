@@ -299,8 +299,6 @@ def test_dataset_round_trip(dataset, tmp_path):
     path = ds.save(dataset, tmp_path / "d.npz")
     loaded = ds.load(path, expected_env_config=env_lib.default_config())
     chex.assert_trees_all_equal(loaded.arrays(), dataset.arrays())
-    # How the env step compiles (EnvConfig.fused_step) is not part of the task.
-    ds.load(path, expected_env_config=env_lib.default_config().replace(fused_step="on"))
     assert loaded.meta == dataset.meta
     head = ds.read_header(path)
     assert head["format_version"] == ds.FORMAT_VERSION and head["seed"] == 7

@@ -60,7 +60,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, env, policy):
         subpolicy.save(policy, out)
     with pytest.raises(ValueError, match="another environment config"):
         subpolicy.load(out, env.config.replace(max_speed=0.1))
-    subpolicy.load(out, env.config.replace(fused_step="on"))  # how the step compiles is not the task
+    subpolicy.load(out, env.config.replace(end_at_any_goal=False))  # the ending rule is not the demonstrations'
     meta = json.loads((out / "config.json").read_text())
     bad = tmp_path / "bad"
     shutil.copytree(out, bad)

@@ -65,8 +65,6 @@ def sharded_runs(request, tmp_path_factory):
         (["--variants", "combined,bogus"], "--variants=combined,bogus"),
         (["--gamma", "1.5"], "gamma=1.5"),
         (["--warmup-episodes", "500"], "--warmup-episodes=500"),
-        (["--fused-update", "fast"], "--fused-update='fast'"),
-        (["--fused-step", "fast"], "--fused-step='fast'"),
         (["--scene", "moon"], "--scene='moon'"),
         (["--episode-end", "never"], "--episode-end='never'"),
         (["--intent-evidence", "gaze"], "--intent-evidence='gaze'"),

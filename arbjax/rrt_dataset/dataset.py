@@ -574,7 +574,7 @@ def load(path: str | os.PathLike,
     if digest != head.get("sha256"):
         raise ValueError(f"{path}: checksum mismatch (arrays hash to {digest}, header says "
                          f"{head.get('sha256')}): the file is corrupt")
-    # How the env step is compiled (EnvConfig.fused_step) does not change the task or its data.
+    # (`fused_step`, which files of earlier versions hold, never changed the task or its data.)
     task = lambda d: {k: v for k, v in d.items() if k != "fused_step"}  # noqa: E731
     if expected_env_config is not None and task(_config_dict(expected_env_config)) != task(head["env_config"]):
         want, got = task(_config_dict(expected_env_config)), task(head["env_config"])
@@ -583,8 +583,7 @@ def load(path: str | os.PathLike,
         raise ValueError(f"{path}: generated with another env config; (file, expected) differ "
                          f"at {diff}")
     try:
-        env_config = env_lib.EnvConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                          for k, v in head["env_config"].items()})
+        env_config = env_lib.config_from_dict(head["env_config"])
         config = DatasetConfig(**{k: tuple(v) if isinstance(v, list) else v
                                   for k, v in head["dataset_config"].items()})
     except TypeError as e:
