@@ -120,6 +120,51 @@ def plot(summary: dict[str, Any], path: pathlib.Path) -> None:
     plt.close(fig)
 
 
+TABLE1_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased")
+
+
+def _decision_fraction(run: pathlib.Path) -> list[float]:
+    """The combined reward's decision-point share per Table 1 user, from `eval/episodes_sound.npz`
+    (axes: `arbitration.EVAL_USERS`, the evaluated methods in `evaluate.METHODS` order, seeds,
+    episodes)."""
+    from arbjax import train as train_lib
+
+    config = train_lib._config_from_json(json.loads((run / "config.json").read_text()))
+    methods = [m for m in evaluate.METHODS if m in config.variants or m in ("direct", "blend")]
+    stats = np.load(run / "eval" / "episodes_sound.npz")["stats_decision_fraction"]
+    m = methods.index("combined")
+    return [float(stats[arbitration.EVAL_USERS.index(u), m].mean()) for u in TABLE1_USERS]
+
+
+def compare(run_dirs: list[pathlib.Path]) -> str:
+    """One markdown row per evaluated run (its `eval/table1_sound.csv`): the combined reward's
+    success and collisions per Table 1 user (mean over seeds, 95% interval), its decision-point
+    share, and Direct control's and Linear blending's success over the same users.
+
+    Raises ValueError naming a run without an evaluation or without the combined reward.
+    """
+    head = ("| run | " + " | ".join(f"{evaluate.USER_LABELS[u]}: success / collisions" for u in TABLE1_USERS)
+            + " | decision points | Direct control success | Linear blending success |\n"
+            + "|---" * (len(TABLE1_USERS) + 4) + "|\n")
+    lines = []
+    for run in run_dirs:
+        path = run / "eval" / "table1_sound.csv"
+        if not path.exists():
+            raise ValueError(f"{path}: missing (evaluate the run first: python -m arbjax.evaluate --run {run})")
+        rows = {(r["user"], r["method"]): r for r in evaluate.read_csv(path)}
+        if not any(m == "combined" for _, m in rows):
+            raise ValueError(f"{path}: no combined-reward rows")
+        cells = [f"{100 * rows[(u, 'combined')]['success']:.1f} ± {100 * rows[(u, 'combined')]['success_ci95']:.1f}% / "
+                 f"{100 * rows[(u, 'combined')]['collision']:.1f}%" for u in TABLE1_USERS]
+        frac = [rows[(u, "combined")].get("decision_fraction") for u in TABLE1_USERS]
+        if any(f is None or f == "" for f in frac):  # an evaluation from before the column: its episodes
+            frac = _decision_fraction(run)
+        frac = f"{100 * np.mean(frac):.1f}%"
+        base = [f"{100 * np.mean([rows[(u, m)]['success'] for u in TABLE1_USERS]):.1f}%" for m in ("direct", "blend")]
+        lines.append(f"| {run.name} | " + " | ".join(cells) + f" | {frac} | {base[0]} | {base[1]} |")
+    return head + "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     from arbjax import train as train_lib
 
@@ -136,7 +181,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--intent-evidence", default=defaults.intent_evidence, help="without --run: user or path")
     parser.add_argument("--user-set", default=defaults.user_set, help="without --run: the user set")
     parser.add_argument("--subpolicy", default=None, help="without --run: a sub-policy checkpoint folder")
+    parser.add_argument("--compare", nargs="+", default=None, metavar="RUN",
+                        help="print one table row per evaluated run folder (the combined reward by Table 1 user) "
+                             "and exit; nothing is rolled out")
     args = parser.parse_args(argv)
+    if args.compare is not None:
+        try:
+            print(compare([pathlib.Path(r) for r in args.compare]), end="")
+        except ValueError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        return 0
     try:
         if args.episodes < 1:
             raise ValueError(f"--episodes={args.episodes}: must be >= 1")

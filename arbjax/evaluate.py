@@ -356,7 +356,8 @@ def sound_rows(ev: Evaluation) -> list[dict[str, Any]]:
             s = {k: v[ui, mi] for k, v in ev.stats.items()}  # (S, E)
             row = {"user": u, "method": m, "seeds": ev.seeds, "episodes_per_seed": ev.episodes}
             for name, key in (("success", "success"), ("travel_cm", "travel_cm"), ("collision", "collision"),
-                              ("boundary", "boundary"), ("time_to_goal_s", "time_to_goal_s")):
+                              ("boundary", "boundary"), ("time_to_goal_s", "time_to_goal_s"),
+                              ("decision_fraction", "decision_fraction")):
                 if key == "time_to_goal_s":  # over the successful episodes of each seed
                     per_seed = np.array([np.nanmean(r) if np.any(np.isfinite(r)) else np.nan for r in s[key]])
                 else:
