@@ -1,4 +1,4 @@
-"""Helpers the benchmark scripts share: timing, describing the device, appending to RESULTS.md.
+"""Helpers the benchmark scripts share: timing, describing the device, recording the figures.
 
 Not pure, by design: these read clocks, the host and the file system. Benchmarks are the shell
 around the library's pure functions; time only jitted calls, after warm-up.
@@ -8,7 +8,7 @@ Typical use:
     seconds = time_fn(jitted, *args, repeats=10, warmup=2)
     table = markdown_table(["batch", "calls/s"], rows)
     print(table)
-    append_results("My benchmark", command_line(), table)
+    append_results("My benchmark", command_line(), table)   # results/*.json, README.md
 """
 
 from __future__ import annotations
@@ -25,13 +25,27 @@ from pathlib import Path
 
 import jax
 
-RESULTS_PATH = Path(__file__).resolve().with_name("RESULTS.md")
+RESULTS_DIR = Path(__file__).resolve().with_name("results")
 
-_RESULTS_HEADER = """# Benchmark results
+README_HEADER = """
+# Benchmarks
 
-Each section below was appended by a script in `benchmarks/`; it records the command that
-produced it, the device, the JAX version and the date (UTC). Compare figures only between rows
-of the same device.
+Each script times one hot path and records its current figures in `results/<name>_<platform>.json`
+(command, device, commit, date), from which this page is regenerated; nothing here is edited by
+hand, and earlier figures live in git. Compare figures only within one table: the machines are
+shared, so every ratio is measured side by side in one run.
+
+| script | measures |
+|---|---|
+| `compile_time.py` | the main job's programs: HLO ops for the CPU and for CUDA, cold and warm compile seconds |
+| `pipeline.py` | the paper preset end to end, stage by stage, compile included |
+| `train_throughput.py` | environment steps a second with DDPG updates, 1 / 12 / 256 seeds; compile cold and warm |
+| `vs_sb3.py` | Stable-Baselines3's DDPG against arbjax's on the same task, compile and pretraining counted |
+| `env_throughput.py` | environment steps a second against batch size: arbjax, plain MJX, MuJoCo's C loop |
+| `eval_throughput.py` | the evaluation program: compile time, rollouts a second |
+| `vonmises_throughput.py` | decision-point tests a second, both methods |
+| `rrt_dataset_throughput.py` | planned trajectories a second, batched against a sequential SciPy baseline |
+| `scaling.py` | weak and strong scaling over devices |
 """
 
 
@@ -185,28 +199,50 @@ def append_results(
     notes: str | None = None,
     path: str | os.PathLike | None = None,
 ) -> Path:
-    """Append a section with a benchmark's figures to RESULTS.md (creating it if needed).
-
-    The section is written in one call, so sections of scripts run one after the other never
-    interleave.
+    """Record a benchmark's current figures: `results/<title>_<platform>.json` (title, command,
+    device, commit, date, JAX, the table and notes), replacing that benchmark's last record on
+    this platform, then regenerate `benchmarks/README.md` from every record.
 
     Args:
-        title: the section heading (a '## ' heading).
+        title: the benchmark's name (its README section).
         command: the command that produced the figures, e.g. `command_line()`.
         table_markdown: the figures, e.g. from `markdown_table`.
         notes: optional Markdown paragraph(s) after the table.
-        path: the file; `benchmarks/RESULTS.md` if None.
+        path: the results folder; `benchmarks/results` if None.
 
     Returns:
-        The path written.
+        The JSON file written.
     """
-    path = RESULTS_PATH if path is None else Path(path)
-    parts = [f"\n## {title}\n", f"- Command: `{command}`", *environment_lines(), "", table_markdown]
-    if notes:
-        parts += ["", notes.strip()]
-    section = "\n".join(parts) + "\n"
-    if not path.exists():
-        section = _RESULTS_HEADER + section
-    with open(path, "a", encoding="utf-8") as results:
-        results.write(section)
-    return path
+    import json
+    import re
+
+    import jaxlib
+
+    folder = RESULTS_DIR if path is None else Path(path)
+    folder.mkdir(parents=True, exist_ok=True)
+    platform_name = jax.devices()[0].platform
+    slug = re.sub(r"[^a-z0-9]+", "_", title.lower()).strip("_")
+    record = {"title": title, "command": command, "device": device_description(), "commit": commit(),
+              "date": utc_date(), "jax": f"{jax.__version__} (jaxlib {jaxlib.__version__})",
+              "python": platform.python_version(), "table": table_markdown.strip(), "notes": (notes or "").strip()}
+    out = folder / f"{slug}_{platform_name}.json"
+    out.write_text(json.dumps(record, indent=2) + "\n")
+    write_readme(folder)
+    return out
+
+
+def write_readme(folder: Path | None = None) -> Path:
+    """`benchmarks/README.md`: the list of benchmarks, then one section per record in `folder`."""
+    import json
+
+    folder = RESULTS_DIR if folder is None else folder
+    parts = [README_HEADER.strip(), ""]
+    for path in sorted(folder.glob("*.json")):
+        r = json.loads(path.read_text())
+        parts += [f"## {r['title']}", "", f"- Command: `{r['command']}`", f"- Device: {r['device']}",
+                  f"- Commit: {r['commit']}, {r['date']}; JAX {r['jax']}", "", r["table"], ""]
+        if r.get("notes"):
+            parts += [r["notes"], ""]
+    out = folder.parent / "README.md"
+    out.write_text("\n".join(parts).rstrip() + "\n")
+    return out

@@ -11,13 +11,12 @@ set-up, training chunk, evaluation) it reports
     python benchmarks/compile_time.py                 # both presets
     python benchmarks/compile_time.py --presets cpu   # the main job's only
 
-It writes `benchmarks/results/compile_time_<platform>.json` and prints the table.
+It prints the table and records it (`benchmarks/results/`, `benchmarks/README.md`).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import re
 import sys
@@ -84,15 +83,14 @@ def main(argv: list[str] | None = None) -> int:
             records.append(record)
             rows.append([preset, name, str(record["ops_cpu"]), str(record["ops_cuda"]),
                          f"{record['cold_s']:.1f}" if secs else "-", f"{record['warm_s']:.2f}" if secs else "-"])
-    device = _common.device_description()
     table = _common.markdown_table(
         ["preset", "program", "ops (CPU)", "ops (CUDA)", f"compile cold (s, {jax.devices()[0].platform})",
          "compile warm (s)"], rows)
     print(table)
-    out = pathlib.Path(__file__).resolve().parent / "results" / f"compile_time_{jax.devices()[0].platform}.json"
-    out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({"command": _common.command_line(), "device": device, "commit": _common.commit(),
-                               "date": _common.utc_date(), "jax": jax.__version__, "rows": records}, indent=2) + "\n")
+    notes = ("Ops: StableHLO ops of each program lowered on shapes alone (`Program.lowered`); CUDA's with "
+             "JAX's one-kernel threefry (`arbjax.compilation`). Cold: compiled with an empty persistent cache; "
+             "warm: loaded from the cache the cold compile filled.")
+    out = _common.append_results("Compile time of the main job's programs", _common.command_line(), table, notes)
     print(f"wrote {out}")
     return 0
 

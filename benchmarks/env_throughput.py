@@ -149,7 +149,7 @@ def main(argv=None):
                         help="plain MJX is slow on the CPU; cap its batch separately")
     parser.add_argument("--max-c-batch", type=int, default=64)
     parser.add_argument("--steps", type=int, default=50)
-    parser.add_argument("--no-append", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-append", action="store_true", help="print only, record nothing (benchmarks/results, README.md)")
     args = parser.parse_args(argv)
 
     env = env_lib.BaxterReach()

@@ -187,7 +187,7 @@ def _gib(x: float | None) -> str:
 
 
 def report(args, cold: dict, warm: dict | None) -> None:
-    """Prints the table and appends it to RESULTS.md (impure)."""
+    """Prints the table and records it (benchmarks/results, README.md; impure)."""
     rows = []
     for name in STAGES:
         c, w = cold["stages"][name], (warm or {}).get("stages", {}).get(name)
@@ -244,7 +244,7 @@ def main(argv=None) -> int:
     parser.add_argument("--cache-dir", default=None, help="persistent compilation cache (default: a fresh temp dir; give an empty one, or "
                              "the 'cold' figures are warm)")
     parser.add_argument("--no-warm", action="store_true", help="skip the second (warm-cache) process")
-    parser.add_argument("--no-append", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-append", action="store_true", help="print only, record nothing (benchmarks/results, README.md)")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--role", default="cold", help=argparse.SUPPRESS)
     parser.add_argument("--record", default=None, help=argparse.SUPPRESS)

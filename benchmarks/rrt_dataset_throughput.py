@@ -164,7 +164,7 @@ def main():
     parser.add_argument("--full", type=int, default=0, help="also time generate(N) end to end")
     parser.add_argument("--stages", action="store_true",
                         help="also time each stage alone at the largest batch size")
-    parser.add_argument("--results", default=None, help="file to append to (default RESULTS.md)")
+    parser.add_argument("--results", default=None, help="results folder (default benchmarks/results)")
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args()
 

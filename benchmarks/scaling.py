@@ -53,7 +53,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--unroll", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per row")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--no-append", action="store_true", help="print only; leave RESULTS.md")
+    parser.add_argument("--no-append", action="store_true", help="print only; record nothing (benchmarks/results, README.md)")
     args = parser.parse_args(argv)
     available = len(jax.devices())
     if args.devices is None:

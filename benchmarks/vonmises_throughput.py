@@ -3,7 +3,7 @@
 Times `jax.jit(vonmises.is_decision_point)` (FVMM construction from G sub-policy actions and
 scores, the grid density and the modality test) on random states already on the device, with
 `block_until_ready` after warm-up; reports the median of several repeats. Prints a table and
-appends it to benchmarks/RESULTS.md.
+records it (benchmarks/results, benchmarks/README.md).
 
     python benchmarks/vonmises_throughput.py                    # CPU: batches up to 128K
     python benchmarks/vonmises_throughput.py --max-batch 1048576  # GPU default is 1M anyway
@@ -45,7 +45,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--repeats", type=int, default=10, help="timed calls per point")
     parser.add_argument("--warmup", type=int, default=2, help="untimed calls per point")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--no-append", action="store_true", help="print only; leave RESULTS.md")
+    parser.add_argument("--no-append", action="store_true", help="print only; record nothing (benchmarks/results, README.md)")
     return parser.parse_args(argv)
 
 

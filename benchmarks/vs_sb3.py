@@ -304,7 +304,7 @@ def main(argv=None):
     parser.add_argument("--rows-from", default=None,
                         help="a --save-json file of a --skip-sb3 run (e.g. on a GPU machine): render its arbjax rows "
                              "against --sb3-from's SB3 rows instead of training (nothing runs)")
-    parser.add_argument("--no-append", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-append", action="store_true", help="print only, record nothing (benchmarks/results, README.md)")
     args = parser.parse_args(argv)
     nets = tuple(n for n in args.arbjax_nets.split(",") if n)
     if not nets or any(n not in ("paper", "mlp") for n in nets):
