@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     notes = ("Ops: StableHLO ops of each program lowered on shapes alone (`Program.lowered`); CUDA's with "
              "JAX's one-kernel threefry (`arbjax.compilation`). Cold: compiled with an empty persistent cache; "
              "warm: loaded from the cache the cold compile filled.")
-    out = _common.append_results("Compile time of the main job's programs", _common.command_line(), table, notes)
+    out = _common.append_results("Compile time", _common.command_line(), table, notes)
     print(f"wrote {out}")
     return 0
 

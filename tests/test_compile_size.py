@@ -3,8 +3,8 @@
 A GPU compile that grew from 3 to more than 9 minutes went unseen for a week because nothing
 measured what XLA is given. Here the paper preset's programs are lowered on shapes alone, for
 the CPU and for CUDA (no GPU needed), and their StableHLO op counts are pinned within a margin.
-Pinned: `python benchmarks/compile_time.py --presets paper --sizes-only` (that command's
-table is in benchmarks/results/compile_time_cpu.json). A change that moves a count past the
+Pinned: `python benchmarks/compile_time.py --presets paper --sizes-only` (its table is in
+benchmarks/README.md). A change that moves a count past the
 margin must say why, and update the pin.
 """
 
@@ -19,9 +19,9 @@ import compile_time  # noqa: E402
 from arbjax import train  # noqa: E402
 
 PINNED = {  # program: (ops for the CPU, ops for CUDA)
-    "set-up": (8390, 6886),
-    "training chunk": (9190, 8762),
-    "evaluation": (6596, 6240),
+    "set-up": (8348, 6844),
+    "training chunk": (9196, 8768),
+    "evaluation": (6562, 6206),
 }
 MARGIN = 0.05
 
