@@ -250,6 +250,15 @@ def load_checkpoint(path: pathlib.Path, shape_tree):
     return jax.tree_util.tree_map(jnp.asarray, state)
 
 
+def is_run_folder(path: pathlib.Path) -> bool:
+    """Whether `path` holds a run of `python -m arbjax.train` (a `config.json` that reads as one)."""
+    try:
+        _config_from_json(json.loads((path / "config.json").read_text()))
+    except (OSError, ValueError, TypeError, KeyError):
+        return False
+    return True
+
+
 def append_metrics(run_dir: pathlib.Path, config: TrainConfig, metrics: dict[str, np.ndarray], start: int) -> None:
     """One JSON line per (episode, seed, variant); metrics arrays are (programs, chunk)."""
     names = sorted(metrics)
@@ -425,19 +434,39 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     run_dir = pathlib.Path(args.run or f"runs/{config.preset}")
+    # Everything is checked before the run folder is touched: the options above, the folder, the
+    # sub-policy the program will load.
+    try:
+        subpolicy.load(config.subpolicy, env_lib.scene_config(config.scene, config.episode_end))
+    except ValueError as err:
+        print(f"error: --subpolicy: {err}", file=sys.stderr)
+        return 2
     if run_dir.exists() and not (args.resume or args.overwrite):
         print(f"error: {run_dir} exists: pass --resume to continue it or --overwrite to start again",
               file=sys.stderr)
         return 2
-    if args.resume and (run_dir / "config.json").exists():
+    if (args.resume or args.overwrite) and run_dir.exists() and not is_run_folder(run_dir):
+        print(f"error: --run={run_dir}: not a run folder of arbjax (no readable config.json of a run); "
+              f"{'--resume' if args.resume else '--overwrite'} touches nothing there", file=sys.stderr)
+        return 2
+    if args.resume and not run_dir.exists():
+        print(f"error: --resume: {run_dir} does not exist (start it without --resume)", file=sys.stderr)
+        return 2
+    if args.resume:
         saved = _config_from_json(json.loads((run_dir / "config.json").read_text()))
         if saved != config:
             diff = {k: (getattr(saved, k), getattr(config, k)) for k in dataclasses.asdict(config)
                     if getattr(saved, k) != getattr(config, k)}
             print(f"error: --resume with other options than the run's (saved, given): {diff}", file=sys.stderr)
             return 2
-    if args.overwrite and run_dir.exists() and not args.resume:
-        shutil.rmtree(run_dir)
+    # --overwrite keeps the old run aside until the new one has its first checkpoint.
+    replaced = run_dir.with_name(run_dir.name + ".replaced")
+    if args.overwrite and run_dir.exists() and not args.resume and sharding.is_primary():
+        if replaced.exists():  # an earlier --overwrite that did not get that far: the old run is there
+            shutil.rmtree(run_dir)
+        else:
+            run_dir.rename(replaced)
+        print(f"--overwrite: the old run is kept in {replaced} until this one's first checkpoint")
     if sharding.is_primary():
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(_config_to_json(config), indent=2))
@@ -483,6 +512,8 @@ def main(argv: list[str] | None = None) -> int:
             append_metrics(run_dir, config, metrics, done)
         done += config.chunk
         save_checkpoint(run_dir, state, done)
+        if replaced.exists() and sharding.is_primary():
+            shutil.rmtree(replaced)
         ok = success_of(metrics).reshape(len(config.variants), config.seeds, -1)
         ret = np.asarray(metrics["episode_return"]).reshape(len(config.variants), config.seeds, -1)
         bar.update(config.chunk)

@@ -86,6 +86,27 @@ def test_existing_run_is_not_overwritten_silently(tmp_path, capsys):
     assert (tmp_path / "r" / "keep.txt").exists()
 
 
+def test_overwrite_and_resume_touch_only_runs_and_check_first(stopped_run, tmp_path, capsys):
+    """--overwrite replaces only a run folder, and only once the new run can start; --resume
+    needs a run folder."""
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "readme.txt").write_text("mine")
+    for flag in ("--overwrite", "--resume"):
+        assert train.main(TINY + ["--run", str(other), flag]) == 2
+        assert "not a run folder" in capsys.readouterr().err
+    assert (other / "readme.txt").read_text() == "mine" and len(list(other.iterdir())) == 1
+    assert train.main(TINY + ["--run", str(tmp_path / "nowhere"), "--resume"]) == 2
+    assert "does not exist" in capsys.readouterr().err and not (tmp_path / "nowhere").exists()
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    before = {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    assert train.main(TINY + ["--run", str(run), "--overwrite", "--subpolicy", str(tmp_path / "missing")]) == 2
+    assert "--subpolicy" in capsys.readouterr().err
+    after = {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    assert after == before and not (tmp_path / "run.replaced").exists()
+
+
 # The cpu preset for 20 episodes: the very programs of the preset's 100 (the episode count is
 # not compiled in), so the runs below and test_cpu_preset_learns_with_the_combined_reward compile
 # them once and load them from the session's compilation cache (conftest.py) after. Its two
