@@ -80,11 +80,13 @@ def enable_cache(enabled: bool = True) -> pathlib.Path | None:
     return path
 
 
-def compile_program(label: str, lower: Callable[[], Any], out=sys.stdout) -> Any:
-    """Compiles `lower()` (a `jax.stages.Lowered`), saying what it does and how long it took.
+def compile_program(label: str, lower: Callable[[], Any], out=None) -> Any:
+    """Compiles `lower()` (a `jax.stages.Lowered`), saying on `out` (default: the current
+    `sys.stdout`) what it does and how long it took.
 
     Returns the compiled executable.
     """
+    out = sys.stdout if out is None else out
     print(f"compiling the {label} ...", end=" ", file=out, flush=True)
     with _lock:
         before = dict(_counts)

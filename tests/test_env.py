@@ -189,7 +189,10 @@ def _brute_clearance(kin, scene, env):
     return np.array(out)
 
 
-def test_collision_check_matches_brute_force(env, params):
+def test_collision_check_matches_brute_force(params):
+    # The tall scene's 50 cm obstacle, which random configurations of the arm do hit (the check
+    # does not depend on the height; over the 12 cm one hardly any random pose collides).
+    env = env_lib.BaxterReach(env_lib.scene_config("tall"))
     rng = np.random.default_rng(3)
     clearance = jax.jit(lambda q, s: env.capsule_clearance(kinematics.forward_kinematics(params, q), s))
     scenes = jax.vmap(env.sample_scene)(jax.random.split(jax.random.PRNGKey(0), 30))

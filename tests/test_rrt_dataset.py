@@ -423,8 +423,9 @@ def test_cli_writes_a_dataset_and_refuses_to_overwrite(env, tmp_path, capsys, mo
     from arbjax.rrt_dataset import __main__ as cli
 
     # The test config and env instead of new ones: the compiled batch is cached from above.
-    monkeypatch.setattr(cli, "DatasetConfig", lambda batch_size: CONFIG.replace(batch_size=batch_size))
-    monkeypatch.setattr(cli.env_lib, "BaxterReach", lambda: env)
+    monkeypatch.setattr(cli, "DatasetConfig", lambda batch_size, replay_noise: CONFIG.replace(
+        batch_size=batch_size, replay_noise=replay_noise))
+    monkeypatch.setattr(cli.env_lib, "BaxterReach", lambda config: env)
     args = ["--num-trajectories", "2", "--batch-size", "4", "--seed", "3", "--out", str(tmp_path)]
     assert cli.main(args) == 0
     path = tmp_path / cli.FILE_NAME
