@@ -535,7 +535,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_eval:
         from arbjax import evaluate
 
-        evaluate.main(["--run", str(run_dir)])
+        evaluate.main(["--run", str(run_dir)] + (["--no-compile-cache"] if args.no_compile_cache else []))
     return 0
 
 

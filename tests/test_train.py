@@ -186,22 +186,28 @@ def test_metrics_rows_name_episode_seed_and_variant(short_run):
 
 
 def test_cpu_preset_learns_with_the_combined_reward(tmp_path):
-    """The main job's training (cpu preset, --no-eval): combined-reward success rises.
+    """The main job's training (cpu preset, --no-eval): the combined reward hands authority to
+    the human, and success stays high.
 
-    Measured (2-core CPU, jax 0.10.2): success over episodes 1-20 was 0.20 and over 61-100 0.425
-    for the combined reward (0.20 and 0.475 for the environment reward). With 2 seeds the two
-    variants differ by less than their noise (an earlier tree, different from this one only in
-    the rounding of the sub-policy pass, gave 0.45 against 0.28), so only the rise is asserted.
+    The pretrained agents start at full robot authority, which is already good in this task
+    (success 0.90 over episodes 1-20), so learning shows in the authority: measured (2-core
+    CPU, jax 0.10.2), the combined agents' mean per-step distance |a^S - a^H| fell from 0.424
+    (episodes 1-20) to 0.311 (61-100), the environment-reward agents' from 0.456 to 0.433;
+    combined success over 61-100 was 0.925.
     """
     run = tmp_path / "cpu"
     assert train.main(["--run", str(run), "--no-eval"]) == 0
     rows = train.read_metrics(run)
 
-    def success(variant, lo, hi):
-        return np.mean([r["env/goal_reached"] for r in rows if r["variant"] == variant and lo <= r["episode"] <= hi])
+    def mean(key, variant, lo, hi):
+        sel = [r for r in rows if r["variant"] == variant and lo <= r["episode"] <= hi]
+        return np.mean([r[key] / (r["episode_length"] if key.startswith("env/dist") else 1) for r in sel])
 
-    first, last = success("combined", 1, 20), success("combined", 61, 100)
-    assert last >= first + 0.1, (first, last)
+    first, last = mean("env/dist_to_human", "combined", 1, 20), mean("env/dist_to_human", "combined", 61, 100)
+    assert last <= first - 0.05, (first, last)
+    env_drop = mean("env/dist_to_human", "env", 1, 20) - mean("env/dist_to_human", "env", 61, 100)
+    assert first - last > env_drop, (first - last, env_drop)
+    assert mean("env/goal_reached", "combined", 61, 100) >= 0.8
 
 
 def test_cpu_devices_option():
