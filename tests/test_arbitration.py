@@ -150,6 +150,7 @@ def short_training(arb_env):
     return cfg, ts, ts2, metrics
 
 
+@pytest.mark.slow
 def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_frozen(arb_env, short_training):
     cfg = arbitration.PretrainConfig(episodes=8, head_steps=600, actor_steps=600)
     actor_params, critic_params = jax.jit(lambda k: arbitration.pretrain(arb_env, k, cfg))(jax.random.PRNGKey(2))
@@ -175,6 +176,7 @@ def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_froz
     chex.assert_tree_all_finite(metrics)
 
 
+@pytest.mark.slow
 def test_cached_head_features_give_the_update_of_the_full_networks(arb_env, short_training):
     """The replay buffer's cached head features (ddpg.FrozenFeatures) change nothing: one update
     from them equals the update that runs the heads on the stored states, and the stored

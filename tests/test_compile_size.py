@@ -18,6 +18,8 @@ import compile_time  # noqa: E402
 
 from arbjax import train  # noqa: E402
 
+pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
+
 PINNED = {  # program: (ops for the CPU, ops for CUDA)
     "set-up": (8348, 6844),
     "training chunk": (9196, 8768),

@@ -280,6 +280,7 @@ def test_bandit_learns_optimal_action_and_value():
     np.testing.assert_array_equal(state.num_updates, 280 * 8)
 
 
+@pytest.mark.slow
 def test_point_mass_reaches_goal():
     env = PointMass()
     config = ddpg.default_config().replace(
@@ -401,6 +402,7 @@ def test_chunked_run_equals_uninterrupted():
     assert int(state.num_updates) > 0
 
 
+@pytest.mark.slow
 def test_vmap_seeds_are_independent_without_key_reuse():
     env = PointMass()
     config = small_config(num_episodes=3, warmup_episodes=1)
@@ -522,6 +524,7 @@ def test_actor_waits_while_the_critic_warms_up():
     assert max(jax.tree.leaves(moved)) > 0
 
 
+@pytest.mark.slow
 def test_known_start_episode_skips_masked_work_with_the_same_result():
     env = PointMass()
     config = small_config(num_episodes=7, warmup_episodes=2, actor_delay_episodes=2)

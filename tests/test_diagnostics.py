@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from arbjax import diagnostics, evaluate
 
@@ -26,6 +27,7 @@ def test_entropy_and_spread_golden():
     np.testing.assert_allclose(evaluate.subpolicy_spread(sub), [90.0], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_task_diagnostics_command(tmp_path, capsys):
     out = tmp_path / "diag"
     assert diagnostics.main(["--episodes", "3", "--users", "straight,noisy_0.5", "--out", str(out)]) == 0

@@ -53,6 +53,7 @@ def test_tables_parse_back(tmp_path):
     assert back[0]["success"] == pytest.approx(0.5) and back[0]["success_ci95"] == pytest.approx(0.1234567, rel=1e-5)
 
 
+@pytest.mark.slow
 def test_evaluation_is_one_deterministic_program():
     env = env_lib.BaxterReach()
     arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config), user_names=arbitration.EVAL_USERS)

@@ -4,10 +4,12 @@ import pathlib
 import re
 
 import numpy as np
+import pytest
 
 README = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
 
 
+@pytest.mark.slow
 def test_the_api_example_trains_on_its_own_environment(capsys):
     section = README.split("## Your own environment", 1)[1]
     code = re.search(r"```python\n(.*?)```", section, re.S).group(1)

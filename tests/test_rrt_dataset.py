@@ -19,6 +19,8 @@ from arbjax.rrt_dataset import dataset as ds
 from arbjax.rrt_dataset import optimise, rrt
 from arbjax.rrt_dataset.config import DatasetConfig
 
+pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
+
 # Smaller than the defaults so that the whole file runs in a few minutes on 2 CPU cores.
 # Without DART's noise, so that the stored actions replay open loop (test below); the noise has
 # its own test.

@@ -32,6 +32,8 @@ import pytest
 
 from arbjax import ddpg, sharding
 
+pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
+
 WORKER_DEVICES = 4
 PROGRAMS = 5  # not a multiple of WORKER_DEVICES: padded to 8
 FIRST, SECOND = 2, 2  # episodes before and after the checkpoint

@@ -19,6 +19,8 @@ import pytest
 from arbjax import env as env_lib
 from arbjax import intent, subpolicy, vonmises
 
+pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
+
 
 @pytest.fixture(scope="module")
 def env():

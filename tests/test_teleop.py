@@ -18,6 +18,8 @@ from arbjax import arbitration, evaluate, users, vonmises
 from arbjax.teleop import __main__ as teleop_cli
 from arbjax.teleop import core, recording, server
 
+pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
+
 G = 3
 
 

@@ -20,6 +20,8 @@ from teleop_fixtures import loaded_run
 
 from arbjax.teleop import recording, server
 
+pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
+
 CHROMIUM = "/usr/bin/chromium"
 CHROMEDRIVER = "/usr/bin/chromedriver"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-quic",

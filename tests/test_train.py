@@ -15,6 +15,8 @@ import pytest
 
 from arbjax import train
 
+pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
+
 TINY = ["--episodes", "4", "--chunk", "2", "--warmup-episodes", "1", "--actor-delay-episodes", "0",
         "--seeds", "1", "--pretrain-episodes", "2", "--pretrain-steps", "20", "--batch-size", "16",
         "--buffer-size", "500", "--no-eval"]
