@@ -849,14 +849,11 @@ def make_train_fns(
             count = train_state.episode if episode is None else episode
             learns = count >= config.warmup_episodes if learning is None else learning
             actor_gate = count >= config.warmup_episodes + config.actor_delay_episodes
-            # Through a barrier too: where the learner's gate selects read `alive` themselves, XLA
-            # may fuse them with the new `alive` below (a sibling over their shared operand), so
-            # the updated critic, which the actor's loss reads, waits for the env step (seen in
-            # an H100 program's critical path, benchmarks/results/hlo_h100_session5).
-            # The gate reads `alive` through a barrier of its own as well: XLA merged `alive > 0`
-            # with `alive * (1 - done)` below into one multi-output fusion over their shared
-            # operand, so the gate, and the critic's Adam step that selects with it, waited
-            # for the env step after all (benchmarks/results/hlo_h100_session7).
+            # Through barriers: where the learner's gate selects read `alive` themselves, XLA may
+            # fuse them with the new `alive` below (a sibling over their shared operand), and it
+            # merged `alive > 0` with `alive * (1 - done)` into one multi-output fusion; either
+            # way the update, which does not depend on this step's env step, waited for it (seen
+            # in an H100 program's critical path).
             valid = jax.lax.optimization_barrier(transition.valid)
             gate = jax.lax.optimization_barrier(learns & (valid > 0))
 
