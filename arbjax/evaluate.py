@@ -365,6 +365,8 @@ def sound_rows(ev: Evaluation) -> list[dict[str, Any]]:
                 mean, half = t_interval(per_seed)
                 row[name] = mean
                 row[name + "_ci95"] = half
+                finite = per_seed[np.isfinite(per_seed)]
+                row[name + "_sd"] = float(finite.std(ddof=1)) if finite.size > 1 else float("nan")
             rows.append(row)
     return rows
 
@@ -420,15 +422,28 @@ def _fmt(mean, half, digits=2, pct=False):
     return text + ("%" if pct else "")
 
 
+MIN_SEEDS_FOR_INTERVAL = 5  # fewer seeds: mean +- sd over seeds, not a t-interval
+
+
 def sound_markdown(rows) -> str:
+    """The sound protocol's table: mean over seeds +- the 95% t-interval's half-width, or with
+    fewer than `MIN_SEEDS_FOR_INTERVAL` seeds (the cpu preset's 2) +- the sd over seeds, said
+    in a line above the table."""
     out = io.StringIO()
+    seeds = int(rows[0]["seeds"]) if rows else 0
+    spread = "_ci95" if seeds >= MIN_SEEDS_FOR_INTERVAL else "_sd"
+    if spread == "_sd":
+        out.write(f"Mean ± sd over {seeds} seeds ({int(rows[0]['episodes_per_seed'])} episodes each): too few "
+                  f"seeds for an interval (from {MIN_SEEDS_FOR_INTERVAL} up).\n\n")
     out.write("| User | Assistance | Success | Travel (cm) | Collisions | Out of bounds | Time to goal (s) |\n")
     out.write("|---|---|---|---|---|---|---|\n")
     for r in rows:
-        out.write(f"| {USER_LABELS[r['user']]} | {METHOD_LABELS[r['method']]} | "
-                  f"{_fmt(r['success'], r['success_ci95'], 1, True)} | {_fmt(r['travel_cm'], r['travel_cm_ci95'], 1)} | "
-                  f"{_fmt(r['collision'], r['collision_ci95'], 1, True)} | {_fmt(r['boundary'], r['boundary_ci95'], 1, True)} | "
-                  f"{_fmt(r['time_to_goal_s'], r['time_to_goal_s_ci95'], 2)} |\n")
+        def cell(name, digits, pct=False):
+            return _fmt(r[name], r.get(name + spread), digits, pct)
+
+        out.write(f"| {USER_LABELS[r['user']]} | {METHOD_LABELS[r['method']]} | {cell('success', 1, True)} | "
+                  f"{cell('travel_cm', 1)} | {cell('collision', 1, True)} | {cell('boundary', 1, True)} | "
+                  f"{cell('time_to_goal_s', 2)} |\n")
     return out.getvalue()
 
 

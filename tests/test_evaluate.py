@@ -74,3 +74,15 @@ def test_evaluation_is_one_deterministic_program():
     assert ev1.stats["success"][0, evaluate.METHODS.index("direct")].mean() == 1.0
     rows = evaluate.sound_rows(ev1)
     assert len(rows) == 8 and all(0 <= r["success"] <= 1 for r in rows)
+
+
+def test_few_seeds_get_a_spread_not_an_interval():
+    def rows(seeds):
+        r = {"user": "straight", "method": "direct", "seeds": seeds, "episodes_per_seed": 20}
+        for name in ("success", "travel_cm", "collision", "boundary", "time_to_goal_s"):
+            r.update({name: 0.5, name + "_ci95": 0.3, name + "_sd": 0.02})
+        return [r]
+
+    two, twelve = evaluate.sound_markdown(rows(2)), evaluate.sound_markdown(rows(12))
+    assert "Mean ± sd over 2 seeds" in two and "50.0 ± 2.0%" in two and "± 30.0" not in two
+    assert "sd over" not in twelve and "50.0 ± 30.0%" in twelve
