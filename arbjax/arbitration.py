@@ -123,11 +123,14 @@ class ArbitrationEnv:
                  user_names: tuple[str, ...] = TRAIN_USERS,
                  intent_config: intent.IntentConfig | None = None,
                  vonmises_config: vonmises.VonMisesConfig | None = None,
-                 user_set: str = "paper"):
+                 user_set: str = "paper", actor_input: str = "paper"):
+        if actor_input not in ACTOR_INPUTS:
+            raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
         self.env = env
         self.subpolicy = subpolicy
         self.user_names = tuple(user_names)
         self.user_set = user_set
+        self.actor_input = actor_input  # which actor (`actor_for`); s_t is the same either way
         self.max_speed = env.config.max_speed
         self.intent_config = intent.default_config() if intent_config is None else intent_config
         self.vonmises_config = vonmises.default_config() if vonmises_config is None else vonmises_config
@@ -264,27 +267,39 @@ class Head(nn.Module):
         return nn.Dense(2)(x)
 
 
-def _join_head(head, s):
+ACTOR_INPUTS = ("paper", "scores")  # what the layers after the frozen head read (`Actor.scores`)
+
+
+def _join_head(head, s, scores: int = 0):
     """[head(s_t \\ a^H), a^H]: the head's output on s_t without a^H (its first two entries),
-    then a^H."""
-    return jnp.concatenate([head(s[..., 2:]), s[..., :2]], -1)
+    then a^H; with `scores` = G > 0 the G goal scores b of s_t after them."""
+    parts = [head(s[..., 2:]), s[..., :2]]
+    if scores:
+        parts.append(s[..., 2 + 2 * scores:2 + 3 * scores])
+    return jnp.concatenate(parts, -1)
 
 
-def head_features(params, s):
-    """[head(s_t \\ a^H), a^H] (..., 4): what the actor's and the critic's layers after the head
-    read, from the `params` of either network (their "head" entry)."""
-    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s)
+def head_features(params, s, scores: int = 0):
+    """[head(s_t \\ a^H), a^H (, b)] (..., 4 (+ G)): what the actor's and the critic's layers
+    after the head read, from the `params` of either network (their "head" entry)."""
+    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s, scores)
 
 
 class Actor(nn.Module):
-    """[head(s_t \\ a^H), a^H] -> three dense layers of 16 -> tanh -> a^S.
+    """[head(s_t \\ a^H), a^H] -> three dense layers of 16 -> tanh -> a^S (Sec. IV-F).
 
-    `features` (optional) are `head_features` computed beforehand (s is then not read)."""
+    `scores` = G > 0 (beyond the paper, `--actor-input scores`): the layers after the head also
+    read the G goal scores b_t. The paper's layers see only the head's 2-D output, trained to
+    be the highest-score sub-policy, and a^H, so they cannot tell a confident prediction from
+    an ambiguous one. `features` (optional) are `head_features` computed beforehand (s is then
+    not read)."""
+
+    scores: int = 0
 
     @nn.compact
     def __call__(self, s, features=None):
         if features is None:
-            features = _join_head(Head(name="head"), s)
+            features = _join_head(Head(name="head"), s, self.scores)
         x = features
         for _ in range(3):
             x = nn.relu(nn.Dense(16)(x))
@@ -292,18 +307,25 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """[head(s_t \\ a^H), a^H, a^S] -> two dense layers of 128 -> Q.
+    """[head(s_t \\ a^H), a^H (, b), a^S] -> two dense layers of 128 -> Q (`scores` as `Actor`'s).
 
     `features` (optional) are `head_features` computed beforehand (s is then not read)."""
+
+    scores: int = 0
 
     @nn.compact
     def __call__(self, s, a, features=None):
         if features is None:
-            features = _join_head(Head(name="head"), s)
+            features = _join_head(Head(name="head"), s, self.scores)
         x = jnp.concatenate([features, a], -1)
         for _ in range(2):
             x = nn.relu(nn.Dense(128)(x))
         return nn.Dense(1)(x)[..., 0]
+
+
+def actor_for(arb_env: ArbitrationEnv) -> Actor:
+    """The actor module of `arb_env`'s `actor_input` (the paper's, or with the scores)."""
+    return Actor(scores=arb_env.num_goals if arb_env.actor_input == "scores" else 0)
 
 
 def _head_labels(params):
@@ -312,9 +334,10 @@ def _head_labels(params):
         lambda path, _: "frozen" if any(getattr(k, "key", None) == "head" for k in path) else "train", params)
 
 
-def make_networks(config: ddpg.DDPGConfig, obs_size: int) -> ddpg.DDPGNetworks:
-    """The paper's actor and critic with their heads frozen (optax.set_to_zero)."""
-    actor, critic = Actor(), Critic()
+def make_networks(config: ddpg.DDPGConfig, obs_size: int, scores: int = 0) -> ddpg.DDPGNetworks:
+    """The paper's actor and critic with their heads frozen (optax.set_to_zero); `scores`: as
+    `Actor`'s."""
+    actor, critic = Actor(scores=scores), Critic(scores=scores)
     s0, a0 = jnp.zeros((obs_size,)), jnp.zeros((2,))
 
     def frozen_head(lr):
@@ -322,8 +345,8 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int) -> ddpg.DDPGNetworks:
 
     # The heads are frozen, so the replay buffer caches their features (ddpg.FrozenFeatures).
     features = ddpg.FrozenFeatures(
-        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s),
-                                                       head_features(critic_params, s)),
+        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s, scores),
+                                                       head_features(critic_params, s, scores)),
         actor=lambda params, f: actor.apply(params, None, features=f),
         critic=lambda params, f, a: critic.apply(params, None, a, features=f))
     return ddpg.DDPGNetworks(
@@ -396,7 +419,8 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
     key_data, key_actor, key_critic, key_head, key_act = jax.random.split(key, 5)
     states = collect_states(arb_env, key_data, config.episodes, config.robot_share)
     target = predicted_action(states, arb_env.num_goals)
-    actor, critic = Actor(), Critic()
+    actor = actor_for(arb_env)
+    critic = Critic(scores=actor.scores)
     actor_params = actor.init(key_actor, states[0])
     critic_params = critic.init(key_critic, states[0], jnp.zeros(2))
     n = states.shape[0]
@@ -459,7 +483,8 @@ def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
     default); pretraining fills their parameters.
     """
     pretrain_config = (PretrainConfig() if pretrain_config is None else pretrain_config).validate()
-    networks = make_networks(config, arb_env.observation_size) if networks is None else networks
+    if networks is None:
+        networks = make_networks(config, arb_env.observation_size, actor_for(arb_env).scores)
 
     def fns(variant, actor_params=None, critic_params=None):
         relabel = make_relabel(arb_env.vonmises_config, variant)

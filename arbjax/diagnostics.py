@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         seeds, variants = config.seeds, config.variants
         out = pathlib.Path(args.out or run_dir / "diagnostics")
     else:  # the task alone: no actor is read (Direct control and blending)
-        actor = arbitration.Actor().init(jax.random.PRNGKey(0), jnp.zeros(eval_env.observation_size))
+        actor = arbitration.actor_for(eval_env).init(jax.random.PRNGKey(0), jnp.zeros(eval_env.observation_size))
         actor_params = jax.tree_util.tree_map(lambda x: x[None], actor)
         methods, seeds, variants = ("direct", "blend"), 1, ("combined",)
         out = pathlib.Path(args.out or "runs/diagnostics")

@@ -119,7 +119,7 @@ def episode_stats(trace: dict[str, jax.Array], success: jax.Array, dt: float) ->
 
 def make_rollout(arb_env: arbitration.ArbitrationEnv):
     """rollout(actor_params, method, user, key) -> (episode stats, per-step trace); pure."""
-    actor = arbitration.Actor()
+    actor = arbitration.actor_for(arb_env)
     g = arb_env.num_goals
     horizon = arb_env.env.config.episode_length
     dt = arb_env.env.config.dt

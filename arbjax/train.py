@@ -67,6 +67,8 @@ class TrainConfig:
     intent_beta: float = intent_lib.IntentConfig().beta  # Dragan-Srinivasa temperature (1/m)
     intent_evidence: str = "user"  # arbjax.intent.EVIDENCE: the user's commands, or "path" (earlier)
     user_set: str = "paper"  # arbitration.USER_SETS: "paper", or "legacy" (Biased offset any way)
+    # Beyond the paper: "scores", the actor's layers after the frozen head also read the goal scores.
+    actor_input: str = "paper"
 
     def replace(self, **kw: Any) -> TrainConfig:
         return dataclasses.replace(self, **kw)
@@ -89,6 +91,8 @@ class TrainConfig:
             raise ValueError(f"--scene={self.scene!r}: choose from {tuple(env_lib.SCENES)}")
         if self.episode_end not in env_lib.EPISODE_ENDS:
             raise ValueError(f"--episode-end={self.episode_end!r}: choose from {env_lib.EPISODE_ENDS}")
+        if self.actor_input not in arbitration.ACTOR_INPUTS:
+            raise ValueError(f"--actor-input={self.actor_input!r}: choose from {arbitration.ACTOR_INPUTS}")
         if self.user_set not in arbitration.USER_SETS:
             raise ValueError(f"--user-set={self.user_set!r}: choose from {arbitration.USER_SETS}")
         if self.intent_evidence not in intent_lib.EVIDENCE:
@@ -148,6 +152,7 @@ class Program:
         c = self.env.config
         return arbitration.ArbitrationEnv(
             self.env, self.policy, user_names=user_names, user_set=self.config.user_set,
+            actor_input=self.config.actor_input,
             intent_config=intent_lib.IntentConfig(evidence=self.config.intent_evidence, beta=float(self.config.intent_beta),
                                                   max_speed=c.max_speed, dt=c.dt))
 

@@ -71,17 +71,17 @@ STEP_FIELDS = ("user_action", "executed_action", "sub_actions", "scores", "multi
 
 
 def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | None = None,
-         vonmises_config: vonmises.VonMisesConfig | None = None) -> HumanInTheLoop:
+         vonmises_config: vonmises.VonMisesConfig | None = None, actor_input: str = "paper") -> HumanInTheLoop:
     """Builds the task's functions for an environment and its sub-policy.
 
     Args:
       env: the BaxterReach the run was trained in.
       policy: the run's `SubPolicy`.
-      intent_config, vonmises_config: as `ArbitrationEnv`'s (its defaults when None).
+      intent_config, vonmises_config, actor_input: as `ArbitrationEnv`'s (its defaults when None).
     """
     intent_config = intent.default_config() if intent_config is None else intent_config
     vonmises_config = vonmises.default_config() if vonmises_config is None else vonmises_config
-    actor = arbitration.Actor()
+    actor = arbitration.Actor(scores=env.config.num_goals if actor_input == "scores" else 0)
     g = env.config.num_goals
     max_speed = env.config.max_speed
 

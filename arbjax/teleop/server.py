@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from arbjax import arbitration
 from arbjax.evaluate import METHOD_LABELS, METHODS
 from arbjax.teleop import core, recording
 
@@ -184,6 +185,8 @@ class LoadedRun:
     actor_params: Any  # leaves (2, ...): [combined, env]
     methods: tuple[str, ...]  # the methods this run can assist with
     actor_seeds: dict[str, int]
+    intent_config: Any = None  # the run's predictor (None: arbjax.intent's defaults)
+    actor_input: str = "paper"  # the run's actor (arbitration.ACTOR_INPUTS)
 
 
 def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun:
@@ -222,8 +225,10 @@ def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun
     pair = [index.get(v, index[config.variants[0]]) for v in ("combined", "env")]
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[jnp.asarray(pair)], state.actor_params)
     methods = tuple(m for m in METHODS if m in config.variants or m in ("direct", "blend"))
+    task = program.arbitration_env(arbitration.EVAL_USERS)
     return LoadedRun(run_dir=run_dir, checkpoint=found[0], env=program.env, policy=program.policy,
-                     actor_params=params, methods=methods, actor_seeds=seeds)
+                     actor_params=params, methods=methods, actor_seeds=seeds, intent_config=task.intent_config,
+                     actor_input=task.actor_input)
 
 
 def _r(x, digits=4):
@@ -239,7 +244,7 @@ class CompiledStep:
     """
 
     def __init__(self, run: LoadedRun):
-        task = core.make(run.env, run.policy)
+        task = core.make(run.env, run.policy, run.intent_config, actor_input=run.actor_input)
 
         def reset_fn(key, goal):
             state = task.reset(key, goal)
