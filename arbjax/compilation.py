@@ -54,7 +54,7 @@ def configure() -> None:
 
 def enable_cache(enabled: bool = True) -> pathlib.Path | None:
     """Turns the persistent cache on in `cache_dir()` unless this process already set one (a
-    test session's, or JAX_COMPILATION_CACHE_DIR); returns the folder in use, or None.
+    pytest run's, or JAX_COMPILATION_CACHE_DIR); returns the folder in use, or None.
 
     Raises ValueError naming the folder if it cannot be created.
     """
