@@ -146,7 +146,7 @@ def test_a_run_folder_of_version_1_reads_as_the_earlier_task():
 
 def test_main_job_says_what_it_compiles(short_run):
     out = (short_run / "stdout.txt").read_text()
-    for program in ("set-up program", "training program (10 episodes a call)"):
+    for program in ("set-up program (pretraining, replay buffers)", "training program (10 episodes a call)"):
         assert f"compiling the {program} ... done in" in out, out
 
 

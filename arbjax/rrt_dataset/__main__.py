@@ -22,6 +22,7 @@ from arbjax.rrt_dataset import dataset as dataset_lib
 from arbjax.rrt_dataset.config import DatasetConfig
 
 FILE_NAME = "rrt_dataset.npz"
+DEFAULT_REPLAY_NOISE = DatasetConfig().replay_noise
 
 
 def default_batch_size() -> int:
@@ -42,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="replace an existing dataset in --out")
     parser.add_argument("--scene", default="paper", choices=tuple(env_lib.SCENES),
                         help="the env scene the problems are drawn in (arbjax.env.SCENES)")
-    parser.add_argument("--replay-noise", type=float, default=DatasetConfig().replay_noise,
+    parser.add_argument("--replay-noise", type=float, default=DEFAULT_REPLAY_NOISE,
                         help="DART noise of the replay, per-axis std as a multiple of max_speed (0: none)")
     parser.add_argument("--env-starts", action="store_true",
                         help="start problems in the env's own start box, not over the workspace")
