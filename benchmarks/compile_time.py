@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import pathlib
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -50,19 +51,17 @@ def sizes(config: train.TrainConfig) -> dict[str, dict[str, int]]:
 
 
 def compile_seconds(config: train.TrainConfig) -> dict[str, dict[str, float]]:
-    """{program: {"cold": s, "warm": s}} on this machine's device."""
+    """{program: {"cold": s, "warm": s}} on this machine's device, in the persistent cache that
+    `main` set up empty (JAX reads its folder once a process, so one folder serves every
+    preset; their programs differ in shape and never share an entry)."""
     out: dict[str, dict[str, float]] = {}
-    with tempfile.TemporaryDirectory(prefix="arbjax-compile-bench-") as cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-        for state in ("cold", "warm"):
-            jax.clear_caches()
-            program = train.Program(config)  # new jitted functions: nothing in memory
-            for name, lowered in program.lowered().items():
-                start = time.perf_counter()
-                lowered.compile()
-                out.setdefault(name, {})[state] = time.perf_counter() - start
+    for state in ("cold", "warm"):
+        jax.clear_caches()
+        program = train.Program(config)  # new jitted functions: nothing in memory
+        for name, lowered in program.lowered().items():
+            start = time.perf_counter()
+            lowered.compile()
+            out.setdefault(name, {})[state] = time.perf_counter() - start
     return out
 
 
@@ -72,6 +71,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes-only", action="store_true", help="HLO sizes only, no compile")
     args = parser.parse_args(argv)
     compilation.configure()
+    cache = tempfile.mkdtemp(prefix="arbjax-compile-bench-")
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     rows, records = [], []
     for preset in args.presets:
         config = train.PRESETS[preset]
@@ -92,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
              "warm: loaded from the cache the cold compile filled.")
     out = _common.append_results("Compile time", _common.command_line(), table, notes)
     print(f"wrote {out}")
+    shutil.rmtree(cache, ignore_errors=True)
     return 0
 
 
