@@ -16,6 +16,7 @@ def arb_env():
     return arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
 
 
+@pytest.mark.slow
 def test_state_is_17_dimensional_for_three_goals_and_grows_with_goals(arb_env):
     state = jax.jit(arb_env.reset)(jax.random.PRNGKey(0))
     chex.assert_shape(state.obs, (17,))
@@ -60,6 +61,7 @@ def _episode(true_goal, scores, sub, a_s, a_h, env_reward):
                            terminated=zeros, truncated=zeros, valid=jnp.ones((t,)), extras=extras)
 
 
+@pytest.mark.slow
 def test_relabel_uses_the_true_goal_not_the_predicted_one():
     # One step, unimodal (score 0.97 on goal 0 dominates), but the true goal is 1: the reward
     # must pull a^S toward a^R_1 = (0, 1), so a^S = (0, 1) gets R_agree = 0, and with
@@ -90,6 +92,7 @@ def test_relabel_follows_the_human_at_decision_points_and_the_env_variant():
     np.testing.assert_allclose(arbitration.make_relabel(cfg, jnp.int32(1))(ep, None), [-10.0], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_step_records_what_algorithm_2_needs(arb_env):
     state = jax.jit(arb_env.reset)(jax.random.PRNGKey(1))
     nxt = jax.jit(arb_env.step)(state, jnp.array([0.5, 0.0]))
@@ -113,6 +116,7 @@ def _dots_on(jaxpr, shape):
     return n
 
 
+@pytest.mark.slow
 def test_user_query_joins_the_goals_sub_policy_pass(arb_env):
     """Each user's action in the env equals the standalone user's (`users.make_user(...).act`,
     which runs the sub-policy itself), while the env's step runs the network once, batched over

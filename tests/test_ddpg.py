@@ -243,6 +243,7 @@ def test_an_episodes_minibatches_are_drawn_at_once_from_filled_slots():
     np.testing.assert_array_equal(batch.reward, np.asarray(index[3]) + 1.0)
 
 
+@pytest.mark.slow
 def test_bandit_learns_optimal_action_and_value():
     env = Bandit(optimum=(0.4, -0.2))
     config = ddpg.default_config().replace(
@@ -324,6 +325,7 @@ def test_point_mass_reaches_goal():
     np.testing.assert_array_equal(metrics["env/reached"], metrics["terminated"])
 
 
+@pytest.mark.slow
 def test_relabel_hook_sets_buffer_rewards_and_sees_extras():
     env = PointMass()
     config = small_config(num_episodes=3, warmup_episodes=3, episode_length=env.max_steps)
@@ -380,6 +382,7 @@ def test_episode_flags_in_buffer():
     np.testing.assert_array_equal(data.next_obs[:-1][chain], data.obs[1:][chain])
 
 
+@pytest.mark.slow
 def test_chunked_run_equals_uninterrupted():
     env = PointMass()
     config = small_config(num_episodes=6, warmup_episodes=2)
@@ -425,6 +428,7 @@ def test_vmap_seeds_are_independent_without_key_reuse():
     np.testing.assert_array_equal(metrics["episode_length"][1], single_metrics["episode_length"])
 
 
+@pytest.mark.slow
 def test_vmap_over_traced_hyperparameters():
     env = Bandit()
     configs = [small_config(episode_length=1, num_episodes=4, actor_lr=lr) for lr in (1e-4, 1e-2)]
@@ -444,6 +448,7 @@ def test_vmap_over_traced_hyperparameters():
     assert 0 < 20 * moved[0] < moved[1], moved
 
 
+@pytest.mark.slow
 def test_pretrained_params_and_frozen_layers():
     env = PointMass()
     config = small_config(num_episodes=4, warmup_episodes=1)
@@ -475,6 +480,7 @@ def test_pretrained_params_and_frozen_layers():
         )
 
 
+@pytest.mark.slow
 def test_jit_shapes_and_finiteness():
     env = PointMass()
     config = small_config(num_episodes=4, warmup_episodes=2)
@@ -506,6 +512,7 @@ def test_jit_shapes_and_finiteness():
     assert int(state.num_updates) == int(jnp.sum(metrics["num_updates"]))
 
 
+@pytest.mark.slow
 def test_actor_waits_while_the_critic_warms_up():
     env = PointMass()
     config = small_config(num_episodes=3, warmup_episodes=1, actor_delay_episodes=1)
@@ -598,6 +605,7 @@ def test_rows_round_trip_is_exact():
         rows.pack({"x": jnp.zeros(2, jnp.uint8)})
 
 
+@pytest.mark.slow
 def test_env_state_of_other_dtypes_is_carried_as_it_is():
     # The episode loop carries the env state as _Rows' one row where it can; a state with a
     # leaf _Rows does not take (float16 here) runs as before, leaf for leaf, frozen at the end.
@@ -620,6 +628,7 @@ def test_env_state_of_other_dtypes_is_carried_as_it_is():
     assert int(state.env_steps) == int(lengths.sum())
 
 
+@pytest.mark.slow
 def test_frozen_leaves_pass_through_the_update_with_fewer_instructions():
     env = PointMass()
     config = small_config(num_episodes=3, warmup_episodes=1)

@@ -64,6 +64,7 @@ def test_chain_has_baxter_dh_lengths(params):
     np.testing.assert_allclose(lengths, [0.069, 0.0, 0.069, 0.0, 0.010, 0.0], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_fk_matches_mujoco_c_and_mjx(params, mjx_kinematics):
     model = kinematics.load_model()
     data = mujoco.MjData(model)
@@ -90,6 +91,7 @@ def test_fk_matches_mujoco_c_and_mjx(params, mjx_kinematics):
         np.testing.assert_allclose(kin.tool_pos, np.asarray(d.site_xpos)[tool], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_env_data_matches_mjx_kinematics(env, mjx_kinematics):
     state = jax.jit(env.reset)(jax.random.PRNGKey(3))
     state = jax.jit(env.step)(state, jnp.array([0.1, 0.05]))
@@ -100,6 +102,7 @@ def test_env_data_matches_mjx_kinematics(env, mjx_kinematics):
     np.testing.assert_allclose(state.data.site_xpos, ref.site_xpos, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_step_reads_the_chain_poses_back_from_the_data(env, params):
     # BaxterReach.step rebuilds the start pose's kinematics from the MJX data the last step
     # wrote (kinematics.from_poses) instead of running the chain again: the same joint axes,
@@ -189,6 +192,7 @@ def _brute_clearance(kin, scene, env):
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_collision_check_matches_brute_force(params):
     # The tall scene's 50 cm obstacle, which random configurations of the arm do hit (the check
     # does not depend on the height; over the 12 cm one hardly any random pose collides).
@@ -211,6 +215,7 @@ def test_collision_check_matches_brute_force(params):
     assert hits > 0  # some random configurations do collide
 
 
+@pytest.mark.slow
 def test_only_the_elbow_touches(params):
     """A configuration where the gripper is clear but the elbow capsule hits a tall pillar."""
     env = env_lib.BaxterReach(env_lib.default_config().replace(obstacle_height=0.9))
@@ -237,6 +242,7 @@ def test_only_the_elbow_touches(params):
     assert float(env._events(obs, jnp.int32(0))["collision"]) == 1.0
 
 
+@pytest.mark.slow
 def test_vmap_shapes_finite_and_no_retrace(env):
     keys = jax.random.split(jax.random.PRNGKey(0), 16)
     reset = jax.jit(jax.vmap(env.reset))
@@ -256,6 +262,7 @@ def test_vmap_shapes_finite_and_no_retrace(env):
     chex.assert_tree_all_finite(state)
 
 
+@pytest.mark.slow
 def test_reset_samples_inside_ranges(env):
     cfg = env.config
     scenes = jax.vmap(env.sample_scene)(jax.random.split(jax.random.PRNGKey(1), 500))

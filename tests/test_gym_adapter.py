@@ -46,6 +46,7 @@ def _rollout(arb_env, key, combined):
     return jax.lax.scan(body, (state, jnp.float32(1.0)), keys)[1]
 
 
+@pytest.mark.slow
 def test_per_step_reward_equals_hindsight_relabel(arb_env):
     with jax.debug_key_reuse(True):
         episode, reward, terms = jax.jit(_rollout, static_argnums=0)(arb_env, jax.random.PRNGKey(3), 1.0)

@@ -54,6 +54,7 @@ def test_golden_two_goals():
     np.testing.assert_allclose(run_filter(path, goals, config)[-1], expected, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_recursive_matches_batch_on_random_walks():
     config = intent.default_config()
     num_paths, num_steps = 16, 60
@@ -117,6 +118,7 @@ def test_no_single_step_saturates():
     assert float(jnp.max(probs)) < 0.45
 
 
+@pytest.mark.slow
 def test_coincident_start_and_goal_and_zero_motion_are_finite():
     config = intent.default_config()
     goals = scene_goals(0.18)

@@ -22,6 +22,7 @@ def policy(env):
     return subpolicy.load(None, env.config)
 
 
+@pytest.mark.slow
 def test_robot_only_control_solves_the_task(env, policy):
     # Measured on 1000 episodes when the checkpoint was made: 95.9% reach the goal with no
     # whole-arm collision. 400 fresh episodes: the bar 0.93 is ~3 standard errors below 0.959.
@@ -72,6 +73,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, env, policy):
         subpolicy.load(tmp_path / "nowhere")
 
 
+@pytest.mark.slow
 def test_imitation_fits_a_known_policy(env):
     # Demonstrations from an analytic policy (unit vector to the goal at 0.8 of top speed):
     # imitation must reproduce it on held-out trajectories.
@@ -90,6 +92,7 @@ def test_imitation_fits_a_known_policy(env):
     assert metrics["heldout_cosine"] > 0.99 and metrics["heldout_mse"] < 0.03, metrics
 
 
+@pytest.mark.slow
 def test_straight_user_hits_the_obstacle_where_the_line_crosses_it(env, policy):
     # Scenes whose straight start-to-goal segment passes within (obstacle radius + gripper
     # radius) of the obstacle centre: the Straight user must collide there.

@@ -219,6 +219,7 @@ def test_state_has_one_structure_for_every_mode():
     assert all(s == shapes[0] for s in shapes)
 
 
+@pytest.mark.slow
 def test_switch_matches_each_mode_and_vmaps_over_modes():
     configs = [config(mode) for mode in users.MODES]
     sub = towards(MAX_SPEED)
@@ -244,6 +245,7 @@ def test_switch_matches_each_mode_and_vmaps_over_modes():
         np.testing.assert_allclose(actions[index], expected[index], atol=1e-7, err_msg=cfg.mode)
 
 
+@pytest.mark.slow
 def test_no_key_reuse_and_no_retrace():
     sub = towards(MAX_SPEED)
     configs = [config(mode) for mode in users.MODES]
