@@ -65,20 +65,20 @@ def test_the_earlier_rule_ends_only_at_the_true_goal():
     assert float(state.info["terminated"]) == 0.0
 
 
-@functools.lru_cache(maxsize=4)
-def _robot_paths(goal: int, episodes: int = 64):
+@functools.lru_cache(maxsize=1)
+def _all_robot_paths(episodes: int = 64):
     """Robot-only rollouts (the goal's own sub-policy drives) from the env's resets with the
-    obstacle in the middle of its range: positions, sub-policy actions, scores per step."""
+    obstacle in the middle of its range, for each of the three goals (one compiled program,
+    the goal traced): positions, sub-policy actions, scores, alive and distance per step."""
     env = env_lib.BaxterReach()
     policy = subpolicy.load(None, env.config)
     c = env.config
     cfg = intent.IntentConfig(max_speed=c.max_speed, dt=c.dt)
 
-    def episode(key):
-        key_scene, key_jitter = jax.random.split(key)
-        scene = env.sample_scene(key_scene)
+    def episode(goal, key):
+        scene = env.sample_scene(key)
         scene = scene.replace(obstacle_pos=jnp.asarray([np.mean(c.obstacle_x_range), np.mean(c.obstacle_y_range)]))
-        state = env.reset_to(scene, jnp.asarray(goal))
+        state = env.reset_to(scene, goal)
         filt = intent.init(scene.goal_pos, state.obs.gripper_pos, cfg)
 
         def body(carry, _):
@@ -92,8 +92,13 @@ def _robot_paths(goal: int, episodes: int = 64):
         (final, _), trace = jax.lax.scan(body, (state, filt), None, length=c.episode_length)
         return trace, final.metrics["goal_reached"], scene
 
-    trace, success, scene = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(goal), episodes))
-    return jax.tree_util.tree_map(np.asarray, (trace, success, scene))
+    keys = jnp.stack([jax.random.split(jax.random.PRNGKey(g), episodes) for g in range(3)])
+    run = jax.jit(jax.vmap(jax.vmap(episode, in_axes=(None, 0)), in_axes=(0, 0)))
+    return jax.tree_util.tree_map(np.asarray, run(jnp.arange(3), keys))
+
+
+def _robot_paths(goal: int):
+    return jax.tree_util.tree_map(lambda x: x[goal], _all_robot_paths())
 
 
 def _side_at_obstacle(goal):
