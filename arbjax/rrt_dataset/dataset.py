@@ -209,9 +209,8 @@ def solve_problem(env: env_lib.BaxterReach, config: DatasetConfig, key: jax.Arra
     key_scene, key_goal, key_plan, key_start, key_noise = jax.random.split(key, 5)
     scene = env.sample_scene(key_scene)
     if cfg.start_x_range is not None or cfg.start_y_range is not None:
-        lo = jnp.asarray([(cfg.start_x_range or c.start_x_range)[0], (cfg.start_y_range or c.start_y_range)[0]])
-        hi = jnp.asarray([(cfg.start_x_range or c.start_x_range)[1], (cfg.start_y_range or c.start_y_range)[1]])
-        scene = scene.replace(start_pos=jax.random.uniform(key_start, (2,), minval=lo, maxval=hi))
+        box = jnp.asarray([cfg.start_x_range or c.start_x_range, cfg.start_y_range or c.start_y_range])  # (xy, lo/hi)
+        scene = scene.replace(start_pos=jax.random.uniform(key_start, (2,), minval=box[:, 0], maxval=box[:, 1]))
     goal_index = jax.random.randint(key_goal, (), 0, c.num_goals)
     goal_xy = scene.goal_pos[goal_index]
     state = env.reset_to(scene, goal_index)
