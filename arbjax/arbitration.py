@@ -176,7 +176,8 @@ class ArbitrationEnv:
     def reset_from(self, base: env_lib.State, user_index, key_init, key_act, key) -> ArbState:
         user_index = jnp.asarray(user_index, jnp.int32)
         user_state = self._users(user_index).init(key_init, base.obs, base.info["true_goal"])
-        intent_state = intent.init(base.obs.goal_pos, base.obs.gripper_pos, self.intent_config)
+        intent_state = intent.init(base.obs.goal_pos, base.obs.gripper_pos, self.intent_config,
+                                   obstacle=(base.obs.obstacle_pos, base.obs.obstacle_radius))
         a_h, sub, scores, user_state, vec = self._observe(base, user_state, intent_state, user_index, key_act)
         zero = jnp.zeros((), jnp.float32)
         return ArbState(
@@ -267,39 +268,50 @@ class Head(nn.Module):
         return nn.Dense(2)(x)
 
 
-ACTOR_INPUTS = ("paper", "scores")  # what the layers after the frozen head read (`Actor.scores`)
+ACTOR_INPUTS = ("paper", "scores", "decision")  # what the layers after the frozen head read (`Actor`)
 
 
-def _join_head(head, s, scores: int = 0):
+def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None):
     """[head(s_t \\ a^H), a^H]: the head's output on s_t without a^H (its first two entries),
-    then a^H; with `scores` = G > 0 the G goal scores b of s_t after them."""
+    then a^H; with `scores` = G > 0 the G goal scores b of s_t after them; with `decision` (a
+    `VonMisesConfig`, needs `scores`) last the FVMM's verdict on s_t's sub-policies and scores,
+    1.0 at a decision point, the same test Algorithm 2's reward makes."""
     parts = [head(s[..., 2:]), s[..., :2]]
     if scores:
-        parts.append(s[..., 2 + 2 * scores:2 + 3 * scores])
+        b = s[..., 2 + 2 * scores:2 + 3 * scores]
+        parts.append(b)
+        if decision is not None:
+            sub = s[..., 2:2 + 2 * scores].reshape(s.shape[:-1] + (scores, 2))
+            parts.append(vonmises.is_decision_point(sub, b, decision)[..., None].astype(s.dtype))
     return jnp.concatenate(parts, -1)
 
 
-def head_features(params, s, scores: int = 0):
-    """[head(s_t \\ a^H), a^H (, b)] (..., 4 (+ G)): what the actor's and the critic's layers
-    after the head read, from the `params` of either network (their "head" entry)."""
-    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s, scores)
+def head_features(params, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None):
+    """[head(s_t \\ a^H), a^H (, b (, decision point))] (..., 4 (+ G (+ 1))): what the actor's
+    and the critic's layers after the head read, from the `params` of either network (their
+    "head" entry)."""
+    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s, scores, decision)
 
 
 class Actor(nn.Module):
     """[head(s_t \\ a^H), a^H] -> three dense layers of 16 -> tanh -> a^S (Sec. IV-F).
 
-    `scores` = G > 0 (beyond the paper, `--actor-input scores`): the layers after the head also
-    read the G goal scores b_t. The paper's layers see only the head's 2-D output, trained to
-    be the highest-score sub-policy, and a^H, so they cannot tell a confident prediction from
-    an ambiguous one. `features` (optional) are `head_features` computed beforehand (s is then
-    not read)."""
+    Beyond the paper, the layers after the head can read more of s_t (`--actor-input`):
+    - `scores` = G > 0 (`scores`): the G goal scores b_t. The paper's layers see only the head's
+      2-D output, trained to be the highest-score sub-policy, and a^H, so they cannot tell a
+      confident prediction from an ambiguous one.
+    - `decision`, a `VonMisesConfig` (`decision`, with `scores`): also whether s_t is a decision
+      point, the FVMM test that decides Algorithm 2's reward, so the critic can tell which of
+      its two targets applies.
+    `features` (optional) are `head_features` computed beforehand (s is then not read)."""
 
     scores: int = 0
+    decision: vonmises.VonMisesConfig | None = None
 
     @nn.compact
     def __call__(self, s, features=None):
         if features is None:
-            features = _join_head(Head(name="head"), s, self.scores)
+            features = _join_head(Head(name="head"), s, self.scores, self.decision)
         x = features
         for _ in range(3):
             x = nn.relu(nn.Dense(16)(x))
@@ -307,25 +319,45 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """[head(s_t \\ a^H), a^H (, b), a^S] -> two dense layers of 128 -> Q (`scores` as `Actor`'s).
+    """[head(s_t \\ a^H), a^H (, b (, decision point)), a^S] -> two dense layers of 128 -> Q
+    (`scores` and `decision` as `Actor`'s).
 
     `features` (optional) are `head_features` computed beforehand (s is then not read)."""
 
     scores: int = 0
+    decision: vonmises.VonMisesConfig | None = None
 
     @nn.compact
     def __call__(self, s, a, features=None):
         if features is None:
-            features = _join_head(Head(name="head"), s, self.scores)
+            features = _join_head(Head(name="head"), s, self.scores, self.decision)
         x = jnp.concatenate([features, a], -1)
         for _ in range(2):
             x = nn.relu(nn.Dense(128)(x))
         return nn.Dense(1)(x)[..., 0]
 
 
+def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMisesConfig | None = None) -> Actor:
+    """The actor module of an `actor_input` of `ACTOR_INPUTS` (the paper's, with the scores, or
+    with the scores and the decision-point verdict of `vonmises_config`)."""
+    if actor_input not in ACTOR_INPUTS:
+        raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
+    if actor_input == "paper":
+        return Actor()
+    decision = None
+    if actor_input == "decision":
+        decision = vonmises.default_config() if vonmises_config is None else vonmises_config
+    return Actor(scores=num_goals, decision=decision)
+
+
 def actor_for(arb_env: ArbitrationEnv) -> Actor:
-    """The actor module of `arb_env`'s `actor_input` (the paper's, or with the scores)."""
-    return Actor(scores=arb_env.num_goals if arb_env.actor_input == "scores" else 0)
+    """The actor module of `arb_env`'s `actor_input` (`make_actor`)."""
+    return make_actor(arb_env.actor_input, arb_env.num_goals, arb_env.vonmises_config)
+
+
+def critic_for(actor: Actor) -> Critic:
+    """The critic that reads what `actor` reads."""
+    return Critic(scores=actor.scores, decision=actor.decision)
 
 
 def _head_labels(params):
@@ -334,10 +366,12 @@ def _head_labels(params):
         lambda path, _: "frozen" if any(getattr(k, "key", None) == "head" for k in path) else "train", params)
 
 
-def make_networks(config: ddpg.DDPGConfig, obs_size: int, scores: int = 0) -> ddpg.DDPGNetworks:
-    """The paper's actor and critic with their heads frozen (optax.set_to_zero); `scores`: as
-    `Actor`'s."""
-    actor, critic = Actor(scores=scores), Critic(scores=scores)
+def make_networks(config: ddpg.DDPGConfig, obs_size: int, actor: Actor | None = None) -> ddpg.DDPGNetworks:
+    """The paper's actor and critic with their heads frozen (optax.set_to_zero); `actor`: the
+    module (`make_actor`; the paper's when None), the critic reads what it reads."""
+    actor = Actor() if actor is None else actor
+    critic = critic_for(actor)
+    scores, decision = actor.scores, actor.decision
     s0, a0 = jnp.zeros((obs_size,)), jnp.zeros((2,))
 
     def frozen_head(lr):
@@ -345,8 +379,8 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int, scores: int = 0) -> dd
 
     # The heads are frozen, so the replay buffer caches their features (ddpg.FrozenFeatures).
     features = ddpg.FrozenFeatures(
-        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s, scores),
-                                                       head_features(critic_params, s, scores)),
+        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s, scores, decision),
+                                                       head_features(critic_params, s, scores, decision)),
         actor=lambda params, f: actor.apply(params, None, features=f),
         critic=lambda params, f, a: critic.apply(params, None, a, features=f))
     return ddpg.DDPGNetworks(
@@ -420,7 +454,7 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
     states = collect_states(arb_env, key_data, config.episodes, config.robot_share)
     target = predicted_action(states, arb_env.num_goals)
     actor = actor_for(arb_env)
-    critic = Critic(scores=actor.scores)
+    critic = critic_for(actor)
     actor_params = actor.init(key_actor, states[0])
     critic_params = critic.init(key_critic, states[0], jnp.zeros(2))
     n = states.shape[0]
@@ -484,7 +518,7 @@ def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
     """
     pretrain_config = (PretrainConfig() if pretrain_config is None else pretrain_config).validate()
     if networks is None:
-        networks = make_networks(config, arb_env.observation_size, actor_for(arb_env).scores)
+        networks = make_networks(config, arb_env.observation_size, actor_for(arb_env))
 
     def fns(variant, actor_params=None, critic_params=None):
         relabel = make_relabel(arb_env.vonmises_config, variant)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import sys
 import time
 from typing import Any
 
@@ -30,7 +29,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, compilation, evaluate
+from arbjax import arbitration, compilation, evaluate, methods, runs
+from arbjax.errors import UsageError, run_cli, write_atomic
+from arbjax.program import Program, TrainConfig
 
 PHASES = 5
 
@@ -84,7 +85,7 @@ def markdown(summary: dict[str, Any]) -> str:
         fmt = lambda xs, pct=False: " ".join("-" if np.isnan(x) else (f"{100 * x:.0f}" if pct else f"{x:.2f}")  # noqa: E731
                                              for x in xs)
         lines.append(
-            f"| {evaluate.USER_LABELS[r['user']]} | {evaluate.METHOD_LABELS[r['method']]} | {100 * r['success']:.1f}% "
+            f"| {evaluate.USER_LABELS[r['user']]} | {methods.METHOD_LABELS[r['method']]} | {100 * r['success']:.1f}% "
             f"| {100 * r['collision']:.1f}% | {100 * r['decision_fraction']:.1f}% "
             f"| {fmt(r['decision_fraction_by_phase'], True)} | {r['score_entropy']:.2f} "
             f"| {fmt(r['score_entropy_by_phase'])} | {r['spread_deg']:.0f} | {r['dist_to_human']:.2f} "
@@ -125,14 +126,12 @@ TABLE1_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased")
 
 def _decision_fraction(run: pathlib.Path) -> list[float]:
     """The combined reward's decision-point share per Table 1 user, from `eval/episodes_sound.npz`
-    (axes: `arbitration.EVAL_USERS`, the evaluated methods in `evaluate.METHODS` order, seeds,
+    (axes: `arbitration.EVAL_USERS`, the evaluated methods in `methods.METHODS` order, seeds,
     episodes)."""
-    from arbjax import train as train_lib
-
-    config = train_lib._config_from_json(json.loads((run / "config.json").read_text()))
-    methods = [m for m in evaluate.METHODS if m in config.variants or m in ("direct", "blend")]
+    config = runs.read_config(run)
+    evaluated = [m for m in methods.METHODS if m in config.variants or m not in methods.LEARNED]
     stats = np.load(run / "eval" / "episodes_sound.npz")["stats_decision_fraction"]
-    m = methods.index("combined")
+    m = evaluated.index("combined")
     return [float(stats[arbitration.EVAL_USERS.index(u), m].mean()) for u in TABLE1_USERS]
 
 
@@ -166,19 +165,23 @@ def compare(run_dirs: list[pathlib.Path]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from arbjax import train as train_lib
+    return run_cli(lambda: _main(argv))
 
+
+def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(prog="python -m arbjax.diagnostics", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", default=None, help="a run folder of python -m arbjax.train (default: the task alone)")
     parser.add_argument("--out", default=None, help="output folder (default: <run>/diagnostics, or runs/diagnostics)")
     parser.add_argument("--episodes", type=int, default=50, help="episodes per user (and seed, for a run)")
     parser.add_argument("--seed", type=int, default=4321, help="PRNG seed of the diagnosed episodes")
     parser.add_argument("--users", default=",".join(arbitration.EVAL_USERS), help="comma-separated users")
-    defaults = train_lib.TrainConfig()
+    defaults = TrainConfig()
     parser.add_argument("--scene", default=defaults.scene, help="without --run: the scene")
     parser.add_argument("--episode-end", default=defaults.episode_end, help="without --run: the ending rule")
     parser.add_argument("--intent-beta", type=float, default=defaults.intent_beta, help="without --run: beta (1/m)")
     parser.add_argument("--intent-evidence", default=defaults.intent_evidence, help="without --run: user or path")
+    parser.add_argument("--intent-cost", default=defaults.intent_cost, help="without --run: obstacle or euclidean")
+    parser.add_argument("--decision-test", default=defaults.decision_test, help="without --run: peak or prominence")
     parser.add_argument("--user-set", default=defaults.user_set, help="without --run: the user set")
     parser.add_argument("--subpolicy", default=None, help="without --run: a sub-policy checkpoint folder")
     parser.add_argument("--compare", nargs="+", default=None, metavar="RUN",
@@ -189,8 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             print(compare([pathlib.Path(r) for r in args.compare]), end="")
         except ValueError as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
+            raise UsageError(f"--compare: {err}") from None
         return 0
     try:
         if args.episodes < 1:
@@ -201,43 +203,42 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--users={args.users}: choose from {arbitration.EVAL_USERS}")
         if args.run is not None:
             run_dir = pathlib.Path(args.run)
-            if not (run_dir / "config.json").exists():
-                raise ValueError(f"--run={args.run}: no config.json (not a training run folder)")
-            config = train_lib._config_from_json(json.loads((run_dir / "config.json").read_text()))
-            found = train_lib.latest_checkpoint(run_dir)
-            if found is None:
+            config = runs.read_config(run_dir)
+            if not runs.checkpoints(run_dir):
                 raise ValueError(f"--run={args.run}: no finished checkpoint")
         else:
             config = defaults.replace(scene=args.scene, episode_end=args.episode_end, intent_beta=args.intent_beta,
-                                      intent_evidence=args.intent_evidence, user_set=args.user_set,
+                                      intent_evidence=args.intent_evidence, intent_cost=args.intent_cost,
+                                      decision_test=args.decision_test,
+                                      user_set=args.user_set,
                                       subpolicy=args.subpolicy, seeds=1, variants=("combined",)).validate()
-        program = train_lib.Program(config)
+        program = Program(config)
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        raise UsageError(str(err)) from None
     compilation.enable_cache()
     t0 = time.time()
     eval_env = program.arbitration_env(arbitration.EVAL_USERS)
     if args.run is not None:
-        actor_params = train_lib.load_checkpoint(found[0], program.state_shape()).actor_params
-        methods = tuple(m for m in evaluate.METHODS if m in config.variants or m in ("direct", "blend"))
+        actor_params = runs.restore_latest(run_dir, program.state_shape())[0].actor_params
+        evaluated = tuple(m for m in methods.METHODS if m in config.variants or m not in methods.LEARNED)
         seeds, variants = config.seeds, config.variants
         out = pathlib.Path(args.out or run_dir / "diagnostics")
     else:  # the task alone: no actor is read (Direct control and blending)
         actor = arbitration.actor_for(eval_env).init(jax.random.PRNGKey(0), jnp.zeros(eval_env.observation_size))
         actor_params = jax.tree_util.tree_map(lambda x: x[None], actor)
-        methods, seeds, variants = ("direct", "blend"), 1, ("combined",)
+        evaluated, seeds, variants = ("direct", "blend"), 1, ("combined",)
         out = pathlib.Path(args.out or "runs/diagnostics")
-    ev = evaluate.run_evaluation(eval_env, actor_params, variants, user_names, methods, seeds, args.episodes,
+    ev = evaluate.run_evaluation(eval_env, actor_params, variants, user_names, evaluated, seeds, args.episodes,
                                  jax.random.PRNGKey(args.seed))
     summary = summarise(ev)
     summary["task"] = {"scene": config.scene, "episode_end": config.episode_end, "intent_beta": config.intent_beta,
-                       "intent_evidence": config.intent_evidence, "user_set": config.user_set,
+                       "intent_evidence": config.intent_evidence, "intent_cost": config.intent_cost,
+                       "decision_test": config.decision_test, "user_set": config.user_set,
                        "subpolicy": str(config.subpolicy or "packaged")}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "diagnostics.json").write_text(json.dumps(summary, indent=2))
+    write_atomic(out / "diagnostics.json", json.dumps(summary, indent=2))
     table = markdown(summary)
-    (out / "diagnostics.md").write_text(table)
+    write_atomic(out / "diagnostics.md", table)
     plot(summary, out / "diagnostics.png")
     print(table)
     print(f"wrote {out} ({time.time() - t0:.1f} s)")

@@ -42,12 +42,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax import arbitration, compilation, users, vonmises
+from arbjax import runs
+from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
+from arbjax.methods import LEARNED, METHOD_LABELS, METHODS, method_action
+from arbjax.program import Program
 from arbjax import env as env_lib
 from arbjax import intent as intent_lib
 
-METHODS = ("combined", "env", "direct", "blend")
-METHOD_LABELS = {"combined": "Combined reward", "env": "Environment reward", "direct": "Direct control",
-                 "blend": "Linear blending"}
 USER_LABELS = {"noisy_0.5": "Noisy 0.5", "noisy_1.0": "Noisy 1.0", "straight": "Straight", "biased": "Biased",
                "laggy": "Laggy", "noop": "Noop-switching", "recorded": "Recorded human"}
 # Table 1 of the paper: success (of 15), travel distance (cm, mean +- std), collisions (of 15).
@@ -61,21 +62,6 @@ PAPER_TABLE1 = {
     ("biased", "combined"): (8, 54.60, 11.81, 0), ("biased", "env"): (6, 62.54, 21.46, 1),
     ("biased", "direct"): (3, 65.27, 22.21, 0),
 }
-
-
-def blend_action(obs_vec: jax.Array, user_action: jax.Array, num_goals: int) -> jax.Array:
-    """Dragan & Srinivasa linear blending toward the most likely goal's sub-policy."""
-    scores = obs_vec[2 + 2 * num_goals:2 + 3 * num_goals]
-    alpha = jnp.clip((jnp.max(scores) - 1.0 / num_goals) / (1.0 - 1.0 / num_goals), 0.0, 1.0)
-    return alpha * arbitration.predicted_action(obs_vec, num_goals) + (1.0 - alpha) * user_action
-
-
-def method_action(method: jax.Array, learned: jax.Array, obs_vec: jax.Array, user_action: jax.Array,
-                  num_goals: int) -> jax.Array:
-    """a^S of assistance method `method` (an index into `METHODS`, may be traced): the learned
-    actor's action for the two learned methods, a^H for Direct control, else linear blending."""
-    blend = blend_action(obs_vec, user_action, num_goals)
-    return jnp.where(method < 2, learned, jnp.where(method == 2, user_action, blend))
 
 
 def score_entropy(scores: jax.Array) -> jax.Array:
@@ -566,21 +552,19 @@ def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, key: jax.Arra
 
 
 # ------------------------------------------------------------------ CLI
-def best_seeds(run_dir: pathlib.Path, variants: tuple[str, ...], seeds: int) -> dict[str, int]:
-    """The seed with the highest mean return over its last 10 training episodes, per variant."""
-    from arbjax.train import read_metrics
-
-    rows = read_metrics(run_dir)
-    last = max(r["episode"] for r in rows)
-    best = {}
-    for v in variants:
-        means = [np.mean([r["episode_return"] for r in rows if r["variant"] == v and r["seed"] == s
-                          and r["episode"] > last - 10]) for s in range(seeds)]
-        best[v] = int(np.argmax(means))
-    return best
+def source_line(checkpoint: pathlib.Path, episodes_done: int, episodes_planned: int) -> str:
+    """Which agents an evaluation's tables are of: the checkpoint, and how much of its run it saw."""
+    line = f"Agents: checkpoint {checkpoint}, after {episodes_done} of the run's {episodes_planned} training episodes"
+    if episodes_done < episodes_planned:
+        line += " (warning: the run stopped early; --resume with python -m arbjax.train finishes it)"
+    return line + "."
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run_cli(lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(prog="python -m arbjax.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", required=True, help="run folder written by python -m arbjax.train")
     parser.add_argument("--episodes", type=int, default=None,
@@ -595,49 +579,54 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--include-aborted", action="store_true",
                         help="with --recorded: keep the episodes the person abandoned (left out by default)")
     args = parser.parse_args(argv)
-    from arbjax import train as train_lib
 
     run_dir = pathlib.Path(args.run)
-    if not (run_dir / "config.json").exists():
-        parser.error(f"--run={args.run}: no config.json (not a training run folder)")
     try:
-        compilation.enable_cache(not args.no_compile_cache)
-    except ValueError as err:
-        parser.error(str(err))
-    config = train_lib._config_from_json(json.loads((run_dir / "config.json").read_text()))
+        config = runs.read_config(run_dir)
+    except UsageError as err:
+        raise UsageError(f"--run={args.run}: {err}") from None
     episodes = config.eval_episodes if args.episodes is None else args.episodes
-    if episodes < 2 or args.paper_episodes < 2:
-        parser.error("--episodes and --paper-episodes must be >= 2")
-    found = train_lib.latest_checkpoint(run_dir)
-    if found is None:
-        parser.error(f"--run={args.run}: no finished checkpoint")
+    if episodes < 2:
+        raise UsageError(f"--episodes={episodes}: must be >= 2")
+    if args.paper_episodes < 2:
+        raise UsageError(f"--paper-episodes={args.paper_episodes}: must be >= 2")
+    if not runs.checkpoints(run_dir):
+        raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
+    out = run_dir / "eval"
+    check_writable_folder(out, "--run")
     if args.recorded is not None:
         from arbjax.teleop import recording
 
         if not recording.episode_files(args.recorded):  # before the program is built
-            parser.error(f"--recorded={args.recorded}: no recorded episodes (episode_*.npz) there")
+            raise UsageError(f"--recorded={args.recorded}: no recorded episodes (episode_*.npz) there")
+    try:
+        compilation.enable_cache(not args.no_compile_cache)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     t0 = time.time()
-    program = train_lib.Program(config)
-    state = train_lib.load_checkpoint(found[0], program.state_shape())
+    try:
+        program = Program(config)
+    except ValueError as err:  # the run's sub-policy folder
+        raise UsageError(f"--run={args.run}: {err}") from None
+    state, done, checkpoint = runs.restore_latest(run_dir, program.state_shape())
+    source = source_line(checkpoint, done, config.episodes)
+    print(source)
     eval_env = program.arbitration_env(arbitration.EVAL_USERS)
-    methods = tuple(m for m in METHODS if m in config.variants or m in ("direct", "blend"))
+    methods = tuple(m for m in METHODS if m in config.variants or m not in LEARNED)
     key = jax.random.PRNGKey(args.seed)
-    out = run_dir / "eval"
     if args.recorded is not None:
-        from arbjax.teleop import recording
-
         c = program.env.config
         try:
             evalset = recording.load_evaluation_set(args.recorded, c.episode_length, c.dt, c.max_speed,
                                                     num_goals=c.num_goals, include_aborted=args.include_aborted)
         except ValueError as err:
-            parser.error(f"--recorded={args.recorded}: {err}")
+            raise UsageError(f"--recorded={args.recorded}: {err}") from None
         out.mkdir(exist_ok=True)
         ev = run_recorded_evaluation(program.env, program.policy, state.actor_params, config.variants,
                                      config.seeds, methods, evalset)
         rows = sound_rows(ev)
         write_csv(rows, out / "recorded_sound.csv")
-        (out / "recorded_sound.md").write_text(sound_markdown(rows))
+        write_atomic(out / "recorded_sound.md", f"{source}\n\n{sound_markdown(rows)}")
         write_csv(recorded_episode_rows(ev, evalset), out / "recorded_episodes.csv")
         np.savez_compressed(out / "recorded_episodes.npz", files=np.asarray(evalset.files),
                             methods=np.asarray(ev.methods), **{f"stats_{k}": v for k, v in ev.stats.items()},
@@ -651,13 +640,13 @@ def main(argv: list[str] | None = None) -> int:
                         config.seeds, episodes, key)
     rows = sound_rows(ev)
     write_csv(rows, out / "table1_sound.csv")
-    (out / "table1_sound.md").write_text(sound_markdown(rows))
+    write_atomic(out / "table1_sound.md", f"{source}\n\n{sound_markdown(rows)}")
     np.savez_compressed(out / "episodes_sound.npz", **{f"stats_{k}": v for k, v in ev.stats.items()})
     plot_authority(ev, out / "authority.png")
     plot_trajectories(eval_env, ev, out / "trajectories.png", key)
 
     # Paper protocol: best model per learned method, 15 episodes; baselines use seed 0's scenes.
-    best = best_seeds(run_dir, config.variants, config.seeds)
+    best = runs.best_seeds(run_dir, config.variants, config.seeds, upto=done)
     paper_tables = []
     for m in methods:
         seed = best.get(m, 0)
@@ -667,12 +656,14 @@ def main(argv: list[str] | None = None) -> int:
         paper_tables.append(paper_rows(ev_m))
     prow = [r for ui in range(len(arbitration.EVAL_USERS)) for t in paper_tables for r in t[ui:ui + 1]]
     write_csv(prow, out / "table1_paper.csv")
-    (out / "table1_paper.md").write_text(paper_markdown(prow))
+    write_atomic(out / "table1_paper.md", f"{source}\n\n{paper_markdown(prow)}")
     elapsed = time.time() - t0
-    (out / "summary.json").write_text(json.dumps({
-        "checkpoint": str(found[0]), "episodes_per_seed": episodes, "paper_episodes": args.paper_episodes,
+    write_atomic(out / "summary.json", json.dumps({
+        "checkpoint": str(checkpoint), "episodes_trained": done, "episodes_planned": config.episodes,
+        "episodes_per_seed": episodes, "paper_episodes": args.paper_episodes,
         "best_seeds": best, "seconds": elapsed, "device": str(jax.devices()[0].device_kind)}, indent=2))
     print(sound_markdown(rows))
+    print(source)
     print(f"wrote {out} ({elapsed:.1f} s)")
     return 0
 

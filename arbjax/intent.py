@@ -69,6 +69,7 @@ _check = check
 
 
 EVIDENCE = ("user", "path")
+COSTS = ("obstacle", "euclidean")
 
 
 @struct.dataclass
@@ -85,17 +86,26 @@ class IntentConfig:
             that scales the path cost C. C cancels in the posterior, so these two change
             `trajectory_cost` but not the scores.
         dt: environment step (s), > 0.
+        cost: the cost-to-go V_g, static: "obstacle", the shortest path around the obstacle
+            (`cost_to_go`), or "euclidean", the straight line through it (an earlier reading).
+        clearance: "obstacle": the shortest path keeps this far (m) from the obstacle's edge,
+            >= 0 (about the gripper's radius).
     """
 
     evidence: str = struct.field(pytree_node=False, default="user")
+    cost: str = struct.field(pytree_node=False, default="euclidean")
     beta: float = 30.0
     eps: float = 1e-3
     max_speed: float = 0.15
     dt: float = 0.1
+    clearance: float = 0.03
 
     def __post_init__(self):
         if self.evidence not in EVIDENCE:
             raise ValueError(f"evidence must be one of {EVIDENCE}, got {self.evidence!r}")
+        if self.cost not in COSTS:
+            raise ValueError(f"cost must be one of {COSTS}, got {self.cost!r}")
+        _check("clearance", self.clearance, lambda x: x >= 0, ">= 0")
         _check("beta", self.beta, lambda x: x >= 0, ">= 0")
         _check("eps", self.eps, lambda x: (x > 0) & (x < 0.5), "in (0, 0.5)")
         _check("max_speed", self.max_speed, lambda x: x > 0, "> 0")
@@ -115,11 +125,14 @@ class IntentState:
         log_posterior: log P(g | xi_{S->U}) before clipping, normalised. (G,) float32
         pos: the last position seen, U. (2,) float32
         goals: the goal positions. (G, 2) float32
+        obstacle: the disk that V_g's paths go around: centre x, y and radius (clearance
+            included; 0: none). (3,) float32
     """
 
     log_posterior: jax.Array  # (G,) float32
     pos: jax.Array  # (2,) float32
     goals: jax.Array  # (G, 2) float32
+    obstacle: jax.Array  # (3,) float32
 
 
 def _safe_norm(x: jax.Array) -> jax.Array:
@@ -129,17 +142,49 @@ def _safe_norm(x: jax.Array) -> jax.Array:
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
-def cost_to_go(pos: jax.typing.ArrayLike, goals: jax.typing.ArrayLike) -> jax.Array:
-    """Optimal cost-to-go V_g(x) = ||x - g|| (m) from `pos` to each goal.
+def cost_to_go(pos: jax.typing.ArrayLike, goals: jax.typing.ArrayLike,
+               obstacle: jax.typing.ArrayLike | None = None) -> jax.Array:
+    """Optimal cost-to-go V_g(x) (m) from `pos` to each goal: the length of the shortest path.
+
+    Without an obstacle (None, or radius 0) that is the straight line, ||x - g||. With a disk
+    of centre o and radius r in the way it is the taut string around it: the tangent from x,
+    the arc, the tangent to g,
+
+        sqrt(|x - o|^2 - r^2) + sqrt(|g - o|^2 - r^2) + r (angle(x, o, g) - acos(r / |x - o|) - acos(r / |g - o|)),
+
+    where the segment from x to g passes closer than r to o, else the straight line. Points
+    inside the disk see it shrunk to their distance from o (the formula stays continuous).
 
     Args:
         pos: gripper position x, (2,).
         goals: goal positions, (G, 2).
+        obstacle: (3,) centre x, y and radius r, or None.
 
     Returns:
-        (G,) distances; finite with finite gradients also where x coincides with a goal.
+        (G,) lengths; finite with finite gradients also where x coincides with a goal.
     """
-    return _safe_norm(jnp.asarray(goals) - jnp.asarray(pos))
+    pos, goals = jnp.asarray(pos), jnp.asarray(goals)
+    straight = _safe_norm(goals - pos)
+    if obstacle is None:
+        return straight
+    obstacle = jnp.asarray(obstacle, pos.dtype)
+    centre, radius = obstacle[:2], obstacle[2]
+    a, b = pos - centre, goals - centre  # (2,), (G, 2)
+    da, db = _safe_norm(a), _safe_norm(b)
+    r = jnp.minimum(radius, jnp.minimum(da, db) * (1.0 - 1e-4))  # inside the disk: shrunk to fit
+    # Closest point of the segment x -> g to the centre.
+    seg = goals - pos
+    seg_sq = jnp.sum(seg * seg, -1)
+    t = jnp.clip(jnp.sum(-a * seg, -1) / jnp.where(seg_sq > 0, seg_sq, 1.0), 0.0, 1.0)
+    closest = _safe_norm(a + t[..., None] * seg)
+    blocked = (closest < r) & (r > 0)
+    cross = a[0] * b[..., 1] - a[1] * b[..., 0]
+    angle = jnp.arctan2(_safe_norm(cross[..., None]), jnp.sum(a * b, -1))  # in [0, pi]
+    ra = jnp.clip(r / jnp.maximum(da, 1e-12), 0.0, 1.0 - 1e-7)
+    rb = jnp.clip(r / jnp.maximum(db, 1e-12), 0.0, 1.0 - 1e-7)
+    tangents = da * jnp.sqrt(1.0 - ra * ra) + db * jnp.sqrt(1.0 - rb * rb)
+    arc = r * jnp.maximum(angle - jnp.arccos(ra) - jnp.arccos(rb), 0.0)
+    return jnp.where(blocked, tangents + arc, straight)
 
 
 def trajectory_cost(trajectory: jax.typing.ArrayLike, config: IntentConfig) -> jax.Array:
@@ -176,24 +221,32 @@ def init(
     start_pos: jax.typing.ArrayLike,
     config: IntentConfig,
     prior: jax.typing.ArrayLike | None = None,
+    obstacle: tuple[jax.typing.ArrayLike, jax.typing.ArrayLike] | None = None,
 ) -> IntentState:
     """Start the filter at S = `start_pos` with the prior P(g).
 
     Args:
         goals: goal positions, (G, 2).
         start_pos: start position S, (2,).
-        config: predictor configuration (unused; kept so the (init, update) pair share it).
+        config: predictor configuration (`cost` and `clearance` are read here).
         prior: P(g), (G,), non-negative, normalised here; uniform 1/G when None.
+        obstacle: (centre (2,), radius) of the scene's obstacle, which the cost-to-go's paths go
+            around (radius + `config.clearance`) when `config.cost` is "obstacle"; None: none.
 
     Returns:
         The state whose scores are the (clipped) prior.
     """
-    del config
     goals = jnp.asarray(goals, dtype=jnp.float32)
+    disk = jnp.zeros((3,), jnp.float32)
+    if obstacle is not None and config.cost == "obstacle":
+        centre, radius = obstacle
+        disk = jnp.concatenate([jnp.asarray(centre, jnp.float32).reshape(2),
+                                (jnp.asarray(radius, jnp.float32) + config.clearance).reshape(1)])
     return IntentState(
         log_posterior=_log_prior(prior, goals.shape[0]),
         pos=jnp.asarray(start_pos, dtype=jnp.float32),
         goals=goals,
+        obstacle=disk,
     )
 
 
@@ -213,7 +266,8 @@ def update(state: IntentState, new_pos: jax.typing.ArrayLike, config: IntentConf
         The state after x_{t+1}.
     """
     new_pos = jnp.asarray(new_pos, dtype=state.pos.dtype)
-    delta_v = cost_to_go(new_pos, state.goals) - cost_to_go(state.pos, state.goals)
+    obstacle = state.obstacle if config.cost == "obstacle" else None
+    delta_v = cost_to_go(new_pos, state.goals, obstacle) - cost_to_go(state.pos, state.goals, obstacle)
     log_p = state.log_posterior - config.beta * delta_v
     return state.replace(log_posterior=log_p - jax.nn.logsumexp(log_p, axis=-1)[..., None], pos=new_pos)
 
@@ -251,6 +305,7 @@ def batch_posterior(
     goals: jax.typing.ArrayLike,
     config: IntentConfig,
     prior: jax.typing.ArrayLike | None = None,
+    obstacle: tuple[jax.typing.ArrayLike, jax.typing.ArrayLike] | None = None,
 ) -> jax.Array:
     """The posterior from a whole path, evaluated directly (the reference for `update`).
 
@@ -262,16 +317,18 @@ def batch_posterior(
         goals: goal positions, (G, 2).
         config: predictor configuration.
         prior: P(g), (G,); uniform when None.
+        obstacle: as `init`'s.
 
     Returns:
         (G,) probabilities, equal to `scores` after `init` at x_0 and `update` with x_1 .. x_T.
     """
     trajectory = jnp.asarray(trajectory, dtype=jnp.float32)
     goals = jnp.asarray(goals, dtype=jnp.float32)
+    disk = init(goals, trajectory[0], config, obstacle=obstacle).obstacle if config.cost == "obstacle" else None
     detour = (
         trajectory_cost(trajectory, config)
-        + cost_to_go(trajectory[-1], goals)
-        - cost_to_go(trajectory[0], goals)
+        + cost_to_go(trajectory[-1], goals, disk)
+        - cost_to_go(trajectory[0], goals, disk)
     )
     log_p = _log_prior(prior, goals.shape[0]) - config.beta * detour
     return _clipped_probs(log_p, config.eps)

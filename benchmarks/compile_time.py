@@ -45,7 +45,7 @@ def sizes(config: train.TrainConfig) -> dict[str, dict[str, int]]:
     program = train.Program(config)
     out: dict[str, dict[str, int]] = {}
     for platform in ("cpu", "cuda"):
-        for name, lowered in program.lowered((platform,)).items():
+        for name, lowered in train.lower_main_job(program, (platform,)).items():
             out.setdefault(name, {})[platform] = op_count(lowered)
     return out
 
@@ -58,7 +58,7 @@ def compile_seconds(config: train.TrainConfig) -> dict[str, dict[str, float]]:
     for state in ("cold", "warm"):
         jax.clear_caches()
         program = train.Program(config)  # new jitted functions: nothing in memory
-        for name, lowered in program.lowered().items():
+        for name, lowered in train.lower_main_job(program).items():
             start = time.perf_counter()
             lowered.compile()
             out.setdefault(name, {})[state] = time.perf_counter() - start

@@ -21,7 +21,7 @@ try:
 except ImportError:  # run as a script from the benchmarks folder
     import _common
 
-from arbjax import arbitration, evaluate, subpolicy
+from arbjax import arbitration, evaluate, methods, subpolicy
 from arbjax import env as env_lib
 
 
@@ -51,15 +51,15 @@ def main(argv=None):
 
         jax.monitoring.register_event_duration_secs_listener(listener)
         t0 = time.perf_counter()
-        ev = evaluate.run_evaluation(eval_env, params, variants, arbitration.EVAL_USERS, evaluate.METHODS,
+        ev = evaluate.run_evaluation(eval_env, params, variants, arbitration.EVAL_USERS, methods.METHODS,
                                      args.seeds, episodes, jax.random.PRNGKey(1), keep_trace=args.keep_trace)
         first = time.perf_counter() - t0
         t0 = time.perf_counter()
-        ev = evaluate.run_evaluation(eval_env, params, variants, arbitration.EVAL_USERS, evaluate.METHODS,
+        ev = evaluate.run_evaluation(eval_env, params, variants, arbitration.EVAL_USERS, methods.METHODS,
                                      args.seeds, episodes, jax.random.PRNGKey(2), keep_trace=args.keep_trace)
         second = time.perf_counter() - t0
         jax.monitoring.clear_event_listeners()
-        rollouts = len(arbitration.EVAL_USERS) * len(evaluate.METHODS) * args.seeds * episodes
+        rollouts = len(arbitration.EVAL_USERS) * len(methods.METHODS) * args.seeds * episodes
         steps = float(ev.stats["steps"].sum())
         rows.append([rollouts, f"{clock.get('compile', float('nan')):.1f}", f"{first:.1f}", f"{second:.2f}",
                      _common.format_rate(rollouts * horizon / second), _common.format_rate(steps / second)])
@@ -71,7 +71,7 @@ def main(argv=None):
     if not args.no_append:
         _common.append_results(
             "Evaluation program (benchmarks/eval_throughput.py)", _common.command_line(), table,
-            notes=f"evaluate.run_evaluation over {len(arbitration.EVAL_USERS)} users x {len(evaluate.METHODS)} "
+            notes=f"evaluate.run_evaluation over {len(arbitration.EVAL_USERS)} users x {len(methods.METHODS)} "
                   f"methods x {args.seeds} seeds x episodes, {horizon}-step scans, freshly initialised actors; "
                   f"per-step traces {'kept' if args.keep_trace else 'dropped'}; a call includes the transfer "
                   "of the stats to the host.")

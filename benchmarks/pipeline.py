@@ -105,7 +105,7 @@ def child(args) -> int:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     import numpy as np
 
-    from arbjax import arbitration, evaluate, rrt_dataset, subpolicy, train
+    from arbjax import arbitration, evaluate, methods, rrt_dataset, runs, subpolicy, train
     from arbjax import env as env_lib
     from arbjax.rrt_dataset.__main__ import default_batch_size
 
@@ -161,7 +161,7 @@ def child(args) -> int:
             s, metrics = program.run_chunk(s, program.variant_ids)
             metrics = jax.device_get(metrics)
             record["chunks_s"].append(time.perf_counter() - start)
-            successes.append(train.success_of(metrics))
+            successes.append(runs.success_of(metrics))
         return s, np.concatenate(successes, axis=1)
 
     state, successes = stage("train", run_training, f"{agents} agents x {config.episodes} episodes "
@@ -172,10 +172,10 @@ def child(args) -> int:
     def run_eval():
         eval_env = program.arbitration_env(arbitration.EVAL_USERS)
         return evaluate.run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS,
-                                       evaluate.METHODS, config.seeds, config.eval_episodes,
+                                       methods.METHODS, config.seeds, config.eval_episodes,
                                        jax.random.PRNGKey(1234), keep_trace=False)
 
-    ev = stage("eval", run_eval, f"{len(arbitration.EVAL_USERS)} users x {len(evaluate.METHODS)} methods x "
+    ev = stage("eval", run_eval, f"{len(arbitration.EVAL_USERS)} users x {len(methods.METHODS)} methods x "
                                  f"{config.seeds} seeds x {config.eval_episodes} episodes")
     record["eval_success"] = {m: float(ev.stats["success"][:, i].mean()) for i, m in enumerate(ev.methods)}
     pathlib.Path(args.record).write_text(json.dumps(record, indent=2))

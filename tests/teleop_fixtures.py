@@ -5,7 +5,7 @@ teleoperation reads only the actors. So the folder is a run at episode 0: `confi
 tiny config and a checkpoint `000000` whose actors are the ones `Program.init` pretrains (the
 same key, `arbitration.pretrain` with the run's pretraining config, for both variants as
 `init` gives them), the rest of the training state zeros. It loads through the same path as
-any run (`train.latest_checkpoint`, `train.load_checkpoint`). Built once per pytest session
+any run (`runs.latest_checkpoint`, `runs.load_checkpoint`). Built once per pytest session
 (under the session's base temp folder) and reused, as are its loaded actors and compiled step.
 """
 
@@ -17,7 +17,7 @@ import pathlib
 import jax
 import jax.numpy as jnp
 
-from arbjax import arbitration, train
+from arbjax import arbitration, runs, train
 from arbjax.teleop import server
 
 CONFIG = train.TrainConfig(seeds=1, episodes=2, chunk=2, warmup_episodes=2, actor_delay_episodes=0,
@@ -26,7 +26,7 @@ CONFIG = train.TrainConfig(seeds=1, episodes=2, chunk=2, warmup_episodes=2, acto
 
 def tiny_run(tmp_path_factory) -> pathlib.Path:
     run = tmp_path_factory.getbasetemp() / "teleop_tiny_run"
-    if train.latest_checkpoint(run) is not None:
+    if runs.latest_checkpoint(run) is not None:
         return run
     config = CONFIG.validate()
     program = train.Program(config)
@@ -36,8 +36,8 @@ def tiny_run(tmp_path_factory) -> pathlib.Path:
     programs = len(config.variants) * config.seeds
     state = state.replace(actor_params=jax.tree_util.tree_map(lambda a: jnp.stack([a] * programs), actor))
     run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(train._config_to_json(config), indent=2))
-    train.save_checkpoint(run, state, 0)
+    (run / "config.json").write_text(json.dumps(runs.config_to_json(config), indent=2))
+    runs.save_checkpoint(run, state, 0)
     return run
 
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import arbitration, evaluate, subpolicy
+from arbjax import arbitration, evaluate, methods, subpolicy
 from arbjax import env as env_lib
 
 
@@ -37,10 +37,10 @@ def test_blend_weight_follows_confidence():
         return jnp.concatenate([a_h, sub.ravel(), jnp.asarray(scores), jnp.zeros(6)])
 
     # Uniform scores: alpha = 0, pure user. Score 1 on goal 0: alpha = 1, pure a^R_0.
-    np.testing.assert_allclose(evaluate.blend_action(vec([1 / 3, 1 / 3, 1 / 3]), a_h, 3), a_h, atol=1e-6)
-    np.testing.assert_allclose(evaluate.blend_action(vec([1.0, 0.0, 0.0]), a_h, 3), sub[0], atol=1e-6)
+    np.testing.assert_allclose(methods.blend_action(vec([1 / 3, 1 / 3, 1 / 3]), a_h, 3), a_h, atol=1e-6)
+    np.testing.assert_allclose(methods.blend_action(vec([1.0, 0.0, 0.0]), a_h, 3), sub[0], atol=1e-6)
     # b_max = 2/3: alpha = (2/3 - 1/3) / (2/3) = 0.5.
-    np.testing.assert_allclose(evaluate.blend_action(vec([2 / 3, 1 / 6, 1 / 6]), a_h, 3),
+    np.testing.assert_allclose(methods.blend_action(vec([2 / 3, 1 / 6, 1 / 6]), a_h, 3),
                                0.5 * sub[0] + 0.5 * a_h, atol=1e-6)
 
 
@@ -60,7 +60,7 @@ def test_evaluation_is_one_deterministic_program():
     actor = arbitration.Actor()
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     params = jax.jit(jax.vmap(lambda k: actor.init(k, jnp.zeros(17))))(keys)  # 2 programs: variants x 1 seed
-    args = (arb, params, ("combined", "env"), ("straight", "noisy_0.5"), evaluate.METHODS, 1, 3,
+    args = (arb, params, ("combined", "env"), ("straight", "noisy_0.5"), methods.METHODS, 1, 3,
             jax.random.PRNGKey(5))
     ev1 = evaluate.run_evaluation(*args)
     ev2 = evaluate.run_evaluation(*args)
@@ -71,7 +71,7 @@ def test_evaluation_is_one_deterministic_program():
     start = ev1.trace["pos"][:, :, :, :, 0]
     np.testing.assert_allclose(start, np.broadcast_to(start[:, :1], start.shape))
     # Direct control with the Straight user reaches the goal (straight lines are feasible).
-    assert ev1.stats["success"][0, evaluate.METHODS.index("direct")].mean() == 1.0
+    assert ev1.stats["success"][0, methods.METHODS.index("direct")].mean() == 1.0
     rows = evaluate.sound_rows(ev1)
     assert len(rows) == 8 and all(0 <= r["success"] <= 1 for r in rows)
 

@@ -175,7 +175,7 @@ def test_vmap_over_episodes_and_over_beta():
     chex.assert_tree_all_finite(probs)
 
     betas = jnp.array([0.0, 100.0, 250.0, 500.0])
-    axes = intent.IntentConfig(beta=0, eps=None, max_speed=None, dt=None)
+    axes = intent.IntentConfig(beta=0, eps=None, max_speed=None, dt=None, clearance=None)
     path = straight_path(START, scene_goals(0.18)[2], 5)
     swept = jax.jit(jax.vmap(intent.batch_posterior, in_axes=(None, None, axes)))(
         path, scene_goals(0.18), config.replace(beta=betas)
@@ -244,3 +244,71 @@ def test_user_evidence_reads_the_command_not_the_executed_step():
     np.testing.assert_allclose(intent.scores(moved_user, user), intent.scores(moved_path, path), atol=1e-6)
     with pytest.raises(ValueError, match="evidence"):
         intent.IntentConfig(evidence="gaze")
+
+
+def _polygon_geodesic(x, g, centre, r, n=720):
+    """Independent reference: the shortest path from x to g around a disk, over the visibility
+    graph of a fine polygon circumscribing it (the taut string hugs the polygon)."""
+    x, g, centre = (np.asarray(v, np.float64) for v in (x, g, centre))
+    big = r / np.cos(np.pi / n)
+    angles = 2 * np.pi * np.arange(n) / n
+    verts = centre + big * np.stack([np.cos(angles), np.sin(angles)], -1)
+
+    def clear(p, q):  # the segment p-q keeps out of the disk
+        d = q - p
+        t = np.clip(np.dot(centre - p, d) / max(np.dot(d, d), 1e-300), 0, 1)
+        return np.linalg.norm(p + t * d - centre) >= r * (1 - 1e-9)
+
+    if clear(x, g):
+        return np.linalg.norm(g - x)
+    side = np.linalg.norm(verts[1] - verts[0])
+    from_x = [i for i in range(n) if clear(x, verts[i])]
+    to_g = [j for j in range(n) if clear(verts[j], g)]
+    best = np.inf
+    for i in from_x:
+        for j in to_g:
+            steps = abs(i - j)
+            best = min(best, np.linalg.norm(verts[i] - x) + side * min(steps, n - steps) + np.linalg.norm(g - verts[j]))
+    return best
+
+
+@pytest.mark.parametrize("x, g", [((-0.2, 0.0), (0.2, 0.0)), ((-0.2, 0.01), (0.15, -0.05)),
+                                  ((-0.1, -0.2), (0.12, 0.18)), ((-0.2, 0.0), (-0.1, 0.2))])
+def test_cost_to_go_around_the_obstacle_matches_a_polygon_visibility_graph(x, g):
+    """The closed-form taut string against a 720-gon's shortest path (and the straight line
+    where the obstacle is not in the way)."""
+    centre, r = np.array([0.0, 0.0]), 0.05
+    got = float(intent.cost_to_go(jnp.asarray(x), jnp.asarray([g]), jnp.array([0.0, 0.0, r]))[0])
+    assert got == pytest.approx(_polygon_geodesic(x, g, centre, r), abs=2e-4)
+    assert got >= float(intent.cost_to_go(jnp.asarray(x), jnp.asarray([g]))[0]) - 1e-7
+
+
+def test_cost_to_go_is_finite_inside_the_disk_and_differentiable():
+    goals = jnp.array([[0.2, 0.0], [0.0, 0.2]])
+    disk = jnp.array([0.0, 0.0, 0.05])
+    for pos in (jnp.array([0.01, 0.0]), jnp.array([0.0, 0.0]), jnp.array([-0.2, 0.0])):
+        value = intent.cost_to_go(pos, goals, disk)
+        grad = jax.jacfwd(lambda p: intent.cost_to_go(p, goals, disk))(pos)
+        assert np.all(np.isfinite(value)) and np.all(np.isfinite(grad))
+
+
+def test_the_obstacle_detour_is_no_evidence_against_the_goal_behind_it():
+    """Beside the obstacle on the way to the middle goal (Fig. 2e's point): with the
+    straight-line cost-to-go the sidestep counts as evidence for the side goal (0.66 against
+    0.30); around the obstacle the middle and the side goal stay even, as Fig. 2e's 0.445 and
+    0.524 are."""
+    goals = scene_goals(0.18)
+    obstacle = (jnp.array([0.25, 0.27]), jnp.array(0.04))
+    beside = jnp.array([0.32, 0.27])
+
+    def scores(cost):
+        config = intent.IntentConfig(cost=cost)
+        return np.asarray(intent.scores(intent.update(intent.init(goals, START, config, obstacle=obstacle),
+                                                      beside, config), config))
+
+    around, straight = scores("obstacle"), scores("euclidean")
+    assert abs(around[1] - around[2]) < 0.1 and around[0] < 0.05
+    assert straight[2] > straight[1] + 0.3
+    path = jnp.stack([START, jnp.array([0.30, 0.18]), beside])
+    np.testing.assert_allclose(intent.batch_posterior(path, goals, intent.IntentConfig(cost="obstacle"), obstacle=obstacle),
+                               around, atol=1e-5)

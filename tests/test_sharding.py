@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import ddpg, sharding
+from arbjax import ddpg, runs, sharding
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
@@ -72,7 +72,6 @@ def assert_close(actual: dict[str, np.ndarray], expected: dict[str, np.ndarray],
 # ------------------------------------------------------------------ the 4-device subprocess
 def worker(out_dir: pathlib.Path) -> None:
     """Trains the probe programs sharded over 4 devices, checkpoints, resumes; writes npz files."""
-    from arbjax import train
 
     assert len(jax.devices()) == WORKER_DEVICES, jax.devices()
     mesh = sharding.make_mesh()
@@ -92,11 +91,11 @@ def worker(out_dir: pathlib.Path) -> None:
     state = init(keys)
     state, first = run(state, FIRST)
     assert sharding.num_programs((state, first)) == PROGRAMS
-    ckpt = train.save_checkpoint(out_dir, sharding.unshard(state), FIRST)
+    ckpt = runs.save_checkpoint(out_dir, sharding.unshard(state), FIRST)
     end, second = run(state, SECOND)
 
     # Resuming on the same mesh from the checkpoint is exact.
-    restored = train.load_checkpoint(ckpt, jax.eval_shape(init, keys))
+    restored = runs.load_checkpoint(ckpt, jax.eval_shape(init, keys))
     end_resumed, second_resumed = run(restored, SECOND)
     assert_close(flat((end_resumed, second_resumed)), flat((end, second)), exact=True)
 
@@ -151,13 +150,12 @@ def test_sharded_run_equals_single_device_run(sharded_run):
 
 
 def test_sharded_checkpoint_resumes_on_one_device(sharded_run):
-    from arbjax import train
 
     out, _ = sharded_run
     fns, keys = probe_programs()
-    ckpt, episodes = train.latest_checkpoint(out)
+    ckpt, episodes = runs.latest_checkpoint(out)
     assert episodes == FIRST
-    restored = train.load_checkpoint(ckpt, jax.eval_shape(jax.vmap(fns.init), keys))
+    restored = runs.load_checkpoint(ckpt, jax.eval_shape(jax.vmap(fns.init), keys))
     run = single_device_run(fns)
     end, second = run(restored, SECOND)
     assert_close(load_npz(out / "end.npz"), flat((end, second)))

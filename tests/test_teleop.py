@@ -15,6 +15,7 @@ import pytest
 from teleop_fixtures import loaded_run
 
 from arbjax import arbitration, evaluate, users, vonmises
+from arbjax import methods as methods_lib
 from arbjax.teleop import __main__ as teleop_cli
 from arbjax.teleop import core, recording, server
 
@@ -74,7 +75,7 @@ def test_server_step_equals_the_arbitration_env_for_every_method(loaded):
     def arb_step(s, method):
         params = jax.tree_util.tree_map(lambda x: x[jnp.clip(method, 0, 1)], pair)
         a = jnp.where(method < 2, actor.apply(params, s.obs),
-                      jnp.where(method == 2, s.user_action, evaluate.blend_action(s.obs, s.user_action, G)))
+                      jnp.where(method == 2, s.user_action, methods_lib.blend_action(s.obs, s.user_action, G)))
         return arb.step(s, a)
 
     reset = jax.jit(arb.reset_with_user)
@@ -292,7 +293,7 @@ def test_session_records_an_episode_and_replays_it(loaded, run, tmp_path):
     # `python -m arbjax.evaluate --recorded`: every recording under every method and seed.
     assert evaluate.main(["--run", str(run), "--recorded", str(session.record_dir)]) == 0
     rows = evaluate.read_csv(run / "eval" / "recorded_sound.csv")
-    assert [(r["user"], r["method"]) for r in rows] == [("recorded", m) for m in evaluate.METHODS]
+    assert [(r["user"], r["method"]) for r in rows] == [("recorded", m) for m in methods_lib.METHODS]
     assert "Recorded human" in (run / "eval" / "recorded_sound.md").read_text()
     per_file = evaluate.read_csv(run / "eval" / "recorded_episodes.csv")
     assert [(r["live_method"], r["live_outcome"]) for r in per_file] == [("direct", "success"), ("combined", end2["outcome"])]
@@ -324,8 +325,7 @@ def test_cli_rejects_bad_input_by_name(run, tmp_path, capsys):
                           (["--input-timeout", "0.05"], "--input-timeout=0.05")):
         assert teleop_cli.main(["--run", str(run)] + argv) == 2
         assert message in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        evaluate.main(["--run", str(run), "--recorded", str(tmp_path / "notrun")])
+    assert evaluate.main(["--run", str(run), "--recorded", str(tmp_path / "notrun")]) == 2
     assert "no recorded episodes" in capsys.readouterr().err
 
 

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from arbjax import train
+from arbjax import runs, train
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
@@ -136,12 +136,12 @@ def stopped_run(tmp_path_factory):
 
 
 def test_a_run_folder_of_version_1_reads_as_the_earlier_task():
-    old = {"version": 1, **{k: v for k, v in train._config_to_json(train.TrainConfig()).items()
+    old = {"version": 1, **{k: v for k, v in runs.config_to_json(train.TrainConfig()).items()
                              if k not in ("version", "scene", "episode_end", "intent_beta", "intent_evidence", "user_set")}}
-    config = train._config_from_json(old)
+    config = runs.config_from_json(old)
     assert (config.scene, config.episode_end, config.intent_beta, config.intent_evidence, config.user_set) == (
         "tall", "true_goal", 250.0, "path", "legacy")
-    assert train._config_from_json(train._config_to_json(train.TrainConfig())) == train.TrainConfig()
+    assert runs.config_from_json(runs.config_to_json(train.TrainConfig())) == train.TrainConfig()
 
 
 def test_main_job_says_what_it_compiles(short_run):
@@ -153,9 +153,9 @@ def test_main_job_says_what_it_compiles(short_run):
 def test_resumed_run_ends_with_the_same_metrics(short_run, stopped_run, tmp_path):
     full, split = short_run, tmp_path / "split"
     shutil.copytree(stopped_run, split)
-    assert len(train.read_metrics(split)) == 10 * 4  # 10 episodes x 2 seeds x 2 variants
+    assert len(runs.read_metrics(split)) == 10 * 4  # 10 episodes x 2 seeds x 2 variants
     assert train.main(SHORT + ["--run", str(split), "--resume"]) == 0
-    a, b = train.read_metrics(full), train.read_metrics(split)
+    a, b = runs.read_metrics(full), runs.read_metrics(split)
     assert len(a) == len(b) == 20 * 4
     for ra, rb in zip(a, b):
         assert ra == rb
@@ -167,20 +167,20 @@ def test_resumed_run_ends_with_the_same_metrics(short_run, stopped_run, tmp_path
 def test_corrupt_checkpoint_is_detected(stopped_run, tmp_path):
     run = tmp_path / "r"
     shutil.copytree(stopped_run, run)
-    ckpt, _ = train.latest_checkpoint(run)
+    ckpt, _ = runs.latest_checkpoint(run)
     for f in ckpt.rglob("*"):
         if f.is_file() and f.stat().st_size > 64 and f.name != "DONE":
             f.write_bytes(b"\0" * f.stat().st_size)
-    config = train._config_from_json(json.loads((run / "config.json").read_text()))
+    config = runs.config_from_json(json.loads((run / "config.json").read_text()))
     program = train.Program(config)
     with pytest.raises(ValueError, match="checkpoint"):
-        train.load_checkpoint(ckpt, program.state_shape())
+        runs.load_checkpoint(ckpt, program.state_shape())
     # What was written before is still there.
-    assert len(train.read_metrics(run)) == 10 * 4
+    assert len(runs.read_metrics(run)) == 10 * 4
 
 
 def test_metrics_rows_name_episode_seed_and_variant(short_run):
-    rows = train.read_metrics(short_run)
+    rows = runs.read_metrics(short_run)
     assert len(rows) == 20 * 2 * 2
     assert {(r["episode"], r["seed"], r["variant"]) for r in rows} == {
         (e, s, v) for e in range(1, 21) for s in (0, 1) for v in ("combined", "env")}
@@ -199,7 +199,7 @@ def test_cpu_preset_learns_with_the_combined_reward(tmp_path):
     """
     run = tmp_path / "cpu"
     assert train.main(["--run", str(run), "--no-eval"]) == 0
-    rows = train.read_metrics(run)
+    rows = runs.read_metrics(run)
 
     def mean(key, variant, lo, hi):
         sel = [r for r in rows if r["variant"] == variant and lo <= r["episode"] <= hi]
@@ -236,5 +236,5 @@ def test_cpu_devices_shard_the_main_job(sharded_runs, how):
     proc = job.result()
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "2 agents on 2 cpu device(s)" in proc.stdout, proc.stdout[-2000:]
-    rows = train.read_metrics(run)
+    rows = runs.read_metrics(run)
     assert len(rows) == 4 * 2 and all(np.isfinite(r["episode_return"]) for r in rows)

@@ -5,7 +5,7 @@
 
     s_t  = [a^H_t, a^R_{t,1..G}, b_{t,1..G}, gripper position, goal and obstacle distances]
     a^S_t = Combined / Environment-reward actor(s_t), a^H_t (Direct), or
-            alpha a^R_pred + (1 - alpha) a^H_t (Linear blending): `evaluate.method_action`
+            alpha a^R_pred + (1 - alpha) a^H_t (Linear blending): `methods.method_action`
     x_{t+1} = BaxterReach.step(x_t, max_speed * a^S_t),  b_{t+1} = intent update (`intent.update_step`)
 
 with a^R and b of the state carried in `TeleopState`, so each state's sub-policies, scores and
@@ -25,7 +25,7 @@ from flax import struct
 
 from arbjax import arbitration, intent, kinematics, users, vonmises
 from arbjax import env as env_lib
-from arbjax.evaluate import METHODS, method_action
+from arbjax.methods import METHODS, method_action
 
 DENSITY_ANGLES = 64  # directions of the FVMM density sent to the page's polar plot
 
@@ -54,7 +54,7 @@ class HumanInTheLoop(NamedTuple):
       step: `step(actor_params, state, human_action, method) -> (TeleopState, record)`.
         `actor_params`: the Combined and Environment-reward actors stacked on a leading axis
         of 2; `human_action` (2,) normalised (non-finite parts count as 0, the norm is
-        clipped to 1); `method`: index into `evaluate.METHODS`. `record`: what happened at
+        clipped to 1); `method`: index into `methods.METHODS`. `record`: what happened at
         this step (`STEP_FIELDS`).
       view: `view(state) -> dict` of what the page draws (arm capsules, FVMM density).
     """
@@ -81,7 +81,7 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
     """
     intent_config = intent.default_config() if intent_config is None else intent_config
     vonmises_config = vonmises.default_config() if vonmises_config is None else vonmises_config
-    actor = arbitration.Actor(scores=env.config.num_goals if actor_input == "scores" else 0)
+    actor = arbitration.make_actor(actor_input, env.config.num_goals, vonmises_config)
     g = env.config.num_goals
     max_speed = env.config.max_speed
 
@@ -93,7 +93,8 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
 
     def reset_to(scene, true_goal):
         base = env.reset_to(scene, jnp.asarray(true_goal, jnp.int32))
-        return observe(base, intent.init(base.obs.goal_pos, base.obs.gripper_pos, intent_config))
+        return observe(base, intent.init(base.obs.goal_pos, base.obs.gripper_pos, intent_config,
+                                         obstacle=(scene.obstacle_pos, scene.obstacle_radius)))
 
     def reset(key, true_goal):
         return reset_to(env.sample_scene(key), true_goal)
@@ -149,7 +150,7 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
 
 
 def method_index(name: str) -> int:
-    """Index of an assistance method name in `evaluate.METHODS`; ValueError naming it otherwise."""
+    """Index of an assistance method name in `methods.METHODS`; ValueError naming it otherwise."""
     if name not in METHODS:
         raise ValueError(f"method {name!r}: choose from {METHODS}")
     return METHODS.index(name)

@@ -24,12 +24,13 @@ import math
 import os
 import pathlib
 import re
+import sys
 import zipfile
 from typing import Any
 
 import numpy as np
 
-from arbjax.evaluate import METHODS
+from arbjax.methods import METHODS
 
 FORMAT = "arbjax-teleop-episode"
 VERSION = 1
@@ -270,17 +271,26 @@ def load_evaluation_set(directory: str | os.PathLike, episode_length: int, dt: f
     their recorded actions stop before the person's intent played out.
 
     Raises:
-      ValueError: the folder holds no (kept) episode, an episode is damaged, or it was recorded in
-        an environment with another episode length, control period, top speed or goal count.
+      ValueError: the folder holds no (kept) episode, every episode is damaged (a damaged one
+        among intact ones is skipped, with a warning naming it), or one was recorded in an environment with another episode length, control period, top speed or goal count.
     """
     directory = pathlib.Path(directory)
     files = episode_files(directory)
     if not files:
         raise ValueError(f"{directory}: no recorded episodes (episode_*.npz)")
-    eps = [load_episode(p) for p in files]
-    kept = [(p, e) for p, e in zip(files, eps) if include_aborted or e.meta.get("outcome") != "aborted"]
+    loaded, damaged = [], []
+    for p in files:  # one damaged file costs its episode, not the evaluation
+        try:
+            loaded.append((p, load_episode(p)))
+        except ValueError as err:
+            damaged.append(str(err))
+    for err in damaged:
+        print(f"warning: skipped a damaged recording: {err}", file=sys.stderr)
+    if not loaded:
+        raise ValueError(f"{directory}: every recorded episode is damaged (the first: {damaged[0]})")
+    kept = [(p, e) for p, e in loaded if include_aborted or e.meta.get("outcome") != "aborted"]
     if not kept:
-        raise ValueError(f"{directory}: all {len(files)} recorded episodes were aborted (include_aborted "
+        raise ValueError(f"{directory}: all {len(loaded)} recorded episodes were aborted (include_aborted "
                          "keeps them)")
     files, eps = [p for p, _ in kept], [e for _, e in kept]
     for p, e in zip(files, eps):

@@ -43,7 +43,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax import arbitration
-from arbjax.evaluate import METHOD_LABELS, METHODS
+from arbjax import runs
+from arbjax.methods import LEARNED, METHOD_LABELS, METHODS
+from arbjax.program import Program
 from arbjax.teleop import core, recording
 
 MAX_BODY_BYTES = 1024
@@ -187,6 +189,7 @@ class LoadedRun:
     actor_seeds: dict[str, int]
     intent_config: Any = None  # the run's predictor (None: arbjax.intent's defaults)
     actor_input: str = "paper"  # the run's actor (arbitration.ACTOR_INPUTS)
+    vonmises_config: Any = None  # the run's decision-point test (None: arbjax.vonmises' defaults)
 
 
 def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun:
@@ -195,28 +198,21 @@ def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun
     Raises:
       ValueError: the folder is not a run, has no finished checkpoint, or the seed is out of range.
     """
-    from arbjax import evaluate
-    from arbjax import train as train_lib
-
     run_dir = pathlib.Path(run_dir)
     if not run_dir.is_dir():
         raise ValueError(f"--run={run_dir}: no such folder")
-    if not (run_dir / "config.json").exists():
-        raise ValueError(f"--run={run_dir}: no config.json (not a training run folder)")
     try:
-        config = train_lib._config_from_json(json.loads((run_dir / "config.json").read_text()))
-    except (json.JSONDecodeError, TypeError, ValueError) as err:
-        raise ValueError(f"--run={run_dir}: unreadable config.json ({err})") from err
-    found = train_lib.latest_checkpoint(run_dir)
-    if found is None:
+        config = runs.read_config(run_dir)
+    except ValueError as err:
+        raise ValueError(f"--run={run_dir}: {err}") from None
+    if not runs.checkpoints(run_dir):
         raise ValueError(f"--run={run_dir}: no finished checkpoint in {run_dir / 'checkpoints'}")
-    program = train_lib.Program(config)
-    state = train_lib.load_checkpoint(found[0], program.state_shape())
+    program = Program(config)
+    state, done, checkpoint = runs.restore_latest(run_dir, program.state_shape())
     seeds = {}
     for v in config.variants:
         if actor_seed == "best":
-            has_metrics = bool(train_lib.read_metrics(run_dir))
-            seeds[v] = evaluate.best_seeds(run_dir, (v,), config.seeds)[v] if has_metrics else 0
+            seeds[v] = runs.best_seeds(run_dir, (v,), config.seeds, upto=done)[v]
         else:
             seeds[v] = int(actor_seed)
             if seeds[v] >= config.seeds:
@@ -224,11 +220,11 @@ def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun
     index = {v: config.variants.index(v) * config.seeds + seeds[v] for v in config.variants}
     pair = [index.get(v, index[config.variants[0]]) for v in ("combined", "env")]
     params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[jnp.asarray(pair)], state.actor_params)
-    methods = tuple(m for m in METHODS if m in config.variants or m in ("direct", "blend"))
+    methods = tuple(m for m in METHODS if m in config.variants or m not in LEARNED)
     task = program.arbitration_env(arbitration.EVAL_USERS)
-    return LoadedRun(run_dir=run_dir, checkpoint=found[0], env=program.env, policy=program.policy,
+    return LoadedRun(run_dir=run_dir, checkpoint=checkpoint, env=program.env, policy=program.policy,
                      actor_params=params, methods=methods, actor_seeds=seeds, intent_config=task.intent_config,
-                     actor_input=task.actor_input)
+                     actor_input=task.actor_input, vonmises_config=task.vonmises_config)
 
 
 def _r(x, digits=4):
@@ -244,7 +240,7 @@ class CompiledStep:
     """
 
     def __init__(self, run: LoadedRun):
-        task = core.make(run.env, run.policy, run.intent_config, actor_input=run.actor_input)
+        task = core.make(run.env, run.policy, run.intent_config, run.vonmises_config, actor_input=run.actor_input)
 
         def reset_fn(key, goal):
             state = task.reset(key, goal)

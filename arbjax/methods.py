@@ -1,0 +1,37 @@
+"""The assistance methods that Table 1 compares, as actions: a^S from s_t, a^H and the actor's.
+
+- `combined`, `env`: the learned arbitration agents of the two reward variants (Alg. 1, 2);
+- `direct`: Direct control, a^S = a^H;
+- `blend`: linear policy blending after Dragan & Srinivasa, a^S = alpha a^R_pred + (1 - alpha)
+  a^H, with alpha = (b_max - 1/G) / (1 - 1/G), the prediction's confidence. The paper does not
+  run it; it is the baseline a learned arbitration should beat.
+
+Shared by the evaluation (`arbjax.evaluate`) and the teleoperation page (`arbjax.teleop`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from arbjax import arbitration
+
+METHODS = ("combined", "env", "direct", "blend")
+LEARNED = ("combined", "env")  # the methods that need a trained actor, in METHODS' order
+METHOD_LABELS = {"combined": "Combined reward", "env": "Environment reward", "direct": "Direct control",
+                 "blend": "Linear blending"}
+
+
+def blend_action(obs_vec: jax.Array, user_action: jax.Array, num_goals: int) -> jax.Array:
+    """Dragan & Srinivasa linear blending toward the most likely goal's sub-policy."""
+    scores = obs_vec[2 + 2 * num_goals:2 + 3 * num_goals]
+    alpha = jnp.clip((jnp.max(scores) - 1.0 / num_goals) / (1.0 - 1.0 / num_goals), 0.0, 1.0)
+    return alpha * arbitration.predicted_action(obs_vec, num_goals) + (1.0 - alpha) * user_action
+
+
+def method_action(method: jax.Array, learned: jax.Array, obs_vec: jax.Array, user_action: jax.Array,
+                  num_goals: int) -> jax.Array:
+    """a^S of assistance method `method` (an index into `METHODS`, may be traced): the learned
+    actor's action for the two learned methods, a^H for Direct control, else linear blending."""
+    blend = blend_action(obs_vec, user_action, num_goals)
+    return jnp.where(method < 2, learned, jnp.where(method == 2, user_action, blend))

@@ -1,0 +1,183 @@
+"""What a run is: its config (`TrainConfig`, the presets) and the compiled programs it builds.
+
+`Program(config)` loads the run's scene and sub-policy and builds the per-seed training
+program (`arbitration.make_trainer`), vmapped and sharded over seeds x reward variants. The
+command line (`arbjax.train`), the evaluation (`arbjax.evaluate`) and the teleoperation page
+(`arbjax.teleop`) all rebuild a run's task from its config this way; the run folder's files
+are `arbjax.runs`'.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arbjax import arbitration, ddpg, sharding, subpolicy, vonmises
+from arbjax import env as env_lib
+from arbjax import intent as intent_lib
+from arbjax.errors import UsageError
+
+# DDPGConfig's field names that TrainConfig's flags carry under another name.
+_DDPG_FLAGS = {"num_episodes": "episodes"}
+
+
+def _as_flags(message: str) -> str:
+    """DDPGConfig's "DDPGConfig.actor_lr=... is invalid: ..." as "--actor-lr=...: ..."."""
+    def flag(m):
+        name = _DDPG_FLAGS.get(m.group(1), m.group(1))
+        return "--" + name.replace("_", "-")
+    return re.sub(r"DDPGConfig\.(\w+)", flag, message).replace(" is invalid:", ":")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a run depends on (written to `config.json` of the run)."""
+
+    preset: str = "cpu"
+    seeds: int = 2
+    variants: tuple[str, ...] = arbitration.VARIANTS
+    episodes: int = 100
+    chunk: int = 10  # episodes per compiled call (progress, metrics and checkpoints between)
+    warmup_episodes: int = 5
+    actor_delay_episodes: int = 10  # after the warm-up, only the critic learns for these episodes
+    batch_size: int = 64
+    buffer_size: int = 20_000
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    gamma: float = 0.95
+    tau: float = 0.005
+    exploration_noise: float = 0.1
+    unroll: int = 1
+    pretrain_episodes: int = 16
+    pretrain_steps: int = 800
+    eval_episodes: int = 20
+    seed: int = 0
+    subpolicy: str | None = None  # checkpoint directory; None: the one shipped for the scene
+    # The task (docs/results.md's ablation turns these back one at a time):
+    scene: str = "paper"  # arbjax.env.SCENES: "paper", or "tall" (the earlier 50 cm obstacle)
+    episode_end: str = "any_object"  # arbjax.env.EPISODE_ENDS: "any_object", or "true_goal" (earlier)
+    intent_beta: float = intent_lib.IntentConfig().beta  # Dragan-Srinivasa temperature (1/m)
+    intent_evidence: str = "user"  # arbjax.intent.EVIDENCE: the user's commands, or "path" (earlier)
+    # arbjax.intent.COSTS: "euclidean", the cost-to-go in a straight line, or around the obstacle
+    intent_cost: str = "euclidean"
+    decision_test: str = "peak"  # arbjax.vonmises.METHODS: the paper's peak rule, or "prominence"
+    user_set: str = "paper"  # arbitration.USER_SETS: "paper", or "legacy" (Biased offset any way)
+    # Beyond the paper: "scores", the actor's layers after the frozen head also read the goal
+    # scores; "decision", the scores and the decision-point verdict (arbitration.make_actor).
+    actor_input: str = "paper"
+
+    def replace(self, **kw: Any) -> TrainConfig:
+        return dataclasses.replace(self, **kw)
+
+    def validate(self) -> TrainConfig:
+        if not isinstance(self.actor_delay_episodes, int) or self.actor_delay_episodes < 0:
+            raise UsageError(f"--actor-delay-episodes={self.actor_delay_episodes!r}: must be an integer >= 0")
+        for name in ("seeds", "episodes", "chunk", "warmup_episodes", "batch_size", "buffer_size",
+                     "unroll", "pretrain_episodes", "pretrain_steps", "eval_episodes"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise UsageError(f"--{name.replace('_', '-')}={v!r}: must be an integer >= 1")
+        if self.warmup_episodes > self.episodes:
+            raise UsageError(f"--warmup-episodes={self.warmup_episodes}: must be <= --episodes={self.episodes}")
+        if self.episodes % self.chunk:
+            raise UsageError(f"--chunk={self.chunk}: must divide --episodes={self.episodes}")
+        if not self.variants or any(v not in arbitration.VARIANTS for v in self.variants):
+            raise UsageError(f"--variants={','.join(self.variants)}: choose from {arbitration.VARIANTS}")
+        if len(set(self.variants)) != len(self.variants):
+            raise UsageError(f"--variants={','.join(self.variants)}: names a variant twice")
+        if self.scene not in env_lib.SCENES:
+            raise UsageError(f"--scene={self.scene!r}: choose from {tuple(env_lib.SCENES)}")
+        if self.episode_end not in env_lib.EPISODE_ENDS:
+            raise UsageError(f"--episode-end={self.episode_end!r}: choose from {env_lib.EPISODE_ENDS}")
+        if self.actor_input not in arbitration.ACTOR_INPUTS:
+            raise UsageError(f"--actor-input={self.actor_input!r}: choose from {arbitration.ACTOR_INPUTS}")
+        if self.user_set not in arbitration.USER_SETS:
+            raise UsageError(f"--user-set={self.user_set!r}: choose from {arbitration.USER_SETS}")
+        if self.decision_test not in vonmises.METHODS:
+            raise UsageError(f"--decision-test={self.decision_test!r}: choose from {vonmises.METHODS}")
+        if self.intent_cost not in intent_lib.COSTS:
+            raise UsageError(f"--intent-cost={self.intent_cost!r}: choose from {intent_lib.COSTS}")
+        if self.intent_evidence not in intent_lib.EVIDENCE:
+            raise UsageError(f"--intent-evidence={self.intent_evidence!r}: choose from {intent_lib.EVIDENCE}")
+        if not (isinstance(self.intent_beta, (int, float)) and np.isfinite(self.intent_beta)
+                and self.intent_beta >= 0):
+            raise UsageError(f"--intent-beta={self.intent_beta!r}: must be a finite number >= 0")
+        if self.preset not in PRESETS:
+            raise UsageError(f"--preset={self.preset!r}: choose from {tuple(PRESETS)}")
+        try:
+            self.ddpg_config(env_lib.scene_config(self.scene).episode_length).validate()
+        except ValueError as err:  # DDPGConfig names its own field; the user set the flag
+            raise UsageError(_as_flags(str(err))) from None
+        return self
+
+    def ddpg_config(self, episode_length: int) -> ddpg.DDPGConfig:
+        return arbitration.default_ddpg_config(episode_length).replace(
+            num_episodes=self.episodes, warmup_episodes=self.warmup_episodes,
+            actor_delay_episodes=self.actor_delay_episodes, batch_size=self.batch_size,
+            buffer_size=self.buffer_size, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
+            gamma=self.gamma, tau=self.tau, exploration_noise=self.exploration_noise, unroll=self.unroll)
+
+    def pretrain_config(self) -> arbitration.PretrainConfig:
+        return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
+                                          actor_steps=self.pretrain_steps)
+
+
+PRESETS = {
+    "cpu": TrainConfig(),
+    "paper": TrainConfig(preset="paper", seeds=12, episodes=200, chunk=20, batch_size=128,
+                         buffer_size=50_000, pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100),
+}
+
+
+class Program:
+    """The compiled training program for one run config (built once, called per chunk)."""
+
+    def __init__(self, config: TrainConfig, devices: int | None = None):
+        self.config = config
+        self.env = env_lib.BaxterReach(env_lib.scene_config(config.scene, config.episode_end))
+        self.policy = subpolicy.load(config.subpolicy, self.env.config)
+        self.arb_env = self.arbitration_env(arbitration.TRAIN_USERS)
+        self.ddpg_config = config.ddpg_config(self.env.config.episode_length)
+        self.trainer = arbitration.make_trainer(self.arb_env, self.ddpg_config, config.pretrain_config())
+        variants = jnp.asarray([arbitration.VARIANTS.index(v) for v in config.variants], jnp.int32)
+        # Programs: variant-major, seeds inner; the same seed keys for both variants so the
+        # variants differ only in their reward.
+        self.variant_ids = jnp.repeat(variants, config.seeds)
+        self.seed_ids = jnp.tile(jnp.arange(config.seeds), len(config.variants))
+        # Programs are sharded over a one-axis device mesh (padded to a multiple of the device
+        # count); on one device this is plain jit(vmap).
+        self.mesh = sharding.make_mesh(devices)
+        self.init = sharding.sharded_vmap(self.trainer.init, self.mesh)
+        chunk = config.chunk
+        self.run_chunk = sharding.sharded_vmap(lambda s, v: self.trainer.run_episodes(s, v, chunk), self.mesh,
+                                               compiler_options=sharding.LOOP_COMPILER_OPTIONS)
+        self._state_shape = None
+
+    def arbitration_env(self, user_names: tuple[str, ...]) -> arbitration.ArbitrationEnv:
+        """The run's task (scene, sub-policy, intent, user set) with these users."""
+        c = self.env.config
+        return arbitration.ArbitrationEnv(
+            self.env, self.policy, user_names=user_names, user_set=self.config.user_set,
+            actor_input=self.config.actor_input,
+            vonmises_config=vonmises.VonMisesConfig(method=self.config.decision_test),
+            intent_config=intent_lib.IntentConfig(evidence=self.config.intent_evidence, cost=self.config.intent_cost,
+                                                  beta=float(self.config.intent_beta),
+                                                  max_speed=c.max_speed, dt=c.dt))
+
+    def keys(self) -> jax.Array:
+        base = jax.random.PRNGKey(self.config.seed)
+        return jax.vmap(lambda i: jax.random.fold_in(base, i))(self.seed_ids)
+
+    def initial_state(self):
+        return self.init(self.keys(), self.variant_ids)
+
+    def state_shape(self):
+        """The training state's shapes and dtypes (traced once, then kept)."""
+        if self._state_shape is None:
+            self._state_shape = jax.eval_shape(self.init, self.keys(), self.variant_ids)
+        return self._state_shape

@@ -1,0 +1,260 @@
+"""A run folder of `python -m arbjax.train` and every file in it, read and written in one place.
+
+    RUN/config.json             the run's `TrainConfig` (with the folder format's version)
+    RUN/metrics.jsonl           one JSON line per (episode, seed, reward variant)
+    RUN/checkpoints/NNNNNN/     orbax checkpoints after NNNNNN episodes (`DONE` marks a finished one)
+
+Writers leave a file whole or unchanged: `config.json` and a truncated `metrics.jsonl` go
+through a temporary file and a rename, a checkpoint is written into `NNNNNN.partial` and
+renamed, and metrics are appended one flushed, fsynced write per chunk. Readers accept what a
+kill can leave: a partial last metrics line is dropped, and a damaged latest checkpoint is
+reported and the one before it used (`restore_latest`). Damage they cannot recover from is a
+`UsageError` naming the file.
+
+Shared by the trainer (`arbjax.train`), the evaluation (`arbjax.evaluate`), the diagnostics
+and the teleoperation page.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import shutil
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arbjax import sharding
+from arbjax.errors import UsageError, write_atomic
+from arbjax.program import TrainConfig
+
+RUN_VERSION = 3
+# A version-1 run folder predates the task fields: it ran the "tall" scene, ending only at the
+# true goal, with beta 250 / m read off the executed path and the legacy users (its sub-policy
+# folder, if any, is kept). Versions 1 and 2 predate the cost-to-go around the obstacle.
+_V1_TASK = {"scene": "tall", "episode_end": "true_goal", "intent_beta": 250.0, "intent_evidence": "path",
+            "user_set": "legacy"}
+_V2_TASK = {"intent_cost": "euclidean"}
+
+
+# ------------------------------------------------------------------ config.json
+def config_to_json(config: TrainConfig) -> dict[str, Any]:
+    return {"version": RUN_VERSION, **dataclasses.asdict(config)}
+
+
+def config_from_json(data: Any, source: str = "config.json") -> TrainConfig:
+    """The `TrainConfig` of a parsed `config.json`; UsageError naming `source` if it is not one."""
+    if not isinstance(data, dict):
+        raise UsageError(f"{source}: not a run config (a JSON object is expected)")
+    data = dict(data)
+    version = data.pop("version", None)
+    # Folders written while the GPU kernels existed name them; "off" was the only CPU setting.
+    for gone in ("fused_update", "fused_step"):
+        value = data.pop(gone, "off")
+        if value != "off":
+            raise UsageError(f"{source}: {gone}={value!r}: the Pallas kernels are gone from arbjax; "
+                             "this run cannot be continued here")
+    if version == 1:
+        data = {**_V1_TASK, **_V2_TASK, **data}
+    elif version == 2:
+        data = {**_V2_TASK, **data}
+    elif version != RUN_VERSION:
+        raise UsageError(f"{source}: run folder version {version!r}, expected {RUN_VERSION}")
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(data) - fields)
+    if unknown:
+        raise UsageError(f"{source}: unknown keys {unknown} (written by another version of arbjax?)")
+    if not isinstance(data.get("variants", ()), (list, tuple)):
+        raise UsageError(f"{source}: variants={data['variants']!r} is not a list")
+    if "variants" in data:
+        data["variants"] = tuple(data["variants"])
+    return TrainConfig(**data)
+
+
+def read_config(run_dir: pathlib.Path) -> TrainConfig:
+    """The run's config; UsageError naming the file if it is missing, damaged or not a run's."""
+    path = pathlib.Path(run_dir) / "config.json"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UsageError(f"{run_dir}: not a run folder (no config.json)") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise UsageError(f"{path}: cannot be read ({err})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise UsageError(f"{path}: damaged, not JSON ({err})") from None
+    return config_from_json(data, str(path))
+
+
+def write_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
+    write_atomic(pathlib.Path(run_dir) / "config.json", json.dumps(config_to_json(config), indent=2))
+
+
+def is_run_folder(path: pathlib.Path) -> bool:
+    """Whether `path` holds a run of `python -m arbjax.train` (a `config.json` that reads as one)."""
+    try:
+        read_config(path)
+    except (UsageError, TypeError):
+        return False
+    return True
+
+
+# ------------------------------------------------------------------ checkpoints
+def save_checkpoint(run_dir: pathlib.Path, state, episodes_done: int) -> pathlib.Path:
+    """Writes `checkpoints/<episodes>` atomically (temp folder, then rename); impure."""
+    import orbax.checkpoint as ocp
+
+    root = pathlib.Path(run_dir) / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    final = (root / f"{episodes_done:06d}").resolve()
+    tmp = final.with_name(final.name + ".partial")
+    # Every process takes part in the orbax save; only the first touches the folders.
+    if sharding.is_primary() and tmp.exists():
+        shutil.rmtree(tmp)
+    sharding.barrier("checkpoint-start")
+    ocp.PyTreeCheckpointer().save(tmp, sharding.unshard(state))
+    if sharding.is_primary():
+        write_atomic(tmp / "DONE", json.dumps({"episodes": episodes_done}))
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.rename(final)
+    sharding.barrier("checkpoint-done")
+    return final
+
+
+def checkpoints(run_dir: pathlib.Path) -> list[tuple[pathlib.Path, int]]:
+    """The finished checkpoints (a `DONE` marker), oldest first, with their episode counts."""
+    root = pathlib.Path(run_dir) / "checkpoints"
+    if not root.is_dir():
+        return []
+    done = sorted(p for p in root.iterdir() if p.is_dir() and p.name.isdigit() and (p / "DONE").exists())
+    return [(p, int(p.name)) for p in done]
+
+
+def latest_checkpoint(run_dir: pathlib.Path) -> tuple[pathlib.Path, int] | None:
+    found = checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+def load_checkpoint(path: pathlib.Path, shape_tree):
+    """Restores a training state and checks it against the program's state structure."""
+    import orbax.checkpoint as ocp
+
+    target = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shape_tree)
+    try:
+        state = ocp.PyTreeCheckpointer().restore(pathlib.Path(path).resolve(), item=target)
+    except Exception as err:  # orbax raises many types for damaged or foreign files
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise UsageError(f"{path}: damaged, or not a checkpoint of this run's program ({first[:200]})") from err
+    leaves, want = jax.tree_util.tree_leaves_with_path(state), jax.tree_util.tree_leaves(target)
+    bad = [jax.tree_util.keystr(p) for (p, a), b in zip(leaves, want) if np.shape(a) != np.shape(b)]
+    if bad:
+        raise UsageError(f"{path}: shapes differ from this run's program at {bad[:3]}")
+    return jax.tree_util.tree_map(jnp.asarray, state)
+
+
+def restore_latest(run_dir: pathlib.Path, shape_tree, warn: Callable[[str], None] | None = None):
+    """(state, episodes, path) of the newest checkpoint that restores, or None if there is none.
+
+    A damaged newer checkpoint is reported through `warn` (default: stderr), naming it and the
+    one used instead; UsageError if every finished checkpoint is damaged.
+    """
+    warn = (lambda m: print(m, file=sys.stderr)) if warn is None else warn
+    found = checkpoints(run_dir)
+    damaged = []
+    for path, episodes in reversed(found):
+        try:
+            state = load_checkpoint(path, shape_tree)
+        except UsageError as err:
+            damaged.append((path, err))
+            continue
+        for bad, err in damaged:
+            warn(f"warning: {err}; using {path} (episode {episodes}) instead")
+        return state, episodes, path
+    if damaged:
+        raise UsageError(f"{run_dir}: every checkpoint is damaged (the newest: {damaged[0][1]})")
+    return None
+
+
+# ------------------------------------------------------------------ metrics.jsonl
+def append_metrics(run_dir: pathlib.Path, config: TrainConfig, metrics: dict[str, np.ndarray], start: int) -> None:
+    """One JSON line per (episode, seed, variant); metrics arrays are (programs, chunk). The
+    chunk's lines go out in one write, flushed and fsynced."""
+    names = sorted(metrics)
+    programs, chunk = np.asarray(metrics[names[0]]).shape[:2]
+    variants = np.repeat(np.arange(len(config.variants)), config.seeds)
+    seeds = np.tile(np.arange(config.seeds), len(config.variants))
+    values = {k: np.asarray(metrics[k]) for k in names}
+    lines = []
+    for e in range(chunk):
+        for p in range(programs):
+            row = {"episode": start + e + 1, "seed": int(seeds[p]), "variant": config.variants[variants[p]]}
+            row.update({k: float(values[k][p, e]) for k in names})
+            lines.append(json.dumps(row) + "\n")
+    path = pathlib.Path(run_dir) / "metrics.jsonl"
+    with open(path, "a", encoding="utf-8") as f:
+        f.write("".join(lines))
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_metrics(run_dir: pathlib.Path) -> list[dict[str, Any]]:
+    """The rows of `metrics.jsonl` ([] if there is none). A last line that a kill cut short
+    (no newline at its end, or not JSON) is dropped; a damaged line before it is a UsageError
+    naming the file and the line."""
+    path = pathlib.Path(run_dir) / "metrics.jsonl"
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except FileNotFoundError:
+        return []
+    except OSError as err:
+        raise UsageError(f"{path}: cannot be read ({err})") from None
+    lines = text.split("\n")
+    tail = lines.pop()  # "" after a final newline, else a line cut short
+    rows = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            if number == len(lines) and not tail:  # the last line, cut inside a write
+                break
+            raise UsageError(f"{path}: line {number} is damaged (not JSON)") from None
+        if not isinstance(row, dict) or not {"episode", "seed", "variant"} <= set(row):
+            raise UsageError(f"{path}: line {number} is not a metrics row")
+        rows.append(row)
+    return rows
+
+
+def truncate_metrics(run_dir: pathlib.Path, episodes: int) -> None:
+    """Keeps only rows up to `episodes` (what the checkpoint being resumed had seen)."""
+    rows = [r for r in read_metrics(run_dir) if r["episode"] <= episodes]
+    write_atomic(pathlib.Path(run_dir) / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+
+
+def success_of(metrics: dict[str, np.ndarray]) -> np.ndarray:
+    return np.asarray(metrics["env/goal_reached"]) > 0
+
+
+def best_seeds(run_dir: pathlib.Path, variants: tuple[str, ...], seeds: int,
+               upto: int | None = None) -> dict[str, int]:
+    """The seed with the highest mean return over its last 10 training episodes, per variant
+    (over the episodes up to `upto`, the checkpoint's, when given)."""
+    rows = [r for r in read_metrics(run_dir) if upto is None or r["episode"] <= upto]
+    if not rows:
+        return {v: 0 for v in variants}
+    last = max(r["episode"] for r in rows)
+    best = {}
+    for v in variants:
+        means = [np.mean([r["episode_return"] for r in rows if r["variant"] == v and r["seed"] == s
+                          and r["episode"] > last - 10] or [-np.inf]) for s in range(seeds)]
+        best[v] = int(np.argmax(means))
+    return best

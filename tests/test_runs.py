@@ -1,0 +1,105 @@
+"""Tests of arbjax.runs: the run folder's files, read back after what a kill or a disk can leave."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from arbjax import runs
+from arbjax.errors import UsageError, check_writable_folder, write_atomic
+from arbjax.program import PRESETS, TrainConfig
+
+
+def _rows(n):
+    return [{"episode": e, "seed": 0, "variant": "combined", "episode_return": float(e)} for e in range(1, n + 1)]
+
+
+def _write(run, rows, tail=""):
+    run.mkdir(exist_ok=True)
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + tail)
+
+
+def test_config_round_trip_and_atomic_write(tmp_path):
+    config = PRESETS["paper"].replace(actor_input="scores")
+    runs.write_config(tmp_path, config)
+    assert runs.read_config(tmp_path) == config
+    assert [p.name for p in tmp_path.iterdir()] == ["config.json"]  # no temporary file left
+    assert runs.is_run_folder(tmp_path) and not runs.is_run_folder(tmp_path / "nope")
+
+
+@pytest.mark.parametrize("text, words", [
+    (None, "not a run folder"), ("", "damaged, not JSON"), ('{"version": 3, "seeds": 2', "damaged, not JSON"),
+    ("[1, 2]", "not a run config"), ('{"version": 3, "colour": "red"}', "unknown keys ['colour']"),
+    ('{"version": 9}', "version 9"), ('{"version": 3, "fused_update": "on"}', "Pallas kernels are gone"),
+])
+def test_a_bad_config_is_one_error_naming_the_file(tmp_path, text, words):
+    if text is not None:
+        (tmp_path / "config.json").write_text(text)
+    with pytest.raises(UsageError, match="config.json|not a run folder") as err:
+        runs.read_config(tmp_path)
+    assert words in str(err.value) and str(tmp_path) in str(err.value)
+
+
+def test_older_folders_keep_the_task_they_ran():
+    v2 = {k: v for k, v in runs.config_to_json(TrainConfig()).items() if k != "intent_cost"} | {"version": 2}
+    assert runs.config_from_json(v2).intent_cost == "euclidean"
+    v1 = {k: v for k, v in v2.items() if k not in ("scene", "intent_beta")} | {"version": 1}
+    old = runs.config_from_json(v1)
+    assert (old.scene, old.intent_beta, old.intent_cost) == ("tall", 250.0, "euclidean")
+
+
+def test_metrics_reader_drops_a_cut_last_line_and_names_a_damaged_one(tmp_path):
+    _write(tmp_path, _rows(3), tail='{"episode": 4, "se')  # a kill inside the append
+    assert [r["episode"] for r in runs.read_metrics(tmp_path)] == [1, 2, 3]
+    _write(tmp_path, _rows(3), tail='{"episode": 4, "se\n')  # cut, with a newline after it
+    assert [r["episode"] for r in runs.read_metrics(tmp_path)] == [1, 2, 3]
+    (tmp_path / "metrics.jsonl").write_text(json.dumps(_rows(1)[0]) + "\n{garbled\n" + json.dumps(_rows(2)[1]) + "\n")
+    with pytest.raises(UsageError, match=r"metrics.jsonl: line 2 is damaged"):
+        runs.read_metrics(tmp_path)
+    assert runs.read_metrics(tmp_path / "none") == []
+
+
+def test_truncate_and_best_seeds_see_only_the_checkpoint_episodes(tmp_path):
+    rows = _rows(30) + [r | {"seed": 1, "episode_return": 100.0 - r["episode"]} for r in _rows(30)]
+    _write(tmp_path, rows)
+    assert runs.best_seeds(tmp_path, ("combined",), 2) == {"combined": 1}  # 70.5 > 25.5 at the end
+    assert runs.best_seeds(tmp_path, ("combined",), 2, upto=10) == {"combined": 1}
+    runs.truncate_metrics(tmp_path, 20)
+    assert max(r["episode"] for r in runs.read_metrics(tmp_path)) == 20
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.jsonl"]
+
+
+def test_a_damaged_latest_checkpoint_falls_back_to_the_one_before(tmp_path):
+    state = {"w": jnp.arange(6.0).reshape(2, 3), "step": jnp.int32(7)}
+    runs.save_checkpoint(tmp_path, state, 10)
+    runs.save_checkpoint(tmp_path, {"w": state["w"] + 1, "step": jnp.int32(8)}, 20)
+    assert [e for _, e in runs.checkpoints(tmp_path)] == [10, 20]
+    restored, episodes, path = runs.restore_latest(tmp_path, state)
+    assert episodes == 20 and float(restored["w"][0, 0]) == 1.0
+    # Damage the newest: every data file emptied (a truncated write).
+    for f in (tmp_path / "checkpoints" / "000020").rglob("*"):
+        if f.is_file() and f.name != "DONE":
+            f.write_bytes(b"")
+    warnings = []
+    restored, episodes, path = runs.restore_latest(tmp_path, state, warnings.append)
+    assert episodes == 10 and path.name == "000010"
+    np.testing.assert_array_equal(restored["w"], state["w"])
+    assert len(warnings) == 1 and "000020" in warnings[0] and "000010" in warnings[0]
+    for f in (tmp_path / "checkpoints" / "000010").rglob("*"):
+        if f.is_file() and f.name != "DONE":
+            f.write_bytes(b"")
+    with pytest.raises(UsageError, match="every checkpoint is damaged"):
+        runs.restore_latest(tmp_path, state, warnings.append)
+    assert runs.restore_latest(tmp_path / "empty", state) is None
+
+
+def test_writable_folder_checks_create_nothing(tmp_path):
+    check_writable_folder(tmp_path / "a" / "b", "--out")
+    assert not (tmp_path / "a").exists()
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(UsageError, match="--out=.*is a file"):
+        check_writable_folder(tmp_path / "file" / "sub", "--out")
+    write_atomic(tmp_path / "t.txt", "hello")
+    assert (tmp_path / "t.txt").read_text() == "hello"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "t.txt"]
