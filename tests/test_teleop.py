@@ -344,6 +344,14 @@ def request(srv, method, path, body=None, headers=None):
     return out
 
 
+def claim(srv, token=None):
+    """(token, driver's client) of a `claim` message over HTTP; token None if someone else drives."""
+    status, _, body = request(srv, "POST", "/api", b'{"type": "claim"}', {"X-Arbjax-Session": token} if token else {})
+    assert status == 200
+    reply = json.loads(body)
+    return reply["token"], reply["driver"]
+
+
 def read_events(srv, count):
     """The first `count` frames of `GET /events`, read off a raw socket."""
     sock = socket.create_connection(srv.server_address[:2], timeout=5)
@@ -388,6 +396,10 @@ def test_http_front_checks_origin_validates_and_never_stalls(loaded, tmp_path):
         assert request(srv, "GET", "/nothing")[0] == 404
         status, _, body = request(srv, "POST", "/api", b'{"type": "goal", "goal": 1}',
                                   {"Origin": f"http://127.0.0.1:{port}"})
+        assert status == 403 and json.loads(body)["driving"] is False  # claim first
+        token = claim(srv)[0]
+        status, _, body = request(srv, "POST", "/api", b'{"type": "goal", "goal": 1}',
+                                  {"Origin": f"http://127.0.0.1:{port}", "X-Arbjax-Session": token})
         assert status == 200 and json.loads(body) == {"ok": True}
 
         # A client that connects to the stream and never reads, and one that hangs up at once.
@@ -442,4 +454,121 @@ def test_evaluation_set_leaves_out_aborted_episodes_and_checks_goals(tmp_path):
 
 def test_frames_with_non_finite_numbers_are_sent_as_null():
     frame = {"a": float("nan"), "b": [1.0, float("inf"), {"c": -float("inf")}], "d": "x", "e": 2}
-    assert server._finite(frame) == {"a": None, "b": [1.0, None, {"c": None}], "d": "x", "e": 2}
+    assert server.finite(frame) == {"a": None, "b": [1.0, None, {"c": None}], "d": "x", "e": 2}
+
+
+def test_one_driver_per_session_and_recordings_name_the_client(loaded, tmp_path):
+    """The first client to claim drives; a second one watches, and its inputs, method switches
+    and aborts are refused with 403; the recording names the driver."""
+    session = make_session(loaded, tmp_path, port=0, method="direct", assign_goals=True)
+    srv, thread = server.serve_in_thread(session)
+    try:
+        token_a, client_a = claim(srv)
+        token_b, driver = claim(srv)
+        assert token_a and token_b is None and driver == client_a
+        assert claim(srv, token_a) == (token_a, client_a)  # the driver keeps its session
+        for body in (b'{"type": "input", "action": [1, 0]}', b'{"type": "abort"}', b'{"type": "method", "method": "blend"}'):
+            status, _, reply = request(srv, "POST", "/api", body)
+            assert status == 403 and "someone else is driving" in json.loads(reply)["error"]
+            status, _, reply = request(srv, "POST", "/api", body, {"X-Arbjax-Session": "forged-token-value"})
+            assert status == 403
+        for _ in range(10):
+            status, _, _ = request(srv, "POST", "/api", b'{"type": "input", "action": [1, 0]}',
+                                   {"X-Arbjax-Session": token_a})
+            assert status == 200
+            time.sleep(0.05)
+        f = frame(session)
+        assert f["driver"] == client_a and f["driver_active"] and f["phase"] == "running" and f["method"] == "direct"
+    finally:
+        srv.shutdown()
+        session.stop()
+        srv.server_close()
+        thread.join(timeout=5)
+    session.flush()
+    (path,) = recording.episode_files(session.record_dir)
+    meta = recording.load_episode(path).meta
+    assert meta["input_clients"] == [client_a]
+    assert {"type": "driver", "client": client_a} in [{k: e[k] for k in ("type", "client")} for e in meta["events"]]
+
+
+def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
+    """Numbers too long for a float, a non-ASCII Content-Length, drip-fed headers and live views
+    that stopped reading: each is refused or dropped within seconds, and the page still loads."""
+    session = make_session(loaded, tmp_path, port=0, method="direct")
+    srv, thread = server.serve_in_thread(session)
+    host, port = srv.server_address[:2]
+    try:
+        token = claim(srv)[0]
+        auth = {"X-Arbjax-Session": token}
+        status, _, body = request(srv, "POST", "/api", b'{"type": "input", "action": [1' + b"0" * 309 + b', 0]}', auth)
+        assert status == 400 and "310 digits" in json.loads(body)["error"]
+        raw = socket.create_connection((host, port), timeout=5)
+        raw.sendall(f"POST /api HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+                    "Content-Length: \u00b2\r\n\r\n".encode())
+        assert raw.recv(200).startswith(b"HTTP/1.1 411")
+        raw.close()
+        # Drip-fed headers: more than MAX_PENDING of them; the oldest go, the page still loads,
+        # and every one is cut by the header deadline.
+        drips = []
+        for _ in range(server.MAX_PENDING + 8):
+            d = socket.create_connection((host, port), timeout=10)
+            d.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1")
+            drips.append(d)
+        time.sleep(0.3)
+        assert srv.connections <= server.MAX_PENDING + 4
+        assert request(srv, "GET", "/")[0] == 200
+        time.sleep(server.HEADER_DEADLINE_S + 1.0)
+        for d in drips:
+            try:
+                assert d.recv(100) == b""  # closed by the server
+            except ConnectionResetError:
+                pass
+            d.close()
+        # Live views that never read hold every slot; once stuck they give way to a new reader.
+        stalled = []
+        for _ in range(server.MAX_STREAMS):
+            st = socket.socket()
+            st.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
+            st.connect((host, port))
+            st.sendall(f"GET /events HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())
+            stalled.append(st)
+        time.sleep(0.5)
+        assert srv.streams == server.MAX_STREAMS
+        assert request(srv, "GET", "/events")[0] == 503  # every reader healthy so far: no slot
+        deadline = time.monotonic() + 15
+        while True:
+            try:
+                frames = read_events(srv, 2)
+                break
+            except AssertionError:  # 503 while no slot is stuck yet
+                assert time.monotonic() < deadline, "no live-view slot was reclaimed"
+                time.sleep(0.5)
+        assert len(frames) == 2
+        for st in stalled:
+            st.close()
+    finally:
+        srv.shutdown()
+        session.stop()
+        srv.server_close()
+        thread.join(timeout=5)
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_access_token_beyond_loopback(loaded, tmp_path):
+    session = make_session(loaded, tmp_path, port=0, method="direct", access_token="correct-horse-battery")
+    srv, thread = server.serve_in_thread(session)
+    try:
+        assert srv.url.endswith("/?token=correct-horse-battery")
+        assert request(srv, "GET", "/")[0] == 403
+        assert request(srv, "GET", "/?token=wrong-horse-battery")[0] == 403
+        assert request(srv, "GET", "/?token=correct-horse-battery")[0] == 200
+        status, _, body = request(srv, "POST", "/api", b'{"type": "claim"}', {"X-Arbjax-Access": "correct-horse-battery"})
+        assert status == 200 and json.loads(body)["driving"]
+    finally:
+        srv.shutdown()
+        session.stop()
+        srv.server_close()
+        thread.join(timeout=5)
+    wide = server.TeleopServer(("0.0.0.0", 0), session)  # bound, never served
+    assert wide.access_token and len(wide.access_token) >= 24  # beyond loopback: one is made
+    wide.server_close()

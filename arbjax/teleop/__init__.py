@@ -2,11 +2,12 @@
 policy blends in live; every episode is recorded (`docs/teleop.md`).
 
 `python -m arbjax.teleop --run DIR` serves the page. The pieces: `core` (the pure
-human-in-the-loop step), `server` (the fixed-rate tick thread and the HTTP front, impure) and
-`recording` (the episode file format).
+human-in-the-loop step), `protocol` (messages and frames), `session` (the run's actors and the
+fixed-rate tick thread, impure), `server` (the HTTP front, impure) and `recording` (the episode
+file format).
 """
 
-from arbjax.teleop import core, recording, server
+from arbjax.teleop import core, protocol, recording, server, session
 from arbjax.teleop.core import HumanInTheLoop, TeleopState, make
 from arbjax.teleop.recording import Episode, EvaluationSet, load_episode, load_evaluation_set, save_episode
 from arbjax.teleop.server import MessageError, Session, TeleopConfig, load_run, make_server, parse_message
@@ -26,7 +27,9 @@ __all__ = [
     "make",
     "make_server",
     "parse_message",
+    "protocol",
     "recording",
     "save_episode",
     "server",
+    "session",
 ]

@@ -33,11 +33,14 @@ def parse_args(argv: list[str] | None):
                         help="trained seed whose actors assist: 'best' (highest late return) or an index")
     parser.add_argument("--input-timeout", type=float, default=d.input_timeout_s,
                         help="seconds after which the last input counts as none")
+    parser.add_argument("--token", default=None,
+                        help="access secret every request must carry (default: none on loopback, else a new one, "
+                             "printed in the URL)")
     args = parser.parse_args(argv)
     config = TeleopConfig(host=args.host, port=args.port, rate_hz=args.rate, method=args.method,
                           seed=args.seed, assign_goals=args.assign_goals, record_dir=args.record_dir,
                           actor_seed=args.actor_seed, input_timeout_s=args.input_timeout,
-                          allow_hosts=tuple(args.allow_host))
+                          allow_hosts=tuple(args.allow_host), access_token=args.token)
     return args, config
 
 
@@ -49,13 +52,17 @@ def main(argv: list[str] | None = None) -> int:
         config.validate()
         run = server.load_run(args.run, config.actor_seed)
         session = server.Session(run, config)
-        httpd = server.make_server(session)
     except (ValueError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    if not server.is_loopback(config.host):
-        print(f"warning: listening on {config.host}: anyone who reaches this address can drive (no login)",
+    try:
+        httpd = server.make_server(session)
+    except OSError as err:
+        print(f"error: --host={config.host} --port={config.port}: cannot listen there ({err.strerror or err})",
               file=sys.stderr)
+        return 2
+    if httpd.access_token:
+        print(f"listening on {config.host}: every request needs the access token in the URL below", file=sys.stderr)
     def interrupt(signum, frame):  # SIGTERM stops as Ctrl-C does: the episode in progress is kept
         raise KeyboardInterrupt
 

@@ -1,606 +1,51 @@
-"""The teleoperation server: a fixed-rate simulation thread and a standard-library HTTP front.
+"""The teleoperation page's HTTP front, on the standard library's threading server. Impure.
 
-Impure throughout (threads, sockets, files). Pieces:
+`make_server` serves the page (`GET /`), a Server-Sent-Events stream of frames (`GET /events`),
+the latest frame (`GET /state`) and messages (`POST /api`, `arbjax.teleop.protocol`) with one
+thread per connection. Each stream thread sends the newest frame when it can and skips the
+ones it missed; a stalled client's writes time out on its own thread, so the simulation never
+waits on a socket.
 
-- `Session` loads a trained run's actors, compiles the human-in-the-loop step (`core`) once and
-  warms it up, then ticks on its own thread at `rate_hz`: each tick takes the latest input (a
-  person's action older than `input_timeout_s` counts as zero, so a client that vanished with
-  a key held does not drive on), runs one compiled call (arbitration + environment step +
-  sub-policies + intent + decision-point test + the page's view), appends the step to the
-  episode's record and publishes one JSON frame. Clients never run on this thread: they only
-  post messages (queued, applied at the next tick) and read frames.
-- `make_server` serves the page (`GET /`), a Server-Sent-Events stream of frames (`GET
-  /events`), the latest frame (`GET /state`) and messages (`POST /api`) with one thread per
-  connection (`ThreadingHTTPServer`). Each stream thread sends the newest frame when it can and
-  skips the ones it missed; a stalled client's writes time out on its own thread and it is
-  dropped, so the simulation never waits on a socket.
-- Every request must carry a `Host` this server answers to, and an `Origin` (if any) of this
-  server; others get 403. Messages are validated by `parse_message` (400 with the reason).
-- Finished episodes go to a writer thread that saves them (`recording.save_episode`), so file
-  I/O does not delay a tick either.
+Every request must carry a `Host` this server answers to and an `Origin` (if any) of this
+server, else 403; beyond loopback also the access token printed at start. What clients can hold
+is bounded (`TeleopServer`): connections, request headers still arriving, live views.
+
+The session's pieces are re-exported here (`Session`, `TeleopConfig`, `load_run`, ...) for the
+callers that build a server from them.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import datetime
+import hmac
 import http.server
 import importlib.resources
-import ipaddress
 import json
-import math
-import pathlib
-import queue
+import secrets
 import socket
 import sys
 import threading
 import time
-import traceback
+import urllib.parse
 from typing import Any
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from arbjax.teleop.protocol import (MAX_BODY_BYTES, MESSAGE_TYPES, MessageError, NotDriving, client_id,
+                                    finite, parse_message, rounded)
+from arbjax.teleop.session import CompiledStep, LoadedRun, Session, TeleopConfig, is_loopback, load_run
 
-from arbjax import arbitration
-from arbjax import runs
-from arbjax.methods import LEARNED, METHOD_LABELS, METHODS
-from arbjax.program import Program
-from arbjax.teleop import core, recording
+__all__ = ["MAX_BODY_BYTES", "MESSAGE_TYPES", "CompiledStep", "Handler", "LoadedRun", "MessageError", "NotDriving",
+           "Session", "TeleopConfig", "TeleopServer", "client_id", "finite", "is_loopback", "load_run",
+           "make_server", "page_html", "parse_message", "rounded", "serve_in_thread"]
 
-MAX_BODY_BYTES = 1024
-MAX_STREAMS = 16
-MESSAGE_TYPES = ("input", "goal", "method", "abort")
+MAX_STREAMS = 16  # live views (`GET /events`) at once
+MAX_CONNECTIONS = 128  # connections at once; more are answered 503 and closed
+MAX_PENDING = 32  # connections still sending their request's header; more evict the oldest
+HEADER_DEADLINE_S = 3.0  # a request's whole header must arrive within this (slowloris)
+STREAM_STALE_S = 2.0  # a live view whose frame write has been stuck this long gives up its slot
+STREAM_SNDBUF = 64 * 1024  # a live view's send buffer: a reader that stops is seen within seconds
 # Browsers' idle Server-Sent-Events connections get a comment line this often.
 KEEPALIVE_S = 10.0
 
 
-class MessageError(ValueError):
-    """A client message that breaks the protocol; the text is sent back as the reason."""
-
-
-def _number(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise MessageError(f"{name}={value!r} is not a number")
-    if not math.isfinite(value):
-        raise MessageError(f"{name}={value!r} is not finite")
-    return float(value)
-
-
-def _reject_constant(name: str):
-    raise MessageError(f"{name} is not a number JSON allows")
-
-
-def parse_message(body: bytes, num_goals: int, methods: tuple[str, ...]) -> dict[str, Any]:
-    """Validates one client message (the JSON body of `POST /api`). Pure.
-
-    Messages:
-      `{"type": "input", "action": [x, y]}`: the person's action, normalised, robot frame (x
-        away from the robot, y to its left); each component a finite number in [-1, 1] (the
-        norm is clipped to 1 by the step).
-      `{"type": "goal", "goal": k | null}`: the goal the person picked (0 <= k < G) for the
-        coming episode, or null to have one assigned.
-      `{"type": "method", "method": name}`: one of `methods`.
-      `{"type": "abort"}`: end the episode now (recorded as "aborted") and draw a new scene.
-
-    Returns:
-      The message as a dict (`action` as a float list).
-
-    Raises:
-      MessageError: naming the bad field and value.
-    """
-    if len(body) > MAX_BODY_BYTES:
-        raise MessageError(f"message of {len(body)} bytes, more than {MAX_BODY_BYTES}")
-    try:
-        msg = json.loads(body.decode("utf-8"), parse_constant=_reject_constant)
-    except UnicodeDecodeError as err:
-        raise MessageError(f"message is not UTF-8 ({err})") from err
-    except json.JSONDecodeError as err:
-        raise MessageError(f"message is not JSON ({err})") from err
-    if not isinstance(msg, dict):
-        raise MessageError(f"message is a JSON {type(msg).__name__}, expected an object")
-    kind = msg.get("type")
-    if kind not in MESSAGE_TYPES:
-        raise MessageError(f"type={kind!r}: expected one of {MESSAGE_TYPES}")
-    allowed = {"input": {"type", "action"}, "goal": {"type", "goal"}, "method": {"type", "method"},
-               "abort": {"type"}}[kind]
-    unknown = sorted(set(msg) - allowed)
-    if unknown:
-        raise MessageError(f"{kind} message: unexpected fields {unknown}")
-    missing = sorted(allowed - set(msg))
-    if missing:
-        raise MessageError(f"{kind} message: missing fields {missing}")
-    if kind == "input":
-        action = msg["action"]
-        if not isinstance(action, list) or len(action) != 2:
-            raise MessageError(f"action={action!r}: expected a list of 2 numbers")
-        values = [_number(v, f"action[{i}]") for i, v in enumerate(action)]
-        for i, v in enumerate(values):
-            if not -1.0 <= v <= 1.0:
-                raise MessageError(f"action[{i}]={v!r} outside [-1, 1]")
-        return {"type": "input", "action": values}
-    if kind == "goal":
-        goal = msg["goal"]
-        if goal is not None and (isinstance(goal, bool) or not isinstance(goal, int) or not 0 <= goal < num_goals):
-            raise MessageError(f"goal={goal!r}: expected an integer in [0, {num_goals}) or null")
-        return {"type": "goal", "goal": goal}
-    if kind == "method":
-        if msg["method"] not in methods:
-            raise MessageError(f"method={msg['method']!r}: expected one of {methods}")
-        return {"type": "method", "method": msg["method"]}
-    return {"type": "abort"}
-
-
-# ------------------------------------------------------------------ the session
-@dataclasses.dataclass(frozen=True)
-class TeleopConfig:
-    """Settings of a teleoperation session (the CLI's options)."""
-
-    host: str = "127.0.0.1"
-    port: int = 8765
-    rate_hz: float = 20.0  # ticks per second; one environment step per tick
-    method: str = "combined"  # assistance method at the start
-    seed: int = 0  # scenes of episode e come from fold_in(PRNGKey(seed), e)
-    assign_goals: bool = False  # the page assigns every goal (else the person picks one)
-    record_dir: str | None = None  # default: <run>/teleop
-    actor_seed: str = "best"  # trained seed whose actors assist: "best" or an index
-    input_timeout_s: float = 0.5  # older input counts as no input (zero action)
-    end_pause_s: float = 1.5  # the outcome stays on screen this long before the next scene
-    allow_hosts: tuple[str, ...] = ()  # further names the server answers to (when not loopback)
-
-    def validate(self) -> TeleopConfig:
-        if not isinstance(self.port, int) or isinstance(self.port, bool) or not 0 <= self.port <= 65535:
-            raise ValueError(f"--port={self.port!r}: must be an integer in [0, 65535] (0: any free port)")
-        if not (isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz) and 20 <= self.rate_hz <= 120):
-            raise ValueError(f"--rate={self.rate_hz!r}: must be in [20, 120] ticks per second")
-        if self.method not in METHODS:
-            raise ValueError(f"--method={self.method!r}: choose from {METHODS}")
-        if not (math.isfinite(self.input_timeout_s) and 0.1 <= self.input_timeout_s <= 10):
-            # The page sends input every 50 ms; a shorter timeout would drop a held key.
-            raise ValueError(f"--input-timeout={self.input_timeout_s!r}: must be in [0.1, 10] seconds")
-        if not (math.isfinite(self.end_pause_s) and 0 <= self.end_pause_s <= 60):
-            raise ValueError(f"end_pause_s={self.end_pause_s!r}: must be in [0, 60] seconds")
-        if self.actor_seed != "best" and not (self.actor_seed.isdigit()):
-            raise ValueError(f"--actor-seed={self.actor_seed!r}: 'best' or a seed index >= 0")
-        if not self.host or any(c.isspace() for c in self.host):
-            raise ValueError(f"--host={self.host!r}: not a host name or address")
-        return self
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
-
-
-@dataclasses.dataclass(frozen=True)
-class LoadedRun:
-    """A run's environment, sub-policy and assisting actors (Combined, Environment reward)."""
-
-    run_dir: pathlib.Path
-    checkpoint: pathlib.Path
-    env: Any
-    policy: Any
-    actor_params: Any  # leaves (2, ...): [combined, env]
-    methods: tuple[str, ...]  # the methods this run can assist with
-    actor_seeds: dict[str, int]
-    intent_config: Any = None  # the run's predictor (None: arbjax.intent's defaults)
-    actor_input: str = "paper"  # the run's actor (arbitration.ACTOR_INPUTS)
-    vonmises_config: Any = None  # the run's decision-point test (None: arbjax.vonmises' defaults)
-
-
-def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun:
-    """Loads a training run's actors as `evaluate` does (config.json, latest finished checkpoint).
-
-    Raises:
-      ValueError: the folder is not a run, has no finished checkpoint, or the seed is out of range.
-    """
-    run_dir = pathlib.Path(run_dir)
-    if not run_dir.is_dir():
-        raise ValueError(f"--run={run_dir}: no such folder")
-    try:
-        config = runs.read_config(run_dir)
-    except ValueError as err:
-        raise ValueError(f"--run={run_dir}: {err}") from None
-    if not runs.checkpoints(run_dir):
-        raise ValueError(f"--run={run_dir}: no finished checkpoint in {run_dir / 'checkpoints'}")
-    program = Program(config)
-    state, done, checkpoint = runs.restore_latest(run_dir, program.state_shape())
-    seeds = {}
-    for v in config.variants:
-        if actor_seed == "best":
-            seeds[v] = runs.best_seeds(run_dir, (v,), config.seeds, upto=done)[v]
-        else:
-            seeds[v] = int(actor_seed)
-            if seeds[v] >= config.seeds:
-                raise ValueError(f"--actor-seed={actor_seed}: the run has {config.seeds} seeds")
-    index = {v: config.variants.index(v) * config.seeds + seeds[v] for v in config.variants}
-    pair = [index.get(v, index[config.variants[0]]) for v in ("combined", "env")]
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[jnp.asarray(pair)], state.actor_params)
-    methods = tuple(m for m in METHODS if m in config.variants or m not in LEARNED)
-    task = program.arbitration_env(arbitration.EVAL_USERS)
-    return LoadedRun(run_dir=run_dir, checkpoint=checkpoint, env=program.env, policy=program.policy,
-                     actor_params=params, methods=methods, actor_seeds=seeds, intent_config=task.intent_config,
-                     actor_input=task.actor_input, vonmises_config=task.vonmises_config)
-
-
-def _r(x, digits=4):
-    """Rounded plain-Python copy of an array for the JSON frames."""
-    return np.round(np.asarray(x, np.float64), digits).tolist()
-
-
-class CompiledStep:
-    """A run's reset and tick, jitted once and warmed up (sessions of the run can share it).
-
-    `reset(key, goal) -> (state, view)`; `step(actor_params, state, action, method) -> (state,
-    record, view)`: the whole tick, one compiled call.
-    """
-
-    def __init__(self, run: LoadedRun):
-        task = core.make(run.env, run.policy, run.intent_config, run.vonmises_config, actor_input=run.actor_input)
-
-        def reset_fn(key, goal):
-            state = task.reset(key, goal)
-            return state, task.view(state)
-
-        def tick_fn(params, state, action, method):
-            nxt, rec = task.step(params, state, action, method)
-            return nxt, rec, task.view(nxt)
-
-        self.reset = jax.jit(reset_fn)
-        self.step = jax.jit(tick_fn)
-        t0 = time.perf_counter()
-        state, _ = self.reset(jax.random.PRNGKey(0), jnp.int32(0))
-        jax.block_until_ready(self.step(run.actor_params, state, jnp.zeros(2, jnp.float32), jnp.int32(0)))
-        self.compile_s = time.perf_counter() - t0
-
-
-class Session:
-    """One teleoperation session: the compiled step, the tick thread and the episode records.
-
-    Impure. `start()` launches the tick thread and the writer thread; `stop()` ends them (an
-    episode in progress is recorded as "aborted"). HTTP threads call `post` and `wait_frame`
-    only. `tick()` runs one tick on the caller's thread (tests drive a session with it).
-    """
-
-    def __init__(self, run: LoadedRun, config: TeleopConfig | None = None, compiled: CompiledStep | None = None):
-        self.config = (TeleopConfig() if config is None else config).validate()
-        if self.config.method not in run.methods:
-            raise ValueError(f"--method={self.config.method!r}: this run assists with {run.methods}")
-        self.run = run
-        self.env_config = run.env.config
-        self.num_goals = self.env_config.num_goals
-        self.record_dir = pathlib.Path(self.config.record_dir or (run.run_dir / "teleop"))
-        self.compiled = CompiledStep(run) if compiled is None else compiled
-        self._reset, self._step = self.compiled.reset, self.compiled.step
-        self.compile_s = self.compiled.compile_s
-        self._key_scene, self._key_goal = jax.random.split(jax.random.PRNGKey(self.config.seed))
-        self._capsule_radius = _r(run.env.arm.capsule_radius)
-        self._draw_goal(0)
-
-        self._lock = threading.Lock()
-        self._frame_cond = threading.Condition()
-        self._pending: list[dict[str, Any]] = []
-        self._input = np.zeros(2, np.float32)
-        self._input_time: float | None = None
-        self._method = self.config.method
-        self._next_method = self.config.method
-        self._stop = threading.Event()
-        self._writes: queue.Queue = queue.Queue()
-        self._threads: list[threading.Thread] = []
-        self._streams = 0
-        self.ticks = 0
-        self.late_ticks = 0
-        self.errors = 0
-        self.last_error: str | None = None
-        self.rejected = 0
-        self.recordings: list[str] = []
-        self._measured_hz = 0.0
-        self._last_tick_t: float | None = None
-        self._seq = 0
-        self._frame = b"{}"
-        self.episode = 0
-        self._new_episode(time.monotonic())
-        self._publish(time.monotonic())
-
-    # ---------------------------------------------------------------- client side (any thread)
-    def post(self, message: dict[str, Any]) -> None:
-        """Queues a validated message (`parse_message`) for the next tick; never blocks on it."""
-        now = time.monotonic()
-        with self._lock:
-            if message["type"] == "input":
-                self._input = np.asarray(message["action"], np.float32)
-                self._input_time = now
-            else:
-                self._pending.append(message)
-
-    def wait_frame(self, after: int, timeout: float) -> tuple[int, bytes]:
-        """The newest frame once its number exceeds `after` (or the current one on timeout)."""
-        with self._frame_cond:
-            self._frame_cond.wait_for(lambda: self._seq > after or self._stop.is_set(), timeout)
-            return self._seq, self._frame
-
-    def count_rejected(self) -> None:
-        with self._lock:
-            self.rejected += 1
-
-    def open_stream(self) -> bool:
-        with self._lock:
-            if self._streams >= MAX_STREAMS:
-                return False
-            self._streams += 1
-            return True
-
-    def close_stream(self) -> None:
-        with self._lock:
-            self._streams -= 1
-
-    @property
-    def stopping(self) -> bool:
-        return self._stop.is_set()
-
-    # ---------------------------------------------------------------- threads
-    def start(self) -> None:
-        for target, name in ((self._loop, "teleop-tick"), (self._writer, "teleop-writer")):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
-
-    def stop(self) -> None:
-        """Stops ticking, records an episode in progress as aborted, flushes the writer."""
-        self._stop.set()
-        for t in self._threads[:1]:
-            t.join(timeout=5)
-        ticking = any(t.is_alive() for t in self._threads[:1])
-        if self._phase == "running" and self._steps and not ticking:  # never beside a live tick
-            self._finish("aborted", time.monotonic())
-        if len(self._threads) > 1:
-            self._writes.put(None)
-            self._threads[1].join(timeout=30)
-        else:
-            self.flush()
-        with self._frame_cond:
-            self._frame_cond.notify_all()
-
-    def _loop(self) -> None:
-        period = 1.0 / self.config.rate_hz
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            try:
-                self.tick()
-            except Exception as err:  # never end the loop: the page shows the error, ticking goes on
-                self.errors += 1
-                self.last_error = f"{type(err).__name__}: {err}"
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < 0:  # late: run the next tick now, never a burst to catch up
-                self.late_ticks += 1
-                next_t = time.monotonic()
-            else:
-                self._stop.wait(delay)
-
-    def _writer(self) -> None:
-        while True:
-            item = self._writes.get()
-            try:
-                if item is None:
-                    return
-                self._save(*item)
-            finally:
-                self._writes.task_done()
-
-    def _save(self, meta, arrays) -> None:
-        try:
-            path = recording.save_episode(self.record_dir, meta, arrays)
-            with self._lock:
-                self.recordings.append(str(path))
-        except Exception as err:  # a failed write must not end the session
-            self.last_error = f"recording failed: {err}"
-            print(f"teleop: {self.last_error}", file=sys.stderr)
-
-    def flush(self) -> None:
-        """Waits until every finished episode is on disk (writes them here if no writer runs)."""
-        if len(self._threads) > 1 and self._threads[1].is_alive():
-            self._writes.join()
-            return
-        while True:
-            try:
-                item = self._writes.get_nowait()
-            except queue.Empty:
-                return
-            if item is not None:
-                self._save(*item)
-            self._writes.task_done()
-
-    # ---------------------------------------------------------------- the tick (tick thread)
-    def tick(self) -> None:
-        """One tick: apply queued messages, step if an episode runs, publish a frame."""
-        now = time.monotonic()
-        try:
-            self._tick(now)
-        except Exception as err:  # a bad tick is reported on the page; the loop goes on
-            self.errors += 1
-            self.last_error = f"{type(err).__name__}: {err}"
-            if self.errors <= 3:  # not 20 tracebacks a second if it keeps failing
-                traceback.print_exc()
-        if self._last_tick_t is not None:
-            dt = now - self._last_tick_t
-            if dt > 0:
-                self._measured_hz = 1.0 / dt if self._measured_hz == 0 else 0.9 * self._measured_hz + 0.1 / dt
-        self._last_tick_t = now
-        self.ticks += 1
-        self._publish(now)
-
-    def _tick(self, now: float) -> None:
-        with self._lock:
-            pending, self._pending = self._pending, []
-            action = self._input.copy()
-            age = math.inf if self._input_time is None else now - self._input_time
-        for msg in pending:
-            self._apply(msg, now)
-        fresh = age <= self.config.input_timeout_s
-        human = action if fresh else np.zeros(2, np.float32)
-        if self._phase == "ready" and self._goal is not None and fresh and np.any(action != 0):
-            self._phase = "running"
-            self._t0 = now
-            self._started_at = datetime.datetime.now(datetime.UTC)
-        if self._phase == "running":
-            method = core.method_index(self._method)
-            state, rec, view = self._step(self.run.actor_params, self._state, jnp.asarray(human),
-                                          jnp.int32(method))
-            rec, view = jax.device_get((rec, view))
-            self._state, self._view = state, view
-            rec["input_age_s"] = np.float32(min(age, 1e3))
-            rec["wall_time_s"] = now - self._t0
-            rec["method"] = np.int32(method)
-            self._steps.append(rec)
-            if rec["done"] > 0:
-                self._finish("success" if rec["terminated"] > 0 else "timeout", now)
-        elif self._phase == "ended" and now - self._ended_t >= self.config.end_pause_s:
-            self._new_episode(now)
-
-    def _apply(self, msg: dict[str, Any], now: float) -> None:
-        kind = msg["type"]
-        if kind == "method":
-            self._next_method = msg["method"]
-            if self._phase != "running":  # a running episode keeps its method
-                self._method = msg["method"]
-        elif kind == "goal":
-            if self._phase == "ready" and self._goal is None:
-                if msg["goal"] is None:
-                    self._set_goal(self._draw_goal(self.episode), "assigned")
-                else:
-                    self._set_goal(int(msg["goal"]), "chosen")
-        elif kind == "abort":
-            if self._phase == "running" and self._steps:
-                self._finish("aborted", now)
-            self._new_episode(now)
-
-    def _draw_goal(self, episode: int) -> int:
-        key = jax.random.fold_in(self._key_goal, episode)
-        return int(jax.random.randint(key, (), 0, self.num_goals))
-
-    def _set_goal(self, goal: int, source: str) -> None:
-        self._goal, self._goal_source = goal, source
-        # The same scene key: the same scene, now with the true goal the env terminates on.
-        self._state, view = self._reset(self._scene_key, jnp.int32(goal))
-        self._view = jax.device_get(view)
-        self._start_qpos = np.asarray(self._state.base.data.qpos)
-
-    def _new_episode(self, now: float) -> None:
-        self.episode += 1
-        self._method = self._next_method
-        self._scene_key = jax.random.fold_in(self._key_scene, self.episode)
-        self._goal, self._goal_source = None, None
-        self._steps: list[dict[str, Any]] = []
-        self._outcome: str | None = None
-        self._phase = "ready"
-        state, view = self._reset(self._scene_key, jnp.int32(0))
-        self._state, self._view = state, jax.device_get(view)
-        scene = state.base.info["scene"]
-        self._scene = {k: np.asarray(getattr(scene, k)) for k in ("goal_pos", "obstacle_pos", "obstacle_radius",
-                                                                  "start_pos")}
-        self._start_pos = np.asarray(state.base.obs.gripper_pos)
-        self._start_qpos = np.asarray(state.base.data.qpos)
-        if self.config.assign_goals:
-            self._set_goal(self._draw_goal(self.episode), "assigned")
-
-    def _finish(self, outcome: str, now: float) -> None:
-        steps = self._steps
-        arrays = {
-            **{k: v for k, v in self._scene.items()},
-            "human_action": np.stack([s["user_action"] for s in steps]),
-            "executed_action": np.stack([s["executed_action"] for s in steps]),
-            "sub_actions": np.stack([s["sub_actions"] for s in steps]),
-            "scores": np.stack([s["scores"] for s in steps]),
-            "multimodal": np.stack([s["multimodal"] for s in steps]).astype(bool),
-            "method": np.stack([s["method"] for s in steps]),
-            "collision": np.stack([s["collision"] for s in steps]),
-            "boundary": np.stack([s["boundary"] for s in steps]),
-            "reward": np.stack([s["reward"] for s in steps]),
-            "input_age_s": np.stack([s["input_age_s"] for s in steps]),
-            "wall_time_s": np.asarray([s["wall_time_s"] for s in steps], np.float64),
-            "gripper_pos": np.concatenate([self._start_pos[None], np.stack([s["gripper_pos"] for s in steps])]),
-            "qpos": np.concatenate([self._start_qpos[None], np.stack([s["qpos"] for s in steps])]),
-        }
-        meta = {
-            "method": self._method, "true_goal": int(self._goal), "goal_source": self._goal_source,
-            "outcome": outcome, "steps": len(steps), "collision_steps": int(arrays["collision"].sum()),
-            "episode": self.episode, "seed": self.config.seed, "rate_hz": float(self.config.rate_hz),
-            "started_at": self._started_at.isoformat(timespec="seconds"),
-            "duration_s": float(now - self._t0), "run": str(self.run.run_dir.resolve()),
-            "checkpoint": self.run.checkpoint.name, "actor_seeds": dict(self.run.actor_seeds),
-            "episode_length": self.env_config.episode_length, "dt": self.env_config.dt,
-            "max_speed": self.env_config.max_speed, "input_timeout_s": self.config.input_timeout_s,
-        }
-        self._writes.put((meta, arrays))
-        self._outcome = outcome
-        self._phase = "ended"
-        self._ended_t = now
-
-    # ---------------------------------------------------------------- frames
-    def _publish(self, now: float) -> None:
-        frame = self.frame(now)
-        try:
-            data = json.dumps(frame, allow_nan=False, separators=(",", ":")).encode()
-        except ValueError:  # a NaN or infinity somewhere: sent as null, and said on the page
-            self.errors += 1
-            self.last_error = "a frame held non-finite numbers (sent as null)"
-            frame["error"] = self.last_error
-            data = json.dumps(_finite(frame), allow_nan=False, separators=(",", ":")).encode()
-        with self._frame_cond:
-            self._seq += 1
-            self._frame = data
-            self._frame_cond.notify_all()
-
-    def frame(self, now: float) -> dict[str, Any]:
-        """What the page shows, as plain JSON values (the frame schema of docs/teleop.md)."""
-        v, steps = self._view, self._steps
-        last = steps[-1] if steps else None
-        (x0, y0), (x1, y1) = self.env_config.workspace_bounds()
-        path = [self._start_pos] + [s["gripper_pos"] for s in steps]
-        with self._lock:
-            age = None if self._input_time is None else now - self._input_time
-            recordings = len(self.recordings)
-            last_file = pathlib.Path(self.recordings[-1]).name if self.recordings else None
-        return {
-            "tick": self.ticks, "phase": self._phase, "episode": self.episode,
-            "method": self._method, "next_method": self._next_method,
-            "methods": [{"id": m, "label": METHOD_LABELS[m]} for m in self.run.methods],
-            "goal": self._goal, "goal_source": self._goal_source, "assign_goals": self.config.assign_goals,
-            "outcome": self._outcome,
-            "step": len(steps), "episode_length": self.env_config.episode_length,
-            "scene": {"goals": _r(self._scene["goal_pos"]), "obstacle": _r(self._scene["obstacle_pos"]),
-                      "obstacle_radius": _r(self._scene["obstacle_radius"]), "start": _r(self._scene["start_pos"]),
-                      "goal_radius": self.env_config.goal_radius, "goal_tolerance": self.env_config.goal_tolerance,
-                      "workspace": [[x0, y0], [x1, y1]]},
-            "arm": {"a": _r(v["capsule_a"]), "b": _r(v["capsule_b"]), "radius": self._capsule_radius},
-            "gripper": _r(v["gripper_pos"]),
-            "path": _r(np.stack(path)),
-            "path_multimodal": [bool(s["multimodal"]) for s in steps],
-            "sub_actions": _r(v["sub_actions"]), "scores": _r(v["scores"]),
-            "predicted_goal": int(np.argmax(v["scores"])), "multimodal": bool(v["multimodal"]),
-            "density": _r(v["density"]),
-            "human_action": _r(last["user_action"]) if last else [0.0, 0.0],
-            "executed_action": _r(last["executed_action"]) if last else [0.0, 0.0],
-            "dist_to_human": _r(last["dist_to_human"]) if last else None,
-            "dist_to_predicted": _r(last["dist_to_predicted"]) if last else None,
-            "history": {"dist_to_human": [_r(s["dist_to_human"], 3) for s in steps],
-                        "dist_to_predicted": [_r(s["dist_to_predicted"], 3) for s in steps]},
-            "collision": bool(last["collision"] > 0) if last else False,
-            "boundary": bool(last["boundary"] > 0) if last else False,
-            "collision_steps": int(sum(float(s["collision"]) for s in steps)),
-            "rate_hz": self.config.rate_hz, "measured_hz": round(self._measured_hz, 2),
-            "late_ticks": self.late_ticks, "input_age_s": None if age is None else round(age, 3),
-            "recordings": recordings, "last_recording": last_file, "errors": self.errors,
-            "last_error": self.last_error, "rejected": self.rejected,
-        }
-
-
-# ------------------------------------------------------------------ HTTP
 def page_html() -> bytes:
     """The single static page shipped in the package."""
     return (importlib.resources.files("arbjax.teleop") / "static" / "index.html").read_bytes()
@@ -610,22 +55,24 @@ _PAGE_CSP = ("default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-
              "img-src data:; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 
 
-def _finite(value: Any) -> Any:
-    """`value` with every non-finite float replaced by None (JSON null)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    return value
+class _Stream:
+    """One live view: its socket, and when its last frame write finished."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.progress = time.monotonic()
+        self.evicted = False
 
 
 class TeleopServer(http.server.ThreadingHTTPServer):
-    """`ThreadingHTTPServer` holding the session and the names it answers to."""
+    """`ThreadingHTTPServer` holding the session and the names it answers to, with bounds on
+    what clients can hold: `MAX_CONNECTIONS` connections, of which `MAX_PENDING` may be inside
+    a request header (the oldest is dropped for a newcomer, and any after `HEADER_DEADLINE_S`),
+    and `MAX_STREAMS` live views (one stuck for `STREAM_STALE_S` gives its slot to a newcomer)."""
 
     daemon_threads = True
     allow_reuse_address = True
+    request_queue_size = 64
 
     def __init__(self, address, session: Session, allow_hosts: tuple[str, ...] = ()):
         host = address[0]
@@ -633,6 +80,17 @@ class TeleopServer(http.server.ThreadingHTTPServer):
         super().__init__((host.strip("[]"), address[1]), Handler)
         self.session = session
         self.page = page_html()
+        # Beyond loopback every request needs the secret (made here unless given), as Jupyter does.
+        token = session.config.access_token
+        self.access_token = token if token is not None or is_loopback(host) else secrets.token_urlsafe(24)
+        self._guard = threading.Lock()
+        self.connections = 0
+        self.refused = 0
+        self.dropped = 0  # connections cut for a slow header
+        self._pending: dict[socket.socket, float] = {}  # header not yet read: when it started
+        self._streams: list[_Stream] = []
+        self._watchdog = threading.Thread(target=self._watch, name="teleop-header-deadline", daemon=True)
+        self._watchdog.start()
         port = self.server_address[1]
         names = {host if ":" not in host or host.startswith("[") else f"[{host}]", *allow_hosts}
         if is_loopback(host):
@@ -641,11 +99,103 @@ class TeleopServer(http.server.ThreadingHTTPServer):
         self.allowed_hosts = frozenset({f"{n}:{port}" for n in names} | ({*names} if port == 80 else set()))
         self.allowed_origins = frozenset(f"http://{h}" for h in self.allowed_hosts)
 
+    # ------------------------------------------------------------ connection bounds
+    def process_request(self, request, client_address):
+        with self._guard:
+            full = self.connections >= MAX_CONNECTIONS
+            if not full:
+                self.connections += 1
+            else:
+                self.refused += 1
+        if full:
+            try:
+                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        super().process_request(request, client_address)
+
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            with self._guard:
+                self.connections -= 1
+                self._pending.pop(request, None)
+
+    def header_started(self, sock: socket.socket) -> None:
+        """A request's header is being read on `sock`: it must arrive within the deadline."""
+        oldest = None
+        with self._guard:
+            if len(self._pending) >= MAX_PENDING:
+                oldest = min(self._pending, key=self._pending.get)
+                del self._pending[oldest]
+                self.dropped += 1
+            self._pending[sock] = time.monotonic()
+        if oldest is not None:
+            _cut(oldest)
+
+    def header_done(self, sock: socket.socket) -> None:
+        with self._guard:
+            self._pending.pop(sock, None)
+
+    def _watch(self) -> None:
+        while True:
+            time.sleep(0.25)
+            now = time.monotonic()
+            with self._guard:
+                late = [s for s, t in self._pending.items() if now - t > HEADER_DEADLINE_S]
+                for sock in late:
+                    del self._pending[sock]
+                self.dropped += len(late)
+            for sock in late:
+                _cut(sock)
+
+    def open_stream(self, sock: socket.socket) -> _Stream | None:
+        """A live-view slot for `sock`, taken from a stuck one if all are held; None if none is."""
+        now = time.monotonic()
+        stuck = None
+        with self._guard:
+            if len(self._streams) >= MAX_STREAMS:
+                stale = [st for st in self._streams if now - st.progress > STREAM_STALE_S]
+                if not stale:
+                    return None
+                stuck = min(stale, key=lambda st: st.progress)
+                stuck.evicted = True
+                self._streams.remove(stuck)
+            stream = _Stream(sock)
+            self._streams.append(stream)
+        if stuck is not None:
+            print(f"teleop: a live view {STREAM_STALE_S:.0f} s behind gave its slot to a new one", file=sys.stderr)
+            _cut(stuck.sock)
+        return stream
+
+    def close_stream(self, stream: _Stream) -> None:
+        with self._guard:
+            if stream in self._streams:
+                self._streams.remove(stream)
+
+    @property
+    def streams(self) -> int:
+        with self._guard:
+            return len(self._streams)
+
+    def handle_error(self, request, client_address):
+        """A client that left mid-request is one line; anything else is a bug and keeps its traceback."""
+        err = sys.exc_info()[1]
+        if isinstance(err, OSError):
+            print(f"teleop: client {client_address[0]}:{client_address[1]} disconnected "
+                  f"({type(err).__name__})", file=sys.stderr)
+        else:
+            super().handle_error(request, client_address)
+
     @property
     def url(self) -> str:
         host = self.server_address[0]
         host = f"[{host}]" if ":" in host else host
-        return f"http://{host}:{self.server_address[1]}/"
+        query = f"?token={self.access_token}" if self.access_token else ""
+        return f"http://{host}:{self.server_address[1]}/{query}"
 
 
 class Handler(http.server.BaseHTTPRequestHandler):
@@ -658,6 +208,20 @@ class Handler(http.server.BaseHTTPRequestHandler):
 
     def log_message(self, format, *args):  # noqa: A002 - the base class's signature
         pass
+
+    def handle_one_request(self):
+        self.server.header_started(self.connection)
+        try:
+            super().handle_one_request()
+        except OSError:  # the client left, or its header ran past the deadline: one line, not a traceback
+            self.close_connection = True
+        finally:
+            self.server.header_done(self.connection)
+
+    def parse_request(self) -> bool:
+        ok = super().parse_request()
+        self.server.header_done(self.connection)  # the header is in: no deadline while the request runs
+        return ok
 
     def _send(self, code: int, body: bytes, content_type: str, extra: dict[str, str] | None = None) -> None:
         self.send_response(code)
@@ -680,6 +244,13 @@ class Handler(http.server.BaseHTTPRequestHandler):
         self._json(code, {"ok": False, "error": reason})
 
     def _origin_ok(self) -> bool:
+        secret = self.server.access_token
+        if secret is not None:
+            query = urllib.parse.parse_qs(urllib.parse.urlsplit(self.path).query)
+            given = self.headers.get("X-Arbjax-Access") or (query.get("token") or [""])[0]
+            if not hmac.compare_digest(given.encode(), secret.encode()):
+                self._refuse(403, "an access token is required: open the URL the server printed at start")
+                return False
         host = self.headers.get("Host")
         if host is None or host.lower() not in self.server.allowed_hosts:
             self._refuse(403, f"Host {host!r} is not served here")
@@ -715,7 +286,7 @@ class Handler(http.server.BaseHTTPRequestHandler):
             self._refuse(415, f"Content-Type {ctype!r}: expected application/json")
             return
         length = self.headers.get("Content-Length")
-        if length is None or not length.isdigit():
+        if length is None or not (length.isascii() and length.isdigit()) or len(length) > 9:
             self._refuse(411, f"Content-Length {length!r}: a length in bytes is required")
             return
         if int(length) > MAX_BODY_BYTES:
@@ -729,7 +300,16 @@ class Handler(http.server.BaseHTTPRequestHandler):
         except MessageError as err:
             self._refuse(400, str(err))
             return
-        session.post(msg)
+        token = self.headers.get("X-Arbjax-Session")
+        if msg["type"] == "claim":
+            token, driver = session.claim(token)
+            self._json(200, {"ok": True, "driving": token is not None, "token": token, "driver": driver})
+            return
+        try:
+            session.post(msg, token, local=False)
+        except NotDriving as err:
+            self._json(403, {"ok": False, "driving": False, "error": str(err)})
+            return
         self._json(200, {"ok": True})
 
     def do_OPTIONS(self):  # noqa: N802 - no cross-origin use: preflights are refused
@@ -738,9 +318,15 @@ class Handler(http.server.BaseHTTPRequestHandler):
 
     def _events(self) -> None:
         session = self.server.session
-        if not session.open_stream():
-            self._refuse(503, f"more than {MAX_STREAMS} streams open")
+        stream = self.server.open_stream(self.connection)
+        if stream is None:
+            self._refuse(503, f"more than {MAX_STREAMS} live views open")
             return
+        try:
+            self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, STREAM_SNDBUF)
+            self.connection.settimeout(STREAM_STALE_S + 1.0)
+        except OSError:
+            pass
         try:
             self.send_response(200)
             self.send_header("Content-Type", "text/event-stream")
@@ -750,7 +336,7 @@ class Handler(http.server.BaseHTTPRequestHandler):
             self.end_headers()
             self.close_connection = True
             last, idle = 0, time.monotonic()
-            while not session.stopping:
+            while not session.stopping and not stream.evicted:
                 seq, frame = session.wait_frame(last, timeout=1.0)
                 if seq > last:
                     self.wfile.write(b"data: " + frame + b"\n\n")
@@ -758,10 +344,19 @@ class Handler(http.server.BaseHTTPRequestHandler):
                 elif time.monotonic() - idle > KEEPALIVE_S:
                     self.wfile.write(b": keepalive\n\n")
                     idle = time.monotonic()
-        except OSError:  # the client left or stalled past the socket timeout
+                stream.progress = time.monotonic()
+        except OSError:  # the client left, stalled past the socket timeout, or was evicted
             pass
         finally:
-            session.close_stream()
+            self.server.close_stream(stream)
+
+
+def _cut(sock: socket.socket) -> None:
+    """Ends a connection from another thread: its blocked read or write returns at once."""
+    try:
+        sock.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
 
 
 def make_server(session: Session) -> TeleopServer:
