@@ -592,6 +592,7 @@ def _main(argv: list[str] | None) -> int:
         raise UsageError(f"--paper-episodes={args.paper_episodes}: must be >= 2")
     if not runs.checkpoints(run_dir):
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
+    runs.read_metrics(run_dir)  # a damaged metrics file is found now, not after the rollouts
     out = run_dir / "eval"
     check_writable_folder(out, "--run")
     if args.recorded is not None:

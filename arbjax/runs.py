@@ -22,6 +22,7 @@ import json
 import os
 import pathlib
 import shutil
+import signal
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -41,6 +42,26 @@ RUN_VERSION = 3
 _V1_TASK = {"scene": "tall", "episode_end": "true_goal", "intent_beta": 250.0, "intent_evidence": "path",
             "user_set": "legacy"}
 _V2_TASK = {"intent_cost": "euclidean"}
+
+
+_FAULT_HITS: dict[str, int] = {}
+
+
+def _fault_armed(name: str) -> bool:
+    """Fault injection for the kill tests (tests/test_train.py): ARBJAX_FAULT=name@k in the
+    environment arms the k-th time (default the first) the process reaches point `name`."""
+    spec = os.environ.get("ARBJAX_FAULT", "")
+    point, _, nth = spec.partition("@")
+    if point != name:
+        return False
+    _FAULT_HITS[name] = _FAULT_HITS.get(name, 0) + 1
+    return _FAULT_HITS[name] == int(nth or 1)
+
+
+def _fault_point(name: str) -> None:
+    """Kills the process with SIGKILL here, as a power cut or `kill -9` would, when armed."""
+    if _fault_armed(name):
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 # ------------------------------------------------------------------ config.json
@@ -120,8 +141,10 @@ def save_checkpoint(run_dir: pathlib.Path, state, episodes_done: int) -> pathlib
         shutil.rmtree(tmp)
     sharding.barrier("checkpoint-start")
     ocp.PyTreeCheckpointer().save(tmp, sharding.unshard(state))
+    _fault_point("checkpoint-written")
     if sharding.is_primary():
         write_atomic(tmp / "DONE", json.dumps({"episodes": episodes_done}))
+        _fault_point("checkpoint-done")
         if final.exists():
             shutil.rmtree(final)
         tmp.rename(final)
@@ -200,7 +223,12 @@ def append_metrics(run_dir: pathlib.Path, config: TrainConfig, metrics: dict[str
             lines.append(json.dumps(row) + "\n")
     path = pathlib.Path(run_dir) / "metrics.jsonl"
     with open(path, "a", encoding="utf-8") as f:
-        f.write("".join(lines))
+        text = "".join(lines)
+        if _fault_armed("metrics-append"):  # half the chunk on disk, then the kill
+            f.write(text[:len(text) // 2])
+            f.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+        f.write(text)
         f.flush()
         os.fsync(f.fileno())
 

@@ -353,13 +353,19 @@ def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvCon
         raise ValueError(f"{directory}: no sub-policy checkpoint (config.json missing)")
     try:
         meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{meta_path}: damaged config ({err})") from err
+    if not isinstance(meta, dict) or not isinstance(meta.get("subpolicy"), dict) or not isinstance(meta.get("env"), dict):
+        raise ValueError(f"{directory}: not a sub-policy checkpoint (its config.json has no sub-policy; "
+                         "a training run's folder?)")
     if meta.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{directory}: checkpoint version {meta.get('version')!r}, expected {CHECKPOINT_VERSION}")
-    # A checkpoint written before `inputs` existed read the velocity.
-    config = SubPolicyConfig(**{"inputs": "position_velocity", **_tuples(meta["subpolicy"])})
-    saved_env = env_lib.config_from_dict(meta["env"])
+    try:
+        # A checkpoint written before `inputs` existed read the velocity.
+        config = SubPolicyConfig(**{"inputs": "position_velocity", **_tuples(meta["subpolicy"])})
+        saved_env = env_lib.config_from_dict(meta["env"])
+    except (TypeError, KeyError, ValueError) as err:
+        raise ValueError(f"{meta_path}: damaged config ({type(err).__name__}: {err})") from err
     if env_config is not None and _task_fields(saved_env) != _task_fields(env_config):
         diff = {k: (getattr(saved_env, k), getattr(env_config, k)) for k in dataclasses.asdict(env_config)
                 if getattr(saved_env, k) != getattr(env_config, k)}
@@ -379,6 +385,14 @@ def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvCon
 
 
 def main(argv: list[str] | None = None) -> int:
+    from arbjax.errors import run_cli
+
+    return run_cli(lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> int:
+    from arbjax.errors import UsageError, check_writable_folder
+
     parser = argparse.ArgumentParser(description="Train the goal-conditioned sub-policy by imitation.")
     parser.add_argument("--dataset", required=True, help="dataset file from `python -m arbjax.rrt_dataset`")
     parser.add_argument("--out", required=True, help="checkpoint directory to write")
@@ -393,10 +407,20 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from arbjax import rrt_dataset
 
-    config = default_config().replace(steps=args.steps, batch_size=args.batch_size,
-                                      hidden=tuple(args.hidden), seed=args.seed,
-                                      inputs=args.inputs).validate()
-    dataset = rrt_dataset.load(args.dataset)
+    try:
+        config = default_config().replace(steps=args.steps, batch_size=args.batch_size,
+                                          hidden=tuple(args.hidden), seed=args.seed,
+                                          inputs=args.inputs).validate()
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    out = pathlib.Path(args.out)
+    if out.exists() and not args.overwrite:  # before hours of training, not after
+        raise UsageError(f"--out={out}: exists; pass --overwrite to replace it")
+    check_writable_folder(out.parent if out.exists() else out, "--out")
+    try:
+        dataset = rrt_dataset.load(args.dataset)
+    except (ValueError, OSError) as err:
+        raise UsageError(f"--dataset={args.dataset}: {err}") from None
     env_config = dataset.meta.env_config
     policy, metrics = train(dataset.samples(), env_config, config, progress=True)
     print(f"held-out imitation MSE {metrics['heldout_mse']:.4f} (normalised action), "

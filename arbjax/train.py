@@ -230,20 +230,20 @@ def _main(argv: list[str] | None) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from None
     sharding.initialize_distributed_from_env()
-    # Everything is checked before the run folder is touched: the options, the folder, the
-    # sub-policy the program will load, the memory its replay buffers need, the cache folder.
+    # Everything is checked before the run folder is touched: the options, the memory the replay
+    # buffers need, the sub-policy the program will load, the run folder, the cache folder.
     config.validate()
     try:
         sharding.make_mesh(args.devices)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    run_dir = pathlib.Path(args.run or f"runs/{config.preset}")
-    check_run_folder(run_dir, config, args)
+    check_memory(config)
     try:
         subpolicy.load(config.subpolicy, env_lib.scene_config(config.scene, config.episode_end))
     except ValueError as err:
         raise UsageError(f"--subpolicy={config.subpolicy or '(the packaged one)'}: {err}") from None
-    check_memory(config)
+    run_dir = pathlib.Path(args.run or f"runs/{config.preset}")
+    check_run_folder(run_dir, config, args)
     try:
         cache = compilation.enable_cache(not args.no_compile_cache)
     except ValueError as err:

@@ -437,7 +437,13 @@ def test_cli_writes_a_dataset_and_refuses_to_overwrite(env, tmp_path, capsys, mo
     out = capsys.readouterr().out
     assert "kept 2 of" in out and "discarded" in out
     before = path.read_bytes()
-    assert cli.main(args) == 1
+    assert cli.main(args) == 2
     assert "exists" in capsys.readouterr().err
     assert path.read_bytes() == before
+    # A bad --out is refused before any generation, in one line.
+    (tmp_path / "file").write_text("x")
+    for bad in (tmp_path / "file" / "sub", tmp_path / "file"):
+        assert cli.main([*args[:-1], str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --out=") and err.count("\n") == 1 and "kept" not in err
     assert cli.main([*args, "--overwrite"]) == 0

@@ -6,6 +6,7 @@ import io
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 
@@ -13,7 +14,7 @@ import jax
 import numpy as np
 import pytest
 
-from arbjax import runs, train
+from arbjax import evaluate, runs, train
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
@@ -238,3 +239,122 @@ def test_cpu_devices_shard_the_main_job(sharded_runs, how):
     assert "2 agents on 2 cpu device(s)" in proc.stdout, proc.stdout[-2000:]
     rows = runs.read_metrics(run)
     assert len(rows) == 4 * 2 and all(np.isfinite(r["episode_return"]) for r in rows)
+
+
+# ------------------------------------------------------------------ faults
+def _snapshot(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def _damage(run, what):
+    """Damages a copy of a stopped run as a user or a disk might."""
+    if what == "config-truncated":
+        (run / "config.json").write_text((run / "config.json").read_text()[:40])
+    elif what == "config-empty":
+        (run / "config.json").write_text("")
+    elif what == "config-unknown-key":
+        data = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**data, "learning_speed": 3}))
+    elif what == "metrics-garbled":
+        lines = (run / "metrics.jsonl").read_text().splitlines(keepends=True)
+        (run / "metrics.jsonl").write_text("".join(lines[:3] + ["{not json\n"] + lines[3:]))
+    elif what == "checkpoints-damaged":
+        for f in (run / "checkpoints").rglob("*"):
+            if f.is_file() and f.name != "DONE":
+                f.write_bytes(b"")
+
+
+# (command, damage, extra argv, words the one error line must hold)
+FAULTS = [
+    ("train", "config-truncated", ["--resume"], "config.json: damaged"),
+    ("train", "config-empty", ["--resume"], "config.json: damaged"),
+    ("train", "config-unknown-key", ["--resume"], "unknown keys ['learning_speed']"),
+    ("train", "config-truncated", ["--overwrite"], "config.json: damaged"),
+    ("train", "checkpoints-damaged", ["--resume"], "every checkpoint is damaged"),
+    ("train", None, ["--resume", "--buffer-size", "1000000000000"], "--buffer-size=1000000000000"),
+    ("train", None, ["--resume", "--variants", "combined,combined"], "--variants=combined,combined: names a variant twice"),
+    ("train", None, ["--resume", "--actor-lr", "nan"], "--actor-lr=nan"),
+    ("train", None, ["--resume", "--subpolicy", "RUN"], "not a sub-policy checkpoint"),
+    ("evaluate", "config-truncated", [], "config.json: damaged"),
+    ("evaluate", "config-unknown-key", [], "unknown keys"),
+    ("evaluate", "metrics-garbled", [], "metrics.jsonl: line 4 is damaged"),
+    ("evaluate", "checkpoints-damaged", [], "every checkpoint is damaged"),
+]
+
+
+@pytest.mark.parametrize("command, damage, extra, words", FAULTS)
+def test_bad_inputs_and_damaged_files_are_one_line_and_touch_nothing(stopped_run, tmp_path, capsys,
+                                                                     command, damage, extra, words):
+    """Exit status 2, one line `error: ...` naming the file or flag, no traceback, and every
+    file of the run folder as it was."""
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    _damage(run, damage)
+    before = _snapshot(run)
+    argv = [a.replace("RUN", str(stopped_run)) for a in extra]
+    capsys.readouterr()
+    if command == "train":
+        status = train.main(SHORT + ["--run", str(run)] + argv)
+    else:
+        status = evaluate.main(["--run", str(run), "--episodes", "2"] + argv)
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line and not line.startswith(("Failed to import", "warning:"))]
+    assert status == 2, err
+    assert len(lines) == 1 and lines[0].startswith("error: ") and words in lines[0], err
+    assert "Traceback" not in err
+    assert _snapshot(run) == before
+
+
+def test_files_outside_a_run_are_refused_in_one_line(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    assert train.main(TINY + ["--run", str(tmp_path / "notes.txt"), "--overwrite"]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert evaluate.main(["--run", str(tmp_path)]) == 2
+    assert "not a run folder (no config.json)" in capsys.readouterr().err
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+KILLS = ("metrics-append@2", "checkpoint-done@1")
+
+
+@pytest.fixture(scope="module")
+def killed_runs(tmp_path_factory):
+    """TINY uninterrupted (in this process, which fills the compilation cache), and TINY in three
+    fresh processes at once, each killed with SIGKILL at one of `KILLS` (arbjax.runs' fault points)."""
+    root = tmp_path_factory.mktemp("kills")
+    assert train.main(TINY + ["--run", str(root / "full")]) == 0
+    env = dict(os.environ)
+    env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    procs = {fault: subprocess.Popen([sys.executable, "-m", "arbjax.train", *TINY, "--run", str(root / str(i))],
+                                     env={**env, "ARBJAX_FAULT": fault}, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE, text=True)
+             for i, fault in enumerate(KILLS)}
+    done = {}
+    for i, (fault, proc) in enumerate(procs.items()):
+        _, err = proc.communicate(timeout=600)
+        done[fault] = (root / str(i), proc.returncode, err)
+    return root / "full", done
+
+
+def _checkpoint_leaves(run):
+    import orbax.checkpoint as ocp
+
+    path, _ = runs.latest_checkpoint(run)
+    return path.name, jax.tree_util.tree_leaves(ocp.PyTreeCheckpointer().restore(path.resolve()))
+
+
+@pytest.mark.parametrize("fault", KILLS)
+def test_kill_9_at_any_point_resumes_to_the_same_run(killed_runs, fault):
+    """A real SIGKILL mid-append of the metrics, and mid-checkpoint (orbax's files and the DONE
+    marker written, the rename not done): --resume then ends with the uninterrupted run's metrics
+    and final checkpoint, bit for bit."""
+    full, killed = killed_runs
+    run, status, err = killed[fault]
+    assert status == -signal.SIGKILL, err[-2000:]
+    assert train.main(TINY + ["--run", str(run), "--resume"]) == 0
+    assert (run / "metrics.jsonl").read_bytes() == (full / "metrics.jsonl").read_bytes()
+    (name_a, a), (name_b, b) = _checkpoint_leaves(full), _checkpoint_leaves(run)
+    assert name_a == name_b == "000004" and len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -19,6 +19,7 @@ import tqdm
 
 from arbjax import env as env_lib
 from arbjax.rrt_dataset import dataset as dataset_lib
+from arbjax.errors import UsageError, check_writable_folder, run_cli
 from arbjax.rrt_dataset.config import DatasetConfig
 
 FILE_NAME = "rrt_dataset.npz"
@@ -31,6 +32,10 @@ def default_batch_size() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run_cli(lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(prog="python -m arbjax.rrt_dataset", description=__doc__)
     parser.add_argument("--num-trajectories", type=int, default=24000,
                         help="kept trajectories to write (default: 24000, the paper's)")
@@ -50,9 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     path = args.out / FILE_NAME
+    # Everything is checked before the generation, which takes hours at 24K trajectories.
     if path.exists() and not args.overwrite:
-        print(f"error: {path} exists; pass --overwrite to replace it", file=sys.stderr)
-        return 1
+        raise UsageError(f"--out={args.out}: {path} exists; pass --overwrite to replace it")
+    check_writable_folder(args.out, "--out")
     batch_size = default_batch_size() if args.batch_size is None else args.batch_size
     try:
         config = DatasetConfig(batch_size=batch_size, replay_noise=args.replay_noise)
@@ -62,8 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.num_trajectories < 1:
             raise ValueError(f"--num-trajectories={args.num_trajectories} must be >= 1")
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+        raise UsageError(str(e)) from None
     env = env_lib.BaxterReach(env_lib.scene_config(args.scene))
     print(f"devices: {jax.devices()}; batch size {batch_size}", flush=True)
 
@@ -86,11 +91,11 @@ def main(argv: list[str] | None = None) -> int:
           + ", ".join(f"{k} {v}" for k, v in discarded.items()))
     print(f"{int(data.length.sum())} samples; {seconds:.1f} s including compilation "
           f"({data.num_trajectories / seconds:.1f} kept trajectories/s)")
+    args.out.mkdir(parents=True, exist_ok=True)
     try:
         dataset_lib.save(data, path, overwrite=args.overwrite)
     except FileExistsError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+        raise UsageError(str(e)) from None
     head = dataset_lib.read_header(path)
     side = path.with_suffix(".json")
     tmp = side.with_name(f".{side.name}.tmp")
