@@ -31,18 +31,36 @@ scalars is summed over each episode's steps and reported. Actions live in
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import numbers
 from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+
+# The replay buffer and the networks sit in modules beside this one; their names are part of
+# the DDPG API.
+from arbjax.networks import MLP, DDPGNetworks, FeedForwardNetwork, FrozenFeatures, make_networks
+from arbjax.replay import (
+    ReplayBuffer,
+    Transition,
+    replay_buffer_add,
+    replay_buffer_gather,
+    replay_buffer_indices,
+    replay_buffer_init,
+    replay_buffer_sample,
+)
+
+__all__ = [
+    "MLP", "DDPGConfig", "DDPGNetworks", "Environment", "FeedForwardNetwork", "FrozenFeatures", "ReplayBuffer",
+    "TrainFns", "TrainState", "Transition", "default_config", "env_rewards", "make_networks", "make_train",
+    "make_train_fns", "make_update", "polyak_update", "replay_buffer_add", "replay_buffer_gather",
+    "replay_buffer_indices", "replay_buffer_init", "replay_buffer_sample", "td_target",
+]
 
 Params = Any
 PyTree = Any
@@ -194,105 +212,6 @@ def default_config() -> DDPGConfig:
     return DDPGConfig()
 
 
-@struct.dataclass
-class Transition:
-    """One environment step ``(s_t, a_t, r_t, s_{t+1})`` and its flags.
-
-    Leading dimensions are ``()`` for one step, ``(T,)`` for an episode buffer,
-    ``(buffer_size,)`` in the replay buffer and ``(batch_size,)`` for a minibatch.
-    """
-
-    obs: jax.Array  # (..., observation_size) float32, s_t
-    action: jax.Array  # (..., action_size) float32 in [-1, 1], a_t (with noise)
-    reward: jax.Array  # (...) float32, env reward (relabelled once in the buffer)
-    next_obs: jax.Array  # (..., observation_size) float32, s_{t+1}
-    terminated: jax.Array  # (...) float32 0/1: s_{t+1} is terminal (no bootstrap)
-    truncated: jax.Array  # (...) float32 0/1: cut by a time limit (bootstrap)
-    valid: jax.Array  # (...) float32 0/1: a real step, the episode had not ended
-    extras: PyTree = struct.field(default_factory=dict)  # env's info["extras"]
-    # With `DDPGNetworks.features`: (actor, critic) features of s_t and of s_{t+1}, cached.
-    features: PyTree = struct.field(default_factory=dict)
-    next_features: PyTree = struct.field(default_factory=dict)
-
-
-@struct.dataclass
-class ReplayBuffer:
-    """Fixed-capacity ring buffer of transitions."""
-
-    data: Transition  # leaves (capacity, ...)
-    pointer: jax.Array  # () int32, the next slot to write
-    size: jax.Array  # () int32, filled slots, <= capacity
-
-
-def replay_buffer_init(example: Transition, capacity: int) -> ReplayBuffer:
-    """Creates an empty replay buffer.
-
-    Args:
-        example: One transition (no leading dimension); only shapes and dtypes are
-            used.
-        capacity: Number of slots (static).
-
-    Returns:
-        A buffer of zeros with ``pointer = size = 0``.
-    """
-    data = jax.tree.map(lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.result_type(x)), example)
-    return ReplayBuffer(data=data, pointer=jnp.int32(0), size=jnp.int32(0))
-
-
-def replay_buffer_add(buffer: ReplayBuffer, transitions: Transition) -> ReplayBuffer:
-    """Writes the valid transitions of a ``(T, ...)`` batch, wrapping around.
-
-    The ``k``-th valid transition goes to slot ``(pointer + k) % capacity`` with
-    ``k = cumsum(valid) - 1``; invalid ones get the out-of-range index ``capacity``
-    and are dropped by the scatter. The pointer advances by the number of valid
-    transitions, so masked steps never overwrite live data. Cost is O(T), never
-    O(capacity). Requires ``T <= capacity`` (checked by :meth:`DDPGConfig.validate`).
-
-    Args:
-        buffer: The buffer.
-        transitions: Leaves with leading dimension ``T``; ``valid`` selects rows.
-
-    Returns:
-        The updated buffer.
-    """
-    capacity = buffer.data.reward.shape[0]
-    valid = transitions.valid > 0
-    count = jnp.sum(valid, dtype=jnp.int32)
-    offset = jnp.cumsum(valid, dtype=jnp.int32) - 1
-    index = jnp.where(valid, (buffer.pointer + offset) % capacity, capacity)
-    data = jax.tree.map(lambda b, x: b.at[index].set(x, mode="drop"), buffer.data, transitions)
-    return ReplayBuffer(
-        data=data,
-        pointer=(buffer.pointer + count) % capacity,
-        size=jnp.minimum(buffer.size + count, capacity),
-    )
-
-
-def replay_buffer_sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Transition:
-    """Samples ``batch_size`` filled slots uniformly, with replacement, in O(batch).
-
-    Args:
-        buffer: A buffer with ``size >= 1`` (an empty one returns its zero slots).
-        key: PRNG key, consumed.
-        batch_size: Minibatch size (static).
-
-    Returns:
-        A :class:`Transition` with leading dimension ``batch_size``.
-    """
-    return replay_buffer_gather(buffer, replay_buffer_indices(buffer, key, (batch_size,)))
-
-
-def replay_buffer_indices(buffer: ReplayBuffer, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
-    """Slot indices of filled slots, uniform with replacement, of any (static) ``shape``: the
-    draws of many minibatches at once (e.g. an episode's, from a buffer it does not change)."""
-    return jax.random.randint(key, shape, 0, buffer.size)
-
-
-def replay_buffer_gather(buffer: ReplayBuffer, index: jax.Array) -> Transition:
-    """The transitions at slot ``index`` (any shape), leading dimensions ``index.shape``."""
-    return jax.tree.map(lambda x: x[index], buffer.data)
-
-
 def polyak_update(target: Params, online: Params, tau: jax.typing.ArrayLike) -> Params:
     """Soft target update ``theta' <- tau * theta + (1 - tau) * theta'``.
 
@@ -327,136 +246,6 @@ def td_target(
         ``y``, shape ``(N,)``.
     """
     return reward + gamma * (1.0 - terminated) * next_q
-
-
-@dataclasses.dataclass(frozen=True)
-class FeedForwardNetwork:
-    """An ``(init, apply)`` pair (Brax ``FeedForwardNetwork`` style).
-
-    Attributes:
-        init: ``init(key) -> params``.
-        apply: ``apply(params, *inputs) -> output``; must accept leading batch dims.
-    """
-
-    init: Callable[[jax.Array], Params]
-    apply: Callable[..., jax.Array]
-
-
-@dataclasses.dataclass(frozen=True)
-class FrozenFeatures:
-    """A frozen front end of the actor and the critic, whose outputs the replay buffer caches.
-
-    Where the first layers of both networks never learn (a pretrained, frozen encoder, as the
-    paper's shared "head"), their outputs for a stored state never change either, so they are
-    computed once per transition, for the whole episode at once when it goes into the replay
-    buffer, instead of four times per update (online and target actor and critic, on s_t and
-    s_{t+1}) on the sequential path of every step.
-
-    Attributes:
-        encode: ``encode(actor_params, critic_params, obs (..., O)) -> (actor_features,
-            critic_features)``, pytrees with the leading dimensions of ``obs``; it may read
-            only parameters that training never changes (their optimiser zeroes them, e.g.
-            ``optax.set_to_zero`` through ``optax.multi_transform``), which makes the cached
-            features the ones the networks would compute at any time.
-        actor: ``actor(params, actor_features) -> action``, equal to ``actor.apply(params,
-            obs)`` of the network it belongs to.
-        critic: ``critic(params, critic_features, action) -> q``, equal to
-            ``critic.apply(params, obs, action)``.
-
-    The target networks read the same cached features: their frozen parameters are the online
-    ones (Polyak averaging of two equal values leaves them exactly as they are).
-    """
-
-    encode: Callable[[Params, Params, jax.Array], tuple[PyTree, PyTree]]
-    actor: Callable[[Params, PyTree], jax.Array]
-    critic: Callable[[Params, PyTree, jax.Array], jax.Array]
-
-
-@dataclasses.dataclass(frozen=True)
-class DDPGNetworks:
-    """The actor and critic, with optional initial parameters and optimisers.
-
-    Attributes:
-        actor: ``apply(params, obs (..., O)) -> action (..., A)`` in ``[-1, 1]``
-            (end in ``tanh``).
-        critic: ``apply(params, obs (..., O), action (..., A)) -> q (...)``.
-        actor_params: Initial actor parameters (e.g. pretrained); ``None`` draws
-            them with ``actor.init``. The target actor starts as a copy.
-        critic_params: Initial critic parameters, likewise.
-        actor_optimizer: Replaces ``optax.adam(config.actor_lr)``; e.g.
-            ``optax.multi_transform({"train": optax.adam(lr), "frozen":
-            optax.set_to_zero()}, labels)`` freezes the ``"frozen"`` leaves (their
-            targets then stay equal to them under Polyak averaging).
-        critic_optimizer: Replaces ``optax.adam(config.critic_lr)``, likewise.
-        features: Optional :class:`FrozenFeatures`: the replay buffer then stores both
-            networks' frozen features of s_t and s_{t+1}, and the update reads them instead of
-            recomputing the frozen layers (acting still calls ``actor.apply`` on s_t).
-        frozen: Optional ``frozen(params) -> pytree of Python bools`` (the structure of
-            ``params``), True for the leaves that never learn (their optimiser must zero
-            their updates, as ``optax.set_to_zero`` does). The update then passes them, and
-            their targets, through untouched instead of computing ``p + 0``, a Polyak average
-            of two equal values and a gate for each: the same values, less work per leaf.
-            Used for both networks.
-    """
-
-    actor: FeedForwardNetwork
-    critic: FeedForwardNetwork
-    actor_params: Params | None = None
-    critic_params: Params | None = None
-    actor_optimizer: optax.GradientTransformation | None = None
-    critic_optimizer: optax.GradientTransformation | None = None
-    features: FrozenFeatures | None = None
-    frozen: Callable[[Params], PyTree] | None = None
-
-    def replace(self, **changes: Any) -> DDPGNetworks:
-        """Returns a copy with ``changes`` applied."""
-        return dataclasses.replace(self, **changes)
-
-
-def _final_layer_init(key: jax.Array, shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.Array:
-    # Lillicrap et al. (2016), Sec. 7: small final weights keep initial actions and
-    # Q estimates near zero.
-    return jax.random.uniform(key, shape, dtype, -3e-3, 3e-3)
-
-
-class MLP(nn.Module):
-    """ReLU multilayer perceptron with a small-initialised linear output layer."""
-
-    hidden: tuple[int, ...]
-    out_size: int
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return nn.Dense(self.out_size, kernel_init=_final_layer_init)(x)
-
-
-def make_networks(config: DDPGConfig, observation_size: int, action_size: int) -> DDPGNetworks:
-    """Builds the default networks: ``tanh(MLP(obs))`` and ``MLP(concat(obs, action))``.
-
-    Args:
-        config: Supplies ``actor_hidden`` and ``critic_hidden``.
-        observation_size: Length of the flat observation.
-        action_size: Length of the action.
-
-    Returns:
-        Networks without initial parameters or optimiser overrides.
-    """
-    actor = MLP(config.actor_hidden, action_size)
-    critic = MLP(config.critic_hidden, 1)
-    obs = jnp.zeros((observation_size,))
-    act = jnp.zeros((action_size,))
-    return DDPGNetworks(
-        actor=FeedForwardNetwork(
-            init=lambda key: actor.init(key, obs),
-            apply=lambda params, o: jnp.tanh(actor.apply(params, o)),
-        ),
-        critic=FeedForwardNetwork(
-            init=lambda key: critic.init(key, jnp.concatenate([obs, act])),
-            apply=lambda params, o, a: critic.apply(params, jnp.concatenate([o, a], -1))[..., 0],
-        ),
-    )
 
 
 def _optimizers(

@@ -1,7 +1,8 @@
 """`python -m arbjax.diagnostics`: why a run (or a task) is good or bad, without writing code.
 
-For every simulated user and assistance method it rolls out held-out episodes and reports,
-over five phases of the episode (0-20%, ..., 80-100% of its duration):
+For every simulated user and assistance method it rolls out held-out episodes and reports
+success, the share of episodes that ended at a wrong object, collisions, and over five phases
+of the episode (0-20%, ..., 80-100% of its duration):
 
 - the fraction of steps at decision points (the FVMM multimodal, `arbjax.vonmises`);
 - the goal scores' entropy, divided by log G (1: uniform scores, 0: certain);
@@ -66,9 +67,13 @@ def summarise(ev: evaluate.Evaluation) -> dict[str, Any]:
     for ui, user in enumerate(ev.users):
         for mi, method in enumerate(ev.methods):
             a = alive[ui, mi].reshape(-1, alive.shape[-1])
+            st = {k: ev.stats[k][ui, mi] for k in ("success", "collision", "steps", "boundary")}
+            # An episode that ended early without success or leaving the table grasped another object.
+            ended = st["steps"] < alive.shape[-1]
             row = {"user": user, "method": method,
-                   "success": float(ev.stats["success"][ui, mi].mean()),
-                   "collision": float(ev.stats["collision"][ui, mi].mean())}
+                   "success": float(st["success"].mean()),
+                   "collision": float(st["collision"].mean()),
+                   "wrong_object": float(((st["success"] == 0) & ended & (st["boundary"] == 0)).mean())}
             for name, v in series.items():
                 v = v[ui, mi].reshape(a.shape)
                 row[name] = float((v * a).sum() / max(a.sum(), 1))
@@ -78,15 +83,15 @@ def summarise(ev: evaluate.Evaluation) -> dict[str, Any]:
 
 
 def markdown(summary: dict[str, Any]) -> str:
-    head = ("| User | Method | Success | Collisions | Decision points | by phase (5 x 20%) | Score entropy "
-            "| by phase | Spread (deg) | a^S to a^H | a^S to predicted |\n|---|---|---|---|---|---|---|---|---|---|---|\n")
+    head = ("| User | Method | Success | Wrong object | Collisions | Decision points | by phase (5 x 20%) | Score entropy "
+            "| by phase | Spread (deg) | a^S to a^H | a^S to predicted |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for r in summary["rows"]:
         fmt = lambda xs, pct=False: " ".join("-" if np.isnan(x) else (f"{100 * x:.0f}" if pct else f"{x:.2f}")  # noqa: E731
                                              for x in xs)
         lines.append(
             f"| {evaluate.USER_LABELS[r['user']]} | {methods.METHOD_LABELS[r['method']]} | {100 * r['success']:.1f}% "
-            f"| {100 * r['collision']:.1f}% | {100 * r['decision_fraction']:.1f}% "
+            f"| {100 * r.get('wrong_object', np.nan):.1f}% | {100 * r['collision']:.1f}% | {100 * r['decision_fraction']:.1f}% "
             f"| {fmt(r['decision_fraction_by_phase'], True)} | {r['score_entropy']:.2f} "
             f"| {fmt(r['score_entropy_by_phase'])} | {r['spread_deg']:.0f} | {r['dist_to_human']:.2f} "
             f"| {r['dist_to_predicted']:.2f} |")

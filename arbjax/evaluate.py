@@ -41,13 +41,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, compilation, users, vonmises
-from arbjax import runs
+from arbjax import arbitration, compilation, runs, users, vonmises
+from arbjax import env as env_lib
+from arbjax import intent as intent_lib
 from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
 from arbjax.methods import LEARNED, METHOD_LABELS, METHODS, method_action
 from arbjax.program import Program
-from arbjax import env as env_lib
-from arbjax import intent as intent_lib
 
 USER_LABELS = {"noisy_0.5": "Noisy 0.5", "noisy_1.0": "Noisy 1.0", "straight": "Straight", "biased": "Biased",
                "laggy": "Laggy", "noop": "Noop-switching", "recorded": "Recorded human"}

@@ -198,7 +198,7 @@ def restore_latest(run_dir: pathlib.Path, shape_tree, warn: Callable[[str], None
         except UsageError as err:
             damaged.append((path, err))
             continue
-        for bad, err in damaged:
+        for _, err in damaged:
             warn(f"warning: {err}; using {path} (episode {episodes}) instead")
         return state, episodes, path
     if damaged:

@@ -338,16 +338,41 @@ def _tuples(d: dict[str, Any]) -> dict[str, Any]:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
+_LOADED: dict[tuple, SubPolicy] = {}
+
+
+def _stamp(directory: pathlib.Path) -> tuple:
+    """What identifies a checkpoint folder's contents: each file's path, size and mtime."""
+    try:
+        return tuple(sorted((str(f.relative_to(directory)), f.stat().st_size, f.stat().st_mtime_ns)
+                            for f in directory.rglob("*") if f.is_file()))
+    except OSError:
+        return ()
+
+
 def load(directory: str | pathlib.Path | None = None, env_config: env_lib.EnvConfig | None = None) -> SubPolicy:
     """Loads a sub-policy checkpoint; default: the one shipped for `env_config`'s scene.
+
+    A folder loaded before in this process, unchanged since (its files' sizes and times), is not
+    read again: orbax's restore takes seconds, and the trainer, the evaluation and the tests
+    load the same checkpoint many times.
 
     Raises:
       ValueError: the checkpoint is missing or damaged, of another version, or was trained for
         an environment config other than `env_config` (when given).
     """
+    directory = pathlib.Path(packaged_checkpoint(env_config) if directory is None else directory)
+    key = (str(directory.resolve()), _stamp(directory), env_config)
+    if key not in _LOADED:
+        if len(_LOADED) > 8:
+            _LOADED.clear()
+        _LOADED[key] = _load(directory, env_config)
+    return _LOADED[key]
+
+
+def _load(directory: pathlib.Path, env_config: env_lib.EnvConfig | None) -> SubPolicy:
     import orbax.checkpoint as ocp
 
-    directory = pathlib.Path(packaged_checkpoint(env_config) if directory is None else directory)
     meta_path = directory / "config.json"
     if not meta_path.exists():
         raise ValueError(f"{directory}: no sub-policy checkpoint (config.json missing)")

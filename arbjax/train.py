@@ -28,8 +28,16 @@ from arbjax import arbitration, compilation, evaluate, methods, sharding, subpol
 from arbjax import env as env_lib
 from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
 from arbjax.program import PRESETS, Program, TrainConfig
-from arbjax.runs import (append_metrics, read_config, read_metrics, restore_latest,
-                         save_checkpoint, success_of, truncate_metrics, write_config)
+from arbjax.runs import (
+    append_metrics,
+    read_config,
+    read_metrics,
+    restore_latest,
+    save_checkpoint,
+    success_of,
+    truncate_metrics,
+    write_config,
+)
 
 # Bytes of replay buffer per stored transition and agent (s_t, s_t+1, a, r, flags, the cached
 # head features, the episode extras), for the paper's networks; tests/test_train.py pins it

@@ -5,20 +5,30 @@ The tests build many small programs that are compiled again and again in one pro
 share no in-memory cache with the last one's). A persistent compilation cache in a fresh
 temporary folder, for this test session only, lets a repeated program load its executable
 instead of compiling it: the same executable, so no result changes, in a fraction of the
-time. Subprocesses a test starts do not inherit it.
+time. Subprocesses a test starts do not inherit it unless they are given it.
+
+The suite runs in two processes (pytest-xdist, `-n 2 --dist loadfile` in pyproject.toml: each
+test file in one of them, so a file's fixtures are built once); both share the one cache
+folder, named after the run, and the first process to start makes it.
 """
 
+import os
 import shutil
 import tempfile
 
 import jax
 
-_CACHE = tempfile.mkdtemp(prefix="arbjax-tests-jax-cache-")
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+if _RUN:
+    _CACHE = os.path.join(tempfile.gettempdir(), f"arbjax-tests-jax-cache-{_RUN}")
+    os.makedirs(_CACHE, exist_ok=True)
+else:
+    _CACHE = tempfile.mkdtemp(prefix="arbjax-tests-jax-cache-")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 def pytest_unconfigure(config):
-    del config
-    shutil.rmtree(_CACHE, ignore_errors=True)
+    if not hasattr(config, "workerinput"):  # the controller (or a run without workers) cleans up
+        shutil.rmtree(_CACHE, ignore_errors=True)

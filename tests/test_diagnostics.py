@@ -38,6 +38,7 @@ def test_task_diagnostics_command(tmp_path, capsys):
     direct = rows[("straight", "direct")]
     assert direct["dist_to_human"] < 1e-6  # Direct control executes a^H
     assert 0 <= direct["decision_fraction"] <= 1 and len(direct["decision_fraction_by_phase"]) == 5
+    assert 0 <= direct["wrong_object"] <= 1 - direct["success"] + 1e-9  # a failure, never a success
     # Scores start uniform: the first phase's entropy is near 1.
     assert direct["score_entropy_by_phase"][0] > 0.8
     assert "Decision points" in capsys.readouterr().out

@@ -6,6 +6,7 @@ import math
 import shutil
 import socket
 import time
+import types
 
 import chex
 import jax
@@ -569,6 +570,7 @@ def test_access_token_beyond_loopback(loaded, tmp_path):
         session.stop()
         srv.server_close()
         thread.join(timeout=5)
-    wide = server.TeleopServer(("0.0.0.0", 0), session)  # bound, never served
+    untokened = types.SimpleNamespace(config=server.TeleopConfig(host="0.0.0.0"))
+    wide = server.TeleopServer(("0.0.0.0", 0), untokened)  # bound, never served
     assert wide.access_token and len(wide.access_token) >= 24  # beyond loopback: one is made
     wide.server_close()

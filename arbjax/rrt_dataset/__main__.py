@@ -18,8 +18,8 @@ import jax
 import tqdm
 
 from arbjax import env as env_lib
-from arbjax.rrt_dataset import dataset as dataset_lib
 from arbjax.errors import UsageError, check_writable_folder, run_cli
+from arbjax.rrt_dataset import dataset as dataset_lib
 from arbjax.rrt_dataset.config import DatasetConfig
 
 FILE_NAME = "rrt_dataset.npz"

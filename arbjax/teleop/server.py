@@ -28,8 +28,16 @@ import time
 import urllib.parse
 from typing import Any
 
-from arbjax.teleop.protocol import (MAX_BODY_BYTES, MESSAGE_TYPES, MessageError, NotDriving, client_id,
-                                    finite, parse_message, rounded)
+from arbjax.teleop.protocol import (
+    MAX_BODY_BYTES,
+    MESSAGE_TYPES,
+    MessageError,
+    NotDriving,
+    client_id,
+    finite,
+    parse_message,
+    rounded,
+)
 from arbjax.teleop.session import CompiledStep, LoadedRun, Session, TeleopConfig, is_loopback, load_run
 
 __all__ = ["MAX_BODY_BYTES", "MESSAGE_TYPES", "CompiledStep", "Handler", "LoadedRun", "MessageError", "NotDriving",

@@ -41,6 +41,7 @@ from arbjax.program import Program
 from arbjax.teleop import core, recording
 from arbjax.teleop.protocol import NotDriving, client_id, finite, rounded
 
+
 @dataclasses.dataclass(frozen=True)
 class TeleopConfig:
     """Settings of a teleoperation session (the CLI's options)."""
