@@ -1,6 +1,6 @@
 """Compile time of the main job's programs: HLO size, cold and warm compile seconds.
 
-For each preset (`--presets`, default cpu and paper) and each of its programs (`Program.lowered`:
+For each preset (`--presets`, default cpu and paper) and each of its programs (`train.lower_main_job`:
 set-up, training chunk, evaluation) it reports
 
 - the ops of the program lowered for the CPU and for CUDA (StableHLO, counted on this machine
