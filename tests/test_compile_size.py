@@ -22,7 +22,7 @@ pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "
 
 PINNED = {  # program: (ops for the CPU, ops for CUDA)
     "set-up": (8348, 6844),
-    "training chunk": (9196, 8768),
+    "training chunk": (9203, 8775),
     "evaluation": (6562, 6206),
 }
 MARGIN = 0.05

@@ -25,11 +25,6 @@ FACT_LIMITS = {
 
 
 @pytest.fixture(scope="module")
-def env():
-    return env_lib.BaxterReach()
-
-
-@pytest.fixture(scope="module")
 def params():
     return kinematics.ArmParams.from_model()
 

@@ -28,11 +28,6 @@ CONFIG = DatasetConfig(batch_size=8, tree_size=128, rrt_iterations=192, gn_itera
 
 
 @pytest.fixture(scope="module")
-def env():
-    return env_lib.BaxterReach()
-
-
-@pytest.fixture(scope="module")
 def scene():
     """The obstacle right between the start and the middle goal: the straight line collides."""
     return env_lib.Scene(

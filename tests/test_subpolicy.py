@@ -12,16 +12,6 @@ from arbjax import arbitration, subpolicy, users
 from arbjax import env as env_lib
 
 
-@pytest.fixture(scope="module")
-def env():
-    return env_lib.BaxterReach()
-
-
-@pytest.fixture(scope="module")
-def policy(env):
-    return subpolicy.load(None, env.config)
-
-
 @pytest.mark.slow
 def test_robot_only_control_solves_the_task(env, policy):
     # Measured on 1000 episodes when the checkpoint was made: 95.9% reach the goal with no

@@ -22,16 +22,6 @@ from arbjax import intent, subpolicy, vonmises
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
 
-@pytest.fixture(scope="module")
-def env():
-    return env_lib.BaxterReach()
-
-
-@pytest.fixture(scope="module")
-def policy(env):
-    return subpolicy.load(None, env.config)
-
-
 def _near_goal_state(env, true_goal, reached_goal):
     """A state one step short of goal `reached_goal`, heading for it, with true goal `true_goal`."""
     scene = env_lib.Scene(goal_pos=jnp.asarray([[0.65, -0.53], [0.65, -0.35], [0.65, -0.17]]),
