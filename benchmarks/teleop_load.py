@@ -1,0 +1,108 @@
+"""The teleop server under load, on loopback: 400 drip-fed connections, then 50 clients for 30 s
+of which one drives. Prints what the server held, whether the page loaded, the tick rate, and
+which clients each recording's inputs came from (one, the driver's, if nothing mixed).
+
+    python benchmarks/teleop_load.py
+
+Uses the tests' tiny run (tests/teleop_fixtures.py); every address is 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import pathlib
+import socket
+import sys
+import tempfile
+import threading
+import time
+import types
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+from teleop_fixtures import loaded_run  # noqa: E402
+
+from arbjax.teleop import recording, server  # noqa: E402
+
+DRIPS, CLIENTS, SECONDS = 400, 50, 30.0
+
+
+def request(address, method, path, body=None, headers=None):
+    conn = http.client.HTTPConnection(*address, timeout=10)
+    h = {"Host": f"127.0.0.1:{address[1]}", **(headers or {})}
+    if body is not None:
+        h["Content-Type"] = "application/json"
+    conn.request(method, path, body=body, headers=h)
+    reply = conn.getresponse()
+    data = reply.read()
+    conn.close()
+    return reply.status, data
+
+
+def main() -> None:
+    tmp = pathlib.Path(tempfile.mkdtemp())
+    _, run, compiled = loaded_run(types.SimpleNamespace(getbasetemp=lambda: tmp))
+    config = server.TeleopConfig(record_dir=str(tmp / "rec"), end_pause_s=0.0, port=0, method="direct",
+                                 assign_goals=True)
+    session = server.Session(run, config, compiled)
+    srv, thread = server.serve_in_thread(session)
+    address = srv.server_address[:2]
+
+    drips = []
+    for _ in range(DRIPS):
+        try:
+            d = socket.create_connection(address, timeout=5)
+            d.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1")
+            drips.append(d)
+        except OSError:
+            pass
+    time.sleep(0.5)
+    print(f"{len(drips)} drip-fed connections opened: the server holds {srv.connections}, "
+          f"{threading.active_count()} threads in this process")
+    t0 = time.monotonic()
+    status, _ = request(address, "GET", "/")
+    print(f"the page meanwhile: HTTP {status} in {time.monotonic() - t0:.3f} s")
+
+    token = json.loads(request(address, "POST", "/api", b'{"type":"claim"}')[1])["token"]
+    stats = {"driver_ok": 0, "others_403": 0, "others_ok": 0, "errors": 0}
+    lock = threading.Lock()
+    stop = time.monotonic() + SECONDS
+
+    def client(i):
+        while time.monotonic() < stop:
+            try:
+                headers = {"X-Arbjax-Session": token} if i == 0 else {}
+                status, _ = request(address, "POST", "/api", b'{"type":"input","action":[1,0]}', headers)
+                with lock:
+                    key = "driver_ok" if i == 0 else ("others_403" if status == 403 else "others_ok")
+                    stats[key] += 1
+                if i % 5 == 1:
+                    request(address, "GET", "/state")
+            except OSError:
+                with lock:
+                    stats["errors"] += 1
+            time.sleep(0.05)
+
+    ticks0, t0 = session.ticks, time.monotonic()
+    threads = [threading.Thread(target=client, args=(i,)) for i in range(CLIENTS)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    elapsed = time.monotonic() - t0
+    print(f"{CLIENTS} clients for {SECONDS:.0f} s: {stats}; {(session.ticks - ticks0) / elapsed:.1f} ticks/s; "
+          f"header connections cut {srv.dropped}, refused {srv.refused}")
+    srv.shutdown()
+    session.stop()
+    srv.server_close()
+    thread.join(timeout=5)
+    session.flush()
+    for d in drips:
+        d.close()
+    files = recording.episode_files(session.record_dir)
+    clients = {tuple(recording.load_episode(f).meta["input_clients"]) for f in files}
+    print(f"{len(files)} recordings; their input clients: {sorted(clients)}")
+
+
+if __name__ == "__main__":
+    main()
