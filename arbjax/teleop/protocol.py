@@ -24,7 +24,7 @@ class MessageError(ValueError):
 
 
 class NotDriving(Exception):
-    """A control message from a client that does not hold the session's driver token."""
+    """A control message from a client that does not hold the driver token of the session."""
 
 
 def client_id(token: str) -> str:

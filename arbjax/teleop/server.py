@@ -10,7 +10,7 @@ Every request must carry a `Host` this server answers to and an `Origin` (if any
 server, else 403; beyond loopback also the access token printed at start. What clients can hold
 is bounded (`TeleopServer`): connections, request headers still arriving, live views.
 
-The session's pieces are re-exported here (`Session`, `TeleopConfig`, `load_run`, ...) for the
+The pieces of a session are re-exported here (`Session`, `TeleopConfig`, `load_run`, ...) for the
 callers that build a server from them.
 """
 
