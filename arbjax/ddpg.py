@@ -31,19 +31,18 @@ scalars is summed over each episode's steps and reported. Actions live in
 
 from __future__ import annotations
 
-import math
-import numbers
 from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
-# The replay buffer and the networks sit in modules beside this one; their names are part of
-# the DDPG API.
+# The update, the replay buffer and the networks sit in modules beside this one; their names
+# are part of the DDPG API.
+from arbjax.ddpg_config import DDPGConfig, _is_int, default_config
+from arbjax.losses import make_update, optimizers, polyak_update, td_target
 from arbjax.networks import MLP, DDPGNetworks, FeedForwardNetwork, FrozenFeatures, make_networks
 from arbjax.replay import (
     ReplayBuffer,
@@ -54,6 +53,7 @@ from arbjax.replay import (
     replay_buffer_init,
     replay_buffer_sample,
 )
+from arbjax.rows import AsIs, Rows
 
 __all__ = [
     "MLP", "DDPGConfig", "DDPGNetworks", "Environment", "FeedForwardNetwork", "FrozenFeatures", "ReplayBuffer",
@@ -77,183 +77,6 @@ class Environment(Protocol):
 
     def step(self, state: Any, action: jax.Array) -> Any:
         """Returns the state after applying ``action`` (shape ``(action_size,)``)."""
-
-
-def _static(default: Any) -> Any:
-    return struct.field(pytree_node=False, default=default)
-
-
-@struct.dataclass
-class DDPGConfig:
-    """DDPG hyperparameters.
-
-    Fields that fix shapes or loop lengths are static (not pytree leaves); the numeric
-    hyperparameters are pytree leaves, so a stacked config can be ``vmap``-ed over::
-
-        configs = jax.tree.map(lambda *x: jnp.stack(x), c1, c2)  # same static fields
-        jax.vmap(lambda c, k: make_train(c, env)(k))(configs, keys)
-
-    Attributes:
-        num_episodes: Episodes run by ``train`` (``M`` in Algorithm 1).
-        episode_length: Steps per episode (``T``); the env may end an episode earlier.
-        warmup_episodes: Episodes collected before the first update (``n``).
-        actor_delay_episodes: Episodes after the warm-up during which only the critic
-            learns (the actor, e.g. a pretrained one, waits for a critic worth following).
-        updates_per_step: DDPG updates per environment step after warm-up.
-        buffer_size: Replay buffer capacity in transitions.
-        batch_size: Minibatch size ``N`` per update.
-        actor_hidden: Hidden layer widths of the default actor MLP.
-        critic_hidden: Hidden layer widths of the default critic MLP.
-        unroll: ``unroll`` of the inner (per-step) ``lax.scan``.
-        actor_lr: Adam learning rate of the default actor optimiser.
-        critic_lr: Adam learning rate of the default critic optimiser.
-        gamma: Discount factor in ``[0, 1]``.
-        tau: Polyak rate of the target networks, in ``(0, 1]``.
-        exploration_noise: Standard deviation of the Gaussian action noise ``N_t``.
-    """
-
-    num_episodes: int = _static(200)
-    episode_length: int = _static(200)
-    warmup_episodes: int = _static(10)
-    actor_delay_episodes: int = _static(0)
-    updates_per_step: int = _static(1)
-    buffer_size: int = _static(100_000)
-    batch_size: int = _static(128)
-    actor_hidden: tuple[int, ...] = _static((256, 256))
-    critic_hidden: tuple[int, ...] = _static((256, 256))
-    unroll: int = _static(1)
-    actor_lr: float = 1e-4
-    critic_lr: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.005
-    exploration_noise: float = 0.1
-
-    def validate(self) -> DDPGConfig:
-        """Checks every field, returning ``self`` if all are valid.
-
-        Numeric fields may be arrays (a stacked sweep config: every element is
-        checked) or tracers (inside a ``vmap`` over configs: skipped, they were
-        checked before the ``vmap``).
-
-        Returns:
-            ``self``.
-
-        Raises:
-            ValueError: naming the first bad field and its value.
-        """
-        for name in (
-            "num_episodes",
-            "episode_length",
-            "warmup_episodes",
-            "updates_per_step",
-            "buffer_size",
-            "batch_size",
-            "unroll",
-        ):
-            value = getattr(self, name)
-            if not _is_int(value) or value < 1:
-                _fail(name, value, "must be an integer >= 1")
-        if not _is_int(self.actor_delay_episodes) or self.actor_delay_episodes < 0:
-            _fail("actor_delay_episodes", self.actor_delay_episodes, "must be an integer >= 0")
-        if self.warmup_episodes > self.num_episodes:
-            _fail(
-                "warmup_episodes",
-                self.warmup_episodes,
-                f"must be <= num_episodes={self.num_episodes}",
-            )
-        if self.buffer_size < self.batch_size:
-            _fail("buffer_size", self.buffer_size, f"must be >= batch_size={self.batch_size}")
-        if self.buffer_size < self.episode_length:
-            # One episode is written with a single scatter; more slots than the
-            # capacity would collide inside that scatter.
-            _fail(
-                "buffer_size",
-                self.buffer_size,
-                f"must be >= episode_length={self.episode_length}",
-            )
-        for name in ("actor_hidden", "critic_hidden"):
-            value = getattr(self, name)
-            if not isinstance(value, tuple) or not all(_is_int(h) and h >= 1 for h in value):
-                _fail(name, value, "must be a tuple of integers >= 1")
-        _check_number(self, "actor_lr", lambda x: x > 0, "must be finite and > 0")
-        _check_number(self, "critic_lr", lambda x: x > 0, "must be finite and > 0")
-        _check_number(self, "gamma", lambda x: (x >= 0) & (x <= 1), "must be in [0, 1]")
-        _check_number(self, "tau", lambda x: (x > 0) & (x <= 1), "must be in (0, 1]")
-        _check_number(self, "exploration_noise", lambda x: x >= 0, "must be finite and >= 0")
-        return self
-
-
-def _fail(name: str, value: Any, why: str) -> None:
-    raise ValueError(f"DDPGConfig.{name}={value!r} is invalid: {why}")
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _check_number(config: DDPGConfig, name: str, ok: Callable, why: str) -> None:
-    value = getattr(config, name)
-    if isinstance(value, jax.core.Tracer):
-        return
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        _fail(name, value, why)
-    if not (np.all(np.isfinite(array)) and np.all(ok(array))):
-        _fail(name, value, why)
-
-
-def default_config() -> DDPGConfig:
-    """Returns the default DDPG hyperparameters (change them with ``.replace``).
-
-    Learning rates follow Lillicrap et al. (2016); ``tau`` and Gaussian exploration
-    noise follow the common TD3-era defaults.
-    """
-    return DDPGConfig()
-
-
-def polyak_update(target: Params, online: Params, tau: jax.typing.ArrayLike) -> Params:
-    """Soft target update ``theta' <- tau * theta + (1 - tau) * theta'``.
-
-    Args:
-        target: Target parameters ``theta'``.
-        online: Online parameters ``theta``, same structure.
-        tau: Rate in ``(0, 1]``.
-
-    Returns:
-        The new target parameters.
-    """
-    return jax.tree.map(lambda t, o: t + tau * (o - t), target, online)
-
-
-def td_target(
-    reward: jax.typing.ArrayLike,
-    terminated: jax.typing.ArrayLike,
-    next_q: jax.typing.ArrayLike,
-    gamma: jax.typing.ArrayLike,
-) -> jax.Array:
-    """DDPG critic target ``y = r + gamma * (1 - terminated) * Q'(s', mu'(s'))``.
-
-    Truncated transitions are not terminal: they bootstrap from ``next_q``.
-
-    Args:
-        reward: ``r_i``, shape ``(N,)``.
-        terminated: 1 where ``s_{i+1}`` is terminal, shape ``(N,)``.
-        next_q: ``Q'(s_{i+1}, mu'(s_{i+1}))`` from the target networks, ``(N,)``.
-        gamma: Discount factor.
-
-    Returns:
-        ``y``, shape ``(N,)``.
-    """
-    return reward + gamma * (1.0 - terminated) * next_q
-
-
-def _optimizers(
-    config: DDPGConfig, networks: DDPGNetworks
-) -> tuple[optax.GradientTransformation, optax.GradientTransformation]:
-    actor_opt = networks.actor_optimizer or optax.adam(config.actor_lr)
-    critic_opt = networks.critic_optimizer or optax.adam(config.critic_lr)
-    return actor_opt, critic_opt
 
 
 @struct.dataclass
@@ -285,103 +108,6 @@ _LEARNER_FIELDS = (
     "actor_opt_state",
     "critic_opt_state",
 )
-
-
-def make_update(
-    config: DDPGConfig, networks: DDPGNetworks
-) -> Callable[[TrainState, Transition], tuple[TrainState, dict[str, jax.Array]]]:
-    """Builds one DDPG update (Lillicrap et al., 2016, Algorithm 1, inner loop).
-
-    On a minibatch ``(s, a, r, s', d)``:
-
-    * critic: minimise ``mean((Q(s, a) - y)^2)`` with ``y`` from :func:`td_target`
-      using the target actor and critic;
-    * actor: minimise ``-mean(Q(s, mu(s)))`` with the just-updated critic;
-    * targets: :func:`polyak_update` of both with ``config.tau``.
-
-    Args:
-        config: Supplies ``gamma``, ``tau`` and the default learning rates.
-        networks: Actor, critic and optional optimiser overrides.
-
-    Returns:
-        ``update(train_state, batch, actor_gate=True) -> (train_state, metrics)``; only the
-        fields in ``TrainState.learner()`` change. ``actor_gate`` (a bool, may be traced) says
-        whether the actor and its target learn. ``metrics`` holds scalar ``critic_loss``
-        (before the step), ``actor_loss`` and ``q_mean``.
-    """
-    actor_opt, critic_opt = _optimizers(config, networks)
-    features = networks.features
-
-    # The networks on s_t (at_next=False) or s_{t+1} of a batch: from the cached frozen features
-    # where there are some, else from the observations.
-    def actor_on(params: Params, batch: Transition, at_next: bool) -> jax.Array:
-        if features is None:
-            return networks.actor.apply(params, batch.next_obs if at_next else batch.obs)
-        return features.actor(params, (batch.next_features if at_next else batch.features)[0])
-
-    def critic_on(params: Params, batch: Transition, at_next: bool, action: jax.Array) -> jax.Array:
-        if features is None:
-            return networks.critic.apply(params, batch.next_obs if at_next else batch.obs, action)
-        return features.critic(params, (batch.next_features if at_next else batch.features)[1], action)
-
-    def freeze(new: Params, old: Params) -> Params:
-        """`new`, with the frozen leaves (`networks.frozen`) taken from `old` as they are."""
-        if networks.frozen is None:
-            return new
-        mask = networks.frozen(old)
-        for flag in jax.tree.leaves(mask):
-            if not isinstance(flag, bool):
-                raise TypeError(f"DDPGNetworks.frozen must give Python bools, got {flag!r}")
-        return jax.tree.map(lambda n, o, f: o if f else n, new, old, mask)
-
-    def update(
-        train_state: TrainState, batch: Transition, actor_gate: jax.typing.ArrayLike = True
-    ) -> tuple[TrainState, dict[str, jax.Array]]:
-        next_action = actor_on(train_state.target_actor_params, batch, True)
-        next_q = critic_on(train_state.target_critic_params, batch, True, next_action)
-        target = td_target(batch.reward, batch.terminated, next_q, config.gamma)
-
-        def critic_loss_fn(params: Params) -> tuple[jax.Array, jax.Array]:
-            q = critic_on(params, batch, False, batch.action)
-            return jnp.mean(jnp.square(q - target)), q
-
-        (critic_loss, q), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(train_state.critic_params)
-        updates, critic_opt_state = critic_opt.update(
-            grads, train_state.critic_opt_state, train_state.critic_params
-        )
-        critic_params = optax.apply_updates(train_state.critic_params, updates)
-
-        def actor_loss_fn(params: Params) -> jax.Array:
-            return -jnp.mean(critic_on(critic_params, batch, False, actor_on(params, batch, False)))
-
-        actor_loss, grads = jax.value_and_grad(actor_loss_fn)(train_state.actor_params)
-        updates, actor_opt_state = actor_opt.update(
-            grads, train_state.actor_opt_state, train_state.actor_params
-        )
-        actor_params = optax.apply_updates(train_state.actor_params, updates)
-        # While the critic warms up (actor_gate false) the actor, its optimiser state and its
-        # target stay exactly as they were.
-        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(actor_gate, n, o), new, old)  # noqa: E731
-        actor_params = freeze(keep(actor_params, train_state.actor_params), train_state.actor_params)
-        actor_opt_state = keep(actor_opt_state, train_state.actor_opt_state)
-        target_actor = freeze(keep(polyak_update(train_state.target_actor_params, actor_params, config.tau),
-                                   train_state.target_actor_params), train_state.target_actor_params)
-        critic_params = freeze(critic_params, train_state.critic_params)
-        target_critic = freeze(polyak_update(train_state.target_critic_params, critic_params, config.tau),
-                               train_state.target_critic_params)
-
-        train_state = train_state.replace(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_actor_params=target_actor,
-            target_critic_params=target_critic,
-            actor_opt_state=actor_opt_state,
-            critic_opt_state=critic_opt_state,
-        )
-        metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "q_mean": jnp.mean(q)}
-        return train_state, metrics
-
-    return update
 
 
 def env_rewards(episode: Transition, final_env_state: Any) -> jax.Array:
@@ -418,82 +144,8 @@ def _as_float(x: jax.typing.ArrayLike) -> jax.Array:
     return jnp.asarray(x, jnp.float32)
 
 
-_ROW_DTYPES = (jnp.float32, jnp.int32, jnp.uint32, jnp.bool_)  # what `_Rows` packs
-
-
-class _Rows:
-    """A pytree of small arrays as one int32 row (float32 and uint32 leaves bitcast, int32 and
-    bool leaves as they are), and back, bit for bit.
-
-    A scan stacks each output leaf with its own dynamic-update-slice per iteration (on a GPU, a
-    kernel each: ~20 for a step's transition, metrics and gate), and a carried pytree costs a
-    select and a loop-carry copy per leaf; one row makes each of those one kernel.
-    """
-
-    def __init__(self) -> None:
-        self.spec = None  # (treedef, [(offset, shape, dtype)]), set by `pack`
-
-    def pack(self, tree: Any) -> tuple[jax.Array]:
-        leaves, treedef = jax.tree.flatten(tree)
-        parts, spec, size = [], [], 0
-        for leaf in leaves:
-            leaf = jnp.asarray(leaf)
-            if leaf.dtype not in _ROW_DTYPES:
-                raise TypeError(f"_Rows: leaf dtype {leaf.dtype} is not float32, int32, uint32 or bool")
-            spec.append((size, leaf.shape, leaf.dtype))
-            size += leaf.size
-            flat = leaf.reshape(-1)
-            if leaf.dtype in (jnp.float32, jnp.uint32):  # the same bits
-                flat = jax.lax.bitcast_convert_type(flat, jnp.int32)
-            parts.append(flat.astype(jnp.int32))
-        self.spec = (treedef, spec)
-        return (jnp.concatenate(parts) if parts else jnp.zeros((0,), jnp.int32),)
-
-    def unpack(self, rows: tuple[jax.Array]) -> Any:
-        """The tree of `pack`'s last call, from the row with leading axes (e.g. a scan's (T,))."""
-        treedef, spec = self.spec
-        row = rows[0]
-        lead = row.shape[:-1]
-        leaves = [self._leaf(row[..., o:o + math.prod(shape)].reshape(lead + shape), dtype)
-                  for o, shape, dtype in spec]
-        return jax.tree.unflatten(treedef, leaves)
-
-    @staticmethod
-    def _leaf(x: jax.Array, dtype) -> jax.Array:
-        if dtype in (jnp.float32, jnp.uint32):
-            return jax.lax.bitcast_convert_type(x, dtype)
-        return x.astype(dtype)
-
-    @staticmethod
-    def takes(tree: Any) -> bool:
-        """Whether every leaf has a dtype `pack` takes (float32, int32, uint32, bool)."""
-        return all(jnp.asarray(x).dtype in _ROW_DTYPES for x in jax.tree.leaves(tree))
-
-
-class _AsIs:
-    """`_Rows`' interface that keeps a pytree as it is (for leaves of other dtypes)."""
-
-    @staticmethod
-    def pack(tree: Any) -> Any:
-        return tree
-
-    @staticmethod
-    def unpack(tree: Any) -> Any:
-        return tree
-
-
 def _with_learner(train_state: TrainState, learner: tuple) -> TrainState:
     return train_state.replace(**dict(zip(_LEARNER_FIELDS, learner, strict=True)))
-
-
-class _LearnerOps(NamedTuple):
-    """How an episode's step loop holds and updates the learner fields (`TrainState.learner()`)."""
-
-    pack: Callable[[TrainState], Any]  # the loop's learner state, from the episode's first TrainState
-    unpack: Callable[[TrainState, Any], TrainState]  # the TrainState holding a learner state
-    learn: Callable[[TrainState, Any, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]
-    # The exploring action clip(mu(obs) + noise, -1, 1).
-    explore: Callable[[TrainState, Any, Any, jax.Array], jax.Array]
 
 
 def make_train_fns(
@@ -523,7 +175,7 @@ def make_train_fns(
     config.validate()
     relabel = env_rewards if relabel is None else relabel
     networks = make_networks(config, env.observation_size, env.action_size) if networks is None else networks
-    actor_opt, critic_opt = _optimizers(config, networks)
+    actor_opt, critic_opt = optimizers(config, networks)
     update = make_update(config, networks)
     horizon = config.episode_length
 
@@ -565,8 +217,8 @@ def make_train_fns(
             num_updates=jnp.int32(0),
         )
 
-    def xla_learn(train_state: TrainState, learner: tuple, index: jax.Array,
-                  actor_gate: jax.Array) -> tuple[tuple, dict[str, jax.Array]]:
+    def learn(train_state: TrainState, learner: tuple, index: jax.Array,
+              actor_gate: jax.Array) -> tuple[tuple, dict[str, jax.Array]]:
         # index: (updates_per_step, batch_size) buffer slots, drawn before the episode.
         def one_update(ts: TrainState, rows: jax.Array) -> tuple[TrainState, dict]:
             return update(ts, replay_buffer_gather(ts.buffer, rows), actor_gate)
@@ -582,18 +234,14 @@ def make_train_fns(
         # program's HLO). With the barrier the two stay independent, for a GPU to overlap.
         return networks.actor.apply(*jax.lax.optimization_barrier((params, obs)))
 
-    def explore_with(actor_params: Callable[[TrainState, Any], Params]):
-        # clip(mu(obs) + noise, -1, 1) with XLA's ops, mu the actor at `actor_params(ts, learner)`
-        return lambda ts, learner, obs, noise: jnp.clip(act_with(actor_params(ts, learner), obs) + noise, -1.0, 1.0)
+    def explore(learner: tuple, obs: Any, noise: jax.Array) -> jax.Array:
+        # clip(mu(obs) + noise, -1, 1), mu the actor of the learner fields (`TrainState.learner()`)
+        return jnp.clip(act_with(learner[0], obs) + noise, -1.0, 1.0)
 
-    xla_ops = _LearnerOps(pack=lambda ts: ts.learner(), unpack=_with_learner, learn=xla_learn,
-                          explore=explore_with(lambda ts, learner: learner[0]))
-
-    def make_env_step(episode: jax.Array | None, ops: _LearnerOps, learning: bool | None,
-                      env_rows: _Rows | _AsIs):
+    def make_env_step(episode: jax.Array | None, learning: bool | None, env_rows: Rows | AsIs):
         def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
             # The learner fields live in `learner` during the episode; those of `train_state`
-            # are the episode's first and are not read until `ops.unpack`. The env state and
+            # are the episode's first and are not read until `_with_learner`. The env state and
             # `alive` are carried as `env_rows`' one row, frozen with one select (an env state
             # with leaves of other dtypes, typed PRNG keys, float16, ..., is carried as it is).
             train_state, learner, env_packed = carry
@@ -601,7 +249,7 @@ def make_train_fns(
             t, batch_index = xs
             key, noise = draw_noise(train_state.key)
             train_state = train_state.replace(key=key)
-            action = ops.explore(train_state, learner, env_state.obs, noise)
+            action = explore(learner, env_state.obs, noise)
             next_state = env.step(env_state, action)
             terminated = _as_float(next_state.info["terminated"])
             # The end of the inner scan is a time limit too, so it counts as truncation.
@@ -648,7 +296,7 @@ def make_train_fns(
 
             def with_update(operand: tuple) -> tuple[Any, dict[str, jax.Array]]:
                 ts, old = operand
-                new, update_metrics = ops.learn(ts, old, batch_index, actor_gate)
+                new, update_metrics = learn(ts, old, batch_index, actor_gate)
                 return jax.tree.map(lambda n, o: jnp.where(gate, n, o), new, old), update_metrics
 
             def without_update(operand: tuple) -> tuple[Any, dict[str, jax.Array]]:
@@ -672,14 +320,14 @@ def make_train_fns(
         return key, config.exploration_noise * jax.random.normal(key_noise, (env.action_size,), jnp.float32)
 
     def run_episode(
-        train_state: TrainState, episode_index: jax.Array | None, ops: _LearnerOps, learning: bool | None
+        train_state: TrainState, episode_index: jax.Array | None, learning: bool | None = None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
         key, key_reset, key_batches = jax.random.split(train_state.key, 3)
         env_state = env.reset(key_reset)
         alive = 1.0 - _as_float(env_state.done)
-        rows, update_rows = _Rows(), _Rows()
-        env_rows = _Rows() if _Rows.takes((env_state, alive)) else _AsIs()
-        env_step = make_env_step(episode_index, ops, learning, env_rows)
+        rows, update_rows = Rows(), Rows()
+        env_rows = Rows() if Rows.takes((env_state, alive)) else AsIs()
+        env_step = make_env_step(episode_index, learning, env_rows)
 
         def step_in_rows(carry, xs):
             # The step's outputs stacked as rows, not ~20 leaves; the update's losses in a row of
@@ -692,7 +340,7 @@ def make_train_fns(
         # on drawing its own (a chain of small kernels on a GPU's critical path).
         batch_index = replay_buffer_indices(
             train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
-        learner = ops.pack(train_state)
+        learner = train_state.learner()
         (train_state, learner, env_packed), stacked = jax.lax.scan(
             step_in_rows,
             (train_state.replace(key=key), learner, env_rows.pack((env_state, alive))),
@@ -702,7 +350,7 @@ def make_train_fns(
         env_state, _ = env_rows.unpack(env_packed)
         episode, env_metrics, gate = rows.unpack(stacked[0])
         update_metrics = update_rows.unpack(stacked[1])
-        train_state = ops.unpack(train_state, learner)
+        train_state = _with_learner(train_state, learner)
 
         # Hindsight relabelling (Algorithm 1, after the inner loop): the whole
         # episode buffer R_E at once, then into R. Extras are dropped from R: the
@@ -745,16 +393,11 @@ def make_train_fns(
         )
         return train_state, metrics
 
-    def episode_fn(
-        train_state: TrainState, episode_index: jax.Array | None, learning: bool | None = None
-    ) -> tuple[TrainState, dict[str, jax.Array]]:
-        return run_episode(train_state, episode_index, xla_ops, learning)
-
     def run_episodes(
         train_state: TrainState, num_episodes: int, start_episode: int | None = None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
         if start_episode is None:
-            return jax.lax.scan(episode_fn, train_state, None, length=num_episodes)
+            return jax.lax.scan(run_episode, train_state, None, length=num_episodes)
         if not _is_int(start_episode) or start_episode < 0:
             raise ValueError(f"start_episode={start_episode!r} is invalid: must be an integer >= 0 (or None)")
         # The chunk's warm-up episodes (no update) and the rest, each its own scan.
@@ -764,7 +407,7 @@ def make_train_fns(
                                        (start_episode + warm, num_episodes - warm, True)):
             if count or (learning and not outputs):  # (an empty chunk: one empty scan)
                 train_state, metrics = jax.lax.scan(
-                    lambda ts, ep, learning=learning: episode_fn(ts, ep, learning), train_state,
+                    lambda ts, ep, learning=learning: run_episode(ts, ep, learning), train_state,
                     jnp.arange(first, first + count, dtype=jnp.int32))
                 outputs.append(metrics)
         return train_state, jax.tree.map(lambda *m: jnp.concatenate(m), *outputs)

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, compilation, evaluate, methods, runs
+from arbjax import arbitration, compilation, evaluate, methods, runs, tables
 from arbjax.errors import UsageError, run_cli, write_atomic
 from arbjax.program import Program, TrainConfig
 
@@ -51,7 +51,7 @@ def phase_means(values: np.ndarray, alive: np.ndarray, phases: int = PHASES) -> 
     return np.stack(out, -1)
 
 
-def summarise(ev: evaluate.Evaluation) -> dict[str, Any]:
+def summarise(ev: tables.Evaluation) -> dict[str, Any]:
     """The diagnostics of an evaluation with traces: per user and method, overall and by phase."""
     tr = ev.trace
     alive = tr["alive"]
@@ -90,7 +90,7 @@ def markdown(summary: dict[str, Any]) -> str:
         fmt = lambda xs, pct=False: " ".join("-" if np.isnan(x) else (f"{100 * x:.0f}" if pct else f"{x:.2f}")  # noqa: E731
                                              for x in xs)
         lines.append(
-            f"| {evaluate.USER_LABELS[r['user']]} | {methods.METHOD_LABELS[r['method']]} | {100 * r['success']:.1f}% "
+            f"| {tables.USER_LABELS[r['user']]} | {methods.METHOD_LABELS[r['method']]} | {100 * r['success']:.1f}% "
             f"| {100 * r.get('wrong_object', np.nan):.1f}% | {100 * r['collision']:.1f}% | {100 * r['decision_fraction']:.1f}% "
             f"| {fmt(r['decision_fraction_by_phase'], True)} | {r['score_entropy']:.2f} "
             f"| {fmt(r['score_entropy_by_phase'])} | {r['spread_deg']:.0f} | {r['dist_to_human']:.2f} "
@@ -147,7 +147,7 @@ def compare(run_dirs: list[pathlib.Path]) -> str:
 
     Raises ValueError naming a run without an evaluation or without the combined reward.
     """
-    head = ("| run | " + " | ".join(f"{evaluate.USER_LABELS[u]}: success / collisions" for u in TABLE1_USERS)
+    head = ("| run | " + " | ".join(f"{tables.USER_LABELS[u]}: success / collisions" for u in TABLE1_USERS)
             + " | decision points | Direct control success | Linear blending success |\n"
             + "|---" * (len(TABLE1_USERS) + 4) + "|\n")
     lines = []
@@ -155,7 +155,7 @@ def compare(run_dirs: list[pathlib.Path]) -> str:
         path = run / "eval" / "table1_sound.csv"
         if not path.exists():
             raise ValueError(f"{path}: missing (evaluate the run first: python -m arbjax.evaluate --run {run})")
-        rows = {(r["user"], r["method"]): r for r in evaluate.read_csv(path)}
+        rows = {(r["user"], r["method"]): r for r in tables.read_csv(path)}
         if not any(m == "combined" for _, m in rows):
             raise ValueError(f"{path}: no combined-reward rows")
         cells = [f"{100 * rows[(u, 'combined')]['success']:.1f} ± {100 * rows[(u, 'combined')]['success_ci95']:.1f}% / "

@@ -27,12 +27,8 @@ open-loop by time step, the last action held past the recording's end), into
 from __future__ import annotations
 
 import argparse
-import csv
-import dataclasses
 import functools
-import io
 import json
-import math
 import pathlib
 import time
 from typing import Any
@@ -43,24 +39,18 @@ import numpy as np
 
 from arbjax import arbitration, compilation, runs, users, vonmises
 from arbjax import env as env_lib
-from arbjax import intent as intent_lib
 from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
-from arbjax.methods import LEARNED, METHOD_LABELS, METHODS, method_action
+from arbjax.figures import plot_authority, plot_trajectories
+from arbjax.methods import LEARNED, METHODS, method_action
 from arbjax.program import Program
-
-USER_LABELS = {"noisy_0.5": "Noisy 0.5", "noisy_1.0": "Noisy 1.0", "straight": "Straight", "biased": "Biased",
-               "laggy": "Laggy", "noop": "Noop-switching", "recorded": "Recorded human"}
-# Table 1 of the paper: success (of 15), travel distance (cm, mean +- std), collisions (of 15).
-PAPER_TABLE1 = {
-    ("noisy_0.5", "combined"): (14, 53.68, 3.17, 0), ("noisy_0.5", "env"): (12, 53.06, 2.64, 2),
-    ("noisy_0.5", "direct"): (14, 59.12, 16.09, 1),
-    ("noisy_1.0", "combined"): (14, 59.41, 18.70, 0), ("noisy_1.0", "env"): (12, 53.99, 4.06, 2),
-    ("noisy_1.0", "direct"): (14, 71.16, 13.23, 0),
-    ("straight", "combined"): (13, 51.63, 1.65, 2), ("straight", "env"): (10, 54.02, 2.38, 9),
-    ("straight", "direct"): (11, 49.19, 2.17, 7),
-    ("biased", "combined"): (8, 54.60, 11.81, 0), ("biased", "env"): (6, 62.54, 21.46, 1),
-    ("biased", "direct"): (3, 65.27, 22.21, 0),
-}
+from arbjax.tables import (
+    Evaluation,
+    paper_markdown,
+    paper_rows,
+    sound_markdown,
+    sound_rows,
+    write_csv,
+)
 
 
 def score_entropy(scores: jax.Array) -> jax.Array:
@@ -165,16 +155,6 @@ def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple) -> Any:
         _EXECUTABLES[key] = compilation.compile_program(
             f"evaluation program ({rollouts} rollouts)", lambda: _compiled_rollout(arb_env).lower(*args))
     return _EXECUTABLES[key]
-
-
-@dataclasses.dataclass
-class Evaluation:
-    users: tuple[str, ...]
-    methods: tuple[str, ...]
-    seeds: int
-    episodes: int
-    stats: dict[str, np.ndarray]  # each (U, M, S, E)
-    trace: dict[str, np.ndarray] | None  # each (U, M, S, E, T, ...) or None
 
 
 def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, key, keep_trace=True,
@@ -319,237 +299,6 @@ def recorded_episode_rows(ev: Evaluation, evalset) -> list[dict[str, Any]]:
     return rows
 
 
-# ------------------------------------------------------------------ tables
-def t_interval(values: np.ndarray) -> tuple[float, float]:
-    """Mean and 95% half-width (Student's t over the given independent values)."""
-    from scipy import stats as st  # scipy is a test/eval extra; imported lazily
-
-    values = np.asarray(values, np.float64)
-    values = values[np.isfinite(values)]
-    if values.size == 0:
-        return float("nan"), float("nan")
-    if values.size == 1:
-        return float(values[0]), float("nan")
-    half = st.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size)
-    return float(values.mean()), float(half)
-
-
-def sound_rows(ev: Evaluation) -> list[dict[str, Any]]:
-    rows = []
-    for ui, u in enumerate(ev.users):
-        for mi, m in enumerate(ev.methods):
-            s = {k: v[ui, mi] for k, v in ev.stats.items()}  # (S, E)
-            row = {"user": u, "method": m, "seeds": ev.seeds, "episodes_per_seed": ev.episodes}
-            for name, key in (("success", "success"), ("travel_cm", "travel_cm"), ("collision", "collision"),
-                              ("boundary", "boundary"), ("time_to_goal_s", "time_to_goal_s"),
-                              ("decision_fraction", "decision_fraction")):
-                if key == "time_to_goal_s":  # over the successful episodes of each seed
-                    per_seed = np.array([np.nanmean(r) if np.any(np.isfinite(r)) else np.nan for r in s[key]])
-                else:
-                    per_seed = s[key].mean(axis=1)
-                mean, half = t_interval(per_seed)
-                row[name] = mean
-                row[name + "_ci95"] = half
-                finite = per_seed[np.isfinite(per_seed)]
-                row[name + "_sd"] = float(finite.std(ddof=1)) if finite.size > 1 else float("nan")
-            rows.append(row)
-    return rows
-
-
-def paper_rows(ev: Evaluation) -> list[dict[str, Any]]:
-    """Table 1 layout: counts of `episodes` and travel mean +- std, one model per method."""
-    rows = []
-    for ui, u in enumerate(ev.users):
-        for mi, m in enumerate(ev.methods):
-            s = {k: v[ui, mi, 0] for k, v in ev.stats.items()}  # (E,)
-            row = {"user": u, "method": m, "episodes": ev.episodes, "success": int(s["success"].sum()),
-                   "travel_cm": float(s["travel_cm"].mean()), "travel_cm_std": float(s["travel_cm"].std(ddof=1)),
-                   "collision": int(s["collision"].sum()), "boundary": int(s["boundary"].sum())}
-            paper = PAPER_TABLE1.get((u, m))
-            row["paper_success"], row["paper_travel_cm"], row["paper_travel_cm_std"], row["paper_collision"] = (
-                paper if paper else (None, None, None, None))
-            rows.append(row)
-    return rows
-
-
-def write_csv(rows: list[dict[str, Any]], path: pathlib.Path) -> None:
-    with open(path, "w", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        for r in rows:
-            writer.writerow({k: ("" if v is None else (f"{v:.6g}" if isinstance(v, float) else v))
-                             for k, v in r.items()})
-
-
-def read_csv(path: pathlib.Path) -> list[dict[str, Any]]:
-    """Reads a table back: numbers as float/int, empty cells as None."""
-    def parse(v):
-        if v == "":
-            return None
-        for cast in (int, float):
-            try:
-                return cast(v)
-            except ValueError:
-                pass
-        return v
-
-    with open(path, encoding="utf-8") as f:
-        return [{k: parse(v) for k, v in r.items()} for r in csv.DictReader(f)]
-
-
-def _fmt(mean, half, digits=2, pct=False):
-    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
-        return "-"
-    scale = 100.0 if pct else 1.0
-    text = f"{scale * mean:.{digits}f}"
-    if half is not None and not (isinstance(half, float) and math.isnan(half)):
-        text += f" ± {scale * half:.{digits}f}"
-    return text + ("%" if pct else "")
-
-
-MIN_SEEDS_FOR_INTERVAL = 5  # fewer seeds: mean +- sd over seeds, not a t-interval
-
-
-def sound_markdown(rows) -> str:
-    """The sound protocol's table: mean over seeds +- the 95% t-interval's half-width, or with
-    fewer than `MIN_SEEDS_FOR_INTERVAL` seeds (the cpu preset's 2) +- the sd over seeds, said
-    in a line above the table."""
-    out = io.StringIO()
-    seeds = int(rows[0]["seeds"]) if rows else 0
-    spread = "_ci95" if seeds >= MIN_SEEDS_FOR_INTERVAL else "_sd"
-    if spread == "_sd":
-        out.write(f"Mean ± sd over {seeds} seeds ({int(rows[0]['episodes_per_seed'])} episodes each): too few "
-                  f"seeds for an interval (from {MIN_SEEDS_FOR_INTERVAL} up).\n\n")
-    out.write("| User | Assistance | Success | Travel (cm) | Collisions | Out of bounds | Time to goal (s) |\n")
-    out.write("|---|---|---|---|---|---|---|\n")
-    for r in rows:
-        def cell(name, digits, pct=False):
-            return _fmt(r[name], r.get(name + spread), digits, pct)
-
-        out.write(f"| {USER_LABELS[r['user']]} | {METHOD_LABELS[r['method']]} | {cell('success', 1, True)} | "
-                  f"{cell('travel_cm', 1)} | {cell('collision', 1, True)} | {cell('boundary', 1, True)} | "
-                  f"{cell('time_to_goal_s', 2)} |\n")
-    return out.getvalue()
-
-
-def paper_markdown(rows) -> str:
-    out = io.StringIO()
-    out.write("| User | Assistance | Success | Travel (cm) | Collisions | paper: Success | paper: Travel (cm) | paper: Collisions |\n")
-    out.write("|---|---|---|---|---|---|---|---|\n")
-    for r in rows:
-        n = r["episodes"]
-        paper = (f"{r['paper_success']}/15 | {r['paper_travel_cm']:.2f} ± {r['paper_travel_cm_std']:.2f} | "
-                 f"{r['paper_collision']}/15") if r["paper_success"] is not None else "- | - | -"
-        out.write(f"| {USER_LABELS[r['user']]} | {METHOD_LABELS[r['method']]} | {r['success']}/{n} | "
-                  f"{r['travel_cm']:.2f} ± {r['travel_cm_std']:.2f} | {r['collision']}/{n} | {paper} |\n")
-    return out.getvalue()
-
-
-# ------------------------------------------------------------------ figures
-def plot_authority(ev: Evaluation, path: pathlib.Path, bins: int = 20) -> None:
-    """L2 distance of a^S to a^H and to the predicted sub-policy over normalised duration
-    (Straight user), for each learned method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    learned = [m for m in ev.methods if m in ("combined", "env")]
-    ui = ev.users.index("straight")
-    fig, axes = plt.subplots(1, len(learned), figsize=(5 * len(learned), 3.6), squeeze=False)
-    for ax, m in zip(axes[0], learned):
-        mi = ev.methods.index(m)
-        alive = ev.trace["alive"][ui, mi].reshape(-1, ev.trace["alive"].shape[-1])
-        for key, label, colour in (("dist_human", "|a^S - a^H|", "tab:blue"),
-                                   ("dist_predicted", "|a^S - a^R_pred|", "tab:orange")):
-            d = ev.trace[key][ui, mi].reshape(alive.shape)
-            sums, counts = np.zeros(bins), np.zeros(bins)
-            for row_d, row_a in zip(d, alive):
-                n = int(row_a.sum())
-                if n == 0:
-                    continue
-                b = np.minimum((np.arange(n) / n * bins).astype(int), bins - 1)
-                np.add.at(sums, b, row_d[:n])
-                np.add.at(counts, b, 1)
-            x = (np.arange(bins) + 0.5) / bins * 100
-            ax.plot(x, sums / np.maximum(counts, 1), color=colour, label=label)
-        ax.set_title(f"{METHOD_LABELS[m]}, Straight user")
-        ax.set_xlabel("episode duration (%)")
-        ax.set_ylabel("L2 distance (normalised actions)")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, key: jax.Array, user: str = "noisy_0.5") -> None:
-    """One scene: Direct and Combined paths, decision points (multimodal FVMM), polar insets.
-
-    `key` is the evaluation's key: the scene drawn is that of its first episode of seed 0.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from arbjax import plotting
-
-    ui = ev.users.index(user)
-    key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, ui), 0), 0)
-    state = arb_env.reset_with_user(key, arb_env.user_names.index(user))
-    fig = plt.figure(figsize=(9, 7))
-    ax = fig.add_axes([0.08, 0.08, 0.6, 0.85])
-    scene = state.base.info["scene"]
-    # The evaluation's first episode of seed 0 for this user is exactly this scene.
-    plotting.draw_scene(ax, arb_env.env.config, scene, int(state.base.info["true_goal"]))
-    styles = {"direct": ("0.3", "Direct control"), "combined": ("tab:blue", "Combined reward")}
-    inset_points = []
-    for m, (colour, label) in styles.items():
-        if m not in ev.methods:
-            continue
-        mi = ev.methods.index(m)
-        alive = ev.trace["alive"][ui, mi, 0, 0] > 0
-        pos = ev.trace["pos"][ui, mi, 0, 0][alive]
-        multi = ev.trace["multimodal"][ui, mi, 0, 0][alive]
-        plotting.draw_path(ax, pos, colour, label)
-        ax.plot(pos[multi, 1], pos[multi, 0], "o", mfc="none", mec="magenta", ms=6, zorder=7)
-        if m == "combined":
-            inset_points = [int(i) for i in np.linspace(0, len(pos) - 1, 3).round()]
-    ax.plot([], [], "o", mfc="none", mec="magenta", label="decision point (FVMM multimodal)")
-    ax.legend(loc="lower left", fontsize=8)
-    # Polar insets: the mixture at a few points of the combined run (recomputed from the env).
-    if inset_points:
-        mi = ev.methods.index("combined")
-        pos = ev.trace["pos"][ui, mi, 0, 0]
-        angles = np.linspace(-np.pi, np.pi, 256)
-        for j, t in enumerate(inset_points):
-            s = arb_env.reset_with_user(key, arb_env.user_names.index(user))
-            # Recompute sub-policies and scores at that point along the path.
-            obs = s.base.obs.replace(gripper_pos=jnp.asarray(pos[t]))
-            sub = arb_env.subpolicy.all_goals(obs) / arb_env.max_speed
-            ist = intent_lib.init(obs.goal_pos, s.base.obs.gripper_pos, arb_env.intent_config)
-            ist = intent_lib.update(ist, obs.gripper_pos, arb_env.intent_config)
-            scores = intent_lib.scores(ist, arb_env.intent_config)
-            mix = vonmises.from_subpolicies(sub, scores, arb_env.vonmises_config)
-            dens = np.exp(np.asarray(jax.vmap(lambda a: vonmises.mixture_log_prob(a, *mix))(jnp.asarray(angles))))
-            verdict = bool(vonmises.is_multimodal(mix, arb_env.vonmises_config))
-            iax = fig.add_axes([0.72, 0.68 - 0.3 * j, 0.25, 0.25], projection="polar")
-            iax.plot(angles, dens, "k--", lw=1)
-            for gi in range(sub.shape[0]):
-                comp = np.exp(np.asarray(vonmises.log_prob(jnp.asarray(angles), mix.locs[gi], mix.concentrations[gi])))
-                iax.plot(angles, float(mix.weights[gi]) * comp, color=plotting.GOAL_COLOURS[gi], lw=1)
-            iax.set_xticklabels([])
-            iax.set_yticklabels([])
-            iax.set_title(f"step {t}: {'multimodal' if verdict else 'unimodal'}\nscores "
-                          + "/".join(f"{float(b):.2f}" for b in scores), fontsize=7)
-            ax.annotate(str(j + 1), (pos[t, 1], pos[t, 0]), fontsize=9, color="tab:blue", zorder=8,
-                        xytext=(4, 4), textcoords="offset points")
-            iax.text(0.0, 1.05, str(j + 1), transform=iax.transAxes, fontsize=9, color="tab:blue")
-    ax.set_title(f"{USER_LABELS[user]} user: Direct vs Combined; insets: mixture at points 1-3")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 # ------------------------------------------------------------------ CLI
 def source_line(checkpoint: pathlib.Path, episodes_done: int, episodes_planned: int) -> str:
     """Which agents an evaluation's tables are of: the checkpoint, and how much of its run it saw."""
@@ -609,7 +358,7 @@ def _main(argv: list[str] | None) -> int:
     except ValueError as err:  # the run's sub-policy folder
         raise UsageError(f"--run={args.run}: {err}") from None
     state, done, checkpoint = runs.restore_latest(run_dir, program.state_shape())
-    source = source_line(checkpoint, done, config.episodes)
+    source = source_line(checkpoint, done, config.ddpg.num_episodes)
     print(source)
     eval_env = program.arbitration_env(arbitration.EVAL_USERS)
     methods = tuple(m for m in METHODS if m in config.variants or m not in LEARNED)
@@ -659,7 +408,7 @@ def _main(argv: list[str] | None) -> int:
     write_atomic(out / "table1_paper.md", f"{source}\n\n{paper_markdown(prow)}")
     elapsed = time.time() - t0
     write_atomic(out / "summary.json", json.dumps({
-        "checkpoint": str(checkpoint), "episodes_trained": done, "episodes_planned": config.episodes,
+        "checkpoint": str(checkpoint), "episodes_trained": done, "episodes_planned": config.ddpg.num_episodes,
         "episodes_per_seed": episodes, "paper_episodes": args.paper_episodes,
         "best_seeds": best, "seconds": elapsed, "device": str(jax.devices()[0].device_kind)}, indent=2))
     print(sound_markdown(rows))

@@ -17,21 +17,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, ddpg, sharding, subpolicy, vonmises
+from arbjax import arbitration, sharding, subpolicy, vonmises
+from arbjax import ddpg as ddpg_lib
 from arbjax import env as env_lib
 from arbjax import intent as intent_lib
 from arbjax.errors import UsageError
 
-# DDPGConfig's field names that TrainConfig's flags carry under another name.
-_DDPG_FLAGS = {"num_episodes": "episodes"}
+# The DDPGConfig fields a run's command line sets, and their flags. The others are the task's:
+# the episode length is the scene's, and the networks are the paper's (`arbitration.make_networks`).
+DDPG_FLAGS = {"num_episodes": "--episodes", "warmup_episodes": "--warmup-episodes",
+              "actor_delay_episodes": "--actor-delay-episodes", "updates_per_step": "--updates-per-step",
+              "batch_size": "--batch-size", "buffer_size": "--buffer-size", "actor_lr": "--actor-lr",
+              "critic_lr": "--critic-lr", "gamma": "--gamma", "tau": "--tau",
+              "exploration_noise": "--exploration-noise", "unroll": "--unroll"}
 
 
 def _as_flags(message: str) -> str:
     """DDPGConfig's "DDPGConfig.actor_lr=... is invalid: ..." as "--actor-lr=...: ..."."""
     def flag(m):
-        name = _DDPG_FLAGS.get(m.group(1), m.group(1))
-        return "--" + name.replace("_", "-")
-    return re.sub(r"DDPGConfig\.(\w+)", flag, message).replace(" is invalid:", ":")
+        return DDPG_FLAGS.get(m.group(1), "ddpg." + m.group(1))
+    message = re.sub(r"DDPGConfig\.(\w+)", flag, message).replace(" is invalid:", ":")
+    return re.sub(r"(?<![-\w])(" + "|".join(DDPG_FLAGS) + r")=", lambda m: DDPG_FLAGS[m.group(1)] + "=", message)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,18 +47,11 @@ class TrainConfig:
     preset: str = "cpu"
     seeds: int = 2
     variants: tuple[str, ...] = arbitration.VARIANTS
-    episodes: int = 100
     chunk: int = 10  # episodes per compiled call (progress, metrics and checkpoints between)
-    warmup_episodes: int = 5
-    actor_delay_episodes: int = 10  # after the warm-up, only the critic learns for these episodes
-    batch_size: int = 64
-    buffer_size: int = 20_000
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-3
-    gamma: float = 0.95
-    tau: float = 0.005
-    exploration_noise: float = 0.1
-    unroll: int = 1
+    # DDPG (Algorithm 1): the task's defaults (`arbitration.default_ddpg_config`), smaller for 2 CPU
+    # cores. Its flags are its field names (`DDPG_FLAGS`); its episode length is the scene's.
+    ddpg: ddpg_lib.DDPGConfig = arbitration.default_ddpg_config(env_lib.EnvConfig().episode_length).replace(
+        num_episodes=100, batch_size=64, buffer_size=20_000)
     pretrain_episodes: int = 16
     pretrain_steps: int = 800
     eval_episodes: int = 20
@@ -75,17 +74,21 @@ class TrainConfig:
         return dataclasses.replace(self, **kw)
 
     def validate(self) -> TrainConfig:
-        if not isinstance(self.actor_delay_episodes, int) or self.actor_delay_episodes < 0:
-            raise UsageError(f"--actor-delay-episodes={self.actor_delay_episodes!r}: must be an integer >= 0")
-        for name in ("seeds", "episodes", "chunk", "warmup_episodes", "batch_size", "buffer_size",
-                     "unroll", "pretrain_episodes", "pretrain_steps", "eval_episodes"):
+        if not isinstance(self.ddpg, ddpg_lib.DDPGConfig):
+            raise UsageError(f"ddpg={self.ddpg!r}: must be a DDPGConfig")
+        for name in ("seeds", "chunk", "pretrain_episodes", "pretrain_steps", "eval_episodes"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise UsageError(f"--{name.replace('_', '-')}={v!r}: must be an integer >= 1")
-        if self.warmup_episodes > self.episodes:
-            raise UsageError(f"--warmup-episodes={self.warmup_episodes}: must be <= --episodes={self.episodes}")
-        if self.episodes % self.chunk:
-            raise UsageError(f"--chunk={self.chunk}: must divide --episodes={self.episodes}")
+        try:  # DDPGConfig names its own field; the user set the flag
+            self.ddpg.validate()
+        except ValueError as err:
+            raise UsageError(_as_flags(str(err))) from None
+        episode_length = env_lib.scene_config(self.scene).episode_length if self.scene in env_lib.SCENES else None
+        if episode_length is not None and self.ddpg.episode_length != episode_length:
+            raise UsageError(f"ddpg.episode_length={self.ddpg.episode_length!r}: must be the scene's, {episode_length}")
+        if self.ddpg.num_episodes % self.chunk:
+            raise UsageError(f"--chunk={self.chunk}: must divide --episodes={self.ddpg.num_episodes}")
         if not self.variants or any(v not in arbitration.VARIANTS for v in self.variants):
             raise UsageError(f"--variants={','.join(self.variants)}: choose from {arbitration.VARIANTS}")
         if len(set(self.variants)) != len(self.variants):
@@ -109,18 +112,21 @@ class TrainConfig:
             raise UsageError(f"--intent-beta={self.intent_beta!r}: must be a finite number >= 0")
         if self.preset not in PRESETS:
             raise UsageError(f"--preset={self.preset!r}: choose from {tuple(PRESETS)}")
-        try:
-            self.ddpg_config(env_lib.scene_config(self.scene).episode_length).validate()
-        except ValueError as err:  # DDPGConfig names its own field; the user set the flag
-            raise UsageError(_as_flags(str(err))) from None
         return self
 
-    def ddpg_config(self, episode_length: int) -> ddpg.DDPGConfig:
-        return arbitration.default_ddpg_config(episode_length).replace(
-            num_episodes=self.episodes, warmup_episodes=self.warmup_episodes,
-            actor_delay_episodes=self.actor_delay_episodes, batch_size=self.batch_size,
-            buffer_size=self.buffer_size, actor_lr=self.actor_lr, critic_lr=self.critic_lr,
-            gamma=self.gamma, tau=self.tau, exploration_noise=self.exploration_noise, unroll=self.unroll)
+    def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
+        """{option: (this value, the other's)} for every option the two configs set apart;
+        DDPG's by their flag names."""
+        mine, theirs = self.flat(), other.flat()
+        return {k: (mine[k], theirs.get(k)) for k in mine if mine[k] != theirs.get(k)}
+
+    def flat(self) -> dict[str, Any]:
+        """The options as one flat dict, by field name; DDPG's by their flag's ("episodes", ...)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "ddpg"}
+        for f in dataclasses.fields(self.ddpg):
+            name = DDPG_FLAGS[f.name].lstrip("-").replace("-", "_") if f.name in DDPG_FLAGS else "ddpg." + f.name
+            out[name] = getattr(self.ddpg, f.name)
+        return out
 
     def pretrain_config(self) -> arbitration.PretrainConfig:
         return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
@@ -129,8 +135,9 @@ class TrainConfig:
 
 PRESETS = {
     "cpu": TrainConfig(),
-    "paper": TrainConfig(preset="paper", seeds=12, episodes=200, chunk=20, batch_size=128,
-                         buffer_size=50_000, pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100),
+    "paper": TrainConfig(preset="paper", seeds=12, chunk=20, ddpg=TrainConfig().ddpg.replace(
+                             num_episodes=200, batch_size=128, buffer_size=50_000),
+                         pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100),
 }
 
 
@@ -142,8 +149,7 @@ class Program:
         self.env = env_lib.BaxterReach(env_lib.scene_config(config.scene, config.episode_end))
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
         self.arb_env = self.arbitration_env(arbitration.TRAIN_USERS)
-        self.ddpg_config = config.ddpg_config(self.env.config.episode_length)
-        self.trainer = arbitration.make_trainer(self.arb_env, self.ddpg_config, config.pretrain_config())
+        self.trainer = arbitration.make_trainer(self.arb_env, config.ddpg, config.pretrain_config())
         variants = jnp.asarray([arbitration.VARIANTS.index(v) for v in config.variants], jnp.int32)
         # Programs: variant-major, seeds inner; the same seed keys for both variants so the
         # variants differ only in their reward.

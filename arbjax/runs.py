@@ -35,13 +35,18 @@ from arbjax import sharding
 from arbjax.errors import UsageError, write_atomic
 from arbjax.program import TrainConfig
 
-RUN_VERSION = 3
+RUN_VERSION = 4
 # A version-1 run folder predates the task fields: it ran the "tall" scene, ending only at the
 # true goal, with beta 250 / m read off the executed path and the legacy users (its sub-policy
 # folder, if any, is kept). Versions 1 and 2 predate the cost-to-go around the obstacle.
 _V1_TASK = {"scene": "tall", "episode_end": "true_goal", "intent_beta": 250.0, "intent_evidence": "path",
             "user_set": "legacy"}
 _V2_TASK = {"intent_cost": "euclidean"}
+# Versions 1 to 3 kept these DDPG settings among the run's own keys (the rest were the task's
+# defaults, `arbitration.default_ddpg_config`); version 4 keeps the whole DDPGConfig under "ddpg".
+_V3_DDPG = {"episodes": "num_episodes", **{k: k for k in (
+    "warmup_episodes", "actor_delay_episodes", "batch_size", "buffer_size", "actor_lr", "critic_lr", "gamma",
+    "tau", "exploration_noise", "unroll")}}
 
 
 _FAULT_HITS: dict[str, int] = {}
@@ -66,7 +71,9 @@ def _fault_point(name: str) -> None:
 
 # ------------------------------------------------------------------ config.json
 def config_to_json(config: TrainConfig) -> dict[str, Any]:
-    return {"version": RUN_VERSION, **dataclasses.asdict(config)}
+    data = dataclasses.asdict(config)
+    data["ddpg"] = {f.name: getattr(config.ddpg, f.name) for f in dataclasses.fields(config.ddpg)}
+    return {"version": RUN_VERSION, **data}
 
 
 def config_from_json(data: Any, source: str = "config.json") -> TrainConfig:
@@ -85,17 +92,29 @@ def config_from_json(data: Any, source: str = "config.json") -> TrainConfig:
         data = {**_V1_TASK, **_V2_TASK, **data}
     elif version == 2:
         data = {**_V2_TASK, **data}
-    elif version != RUN_VERSION:
+    elif version not in (3, RUN_VERSION):
         raise UsageError(f"{source}: run folder version {version!r}, expected {RUN_VERSION}")
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(set(data) - fields)
+    base = TrainConfig().ddpg
+    if version in (1, 2, 3):
+        if "ddpg" in data:
+            raise UsageError(f"{source}: unknown keys ['ddpg'] (written by another version of arbjax?)")
+        ddpg = {new: data.pop(old) for old, new in _V3_DDPG.items() if old in data}
+    else:
+        ddpg = data.pop("ddpg", {})
+        if not isinstance(ddpg, dict):
+            raise UsageError(f"{source}: ddpg={ddpg!r} is not an object")
+    fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddpg"}
+    unknown = sorted(set(data) - fields) + sorted(f"ddpg.{k}" for k in set(ddpg) - {
+        f.name for f in dataclasses.fields(base)})
     if unknown:
         raise UsageError(f"{source}: unknown keys {unknown} (written by another version of arbjax?)")
-    if not isinstance(data.get("variants", ()), (list, tuple)):
-        raise UsageError(f"{source}: variants={data['variants']!r} is not a list")
+    for key, value in (*data.items(), *(("ddpg." + k, v) for k, v in ddpg.items())):
+        if key.endswith(("variants", "_hidden")) and not isinstance(value, (list, tuple)):
+            raise UsageError(f"{source}: {key}={value!r} is not a list")
     if "variants" in data:
         data["variants"] = tuple(data["variants"])
-    return TrainConfig(**data)
+    ddpg = {k: tuple(v) if isinstance(v, list) else v for k, v in ddpg.items()}
+    return TrainConfig(**data, ddpg=base.replace(**ddpg))
 
 
 def read_config(run_dir: pathlib.Path) -> TrainConfig:

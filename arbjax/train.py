@@ -27,7 +27,7 @@ import numpy as np
 from arbjax import arbitration, compilation, evaluate, methods, sharding, subpolicy
 from arbjax import env as env_lib
 from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
-from arbjax.program import PRESETS, Program, TrainConfig
+from arbjax.program import DDPG_FLAGS, PRESETS, Program, TrainConfig
 from arbjax.runs import (
     append_metrics,
     read_config,
@@ -138,25 +138,33 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
                              "$ARBJAX_CACHE_DIR, else ~/.cache/arbjax/jax; the next run then loads them)")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after this many episodes (a checkpoint is written; --resume continues)")
+    cpu, paper = PRESETS["cpu"], PRESETS["paper"]
     for f in dataclasses.fields(TrainConfig):
-        if f.name == "preset":
-            continue
         flag = "--" + f.name.replace("_", "-")
+        if f.name in ("preset", "ddpg"):
+            continue
         if f.name == "variants":
             parser.add_argument(flag, default=None, help="comma-separated: combined,env")
         elif f.name == "subpolicy":
             parser.add_argument(flag, default=None, help="sub-policy checkpoint folder (default: the packaged one)")
         else:
             parser.add_argument(flag, type=type(f.default), default=None,
-                                help=f"(preset value: cpu {getattr(PRESETS['cpu'], f.name)}, "
-                                     f"paper {getattr(PRESETS['paper'], f.name)})")
+                                help=f"(preset value: cpu {getattr(cpu, f.name)}, paper {getattr(paper, f.name)})")
+    for name, flag in DDPG_FLAGS.items():
+        parser.add_argument(flag, dest="ddpg." + name, metavar=flag[2:].upper().replace("-", "_"),
+                            type=type(getattr(cpu.ddpg, name)), default=None,
+                            help=f"DDPG (preset value: cpu {getattr(cpu.ddpg, name)}, paper {getattr(paper.ddpg, name)})")
     args = parser.parse_args(argv)
     config = PRESETS[args.preset]
     changes = {}
     for f in dataclasses.fields(TrainConfig):
         v = getattr(args, f.name, None)
-        if f.name != "preset" and v is not None:
+        if f.name not in ("preset", "ddpg") and v is not None:
             changes[f.name] = tuple(x for x in v.split(",") if x) if f.name == "variants" else v
+    ddpg_changes = {name: getattr(args, "ddpg." + name) for name in DDPG_FLAGS
+                    if getattr(args, "ddpg." + name) is not None}
+    if ddpg_changes:
+        changes["ddpg"] = config.ddpg.replace(**ddpg_changes)
     return config.replace(**changes), args
 
 
@@ -187,17 +195,17 @@ def set_cpu_devices(count: int, explicit: bool) -> None:
 def check_memory(config: TrainConfig) -> None:
     """UsageError naming --buffer-size if the replay buffers cannot fit: past int32 indices, or
     (on a CPU) past this machine's memory."""
-    if config.buffer_size > 2**31 - 1:
-        raise UsageError(f"--buffer-size={config.buffer_size}: must be < 2**31 (the buffer's int32 indices)")
+    if config.ddpg.buffer_size > 2**31 - 1:
+        raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: must be < 2**31 (the buffer's int32 indices)")
     agents = config.seeds * len(config.variants)
-    need = config.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION
+    need = config.ddpg.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION
     try:
         have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
         return
     if jax.default_backend() == "cpu" and need > 0.8 * have:
-        raise UsageError(f"--buffer-size={config.buffer_size}: the replay buffers need about {need / 2**30:.1f} GiB "
-                         f"({config.buffer_size} transitions x {agents} agents x ~{REPLAY_BYTES_PER_TRANSITION} B), "
+        raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: the replay buffers need about {need / 2**30:.1f} GiB "
+                         f"({config.ddpg.buffer_size} transitions x {agents} agents x ~{REPLAY_BYTES_PER_TRANSITION} B), "
                          f"more than this machine's {have / 2**30:.1f} GiB allows")
 
 
@@ -218,8 +226,7 @@ def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, args: argparse.
             flag = "--resume" if args.resume else "--overwrite"
             raise UsageError(f"{flag}: {err}; {flag} touches nothing there") from None
         if args.resume and saved != config:
-            diff = {k: (getattr(saved, k), getattr(config, k)) for k in dataclasses.asdict(config)
-                    if getattr(saved, k) != getattr(config, k)}
+            diff = saved.differences(config)
             raise UsageError(f"--resume with other options than the run's (saved, given): {diff}")
     check_writable_folder(run_dir.parent if args.overwrite and run_dir.exists() else run_dir, "--run")
 
@@ -289,13 +296,13 @@ def _main(argv: list[str] | None) -> int:
         done = 0
         if sharding.is_primary():
             (run_dir / "metrics.jsonl").unlink(missing_ok=True)
-    stop = config.episodes if args.stop_after is None else min(config.episodes, args.stop_after)
+    stop = config.ddpg.num_episodes if args.stop_after is None else min(config.ddpg.num_episodes, args.stop_after)
     programs = config.seeds * len(config.variants)
     print(f"{programs} agents on {program.mesh.size} {program.mesh.devices.flat[0].platform} device(s)")
     run_chunk = program.run_chunk.bind(compilation.compile_program(
         f"training program ({config.chunk} episodes a call)", lambda: program.run_chunk.lower(state, program.variant_ids)))
     timings = {"setup_s": time.time() - t0}
-    bar = tqdm(total=config.episodes, initial=done, desc=f"{programs} agents", unit="ep")
+    bar = tqdm(total=config.ddpg.num_episodes, initial=done, desc=f"{programs} agents", unit="ep")
     t_train = time.time()
     while done < stop:
         state, metrics = run_chunk(state, program.variant_ids)
@@ -318,8 +325,8 @@ def _main(argv: list[str] | None) -> int:
     steps = sum(r["episode_length"] for r in read_metrics(run_dir))
     timings["env_steps"] = steps
     write_atomic(run_dir / "timings.json", json.dumps(timings, indent=2))
-    if done < config.episodes:
-        print(f"stopped at episode {done} of {config.episodes}; --resume continues from the checkpoint")
+    if done < config.ddpg.num_episodes:
+        print(f"stopped at episode {done} of {config.ddpg.num_episodes}; --resume continues from the checkpoint")
         return 0
     curves = plot_curves(run_dir)
     write_curves_csv(run_dir)

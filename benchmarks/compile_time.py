@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         ["preset", "program", "ops (CPU)", "ops (CUDA)", f"compile cold (s, {jax.devices()[0].platform})",
          "compile warm (s)"], rows)
     print(table)
-    notes = ("Ops: StableHLO ops of each program lowered on shapes alone (`Program.lowered`); CUDA's with "
+    notes = ("Ops: StableHLO ops of each program lowered on shapes alone (`train.lower_main_job`); CUDA's with "
              "JAX's one-kernel threefry (`arbjax.compilation`). Cold: compiled with an empty persistent cache; "
              "warm: loaded from the cache the cold compile filled.")
     out = _common.append_results("Compile time", _common.command_line(), table, notes)

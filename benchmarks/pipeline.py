@@ -109,9 +109,12 @@ def child(args) -> int:
     from arbjax import env as env_lib
     from arbjax.rrt_dataset.__main__ import default_batch_size
 
-    overrides = {k: getattr(args, k) for k in ("seeds", "episodes", "chunk", "warmup_episodes", "pretrain_episodes",
-                                               "pretrain_steps", "eval_episodes") if getattr(args, k) is not None}
-    config = train.PRESETS["paper"].replace(seed=args.seed, **overrides).validate()  # fail before any stage
+    overrides = {k: getattr(args, k) for k in ("seeds", "chunk", "pretrain_episodes", "pretrain_steps", "eval_episodes")
+                 if getattr(args, k) is not None}
+    paper = train.PRESETS["paper"]
+    ddpg = paper.ddpg.replace(**{name: getattr(args, arg) for name, arg in (
+        ("num_episodes", "episodes"), ("warmup_episodes", "warmup_episodes")) if getattr(args, arg) is not None})
+    config = paper.replace(seed=args.seed, ddpg=ddpg, **overrides).validate()  # fail before any stage
     clock = CompileClock()
     record = {"device": _common.device_description(), "stages": {}, "chunks_s": []}
 
@@ -142,8 +145,9 @@ def child(args) -> int:
     policy_dir = subpolicy.save(policy, work / f"subpolicy_{args.role}", sub_metrics, overwrite=True)
 
     config = config.replace(subpolicy=str(policy_dir))
-    record["train_config"] = {k: getattr(config, k) for k in ("seeds", "variants", "episodes", "chunk", "warmup_episodes",
-                                                               "pretrain_episodes", "pretrain_steps", "eval_episodes")}
+    flat = config.flat()
+    record["train_config"] = {k: flat[k] for k in ("seeds", "variants", "episodes", "chunk", "warmup_episodes",
+                                                   "pretrain_episodes", "pretrain_steps", "eval_episodes")}
     agents = config.seeds * len(config.variants)
 
     def pretrain():
@@ -156,7 +160,7 @@ def child(args) -> int:
 
     def run_training():
         s, successes = state, []
-        for _ in range(config.episodes // config.chunk):
+        for _ in range(config.ddpg.num_episodes // config.chunk):
             start = time.perf_counter()
             s, metrics = program.run_chunk(s, program.variant_ids)
             metrics = jax.device_get(metrics)
@@ -164,7 +168,7 @@ def child(args) -> int:
             successes.append(runs.success_of(metrics))
         return s, np.concatenate(successes, axis=1)
 
-    state, successes = stage("train", run_training, f"{agents} agents x {config.episodes} episodes "
+    state, successes = stage("train", run_training, f"{agents} agents x {config.ddpg.num_episodes} episodes "
                                                     f"(chunks of {config.chunk})")
     record["train_env_steps"] = int(np.asarray(state.env_steps).sum())
     record["train_success_last_chunk"] = float(successes[:, -config.chunk:].mean())

@@ -39,7 +39,11 @@ import scipy.optimize  # noqa: E402
 from arbjax import env as env_lib  # noqa: E402
 from arbjax import kinematics  # noqa: E402
 from arbjax.rrt_dataset import dataset as ds  # noqa: E402
-from arbjax.rrt_dataset import optimise, rrt  # noqa: E402
+from arbjax.rrt_dataset import (  # noqa: E402
+    files,  # noqa: E402
+    optimise,
+    rrt,
+)
 from arbjax.rrt_dataset.config import DatasetConfig  # noqa: E402
 
 try:
@@ -62,8 +66,8 @@ def batched_rate(env, config, batch, repeats):
     compile_s = time.perf_counter() - start
     seconds = _common.time_fn(core, keys, repeats=repeats, warmup=0)
     kept = float(np.mean(np.asarray(out.reason) < 0))
-    reasons = np.bincount(np.asarray(out.reason) + 1, minlength=len(ds.DISCARD_REASONS) + 1)[1:]
-    return seconds, compile_s, kept, dict(zip(ds.DISCARD_REASONS, reasons.tolist(), strict=True))
+    reasons = np.bincount(np.asarray(out.reason) + 1, minlength=len(files.DISCARD_REASONS) + 1)[1:]
+    return seconds, compile_s, kept, dict(zip(files.DISCARD_REASONS, reasons.tolist(), strict=True))
 
 
 def stage_times(env, config, batch, repeats):

@@ -269,7 +269,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--episodes", type=int, default=20, help="training episodes per seed (80 steps at most)")
-    parser.add_argument("--warmup-episodes", type=int, default=train.PRESETS["paper"].warmup_episodes,
+    parser.add_argument("--warmup-episodes", type=int, default=train.PRESETS["paper"].ddpg.warmup_episodes,
                         help="episodes before the first update")
     parser.add_argument("--seeds", type=int, default=12, help="seeds of the many-seed rows")
     parser.add_argument("--sb3-seeds", type=int, default=12,
@@ -284,13 +284,13 @@ def main(argv=None):
     parser.add_argument("--eval-seed", type=int, default=10_000)
     # Hyperparameter defaults: the `paper` training preset's (pretraining: the `cpu` preset's sizes).
     paper, cpu = train.PRESETS["paper"], train.PRESETS["cpu"]
-    parser.add_argument("--batch-size", type=int, default=paper.batch_size)
-    parser.add_argument("--buffer-size", type=int, default=paper.buffer_size)
-    parser.add_argument("--actor-lr", type=float, default=paper.actor_lr)
-    parser.add_argument("--critic-lr", type=float, default=paper.critic_lr)
-    parser.add_argument("--gamma", type=float, default=paper.gamma)
-    parser.add_argument("--tau", type=float, default=paper.tau)
-    parser.add_argument("--noise", type=float, default=paper.exploration_noise, help="Gaussian action noise std")
+    parser.add_argument("--batch-size", type=int, default=paper.ddpg.batch_size)
+    parser.add_argument("--buffer-size", type=int, default=paper.ddpg.buffer_size)
+    parser.add_argument("--actor-lr", type=float, default=paper.ddpg.actor_lr)
+    parser.add_argument("--critic-lr", type=float, default=paper.ddpg.critic_lr)
+    parser.add_argument("--gamma", type=float, default=paper.ddpg.gamma)
+    parser.add_argument("--tau", type=float, default=paper.ddpg.tau)
+    parser.add_argument("--noise", type=float, default=paper.ddpg.exploration_noise, help="Gaussian action noise std")
     parser.add_argument("--pretrain-episodes", type=int, default=cpu.pretrain_episodes)
     parser.add_argument("--pretrain-steps", type=int, default=cpu.pretrain_steps)
     parser.add_argument("--seed", type=int, default=0)
@@ -410,7 +410,7 @@ def main(argv=None):
     notes = (
         f"{args.episodes} training episodes per seed (at most 80 steps each; episodes end at the goal), "
         f"{args.warmup_episodes} warm-up episodes, one update per env step after them (actor and critic from the "
-        f"first update: arbjax's presets hold the actor back for {train.PRESETS['paper'].actor_delay_episodes} "
+        f"first update: arbjax's presets hold the actor back for {train.PRESETS['paper'].ddpg.actor_delay_episodes} "
         "episodes more, which SB3 cannot, so that is off here); batch "
         f"{args.batch_size}, "
         f"buffer {args.buffer_size:,}, actor lr {args.actor_lr:g}, critic lr {args.critic_lr:g}, "

@@ -20,8 +20,8 @@ import jax.numpy as jnp
 from arbjax import arbitration, runs, train
 from arbjax.teleop import server
 
-CONFIG = train.TrainConfig(seeds=1, episodes=2, chunk=2, warmup_episodes=2, actor_delay_episodes=0,
-                           pretrain_episodes=8, pretrain_steps=600, batch_size=16, buffer_size=500)
+CONFIG = train.TrainConfig(seeds=1, chunk=2, pretrain_episodes=8, pretrain_steps=600, ddpg=train.TrainConfig().ddpg.replace(
+    num_episodes=2, warmup_episodes=2, actor_delay_episodes=0, batch_size=16, buffer_size=500))
 
 
 def tiny_run(tmp_path_factory) -> pathlib.Path:

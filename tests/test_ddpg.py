@@ -11,6 +11,7 @@ import pytest
 from probe_envs import Bandit, PointMass
 
 from arbjax import ddpg
+from arbjax.rows import Rows
 
 
 def small_config(**changes) -> ddpg.DDPGConfig:
@@ -591,7 +592,7 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
 
 
 def test_rows_round_trip_is_exact():
-    rows = ddpg._Rows()
+    rows = Rows()
     tree = {"a": jnp.array([1.5, -2.0]), "b": (jnp.int32(2**30 + 1), jnp.array([True, False])),
             "c": jnp.zeros((2, 3)) + jnp.arange(3.0), "d": jnp.float32(np.nan),
             "key": jnp.array([0xFFFFFFFF, 2**31], jnp.uint32)}  # a PRNG key's bits, the sign bit set
@@ -619,7 +620,7 @@ def test_env_state_of_other_dtypes_is_carried_as_it_is():
             return nxt.replace(data={**nxt.data, "half": state.data["half"] + jnp.float16(1)})
 
     env = HalfCounter()
-    assert ddpg._Rows.takes(PointMass().reset(jax.random.key(0))) and not ddpg._Rows.takes(env.reset(jax.random.key(0)))
+    assert Rows.takes(PointMass().reset(jax.random.key(0))) and not Rows.takes(env.reset(jax.random.key(0)))
     config = small_config(num_episodes=3, warmup_episodes=1)
     fns = ddpg.make_train_fns(config, env)
     state, metrics = jax.jit(lambda k: fns.run_episodes(fns.init(k), 3, 0))(jax.random.key(1))

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import arbitration, evaluate, methods, subpolicy
+from arbjax import arbitration, evaluate, methods, subpolicy, tables
 from arbjax import env as env_lib
 
 
@@ -47,8 +47,8 @@ def test_blend_weight_follows_confidence():
 def test_tables_parse_back(tmp_path):
     rows = [{"user": "straight", "method": "direct", "seeds": 2, "success": 0.5, "success_ci95": 0.1234567,
              "time_to_goal_s": None}]
-    evaluate.write_csv(rows, tmp_path / "t.csv")
-    back = evaluate.read_csv(tmp_path / "t.csv")
+    tables.write_csv(rows, tmp_path / "t.csv")
+    back = tables.read_csv(tmp_path / "t.csv")
     assert back[0]["user"] == "straight" and back[0]["seeds"] == 2 and back[0]["time_to_goal_s"] is None
     assert back[0]["success"] == pytest.approx(0.5) and back[0]["success_ci95"] == pytest.approx(0.1234567, rel=1e-5)
 
@@ -72,7 +72,7 @@ def test_evaluation_is_one_deterministic_program():
     np.testing.assert_allclose(start, np.broadcast_to(start[:, :1], start.shape))
     # Direct control with the Straight user reaches the goal (straight lines are feasible).
     assert ev1.stats["success"][0, methods.METHODS.index("direct")].mean() == 1.0
-    rows = evaluate.sound_rows(ev1)
+    rows = tables.sound_rows(ev1)
     assert len(rows) == 8 and all(0 <= r["success"] <= 1 for r in rows)
 
 
@@ -83,6 +83,6 @@ def test_few_seeds_get_a_spread_not_an_interval():
             r.update({name: 0.5, name + "_ci95": 0.3, name + "_sd": 0.02})
         return [r]
 
-    two, twelve = evaluate.sound_markdown(rows(2)), evaluate.sound_markdown(rows(12))
+    two, twelve = tables.sound_markdown(rows(2)), tables.sound_markdown(rows(12))
     assert "Mean ± sd over 2 seeds" in two and "50.0 ± 2.0%" in two and "± 30.0" not in two
     assert "sd over" not in twelve and "50.0 ± 30.0%" in twelve

@@ -16,7 +16,7 @@ import pytest
 from arbjax import env as env_lib
 from arbjax import kinematics
 from arbjax.rrt_dataset import dataset as ds
-from arbjax.rrt_dataset import optimise, rrt
+from arbjax.rrt_dataset import files, optimise, rrt
 from arbjax.rrt_dataset.config import DatasetConfig
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
@@ -293,37 +293,37 @@ def test_batch_core_compiles_once_and_is_finite(env):
 
 
 def test_dataset_round_trip(dataset, tmp_path):
-    path = ds.save(dataset, tmp_path / "d.npz")
-    loaded = ds.load(path, expected_env_config=env_lib.default_config())
+    path = files.save(dataset, tmp_path / "d.npz")
+    loaded = files.load(path, expected_env_config=env_lib.default_config())
     chex.assert_trees_all_equal(loaded.arrays(), dataset.arrays())
     assert loaded.meta == dataset.meta
-    head = ds.read_header(path)
-    assert head["format_version"] == ds.FORMAT_VERSION and head["seed"] == 7
-    assert head["sha256"] == ds.checksum(dataset.arrays())
+    head = files.read_header(path)
+    assert head["format_version"] == files.FORMAT_VERSION and head["seed"] == 7
+    assert head["sha256"] == files.checksum(dataset.arrays())
     assert head["dataset_config"] == json.loads(json.dumps(dataclasses.asdict(CONFIG)))
     assert np.load(path)["action"].shape == dataset.action.shape  # plain numpy can read it
     assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]  # no temporary file left behind
 
 
 def test_save_refuses_to_overwrite(dataset, tmp_path):
-    path = ds.save(dataset, tmp_path / "d.npz")
+    path = files.save(dataset, tmp_path / "d.npz")
     before = path.read_bytes()
     with pytest.raises(FileExistsError, match="overwrite"):
-        ds.save(dataset, path)
+        files.save(dataset, path)
     assert path.read_bytes() == before
-    ds.save(dataset, path, overwrite=True)
-    ds.load(path)
+    files.save(dataset, path, overwrite=True)
+    files.load(path)
 
 
 def test_flipped_byte_is_detected(dataset, tmp_path):
-    path = ds.save(dataset, tmp_path / "d.npz")
+    path = files.save(dataset, tmp_path / "d.npz")
     raw = path.read_bytes()
     with zipfile.ZipFile(path) as z:
         members = {i.filename: i for i in z.infolist()}
     # Inside the header's data, inside the largest array's data, in the zip's own records
     # (local header, central directory, end record), and in the checksum trailer.
     spots = [5, len(raw) // 2, len(raw) - 80, len(raw) - 70, len(raw) - 10]
-    for name in (ds.HEADER_NAME, max(members, key=lambda n: members[n].compress_size)):
+    for name in (files.HEADER_NAME, max(members, key=lambda n: members[n].compress_size)):
         info = members[name]
         spots.append(info.header_offset + 30 + len(name) + info.compress_size // 2)
     for at in spots:
@@ -332,12 +332,12 @@ def test_flipped_byte_is_detected(dataset, tmp_path):
         flipped = tmp_path / f"flip{at}.npz"
         flipped.write_bytes(bytes(bad))
         with pytest.raises(ValueError, match=f"flip{at}.npz"):
-            ds.load(flipped)
+            files.load(flipped)
 
 
 def test_stale_checksum_is_detected(dataset, tmp_path):
     # Rewrite one array with a changed value but keep the old header: only sha256 catches it.
-    path = ds.save(dataset, tmp_path / "d.npz")
+    path = files.save(dataset, tmp_path / "d.npz")
     bad = tmp_path / "bad.npz"
     with zipfile.ZipFile(path) as src, zipfile.ZipFile(bad, "w") as dst:
         for info in src.infolist():
@@ -350,47 +350,47 @@ def test_stale_checksum_is_detected(dataset, tmp_path):
                 data = buf.getvalue()
             dst.writestr(info.filename, data)
         dst.comment = src.comment
-    ds.seal_file(bad)  # a valid whole-file checksum: only the arrays' sha256 can catch it
+    files.seal_file(bad)  # a valid whole-file checksum: only the arrays' sha256 can catch it
     with pytest.raises(ValueError, match="bad.npz: checksum mismatch"):
-        ds.load(bad)
+        files.load(bad)
     # Without resealing, the whole-file checksum fails first.
     bad.write_bytes(bad.read_bytes()[:-1] + b"x")
     with pytest.raises(ValueError, match="bad.npz: file checksum mismatch"):
-        ds.load(bad)
+        files.load(bad)
 
 
 def _rewrite_header(src, dst, **changes):
     with zipfile.ZipFile(src) as z, zipfile.ZipFile(dst, "w") as out:
         for info in z.infolist():
             data = z.read(info)
-            if info.filename == ds.HEADER_NAME:
+            if info.filename == files.HEADER_NAME:
                 head = json.loads(data)
                 for k, v in changes.items():
                     head[k] = v(head[k]) if callable(v) else v
                 data = json.dumps(head).encode()
             out.writestr(info.filename, data)
         out.comment = z.comment
-    ds.seal_file(dst)
+    files.seal_file(dst)
 
 
 def test_other_format_version_is_refused(dataset, tmp_path):
-    path = ds.save(dataset, tmp_path / "d.npz")
-    _rewrite_header(path, tmp_path / "v2.npz", format_version=ds.FORMAT_VERSION + 1)
+    path = files.save(dataset, tmp_path / "d.npz")
+    _rewrite_header(path, tmp_path / "v2.npz", format_version=files.FORMAT_VERSION + 1)
     with pytest.raises(ValueError, match=r"v2.npz.*version 2"):
-        ds.load(tmp_path / "v2.npz")
+        files.load(tmp_path / "v2.npz")
 
 
 def test_env_config_mismatch_is_refused(dataset, tmp_path):
-    path = ds.save(dataset, tmp_path / "d.npz")
+    path = files.save(dataset, tmp_path / "d.npz")
     with pytest.raises(ValueError, match="d.npz.*env config.*max_speed"):
-        ds.load(path, expected_env_config=env_lib.default_config().replace(max_speed=0.2))
+        files.load(path, expected_env_config=env_lib.default_config().replace(max_speed=0.2))
 
 
 def test_not_a_dataset_is_refused(tmp_path):
     path = tmp_path / "junk.npz"
     path.write_bytes(os.urandom(256))
     with pytest.raises(ValueError, match="junk.npz"):
-        ds.load(path)
+        files.load(path)
 
 
 # ---------------------------------------------------------------------------- config
@@ -426,9 +426,9 @@ def test_cli_writes_a_dataset_and_refuses_to_overwrite(env, tmp_path, capsys, mo
     args = ["--num-trajectories", "2", "--batch-size", "4", "--seed", "3", "--out", str(tmp_path)]
     assert cli.main(args) == 0
     path = tmp_path / cli.FILE_NAME
-    data = ds.load(path)
+    data = files.load(path)
     assert data.num_trajectories == 2 and data.meta.seed == 3
-    assert json.loads((tmp_path / "rrt_dataset.json").read_text())["sha256"] == ds.read_header(path)["sha256"]
+    assert json.loads((tmp_path / "rrt_dataset.json").read_text())["sha256"] == files.read_header(path)["sha256"]
     out = capsys.readouterr().out
     assert "kept 2 of" in out and "discarded" in out
     before = path.read_bytes()

@@ -1,6 +1,8 @@
 """Tests of arbjax.runs: the run folder's files, read back after what a kill or a disk can leave."""
 
 import json
+import pathlib
+import re
 
 import jax.numpy as jnp
 import numpy as np
@@ -41,12 +43,33 @@ def test_a_bad_config_is_one_error_naming_the_file(tmp_path, text, words):
     assert words in str(err.value) and str(tmp_path) in str(err.value)
 
 
-def test_older_folders_keep_the_task_they_ran():
-    v2 = {k: v for k, v in runs.config_to_json(TrainConfig()).items() if k != "intent_cost"} | {"version": 2}
+# The cpu preset's config.json as version 3 wrote it, with the DDPG settings among the run's keys.
+V3 = json.loads((pathlib.Path(__file__).parent / "config_v3.json").read_text())
+
+
+def test_older_folders_keep_the_task_and_the_ddpg_settings_they_ran():
+    assert runs.config_from_json(V3) == TrainConfig()
+    changed = runs.config_from_json(V3 | {"episodes": 40, "gamma": 0.5, "batch_size": 32})
+    assert changed == TrainConfig(ddpg=TrainConfig().ddpg.replace(num_episodes=40, gamma=0.5, batch_size=32))
+    v2 = {k: v for k, v in V3.items() if k != "intent_cost"} | {"version": 2}
     assert runs.config_from_json(v2).intent_cost == "euclidean"
-    v1 = {k: v for k, v in v2.items() if k not in ("scene", "intent_beta")} | {"version": 1}
+    v1 = {k: v for k, v in v2.items() if k not in ("scene", "intent_beta", "actor_delay_episodes")} | {"version": 1}
     old = runs.config_from_json(v1)
     assert (old.scene, old.intent_beta, old.intent_cost) == ("tall", 250.0, "euclidean")
+    assert old.ddpg == TrainConfig().ddpg
+    with pytest.raises(UsageError, match=r"unknown keys \['ddpg'\]"):
+        runs.config_from_json(V3 | {"ddpg": {}})
+
+
+def test_a_config_json_holds_the_whole_ddpg_config():
+    data = runs.config_to_json(PRESETS["paper"])
+    assert data["version"] == runs.RUN_VERSION == 4 and "episodes" not in data and "gamma" not in data
+    assert data["ddpg"]["num_episodes"] == 200 and data["ddpg"]["episode_length"] == 80
+    assert runs.config_from_json(json.loads(json.dumps(data))) == PRESETS["paper"]
+    for bad, words in (({"colour": 1}, "unknown keys ['ddpg.colour']"), ([], "ddpg=[] is not an object"),
+                       ({"actor_hidden": 16}, "ddpg.actor_hidden=16 is not a list")):
+        with pytest.raises(UsageError, match=re.escape(words)):
+            runs.config_from_json(data | {"ddpg": bad})
 
 
 def test_metrics_reader_drops_a_cut_last_line_and_names_a_damaged_one(tmp_path):

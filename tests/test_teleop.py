@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from teleop_fixtures import loaded_run
 
-from arbjax import arbitration, evaluate, users, vonmises
+from arbjax import arbitration, evaluate, tables, users, vonmises
 from arbjax import methods as methods_lib
 from arbjax.teleop import __main__ as teleop_cli
 from arbjax.teleop import core, recording, server
@@ -293,10 +293,10 @@ def test_session_records_an_episode_and_replays_it(loaded, run, tmp_path):
 
     # `python -m arbjax.evaluate --recorded`: every recording under every method and seed.
     assert evaluate.main(["--run", str(run), "--recorded", str(session.record_dir)]) == 0
-    rows = evaluate.read_csv(run / "eval" / "recorded_sound.csv")
+    rows = tables.read_csv(run / "eval" / "recorded_sound.csv")
     assert [(r["user"], r["method"]) for r in rows] == [("recorded", m) for m in methods_lib.METHODS]
     assert "Recorded human" in (run / "eval" / "recorded_sound.md").read_text()
-    per_file = evaluate.read_csv(run / "eval" / "recorded_episodes.csv")
+    per_file = tables.read_csv(run / "eval" / "recorded_episodes.csv")
     assert [(r["live_method"], r["live_outcome"]) for r in per_file] == [("direct", "success"), ("combined", end2["outcome"])]
     with np.load(run / "eval" / "recorded_episodes.npz") as z:
         methods, next_pos, alive, success = list(z["methods"]), z["trace_next_pos"], z["trace_alive"], z["stats_success"]

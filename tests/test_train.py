@@ -5,6 +5,7 @@ import contextlib
 import io
 import json
 import os
+import pathlib
 import shutil
 import signal
 import subprocess
@@ -137,7 +138,8 @@ def stopped_run(tmp_path_factory):
 
 
 def test_a_run_folder_of_version_1_reads_as_the_earlier_task():
-    old = {"version": 1, **{k: v for k, v in runs.config_to_json(train.TrainConfig()).items()
+    v3 = json.loads((pathlib.Path(__file__).parent / "config_v3.json").read_text())
+    old = {"version": 1, **{k: v for k, v in v3.items()
                              if k not in ("version", "scene", "episode_end", "intent_beta", "intent_evidence", "user_set")}}
     config = runs.config_from_json(old)
     assert (config.scene, config.episode_end, config.intent_beta, config.intent_evidence, config.user_set) == (

@@ -2,7 +2,7 @@
 
 Modules: `config` (`DatasetConfig`), `rrt` (task-plane RRT checked with the whole arm),
 `optimise` (Levenberg-Marquardt on joint waypoints), `dataset` (the batched pipeline with the
-env replay, `generate`, and the file format: `save`, `load`). The CLI is
+env replay, `generate`), `files` (`Dataset` and its file format: `save`, `load`). The CLI is
 `python -m arbjax.rrt_dataset --num-trajectories 24000 --out DIR`.
 
     env = arbjax.env.BaxterReach()
@@ -12,22 +12,17 @@ env replay, `generate`, and the file format: `save`, `load`). The CLI is
 """
 
 from arbjax.rrt_dataset.config import DatasetConfig, default_config
-from arbjax.rrt_dataset.dataset import (
+from arbjax.rrt_dataset.dataset import Batch, Replay, generate, make_generate_batch, replay, solve_problem
+from arbjax.rrt_dataset.files import (
     DISCARD_REASONS,
     FORMAT_VERSION,
-    Batch,
     Dataset,
     DatasetMeta,
-    Replay,
     checksum,
-    generate,
     load,
-    make_generate_batch,
     read_header,
-    replay,
     save,
     seal_file,
-    solve_problem,
 )
 from arbjax.rrt_dataset.optimise import Problem, Result, gauss_newton, initial_trajectory
 from arbjax.rrt_dataset.rrt import Plan, Tree, check_edge, plan

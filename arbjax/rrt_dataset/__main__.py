@@ -20,6 +20,7 @@ import tqdm
 from arbjax import env as env_lib
 from arbjax.errors import UsageError, check_writable_folder, run_cli
 from arbjax.rrt_dataset import dataset as dataset_lib
+from arbjax.rrt_dataset import files
 from arbjax.rrt_dataset.config import DatasetConfig
 
 FILE_NAME = "rrt_dataset.npz"
@@ -93,10 +94,10 @@ def _main(argv: list[str] | None) -> int:
           f"({data.num_trajectories / seconds:.1f} kept trajectories/s)")
     args.out.mkdir(parents=True, exist_ok=True)
     try:
-        dataset_lib.save(data, path, overwrite=args.overwrite)
+        files.save(data, path, overwrite=args.overwrite)
     except FileExistsError as e:
         raise UsageError(str(e)) from None
-    head = dataset_lib.read_header(path)
+    head = files.read_header(path)
     side = path.with_suffix(".json")
     tmp = side.with_name(f".{side.name}.tmp")
     tmp.write_text(json.dumps(head, indent=2, sort_keys=True) + "\n")

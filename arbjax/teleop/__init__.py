@@ -2,12 +2,12 @@
 policy blends in live; every episode is recorded (`docs/teleop.md`).
 
 `python -m arbjax.teleop --run DIR` serves the page. The pieces: `core` (the pure
-human-in-the-loop step), `protocol` (messages and frames), `session` (the run's actors and the
-fixed-rate tick thread, impure), `server` (the HTTP front, impure) and `recording` (the episode
+human-in-the-loop step), `protocol` (messages and frames), `actors` (a run's actors and the
+compiled step), `session` (the fixed-rate tick thread, impure), `server` (the HTTP front, impure) and `recording` (the episode
 file format).
 """
 
-from arbjax.teleop import core, protocol, recording, server, session
+from arbjax.teleop import actors, core, protocol, recording, server, session
 from arbjax.teleop.core import HumanInTheLoop, TeleopState, make
 from arbjax.teleop.recording import Episode, EvaluationSet, load_episode, load_evaluation_set, save_episode
 from arbjax.teleop.server import MessageError, Session, TeleopConfig, load_run, make_server, parse_message
@@ -20,6 +20,7 @@ __all__ = [
     "Session",
     "TeleopConfig",
     "TeleopState",
+    "actors",
     "core",
     "load_episode",
     "load_evaluation_set",

@@ -28,6 +28,7 @@ import time
 import urllib.parse
 from typing import Any
 
+from arbjax.teleop.actors import CompiledStep, LoadedRun, load_run
 from arbjax.teleop.protocol import (
     MAX_BODY_BYTES,
     MESSAGE_TYPES,
@@ -38,7 +39,7 @@ from arbjax.teleop.protocol import (
     parse_message,
     rounded,
 )
-from arbjax.teleop.session import CompiledStep, LoadedRun, Session, TeleopConfig, is_loopback, load_run
+from arbjax.teleop.session import Session, TeleopConfig, is_loopback
 
 __all__ = ["MAX_BODY_BYTES", "MESSAGE_TYPES", "CompiledStep", "Handler", "LoadedRun", "MessageError", "NotDriving",
            "Session", "TeleopConfig", "TeleopServer", "client_id", "finite", "is_loopback", "load_run",

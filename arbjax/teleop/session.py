@@ -1,7 +1,7 @@
 """A teleoperation session: a run's actors, the compiled step, and the fixed-rate tick thread.
 
-Impure (threads, files). `Session` loads a trained run's actors (`load_run`), compiles the
-human-in-the-loop step (`core`) once and warms it up (`CompiledStep`), then ticks on its own
+Impure (threads, files). `Session` takes a trained run's actors (`actors.load_run`) and the
+human-in-the-loop step compiled once and warmed up (`actors.CompiledStep`), then ticks on its own
 thread at `rate_hz`: each tick takes the latest input (a person's action older than
 `input_timeout_s` counts as zero, so a client that vanished with a key held does not drive
 on), runs one compiled call (arbitration + environment step + sub-policies + intent +
@@ -34,11 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, runs
 from arbjax.errors import check_writable_folder
-from arbjax.methods import LEARNED, METHOD_LABELS, METHODS
-from arbjax.program import Program
+from arbjax.methods import METHOD_LABELS, METHODS
 from arbjax.teleop import core, recording
+from arbjax.teleop.actors import CompiledStep, LoadedRun
 from arbjax.teleop.protocol import NotDriving, client_id, finite, rounded
 
 
@@ -91,83 +90,6 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return False
-
-
-@dataclasses.dataclass(frozen=True)
-class LoadedRun:
-    """A run's environment, sub-policy and assisting actors (Combined, Environment reward)."""
-
-    run_dir: pathlib.Path
-    checkpoint: pathlib.Path
-    env: Any
-    policy: Any
-    actor_params: Any  # leaves (2, ...): [combined, env]
-    methods: tuple[str, ...]  # the methods this run can assist with
-    actor_seeds: dict[str, int]
-    intent_config: Any = None  # the run's predictor (None: arbjax.intent's defaults)
-    actor_input: str = "paper"  # the run's actor (arbitration.ACTOR_INPUTS)
-    vonmises_config: Any = None  # the run's decision-point test (None: arbjax.vonmises' defaults)
-
-
-def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun:
-    """Loads a training run's actors as `evaluate` does (config.json, latest finished checkpoint).
-
-    Raises:
-      ValueError: the folder is not a run, has no finished checkpoint, or the seed is out of range.
-    """
-    run_dir = pathlib.Path(run_dir)
-    if not run_dir.is_dir():
-        raise ValueError(f"--run={run_dir}: no such folder")
-    try:
-        config = runs.read_config(run_dir)
-    except ValueError as err:
-        raise ValueError(f"--run={run_dir}: {err}") from None
-    if not runs.checkpoints(run_dir):
-        raise ValueError(f"--run={run_dir}: no finished checkpoint in {run_dir / 'checkpoints'}")
-    program = Program(config)
-    state, done, checkpoint = runs.restore_latest(run_dir, program.state_shape())
-    seeds = {}
-    for v in config.variants:
-        if actor_seed == "best":
-            seeds[v] = runs.best_seeds(run_dir, (v,), config.seeds, upto=done)[v]
-        else:
-            seeds[v] = int(actor_seed)
-            if seeds[v] >= config.seeds:
-                raise ValueError(f"--actor-seed={actor_seed}: the run has {config.seeds} seeds")
-    index = {v: config.variants.index(v) * config.seeds + seeds[v] for v in config.variants}
-    pair = [index.get(v, index[config.variants[0]]) for v in ("combined", "env")]
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[jnp.asarray(pair)], state.actor_params)
-    methods = tuple(m for m in METHODS if m in config.variants or m not in LEARNED)
-    task = program.arbitration_env(arbitration.EVAL_USERS)
-    return LoadedRun(run_dir=run_dir, checkpoint=checkpoint, env=program.env, policy=program.policy,
-                     actor_params=params, methods=methods, actor_seeds=seeds, intent_config=task.intent_config,
-                     actor_input=task.actor_input, vonmises_config=task.vonmises_config)
-
-
-class CompiledStep:
-    """A run's reset and tick, jitted once and warmed up (sessions of the run can share it).
-
-    `reset(key, goal) -> (state, view)`; `step(actor_params, state, action, method) -> (state,
-    record, view)`: the whole tick, one compiled call.
-    """
-
-    def __init__(self, run: LoadedRun):
-        task = core.make(run.env, run.policy, run.intent_config, run.vonmises_config, actor_input=run.actor_input)
-
-        def reset_fn(key, goal):
-            state = task.reset(key, goal)
-            return state, task.view(state)
-
-        def tick_fn(params, state, action, method):
-            nxt, rec = task.step(params, state, action, method)
-            return nxt, rec, task.view(nxt)
-
-        self.reset = jax.jit(reset_fn)
-        self.step = jax.jit(tick_fn)
-        t0 = time.perf_counter()
-        state, _ = self.reset(jax.random.PRNGKey(0), jnp.int32(0))
-        jax.block_until_ready(self.step(run.actor_params, state, jnp.zeros(2, jnp.float32), jnp.int32(0)))
-        self.compile_s = time.perf_counter() - t0
 
 
 class Session:

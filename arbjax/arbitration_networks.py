@@ -1,0 +1,151 @@
+"""The arbitration agent's networks (Sec. IV-F): the head, the actor and the critic, with the
+head frozen after pretraining and its features cached in the replay buffer."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from arbjax import ddpg, vonmises
+
+if TYPE_CHECKING:
+    from arbjax.arbitration import ArbitrationEnv
+
+
+class Head(nn.Module):
+    """s_t without a^H -> three dense layers of 32 -> 2 (the paper's "head")."""
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(3):
+            x = nn.relu(nn.Dense(32)(x))
+        return nn.Dense(2)(x)
+
+
+ACTOR_INPUTS = ("paper", "scores", "decision")  # what the layers after the frozen head read (`Actor`)
+
+
+def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None):
+    """[head(s_t \\ a^H), a^H]: the head's output on s_t without a^H (its first two entries),
+    then a^H; with `scores` = G > 0 the G goal scores b of s_t after them; with `decision` (a
+    `VonMisesConfig`, needs `scores`) last the FVMM's verdict on s_t's sub-policies and scores,
+    1.0 at a decision point, the same test Algorithm 2's reward makes."""
+    parts = [head(s[..., 2:]), s[..., :2]]
+    if scores:
+        b = s[..., 2 + 2 * scores:2 + 3 * scores]
+        parts.append(b)
+        if decision is not None:
+            sub = s[..., 2:2 + 2 * scores].reshape(s.shape[:-1] + (scores, 2))
+            parts.append(vonmises.is_decision_point(sub, b, decision)[..., None].astype(s.dtype))
+    return jnp.concatenate(parts, -1)
+
+
+def head_features(params, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None):
+    """[head(s_t \\ a^H), a^H (, b (, decision point))] (..., 4 (+ G (+ 1))): what the actor's
+    and the critic's layers after the head read, from the `params` of either network (their
+    "head" entry)."""
+    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s, scores, decision)
+
+
+class Actor(nn.Module):
+    """[head(s_t \\ a^H), a^H] -> three dense layers of 16 -> tanh -> a^S (Sec. IV-F).
+
+    Beyond the paper, the layers after the head can read more of s_t (`--actor-input`):
+    - `scores` = G > 0 (`scores`): the G goal scores b_t. The paper's layers see only the head's
+      2-D output, trained to be the highest-score sub-policy, and a^H, so they cannot tell a
+      confident prediction from an ambiguous one.
+    - `decision`, a `VonMisesConfig` (`decision`, with `scores`): also whether s_t is a decision
+      point, the FVMM test that decides Algorithm 2's reward, so the critic can tell which of
+      its two targets applies.
+    `features` (optional) are `head_features` computed beforehand (s is then not read)."""
+
+    scores: int = 0
+    decision: vonmises.VonMisesConfig | None = None
+
+    @nn.compact
+    def __call__(self, s, features=None):
+        if features is None:
+            features = _join_head(Head(name="head"), s, self.scores, self.decision)
+        x = features
+        for _ in range(3):
+            x = nn.relu(nn.Dense(16)(x))
+        return jnp.tanh(nn.Dense(2)(x))
+
+
+class Critic(nn.Module):
+    """[head(s_t \\ a^H), a^H (, b (, decision point)), a^S] -> two dense layers of 128 -> Q
+    (`scores` and `decision` as `Actor`'s).
+
+    `features` (optional) are `head_features` computed beforehand (s is then not read)."""
+
+    scores: int = 0
+    decision: vonmises.VonMisesConfig | None = None
+
+    @nn.compact
+    def __call__(self, s, a, features=None):
+        if features is None:
+            features = _join_head(Head(name="head"), s, self.scores, self.decision)
+        x = jnp.concatenate([features, a], -1)
+        for _ in range(2):
+            x = nn.relu(nn.Dense(128)(x))
+        return nn.Dense(1)(x)[..., 0]
+
+
+def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMisesConfig | None = None) -> Actor:
+    """The actor module of an `actor_input` of `ACTOR_INPUTS` (the paper's, with the scores, or
+    with the scores and the decision-point verdict of `vonmises_config`)."""
+    if actor_input not in ACTOR_INPUTS:
+        raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
+    if actor_input == "paper":
+        return Actor()
+    decision = None
+    if actor_input == "decision":
+        decision = vonmises.default_config() if vonmises_config is None else vonmises_config
+    return Actor(scores=num_goals, decision=decision)
+
+
+def actor_for(arb_env: ArbitrationEnv) -> Actor:
+    """The actor module of `arb_env`'s `actor_input` (`make_actor`)."""
+    return make_actor(arb_env.actor_input, arb_env.num_goals, arb_env.vonmises_config)
+
+
+def critic_for(actor: Actor) -> Critic:
+    """The critic that reads what `actor` reads."""
+    return Critic(scores=actor.scores, decision=actor.decision)
+
+
+def _head_labels(params):
+    """'frozen' for the head's leaves, 'train' for the rest (for optax.multi_transform)."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: "frozen" if any(getattr(k, "key", None) == "head" for k in path) else "train", params)
+
+
+def make_networks(config: ddpg.DDPGConfig, obs_size: int, actor: Actor | None = None) -> ddpg.DDPGNetworks:
+    """The paper's actor and critic with their heads frozen (optax.set_to_zero); `actor`: the
+    module (`make_actor`; the paper's when None), the critic reads what it reads."""
+    actor = Actor() if actor is None else actor
+    critic = critic_for(actor)
+    scores, decision = actor.scores, actor.decision
+    s0, a0 = jnp.zeros((obs_size,)), jnp.zeros((2,))
+
+    def frozen_head(lr):
+        return optax.multi_transform({"train": optax.adam(lr), "frozen": optax.set_to_zero()}, _head_labels)
+
+    # The heads are frozen, so the replay buffer caches their features (ddpg.FrozenFeatures).
+    features = ddpg.FrozenFeatures(
+        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s, scores, decision),
+                                                       head_features(critic_params, s, scores, decision)),
+        actor=lambda params, f: actor.apply(params, None, features=f),
+        critic=lambda params, f, a: critic.apply(params, None, a, features=f))
+    return ddpg.DDPGNetworks(
+        actor=ddpg.FeedForwardNetwork(init=lambda k: actor.init(k, s0), apply=actor.apply),
+        critic=ddpg.FeedForwardNetwork(init=lambda k: critic.init(k, s0, a0), apply=critic.apply),
+        actor_optimizer=frozen_head(config.actor_lr),
+        critic_optimizer=frozen_head(config.critic_lr),
+        features=features,
+        frozen=lambda params: jax.tree.map(lambda label: label == "frozen", _head_labels(params)),
+    )

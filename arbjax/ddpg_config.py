@@ -1,0 +1,145 @@
+"""DDPG's hyperparameters (`DDPGConfig`), checked before anything is traced; `arbjax.ddpg`
+re-exports them."""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+from flax import struct
+
+
+def _static(default: Any) -> Any:
+    return struct.field(pytree_node=False, default=default)
+
+
+@struct.dataclass
+class DDPGConfig:
+    """DDPG hyperparameters.
+
+    Fields that fix shapes or loop lengths are static (not pytree leaves); the numeric
+    hyperparameters are pytree leaves, so a stacked config can be ``vmap``-ed over::
+
+        configs = jax.tree.map(lambda *x: jnp.stack(x), c1, c2)  # same static fields
+        jax.vmap(lambda c, k: make_train(c, env)(k))(configs, keys)
+
+    Attributes:
+        num_episodes: Episodes run by ``train`` (``M`` in Algorithm 1).
+        episode_length: Steps per episode (``T``); the env may end an episode earlier.
+        warmup_episodes: Episodes collected before the first update (``n``).
+        actor_delay_episodes: Episodes after the warm-up during which only the critic
+            learns (the actor, e.g. a pretrained one, waits for a critic worth following).
+        updates_per_step: DDPG updates per environment step after warm-up.
+        buffer_size: Replay buffer capacity in transitions.
+        batch_size: Minibatch size ``N`` per update.
+        actor_hidden: Hidden layer widths of the default actor MLP.
+        critic_hidden: Hidden layer widths of the default critic MLP.
+        unroll: ``unroll`` of the inner (per-step) ``lax.scan``.
+        actor_lr: Adam learning rate of the default actor optimiser.
+        critic_lr: Adam learning rate of the default critic optimiser.
+        gamma: Discount factor in ``[0, 1]``.
+        tau: Polyak rate of the target networks, in ``(0, 1]``.
+        exploration_noise: Standard deviation of the Gaussian action noise ``N_t``.
+    """
+
+    num_episodes: int = _static(200)
+    episode_length: int = _static(200)
+    warmup_episodes: int = _static(10)
+    actor_delay_episodes: int = _static(0)
+    updates_per_step: int = _static(1)
+    buffer_size: int = _static(100_000)
+    batch_size: int = _static(128)
+    actor_hidden: tuple[int, ...] = _static((256, 256))
+    critic_hidden: tuple[int, ...] = _static((256, 256))
+    unroll: int = _static(1)
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    exploration_noise: float = 0.1
+
+    def validate(self) -> DDPGConfig:
+        """Checks every field, returning ``self`` if all are valid.
+
+        Numeric fields may be arrays (a stacked sweep config: every element is
+        checked) or tracers (inside a ``vmap`` over configs: skipped, they were
+        checked before the ``vmap``).
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: naming the first bad field and its value.
+        """
+        for name in (
+            "num_episodes",
+            "episode_length",
+            "warmup_episodes",
+            "updates_per_step",
+            "buffer_size",
+            "batch_size",
+            "unroll",
+        ):
+            value = getattr(self, name)
+            if not _is_int(value) or value < 1:
+                _fail(name, value, "must be an integer >= 1")
+        if not _is_int(self.actor_delay_episodes) or self.actor_delay_episodes < 0:
+            _fail("actor_delay_episodes", self.actor_delay_episodes, "must be an integer >= 0")
+        if self.warmup_episodes > self.num_episodes:
+            _fail(
+                "warmup_episodes",
+                self.warmup_episodes,
+                f"must be <= num_episodes={self.num_episodes}",
+            )
+        if self.buffer_size < self.batch_size:
+            _fail("buffer_size", self.buffer_size, f"must be >= batch_size={self.batch_size}")
+        if self.buffer_size < self.episode_length:
+            # One episode is written with a single scatter; more slots than the
+            # capacity would collide inside that scatter.
+            _fail(
+                "buffer_size",
+                self.buffer_size,
+                f"must be >= episode_length={self.episode_length}",
+            )
+        for name in ("actor_hidden", "critic_hidden"):
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or not all(_is_int(h) and h >= 1 for h in value):
+                _fail(name, value, "must be a tuple of integers >= 1")
+        _check_number(self, "actor_lr", lambda x: x > 0, "must be finite and > 0")
+        _check_number(self, "critic_lr", lambda x: x > 0, "must be finite and > 0")
+        _check_number(self, "gamma", lambda x: (x >= 0) & (x <= 1), "must be in [0, 1]")
+        _check_number(self, "tau", lambda x: (x > 0) & (x <= 1), "must be in (0, 1]")
+        _check_number(self, "exploration_noise", lambda x: x >= 0, "must be finite and >= 0")
+        return self
+
+
+def _fail(name: str, value: Any, why: str) -> None:
+    raise ValueError(f"DDPGConfig.{name}={value!r} is invalid: {why}")
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _check_number(config: DDPGConfig, name: str, ok: Callable, why: str) -> None:
+    value = getattr(config, name)
+    if isinstance(value, jax.core.Tracer):
+        return
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        _fail(name, value, why)
+    if not (np.all(np.isfinite(array)) and np.all(ok(array))):
+        _fail(name, value, why)
+
+
+def default_config() -> DDPGConfig:
+    """Returns the default DDPG hyperparameters (change them with ``.replace``).
+
+    Learning rates follow Lillicrap et al. (2016); ``tau`` and Gaussian exploration
+    noise follow the common TD3-era defaults.
+    """
+    return DDPGConfig()
