@@ -187,6 +187,8 @@ def _main(argv: list[str] | None) -> int:
     parser.add_argument("--intent-evidence", default=defaults.intent_evidence, help="without --run: user or path")
     parser.add_argument("--intent-cost", default=defaults.intent_cost, help="without --run: obstacle or euclidean")
     parser.add_argument("--decision-test", default=defaults.decision_test, help="without --run: peak or prominence")
+    parser.add_argument("--peak-threshold", type=float, default=defaults.peak_threshold,
+                        help="without --run: the peak rule's threshold")
     parser.add_argument("--user-set", default=defaults.user_set, help="without --run: the user set")
     parser.add_argument("--subpolicy", default=None, help="without --run: a sub-policy checkpoint folder")
     parser.add_argument("--compare", nargs="+", default=None, metavar="RUN",
@@ -214,7 +216,7 @@ def _main(argv: list[str] | None) -> int:
         else:
             config = defaults.replace(scene=args.scene, episode_end=args.episode_end, intent_beta=args.intent_beta,
                                       intent_evidence=args.intent_evidence, intent_cost=args.intent_cost,
-                                      decision_test=args.decision_test,
+                                      decision_test=args.decision_test, peak_threshold=args.peak_threshold,
                                       user_set=args.user_set,
                                       subpolicy=args.subpolicy, seeds=1, variants=("combined",)).validate()
         program = Program(config)
@@ -238,7 +240,8 @@ def _main(argv: list[str] | None) -> int:
     summary = summarise(ev)
     summary["task"] = {"scene": config.scene, "episode_end": config.episode_end, "intent_beta": config.intent_beta,
                        "intent_evidence": config.intent_evidence, "intent_cost": config.intent_cost,
-                       "decision_test": config.decision_test, "user_set": config.user_set,
+                       "decision_test": config.decision_test, "peak_threshold": config.peak_threshold,
+                       "wrong_object_reward": config.wrong_object_reward, "user_set": config.user_set,
                        "subpolicy": str(config.subpolicy or "packaged")}
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "diagnostics.json", json.dumps(summary, indent=2))

@@ -77,6 +77,9 @@ class EnvConfig:
     reward_collision: float = -10.0
     reward_boundary: float = -2.0
     reward_goal: float = 10.0
+    # R_env of grasping another object than the true goal (`end_at_any_goal` only): the paper's
+    # episodes end at the true goal, so it names no reward for this ending.
+    reward_wrong_goal: float = 0.0
     ik_iterations: int = 40
     dls_damping: float = 0.05
     height_gain: float = 5.0
@@ -100,6 +103,9 @@ class EnvConfig:
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ValueError(f"EnvConfig.{name}={getattr(self, name)!r} must be a finite (low, high) pair")
+        for name in ("reward_collision", "reward_boundary", "reward_goal", "reward_wrong_goal"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"EnvConfig.{name}={getattr(self, name)!r} must be finite")
         if self.obstacle_radius_range[0] <= 0:
             raise ValueError(f"EnvConfig.obstacle_radius_range={self.obstacle_radius_range!r} must be > 0")
         if self.dt * self.max_speed > 2 * self.goal_tolerance:
@@ -349,6 +355,8 @@ class BaxterReach:
         metrics = self._events(obs, state.info["true_goal"])
         metrics["nonfinite_action"] = 1.0 - jnp.all(finite, axis=-1).astype(jnp.float32)
         reward = metrics["reward_collision"] + metrics["reward_boundary"] + metrics["reward_goal"]
+        if "reward_wrong_goal" in metrics:
+            reward = reward + metrics["reward_wrong_goal"]
         step = state.info["step"] + 1
         # Reaching an object grasps it (a failure if it is not the true goal); the "tall" scene's
         # rule: only the true goal ends the episode.
@@ -392,6 +400,9 @@ class BaxterReach:
         outside = ((p[0] < x0) | (p[0] > x1) | (p[1] < y0) | (p[1] > y1)).astype(jnp.float32)
         reached = (obs.goal_dist < c.goal_tolerance).astype(jnp.float32)
         goal_reached = reached[true_goal]
+        wrong = {}
+        if c.end_at_any_goal and c.reward_wrong_goal:  # (static: no op where it is 0)
+            wrong = {"reward_wrong_goal": c.reward_wrong_goal * (jnp.max(reached, axis=-1) - goal_reached)}
         return {
             "collision": collision,
             "boundary": outside,
@@ -401,6 +412,7 @@ class BaxterReach:
             "reward_boundary": c.reward_boundary * outside,
             "reward_goal": c.reward_goal * goal_reached,
             "nonfinite_action": jnp.zeros((), jnp.float32),
+            **wrong,
         }
 
     def _sync_data(self, data: mjx.Data, qpos, qvel, kin: kinematics.Kinematics) -> mjx.Data:

@@ -60,11 +60,13 @@ class TrainConfig:
     # The task (docs/results.md's ablation turns these back one at a time):
     scene: str = "paper"  # arbjax.env.SCENES: "paper", or "tall" (the earlier 50 cm obstacle)
     episode_end: str = "any_object"  # arbjax.env.EPISODE_ENDS: "any_object", or "true_goal" (earlier)
+    wrong_object_reward: float = 0.0  # R_env of a grasp of another object than the true goal
     intent_beta: float = intent_lib.IntentConfig().beta  # Dragan-Srinivasa temperature (1/m)
     intent_evidence: str = "user"  # arbjax.intent.EVIDENCE: the user's commands, or "path" (earlier)
     # arbjax.intent.COSTS: "euclidean", the cost-to-go in a straight line, or around the obstacle
     intent_cost: str = "euclidean"
     decision_test: str = "peak"  # arbjax.vonmises.METHODS: the paper's peak rule, or "prominence"
+    peak_threshold: float = vonmises.VonMisesConfig().peak_threshold  # the peak rule's threshold
     user_set: str = "paper"  # arbitration.USER_SETS: "paper", or "legacy" (Biased offset any way)
     # Beyond the paper: "scores", the actor's layers after the frozen head also read the goal
     # scores; "decision", the scores and the decision-point verdict (arbitration.make_actor).
@@ -110,6 +112,11 @@ class TrainConfig:
         if not (isinstance(self.intent_beta, (int, float)) and np.isfinite(self.intent_beta)
                 and self.intent_beta >= 0):
             raise UsageError(f"--intent-beta={self.intent_beta!r}: must be a finite number >= 0")
+        for name, low, high in (("wrong_object_reward", -np.inf, np.inf), ("peak_threshold", 0.0, 1.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and low <= v <= high):
+                where = "a finite number" if high == np.inf else f"a number in [{low:g}, {high:g}]"
+                raise UsageError(f"--{name.replace('_', '-')}={v!r}: must be {where}")
         if self.preset not in PRESETS:
             raise UsageError(f"--preset={self.preset!r}: choose from {tuple(PRESETS)}")
         return self
@@ -127,6 +134,11 @@ class TrainConfig:
             name = DDPG_FLAGS[f.name].lstrip("-").replace("-", "_") if f.name in DDPG_FLAGS else "ddpg." + f.name
             out[name] = getattr(self.ddpg, f.name)
         return out
+
+    def env_config(self) -> env_lib.EnvConfig:
+        """The run's environment: its scene, ending rule and reward for a wrong object."""
+        return env_lib.scene_config(self.scene, self.episode_end).replace(
+            reward_wrong_goal=float(self.wrong_object_reward))
 
     def pretrain_config(self) -> arbitration.PretrainConfig:
         return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
@@ -146,7 +158,7 @@ class Program:
 
     def __init__(self, config: TrainConfig, devices: int | None = None):
         self.config = config
-        self.env = env_lib.BaxterReach(env_lib.scene_config(config.scene, config.episode_end))
+        self.env = env_lib.BaxterReach(config.env_config())
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
         self.arb_env = self.arbitration_env(arbitration.TRAIN_USERS)
         self.trainer = arbitration.make_trainer(self.arb_env, config.ddpg, config.pretrain_config())
@@ -170,7 +182,8 @@ class Program:
         return arbitration.ArbitrationEnv(
             self.env, self.policy, user_names=user_names, user_set=self.config.user_set,
             actor_input=self.config.actor_input,
-            vonmises_config=vonmises.VonMisesConfig(method=self.config.decision_test),
+            vonmises_config=vonmises.VonMisesConfig(method=self.config.decision_test,
+                                                    peak_threshold=float(self.config.peak_threshold)),
             intent_config=intent_lib.IntentConfig(evidence=self.config.intent_evidence, cost=self.config.intent_cost,
                                                   beta=float(self.config.intent_beta),
                                                   max_speed=c.max_speed, dt=c.dt))

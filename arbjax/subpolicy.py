@@ -61,8 +61,8 @@ def packaged_checkpoint(env_config: env_lib.EnvConfig | None = None) -> pathlib.
 def _task_fields(env_config: env_lib.EnvConfig) -> env_lib.EnvConfig:
     """`env_config` without what does not change a sub-policy's demonstrations: the ending rule
     (`end_at_any_goal`; the dataset discards every trajectory that reaches another object,
-    under either rule)."""
-    return env_config.replace(end_at_any_goal=True)
+    under either rule) and the reward of such an ending."""
+    return env_config.replace(end_at_any_goal=True, reward_wrong_goal=0.0)
 
 
 @dataclasses.dataclass(frozen=True)

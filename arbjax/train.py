@@ -25,7 +25,6 @@ import jax
 import numpy as np
 
 from arbjax import arbitration, compilation, evaluate, methods, sharding, subpolicy
-from arbjax import env as env_lib
 from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
 from arbjax.program import DDPG_FLAGS, PRESETS, Program, TrainConfig
 from arbjax.runs import (
@@ -254,7 +253,7 @@ def _main(argv: list[str] | None) -> int:
         raise UsageError(str(err)) from None
     check_memory(config)
     try:
-        subpolicy.load(config.subpolicy, env_lib.scene_config(config.scene, config.episode_end))
+        subpolicy.load(config.subpolicy, config.env_config())
     except ValueError as err:
         raise UsageError(f"--subpolicy={config.subpolicy or '(the packaged one)'}: {err}") from None
     run_dir = pathlib.Path(args.run or f"runs/{config.preset}")

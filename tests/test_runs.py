@@ -126,3 +126,14 @@ def test_writable_folder_checks_create_nothing(tmp_path):
     write_atomic(tmp_path / "t.txt", "hello")
     assert (tmp_path / "t.txt").read_text() == "hello"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "t.txt"]
+
+
+def test_the_task_options_reach_the_environment_and_the_decision_test():
+    from arbjax import arbitration
+    from arbjax.program import Program
+
+    config = TrainConfig(peak_threshold=0.6, wrong_object_reward=-10.0, decision_test="peak").validate()
+    assert config.env_config().reward_wrong_goal == -10.0 and TrainConfig().env_config().reward_wrong_goal == 0.0
+    program = Program(config)
+    assert program.env.config.reward_wrong_goal == -10.0
+    assert program.arbitration_env(arbitration.EVAL_USERS).vonmises_config.peak_threshold == 0.6

@@ -44,6 +44,25 @@ def test_reaching_any_object_ends_the_episode_success_only_at_the_true_goal(env,
     assert float(state.reward) == (env.config.reward_goal if true_goal == reached else 0.0)
 
 
+def test_a_wrong_object_costs_its_reward_and_the_true_goal_still_pays():
+    env = env_lib.BaxterReach(env_lib.scene_config("paper").replace(reward_wrong_goal=-7.0))
+    step = jax.jit(env.step)
+    for true_goal, reward in ((0, -7.0), (1, env.config.reward_goal)):
+        state, goal = _near_goal_state(env, true_goal, 1)
+        rewards = []
+        for _ in range(10):
+            state = step(state, env.config.max_speed * (goal - state.obs.gripper_pos) /
+                         jnp.linalg.norm(goal - state.obs.gripper_pos))
+            rewards.append(float(state.reward))
+            if state.done:
+                break
+        assert float(state.info["terminated"]) == 1.0 and rewards[-1] == reward
+        assert all(r == 0.0 for r in rewards[:-1])  # nothing on the way there
+        assert float(state.metrics["reward_wrong_goal"]) == (-7.0 if true_goal == 0 else 0.0)
+    with pytest.raises(ValueError, match="reward_wrong_goal=nan"):
+        env_lib.scene_config("paper").replace(reward_wrong_goal=float("nan")).validate()
+
+
 def test_the_earlier_rule_ends_only_at_the_true_goal():
     env = env_lib.BaxterReach(env_lib.scene_config("tall", "true_goal"))
     state, goal = _near_goal_state(env, 0, 1)

@@ -74,6 +74,8 @@ def sharded_runs(request, tmp_path_factory):
         (["--intent-evidence", "gaze"], "--intent-evidence='gaze'"),
         (["--intent-beta", "-1"], "--intent-beta=-1.0"),
         (["--user-set", "robots"], "--user-set='robots'"),
+        (["--peak-threshold", "1.5"], "--peak-threshold=1.5"),
+        (["--wrong-object-reward", "nan"], "--wrong-object-reward=nan"),
     ],
 )
 def test_bad_options_are_rejected_before_compiling(argv, message, tmp_path, capsys):
