@@ -26,15 +26,16 @@ class Head(nn.Module):
         return nn.Dense(2)(x)
 
 
-ACTOR_INPUTS = ("paper", "scores", "decision")  # what the layers after the frozen head read (`Actor`)
+ACTOR_INPUTS = ("paper", "scores", "decision", "state")  # what the layers after the frozen head read (`Actor`)
 
 
-def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None):
+def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None, state: bool = False):
     """[head(s_t \\ a^H), a^H]: the head's output on s_t without a^H (its first two entries),
-    then a^H; with `scores` = G > 0 the G goal scores b of s_t after them; with `decision` (a
-    `VonMisesConfig`, needs `scores`) last the FVMM's verdict on s_t's sub-policies and scores,
-    1.0 at a decision point, the same test Algorithm 2's reward makes."""
-    parts = [head(s[..., 2:]), s[..., :2]]
+    then a^H; with `state`, s_t without a^H after them; with `scores` = G > 0 the G goal scores b
+    of s_t after that; with `decision` (a `VonMisesConfig`, needs `scores`) last the FVMM's verdict
+    on s_t's sub-policies and scores, 1.0 at a decision point, the same test Algorithm 2's reward
+    makes."""
+    parts = [head(s[..., 2:]), s[..., :2]] + ([s[..., 2:]] if state else [])
     if scores:
         b = s[..., 2 + 2 * scores:2 + 3 * scores]
         parts.append(b)
@@ -44,11 +45,12 @@ def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | Non
     return jnp.concatenate(parts, -1)
 
 
-def head_features(params, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None):
-    """[head(s_t \\ a^H), a^H (, b (, decision point))] (..., 4 (+ G (+ 1))): what the actor's
-    and the critic's layers after the head read, from the `params` of either network (their
-    "head" entry)."""
-    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s, scores, decision)
+def head_features(params, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None,
+                  state: bool = False):
+    """[head(s_t \\ a^H), a^H (, s_t \\ a^H) (, b (, decision point))]: what the actor's and the
+    critic's layers after the head read, from the `params` of either network (their "head"
+    entry)."""
+    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s, scores, decision, state)
 
 
 class Actor(nn.Module):
@@ -61,15 +63,18 @@ class Actor(nn.Module):
     - `decision`, a `VonMisesConfig` (`decision`, with `scores`): also whether s_t is a decision
       point, the FVMM test that decides Algorithm 2's reward, so the critic can tell which of
       its two targets applies.
+    - `state` (`state`): all of s_t, the G sub-policies' actions among it, so the layers can weigh
+      every goal's action by its score, where the head hands them only the leading one.
     `features` (optional) are `head_features` computed beforehand (s is then not read)."""
 
     scores: int = 0
     decision: vonmises.VonMisesConfig | None = None
+    state: bool = False
 
     @nn.compact
     def __call__(self, s, features=None):
         if features is None:
-            features = _join_head(Head(name="head"), s, self.scores, self.decision)
+            features = _join_head(Head(name="head"), s, self.scores, self.decision, self.state)
         x = features
         for _ in range(3):
             x = nn.relu(nn.Dense(16)(x))
@@ -78,17 +83,18 @@ class Actor(nn.Module):
 
 class Critic(nn.Module):
     """[head(s_t \\ a^H), a^H (, b (, decision point)), a^S] -> two dense layers of 128 -> Q
-    (`scores` and `decision` as `Actor`'s).
+    (`scores`, `decision` and `state` as `Actor`'s).
 
     `features` (optional) are `head_features` computed beforehand (s is then not read)."""
 
     scores: int = 0
     decision: vonmises.VonMisesConfig | None = None
+    state: bool = False
 
     @nn.compact
     def __call__(self, s, a, features=None):
         if features is None:
-            features = _join_head(Head(name="head"), s, self.scores, self.decision)
+            features = _join_head(Head(name="head"), s, self.scores, self.decision, self.state)
         x = jnp.concatenate([features, a], -1)
         for _ in range(2):
             x = nn.relu(nn.Dense(128)(x))
@@ -96,12 +102,14 @@ class Critic(nn.Module):
 
 
 def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMisesConfig | None = None) -> Actor:
-    """The actor module of an `actor_input` of `ACTOR_INPUTS` (the paper's, with the scores, or
-    with the scores and the decision-point verdict of `vonmises_config`)."""
+    """The actor module of an `actor_input` of `ACTOR_INPUTS` (the paper's, with the scores, with
+    the scores and the decision-point verdict of `vonmises_config`, or with all of s_t)."""
     if actor_input not in ACTOR_INPUTS:
         raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
     if actor_input == "paper":
         return Actor()
+    if actor_input == "state":
+        return Actor(state=True)
     decision = None
     if actor_input == "decision":
         decision = vonmises.default_config() if vonmises_config is None else vonmises_config
@@ -115,7 +123,7 @@ def actor_for(arb_env: ArbitrationEnv) -> Actor:
 
 def critic_for(actor: Actor) -> Critic:
     """The critic that reads what `actor` reads."""
-    return Critic(scores=actor.scores, decision=actor.decision)
+    return Critic(scores=actor.scores, decision=actor.decision, state=actor.state)
 
 
 def _head_labels(params):
@@ -129,7 +137,7 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int, actor: Actor | None = 
     module (`make_actor`; the paper's when None), the critic reads what it reads."""
     actor = Actor() if actor is None else actor
     critic = critic_for(actor)
-    scores, decision = actor.scores, actor.decision
+    scores, decision, state = actor.scores, actor.decision, actor.state
     s0, a0 = jnp.zeros((obs_size,)), jnp.zeros((2,))
 
     def frozen_head(lr):
@@ -137,8 +145,8 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int, actor: Actor | None = 
 
     # The heads are frozen, so the replay buffer caches their features (ddpg.FrozenFeatures).
     features = ddpg.FrozenFeatures(
-        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s, scores, decision),
-                                                       head_features(critic_params, s, scores, decision)),
+        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s, scores, decision, state),
+                                                       head_features(critic_params, s, scores, decision, state)),
         actor=lambda params, f: actor.apply(params, None, features=f),
         critic=lambda params, f, a: critic.apply(params, None, a, features=f))
     return ddpg.DDPGNetworks(

@@ -69,7 +69,8 @@ class TrainConfig:
     peak_threshold: float = vonmises.VonMisesConfig().peak_threshold  # the peak rule's threshold
     user_set: str = "paper"  # arbitration.USER_SETS: "paper", or "legacy" (Biased offset any way)
     # Beyond the paper: "scores", the actor's layers after the frozen head also read the goal
-    # scores; "decision", the scores and the decision-point verdict (arbitration.make_actor).
+    # scores; "decision", the scores and the decision-point verdict; "state", all of s_t
+    # (arbitration.make_actor).
     actor_input: str = "paper"
 
     def replace(self, **kw: Any) -> TrainConfig:
