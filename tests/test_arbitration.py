@@ -206,3 +206,28 @@ def test_cached_head_features_give_the_update_of_the_full_networks(arb_env, shor
     # And the update did something.
     assert float(jnp.max(jnp.abs(cached.critic_params["params"]["Dense_0"]["kernel"]
                                  - state.critic_params["params"]["Dense_0"]["kernel"]))) > 0
+
+
+@pytest.mark.parametrize("actor_input, width", [("paper", 4), ("scores", 7), ("decision", 8), ("state", 19)])
+def test_each_actor_input_reads_what_it_names_and_its_cached_features_match(actor_input, width):
+    g = 3
+    s = jax.random.uniform(jax.random.PRNGKey(3), (5, 17), minval=-1.0, maxval=1.0)
+    actor = arbitration.make_actor(actor_input, g)
+    critic = arbitration.critic_for(actor)
+    params = actor.init(jax.random.PRNGKey(0), s[0])
+    cparams = critic.init(jax.random.PRNGKey(1), s[0], jnp.zeros(2))
+    feats = arbitration.head_features(params, s, actor.scores, actor.decision, actor.state)
+    assert feats.shape == (5, width)
+    np.testing.assert_array_equal(feats[:, 2:4], s[:, :2])  # a^H, after the head's 2 outputs
+    if actor_input == "state":
+        np.testing.assert_array_equal(feats[:, 4:], s[:, 2:])  # every sub-policy, score, feature
+    if actor_input in ("scores", "decision"):
+        np.testing.assert_array_equal(feats[:, 4:7], s[:, 2 + 2 * g:2 + 3 * g])
+    if actor_input == "decision":
+        sub = s[:, 2:2 + 2 * g].reshape(5, g, 2)
+        verdict = vonmises.is_decision_point(sub, s[:, 2 + 2 * g:2 + 3 * g], vonmises.default_config())
+        np.testing.assert_array_equal(feats[:, -1], verdict.astype(jnp.float32))
+    np.testing.assert_allclose(actor.apply(params, s), actor.apply(params, None, features=feats), atol=1e-6)
+    a = jnp.zeros((5, 2))
+    cfeats = arbitration.head_features(cparams, s, critic.scores, critic.decision, critic.state)
+    np.testing.assert_allclose(critic.apply(cparams, s, a), critic.apply(cparams, None, a, features=cfeats), atol=1e-6)
