@@ -129,19 +129,19 @@ def plot(summary: dict[str, Any], path: pathlib.Path) -> None:
 TABLE1_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased")
 
 
-def _decision_fraction(run: pathlib.Path) -> list[float]:
+def _decision_fraction(run: pathlib.Path, eval_dir: str = "eval") -> list[float]:
     """The combined reward's decision-point share per Table 1 user, from `eval/episodes_sound.npz`
     (axes: `arbitration.EVAL_USERS`, the evaluated methods in `methods.METHODS` order, seeds,
     episodes)."""
     config = runs.read_config(run)
     evaluated = [m for m in methods.METHODS if m in config.variants or m not in methods.LEARNED]
-    stats = np.load(run / "eval" / "episodes_sound.npz")["stats_decision_fraction"]
+    stats = np.load(run / eval_dir / "episodes_sound.npz")["stats_decision_fraction"]
     m = evaluated.index("combined")
     return [float(stats[arbitration.EVAL_USERS.index(u), m].mean()) for u in TABLE1_USERS]
 
 
-def compare(run_dirs: list[pathlib.Path]) -> str:
-    """One markdown row per evaluated run (its `eval/table1_sound.csv`): the combined reward's
+def compare(run_dirs: list[pathlib.Path], eval_dir: str = "eval") -> str:
+    """One markdown row per evaluated run (its `<eval_dir>/table1_sound.csv`): the combined reward's
     success and collisions per Table 1 user (mean over seeds, 95% interval), its decision-point
     share, and Direct control's and Linear blending's success over the same users.
 
@@ -152,7 +152,7 @@ def compare(run_dirs: list[pathlib.Path]) -> str:
             + "|---" * (len(TABLE1_USERS) + 4) + "|\n")
     lines = []
     for run in run_dirs:
-        path = run / "eval" / "table1_sound.csv"
+        path = run / eval_dir / "table1_sound.csv"
         if not path.exists():
             raise ValueError(f"{path}: missing (evaluate the run first: python -m arbjax.evaluate --run {run})")
         rows = {(r["user"], r["method"]): r for r in tables.read_csv(path)}
@@ -162,7 +162,7 @@ def compare(run_dirs: list[pathlib.Path]) -> str:
                  f"{100 * rows[(u, 'combined')]['collision']:.1f}%" for u in TABLE1_USERS]
         frac = [rows[(u, "combined")].get("decision_fraction") for u in TABLE1_USERS]
         if any(f is None or f == "" for f in frac):  # an evaluation from before the column: its episodes
-            frac = _decision_fraction(run)
+            frac = _decision_fraction(run, eval_dir)
         frac = f"{100 * np.mean(frac):.1f}%"
         base = [f"{100 * np.mean([rows[(u, m)]['success'] for u in TABLE1_USERS]):.1f}%" for m in ("direct", "blend")]
         lines.append(f"| {run.name} | " + " | ".join(cells) + f" | {frac} | {base[0]} | {base[1]} |")
@@ -194,10 +194,13 @@ def _main(argv: list[str] | None) -> int:
     parser.add_argument("--compare", nargs="+", default=None, metavar="RUN",
                         help="print one table row per evaluated run folder (the combined reward by Table 1 user) "
                              "and exit; nothing is rolled out")
+    parser.add_argument("--eval-dir", default="eval",
+                        help="with --compare: the evaluation folder inside each run (e.g. one of python -m "
+                             "arbjax.evaluate --seed S --out RUN/NAME)")
     args = parser.parse_args(argv)
     if args.compare is not None:
         try:
-            print(compare([pathlib.Path(r) for r in args.compare]), end="")
+            print(compare([pathlib.Path(r) for r in args.compare], args.eval_dir), end="")
         except ValueError as err:
             raise UsageError(f"--compare: {err}") from None
         return 0

@@ -318,7 +318,10 @@ def _main(argv: list[str] | None) -> int:
     parser.add_argument("--episodes", type=int, default=None,
                         help="episodes per seed and user for the sound protocol (default: the run's eval_episodes)")
     parser.add_argument("--paper-episodes", type=int, default=15)
-    parser.add_argument("--seed", type=int, default=1234)
+    parser.add_argument("--seed", type=int, default=1234,
+                        help="PRNG seed of the evaluation episodes (1234: the held-out ones docs/results.md reports; "
+                             "another seed gives validation episodes to choose options on)")
+    parser.add_argument("--out", default=None, help="output folder (default: RUN/eval)")
     parser.add_argument("--recorded", default=None, metavar="DIR",
                         help="evaluate on episodes recorded by python -m arbjax.teleop (folder of episode_*.npz) "
                              "instead of the simulated users")
@@ -341,8 +344,8 @@ def _main(argv: list[str] | None) -> int:
     if not runs.checkpoints(run_dir):
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
     runs.read_metrics(run_dir)  # a damaged metrics file is found now, not after the rollouts
-    out = run_dir / "eval"
-    check_writable_folder(out, "--run")
+    out = run_dir / "eval" if args.out is None else pathlib.Path(args.out)
+    check_writable_folder(out, "--run" if args.out is None else "--out")
     if args.recorded is not None:
         from arbjax.teleop import recording
 
@@ -370,7 +373,7 @@ def _main(argv: list[str] | None) -> int:
                                                     num_goals=c.num_goals, include_aborted=args.include_aborted)
         except ValueError as err:
             raise UsageError(f"--recorded={args.recorded}: {err}") from None
-        out.mkdir(exist_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
         ev = run_recorded_evaluation(program.env, program.policy, state.actor_params, config.variants,
                                      config.seeds, methods, evalset)
         rows = sound_rows(ev)
@@ -383,7 +386,7 @@ def _main(argv: list[str] | None) -> int:
         print(sound_markdown(rows))
         print(f"{len(evalset.files)} recorded episodes x {config.seeds} seeds; wrote {out} ({time.time() - t0:.1f} s)")
         return 0
-    out.mkdir(exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
 
     ev = run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS, methods,
                         config.seeds, episodes, key)
@@ -409,7 +412,7 @@ def _main(argv: list[str] | None) -> int:
     elapsed = time.time() - t0
     write_atomic(out / "summary.json", json.dumps({
         "checkpoint": str(checkpoint), "episodes_trained": done, "episodes_planned": config.ddpg.num_episodes,
-        "episodes_per_seed": episodes, "paper_episodes": args.paper_episodes,
+        "episodes_per_seed": episodes, "paper_episodes": args.paper_episodes, "seed": args.seed,
         "best_seeds": best, "seconds": elapsed, "device": str(jax.devices()[0].device_kind)}, indent=2))
     print(sound_markdown(rows))
     print(source)

@@ -43,3 +43,25 @@ def test_task_diagnostics_command(tmp_path, capsys):
     assert direct["score_entropy_by_phase"][0] > 0.8
     assert "Decision points" in capsys.readouterr().out
     assert diagnostics.main(["--users", "nobody"]) == 2
+
+
+def test_compare_reads_each_runs_evaluation_folder(tmp_path):
+    from arbjax import runs, tables
+    from arbjax.program import TrainConfig
+
+    def fake_run(name, success, folder="eval"):
+        run = tmp_path / name
+        (run / folder).mkdir(parents=True)
+        runs.write_config(run, TrainConfig())
+        rows = [{"user": u, "method": m, "success": success if m == "combined" else base, "success_ci95": 0.02,
+                 "collision": 0.01, "decision_fraction": 0.2}
+                for u in diagnostics.TABLE1_USERS for m, base in (("combined", 0), ("direct", 0.5), ("blend", 0.75))]
+        tables.write_csv(rows, run / folder / "table1_sound.csv")
+        return run
+
+    a, b = fake_run("a", 0.9), fake_run("b", 0.8, folder="eval_validation")
+    table = diagnostics.compare([a])
+    assert "| a | 90.0 ± 2.0% / 1.0% |" in table and "| 20.0% | 50.0% | 75.0% |" in table
+    assert "| b | 80.0 ± 2.0% / 1.0% |" in diagnostics.compare([b], "eval_validation")
+    with pytest.raises(ValueError, match=r"b/eval/table1_sound.csv: missing"):
+        diagnostics.compare([a, b])

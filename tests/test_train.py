@@ -283,6 +283,7 @@ FAULTS = [
     ("evaluate", "config-unknown-key", [], "unknown keys"),
     ("evaluate", "metrics-garbled", [], "metrics.jsonl: line 4 is damaged"),
     ("evaluate", "checkpoints-damaged", [], "every checkpoint is damaged"),
+    ("evaluate", None, ["--out", "RUN/config.json"], "config.json is a file, not a folder"),
 ]
 
 
