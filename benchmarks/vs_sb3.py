@@ -311,8 +311,6 @@ def main(argv=None):
         parser.error(f"--arbjax-nets={args.arbjax_nets!r}: choose from paper, mlp")
     if (not args.skip_sb3 and not 1 <= args.sb3_seeds <= args.seeds) or args.warmup_episodes > args.episodes:
         parser.error("need 1 <= --sb3-seeds <= --seeds and --warmup-episodes <= --episodes")
-    if args.num_warps is not None and args.num_warps not in (1, 2, 4, 8, 16):
-        parser.error(f"--num-warps={args.num_warps}: choose from 1, 2, 4, 8, 16")
 
     if args.devices > 1:  # on a CPU: one JAX device per core, made before JAX starts its backend
         train.set_cpu_devices(args.devices, explicit=False)
