@@ -1,22 +1,137 @@
-"""Config validation shared by the modules' frozen config dataclasses."""
+"""The one way arbjax checks a config's fields.
+
+Every config's `validate` (or `__post_init__`) checks its fields through `Fields`, so every
+error names the field and its value the same way, before anything is traced:
+
+    EnvConfig.dt=0.0: must be a finite number > 0
+    --chunk=7: must divide --episodes=100          (a command line's config names its flags)
+
+    check = Fields(self)                       # errors name "EnvConfig.<field>"
+    check.number("dt", "max_speed", low=0, open_low=True)
+    check.integer("episode_length", low=1)
+    check.choice("method", METHODS)
+    check.pair("goal_x_range")
+    check.fail("buffer_size", f"must be >= batch_size={self.batch_size}")
+"""
 
 from __future__ import annotations
 
+import math
+import numbers
+from collections.abc import Iterable
+from typing import Any, NoReturn
+
+import jax
 import numpy as np
 
 
-def check(name: str, value, ok, expected: str) -> None:
-    """Raise ValueError naming `name` if `value` is concrete and not `ok`.
+def describe(low: float = -math.inf, high: float = math.inf, open_low: bool = False,
+             open_high: bool = False) -> str:
+    """The interval in words: "> 0", ">= 0", "in (0, 1]", ... ("" for the whole line)."""
+    if high == math.inf:
+        return "" if low == -math.inf else f"{'>' if open_low else '>='} {low:g}"
+    if low == -math.inf:
+        return f"{'<' if open_high else '<='} {high:g}"
+    return f"in {'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
 
-    Tracers (whose conversion to NumPy raises a TypeError), and the None and placeholder leaves
-    that JAX unflattens pytrees with (vmap's in_axes, tree utilities), pass unchecked: the
-    config is re-created under tracing.
+
+def within(x: Any, low: float, high: float, open_low: bool, open_high: bool) -> Any:
+    above = (x > low) if open_low else (x >= low)
+    below = (x < high) if open_high else (x <= high)
+    return above & below
+
+
+def is_int(value: Any) -> bool:
+    """A Python or NumPy integer, not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+
+
+class Fields:
+    """Checks the fields of one config, raising `error` that names the first bad one.
+
+    Args:
+      config: the config; each check reads its fields by name.
+      owner: how errors name the config: "EnvConfig" gives "EnvConfig.dt=..."; "--" gives a
+        command line's flags, "--max-speed=..." for the field `max_speed`. Default: the
+        config's class name.
+      error: the exception raised (a ValueError; `arbjax.errors.UsageError` for a command
+        line's config).
+      flags: {field: flag} for a command line's fields whose flag is not the field's name
+        ("rate_hz": "--rate").
+      placeholders: the config is a pytree re-created under tracing (`__post_init__` of a
+        struct dataclass): leaves that are not numbers (tracers, None, the placeholders that
+        JAX's tree utilities unflatten with) pass unchecked. Tracers pass in any case: the
+        values they stand for were checked before tracing.
     """
-    if value is None:
-        return
-    try:
-        concrete = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        return
-    if not np.all(ok(concrete)):
-        raise ValueError(f"{name} must be {expected}, got {value!r}")
+
+    def __init__(self, config: Any, owner: str | None = None, *, error: type[ValueError] = ValueError,
+                 flags: dict[str, str] | None = None, placeholders: bool = False):
+        self.config = config
+        self.owner = type(config).__name__ if owner is None else owner
+        self.error = error
+        self.flags = flags or {}
+        self.placeholders = placeholders
+
+    def name(self, field: str) -> str:
+        if field in self.flags:
+            return self.flags[field]
+        if self.owner == "--":
+            return "--" + field.replace("_", "-")
+        return f"{self.owner}.{field}"
+
+    def fail(self, field: str, why: str, shown: str | None = None) -> NoReturn:
+        """Raises "<name>=<value>: <why>", the field's value as its repr, or `shown`."""
+        value = repr(getattr(self.config, field)) if shown is None else shown
+        raise self.error(f"{self.name(field)}={value}: {why}")
+
+    def number(self, *fields: str, low: float = -math.inf, high: float = math.inf,
+               open_low: bool = False, open_high: bool = False, scalar: bool = False) -> None:
+        """Each field a finite real number in the interval, or an array of them (every element
+        checked) unless `scalar`."""
+        why = "must be a finite number " + describe(low, high, open_low, open_high)
+        for field in fields:
+            value = getattr(self.config, field)
+            if isinstance(value, jax.core.Tracer) or (self.placeholders and value is None):
+                continue
+            if isinstance(value, (bool, np.bool_, str)):
+                self.fail(field, why.rstrip())
+            try:
+                x = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                if self.placeholders:
+                    continue
+                self.fail(field, why.rstrip())
+            if (scalar and x.ndim) or not (np.all(np.isfinite(x)) and np.all(within(x, low, high, open_low, open_high))):
+                self.fail(field, why.rstrip())
+
+    def integer(self, *fields: str, low: int = 1, high: float = math.inf) -> None:
+        """Each field an integer in [low, high]."""
+        why = "must be an integer " + describe(low, high)
+        for field in fields:
+            value = getattr(self.config, field)
+            if not is_int(value) or not low <= value <= high:
+                self.fail(field, why)
+
+    def integers(self, field: str, *, low: int = 1, nonempty: bool = False) -> None:
+        """The field a tuple of integers >= low (layer widths)."""
+        value = getattr(self.config, field)
+        if not (isinstance(value, tuple) and (value or not nonempty)
+                and all(is_int(v) and v >= low for v in value)):
+            self.fail(field, f"must be a {'non-empty ' if nonempty else ''}tuple of integers >= {low}")
+
+    def choice(self, field: str, choices: Iterable[Any]) -> None:
+        choices = tuple(choices)
+        value = getattr(self.config, field)
+        if not isinstance(value, (str, bool, int, type(None))) or value not in choices:
+            self.fail(field, f"choose from {choices}")
+
+    def pair(self, *fields: str, optional: bool = False) -> None:
+        """Each field a finite (low, high) pair with low <= high (or None, if `optional`)."""
+        for field in fields:
+            r = getattr(self.config, field)
+            if optional and r is None:
+                continue
+            if not (isinstance(r, (tuple, list)) and len(r) == 2
+                    and all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) for v in r)
+                    and r[0] <= r[1]):
+                self.fail(field, f"must be {'None or ' if optional else ''}a finite (low, high) pair")

@@ -29,6 +29,7 @@ from flax import struct
 
 from arbjax import ddpg, intent, users, vonmises
 from arbjax import env as env_lib
+from arbjax._validate import Fields
 from arbjax.arbitration_networks import (  # the networks are part of the task's API
     ACTOR_INPUTS,
     Head,
@@ -280,13 +281,10 @@ class PretrainConfig:
     robot_share: float = 0.5  # rollouts move with a^R_{argmax b} mixed in this share with a^H
 
     def validate(self) -> PretrainConfig:
-        for name in ("episodes", "head_steps", "actor_steps", "batch_size"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"PretrainConfig.{name}={getattr(self, name)!r} must be an integer >= 1")
-        if not 0 < self.learning_rate < 1:
-            raise ValueError(f"PretrainConfig.learning_rate={self.learning_rate!r} must be in (0, 1)")
-        if not 0 <= self.robot_share <= 1:
-            raise ValueError(f"PretrainConfig.robot_share={self.robot_share!r} must be in [0, 1]")
+        check = Fields(self)
+        check.integer("episodes", "head_steps", "actor_steps", "batch_size", low=1)
+        check.number("learning_rate", low=0, high=1, open_low=True, open_high=True)
+        check.number("robot_share", low=0, high=1)
         return self
 
 

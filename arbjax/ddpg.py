@@ -41,7 +41,8 @@ from flax import struct
 
 # The update, the replay buffer and the networks sit in modules beside this one; their names
 # are part of the DDPG API.
-from arbjax.ddpg_config import DDPGConfig, _is_int, default_config
+from arbjax._validate import is_int
+from arbjax.ddpg_config import DDPGConfig, default_config
 from arbjax.losses import make_update, optimizers, polyak_update, td_target
 from arbjax.networks import MLP, DDPGNetworks, FeedForwardNetwork, FrozenFeatures, make_networks
 from arbjax.replay import (
@@ -398,7 +399,7 @@ def make_train_fns(
     ) -> tuple[TrainState, dict[str, jax.Array]]:
         if start_episode is None:
             return jax.lax.scan(run_episode, train_state, None, length=num_episodes)
-        if not _is_int(start_episode) or start_episode < 0:
+        if not is_int(start_episode) or start_episode < 0:
             raise ValueError(f"start_episode={start_episode!r} is invalid: must be an integer >= 0 (or None)")
         # The chunk's warm-up episodes (no update) and the rest, each its own scan.
         warm = min(max(config.warmup_episodes - start_episode, 0), num_episodes)

@@ -3,13 +3,11 @@ re-exports them."""
 
 from __future__ import annotations
 
-import numbers
-from collections.abc import Callable
 from typing import Any
 
-import jax
-import numpy as np
 from flax import struct
+
+from arbjax._validate import Fields
 
 
 def _static(default: Any) -> Any:
@@ -74,66 +72,25 @@ class DDPGConfig:
         Raises:
             ValueError: naming the first bad field and its value.
         """
-        for name in (
-            "num_episodes",
-            "episode_length",
-            "warmup_episodes",
-            "updates_per_step",
-            "buffer_size",
-            "batch_size",
-            "unroll",
-        ):
-            value = getattr(self, name)
-            if not _is_int(value) or value < 1:
-                _fail(name, value, "must be an integer >= 1")
-        if not _is_int(self.actor_delay_episodes) or self.actor_delay_episodes < 0:
-            _fail("actor_delay_episodes", self.actor_delay_episodes, "must be an integer >= 0")
+        check = Fields(self)
+        check.integer("num_episodes", "episode_length", "warmup_episodes", "updates_per_step",
+                      "buffer_size", "batch_size", "unroll", low=1)
+        check.integer("actor_delay_episodes", low=0)
         if self.warmup_episodes > self.num_episodes:
-            _fail(
-                "warmup_episodes",
-                self.warmup_episodes,
-                f"must be <= num_episodes={self.num_episodes}",
-            )
+            check.fail("warmup_episodes", f"must be <= num_episodes={self.num_episodes}")
         if self.buffer_size < self.batch_size:
-            _fail("buffer_size", self.buffer_size, f"must be >= batch_size={self.batch_size}")
+            check.fail("buffer_size", f"must be >= batch_size={self.batch_size}")
         if self.buffer_size < self.episode_length:
             # One episode is written with a single scatter; more slots than the
             # capacity would collide inside that scatter.
-            _fail(
-                "buffer_size",
-                self.buffer_size,
-                f"must be >= episode_length={self.episode_length}",
-            )
-        for name in ("actor_hidden", "critic_hidden"):
-            value = getattr(self, name)
-            if not isinstance(value, tuple) or not all(_is_int(h) and h >= 1 for h in value):
-                _fail(name, value, "must be a tuple of integers >= 1")
-        _check_number(self, "actor_lr", lambda x: x > 0, "must be finite and > 0")
-        _check_number(self, "critic_lr", lambda x: x > 0, "must be finite and > 0")
-        _check_number(self, "gamma", lambda x: (x >= 0) & (x <= 1), "must be in [0, 1]")
-        _check_number(self, "tau", lambda x: (x > 0) & (x <= 1), "must be in (0, 1]")
-        _check_number(self, "exploration_noise", lambda x: x >= 0, "must be finite and >= 0")
+            check.fail("buffer_size", f"must be >= episode_length={self.episode_length}")
+        check.integers("actor_hidden")
+        check.integers("critic_hidden")
+        check.number("actor_lr", "critic_lr", low=0, open_low=True)
+        check.number("gamma", low=0, high=1)
+        check.number("tau", low=0, high=1, open_low=True)
+        check.number("exploration_noise", low=0)
         return self
-
-
-def _fail(name: str, value: Any, why: str) -> None:
-    raise ValueError(f"DDPGConfig.{name}={value!r} is invalid: {why}")
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _check_number(config: DDPGConfig, name: str, ok: Callable, why: str) -> None:
-    value = getattr(config, name)
-    if isinstance(value, jax.core.Tracer):
-        return
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        _fail(name, value, why)
-    if not (np.all(np.isfinite(array)) and np.all(ok(array))):
-        _fail(name, value, why)
 
 
 def default_config() -> DDPGConfig:

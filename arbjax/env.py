@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Any
 
 import jax
@@ -37,6 +36,7 @@ from flax import struct
 from mujoco import mjx
 
 from arbjax import geometry, kinematics, users
+from arbjax._validate import Fields
 
 # Baxter's "untucked" right-arm posture (s0, s1, e0, e1, w0, w1, w2), which holds the gripper
 # pointing down over the table; the IK of `reset` starts here and the controller's
@@ -92,37 +92,31 @@ class EnvConfig:
 
     def validate(self) -> EnvConfig:
         """Raises ValueError naming the first bad value; returns self."""
-        _positive(self, "num_goals", "episode_length", "dt", "max_speed", "workspace_size",
-                  "goal_radius", "goal_tolerance", "obstacle_height", "ik_iterations",
-                  "dls_damping", "max_joint_speed")
-        for name in ("height_gain", "orientation_gain", "posture_gain", "goal_y_jitter"):
-            if not math.isfinite(getattr(self, name)) or getattr(self, name) < 0:
-                raise ValueError(f"EnvConfig.{name}={getattr(self, name)!r} must be finite and >= 0")
-        for name in ("goal_x_range", "goal_y_span", "obstacle_x_range", "obstacle_y_range",
-                     "obstacle_radius_range", "start_x_range", "start_y_range"):
-            lo, hi = getattr(self, name)
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-                raise ValueError(f"EnvConfig.{name}={getattr(self, name)!r} must be a finite (low, high) pair")
-        for name in ("reward_collision", "reward_boundary", "reward_goal", "reward_wrong_goal"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"EnvConfig.{name}={getattr(self, name)!r} must be finite")
+        check = Fields(self)
+        check.integer("num_goals", "episode_length", "ik_iterations", low=1)
+        check.number("dt", "max_speed", "workspace_size", "goal_radius", "goal_tolerance",
+                     "obstacle_height", "dls_damping", "max_joint_speed", low=0, open_low=True)
+        check.number("height_gain", "orientation_gain", "posture_gain", "goal_y_jitter", low=0)
+        check.pair("goal_x_range", "goal_y_span", "obstacle_x_range", "obstacle_y_range",
+                   "obstacle_radius_range", "start_x_range", "start_y_range")
+        check.number("reward_collision", "reward_boundary", "reward_goal", "reward_wrong_goal")
+        check.number("plane_height", "table_height", "workspace_center")
         if self.obstacle_radius_range[0] <= 0:
-            raise ValueError(f"EnvConfig.obstacle_radius_range={self.obstacle_radius_range!r} must be > 0")
+            check.fail("obstacle_radius_range", "must be > 0")
         if self.dt * self.max_speed > 2 * self.goal_tolerance:
-            raise ValueError(
-                f"EnvConfig.max_speed={self.max_speed!r} moves {self.dt * self.max_speed:.3f} m a "
-                f"step, more than twice goal_tolerance={self.goal_tolerance!r}: goals could be skipped")
+            check.fail("max_speed", f"moves {self.dt * self.max_speed:.3f} m a step, more than twice "
+                                    f"goal_tolerance={self.goal_tolerance!r}: goals could be skipped")
         if self.plane_height <= self.table_height:
-            raise ValueError(f"EnvConfig.plane_height={self.plane_height!r} must be above table_height")
+            check.fail("plane_height", f"must be above table_height={self.table_height!r}")
         lo, hi = self.workspace_bounds()
         for name in ("goal_x_range", "obstacle_x_range", "start_x_range"):
             r = getattr(self, name)
             if r[0] < lo[0] or r[1] > hi[0]:
-                raise ValueError(f"EnvConfig.{name}={r!r} leaves the workspace x range {(lo[0], hi[0])}")
+                check.fail(name, f"leaves the workspace x range {(lo[0], hi[0])}")
         for name in ("goal_y_span", "obstacle_y_range", "start_y_range"):
             r = getattr(self, name)
             if r[0] < lo[1] or r[1] > hi[1]:
-                raise ValueError(f"EnvConfig.{name}={r!r} leaves the workspace y range {(lo[1], hi[1])}")
+                check.fail(name, f"leaves the workspace y range {(lo[1], hi[1])}")
         _check_reachable(self)
         return self
 
@@ -169,13 +163,6 @@ def scene_config(name: str, episode_end: str = "any_object") -> EnvConfig:
     if episode_end not in EPISODE_ENDS:
         raise ValueError(f"episode end {episode_end!r}: choose from {EPISODE_ENDS}")
     return SCENES[name].replace(end_at_any_goal=episode_end == "any_object")
-
-
-def _positive(cfg: EnvConfig, *names: str) -> None:
-    for name in names:
-        v = getattr(cfg, name)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"EnvConfig.{name}={v!r} must be a finite number > 0")
 
 
 @functools.lru_cache(maxsize=64)

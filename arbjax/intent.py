@@ -63,10 +63,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from arbjax._validate import check
-
-_check = check
-
+from arbjax._validate import Fields
 
 EVIDENCE = ("user", "path")
 COSTS = ("obstacle", "euclidean")
@@ -101,15 +98,12 @@ class IntentConfig:
     clearance: float = 0.03
 
     def __post_init__(self):
-        if self.evidence not in EVIDENCE:
-            raise ValueError(f"evidence must be one of {EVIDENCE}, got {self.evidence!r}")
-        if self.cost not in COSTS:
-            raise ValueError(f"cost must be one of {COSTS}, got {self.cost!r}")
-        _check("clearance", self.clearance, lambda x: x >= 0, ">= 0")
-        _check("beta", self.beta, lambda x: x >= 0, ">= 0")
-        _check("eps", self.eps, lambda x: (x > 0) & (x < 0.5), "in (0, 0.5)")
-        _check("max_speed", self.max_speed, lambda x: x > 0, "> 0")
-        _check("dt", self.dt, lambda x: x > 0, "> 0")
+        check = Fields(self, placeholders=True)
+        check.choice("evidence", EVIDENCE)
+        check.choice("cost", COSTS)
+        check.number("clearance", "beta", low=0)
+        check.number("eps", low=0, high=0.5, open_low=True, open_high=True)
+        check.number("max_speed", "dt", low=0, open_low=True)
 
 
 def default_config() -> IntentConfig:

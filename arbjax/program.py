@@ -15,12 +15,12 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from arbjax import arbitration, sharding, subpolicy, vonmises
 from arbjax import ddpg as ddpg_lib
 from arbjax import env as env_lib
 from arbjax import intent as intent_lib
+from arbjax._validate import Fields
 from arbjax.errors import UsageError
 
 # The DDPGConfig fields a run's command line sets, and their flags. The others are the task's:
@@ -33,10 +33,10 @@ DDPG_FLAGS = {"num_episodes": "--episodes", "warmup_episodes": "--warmup-episode
 
 
 def _as_flags(message: str) -> str:
-    """DDPGConfig's "DDPGConfig.actor_lr=... is invalid: ..." as "--actor-lr=...: ..."."""
+    """DDPGConfig's "DDPGConfig.actor_lr=...: ..." as "--actor-lr=...: ..."."""
     def flag(m):
         return DDPG_FLAGS.get(m.group(1), "ddpg." + m.group(1))
-    message = re.sub(r"DDPGConfig\.(\w+)", flag, message).replace(" is invalid:", ":")
+    message = re.sub(r"DDPGConfig\.(\w+)", flag, message)
     return re.sub(r"(?<![-\w])(" + "|".join(DDPG_FLAGS) + r")=", lambda m: DDPG_FLAGS[m.group(1)] + "=", message)
 
 
@@ -77,12 +77,10 @@ class TrainConfig:
         return dataclasses.replace(self, **kw)
 
     def validate(self) -> TrainConfig:
+        check = Fields(self, "--", error=UsageError, flags={"ddpg": "ddpg"})
         if not isinstance(self.ddpg, ddpg_lib.DDPGConfig):
-            raise UsageError(f"ddpg={self.ddpg!r}: must be a DDPGConfig")
-        for name in ("seeds", "chunk", "pretrain_episodes", "pretrain_steps", "eval_episodes"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise UsageError(f"--{name.replace('_', '-')}={v!r}: must be an integer >= 1")
+            check.fail("ddpg", "must be a DDPGConfig")
+        check.integer("seeds", "chunk", "pretrain_episodes", "pretrain_steps", "eval_episodes", low=1)
         try:  # DDPGConfig names its own field; the user set the flag
             self.ddpg.validate()
         except ValueError as err:
@@ -91,35 +89,23 @@ class TrainConfig:
         if episode_length is not None and self.ddpg.episode_length != episode_length:
             raise UsageError(f"ddpg.episode_length={self.ddpg.episode_length!r}: must be the scene's, {episode_length}")
         if self.ddpg.num_episodes % self.chunk:
-            raise UsageError(f"--chunk={self.chunk}: must divide --episodes={self.ddpg.num_episodes}")
+            check.fail("chunk", f"must divide --episodes={self.ddpg.num_episodes}")
+        variants = ",".join(map(str, self.variants)) if isinstance(self.variants, tuple) else repr(self.variants)
         if not self.variants or any(v not in arbitration.VARIANTS for v in self.variants):
-            raise UsageError(f"--variants={','.join(self.variants)}: choose from {arbitration.VARIANTS}")
+            check.fail("variants", f"choose from {arbitration.VARIANTS}", shown=variants)
         if len(set(self.variants)) != len(self.variants):
-            raise UsageError(f"--variants={','.join(self.variants)}: names a variant twice")
-        if self.scene not in env_lib.SCENES:
-            raise UsageError(f"--scene={self.scene!r}: choose from {tuple(env_lib.SCENES)}")
-        if self.episode_end not in env_lib.EPISODE_ENDS:
-            raise UsageError(f"--episode-end={self.episode_end!r}: choose from {env_lib.EPISODE_ENDS}")
-        if self.actor_input not in arbitration.ACTOR_INPUTS:
-            raise UsageError(f"--actor-input={self.actor_input!r}: choose from {arbitration.ACTOR_INPUTS}")
-        if self.user_set not in arbitration.USER_SETS:
-            raise UsageError(f"--user-set={self.user_set!r}: choose from {arbitration.USER_SETS}")
-        if self.decision_test not in vonmises.METHODS:
-            raise UsageError(f"--decision-test={self.decision_test!r}: choose from {vonmises.METHODS}")
-        if self.intent_cost not in intent_lib.COSTS:
-            raise UsageError(f"--intent-cost={self.intent_cost!r}: choose from {intent_lib.COSTS}")
-        if self.intent_evidence not in intent_lib.EVIDENCE:
-            raise UsageError(f"--intent-evidence={self.intent_evidence!r}: choose from {intent_lib.EVIDENCE}")
-        if not (isinstance(self.intent_beta, (int, float)) and np.isfinite(self.intent_beta)
-                and self.intent_beta >= 0):
-            raise UsageError(f"--intent-beta={self.intent_beta!r}: must be a finite number >= 0")
-        for name, low, high in (("wrong_object_reward", -np.inf, np.inf), ("peak_threshold", 0.0, 1.0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and np.isfinite(v) and low <= v <= high):
-                where = "a finite number" if high == np.inf else f"a number in [{low:g}, {high:g}]"
-                raise UsageError(f"--{name.replace('_', '-')}={v!r}: must be {where}")
-        if self.preset not in PRESETS:
-            raise UsageError(f"--preset={self.preset!r}: choose from {tuple(PRESETS)}")
+            check.fail("variants", "names a variant twice", shown=variants)
+        check.choice("scene", env_lib.SCENES)
+        check.choice("episode_end", env_lib.EPISODE_ENDS)
+        check.choice("actor_input", arbitration.ACTOR_INPUTS)
+        check.choice("user_set", arbitration.USER_SETS)
+        check.choice("decision_test", vonmises.METHODS)
+        check.choice("intent_cost", intent_lib.COSTS)
+        check.choice("intent_evidence", intent_lib.EVIDENCE)
+        check.number("intent_beta", low=0, scalar=True)
+        check.number("wrong_object_reward", scalar=True)
+        check.number("peak_threshold", low=0, high=1, scalar=True)
+        check.choice("preset", PRESETS)
         return self
 
     def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:

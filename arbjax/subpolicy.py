@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import pathlib
 import shutil
 from typing import Any
@@ -39,6 +38,7 @@ import optax
 from flax import struct
 
 from arbjax import env as env_lib
+from arbjax._validate import Fields
 
 CHECKPOINT_VERSION = 1
 NUM_FEATURES = {"position": 11, "position_velocity": 13}  # network inputs per `SubPolicyConfig.inputs`
@@ -87,21 +87,13 @@ class SubPolicyConfig:
         return dataclasses.replace(self, **kwargs)
 
     def validate(self) -> SubPolicyConfig:
-        if not self.hidden or any((not isinstance(h, int)) or h <= 0 for h in self.hidden):
-            raise ValueError(f"SubPolicyConfig.hidden={self.hidden!r} must be positive layer widths")
-        for name in ("learning_rate", "final_learning_rate"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"SubPolicyConfig.{name}={v!r} must be finite and > 0")
-        for name in ("steps", "batch_size"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"SubPolicyConfig.{name}={getattr(self, name)!r} must be > 0")
-        if not 0 < self.holdout_fraction < 0.5:
-            raise ValueError(f"SubPolicyConfig.holdout_fraction={self.holdout_fraction!r} must be in (0, 0.5)")
-        if self.inputs not in NUM_FEATURES:
-            raise ValueError(f"SubPolicyConfig.inputs={self.inputs!r} must be one of {tuple(NUM_FEATURES)}")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ValueError(f"SubPolicyConfig.weight_decay={self.weight_decay!r} must be >= 0")
+        check = Fields(self)
+        check.integers("hidden", nonempty=True)
+        check.number("learning_rate", "final_learning_rate", low=0, open_low=True)
+        check.integer("steps", "batch_size", low=1)
+        check.number("holdout_fraction", low=0, high=0.5, open_low=True, open_high=True)
+        check.choice("inputs", NUM_FEATURES)
+        check.number("weight_decay", low=0)
         return self
 
 

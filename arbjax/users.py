@@ -47,19 +47,12 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from arbjax._validate import check
+from arbjax._validate import Fields
 
 MODES = ("noisy", "straight", "biased", "laggy", "noop")
 
 SubPolicy = Callable[[Any, jax.Array], jax.Array]
 """`subpolicy(obs, goal_pos) -> action`: the robot's goal-conditioned policy, (2,) m/s."""
-
-
-_check = check
-
-
-def _probability(x):
-    return (x >= 0) & (x <= 1)
 
 
 @struct.dataclass
@@ -100,18 +93,13 @@ class UserConfig:
     p_resume: float = 0.2
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.noise_kind not in ("gaussian", "uniform"):
-            raise ValueError(f"noise_kind must be 'gaussian' or 'uniform', got {self.noise_kind!r}")
-        _check("max_speed", self.max_speed, lambda x: x > 0, "> 0")
-        _check("noise", self.noise, lambda x: x >= 0, ">= 0")
-        _check("speed_scale", self.speed_scale, lambda x: x >= 0, ">= 0")
-        _check("bias", self.bias, lambda x: x >= 0, ">= 0")
-        _check("bias_spread", self.bias_spread, lambda x: (x >= 0) & (x <= 3.1416), "in [0, pi]")
-        _check("lag_prob", self.lag_prob, _probability, "in [0, 1]")
-        _check("p_stop", self.p_stop, _probability, "in [0, 1]")
-        _check("p_resume", self.p_resume, _probability, "in [0, 1]")
+        check = Fields(self, placeholders=True)
+        check.choice("mode", MODES)
+        check.choice("noise_kind", ("gaussian", "uniform"))
+        check.number("max_speed", low=0, open_low=True)
+        check.number("noise", "speed_scale", "bias", low=0)
+        check.number("bias_spread", low=0, high=3.1416)  # [0, pi]
+        check.number("lag_prob", "p_stop", "p_resume", low=0, high=1)
 
 
 def default_config() -> UserConfig:

@@ -60,14 +60,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax._validate import check
+from arbjax._validate import Fields
 
 METHODS = ("peak", "prominence")
 
 _LOG_TWO_PI = float(np.log(2.0 * np.pi))
-
-
-_check = check
 
 
 @jax.tree_util.register_dataclass
@@ -103,18 +100,11 @@ class VonMisesConfig:
     min_action_norm: float = 1e-6
 
     def __post_init__(self):
-        if isinstance(self.num_angles, bool) or not isinstance(self.num_angles, (int, np.integer)):
-            raise ValueError(f"num_angles must be an int >= 3, got {self.num_angles!r}")
-        if self.num_angles < 3:
-            raise ValueError(f"num_angles must be an int >= 3, got {self.num_angles!r}")
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        _check("kappa_min", self.kappa_min, lambda x: x >= 0, ">= 0")
-        _check("kappa_scale", self.kappa_scale, lambda x: x >= 0, ">= 0")
-        in_unit = lambda x: (x >= 0) & (x <= 1)  # noqa: E731
-        _check("peak_threshold", self.peak_threshold, in_unit, "in [0, 1]")
-        _check("prominence_threshold", self.prominence_threshold, in_unit, "in [0, 1]")
-        _check("min_action_norm", self.min_action_norm, lambda x: x >= 0, ">= 0")
+        check = Fields(self, placeholders=True)
+        check.integer("num_angles", low=3)
+        check.choice("method", METHODS)
+        check.number("kappa_min", "kappa_scale", "min_action_norm", low=0)
+        check.number("peak_threshold", "prominence_threshold", low=0, high=1)
 
 
 def default_config() -> VonMisesConfig:

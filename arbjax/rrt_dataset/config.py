@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
 from typing import Any
+
+from arbjax._validate import Fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,26 +97,19 @@ class DatasetConfig:
         Raises:
           ValueError: naming the first bad field, its value and the rule it breaks.
         """
-        for name in ("batch_size", "tree_size", "rrt_iterations", "edge_points",
-                     "ik_iterations", "init_ik_iterations", "gn_iterations"):
-            _int_at_least(self, name, 1)
-        _int_at_least(self, "tree_size", 2)
-        _int_at_least(self, "waypoints", 3)
-        for name in ("rrt_step", "weight_smooth", "weight_clearance", "weight_plane",
-                     "weight_endpoint", "damping_init", "speed"):
-            _number(self, name, lambda v: v > 0, "must be finite and > 0")
-        for name in ("rrt_margin", "rrt_goal_margin", "goal_margin", "sample_margin",
-                     "clearance_margin", "weight_posture", "replay_noise"):
-            _number(self, name, lambda v: v >= 0, "must be finite and >= 0")
-        _number(self, "goal_bias", lambda v: 0 < v <= 1, "must be in (0, 1]")
-        _number(self, "damping_up", lambda v: v > 1, "must be > 1")
-        _number(self, "damping_down", lambda v: 0 < v < 1, "must be in (0, 1)")
-        for name in ("start_x_range", "start_y_range"):
-            r = getattr(self, name)
-            if r is not None and not (isinstance(r, tuple) and len(r) == 2
-                                      and all(isinstance(v, numbers.Real) and math.isfinite(v) for v in r)
-                                      and r[0] <= r[1]):
-                raise ValueError(f"DatasetConfig.{name}={r!r} is invalid: must be None or a finite (low, high) pair")
+        check = Fields(self)
+        check.integer("batch_size", "rrt_iterations", "edge_points", "ik_iterations",
+                      "init_ik_iterations", "gn_iterations", low=1)
+        check.integer("tree_size", low=2)
+        check.integer("waypoints", low=3)
+        check.number("rrt_step", "weight_smooth", "weight_clearance", "weight_plane",
+                     "weight_endpoint", "damping_init", "speed", low=0, open_low=True)
+        check.number("rrt_margin", "rrt_goal_margin", "goal_margin", "sample_margin",
+                     "clearance_margin", "weight_posture", "replay_noise", low=0)
+        check.number("goal_bias", low=0, high=1, open_low=True)
+        check.number("damping_up", low=1, open_low=True)
+        check.number("damping_down", low=0, high=1, open_low=True, open_high=True)
+        check.pair("start_x_range", "start_y_range", optional=True)
         return self
 
     def check_env(self, env_config: Any) -> DatasetConfig:
@@ -126,40 +119,23 @@ class DatasetConfig:
           ValueError: if `speed` exceeds the env's max_speed, or a step of the replay is so
             long that it could jump over the goal tolerance.
         """
+        check = Fields(self)
         if self.speed > env_config.max_speed:
-            raise ValueError(
-                f"DatasetConfig.speed={self.speed!r} exceeds EnvConfig.max_speed="
-                f"{env_config.max_speed!r}: the env would clip the actions")
+            check.fail("speed", f"exceeds EnvConfig.max_speed={env_config.max_speed!r}: the env would clip the actions")
         if self.speed * env_config.dt >= env_config.goal_tolerance:
-            raise ValueError(
-                f"DatasetConfig.speed={self.speed!r} moves {self.speed * env_config.dt:.3f} m a "
-                f"step, not less than EnvConfig.goal_tolerance={env_config.goal_tolerance!r}")
+            check.fail("speed", f"moves {self.speed * env_config.dt:.3f} m a step, not less than "
+                                f"EnvConfig.goal_tolerance={env_config.goal_tolerance!r}")
         half = env_config.workspace_size / 2
         (x0, y0), (x1, y1) = env_config.workspace_bounds()
         for name, lo, hi in (("start_x_range", x0, x1), ("start_y_range", y0, y1)):
             r = getattr(self, name)
             if r is not None and (r[0] < lo or r[1] > hi):
-                raise ValueError(f"DatasetConfig.{name}={r!r} leaves the workspace range {(lo, hi)}")
+                check.fail(name, f"leaves the workspace range {(lo, hi)}")
         if self.sample_margin >= half:
-            raise ValueError(
-                f"DatasetConfig.sample_margin={self.sample_margin!r} leaves no workspace to "
-                f"sample (half-size {half!r})")
+            check.fail("sample_margin", f"leaves no workspace to sample (half-size {half!r})")
         return self
 
 
 def default_config() -> DatasetConfig:
     """The settings used for the 24K-trajectory dataset."""
     return DatasetConfig()
-
-
-def _int_at_least(cfg: DatasetConfig, name: str, low: int) -> None:
-    v = getattr(cfg, name)
-    if not isinstance(v, numbers.Integral) or isinstance(v, bool) or v < low:
-        raise ValueError(f"DatasetConfig.{name}={v!r} is invalid: must be an integer >= {low}")
-
-
-def _number(cfg: DatasetConfig, name: str, ok: Any, why: str) -> None:
-    v = getattr(cfg, name)
-    if (not isinstance(v, numbers.Real) or isinstance(v, bool) or not math.isfinite(v)
-            or not ok(v)):
-        raise ValueError(f"DatasetConfig.{name}={v!r} is invalid: {why}")

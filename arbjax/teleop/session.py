@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from arbjax._validate import Fields, is_int
 from arbjax.errors import check_writable_folder
 from arbjax.methods import METHOD_LABELS, METHODS
 from arbjax.teleop import core, recording
@@ -60,26 +61,24 @@ class TeleopConfig:
     access_token: str | None = None  # needed by every request; beyond loopback one is made if None
 
     def validate(self) -> TeleopConfig:
-        if not isinstance(self.port, int) or isinstance(self.port, bool) or not 0 <= self.port <= 65535:
-            raise ValueError(f"--port={self.port!r}: must be an integer in [0, 65535] (0: any free port)")
-        if not (isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz) and 20 <= self.rate_hz <= 120):
-            raise ValueError(f"--rate={self.rate_hz!r}: must be in [20, 120] ticks per second")
-        if self.method not in METHODS:
-            raise ValueError(f"--method={self.method!r}: choose from {METHODS}")
-        if not (math.isfinite(self.input_timeout_s) and 0.1 <= self.input_timeout_s <= 10):
-            # The page sends input every 50 ms; a shorter timeout would drop a held key.
-            raise ValueError(f"--input-timeout={self.input_timeout_s!r}: must be in [0.1, 10] seconds")
-        if not (math.isfinite(self.end_pause_s) and 0 <= self.end_pause_s <= 60):
-            raise ValueError(f"end_pause_s={self.end_pause_s!r}: must be in [0, 60] seconds")
-        if self.actor_seed != "best" and not (self.actor_seed.isdigit()):
-            raise ValueError(f"--actor-seed={self.actor_seed!r}: 'best' or a seed index >= 0")
-        if not self.host or any(c.isspace() for c in self.host):
-            raise ValueError(f"--host={self.host!r}: not a host name or address")
-        if not (math.isfinite(self.driver_idle_s) and 1 <= self.driver_idle_s <= 600):
-            raise ValueError(f"driver_idle_s={self.driver_idle_s!r}: must be in [1, 600] seconds")
+        # end_pause_s and driver_idle_s have no flag: they are named as fields.
+        check = Fields(self, "--", flags={"rate_hz": "--rate", "input_timeout_s": "--input-timeout",
+                                          "end_pause_s": "end_pause_s", "driver_idle_s": "driver_idle_s"})
+        if not is_int(self.port) or not 0 <= self.port <= 65535:
+            check.fail("port", "must be an integer in [0, 65535] (0: any free port)")
+        check.number("rate_hz", low=20, high=120)  # ticks per second
+        check.choice("method", METHODS)
+        # The page sends input every 50 ms; a shorter timeout would drop a held key.
+        check.number("input_timeout_s", low=0.1, high=10)  # seconds
+        check.number("end_pause_s", low=0, high=60)
+        check.number("driver_idle_s", low=1, high=600)
+        if not isinstance(self.actor_seed, str) or (self.actor_seed != "best" and not self.actor_seed.isdigit()):
+            check.fail("actor_seed", "'best' or a seed index >= 0")
+        if not isinstance(self.host, str) or not self.host or any(c.isspace() for c in self.host):
+            check.fail("host", "not a host name or address")
         if self.access_token is not None and (len(self.access_token) < 8 or not self.access_token.isascii()
                                               or not self.access_token.isprintable()):
-            raise ValueError("--token: at least 8 printable ASCII characters")
+            raise ValueError("--token: at least 8 printable ASCII characters")  # the token is not echoed
         return self
 
 
