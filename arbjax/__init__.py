@@ -6,6 +6,14 @@ sub-policies, Dragan-Srinivasa intent scores, a von Mises mixture decision-point
 DDPG arbitration agent rewarded in hindsight.
 """
 
+import contextlib as _contextlib
+import io as _io
+
+# mujoco-mjx prints "Failed to import warp" to stdout on import when its optional Warp backend
+# is not installed; arbjax uses MJX's JAX backend, so the line only clutters a command's output.
+with _contextlib.redirect_stdout(_io.StringIO()):
+    from mujoco import mjx as _mjx  # noqa: F401
+
 from arbjax import arbitration, ddpg, intent, sharding, subpolicy, users, vonmises
 from arbjax.arbitration import ArbitrationEnv, agreement_reward, make_relabel, make_trainer, pretrain
 from arbjax.ddpg import DDPGConfig, make_train, make_train_fns

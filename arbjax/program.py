@@ -72,6 +72,10 @@ class TrainConfig:
     # scores; "decision", the scores and the decision-point verdict; "state", all of s_t
     # (arbitration.make_actor).
     actor_input: str = "paper"
+    # The simulated users training draws from, one per episode: all four of Table 1 (one model
+    # for every user), or one of them for a model of that user alone (the paper leaves open
+    # which its protocol had). Evaluation always covers every user.
+    train_users: tuple[str, ...] = arbitration.TRAIN_USERS
 
     def replace(self, **kw: Any) -> TrainConfig:
         return dataclasses.replace(self, **kw)
@@ -98,6 +102,11 @@ class TrainConfig:
         check.choice("scene", env_lib.SCENES)
         check.choice("episode_end", env_lib.EPISODE_ENDS)
         check.choice("actor_input", arbitration.ACTOR_INPUTS)
+        users = ",".join(map(str, self.train_users)) if isinstance(self.train_users, tuple) else repr(self.train_users)
+        if not self.train_users or any(u not in arbitration.EVAL_USERS for u in self.train_users):
+            check.fail("train_users", f"choose from {arbitration.EVAL_USERS}", shown=users)
+        if len(set(self.train_users)) != len(self.train_users):
+            check.fail("train_users", "names a user twice", shown=users)
         check.choice("user_set", arbitration.USER_SETS)
         check.choice("decision_test", vonmises.METHODS)
         check.choice("intent_cost", intent_lib.COSTS)
@@ -147,7 +156,7 @@ class Program:
         self.config = config
         self.env = env_lib.BaxterReach(config.env_config())
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
-        self.arb_env = self.arbitration_env(arbitration.TRAIN_USERS)
+        self.arb_env = self.arbitration_env(config.train_users)
         self.trainer = arbitration.make_trainer(self.arb_env, config.ddpg, config.pretrain_config())
         variants = jnp.asarray([arbitration.VARIANTS.index(v) for v in config.variants], jnp.int32)
         # Programs: variant-major, seeds inner; the same seed keys for both variants so the

@@ -109,10 +109,11 @@ def config_from_json(data: Any, source: str = "config.json") -> TrainConfig:
     if unknown:
         raise UsageError(f"{source}: unknown keys {unknown} (written by another version of arbjax?)")
     for key, value in (*data.items(), *(("ddpg." + k, v) for k, v in ddpg.items())):
-        if key.endswith(("variants", "_hidden")) and not isinstance(value, (list, tuple)):
+        if key.endswith(("variants", "train_users", "_hidden")) and not isinstance(value, (list, tuple)):
             raise UsageError(f"{source}: {key}={value!r} is not a list")
-    if "variants" in data:
-        data["variants"] = tuple(data["variants"])
+    for key in ("variants", "train_users"):
+        if key in data:
+            data[key] = tuple(data[key])
     ddpg = {k: tuple(v) if isinstance(v, list) else v for k, v in ddpg.items()}
     return TrainConfig(**data, ddpg=base.replace(**ddpg))
 

@@ -144,6 +144,10 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
             continue
         if f.name == "variants":
             parser.add_argument(flag, default=None, help="comma-separated: combined,env")
+        elif f.name == "train_users":
+            parser.add_argument(flag, default=None,
+                                help="comma-separated simulated users to train with, one drawn per episode "
+                                     f"(default: {','.join(f.default)}; evaluation covers every user)")
         elif f.name == "subpolicy":
             parser.add_argument(flag, default=None, help="sub-policy checkpoint folder (default: the packaged one)")
         else:
@@ -159,7 +163,7 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
     for f in dataclasses.fields(TrainConfig):
         v = getattr(args, f.name, None)
         if f.name not in ("preset", "ddpg") and v is not None:
-            changes[f.name] = tuple(x for x in v.split(",") if x) if f.name == "variants" else v
+            changes[f.name] = tuple(x for x in v.split(",") if x) if f.name in ("variants", "train_users") else v
     ddpg_changes = {name: getattr(args, "ddpg." + name) for name in DDPG_FLAGS
                     if getattr(args, "ddpg." + name) is not None}
     if ddpg_changes:

@@ -4,6 +4,7 @@ import json
 import pathlib
 import re
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ def _write(run, rows, tail=""):
 
 
 def test_config_round_trip_and_atomic_write(tmp_path):
-    config = PRESETS["paper"].replace(actor_input="scores")
+    config = PRESETS["paper"].replace(actor_input="scores", train_users=("noisy_1.0",))
     runs.write_config(tmp_path, config)
     assert runs.read_config(tmp_path) == config
     assert [p.name for p in tmp_path.iterdir()] == ["config.json"]  # no temporary file left
@@ -70,6 +71,11 @@ def test_a_config_json_holds_the_whole_ddpg_config():
                        ({"actor_hidden": 16}, "ddpg.actor_hidden=16 is not a list")):
         with pytest.raises(UsageError, match=re.escape(words)):
             runs.config_from_json(data | {"ddpg": bad})
+    with pytest.raises(UsageError, match=re.escape("train_users='straight' is not a list")):
+        runs.config_from_json(data | {"train_users": "straight"})
+    # A folder written before train_users trained with every user, the default.
+    assert runs.config_from_json({k: v for k, v in data.items() if k != "train_users"}).train_users == (
+        "noisy_0.5", "noisy_1.0", "straight", "biased")
 
 
 def test_metrics_reader_drops_a_cut_last_line_and_names_a_damaged_one(tmp_path):
@@ -136,4 +142,10 @@ def test_the_task_options_reach_the_environment_and_the_decision_test():
     assert config.env_config().reward_wrong_goal == -10.0 and TrainConfig().env_config().reward_wrong_goal == 0.0
     program = Program(config)
     assert program.env.config.reward_wrong_goal == -10.0
+    assert program.arb_env.user_names == arbitration.TRAIN_USERS
+    # --train-users: training draws from these users alone.
+    alone = Program(config.replace(train_users=("biased",)))
+    assert alone.arb_env.user_names == ("biased",)
+    picked = jax.vmap(lambda k: alone.arb_env.reset(k).user_index)(jax.random.split(jax.random.key(0), 16))
+    assert set(np.asarray(picked).tolist()) == {0}
     assert program.arbitration_env(arbitration.EVAL_USERS).vonmises_config.peak_threshold == 0.6

@@ -76,6 +76,8 @@ def sharded_runs(request, tmp_path_factory):
         (["--user-set", "robots"], "--user-set='robots'"),
         (["--peak-threshold", "1.5"], "--peak-threshold=1.5"),
         (["--wrong-object-reward", "nan"], "--wrong-object-reward=nan"),
+        (["--train-users", "noisy_1.0,robot"], "--train-users=noisy_1.0,robot: choose from"),
+        (["--train-users", "biased,biased"], "--train-users=biased,biased: names a user twice"),
     ],
 )
 def test_bad_options_are_rejected_before_compiling(argv, message, tmp_path, capsys):
