@@ -4,7 +4,7 @@
 # episodes (evaluate's --seed 1234), and again on validation episodes (--seed 777) into
 # RUN/eval_validation, where options are compared; then one table row per run, for each.
 #
-#   bash docs/extensions.sh [OUT]        # OUT defaults to runs/extensions; about 90 min on 2 CPU cores
+#   bash docs/extensions.sh [OUT]        # OUT defaults to runs/extensions; about 2 h on 2 CPU cores
 set -euo pipefail
 out=${1:-runs/extensions}
 mkdir -p "$out"
@@ -23,8 +23,14 @@ run prominence --decision-test prominence  # decision points by the mixture's sh
 run peak_0.56 --peak-threshold 0.56      # the peak rule hands over later: a dominant score must pass ~0.7
 run wrong_object --wrong-object-reward -10   # R_env -10 for a grasp of another object
 run both --peak-threshold 0.56 --wrong-object-reward -10
+for user in noisy_0.5 noisy_1.0 straight biased; do  # one model per user: trained on that user alone
+  run "user_$user" --train-users "$user"
+done
 
 names=(paper scores decision state obstacle_cost prominence peak_0.56 wrong_object both)
 python -m arbjax.diagnostics --compare "${names[@]/#/$out/}" --eval-dir eval_validation
 python -m arbjax.diagnostics --compare "${names[@]/#/$out/}"
 python -m arbjax.diagnostics --run "$out/decision" --episodes 20 --users noisy_0.5,noisy_1.0,straight,biased
+users=(paper user_noisy_0.5 user_noisy_1.0 user_straight user_biased)
+python -m arbjax.diagnostics --compare "${users[@]/#/$out/}" --eval-dir eval_validation
+python -m arbjax.diagnostics --compare "${users[@]/#/$out/}"
