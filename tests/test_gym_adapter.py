@@ -1,6 +1,7 @@
 """The Gymnasium adapter: per-step reward = hindsight relabel, env_checker, seeding, one compile.
 
-The first tests need JAX only; those that build the `gymnasium.Env` skip without gymnasium.
+The first tests need JAX only; those that build the `gymnasium.Env` need gymnasium, which the
+test extras install (without it they skip).
 """
 
 import warnings
