@@ -4,7 +4,7 @@
 # episodes (evaluate's --seed 1234), and again on validation episodes (--seed 777) into
 # RUN/eval_validation, where options are compared; then one table row per run, for each.
 #
-#   bash docs/extensions.sh [OUT]        # OUT defaults to runs/extensions; about 2 h on 2 CPU cores
+#   bash docs/extensions.sh [OUT]        # OUT defaults to runs/extensions; about 3 h on 2 CPU cores
 set -euo pipefail
 out=${1:-runs/extensions}
 mkdir -p "$out"
