@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
 
-if TYPE_CHECKING:
-    from arbjax.ddpg import DDPGConfig
+from arbjax.ddpg_config import DDPGConfig
 
 Params = Any
 PyTree = Any
