@@ -125,6 +125,16 @@ class Fields:
         if not isinstance(value, (str, bool, int, type(None))) or value not in choices:
             self.fail(field, f"choose from {choices}")
 
+    def names(self, field: str, choices: Iterable[str], item: str) -> None:
+        """The field a non-empty sequence of distinct names from `choices` (shown comma-joined)."""
+        choices = tuple(choices)
+        value = getattr(self.config, field)
+        shown = ",".join(map(str, value)) if isinstance(value, tuple) else repr(value)
+        if not value or any(v not in choices for v in value):
+            self.fail(field, f"choose from {choices}", shown=shown)
+        if len(set(value)) != len(value):
+            self.fail(field, f"names a {item} twice", shown=shown)
+
     def pair(self, *fields: str, optional: bool = False) -> None:
         """Each field a finite (low, high) pair with low <= high (or None, if `optional`)."""
         for field in fields:

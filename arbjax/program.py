@@ -72,7 +72,7 @@ class TrainConfig:
     # scores; "decision", the scores and the decision-point verdict; "state", all of s_t
     # (arbitration.make_actor).
     actor_input: str = "paper"
-    # The simulated users training draws from, one per episode: all four of Table 1 (one model
+    # The simulated users training draws from, one per episode: the four of Table 1 (one model
     # for every user), or one of them for a model of that user alone (the paper leaves open
     # which its protocol had). Evaluation always covers every user.
     train_users: tuple[str, ...] = arbitration.TRAIN_USERS
@@ -94,19 +94,11 @@ class TrainConfig:
             raise UsageError(f"ddpg.episode_length={self.ddpg.episode_length!r}: must be the scene's, {episode_length}")
         if self.ddpg.num_episodes % self.chunk:
             check.fail("chunk", f"must divide --episodes={self.ddpg.num_episodes}")
-        variants = ",".join(map(str, self.variants)) if isinstance(self.variants, tuple) else repr(self.variants)
-        if not self.variants or any(v not in arbitration.VARIANTS for v in self.variants):
-            check.fail("variants", f"choose from {arbitration.VARIANTS}", shown=variants)
-        if len(set(self.variants)) != len(self.variants):
-            check.fail("variants", "names a variant twice", shown=variants)
+        check.names("variants", arbitration.VARIANTS, "variant")
         check.choice("scene", env_lib.SCENES)
         check.choice("episode_end", env_lib.EPISODE_ENDS)
         check.choice("actor_input", arbitration.ACTOR_INPUTS)
-        users = ",".join(map(str, self.train_users)) if isinstance(self.train_users, tuple) else repr(self.train_users)
-        if not self.train_users or any(u not in arbitration.EVAL_USERS for u in self.train_users):
-            check.fail("train_users", f"choose from {arbitration.EVAL_USERS}", shown=users)
-        if len(set(self.train_users)) != len(self.train_users):
-            check.fail("train_users", "names a user twice", shown=users)
+        check.names("train_users", arbitration.EVAL_USERS, "user")
         check.choice("user_set", arbitration.USER_SETS)
         check.choice("decision_test", vonmises.METHODS)
         check.choice("intent_cost", intent_lib.COSTS)

@@ -57,6 +57,9 @@ def test_describe_reads_the_interval(args, words):
         ("span", None, lambda c: c.pair("span"), "Probe.span=None: must be a finite"),
         ("kind", "b", lambda c: c.choice("kind", ("a", "c")), "Probe.kind='b': choose from ('a', 'c')"),
         ("kind", ["a"], lambda c: c.choice("kind", ("a",)), "Probe.kind=['a']: choose from"),
+        ("kind", ("a", "x"), lambda c: c.names("kind", ("a", "c"), "kind"), "Probe.kind=a,x: choose from ('a', 'c')"),
+        ("kind", (), lambda c: c.names("kind", ("a",), "kind"), "Probe.kind=: choose from ('a',)"),
+        ("kind", ("a", "a"), lambda c: c.names("kind", ("a",), "kind"), "Probe.kind=a,a: names a kind twice"),
     ],
 )
 def test_a_bad_field_is_named_with_its_value(field, value, call, message):
@@ -74,6 +77,7 @@ def test_good_fields_pass():
     check.pair("span")
     Fields(Probe(span=None)).pair("span", optional=True)
     check.choice("kind", ("a",))
+    Fields(Probe(kind=("c", "a"))).names("kind", ("a", "c"), "kind")
     check.number("widths", low=8, high=8)  # a tuple is an array: every element checked
 
 
