@@ -370,6 +370,20 @@ def read_events(srv, count):
     return frames
 
 
+def drive_until_running(session, action, timeout=10.0):
+    """Sends `action` each tick until the ticking session runs an episode with it; its frame.
+
+    Polled, not slept: on a loaded machine the tick thread may lag past the input timeout."""
+    deadline, seq = time.monotonic() + timeout, -1
+    while time.monotonic() < deadline:
+        session.post({"type": "input", "action": action})
+        seq, data = session.wait_frame(seq, 0.2)
+        f = json.loads(data)
+        if f["phase"] == "running" and np.allclose(f["human_action"], action, atol=1e-6):
+            return f
+    raise AssertionError(f"no running episode after {timeout} s: {f['phase']=}, {f['goal']=}")
+
+
 def test_http_front_checks_origin_validates_and_never_stalls(loaded, tmp_path):
     session = make_session(loaded, tmp_path, port=0, method="direct")
     srv, thread = server.serve_in_thread(session)
@@ -422,10 +436,8 @@ def test_http_front_checks_origin_validates_and_never_stalls(loaded, tmp_path):
         assert 15 < frames[-1]["measured_hz"] < 25
         stalled.close()
         # A person who stops sending (tab closed with a key held) stops driving.
-        session.post({"type": "input", "action": [1.0, 0.0]})
-        time.sleep(0.3)
-        moving = frame(session)
-        assert moving["phase"] == "running" and math.isclose(moving["human_action"][0], 1.0, abs_tol=1e-6)
+        moving = drive_until_running(session, [1.0, 0.0])
+        assert math.isclose(moving["human_action"][0], 1.0, abs_tol=1e-6)
         time.sleep(0.8)  # past the 0.5 s input timeout
         assert frame(session)["human_action"] == [0.0, 0.0]
     finally:
