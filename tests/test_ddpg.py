@@ -409,7 +409,7 @@ def test_chunked_run_equals_uninterrupted():
 @pytest.mark.slow
 def test_vmap_seeds_are_independent_without_key_reuse():
     env = PointMass()
-    config = small_config(num_episodes=3, warmup_episodes=1)
+    config = small_config(num_episodes=6, warmup_episodes=2)  # one seed: test_chunked_run_equals_uninterrupted's program
     train = ddpg.make_train(config, env)
     keys = jax.random.split(jax.random.key(6), 3)
     key_1 = jax.random.split(jax.random.key(6), 3)[1]  # a fresh copy of keys[1]
@@ -484,7 +484,7 @@ def test_pretrained_params_and_frozen_layers():
 @pytest.mark.slow
 def test_jit_shapes_and_finiteness():
     env = PointMass()
-    config = small_config(num_episodes=4, warmup_episodes=2)
+    config = small_config(num_episodes=6, warmup_episodes=2)  # test_chunked_run_equals_uninterrupted's program
     state, metrics = jax.jit(ddpg.make_train(config, env))(jax.random.key(10))
     for name in (
         "episode_return",
@@ -498,7 +498,7 @@ def test_jit_shapes_and_finiteness():
         "env/reached",
         "env/distance",
     ):
-        chex.assert_shape(metrics[name], (4,))
+        chex.assert_shape(metrics[name], (6,))
     chex.assert_tree_all_finite((state.actor_params, state.critic_params, state.buffer, metrics))
     # The default relabel keeps the env rewards.
     np.testing.assert_array_equal(metrics["relabelled_return"], metrics["episode_return"])

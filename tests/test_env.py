@@ -194,7 +194,7 @@ def test_collision_check_matches_brute_force(params):
     env = env_lib.BaxterReach(env_lib.scene_config("tall"))
     rng = np.random.default_rng(3)
     clearance = jax.jit(lambda q, s: env.capsule_clearance(kinematics.forward_kinematics(params, q), s))
-    scenes = jax.vmap(env.sample_scene)(jax.random.split(jax.random.PRNGKey(0), 30))
+    scenes = jax.jit(jax.vmap(env.sample_scene))(jax.random.split(jax.random.PRNGKey(0), 30))
     qs = random_qpos(rng, 30, params)
     hits = 0
     for i in range(30):
@@ -260,7 +260,7 @@ def test_vmap_shapes_finite_and_no_retrace(env):
 @pytest.mark.slow
 def test_reset_samples_inside_ranges(env):
     cfg = env.config
-    scenes = jax.vmap(env.sample_scene)(jax.random.split(jax.random.PRNGKey(1), 500))
+    scenes = jax.jit(jax.vmap(env.sample_scene))(jax.random.split(jax.random.PRNGKey(1), 500))
     gp = np.asarray(scenes.goal_pos)
     assert gp[..., 0].min() >= cfg.goal_x_range[0] and gp[..., 0].max() <= cfg.goal_x_range[1]
     assert gp[..., 1].min() >= cfg.goal_y_span[0] and gp[..., 1].max() <= cfg.goal_y_span[1]

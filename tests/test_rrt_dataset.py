@@ -419,11 +419,12 @@ def test_generate_gives_up_after_max_attempts(env):
 def test_cli_writes_a_dataset_and_refuses_to_overwrite(env, tmp_path, capsys, monkeypatch):
     from arbjax.rrt_dataset import __main__ as cli
 
-    # The test config and env instead of new ones: the compiled batch is cached from above.
+    # The test config and env instead of new ones, at test_generate_does_not_depend_on_the_batch_size's
+    # batch size and noise: its compiled batch is loaded from the compilation cache.
     monkeypatch.setattr(cli, "DatasetConfig", lambda batch_size, replay_noise: CONFIG.replace(
         batch_size=batch_size, replay_noise=replay_noise))
     monkeypatch.setattr(cli.env_lib, "BaxterReach", lambda config: env)
-    args = ["--num-trajectories", "2", "--batch-size", "4", "--seed", "3", "--out", str(tmp_path)]
+    args = ["--num-trajectories", "2", "--batch-size", "4", "--replay-noise", "0", "--seed", "3", "--out", str(tmp_path)]
     assert cli.main(args) == 0
     path = tmp_path / cli.FILE_NAME
     data = files.load(path)

@@ -146,6 +146,6 @@ def test_the_task_options_reach_the_environment_and_the_decision_test():
     # --train-users: training draws from these users alone.
     alone = Program(config.replace(train_users=("biased",)))
     assert alone.arb_env.user_names == ("biased",)
-    picked = jax.vmap(lambda k: alone.arb_env.reset(k).user_index)(jax.random.split(jax.random.key(0), 16))
+    picked = jax.jit(jax.vmap(lambda k: alone.arb_env.reset(k).user_index))(jax.random.split(jax.random.key(0), 16))
     assert set(np.asarray(picked).tolist()) == {0}
     assert program.arbitration_env(arbitration.EVAL_USERS).vonmises_config.peak_threshold == 0.6

@@ -19,7 +19,9 @@ from arbjax import evaluate, runs, train
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
-TINY = ["--episodes", "4", "--chunk", "2", "--warmup-episodes", "1", "--actor-delay-episodes", "0",
+# The runs below: two chunks, the first holding the end of the warm-up (episode 1) and ending
+# with the actor's delay (episode 2), so that a resume starts where both learn.
+TINY = ["--episodes", "4", "--chunk", "2", "--warmup-episodes", "1", "--actor-delay-episodes", "1",
         "--seeds", "1", "--pretrain-episodes", "2", "--pretrain-steps", "20", "--batch-size", "16",
         "--buffer-size", "500", "--no-eval"]
 
@@ -115,29 +117,23 @@ def test_overwrite_and_resume_touch_only_runs_and_check_first(stopped_run, tmp_p
     assert after == before and not (tmp_path / "run.replaced").exists()
 
 
-# The cpu preset for 20 episodes: the very programs of the preset's 100 (the episode count is
-# not compiled in), so the runs below and test_cpu_preset_learns_with_the_combined_reward compile
-# them once and load them from the session's compilation cache (conftest.py) after. Its two
-# chunks straddle the end of the warm-up (5) and of the actor's delay (15).
-SHORT = ["--episodes", "20", "--no-eval"]
-
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
-    """An uninterrupted run of SHORT (read-only for the tests)."""
+    """An uninterrupted run of TINY (read-only for the tests)."""
     run = tmp_path_factory.mktemp("short") / "full"
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        assert train.main(SHORT + ["--run", str(run)]) == 0
+        assert train.main(TINY + ["--run", str(run)]) == 0
     (run / "stdout.txt").write_text(out.getvalue())
     return run
 
 
 @pytest.fixture(scope="module")
 def stopped_run(tmp_path_factory):
-    """SHORT stopped after its first chunk, with its checkpoint (tests resume or damage a copy)."""
+    """TINY stopped after its first chunk, with its checkpoint (tests resume or damage a copy)."""
     run = tmp_path_factory.mktemp("stopped") / "split"
-    assert train.main(SHORT + ["--run", str(run), "--stop-after", "10"]) == 0
+    assert train.main(TINY + ["--run", str(run), "--stop-after", "2"]) == 0
     return run
 
 
@@ -153,22 +149,22 @@ def test_a_run_folder_of_version_1_reads_as_the_earlier_task():
 
 def test_main_job_says_what_it_compiles(short_run):
     out = (short_run / "stdout.txt").read_text()
-    for program in ("set-up program (pretraining, replay buffers)", "training program (10 episodes a call)"):
+    for program in ("set-up program (pretraining, replay buffers)", "training program (2 episodes a call)"):
         assert f"compiling the {program} ... done in" in out, out
 
 
 def test_resumed_run_ends_with_the_same_metrics(short_run, stopped_run, tmp_path):
     full, split = short_run, tmp_path / "split"
     shutil.copytree(stopped_run, split)
-    assert len(runs.read_metrics(split)) == 10 * 4  # 10 episodes x 2 seeds x 2 variants
-    assert train.main(SHORT + ["--run", str(split), "--resume"]) == 0
+    assert len(runs.read_metrics(split)) == 2 * 2  # 2 episodes x 1 seed x 2 variants
+    assert train.main(TINY + ["--run", str(split), "--resume"]) == 0
     a, b = runs.read_metrics(full), runs.read_metrics(split)
-    assert len(a) == len(b) == 20 * 4
+    assert len(a) == len(b) == 4 * 2
     for ra, rb in zip(a, b):
         assert ra == rb
     assert (full / "training_curves.png").exists() and (full / "training_curves.csv").exists()
     # Resuming with other options is refused.
-    assert train.main(SHORT + ["--run", str(split), "--resume", "--gamma", "0.5"]) == 2
+    assert train.main(TINY + ["--run", str(split), "--resume", "--gamma", "0.5"]) == 2
 
 
 def test_corrupt_checkpoint_is_detected(stopped_run, tmp_path):
@@ -183,14 +179,14 @@ def test_corrupt_checkpoint_is_detected(stopped_run, tmp_path):
     with pytest.raises(ValueError, match="checkpoint"):
         runs.load_checkpoint(ckpt, program.state_shape())
     # What was written before is still there.
-    assert len(runs.read_metrics(run)) == 10 * 4
+    assert len(runs.read_metrics(run)) == 2 * 2
 
 
 def test_metrics_rows_name_episode_seed_and_variant(short_run):
     rows = runs.read_metrics(short_run)
-    assert len(rows) == 20 * 2 * 2
+    assert len(rows) == 4 * 1 * 2
     assert {(r["episode"], r["seed"], r["variant"]) for r in rows} == {
-        (e, s, v) for e in range(1, 21) for s in (0, 1) for v in ("combined", "env")}
+        (e, s, v) for e in range(1, 5) for s in (0,) for v in ("combined", "env")}
     assert all(np.isfinite(r["episode_return"]) for r in rows)
 
 
@@ -301,7 +297,7 @@ def test_bad_inputs_and_damaged_files_are_one_line_and_touch_nothing(stopped_run
     argv = [a.replace("RUN", str(stopped_run)) for a in extra]
     capsys.readouterr()
     if command == "train":
-        status = train.main(SHORT + ["--run", str(run)] + argv)
+        status = train.main(TINY + ["--run", str(run)] + argv)
     else:
         status = evaluate.main(["--run", str(run), "--episodes", "2"] + argv)
     err = capsys.readouterr().err
@@ -325,11 +321,11 @@ KILLS = ("metrics-append@2", "checkpoint-done@1")
 
 
 @pytest.fixture(scope="module")
-def killed_runs(tmp_path_factory):
-    """TINY uninterrupted (in this process, which fills the compilation cache), and TINY in three
-    fresh processes at once, each killed with SIGKILL at one of `KILLS` (arbjax.runs' fault points)."""
+def killed_runs(short_run, tmp_path_factory):
+    """TINY uninterrupted (`short_run`, in this process, which fills the compilation cache), and
+    TINY in fresh processes at once, each killed with SIGKILL at one of `KILLS` (arbjax.runs'
+    fault points)."""
     root = tmp_path_factory.mktemp("kills")
-    assert train.main(TINY + ["--run", str(root / "full")]) == 0
     env = dict(os.environ)
     env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
@@ -341,7 +337,7 @@ def killed_runs(tmp_path_factory):
     for i, (fault, proc) in enumerate(procs.items()):
         _, err = proc.communicate(timeout=600)
         done[fault] = (root / str(i), proc.returncode, err)
-    return root / "full", done
+    return short_run, done
 
 
 def _checkpoint_leaves(run):
