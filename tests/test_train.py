@@ -117,7 +117,6 @@ def test_overwrite_and_resume_touch_only_runs_and_check_first(stopped_run, tmp_p
     assert after == before and not (tmp_path / "run.replaced").exists()
 
 
-
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
     """An uninterrupted run of TINY (read-only for the tests)."""
