@@ -142,13 +142,13 @@ def test_user_query_joins_the_goals_sub_policy_pass(arb_env):
 
 @pytest.fixture(scope="module")
 def short_training(arb_env):
-    """A trainer with a short pretraining (what the tests below check does not need a good one),
-    its initial state and the state and metrics after 3 episodes (1 warm-up, 2 with updates):
-    compiled and run once for the frozen-head and cached-feature tests."""
+    """A trainer with a short pretraining (8 episodes, 600 steps a stage), its initial state and
+    the state and metrics after 3 episodes (1 warm-up, 2 with updates): compiled and run once for
+    the pretraining, frozen-head and cached-feature tests."""
     cfg = arbitration.default_ddpg_config(arb_env.env.config.episode_length).replace(
         num_episodes=3, warmup_episodes=1, actor_delay_episodes=0, batch_size=32, buffer_size=2000)
-    trainer = arbitration.make_trainer(arb_env, cfg, arbitration.PretrainConfig(episodes=2, head_steps=20,
-                                                                               actor_steps=20))
+    trainer = arbitration.make_trainer(arb_env, cfg, arbitration.PretrainConfig(episodes=8, head_steps=600,
+                                                                               actor_steps=600))
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(2), jnp.int32(0))
     ts2, metrics = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 3))(ts)
     return cfg, ts, ts2, metrics
@@ -156,20 +156,19 @@ def short_training(arb_env):
 
 @pytest.mark.slow
 def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_frozen(arb_env, short_training):
-    cfg = arbitration.PretrainConfig(episodes=8, head_steps=600, actor_steps=600)
-    actor_params, critic_params = jax.jit(lambda k: arbitration.pretrain(arb_env, k, cfg))(jax.random.PRNGKey(2))
+    _, ts, ts2, metrics = short_training
+    actor_params, critic_params = ts.actor_params, ts.critic_params  # as Trainer.init pretrained them
     states = jax.jit(lambda k: arbitration.collect_states(arb_env, k, 4, 0.5))(jax.random.PRNGKey(3))
     target = arbitration.predicted_action(states, 3)
     pred = arbitration.Actor().apply(actor_params, states)
     mse = float(jnp.mean(jnp.sum((pred - target) ** 2, -1)))
     # An untrained actor (actions near 0) is off by the targets' mean square, 0.60 here; this short
-    # pretraining gets to 0.17 (16 episodes x 2000 steps: 0.11). The sub-policies point up to
+    # pretraining, from Trainer.init's key, gets to 0.08. The sub-policies point up to
     # 60+ degrees apart, so the head must pick one by the scores, which flip near a tie.
     untrained = float(jnp.mean(jnp.sum(target**2, -1)))
     assert mse < 0.4 * untrained, (mse, untrained)
     chex.assert_trees_all_equal(actor_params["params"]["head"], critic_params["params"]["head"])
 
-    _, ts, ts2, metrics = short_training
     assert int(ts2.num_updates) > 0
     chex.assert_trees_all_equal(ts2.actor_params["params"]["head"], ts.actor_params["params"]["head"])
     chex.assert_trees_all_equal(ts2.critic_params["params"]["head"], ts.critic_params["params"]["head"])
