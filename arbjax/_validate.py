@@ -130,7 +130,7 @@ class Fields:
         choices = tuple(choices)
         value = getattr(self.config, field)
         shown = ",".join(map(str, value)) if isinstance(value, tuple) else repr(value)
-        if not value or any(v not in choices for v in value):
+        if not isinstance(value, (tuple, list)) or not value or any(v not in choices for v in value):
             self.fail(field, f"choose from {choices}", shown=shown)
         if len(set(value)) != len(value):
             self.fail(field, f"names a {item} twice", shown=shown)

@@ -60,6 +60,7 @@ def test_describe_reads_the_interval(args, words):
         ("kind", ("a", "x"), lambda c: c.names("kind", ("a", "c"), "kind"), "Probe.kind=a,x: choose from ('a', 'c')"),
         ("kind", (), lambda c: c.names("kind", ("a",), "kind"), "Probe.kind=: choose from ('a',)"),
         ("kind", ("a", "a"), lambda c: c.names("kind", ("a",), "kind"), "Probe.kind=a,a: names a kind twice"),
+        ("kind", 5, lambda c: c.names("kind", ("a",), "kind"), "Probe.kind=5: choose from ('a',)"),
     ],
 )
 def test_a_bad_field_is_named_with_its_value(field, value, call, message):
