@@ -14,14 +14,15 @@ import io as _io
 with _contextlib.redirect_stdout(_io.StringIO()):
     from mujoco import mjx as _mjx  # noqa: F401
 
-from arbjax import arbitration, ddpg, intent, sharding, subpolicy, users, vonmises
-from arbjax.arbitration import ArbitrationEnv, agreement_reward, make_relabel, make_trainer, pretrain
+from arbjax import ddpg, sharding, subpolicy, vonmises
 from arbjax.ddpg import DDPGConfig, make_train, make_train_fns
 from arbjax.env import BaxterReach, EnvConfig, Observation, Scene, State
 from arbjax.env import default_config as default_env_config
-from arbjax.kinematics import ArmParams, forward_kinematics
+from arbjax.robot.kinematics import ArmParams, forward_kinematics
 from arbjax.subpolicy import SubPolicy
-from arbjax.users import UserConfig, make_user
+from arbjax.task import arbitration, intent, users
+from arbjax.task.arbitration import ArbitrationEnv, agreement_reward, make_relabel, make_trainer, pretrain
+from arbjax.task.users import UserConfig, make_user
 from arbjax.vonmises import (
     VonMisesConfig,
     from_subpolicies,

@@ -42,10 +42,10 @@ from flax import struct
 # The update, the replay buffer and the networks sit in modules beside this one; their names
 # are part of the DDPG API.
 from arbjax._validate import is_int
-from arbjax.ddpg_config import DDPGConfig, default_config
-from arbjax.losses import make_update, optimizers, polyak_update, td_target
-from arbjax.networks import MLP, DDPGNetworks, FeedForwardNetwork, FrozenFeatures, make_networks
-from arbjax.replay import (
+from arbjax.agent.ddpg_config import DDPGConfig, default_config
+from arbjax.agent.losses import make_update, optimizers, polyak_update, td_target
+from arbjax.agent.networks import MLP, DDPGNetworks, FeedForwardNetwork, FrozenFeatures, make_networks
+from arbjax.agent.replay import (
     ReplayBuffer,
     Transition,
     replay_buffer_add,
@@ -54,7 +54,7 @@ from arbjax.replay import (
     replay_buffer_init,
     replay_buffer_sample,
 )
-from arbjax.rows import AsIs, Rows
+from arbjax.agent.rows import AsIs, Rows
 
 __all__ = [
     "MLP", "DDPGConfig", "DDPGNetworks", "Environment", "FeedForwardNetwork", "FrozenFeatures", "ReplayBuffer",

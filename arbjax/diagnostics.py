@@ -30,9 +30,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, compilation, evaluate, methods, runs, tables
+from arbjax import compilation, evaluate
 from arbjax.errors import UsageError, run_cli, write_atomic
-from arbjax.program import Program, TrainConfig
+from arbjax.report import tables
+from arbjax.run import folder as runs
+from arbjax.run.program import Program, TrainConfig
+from arbjax.task import arbitration, methods
 
 PHASES = 5
 

@@ -35,8 +35,9 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from arbjax import geometry, kinematics, users
 from arbjax._validate import Fields
+from arbjax.robot import geometry, kinematics
+from arbjax.task import users
 
 # Baxter's "untucked" right-arm posture (s0, s1, e0, e1, w0, w1, w2), which holds the gripper
 # pointing down over the table; the IK of `reset` starts here and the controller's

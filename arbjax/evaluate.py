@@ -37,13 +37,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, compilation, runs, users, vonmises
+from arbjax import compilation, vonmises
 from arbjax import env as env_lib
 from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
-from arbjax.figures import plot_authority, plot_trajectories
-from arbjax.methods import LEARNED, METHODS, method_action
-from arbjax.program import Program
-from arbjax.tables import (
+from arbjax.report.figures import plot_authority, plot_trajectories
+from arbjax.report.tables import (
     Evaluation,
     paper_markdown,
     paper_rows,
@@ -51,6 +49,10 @@ from arbjax.tables import (
     sound_rows,
     write_csv,
 )
+from arbjax.run import folder as runs
+from arbjax.run.program import Program
+from arbjax.task import arbitration, users
+from arbjax.task.methods import LEARNED, METHODS, method_action
 
 
 def score_entropy(scores: jax.Array) -> jax.Array:

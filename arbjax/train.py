@@ -24,10 +24,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from arbjax import arbitration, compilation, evaluate, methods, sharding, subpolicy
+from arbjax import compilation, evaluate, sharding, subpolicy
 from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
-from arbjax.program import DDPG_FLAGS, PRESETS, Program, TrainConfig
-from arbjax.runs import (
+from arbjax.run.folder import (
     append_metrics,
     read_config,
     read_metrics,
@@ -37,6 +36,8 @@ from arbjax.runs import (
     truncate_metrics,
     write_config,
 )
+from arbjax.run.program import DDPG_FLAGS, PRESETS, Program, TrainConfig
+from arbjax.task import arbitration, methods
 
 # Bytes of replay buffer per stored transition and agent (s_t, s_t+1, a, r, flags, the cached
 # head features, the episode extras), for the paper's networks; tests/test_train.py pins it

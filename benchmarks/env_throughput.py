@@ -26,7 +26,7 @@ import numpy as np
 from mujoco import mjx
 
 from arbjax import env as env_lib
-from arbjax import geometry, kinematics
+from arbjax.robot import geometry, kinematics
 
 try:
     from benchmarks import _common
@@ -51,7 +51,8 @@ def make_arbjax_rollout(env, steps):
 
 def make_task_rollout(env, steps):
     """The arbitration task's step: env + sub-policies for all goals + intent + user (+ s_t)."""
-    from arbjax import arbitration, subpolicy
+    from arbjax import subpolicy
+    from arbjax.task import arbitration
 
     arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
 

@@ -21,8 +21,9 @@ try:
 except ImportError:  # run as a script from the benchmarks folder
     import _common
 
-from arbjax import arbitration, evaluate, methods, subpolicy
 from arbjax import env as env_lib
+from arbjax import evaluate, subpolicy
+from arbjax.task import arbitration, methods
 
 
 def main(argv=None):

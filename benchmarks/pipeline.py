@@ -105,9 +105,11 @@ def child(args) -> int:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     import numpy as np
 
-    from arbjax import arbitration, evaluate, methods, rrt_dataset, runs, subpolicy, train
     from arbjax import env as env_lib
+    from arbjax import evaluate, rrt_dataset, subpolicy, train
     from arbjax.rrt_dataset.__main__ import default_batch_size
+    from arbjax.run import folder as runs
+    from arbjax.task import arbitration, methods
 
     overrides = {k: getattr(args, k) for k in ("seeds", "chunk", "pretrain_episodes", "pretrain_steps", "eval_episodes")
                  if getattr(args, k) is not None}

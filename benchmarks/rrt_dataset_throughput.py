@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 import scipy.optimize  # noqa: E402
 
 from arbjax import env as env_lib  # noqa: E402
-from arbjax import kinematics  # noqa: E402
+from arbjax.robot import kinematics  # noqa: E402
 from arbjax.rrt_dataset import dataset as ds  # noqa: E402
 from arbjax.rrt_dataset import (  # noqa: E402
     files,  # noqa: E402

@@ -34,8 +34,9 @@ sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
 
 from _common import append_results, command_line, format_rate, markdown_table, time_fn  # noqa: E402
 
-from arbjax import arbitration, sharding, subpolicy  # noqa: E402
 from arbjax import env as env_lib  # noqa: E402
+from arbjax import sharding, subpolicy  # noqa: E402
+from arbjax.task import arbitration  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

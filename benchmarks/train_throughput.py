@@ -26,8 +26,9 @@ try:
 except ImportError:  # run as a script from the benchmarks folder
     import _common
 
-from arbjax import arbitration, sharding, subpolicy
 from arbjax import env as env_lib
+from arbjax import sharding, subpolicy
+from arbjax.task import arbitration
 
 
 def setup(episodes: int, unroll: int):

@@ -6,7 +6,7 @@ Both learn the same task, with the same reward and the same budget:
   relabel of Algorithm 2), the paper's networks, one compiled program vmapped over seeds
   (`paper` row); and, with `--arbjax-nets paper,mlp`, `ddpg.make_train_fns` with plain MLPs of
   the sizes SB3 gets and no pretraining (`mlp` row: the like-for-like network).
-* SB3: `stable_baselines3.DDPG` (PyTorch, CPU) on `arbjax.gym_adapter.ArbitrationGymEnv`,
+* SB3: `stable_baselines3.DDPG` (PyTorch, CPU) on `arbjax.task.gym_adapter.ArbitrationGymEnv`,
   whose per-step combined reward equals the relabel; seeds one after the other.
 
 Budget: SB3 seed i gets `total_timesteps` = the env steps arbjax seed i took (arbjax runs a
@@ -43,7 +43,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, ddpg, gym_adapter, sharding, train
+from arbjax import ddpg, sharding, train
+from arbjax.task import arbitration, gym_adapter
 
 try:
     from benchmarks import _common

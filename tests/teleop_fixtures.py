@@ -17,7 +17,9 @@ import pathlib
 import jax
 import jax.numpy as jnp
 
-from arbjax import arbitration, runs, train
+from arbjax import train
+from arbjax.run import folder as runs
+from arbjax.task import arbitration
 from arbjax.teleop import server
 
 CONFIG = train.TrainConfig(seeds=1, chunk=2, pretrain_episodes=8, pretrain_steps=600, ddpg=train.TrainConfig().ddpg.replace(

@@ -6,8 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import arbitration, ddpg, subpolicy, vonmises
+from arbjax import ddpg, subpolicy, vonmises
 from arbjax import env as env_lib
+from arbjax.task import arbitration
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +123,7 @@ def test_user_query_joins_the_goals_sub_policy_pass(arb_env):
     which runs the sub-policy itself), while the env's step runs the network once, batched over
     the goals and the user's query: its first layer appears once in the step's program, not once
     more per user that queries the sub-policy (noisy, biased)."""
-    from arbjax import users
+    from arbjax.task import users
 
     base = jax.jit(arb_env.env.reset)(jax.random.PRNGKey(5))
     keys = jax.random.split(jax.random.PRNGKey(6), 3)

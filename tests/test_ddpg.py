@@ -11,7 +11,7 @@ import pytest
 from probe_envs import Bandit, PointMass
 
 from arbjax import ddpg
-from arbjax.rows import Rows
+from arbjax.agent.rows import Rows
 
 
 def small_config(**changes) -> ddpg.DDPGConfig:

@@ -46,8 +46,9 @@ def test_task_diagnostics_command(tmp_path, capsys):
 
 
 def test_compare_reads_each_runs_evaluation_folder(tmp_path):
-    from arbjax import runs, tables
-    from arbjax.program import TrainConfig
+    from arbjax.report import tables
+    from arbjax.run import folder as runs
+    from arbjax.run.program import TrainConfig
 
     def fake_run(name, success, folder="eval"):
         run = tmp_path / name

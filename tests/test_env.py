@@ -10,7 +10,7 @@ from mujoco import mjx
 from scipy.spatial.distance import cdist
 
 from arbjax import env as env_lib
-from arbjax import geometry, kinematics
+from arbjax.robot import geometry, kinematics
 
 # Joint limits of baxter_description (shared/facts/baxter-kinematics.md).
 FACT_LIMITS = {

@@ -5,8 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import arbitration, evaluate, methods, subpolicy, tables
 from arbjax import env as env_lib
+from arbjax import evaluate, subpolicy
+from arbjax.report import tables
+from arbjax.task import arbitration, methods
 
 
 def test_episode_stats_on_a_hand_made_trajectory():

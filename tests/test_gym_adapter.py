@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import arbitration, ddpg, gym_adapter
+from arbjax import ddpg
+from arbjax.task import arbitration, gym_adapter
 
 
 @pytest.fixture(scope="module")

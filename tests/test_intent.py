@@ -1,4 +1,4 @@
-"""Tests of arbjax.intent: golden values, recursion against the batch formula, scene probes."""
+"""Tests of arbjax.task.intent: golden values, recursion against the batch formula, scene probes."""
 
 import chex
 import jax
@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import intent
+from arbjax.task import intent
 
 STEP = 0.015  # one 0.1 s step at the top speed 0.15 m/s
 
@@ -97,7 +97,7 @@ def test_posterior_concentrates_when_heading_straight_at_a_goal(spacing, goal):
     belief = probs[:, goal]
     # Rising until it meets the clip at 1 - eps.
     assert bool(jnp.all(jnp.diff(belief) >= 0)), belief
-    # Fig. 2's levels (arbjax.intent, Temperature): after 7 steps (10.5 cm) still open, about
+    # Fig. 2's levels (arbjax.task.intent, Temperature): after 7 steps (10.5 cm) still open, about
     # even at half way (0.50-0.81 here), confident at the object.
     assert float(belief[1]) < 0.4, belief[1]
     assert float(belief[7]) < 0.6, belief[7]

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from arbjax import env as env_lib
-from arbjax import kinematics
+from arbjax.robot import kinematics
 from arbjax.rrt_dataset import dataset as ds
 from arbjax.rrt_dataset import files, optimise, rrt
 from arbjax.rrt_dataset.config import DatasetConfig

@@ -1,4 +1,4 @@
-"""Tests of arbjax.runs: the run folder's files, read back after what a kill or a disk can leave."""
+"""Tests of arbjax.run.folder: the run folder's files, read back after what a kill or a disk can leave."""
 
 import json
 import pathlib
@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import runs
 from arbjax.errors import UsageError, check_writable_folder, write_atomic
-from arbjax.program import PRESETS, TrainConfig
+from arbjax.run import folder as runs
+from arbjax.run.program import PRESETS, TrainConfig
 
 
 def _rows(n):
@@ -135,8 +135,8 @@ def test_writable_folder_checks_create_nothing(tmp_path):
 
 
 def test_the_task_options_reach_the_environment_and_the_decision_test():
-    from arbjax import arbitration
-    from arbjax.program import Program
+    from arbjax.run.program import Program
+    from arbjax.task import arbitration
 
     config = TrainConfig(peak_threshold=0.6, wrong_object_reward=-10.0, decision_test="peak").validate()
     assert config.env_config().reward_wrong_goal == -10.0 and TrainConfig().env_config().reward_wrong_goal == 0.0

@@ -30,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import ddpg, runs, sharding
+from arbjax import ddpg, sharding
+from arbjax.run import folder as runs
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 

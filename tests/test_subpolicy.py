@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import arbitration, subpolicy, users
 from arbjax import env as env_lib
+from arbjax import subpolicy
+from arbjax.task import arbitration, users
 
 
 @pytest.mark.slow

@@ -6,7 +6,7 @@
   goals, and unimodal near the grasp (Fig. 2); in the "tall" scene the forearm blocks the +y
   side.
 - The intent scores stay ambiguous at the obstacle and are confident at the object (Fig. 2's
-  levels, `arbjax.intent`'s temperature).
+  levels, `arbjax.task.intent`'s temperature).
 """
 
 import functools
@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from arbjax import env as env_lib
-from arbjax import intent, subpolicy, vonmises
+from arbjax import subpolicy, vonmises
+from arbjax.task import intent
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 

@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 from teleop_fixtures import loaded_run
 
-from arbjax import arbitration, evaluate, tables, users, vonmises
-from arbjax import methods as methods_lib
+from arbjax import evaluate, vonmises
+from arbjax.report import tables
+from arbjax.task import arbitration, users
+from arbjax.task import methods as methods_lib
 from arbjax.teleop import __main__ as teleop_cli
 from arbjax.teleop import core, recording, server
 

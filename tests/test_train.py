@@ -15,7 +15,8 @@ import jax
 import numpy as np
 import pytest
 
-from arbjax import evaluate, runs, train
+from arbjax import evaluate, train
+from arbjax.run import folder as runs
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
@@ -322,7 +323,7 @@ KILLS = ("metrics-append@2", "checkpoint-done@1")
 @pytest.fixture(scope="module")
 def killed_runs(short_run, tmp_path_factory):
     """TINY uninterrupted (`short_run`, in this process, which fills the compilation cache), and
-    TINY in fresh processes at once, each killed with SIGKILL at one of `KILLS` (arbjax.runs'
+    TINY in fresh processes at once, each killed with SIGKILL at one of `KILLS` (arbjax.run.folder'
     fault points)."""
     root = tmp_path_factory.mktemp("kills")
     env = dict(os.environ)

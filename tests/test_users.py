@@ -1,4 +1,4 @@
-"""Tests of arbjax.users: each simulated user's statistics against its definition."""
+"""Tests of arbjax.task.users: each simulated user's statistics against its definition."""
 
 import chex
 import jax
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from flax import struct
 
-from arbjax import users
+from arbjax.task import users
 
 MAX_SPEED = 0.15
 

@@ -10,12 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from arbjax import arbitration, ddpg, intent, subpolicy, users, vonmises
+from arbjax import ddpg, subpolicy, vonmises
 from arbjax import env as env_lib
 from arbjax._validate import Fields, describe
 from arbjax.errors import UsageError
-from arbjax.program import TrainConfig
 from arbjax.rrt_dataset.config import DatasetConfig
+from arbjax.run.program import TrainConfig
+from arbjax.task import arbitration, intent, users
 from arbjax.teleop.session import TeleopConfig
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from flax import struct
 
 from arbjax import env as env_lib
-from arbjax import kinematics
+from arbjax.robot import kinematics
 from arbjax.rrt_dataset import optimise, rrt
 from arbjax.rrt_dataset.config import DatasetConfig
 from arbjax.rrt_dataset.files import DISCARD_REASONS, STEP_FIELDS, TRAJECTORY_FIELDS, Dataset, DatasetMeta

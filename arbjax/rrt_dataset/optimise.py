@@ -43,7 +43,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from arbjax import env as env_lib
-from arbjax import kinematics
+from arbjax.robot import kinematics
 from arbjax.rrt_dataset import rrt
 from arbjax.rrt_dataset.config import DatasetConfig
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from arbjax import env as env_lib
-from arbjax import kinematics
+from arbjax.robot import kinematics
 from arbjax.rrt_dataset.config import DatasetConfig
 
 # Largest IK task error (metres / radians) an RRT node may have: farther means unreachable.

@@ -10,7 +10,7 @@ import argparse
 import signal
 import sys
 
-from arbjax.methods import METHODS
+from arbjax.task.methods import METHODS
 
 
 def parse_args(argv: list[str] | None):

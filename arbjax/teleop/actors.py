@@ -11,9 +11,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from arbjax import arbitration, runs
-from arbjax.methods import LEARNED, METHODS
-from arbjax.program import Program
+from arbjax.run import folder as runs
+from arbjax.run.program import Program
+from arbjax.task import arbitration
+from arbjax.task.methods import LEARNED, METHODS
 from arbjax.teleop import core
 
 
@@ -28,7 +29,7 @@ class LoadedRun:
     actor_params: Any  # leaves (2, ...): [combined, env]
     methods: tuple[str, ...]  # the methods this run can assist with
     actor_seeds: dict[str, int]
-    intent_config: Any = None  # the run's predictor (None: arbjax.intent's defaults)
+    intent_config: Any = None  # the run's predictor (None: arbjax.task.intent's defaults)
     actor_input: str = "paper"  # the run's actor (arbitration.ACTOR_INPUTS)
     vonmises_config: Any = None  # the run's decision-point test (None: arbjax.vonmises' defaults)
 

@@ -23,9 +23,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from arbjax import arbitration, intent, kinematics, users, vonmises
 from arbjax import env as env_lib
-from arbjax.methods import METHODS, method_action
+from arbjax import vonmises
+from arbjax.robot import kinematics
+from arbjax.task import arbitration, intent, users
+from arbjax.task.methods import METHODS, method_action
 
 DENSITY_ANGLES = 64  # directions of the FVMM density sent to the page's polar plot
 

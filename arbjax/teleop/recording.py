@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from arbjax.methods import METHODS
+from arbjax.task.methods import METHODS
 
 FORMAT = "arbjax-teleop-episode"
 VERSION = 1

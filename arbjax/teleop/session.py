@@ -36,7 +36,7 @@ import numpy as np
 
 from arbjax._validate import Fields, is_int
 from arbjax.errors import check_writable_folder
-from arbjax.methods import METHOD_LABELS, METHODS
+from arbjax.task.methods import METHOD_LABELS, METHODS
 from arbjax.teleop import core, recording
 from arbjax.teleop.actors import CompiledStep, LoadedRun
 from arbjax.teleop.protocol import NotDriving, client_id, finite, rounded

@@ -43,8 +43,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import arbitration, subpolicy, vonmises
 from arbjax import env as env_lib
+from arbjax import subpolicy, vonmises
+from arbjax.task import arbitration
 
 try:
     import gymnasium as gym
@@ -236,4 +237,4 @@ def register() -> None:
     if gym is None:
         raise ImportError('register() needs gymnasium: pip install "gymnasium>=1.0,<2"')
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="arbjax.gym_adapter:ArbitrationGymEnv")
+        gym.register(id=ENV_ID, entry_point="arbjax.task.gym_adapter:ArbitrationGymEnv")

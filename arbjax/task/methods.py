@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from arbjax import arbitration
+from arbjax.task import arbitration
 
 METHODS = ("combined", "env", "direct", "blend")
 LEARNED = ("combined", "env")  # the methods that need a trained actor, in METHODS' order

@@ -13,7 +13,7 @@ import optax
 from arbjax import ddpg, vonmises
 
 if TYPE_CHECKING:
-    from arbjax.arbitration import ArbitrationEnv
+    from arbjax.task.arbitration import ArbitrationEnv
 
 
 class Head(nn.Module):

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from arbjax.ddpg_config import DDPGConfig
+from arbjax.agent.ddpg_config import DDPGConfig
 
 Params = Any
 PyTree = Any

@@ -6,9 +6,9 @@ norm to `max_speed`. The paper's three users:
 - ``noisy``: the robot's sub-policy for the true goal plus noise each step. The noise size is
   relative to the top speed: `noise` = 0.5 or 1.0 (Table 1) means, per axis, a Gaussian of
   standard deviation `noise * max_speed` (`noise_kind="gaussian"`) or a uniform draw in
-  +-`noise * max_speed` (`"uniform"`, the paper's users in `arbjax.arbitration`) before clipping. With `keep_speed` the noisy
+  +-`noise * max_speed` (`"uniform"`, the paper's users in `arbjax.task.arbitration`) before clipping. With `keep_speed` the noisy
   command is rescaled to the sub-policy's speed: the noise turns the direction only (the users
-  of `arbjax.arbitration` work this way, so that a noisy user is slowed by no clipping).
+  of `arbjax.task.arbitration` work this way, so that a noisy user is slowed by no clipping).
 - ``straight``: straight at the true goal at `speed_scale * max_speed`, ignoring the obstacle.
 - ``biased``: the sub-policy for a misperceived goal, the true goal shifted by an offset drawn
   at `init` and kept for the whole episode; no per-step noise. The paper's user "misperceives

@@ -10,9 +10,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from arbjax.ddpg_config import DDPGConfig
-from arbjax.networks import DDPGNetworks
-from arbjax.replay import Transition
+from arbjax.agent.ddpg_config import DDPGConfig
+from arbjax.agent.networks import DDPGNetworks
+from arbjax.agent.replay import Transition
 
 if TYPE_CHECKING:
     from arbjax.ddpg import TrainState

@@ -27,21 +27,22 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from arbjax import ddpg, intent, users, vonmises
+from arbjax import ddpg, vonmises
 from arbjax import env as env_lib
 from arbjax._validate import Fields
-from arbjax.arbitration_networks import (  # the networks are part of the task's API
+from arbjax.subpolicy import SubPolicy
+from arbjax.task import intent, users
+from arbjax.task.arbitration_networks import (  # the networks are part of the task's API
     ACTOR_INPUTS,
     Head,
     actor_for,
     critic_for,
     make_networks,
 )
-from arbjax.arbitration_networks import Actor as Actor
-from arbjax.arbitration_networks import Critic as Critic
-from arbjax.arbitration_networks import head_features as head_features
-from arbjax.arbitration_networks import make_actor as make_actor
-from arbjax.subpolicy import SubPolicy
+from arbjax.task.arbitration_networks import Actor as Actor
+from arbjax.task.arbitration_networks import Critic as Critic
+from arbjax.task.arbitration_networks import head_features as head_features
+from arbjax.task.arbitration_networks import make_actor as make_actor
 
 # Simulated users the agent trains with (one drawn per episode) and is evaluated on.
 TRAIN_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased")
@@ -62,7 +63,7 @@ def user_config(name: str, max_speed: float, user_set: str = "paper") -> users.U
     earlier reading, gives 1.34x and 2.14x and collides in 17% of Noisy 1.0's episodes, where
     the paper's collided in 0 of 15 (measured on 300 episodes of PRNG key 99, not the
     evaluation's). The Biased user perceives the goal up to 8 cm short of where it is, toward
-    the gripper's start (`arbjax.users`); "legacy": 8 cm in any direction.
+    the gripper's start (`arbjax.task.users`); "legacy": 8 cm in any direction.
     """
     if user_set not in USER_SETS:
         raise ValueError(f"user set {user_set!r}: choose from {USER_SETS}")

@@ -20,7 +20,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-ASSET = pathlib.Path(__file__).parent / "assets" / "baxter_right_arm.xml"
+ASSET = pathlib.Path(__file__).parents[1] / "assets" / "baxter_right_arm.xml"
 JOINT_NAMES = ("s0", "s1", "e0", "e1", "w0", "w1", "w2")
 # The bodies of the chain, from the fixed arm mount to the fixed hand.
 CHAIN_BODIES = (

@@ -33,7 +33,7 @@ import numpy as np
 
 from arbjax import sharding
 from arbjax.errors import UsageError, write_atomic
-from arbjax.program import TrainConfig
+from arbjax.run.program import TrainConfig
 
 RUN_VERSION = 4
 # A version-1 run folder predates the task fields: it ran the "tall" scene, ending only at the

@@ -4,7 +4,7 @@
 program (`arbitration.make_trainer`), vmapped and sharded over seeds x reward variants. The
 command line (`arbjax.train`), the evaluation (`arbjax.evaluate`) and the teleoperation page
 (`arbjax.teleop`) all rebuild a run's task from its config this way; the run folder's files
-are `arbjax.runs`'.
+are `arbjax.run`'.
 """
 
 from __future__ import annotations
@@ -16,12 +16,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from arbjax import arbitration, sharding, subpolicy, vonmises
 from arbjax import ddpg as ddpg_lib
 from arbjax import env as env_lib
-from arbjax import intent as intent_lib
+from arbjax import sharding, subpolicy, vonmises
 from arbjax._validate import Fields
 from arbjax.errors import UsageError
+from arbjax.task import arbitration
+from arbjax.task import intent as intent_lib
 
 # The DDPGConfig fields a run's command line sets, and their flags. The others are the task's:
 # the episode length is the scene's, and the networks are the paper's (`arbitration.make_networks`).

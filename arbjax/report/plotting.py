@@ -1,7 +1,7 @@
 """Top-down pictures of the scene: table, workspace, goals, obstacle, arm links and paths.
 
 Impure (draws with matplotlib); used by the CLI commands and the evaluation figures.
-`python -m arbjax.plotting --out scene.png` writes a reset scene and a scripted straight-line
+`python -m arbjax.report.plotting --out scene.png` writes a reset scene and a scripted straight-line
 rollout toward the true goal.
 """
 
@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 from matplotlib import patches  # noqa: E402
 
 from arbjax import env as env_lib  # noqa: E402
-from arbjax import kinematics  # noqa: E402
+from arbjax.robot import kinematics  # noqa: E402
 
 GOAL_COLOURS = ("tab:red", "tab:green", "tab:blue", "tab:orange", "tab:purple", "tab:brown")
 

@@ -9,10 +9,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import intent as intent_lib
 from arbjax import vonmises
-from arbjax.methods import METHOD_LABELS
-from arbjax.tables import USER_LABELS, Evaluation
+from arbjax.report.tables import USER_LABELS, Evaluation
+from arbjax.task import intent as intent_lib
+from arbjax.task.methods import METHOD_LABELS
 
 
 def plot_authority(ev: Evaluation, path: pathlib.Path, bins: int = 20) -> None:
@@ -61,7 +61,7 @@ def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, key: jax.Arra
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from arbjax import plotting
+    from arbjax.report import plotting
 
     ui = ev.users.index(user)
     key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, ui), 0), 0)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from arbjax.methods import METHOD_LABELS
+from arbjax.task.methods import METHOD_LABELS
 
 USER_LABELS = {"noisy_0.5": "Noisy 0.5", "noisy_1.0": "Noisy 1.0", "straight": "Straight", "biased": "Biased",
                "laggy": "Laggy", "noop": "Noop-switching", "recorded": "Recorded human"}

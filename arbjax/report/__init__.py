@@ -1,0 +1,1 @@
+"""What an evaluation shows: Table 1 (both protocols) and the figures."""

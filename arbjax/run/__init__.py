@@ -1,0 +1,1 @@
+"""A training run: its config and compiled program (`program`), and the folder that holds it (`folder`)."""
