@@ -76,3 +76,27 @@ def write_atomic(path: pathlib.Path, data: bytes | str) -> None:
         pass
     finally:
         os.close(dir_fd)
+
+
+class WithoutLines:
+    """A text stream that writes to `out` every whole line except those that start with one of
+    `prefixes` (`close()` writes an unfinished last line)."""
+
+    def __init__(self, out, prefixes: tuple[str, ...]):
+        self._out, self._prefixes, self._line = out, prefixes, ""
+
+    def write(self, text: str) -> int:
+        self._line += text
+        *lines, self._line = self._line.split("\n")
+        for line in lines:
+            if not line.startswith(self._prefixes):
+                self._out.write(line + "\n")
+        return len(text)
+
+    def close(self) -> None:
+        if self._line and not self._line.startswith(self._prefixes):
+            self._out.write(self._line)
+        self._line = ""
+
+    def __getattr__(self, name):
+        return getattr(self._out, name)

@@ -1,10 +1,9 @@
 """`python -m arbjax.train`: train arbitration agents for many seeds and both reward variants.
 
-A thin Python shell around one compiled program (`arbitration.make_trainer`, vmapped over
-seeds x reward variants): it runs the program in chunks of episodes, draws a progress bar with
-the success rate and return, writes per-episode metrics (`metrics.jsonl`, one line per
-episode, seed and variant), saves orbax checkpoints between chunks and resumes exactly from
-them, plots the training curves, and finally runs the evaluation (`arbjax.evaluate`).
+The command line of `arbjax.train` (`arbjax.run.training.train`): it parses the flags into a
+`TrainConfig`, trains (a progress bar with the success rate and return, per-episode metrics in
+`metrics.jsonl`, orbax checkpoints between chunks that `--resume` continues from exactly), plots
+the training curves, and finally runs the evaluation (`arbjax.evaluate`).
 
 Presets: `cpu` (default; 2 CPU cores, a few minutes) and `paper` (12 seeds, both variants,
 200 episodes, for a GPU).
@@ -14,35 +13,23 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
-import pathlib
-import shutil
-import time
+import sys
+import types
 from typing import Any
 
 import jax
-import numpy as np
 
-from arbjax import compilation, evaluate, sharding, subpolicy
-from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
-from arbjax.run.folder import (
-    append_metrics,
-    read_config,
-    read_metrics,
-    restore_latest,
-    save_checkpoint,
-    success_of,
-    truncate_metrics,
-    write_config,
-)
+from arbjax import evaluate, sharding
+from arbjax.errors import UsageError, run_cli
+from arbjax.report import curves
+from arbjax.run import training
+from arbjax.run.loading import run_methods
 from arbjax.run.program import DDPG_FLAGS, PRESETS, Program, TrainConfig
-from arbjax.task import arbitration, methods
+from arbjax.task import arbitration
 
-# Bytes of replay buffer per stored transition and agent (s_t, s_t+1, a, r, flags, the cached
-# head features, the episode extras), for the paper's networks; tests/test_train.py pins it
-# against the program's state shapes.
-REPLAY_BYTES_PER_TRANSITION = 400
+# Re-exported for the benchmarks and tests that size the replay buffers.
+REPLAY_BYTES_PER_TRANSITION = training.REPLAY_BYTES_PER_TRANSITION
 
 
 def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -> dict[str, Any]:
@@ -52,7 +39,7 @@ def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -
     config = program.config
     state = program.state_shape()
     eval_env = program.arbitration_env(arbitration.EVAL_USERS)
-    evaluated = tuple(m for m in methods.METHODS if m in config.variants or m not in methods.LEARNED)
+    evaluated = run_methods(config)
     return {
         "set-up": program.init.lower(program.keys(), program.variant_ids, platforms=platforms),
         "training chunk": program.run_chunk.lower(state, program.variant_ids, platforms=platforms),
@@ -60,60 +47,6 @@ def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -
                                                 arbitration.EVAL_USERS, evaluated, config.seeds,
                                                 config.eval_episodes, platforms=platforms),
     }
-
-# ------------------------------------------------------------------ plots
-def plot_curves(run_dir: pathlib.Path, window: int = 10) -> pathlib.Path:
-    """Fig. 3, first two panels: success rate and R_env per episode, mean over seeds with a
-    band (one standard error), moving average of `window` episodes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = read_metrics(run_dir)
-    config = read_config(run_dir)
-    window = max(1, min(window, max(r["episode"] for r in rows)))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for variant, colour in zip(config.variants, ("tab:blue", "tab:orange")):
-        label = {"combined": "combined reward (R_agree + R_env)", "env": "environment reward (R_env)"}[variant]
-        for ax, key, title in ((axes[0], "env/goal_reached", "success rate"),
-                               (axes[1], "episode_return", "R_env per episode")):
-            data = np.full((config.seeds, max(r["episode"] for r in rows)), np.nan)
-            for r in rows:
-                if r["variant"] == variant:
-                    data[r["seed"], r["episode"] - 1] = r[key]
-            kernel = np.ones(window) / window
-            smooth = np.stack([np.convolve(np.nan_to_num(d), kernel, mode="valid") for d in data])
-            x = np.arange(window, data.shape[1] + 1)
-            mean = smooth.mean(0)
-            err = smooth.std(0, ddof=1) / np.sqrt(smooth.shape[0]) if smooth.shape[0] > 1 else 0 * mean
-            ax.plot(x, mean, color=colour, label=label)
-            ax.fill_between(x, mean - err, mean + err, color=colour, alpha=0.25)
-            ax.set_title(title)
-            ax.set_xlabel("training episode")
-    axes[0].set_ylim(-0.02, 1.02)
-    axes[0].legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"training curves, {config.seeds} seeds, moving average {window} (band: 1 s.e.)", fontsize=9)
-    fig.tight_layout()
-    out = run_dir / "training_curves.png"
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
-
-
-def write_curves_csv(run_dir: pathlib.Path) -> pathlib.Path:
-    rows = read_metrics(run_dir)
-    config = read_config(run_dir)
-    out = run_dir / "training_curves.csv"
-    with open(out, "w", encoding="utf-8") as f:
-        f.write("episode,variant,success_mean,return_mean,seeds\n")
-        for variant in config.variants:
-            for e in sorted({r["episode"] for r in rows}):
-                sel = [r for r in rows if r["variant"] == variant and r["episode"] == e]
-                f.write(f"{e},{variant},{np.mean([r['env/goal_reached'] for r in sel]):.4f},"
-                        f"{np.mean([r['episode_return'] for r in sel]):.4f},{len(sel)}\n")
-    return out
-
 
 # ------------------------------------------------------------------ CLI
 def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]:
@@ -196,45 +129,6 @@ def set_cpu_devices(count: int, explicit: bool) -> None:
                              "process; pass it before any JAX work (e.g. from the command line)") from None
 
 
-def check_memory(config: TrainConfig) -> None:
-    """UsageError naming --buffer-size if the replay buffers cannot fit: past int32 indices, or
-    (on a CPU) past this machine's memory."""
-    if config.ddpg.buffer_size > 2**31 - 1:
-        raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: must be < 2**31 (the buffer's int32 indices)")
-    agents = config.seeds * len(config.variants)
-    need = config.ddpg.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION
-    try:
-        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return
-    if jax.default_backend() == "cpu" and need > 0.8 * have:
-        raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: the replay buffers need about {need / 2**30:.1f} GiB "
-                         f"({config.ddpg.buffer_size} transitions x {agents} agents x ~{REPLAY_BYTES_PER_TRANSITION} B), "
-                         f"more than this machine's {have / 2**30:.1f} GiB allows")
-
-
-def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, args: argparse.Namespace) -> None:
-    """Everything about the run folder that can be wrong, before anything in it is touched."""
-    if run_dir.exists() and not run_dir.is_dir():
-        raise UsageError(f"--run={run_dir}: is a file, not a folder")
-    if run_dir.exists() and not (args.resume or args.overwrite):
-        raise UsageError(f"--run={run_dir}: exists: pass --resume to continue it or --overwrite to start again")
-    if args.resume and not run_dir.exists():
-        raise UsageError(f"--resume: {run_dir} does not exist (start it without --resume)")
-    if args.resume and args.overwrite:
-        raise UsageError("--resume and --overwrite: choose one")
-    if (args.resume or args.overwrite) and run_dir.exists():
-        try:
-            saved = read_config(run_dir)
-        except UsageError as err:
-            flag = "--resume" if args.resume else "--overwrite"
-            raise UsageError(f"{flag}: {err}; {flag} touches nothing there") from None
-        if args.resume and saved != config:
-            diff = saved.differences(config)
-            raise UsageError(f"--resume with other options than the run's (saved, given): {diff}")
-    check_writable_folder(run_dir.parent if args.overwrite and run_dir.exists() else run_dir, "--run")
-
-
 def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: _main(argv))
 
@@ -249,96 +143,32 @@ def _main(argv: list[str] | None) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from None
     sharding.initialize_distributed_from_env()
-    # Everything is checked before the run folder is touched: the options, the memory the replay
-    # buffers need, the sub-policy the program will load, the run folder, the cache folder.
-    config.validate()
-    try:
-        sharding.make_mesh(args.devices)
-    except ValueError as err:
-        raise UsageError(str(err)) from None
-    check_memory(config)
-    try:
-        subpolicy.load(config.subpolicy, config.env_config())
-    except ValueError as err:
-        raise UsageError(f"--subpolicy={config.subpolicy or '(the packaged one)'}: {err}") from None
-    run_dir = pathlib.Path(args.run or f"runs/{config.preset}")
-    check_run_folder(run_dir, config, args)
-    try:
-        cache = compilation.enable_cache(not args.no_compile_cache)
-    except ValueError as err:
-        raise UsageError(str(err)) from None
-    # --overwrite keeps the old run aside until the new one has its first checkpoint.
-    replaced = run_dir.with_name(run_dir.name + ".replaced")
-    if args.overwrite and run_dir.exists() and sharding.is_primary():
-        if replaced.exists():  # an earlier --overwrite that did not get that far: the old run is there
-            shutil.rmtree(run_dir)
-        else:
-            run_dir.rename(replaced)
-        print(f"--overwrite: the old run is kept in {replaced} until this one's first checkpoint")
-    if sharding.is_primary():
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if not args.resume:  # a resumed run's config.json is the one it was checked against
-            write_config(run_dir, config)
-
-    from tqdm import tqdm
-
-    if cache is not None:
-        print(f"compilation cache: {cache}")
-    t0 = time.time()
-    program = Program(config, args.devices)
-    found = restore_latest(run_dir, program.state_shape()) if args.resume else None
-    keys = program.keys()
-    if found:
-        state, done, _ = found
-        if sharding.is_primary():
-            truncate_metrics(run_dir, done)
-        print(f"resumed {run_dir} at episode {done}")
-    else:
-        init = program.init.bind(compilation.compile_program(
-            "set-up program (pretraining, replay buffers)", lambda: program.init.lower(keys, program.variant_ids)))
-        state = init(keys, program.variant_ids)
-        done = 0
-        if sharding.is_primary():
-            (run_dir / "metrics.jsonl").unlink(missing_ok=True)
-    stop = config.ddpg.num_episodes if args.stop_after is None else min(config.ddpg.num_episodes, args.stop_after)
-    programs = config.seeds * len(config.variants)
-    print(f"{programs} agents on {program.mesh.size} {program.mesh.devices.flat[0].platform} device(s)")
-    run_chunk = program.run_chunk.bind(compilation.compile_program(
-        f"training program ({config.chunk} episodes a call)", lambda: program.run_chunk.lower(state, program.variant_ids)))
-    timings = {"setup_s": time.time() - t0}
-    bar = tqdm(total=config.ddpg.num_episodes, initial=done, desc=f"{programs} agents", unit="ep")
-    t_train = time.time()
-    while done < stop:
-        state, metrics = run_chunk(state, program.variant_ids)
-        metrics = sharding.unshard(metrics)
-        if sharding.is_primary():
-            append_metrics(run_dir, config, metrics, done)
-        done += config.chunk
-        save_checkpoint(run_dir, state, done)
-        if replaced.exists() and sharding.is_primary():
-            shutil.rmtree(replaced)
-        ok = success_of(metrics).reshape(len(config.variants), config.seeds, -1)
-        ret = np.asarray(metrics["episode_return"]).reshape(len(config.variants), config.seeds, -1)
-        bar.update(config.chunk)
-        bar.set_postfix({f"{v}_success": f"{ok[i].mean():.2f}" for i, v in enumerate(config.variants)}
-                        | {f"{v}_Renv": f"{ret[i].mean():.1f}" for i, v in enumerate(config.variants)})
-    bar.close()
-    timings["train_s"] = time.time() - t_train
+    run = training.train(config, args.run, resume=args.resume, overwrite=args.overwrite, devices=args.devices,
+                         stop_after=args.stop_after, compile_cache=not args.no_compile_cache)
     if not sharding.is_primary():  # the first process writes files, plots and evaluates
         return 0
-    steps = sum(r["episode_length"] for r in read_metrics(run_dir))
-    timings["env_steps"] = steps
-    write_atomic(run_dir / "timings.json", json.dumps(timings, indent=2))
-    if done < config.ddpg.num_episodes:
-        print(f"stopped at episode {done} of {config.ddpg.num_episodes}; --resume continues from the checkpoint")
+    if run.episodes < config.ddpg.num_episodes:
+        print(f"stopped at episode {run.episodes} of {config.ddpg.num_episodes}; --resume continues from the checkpoint")
         return 0
-    curves = plot_curves(run_dir)
-    write_curves_csv(run_dir)
-    print(f"wrote {curves}")
+    print(f"wrote {curves.plot_curves(run.path)}")
+    curves.write_curves_csv(run.path)
     if not args.no_eval:
-        return evaluate.main(["--run", str(run_dir)] + (["--no-compile-cache"] if args.no_compile_cache else []))
+        return evaluate.main(["--run", str(run.path)] + (["--no-compile-cache"] if args.no_compile_cache else []))
     return 0
 
+
+train = training.train
+
+
+class _Callable(types.ModuleType):
+    """`arbjax.train(config, ...)` is `arbjax.run.training.train`, and `arbjax.train` stays the
+    module that `python -m arbjax.train` runs: the module is callable."""
+
+    def __call__(self, *args: Any, **kwargs: Any) -> training.Run:
+        return training.train(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _Callable
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -142,6 +142,19 @@ PRESETS = {
 }
 
 
+def make_task(config: TrainConfig, env: env_lib.BaxterReach, policy: subpolicy.SubPolicy,
+              user_names: tuple[str, ...]) -> arbitration.ArbitrationEnv:
+    """The task of a run of `config` (its scene's `env`, sub-policy, intent, decision test, user
+    set, actor) with these users."""
+    c = env.config
+    return arbitration.ArbitrationEnv(
+        env, policy, user_names=user_names, user_set=config.user_set, actor_input=config.actor_input,
+        vonmises_config=vonmises.VonMisesConfig(method=config.decision_test,
+                                                peak_threshold=float(config.peak_threshold)),
+        intent_config=intent_lib.IntentConfig(evidence=config.intent_evidence, cost=config.intent_cost,
+                                              beta=float(config.intent_beta), max_speed=c.max_speed, dt=c.dt))
+
+
 class Program:
     """The compiled training program for one run config (built once, called per chunk)."""
 
@@ -167,15 +180,7 @@ class Program:
 
     def arbitration_env(self, user_names: tuple[str, ...]) -> arbitration.ArbitrationEnv:
         """The run's task (scene, sub-policy, intent, user set) with these users."""
-        c = self.env.config
-        return arbitration.ArbitrationEnv(
-            self.env, self.policy, user_names=user_names, user_set=self.config.user_set,
-            actor_input=self.config.actor_input,
-            vonmises_config=vonmises.VonMisesConfig(method=self.config.decision_test,
-                                                    peak_threshold=float(self.config.peak_threshold)),
-            intent_config=intent_lib.IntentConfig(evidence=self.config.intent_evidence, cost=self.config.intent_cost,
-                                                  beta=float(self.config.intent_beta),
-                                                  max_speed=c.max_speed, dt=c.dt))
+        return make_task(self.config, self.env, self.policy, user_names)
 
     def keys(self) -> jax.Array:
         base = jax.random.PRNGKey(self.config.seed)

@@ -1,0 +1,213 @@
+"""`train(config, run=...) -> Run`: Algorithm 1 for every seed and reward variant of a config.
+
+The library's entry point behind `python -m arbjax.train`. It checks everything first (the
+options, the memory the replay buffers need, the sub-policy, the run folder, the cache folder),
+then runs the compiled program (`Program.run_chunk`) in chunks of episodes; between chunks it
+appends the metrics, saves a checkpoint (a later `resume=True` continues from it exactly) and
+reports progress. The `Run` it returns holds the trained actors (`arbjax.run.loading`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import shutil
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+from arbjax import compilation, sharding, subpolicy
+from arbjax.errors import UsageError, check_writable_folder, write_atomic
+from arbjax.run import folder as runs
+from arbjax.run.loading import Run, run_from_state
+from arbjax.run.program import Program, TrainConfig
+
+# Bytes of replay buffer per stored transition and agent (s_t, s_t+1, a, r, flags, the cached
+# head features, the episode extras), for the paper's networks; tests/test_train.py pins it
+# against the program's state shapes.
+REPLAY_BYTES_PER_TRANSITION = 400
+
+# progress(episodes done, episodes planned, the last chunk's metrics per variant: success, R_env)
+Progress = Callable[[int, int, dict[str, dict[str, float]]], None]
+
+
+def check_memory(config: TrainConfig) -> None:
+    """UsageError naming --buffer-size if the replay buffers cannot fit: past int32 indices, or
+    (on a CPU) past this machine's memory."""
+    if config.ddpg.buffer_size > 2**31 - 1:
+        raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: must be < 2**31 (the buffer's int32 indices)")
+    agents = config.seeds * len(config.variants)
+    need = config.ddpg.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    if jax.default_backend() == "cpu" and need > 0.8 * have:
+        raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: the replay buffers need about {need / 2**30:.1f} GiB "
+                         f"({config.ddpg.buffer_size} transitions x {agents} agents x ~{REPLAY_BYTES_PER_TRANSITION} B), "
+                         f"more than this machine's {have / 2**30:.1f} GiB allows")
+
+
+def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, overwrite: bool) -> None:
+    """Everything about the run folder that can be wrong, before anything in it is touched."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UsageError(f"--run={run_dir}: is a file, not a folder")
+    if run_dir.exists() and not (resume or overwrite):
+        raise UsageError(f"--run={run_dir}: exists: pass --resume to continue it or --overwrite to start again")
+    if resume and not run_dir.exists():
+        raise UsageError(f"--resume: {run_dir} does not exist (start it without --resume)")
+    if resume and overwrite:
+        raise UsageError("--resume and --overwrite: choose one")
+    if (resume or overwrite) and run_dir.exists():
+        try:
+            saved = runs.read_config(run_dir)
+        except UsageError as err:
+            flag = "--resume" if resume else "--overwrite"
+            raise UsageError(f"{flag}: {err}; {flag} touches nothing there") from None
+        if resume and saved != config:
+            diff = saved.differences(config)
+            raise UsageError(f"--resume with other options than the run's (saved, given): {diff}")
+    check_writable_folder(run_dir.parent if overwrite and run_dir.exists() else run_dir, "--run")
+
+
+def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite: bool, devices: int | None,
+          stop_after: int | None) -> None:
+    """Every check `train` makes before it touches a file: a `UsageError` naming the bad option."""
+    config.validate()
+    if stop_after is not None and (not isinstance(stop_after, int) or isinstance(stop_after, bool)
+                                   or stop_after < 1):
+        raise UsageError(f"--stop-after={stop_after!r}: must be an integer >= 1")
+    try:
+        sharding.make_mesh(devices)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    check_memory(config)
+    try:
+        subpolicy.load(config.subpolicy, config.env_config())
+    except ValueError as err:
+        raise UsageError(f"--subpolicy={config.subpolicy or '(the packaged one)'}: {err}") from None
+    check_run_folder(run_dir, config, resume, overwrite)
+
+
+def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, overwrite: bool) -> pathlib.Path:
+    """Makes the run folder; with `overwrite` the old run is set aside (returned) until the new
+    one has its first checkpoint."""
+    replaced = run_dir.with_name(run_dir.name + ".replaced")
+    if overwrite and run_dir.exists() and sharding.is_primary():
+        if replaced.exists():  # an earlier --overwrite that did not get that far: the old run is there
+            shutil.rmtree(run_dir)
+        else:
+            run_dir.rename(replaced)
+        print(f"--overwrite: the old run is kept in {replaced} until this one's first checkpoint")
+    if sharding.is_primary():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if not resume:  # a resumed run's config.json is the one it was checked against
+            runs.write_config(run_dir, config)
+    return replaced
+
+
+def _initial_state(program: Program, run_dir: pathlib.Path, resume: bool):
+    """(state, episodes done): the checkpoint's for a resumed run, else the set-up program's
+    (pretraining, empty replay buffers)."""
+    found = runs.restore_latest(run_dir, program.state_shape()) if resume else None
+    if found:
+        state, done, _ = found
+        if sharding.is_primary():
+            runs.truncate_metrics(run_dir, done)
+        print(f"resumed {run_dir} at episode {done}")
+        return state, done
+    keys = program.keys()
+    init = program.init.bind(compilation.compile_program(
+        "set-up program (pretraining, replay buffers)", lambda: program.init.lower(keys, program.variant_ids)))
+    if sharding.is_primary():
+        (run_dir / "metrics.jsonl").unlink(missing_ok=True)
+    return init(keys, program.variant_ids), 0
+
+
+def chunk_summary(config: TrainConfig, metrics: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """{variant: {"success": mean success, "return": mean R_env}} over a chunk's episodes and seeds."""
+    ok = runs.success_of(metrics).reshape(len(config.variants), config.seeds, -1)
+    ret = np.asarray(metrics["episode_return"]).reshape(len(config.variants), config.seeds, -1)
+    return {v: {"success": float(ok[i].mean()), "return": float(ret[i].mean())} for i, v in enumerate(config.variants)}
+
+
+def progress_bar(config: TrainConfig, done: int) -> tuple[Progress, Callable[[], None]]:
+    """A tqdm bar as a `Progress`, and the function that closes it."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=config.ddpg.num_episodes, initial=done, desc=f"{config.seeds * len(config.variants)} agents",
+               unit="ep")
+    last = [done]
+
+    def update(episodes: int, planned: int, summary: dict[str, dict[str, float]]) -> None:
+        bar.update(episodes - last[0])
+        last[0] = episodes
+        bar.set_postfix({f"{v}_success": f"{s['success']:.2f}" for v, s in summary.items()}
+                        | {f"{v}_Renv": f"{s['return']:.1f}" for v, s in summary.items()})
+
+    return update, bar.close
+
+
+def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: bool = False,
+          overwrite: bool = False, progress: bool | Progress = True, devices: int | None = None,
+          stop_after: int | None = None, compile_cache: bool = True) -> Run:
+    """Trains `config.seeds` agents per reward variant of `config` into the run folder `run`
+    (default `runs/<preset>`) and returns the `Run`.
+
+    Args:
+      config: the run's options (`TrainConfig`, e.g. `PRESETS["paper"]`), checked first.
+      run: the run folder; it must not exist unless `resume` (continue it from its last
+        checkpoint; the options must be the run's) or `overwrite` (start again).
+      progress: True draws a progress bar, False nothing, a callable `Progress` gets each
+        chunk's summary.
+      devices: devices to shard the seeds x variants over (default: all JAX sees).
+      stop_after: stop after this many episodes (a checkpoint is written; resume continues).
+      compile_cache: keep compiled programs in the persistent cache (`arbjax.compilation`).
+
+    Raises:
+      UsageError: naming the bad option or file, before any file is touched.
+    """
+    run_dir = pathlib.Path(run if run is not None else f"runs/{config.preset}")
+    check(config, run_dir, resume=resume, overwrite=overwrite, devices=devices, stop_after=stop_after)
+    try:
+        cache = compilation.enable_cache(compile_cache)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    replaced = _start_folder(run_dir, config, resume, overwrite)
+    if cache is not None:
+        print(f"compilation cache: {cache}")
+    t0 = time.time()
+    program = Program(config, devices)
+    state, done = _initial_state(program, run_dir, resume)
+    stop = config.ddpg.num_episodes if stop_after is None else min(config.ddpg.num_episodes, stop_after)
+    print(f"{config.seeds * len(config.variants)} agents on {program.mesh.size} "
+          f"{program.mesh.devices.flat[0].platform} device(s)")
+    run_chunk = program.run_chunk.bind(compilation.compile_program(
+        f"training program ({config.chunk} episodes a call)", lambda: program.run_chunk.lower(state, program.variant_ids)))
+    timings = {"setup_s": time.time() - t0}
+    report, close = progress_bar(config, done) if progress is True else (progress or None, None)
+    t_train = time.time()
+    while done < stop:
+        state, metrics = run_chunk(state, program.variant_ids)
+        metrics = sharding.unshard(metrics)
+        if sharding.is_primary():
+            runs.append_metrics(run_dir, config, metrics, done)
+        done += config.chunk
+        checkpoint = runs.save_checkpoint(run_dir, state, done)
+        if replaced.exists() and sharding.is_primary():
+            shutil.rmtree(replaced)
+        if report is not None:
+            report(done, config.ddpg.num_episodes, chunk_summary(config, metrics))
+    if close is not None:
+        close()
+    timings["train_s"] = time.time() - t_train
+    if sharding.is_primary():
+        timings["env_steps"] = sum(r["episode_length"] for r in runs.read_metrics(run_dir))
+        write_atomic(run_dir / "timings.json", json.dumps(timings, indent=2))
+    latest = runs.latest_checkpoint(run_dir)
+    checkpoint = latest[0] if latest else None
+    return run_from_state(run_dir, config, state.actor_params, done, checkpoint)
