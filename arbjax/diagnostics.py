@@ -34,6 +34,7 @@ from arbjax import compilation, evaluate
 from arbjax.errors import UsageError, run_cli, write_atomic
 from arbjax.report import tables
 from arbjax.run import folder as runs
+from arbjax.run import options
 from arbjax.run.program import Program, TrainConfig
 from arbjax.task import arbitration, methods
 
@@ -176,31 +177,26 @@ def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: _main(argv))
 
 
-def _main(argv: list[str] | None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line's flags."""
     parser = argparse.ArgumentParser(prog="python -m arbjax.diagnostics", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", default=None, help="a run folder of python -m arbjax.train (default: the task alone)")
     parser.add_argument("--out", default=None, help="output folder (default: <run>/diagnostics, or runs/diagnostics)")
     parser.add_argument("--episodes", type=int, default=50, help="episodes per user (and seed, for a run)")
     parser.add_argument("--seed", type=int, default=4321, help="PRNG seed of the diagnosed episodes")
     parser.add_argument("--users", default=",".join(arbitration.EVAL_USERS), help="comma-separated users")
-    defaults = TrainConfig()
-    parser.add_argument("--scene", default=defaults.scene, help="without --run: the scene")
-    parser.add_argument("--episode-end", default=defaults.episode_end, help="without --run: the ending rule")
-    parser.add_argument("--intent-beta", type=float, default=defaults.intent_beta, help="without --run: beta (1/m)")
-    parser.add_argument("--intent-evidence", default=defaults.intent_evidence, help="without --run: user or path")
-    parser.add_argument("--intent-cost", default=defaults.intent_cost, help="without --run: obstacle or euclidean")
-    parser.add_argument("--decision-test", default=defaults.decision_test, help="without --run: peak or prominence")
-    parser.add_argument("--peak-threshold", type=float, default=defaults.peak_threshold,
-                        help="without --run: the peak rule's threshold")
-    parser.add_argument("--user-set", default=defaults.user_set, help="without --run: the user set")
-    parser.add_argument("--subpolicy", default=None, help="without --run: a sub-policy checkpoint folder")
+    options.add_flags(parser, options.TASK_OPTIONS, ddpg=False)  # without --run: the task's options
     parser.add_argument("--compare", nargs="+", default=None, metavar="RUN",
                         help="print one table row per evaluated run folder (the combined reward by Table 1 user) "
                              "and exit; nothing is rolled out")
     parser.add_argument("--eval-dir", default="eval",
                         help="with --compare: the evaluation folder inside each run (e.g. one of python -m "
                              "arbjax.evaluate --seed S --out RUN/NAME)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _main(argv: list[str] | None) -> int:
+    args = parser().parse_args(argv)
     if args.compare is not None:
         try:
             print(compare([pathlib.Path(r) for r in args.compare], args.eval_dir), end="")
@@ -220,11 +216,7 @@ def _main(argv: list[str] | None) -> int:
             if not runs.checkpoints(run_dir):
                 raise ValueError(f"--run={args.run}: no finished checkpoint")
         else:
-            config = defaults.replace(scene=args.scene, episode_end=args.episode_end, intent_beta=args.intent_beta,
-                                      intent_evidence=args.intent_evidence, intent_cost=args.intent_cost,
-                                      decision_test=args.decision_test, peak_threshold=args.peak_threshold,
-                                      user_set=args.user_set,
-                                      subpolicy=args.subpolicy, seeds=1, variants=("combined",)).validate()
+            config = options.config_from_flags(args, TrainConfig()).replace(seeds=1, variants=("combined",)).validate()
         program = Program(config)
     except ValueError as err:
         raise UsageError(str(err)) from None

@@ -157,7 +157,11 @@ SCENES = {
 EPISODE_ENDS = ("any_object", "true_goal")  # EnvConfig.end_at_any_goal True / False
 
 
-def scene_config(name: str, episode_end: str = "any_object") -> EnvConfig:
+# The ending rule of EnvConfig's default (`end_at_any_goal`).
+DEFAULT_EPISODE_END = EPISODE_ENDS[0] if EnvConfig().end_at_any_goal else EPISODE_ENDS[1]
+
+
+def scene_config(name: str, episode_end: str = DEFAULT_EPISODE_END) -> EnvConfig:
     """The `EnvConfig` of a named scene (`SCENES`) with an ending rule (`EPISODE_ENDS`)."""
     if name not in SCENES:
         raise ValueError(f"scene {name!r}: choose from {tuple(SCENES)}")

@@ -12,7 +12,6 @@ Presets: `cpu` (default; 2 CPU cores, a few minutes) and `paper` (12 seeds, both
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import types
@@ -23,9 +22,9 @@ import jax
 from arbjax import evaluate, sharding
 from arbjax.errors import UsageError, run_cli
 from arbjax.report import curves
-from arbjax.run import training
+from arbjax.run import options, training
 from arbjax.run.loading import run_methods
-from arbjax.run.program import DDPG_FLAGS, PRESETS, Program, TrainConfig
+from arbjax.run.program import PRESETS, Program, TrainConfig
 from arbjax.task import arbitration
 
 # Re-exported for the benchmarks and tests that size the replay buffers.
@@ -49,11 +48,12 @@ def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -
     }
 
 # ------------------------------------------------------------------ CLI
-def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]:
+def parser() -> argparse.ArgumentParser:
+    """The command line's flags: its own, then every run option's (`arbjax.run.options`)."""
     parser = argparse.ArgumentParser(
         prog="python -m arbjax.train", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--preset", default="cpu", choices=tuple(PRESETS),
+        formatter_class=options.DefaultsHelp)
+    parser.add_argument("--preset", default=TrainConfig().preset, choices=tuple(PRESETS),
                         help="starting point for every other option: cpu (2 cores, minutes) or paper (GPU)")
     parser.add_argument("--run", default=None, help="run folder (default: runs/<preset>)")
     parser.add_argument("--resume", action="store_true", help="continue the run folder from its last checkpoint")
@@ -71,38 +71,13 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]
                              "$ARBJAX_CACHE_DIR, else ~/.cache/arbjax/jax; the next run then loads them)")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after this many episodes (a checkpoint is written; --resume continues)")
-    cpu, paper = PRESETS["cpu"], PRESETS["paper"]
-    for f in dataclasses.fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.name in ("preset", "ddpg"):
-            continue
-        if f.name == "variants":
-            parser.add_argument(flag, default=None, help="comma-separated: combined,env")
-        elif f.name == "train_users":
-            parser.add_argument(flag, default=None,
-                                help="comma-separated simulated users to train with, one drawn per episode "
-                                     f"(default: {','.join(f.default)}; evaluation covers every user)")
-        elif f.name == "subpolicy":
-            parser.add_argument(flag, default=None, help="sub-policy checkpoint folder (default: the packaged one)")
-        else:
-            parser.add_argument(flag, type=type(f.default), default=None,
-                                help=f"(preset value: cpu {getattr(cpu, f.name)}, paper {getattr(paper, f.name)})")
-    for name, flag in DDPG_FLAGS.items():
-        parser.add_argument(flag, dest="ddpg." + name, metavar=flag[2:].upper().replace("-", "_"),
-                            type=type(getattr(cpu.ddpg, name)), default=None,
-                            help=f"DDPG (preset value: cpu {getattr(cpu.ddpg, name)}, paper {getattr(paper.ddpg, name)})")
-    args = parser.parse_args(argv)
-    config = PRESETS[args.preset]
-    changes = {}
-    for f in dataclasses.fields(TrainConfig):
-        v = getattr(args, f.name, None)
-        if f.name not in ("preset", "ddpg") and v is not None:
-            changes[f.name] = tuple(x for x in v.split(",") if x) if f.name in ("variants", "train_users") else v
-    ddpg_changes = {name: getattr(args, "ddpg." + name) for name in DDPG_FLAGS
-                    if getattr(args, "ddpg." + name) is not None}
-    if ddpg_changes:
-        changes["ddpg"] = config.ddpg.replace(**ddpg_changes)
-    return config.replace(**changes), args
+    options.add_flags(parser)
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> tuple[TrainConfig, argparse.Namespace]:
+    args = parser().parse_args(argv)
+    return options.config_from_flags(args, PRESETS[args.preset]), args
 
 
 def cpu_device_count(requested: int | None) -> int:

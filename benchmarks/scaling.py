@@ -36,6 +36,7 @@ from _common import append_results, command_line, format_rate, markdown_table, t
 
 from arbjax import env as env_lib  # noqa: E402
 from arbjax import sharding, subpolicy  # noqa: E402
+from arbjax.run.program import TASK_DDPG
 from arbjax.task import arbitration  # noqa: E402
 
 
@@ -77,7 +78,7 @@ def build_trainer(args: argparse.Namespace) -> tuple[arbitration.Trainer, int]:
     env = env_lib.BaxterReach()
     policy = subpolicy.load(None, env.config)
     arb_env = arbitration.ArbitrationEnv(env, policy)
-    config = arbitration.default_ddpg_config(env.config.episode_length).replace(
+    config = TASK_DDPG.replace(episode_length=env.config.episode_length,
         num_episodes=args.episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=args.batch_size,
         buffer_size=args.buffer_size, unroll=args.unroll)
     pretrain = arbitration.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,

@@ -28,6 +28,7 @@ except ImportError:  # run as a script from the benchmarks folder
 
 from arbjax import env as env_lib
 from arbjax import sharding, subpolicy
+from arbjax.run.program import TASK_DDPG
 from arbjax.task import arbitration
 
 
@@ -36,7 +37,7 @@ def setup(episodes: int, unroll: int):
     warm-up episode, batch 128, a short pretraining (untimed)."""
     env = env_lib.BaxterReach()
     arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
-    cfg = arbitration.default_ddpg_config(env.config.episode_length).replace(
+    cfg = TASK_DDPG.replace(episode_length=env.config.episode_length,
         num_episodes=episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=128, buffer_size=20_000,
         unroll=unroll)
     networks = arbitration.make_networks(cfg, arb.observation_size)

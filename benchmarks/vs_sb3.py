@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax import ddpg, sharding, train
+from arbjax.run.program import TASK_DDPG
 from arbjax.task import arbitration, gym_adapter
 
 try:
@@ -86,7 +87,7 @@ class Run:
 
 
 def ddpg_config(args, episode_length: int) -> ddpg.DDPGConfig:
-    return arbitration.default_ddpg_config(episode_length).replace(
+    return TASK_DDPG.replace(episode_length=episode_length,
         num_episodes=args.episodes, warmup_episodes=args.warmup_episodes, actor_delay_episodes=0,
         updates_per_step=1, buffer_size=args.buffer_size, batch_size=args.batch_size,
         actor_hidden=MLP_ACTOR, critic_hidden=MLP_CRITIC, actor_lr=args.actor_lr,

@@ -8,6 +8,7 @@ import pytest
 
 from arbjax import ddpg, subpolicy, vonmises
 from arbjax import env as env_lib
+from arbjax.run.program import TASK_DDPG
 from arbjax.task import arbitration
 
 
@@ -146,7 +147,7 @@ def short_training(arb_env):
     """A trainer with a short pretraining (8 episodes, 600 steps a stage), its initial state and
     the state and metrics after 3 episodes (1 warm-up, 2 with updates): compiled and run once for
     the pretraining, frozen-head and cached-feature tests."""
-    cfg = arbitration.default_ddpg_config(arb_env.env.config.episode_length).replace(
+    cfg = TASK_DDPG.replace(episode_length=arb_env.env.config.episode_length,
         num_episodes=3, warmup_episodes=1, actor_delay_episodes=0, batch_size=32, buffer_size=2000)
     trainer = arbitration.make_trainer(arb_env, cfg, arbitration.PretrainConfig(episodes=8, head_steps=600,
                                                                                actor_steps=600))

@@ -59,8 +59,14 @@ class DDPGConfig:
     tau: float = 0.005
     exploration_noise: float = 0.1
 
-    def validate(self) -> DDPGConfig:
+    def validate(self, flags: dict[str, str] | None = None, error: type[ValueError] = ValueError) -> DDPGConfig:
         """Checks every field, returning ``self`` if all are valid.
+
+        Args:
+          flags: ``{field: name}`` for errors that name a field as its user knows it (a command
+            line's flag, e.g. ``{"num_episodes": "--episodes"}``); the others are named
+            ``DDPGConfig.<field>``.
+          error: the exception raised (a ValueError).
 
         Numeric fields may be arrays (a stacked sweep config: every element is
         checked) or tracers (inside a ``vmap`` over configs: skipped, they were
@@ -72,18 +78,18 @@ class DDPGConfig:
         Raises:
             ValueError: naming the first bad field and its value.
         """
-        check = Fields(self)
+        check = Fields(self, error=error, flags=flags)
         check.integer("num_episodes", "episode_length", "warmup_episodes", "updates_per_step",
                       "buffer_size", "batch_size", "unroll", low=1)
         check.integer("actor_delay_episodes", low=0)
         if self.warmup_episodes > self.num_episodes:
-            check.fail("warmup_episodes", f"must be <= num_episodes={self.num_episodes}")
+            check.fail("warmup_episodes", f"must be <= {check.name('num_episodes')}={self.num_episodes}")
         if self.buffer_size < self.batch_size:
-            check.fail("buffer_size", f"must be >= batch_size={self.batch_size}")
+            check.fail("buffer_size", f"must be >= {check.name('batch_size')}={self.batch_size}")
         if self.buffer_size < self.episode_length:
             # One episode is written with a single scatter; more slots than the
             # capacity would collide inside that scatter.
-            check.fail("buffer_size", f"must be >= episode_length={self.episode_length}")
+            check.fail("buffer_size", f"must be >= {check.name('episode_length')}={self.episode_length}")
         check.integers("actor_hidden")
         check.integers("critic_hidden")
         check.number("actor_lr", "critic_lr", low=0, open_low=True)

@@ -43,7 +43,7 @@ _V1_TASK = {"scene": "tall", "episode_end": "true_goal", "intent_beta": 250.0, "
             "user_set": "legacy"}
 _V2_TASK = {"intent_cost": "euclidean"}
 # Versions 1 to 3 kept these DDPG settings among the run's own keys (the rest were the task's
-# defaults, `arbitration.default_ddpg_config`); version 4 keeps the whole DDPGConfig under "ddpg".
+# defaults, `program.TASK_DDPG`); version 4 keeps the whole DDPGConfig under "ddpg".
 _V3_DDPG = {"episodes": "num_episodes", **{k: k for k in (
     "warmup_episodes", "actor_delay_episodes", "batch_size", "buffer_size", "actor_lr", "critic_lr", "gamma",
     "tau", "exploration_noise", "unroll")}}

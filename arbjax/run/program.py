@@ -10,7 +10,6 @@ are `arbjax.run`'.
 from __future__ import annotations
 
 import dataclasses
-import re
 from typing import Any
 
 import jax
@@ -33,50 +32,58 @@ DDPG_FLAGS = {"num_episodes": "--episodes", "warmup_episodes": "--warmup-episode
               "exploration_noise": "--exploration-noise", "unroll": "--unroll"}
 
 
-def _as_flags(message: str) -> str:
-    """DDPGConfig's "DDPGConfig.actor_lr=...: ..." as "--actor-lr=...: ..."."""
-    def flag(m):
-        return DDPG_FLAGS.get(m.group(1), "ddpg." + m.group(1))
-    message = re.sub(r"DDPGConfig\.(\w+)", flag, message)
-    return re.sub(r"(?<![-\w])(" + "|".join(DDPG_FLAGS) + r")=", lambda m: DDPG_FLAGS[m.group(1)] + "=", message)
+def option(default: Any, help: str, choices: Any = None, names: Any = None) -> Any:
+    """A `TrainConfig` field: its default, its flag's help, and, for a name among `choices` (or
+    a comma-separated tuple of `names`), the values it takes; `TrainConfig.validate` checks those,
+    and `arbjax.run.options` makes every command's flags from them."""
+    return dataclasses.field(default=default, metadata={"help": help, "choices": choices, "names": names})
+
+
+# The task's DDPG settings (Sec. IV-F), sized for 2 CPU cores (the paper preset trains longer on
+# more); the rest are DDPGConfig's own. Its episode length is the scene's.
+TASK_DDPG = ddpg_lib.DDPGConfig(
+    episode_length=env_lib.EnvConfig().episode_length, num_episodes=100, warmup_episodes=5,
+    actor_delay_episodes=10, buffer_size=20_000, batch_size=64, actor_lr=1e-3, gamma=0.95)
+_PRETRAIN = arbitration.PretrainConfig()
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Everything a run depends on (written to `config.json` of the run)."""
+    """Everything a run depends on (written to `config.json` of the run). Each field's default,
+    help and choices are set here once (`option`); DDPG's flags are `DDPG_FLAGS`."""
 
-    preset: str = "cpu"
-    seeds: int = 2
-    variants: tuple[str, ...] = arbitration.VARIANTS
-    chunk: int = 10  # episodes per compiled call (progress, metrics and checkpoints between)
-    # DDPG (Algorithm 1): the task's defaults (`arbitration.default_ddpg_config`), smaller for 2 CPU
-    # cores. Its flags are its field names (`DDPG_FLAGS`); its episode length is the scene's.
-    ddpg: ddpg_lib.DDPGConfig = arbitration.default_ddpg_config(env_lib.EnvConfig().episode_length).replace(
-        num_episodes=100, batch_size=64, buffer_size=20_000)
-    pretrain_episodes: int = 16
-    pretrain_steps: int = 800
-    eval_episodes: int = 20
-    seed: int = 0
-    subpolicy: str | None = None  # checkpoint directory; None: the one shipped for the scene
+    preset: str = option("cpu", "the preset this config started from (arbjax.run.program.PRESETS)")
+    seeds: int = option(2, "independent agents per reward variant")
+    variants: tuple[str, ...] = option(arbitration.VARIANTS, "reward variants: combined (R_agree + R_env), env",
+                                       names=arbitration.VARIANTS)
+    chunk: int = option(10, "episodes per compiled call (progress, metrics and checkpoints between)")
+    ddpg: ddpg_lib.DDPGConfig = option(TASK_DDPG, "DDPG (Algorithm 1)")
+    pretrain_episodes: int = option(_PRETRAIN.episodes, "rollouts whose states the pretraining imitates on")
+    pretrain_steps: int = option(_PRETRAIN.head_steps, "pretraining steps of the head, then of the actor")
+    eval_episodes: int = option(20, "evaluation episodes per user and seed (the sound protocol)")
+    seed: int = option(0, "PRNG seed of the training")
+    subpolicy: str | None = option(None, "sub-policy checkpoint folder (default: the one shipped for the scene)")
     # The task (docs/results.md's ablation turns these back one at a time):
-    scene: str = "paper"  # arbjax.env.SCENES: "paper", or "tall" (the earlier 50 cm obstacle)
-    episode_end: str = "any_object"  # arbjax.env.EPISODE_ENDS: "any_object", or "true_goal" (earlier)
-    wrong_object_reward: float = 0.0  # R_env of a grasp of another object than the true goal
-    intent_beta: float = intent_lib.IntentConfig().beta  # Dragan-Srinivasa temperature (1/m)
-    intent_evidence: str = "user"  # arbjax.intent.EVIDENCE: the user's commands, or "path" (earlier)
-    # arbjax.intent.COSTS: "euclidean", the cost-to-go in a straight line, or around the obstacle
-    intent_cost: str = "euclidean"
-    decision_test: str = "peak"  # arbjax.vonmises.METHODS: the paper's peak rule, or "prominence"
-    peak_threshold: float = vonmises.VonMisesConfig().peak_threshold  # the peak rule's threshold
-    user_set: str = "paper"  # arbitration.USER_SETS: "paper", or "legacy" (Biased offset any way)
-    # Beyond the paper: "scores", the actor's layers after the frozen head also read the goal
-    # scores; "decision", the scores and the decision-point verdict; "state", all of s_t
-    # (arbitration.make_actor).
-    actor_input: str = "paper"
-    # The simulated users training draws from, one per episode: the four of Table 1 (one model
-    # for every user), or one of them for a model of that user alone (the paper leaves open
-    # which its protocol had). Evaluation always covers every user.
-    train_users: tuple[str, ...] = arbitration.TRAIN_USERS
+    scene: str = option("paper", "the scene: paper, or tall (the earlier 50 cm obstacle)", env_lib.SCENES)
+    episode_end: str = option(env_lib.DEFAULT_EPISODE_END, "an episode ends at any object's grasp, or the true goal's",
+                              env_lib.EPISODE_ENDS)
+    wrong_object_reward: float = option(0.0, "R_env of a grasp of another object than the true goal")
+    intent_beta: float = option(intent_lib.IntentConfig().beta, "Dragan-Srinivasa temperature beta (1/m)")
+    intent_evidence: str = option("user", "intent evidence: the user's commands, or the executed path",
+                                  intent_lib.EVIDENCE)
+    intent_cost: str = option("euclidean", "intent cost-to-go: in a straight line, or around the obstacle",
+                              intent_lib.COSTS)
+    decision_test: str = option("peak", "decision-point test: the paper's peak rule, or prominence",
+                                vonmises.METHODS)
+    peak_threshold: float = option(vonmises.VonMisesConfig().peak_threshold, "the peak rule's threshold")
+    user_set: str = option("paper", "simulated users: the paper's, or legacy (Biased offset any way)",
+                           arbitration.USER_SETS)
+    actor_input: str = option(arbitration.ACTOR_INPUTS[0], "what the actor's layers after the frozen head read: "
+                              "paper; scores (the goal scores too); decision (the scores and the decision-point "
+                              "verdict); state (all of s_t)", arbitration.ACTOR_INPUTS)
+    train_users: tuple[str, ...] = option(
+        arbitration.TRAIN_USERS, "simulated users training draws from, one per episode (evaluation covers every "
+        "user): the four of Table 1, or one for a model of that user alone", names=arbitration.EVAL_USERS)
 
     def replace(self, **kw: Any) -> TrainConfig:
         return dataclasses.replace(self, **kw)
@@ -86,24 +93,18 @@ class TrainConfig:
         if not isinstance(self.ddpg, ddpg_lib.DDPGConfig):
             check.fail("ddpg", "must be a DDPGConfig")
         check.integer("seeds", "chunk", "pretrain_episodes", "pretrain_steps", "eval_episodes", low=1)
-        try:  # DDPGConfig names its own field; the user set the flag
-            self.ddpg.validate()
-        except ValueError as err:
-            raise UsageError(_as_flags(str(err))) from None
+        self.ddpg.validate(flags={f: DDPG_FLAGS.get(f, "ddpg." + f) for f in ddpg_lib.DDPGConfig.__dataclass_fields__},
+                           error=UsageError)
         episode_length = env_lib.scene_config(self.scene).episode_length if self.scene in env_lib.SCENES else None
         if episode_length is not None and self.ddpg.episode_length != episode_length:
             raise UsageError(f"ddpg.episode_length={self.ddpg.episode_length!r}: must be the scene's, {episode_length}")
         if self.ddpg.num_episodes % self.chunk:
             check.fail("chunk", f"must divide --episodes={self.ddpg.num_episodes}")
-        check.names("variants", arbitration.VARIANTS, "variant")
-        check.choice("scene", env_lib.SCENES)
-        check.choice("episode_end", env_lib.EPISODE_ENDS)
-        check.choice("actor_input", arbitration.ACTOR_INPUTS)
-        check.names("train_users", arbitration.EVAL_USERS, "user")
-        check.choice("user_set", arbitration.USER_SETS)
-        check.choice("decision_test", vonmises.METHODS)
-        check.choice("intent_cost", intent_lib.COSTS)
-        check.choice("intent_evidence", intent_lib.EVIDENCE)
+        for f in dataclasses.fields(self):
+            if f.metadata.get("choices") is not None:
+                check.choice(f.name, f.metadata["choices"])
+            if f.metadata.get("names") is not None:
+                check.names(f.name, f.metadata["names"], "variant" if f.name == "variants" else "user")
         check.number("intent_beta", low=0, scalar=True)
         check.number("wrong_object_reward", scalar=True)
         check.number("peak_threshold", low=0, high=1, scalar=True)
@@ -136,8 +137,8 @@ class TrainConfig:
 
 PRESETS = {
     "cpu": TrainConfig(),
-    "paper": TrainConfig(preset="paper", seeds=12, chunk=20, ddpg=TrainConfig().ddpg.replace(
-                             num_episodes=200, batch_size=128, buffer_size=50_000),
+    "paper": TrainConfig(preset="paper", seeds=12, chunk=20,
+                         ddpg=TASK_DDPG.replace(num_episodes=200, batch_size=128, buffer_size=50_000),
                          pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100),
 }
 

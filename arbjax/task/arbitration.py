@@ -274,9 +274,9 @@ def make_relabel(vonmises_config: vonmises.VonMisesConfig, variant: jax.Array):
 class PretrainConfig:
     """Sec. IV-F pretraining: the head, then the actor, imitate the highest-score sub-policy."""
 
-    episodes: int = 32  # rollouts whose states are the pretraining data
-    head_steps: int = 1500
-    actor_steps: int = 1500
+    episodes: int = 16  # rollouts whose states are the pretraining data
+    head_steps: int = 800
+    actor_steps: int = 800
     batch_size: int = 256
     learning_rate: float = 3e-3
     robot_share: float = 0.5  # rollouts move with a^R_{argmax b} mixed in this share with a^H
@@ -362,14 +362,6 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
 
 
 # ------------------------------------------------------------------ the training program
-def default_ddpg_config(episode_length: int) -> ddpg.DDPGConfig:
-    """DDPG settings for the arbitration task (Sec. IV-F)."""
-    return ddpg.default_config().replace(
-        num_episodes=120, episode_length=episode_length, warmup_episodes=5, actor_delay_episodes=10,
-        updates_per_step=1, buffer_size=50_000, batch_size=128, actor_lr=1e-3, critic_lr=1e-3, gamma=0.95,
-        tau=0.005, exploration_noise=0.1)
-
-
 @struct.dataclass
 class Trainer:
     """The compiled training program's pieces: `init(key, variant)` and `run_episodes`."""

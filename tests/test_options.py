@@ -1,0 +1,88 @@
+"""Each run option's default lives in one place, its TrainConfig field: every command's flags
+are made from the fields, and a flag not given leaves the config's (or the preset's) value."""
+
+import dataclasses
+
+import pytest
+
+from arbjax import diagnostics, evaluate, train
+from arbjax.errors import UsageError
+from arbjax.run import options
+from arbjax.run.program import DDPG_FLAGS, PRESETS, TrainConfig
+
+
+def _dests(parser):
+    return {a.dest: a for a in parser._actions}
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_train_without_flags_is_the_preset(preset):
+    config, _ = train.parse_args(["--preset", preset])
+    assert config == PRESETS[preset]
+
+
+def test_no_flag_has_a_default_of_its_own():
+    """Every option flag of train and diagnostics defaults to None: the config's value stands."""
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    for parser, own in ((train.parser(), ("preset",)), (diagnostics.parser(), ("seed", "episodes"))):
+        for dest, action in _dests(parser).items():
+            if (dest in fields and dest not in own) or dest.startswith("ddpg."):
+                assert action.default is None, (parser.prog, dest, action.default)
+    train_dests = _dests(train.parser())
+    assert all("ddpg." + name in train_dests for name in DDPG_FLAGS)
+    assert all(f in train_dests for f in fields - {"preset", "ddpg"})
+    assert train_dests["preset"].default == TrainConfig().preset
+
+
+def test_diagnostics_takes_the_task_options_with_the_configs_defaults():
+    args = diagnostics.parser().parse_args([])
+    assert options.config_from_flags(args, TrainConfig()) == TrainConfig()
+    assert set(args.run_options) == set(options.TASK_OPTIONS) and not args.ddpg_options
+    assert args.seed == 4321  # the diagnosed episodes' seed, diagnostics' own flag, not the run's
+    args = diagnostics.parser().parse_args(["--scene", "tall", "--intent-beta", "3.5"])
+    assert options.config_from_flags(args, TrainConfig()) == TrainConfig(scene="tall", intent_beta=3.5)
+
+
+def test_evaluate_episodes_default_is_the_runs():
+    args = evaluate_parser_args([])
+    assert args.episodes is None  # the run's eval_episodes
+
+
+def evaluate_parser_args(argv):
+    import argparse
+
+    captured = {}
+    real = argparse.ArgumentParser.parse_args
+
+    def grab(self, args=None, namespace=None):
+        captured["args"] = real(self, ["--run", "R"] + list(args or []), namespace)
+        raise SystemExit(0)
+
+    argparse.ArgumentParser.parse_args = grab
+    try:
+        with pytest.raises(SystemExit):
+            evaluate._main(argv)
+    finally:
+        argparse.ArgumentParser.parse_args = real
+    return captured["args"]
+
+
+def test_choices_come_from_the_fields():
+    """A name outside a field's choices is refused, naming the flag, for every choice field."""
+    for f in dataclasses.fields(TrainConfig):
+        if f.metadata.get("choices") is not None:
+            with pytest.raises(UsageError, match=f"^{options.flag_of(f.name)}='nope': "):
+                TrainConfig(**{f.name: "nope"}).validate()
+        if f.metadata.get("names") is not None:
+            with pytest.raises(UsageError, match=f"^{options.flag_of(f.name)}="):
+                TrainConfig(**{f.name: ("nope",)}).validate()
+
+
+def test_comma_separated_names():
+    config, _ = train.parse_args(["--variants", "env", "--train-users", "noisy_1.0,biased"])
+    assert config.variants == ("env",) and config.train_users == ("noisy_1.0", "biased")
+
+
+def test_ddpg_errors_name_the_flag():
+    with pytest.raises(UsageError, match=r"^--buffer-size=10: must be >= --batch-size=64$"):
+        train.parse_args(["--buffer-size", "10"])[0].validate()
