@@ -231,8 +231,8 @@ def make_train_fns(
         # Acting reads the actor's parameters through an optimisation barrier: otherwise XLA
         # may fuse the actor's last layer with the update's Adam step of the same leaves
         # (a multi-output fusion over their shared operand), which makes the action, and
-        # the whole env step after it, wait for the update's gradients (seen in an H100
-        # program's HLO). With the barrier the two stay independent, for a GPU to overlap.
+        # the whole env step after it, wait for the update's gradients. With the barrier the
+        # two stay independent, for a GPU to overlap.
         return networks.actor.apply(*jax.lax.optimization_barrier((params, obs)))
 
     def explore(learner: tuple, obs: Any, noise: jax.Array) -> jax.Array:
@@ -288,10 +288,9 @@ def make_train_fns(
             learns = count >= config.warmup_episodes if learning is None else learning
             actor_gate = count >= config.warmup_episodes + config.actor_delay_episodes
             # Through barriers: where the learner's gate selects read `alive` themselves, XLA may
-            # fuse them with the new `alive` below (a sibling over their shared operand), and it
-            # merged `alive > 0` with `alive * (1 - done)` into one multi-output fusion; either
-            # way the update, which does not depend on this step's env step, waited for it (seen
-            # in an H100 program's critical path).
+            # fuse them with the new `alive` below (a sibling over their shared operand), or it
+            # merges `alive > 0` with `alive * (1 - done)` into one multi-output fusion; either
+            # way the update, which does not depend on this step's env step, would wait for it.
             valid = jax.lax.optimization_barrier(transition.valid)
             gate = jax.lax.optimization_barrier(learns & (valid > 0))
 

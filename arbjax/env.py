@@ -17,10 +17,10 @@ middle"); it says the sub-policies must avoid it with the whole arm and that the
 decision point is "which direction to get around the obstacle" (Fig. 2e). `"paper"` (the
 default) makes that true: a 12 cm obstacle, low enough that the forearm clears it, so the arm
 can pass it on either side, and the left and right goals are reached around opposite sides
-(`tests/test_task_structure.py`). `"tall"` is the earlier scene, kept for the ablation: a 50
-cm obstacle, as tall as the arm's reach, which the forearm hits on the +y side, so every goal
-is reached around the -y side. The ending rule (`EnvConfig.end_at_any_goal`) is set apart from
-the scene; the earlier task ended an episode only at the true goal.
+(`tests/test_task_structure.py`). `"tall"`, for the ablation, is a 50 cm obstacle, as tall as
+the arm's reach, which the forearm hits on the +y side, so every goal is reached around the -y
+side. The ending rule (`EnvConfig.end_at_any_goal`) is set apart from the scene: any object's
+grasp, or (for the ablation) only the true goal's.
 """
 
 from __future__ import annotations
@@ -143,7 +143,7 @@ def default_config() -> EnvConfig:
 
 def config_from_dict(data: dict[str, Any]) -> EnvConfig:
     """An `EnvConfig` from its JSON form (lists for tuples), as checkpoints and datasets store
-    it; `fused_step`, which files of earlier versions hold and which never changed the task, is
+    it; `fused_step`, a key some files hold (a setting of how the env ran, not of the task), is
     dropped."""
     data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k != "fused_step"}
     return EnvConfig(**data)

@@ -176,9 +176,8 @@ On a GPU each iteration of the training loop runs as a CUDA graph of a few hundr
 and XLA's default command-buffer scheduling (`LHS`) chains them one after another. The acting
 half of a step (actor, env, sub-policies, user) and its DDPG update read the same parameters
 and do not depend on each other, so `CONCURRENT` (the graph's edges from the kernels' real
-data dependencies) lets them overlap: one H100 ran a training step in 133 us instead of 189
-(measured on an H100 before the Pallas kernels were removed; git history). The CPU ignores the option; XLA checks the name
-and the value at every compile, on the CPU too."""
+data dependencies) lets them overlap. The CPU ignores the option; XLA checks the name and the
+value at every compile, on the CPU too."""
 
 
 def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] = (),

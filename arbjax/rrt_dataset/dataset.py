@@ -197,10 +197,9 @@ def make_generate_batch(env: env_lib.BaxterReach, config: DatasetConfig
     attribute). Cached per (env, config), so repeated `generate` calls reuse the program.
 
     The program is traced with `jax.default_matmul_precision("highest")`: on GPUs JAX's
-    default float32 matmul may run in TF32 (10-bit mantissa), which put the chain's forward
-    kinematics up to 0.7 mm off on an H100, so collisions and IK convergence could be decided
-    differently from the CPU; "highest" makes every device compute in float32, at no
-    measurable cost (1.14 s against 1.20 s for a batch of 25,600 on the H100).
+    default float32 matmul may run in TF32 (10-bit mantissa), which moves the chain's forward
+    kinematics by up to a millimetre, so collisions and IK convergence could be decided
+    differently from the CPU; "highest" makes every device compute in float32.
     """
     config.validate().check_env(env.config)
     jitted = jax.jit(jax.vmap(lambda key: solve_problem(env, config, key)))

@@ -285,7 +285,7 @@ def load(path: str | os.PathLike,
     if digest != head.get("sha256"):
         raise ValueError(f"{path}: checksum mismatch (arrays hash to {digest}, header says "
                          f"{head.get('sha256')}): the file is corrupt")
-    # (`fused_step`, which files of earlier versions hold, never changed the task or its data.)
+    # `fused_step`, a key some files hold, is a setting of how the env ran, not of the task or its data.
     task = lambda d: {k: v for k, v in d.items() if k != "fused_step"}  # noqa: E731
     if expected_env_config is not None and task(_config_dict(expected_env_config)) != task(head["env_config"]):
         want, got = task(_config_dict(expected_env_config)), task(head["env_config"])

@@ -50,7 +50,7 @@ EVAL_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased", "laggy", "noop")
 VARIANTS = ("combined", "env")  # reward variants: R_agree + R_speed + R_env, and R_env only
 
 
-USER_SETS = ("paper", "legacy")  # "legacy": the earlier readings (ablation)
+USER_SETS = ("paper", "legacy")  # "legacy": the other readings of Sec. IV-E (ablation)
 
 
 def user_config(name: str, max_speed: float, user_set: str = "paper") -> users.UserConfig:
@@ -59,10 +59,9 @@ def user_config(name: str, max_speed: float, user_set: str = "paper") -> users.U
     `user_set` "paper" reads Sec. IV-E against Table 1's Direct control rows: the noise of the
     Noisy users ("noise size" 0.5 and 1.0) is uniform in +-size times the top speed per axis,
     which lengthens Direct control's path by 1.14x and 1.52x the Straight user's (the paper's
-    59.12 and 71.16 cm against 49.19: 1.20x and 1.45x); Gaussian noise of that std, the
-    earlier reading, gives 1.34x and 2.14x and collides in 17% of Noisy 1.0's episodes, where
-    the paper's collided in 0 of 15 (measured on 300 episodes of PRNG key 99, not the
-    evaluation's). The Biased user perceives the goal up to 8 cm short of where it is, toward
+    59.12 and 71.16 cm against 49.19: 1.20x and 1.45x); Gaussian noise of that std (the
+    "legacy" reading) gives 1.34x and 2.14x and collides in 17% of Noisy 1.0's episodes, where
+    the paper's collided in 0 of 15 (docs/results.md's table of readings). The Biased user perceives the goal up to 8 cm short of where it is, toward
     the gripper's start (`arbjax.task.users`); "legacy": 8 cm in any direction.
     """
     if user_set not in USER_SETS:

@@ -36,9 +36,9 @@ goals (18 cm to either side). Going straight at the middle goal, at the obstacle
 a side goal has accrued a detour of 3.2 cm, so beta = 30 / m gives the middle goal
 1 / (1 + 2 exp(-0.96)) = 0.57; 5 cm before it, 9.4 cm of detour, 0.89; at the object 0.97. A
 path that bends around the obstacle, as the sub-policies' do, stays more ambiguous still.
-`tests/test_task_structure.py` checks these levels on the sub-policy's own paths. (The
-earlier default, 250 / m, pushed the top score past 0.9 within a median of 6 steps, so every
-mixture was unimodal from the start.) Probabilities are then clipped to [eps, 1 - eps] and
+`tests/test_task_structure.py` checks these levels on the sub-policy's own paths. (A beta of
+250 / m pushes the top score past 0.9 within a few steps, so every mixture is unimodal from
+the start.) Probabilities are then clipped to [eps, 1 - eps] and
 renormalised so no score is exactly 0 or 1.
 
 Evidence. Whose motion is the path xi_{S->U}? Under Direct control the gripper goes where the
@@ -47,8 +47,7 @@ partly the robot's, and a predictor that reads it confirms its own guess (the ro
 the goal it predicts, the path bends that way, the score rises). The paper's predictor is there
 to infer the *user's* goal (Sec. IV-C), so by default (`evidence="user"`) each step's evidence is
 the step the user commanded, from where the gripper is: x_t + dt * v^H_t in place of x_{t+1}
-(`update_step`). `evidence="path"` reads the executed path (an earlier reading, kept for the
-ablation).
+(`update_step`). `evidence="path"` reads the executed path (for the ablation).
 
 Recursion. C is a sum over steps and the V_g terms telescope, so the posterior after step t is
 the posterior after step t - 1 times the one-step likelihood exp(-beta * [c_t + V_g(x_{t+1}) -
@@ -84,7 +83,7 @@ class IntentConfig:
             `trajectory_cost` but not the scores.
         dt: environment step (s), > 0.
         cost: the cost-to-go V_g, static: "obstacle", the shortest path around the obstacle
-            (`cost_to_go`), or "euclidean", the straight line through it (an earlier reading).
+            (`cost_to_go`), or "euclidean", the straight line through it.
         clearance: "obstacle": the shortest path keeps this far (m) from the obstacle's edge,
             >= 0 (about the gripper's radius).
     """

@@ -16,7 +16,7 @@ norm to `max_speed`. The paper's three users:
   offset to the goal position": with `bias_toward_user` (the default) the offset is uniform
   over the sector of radius `bias` (m) and half-angle `bias_spread` (rad) that points from the
   goal back toward where the gripper starts, so the perceived goal lies short of the real one;
-  without it, uniform over the whole disc (an earlier reading, kept for the ablation).
+  without it, uniform over the whole disc (the "legacy" reading, for the ablation).
 
 Beyond the paper:
 
