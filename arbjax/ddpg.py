@@ -32,12 +32,10 @@ scalars is summed over each episode's steps and reported. Actions live in
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
-from flax import struct
 
 # The update, the replay buffer and the networks sit in modules beside this one; their names
 # are part of the DDPG API.
@@ -55,6 +53,7 @@ from arbjax.agent.replay import (
     replay_buffer_sample,
 )
 from arbjax.agent.rows import AsIs, Rows
+from arbjax.agent.types import LEARNER_FIELDS, Environment, Params, TrainState
 
 __all__ = [
     "MLP", "DDPGConfig", "DDPGNetworks", "Environment", "FeedForwardNetwork", "FrozenFeatures", "ReplayBuffer",
@@ -62,54 +61,6 @@ __all__ = [
     "make_train_fns", "make_update", "polyak_update", "replay_buffer_add", "replay_buffer_gather",
     "replay_buffer_indices", "replay_buffer_init", "replay_buffer_sample", "td_target",
 ]
-
-Params = Any
-PyTree = Any
-
-
-class Environment(Protocol):
-    """The environment interface :func:`make_train` relies on."""
-
-    observation_size: int
-    action_size: int
-
-    def reset(self, key: jax.Array) -> Any:
-        """Returns the first state of an episode."""
-
-    def step(self, state: Any, action: jax.Array) -> Any:
-        """Returns the state after applying ``action`` (shape ``(action_size,)``)."""
-
-
-@struct.dataclass
-class TrainState:
-    """Everything that changes during training."""
-
-    actor_params: Params  # theta^mu
-    critic_params: Params  # theta^Q
-    target_actor_params: Params  # theta^mu'
-    target_critic_params: Params  # theta^Q'
-    actor_opt_state: optax.OptState
-    critic_opt_state: optax.OptState
-    buffer: ReplayBuffer  # R
-    key: jax.Array  # PRNG key for everything after init
-    episode: jax.Array  # () int32, episodes completed
-    env_steps: jax.Array  # () int32, valid environment steps taken
-    num_updates: jax.Array  # () int32, DDPG updates applied
-
-    def learner(self) -> tuple[Params, ...]:
-        """The fields a DDPG update changes, in :data:`_LEARNER_FIELDS` order."""
-        return tuple(getattr(self, f) for f in _LEARNER_FIELDS)
-
-
-_LEARNER_FIELDS = (
-    "actor_params",
-    "critic_params",
-    "target_actor_params",
-    "target_critic_params",
-    "actor_opt_state",
-    "critic_opt_state",
-)
-
 
 def env_rewards(episode: Transition, final_env_state: Any) -> jax.Array:
     """The default ``relabel``: keep the environment's own per-step rewards."""
@@ -146,7 +97,7 @@ def _as_float(x: jax.typing.ArrayLike) -> jax.Array:
 
 
 def _with_learner(train_state: TrainState, learner: tuple) -> TrainState:
-    return train_state.replace(**dict(zip(_LEARNER_FIELDS, learner, strict=True)))
+    return train_state.replace(**dict(zip(LEARNER_FIELDS, learner, strict=True)))
 
 
 def make_train_fns(

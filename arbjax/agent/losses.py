@@ -4,7 +4,7 @@ and steps, and the soft target update. `arbjax.ddpg` runs it inside Algorithm 1'
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -13,9 +13,7 @@ import optax
 from arbjax.agent.ddpg_config import DDPGConfig
 from arbjax.agent.networks import DDPGNetworks
 from arbjax.agent.replay import Transition
-
-if TYPE_CHECKING:
-    from arbjax.ddpg import TrainState
+from arbjax.agent.types import TrainState
 
 Params = Any
 

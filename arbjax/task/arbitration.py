@@ -32,6 +32,7 @@ from arbjax import env as env_lib
 from arbjax._validate import Fields
 from arbjax.subpolicy import SubPolicy
 from arbjax.task import intent, users
+from arbjax.task import state as s_t
 from arbjax.task.arbitration_networks import (  # the networks are part of the task's API
     ACTOR_INPUTS,
     Head,
@@ -43,6 +44,7 @@ from arbjax.task.arbitration_networks import Actor as Actor
 from arbjax.task.arbitration_networks import Critic as Critic
 from arbjax.task.arbitration_networks import head_features as head_features
 from arbjax.task.arbitration_networks import make_actor as make_actor
+from arbjax.task.state import pack as state_vector
 
 # Simulated users the agent trains with (one drawn per episode) and is evaluated on.
 TRAIN_USERS = ("noisy_0.5", "noisy_1.0", "straight", "biased")
@@ -104,24 +106,6 @@ class ArbState:
     metrics: dict[str, jax.Array]
 
 
-def state_vector(user_action, sub_actions, scores, obs: env_lib.Observation, env_config) -> jax.Array:
-    """s_t for any number of goals: (2 + 2G + G + 2 + G + 1,) = (17,) for G = 3.
-
-    Positions in the workspace frame (centred, divided by half its side) and distances divided
-    by half the side, so every entry is O(1).
-    """
-    scale = 0.5 * env_config.workspace_size
-    centre = jnp.asarray(env_config.workspace_center, jnp.float32)
-    return jnp.concatenate([
-        user_action,
-        jnp.ravel(sub_actions),
-        scores,
-        (obs.gripper_pos - centre) / scale,
-        obs.goal_dist / scale,
-        jnp.reshape(obs.obstacle_dist, (1,)) / scale,
-    ])
-
-
 class ArbitrationEnv:
     """BaxterReach + sub-policies + intent + simulated user, with s_t as observation.
 
@@ -154,8 +138,7 @@ class ArbitrationEnv:
 
     @property
     def observation_size(self) -> int:
-        g = self.num_goals
-        return 2 + 2 * g + g + 2 + g + 1
+        return s_t.size(self.num_goals)
 
     @property
     def action_size(self) -> int:
@@ -290,9 +273,8 @@ class PretrainConfig:
 
 def predicted_action(obs_vec: jax.Array, num_goals: int) -> jax.Array:
     """a^R of the highest-score goal, read off s_t (normalised)."""
-    sub = obs_vec[..., 2:2 + 2 * num_goals].reshape(obs_vec.shape[:-1] + (num_goals, 2))
-    scores = obs_vec[..., 2 + 2 * num_goals:2 + 3 * num_goals]
-    idx = jnp.argmax(scores, -1)
+    parts = s_t.unpack(obs_vec, num_goals)
+    sub, idx = parts.sub_actions, jnp.argmax(parts.scores, -1)
     return jnp.take_along_axis(sub, idx[..., None, None], axis=-2)[..., 0, :]
 
 
@@ -345,7 +327,7 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
         return jax.lax.scan(step, (params, opt.init(params)), jax.random.split(key, steps))[0][0]
 
     head_params = fit(actor_params["params"]["head"],
-                      lambda p, s, t: jnp.mean(jnp.sum((head.apply({"params": p}, s[:, 2:]) - t) ** 2, -1)),
+                      lambda p, s, t: jnp.mean(jnp.sum((head.apply({"params": p}, s_t.without_user(s)) - t) ** 2, -1)),
                       config.head_steps, key_head)
     actor_params = {"params": {**actor_params["params"], "head": head_params}}
     rest = {k: v for k, v in actor_params["params"].items() if k != "head"}

@@ -3,7 +3,7 @@ head frozen after pretraining and its features cached in the replay buffer."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import flax.linen as nn
 import jax
@@ -11,9 +11,15 @@ import jax.numpy as jnp
 import optax
 
 from arbjax import ddpg, vonmises
+from arbjax.task import state as s_t
 
-if TYPE_CHECKING:
-    from arbjax.task.arbitration import ArbitrationEnv
+
+class ActorOptions(Protocol):
+    """What picks a task's actor (`arbitration.ArbitrationEnv` has these)."""
+
+    actor_input: str
+    num_goals: int
+    vonmises_config: vonmises.VonMisesConfig
 
 
 class Head(nn.Module):
@@ -35,13 +41,13 @@ def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | Non
     of s_t after that; with `decision` (a `VonMisesConfig`, needs `scores`) last the FVMM's verdict
     on s_t's sub-policies and scores, 1.0 at a decision point, the same test Algorithm 2's reward
     makes."""
-    parts = [head(s[..., 2:]), s[..., :2]] + ([s[..., 2:]] if state else [])
+    rest = s_t.without_user(s)
+    parts = [head(rest), s[..., :s_t.USER]] + ([rest] if state else [])
     if scores:
-        b = s[..., 2 + 2 * scores:2 + 3 * scores]
-        parts.append(b)
+        p = s_t.unpack(s, scores)
+        parts.append(p.scores)
         if decision is not None:
-            sub = s[..., 2:2 + 2 * scores].reshape(s.shape[:-1] + (scores, 2))
-            parts.append(vonmises.is_decision_point(sub, b, decision)[..., None].astype(s.dtype))
+            parts.append(vonmises.is_decision_point(p.sub_actions, p.scores, decision)[..., None].astype(s.dtype))
     return jnp.concatenate(parts, -1)
 
 
@@ -116,7 +122,7 @@ def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMi
     return Actor(scores=num_goals, decision=decision)
 
 
-def actor_for(arb_env: ArbitrationEnv) -> Actor:
+def actor_for(arb_env: ActorOptions) -> Actor:
     """The actor module of `arb_env`'s `actor_input` (`make_actor`)."""
     return make_actor(arb_env.actor_input, arb_env.num_goals, arb_env.vonmises_config)
 

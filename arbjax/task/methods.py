@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from arbjax.task import arbitration
+from arbjax.task import state as s_t
 
 METHODS = ("combined", "env", "direct", "blend")
 LEARNED = ("combined", "env")  # the methods that need a trained actor, in METHODS' order
@@ -24,7 +25,7 @@ METHOD_LABELS = {"combined": "Combined reward", "env": "Environment reward", "di
 
 def blend_action(obs_vec: jax.Array, user_action: jax.Array, num_goals: int) -> jax.Array:
     """Dragan & Srinivasa linear blending toward the most likely goal's sub-policy."""
-    scores = obs_vec[2 + 2 * num_goals:2 + 3 * num_goals]
+    scores = s_t.unpack(obs_vec, num_goals).scores
     alpha = jnp.clip((jnp.max(scores) - 1.0 / num_goals) / (1.0 - 1.0 / num_goals), 0.0, 1.0)
     return alpha * arbitration.predicted_action(obs_vec, num_goals) + (1.0 - alpha) * user_action
 
