@@ -200,12 +200,9 @@ class ArbitrationEnv:
         }
 
     def step(self, state: ArbState, action: jax.Array) -> ArbState:
-        a_s = users.unit_command(action)
-        base = self.env.step_unit(state.base, action)  # the velocity max_speed * a_s
+        base, intent_state, a_s = advance(self.env, self.intent_config, state.base, state.intent_state,
+                                          state.user_action, action)
         travel = jnp.linalg.norm(base.obs.gripper_pos - state.base.obs.gripper_pos, axis=-1)
-        # The user's command of step t (a^H_t, normalised), as a displacement, for the predictor.
-        user_step = self.env.config.dt * self.max_speed * state.user_action
-        intent_state = intent.update_step(state.intent_state, base.obs.gripper_pos, user_step, self.intent_config)
         key_act, key = jax.random.split(state.key)
         a_h, sub, scores, user_state, vec = self._observe(base, state.user_state, intent_state,
                                                           state.user_index, key_act)
@@ -215,6 +212,21 @@ class ArbitrationEnv:
             base=base, user_state=user_state, intent_state=intent_state, user_action=a_h,
             sub_actions=sub, scores=scores, key=key, obs=vec, reward=base.reward, done=base.done,
             info=info, metrics=metrics)
+
+
+def advance(env: env_lib.BaxterReach, intent_config: intent.IntentConfig, base: env_lib.State,
+            intent_state: intent.IntentState, user_action: jax.Array, command: jax.Array):
+    """The step of the task with a human in the loop, whoever the human is (a simulated user in
+    `ArbitrationEnv.step`, a person in `arbjax.teleop.core`): the arm moves with velocity
+    max_speed * a^S, a^S the command with non-finite parts 0 and its norm clipped to 1, and the
+    predictor reads the user's command a^H_t (normalised) as a displacement.
+
+    Returns (the env's next state, the predictor's next state, a^S).
+    """
+    a_s = users.unit_command(command)
+    base = env.step_unit(base, command)
+    user_step = env.config.dt * env.config.max_speed * user_action
+    return base, intent.update_step(intent_state, base.obs.gripper_pos, user_step, intent_config), a_s
 
 
 def agreement_reward(user_action, sub_actions, scores, executed_action, true_goal, multimodal):

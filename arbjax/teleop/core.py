@@ -107,12 +107,8 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
         s_t = arbitration.state_vector(a_h, state.sub_actions, state.scores, state.base.obs, env.config)
         params = jax.tree_util.tree_map(lambda x: x[jnp.clip(method, 0, 1)], actor_params)
         command = method_action(method, actor.apply(params, s_t), s_t, a_h, g)
-        # As ArbitrationEnv.step: the executed a^S, the command with non-finite parts 0, norm clipped
-        # to 1, and the env step's velocity max_speed * a^S.
-        a_s = users.unit_command(command)
-        base = env.step_unit(state.base, command)
-        user_step = env.config.dt * env.config.max_speed * a_h
-        nxt = observe(base, intent.update_step(state.intent_state, base.obs.gripper_pos, user_step, intent_config))
+        base, intent_state, a_s = arbitration.advance(env, intent_config, state.base, state.intent_state, a_h, command)
+        nxt = observe(base, intent_state)
         predicted = jnp.argmax(state.scores)
         record = {
             "user_action": a_h,
