@@ -40,6 +40,7 @@ import jax.numpy as jnp
 # The update, the replay buffer and the networks sit in modules beside this one; their names
 # are part of the DDPG API.
 from arbjax._validate import is_int
+from arbjax.agent import step as step_lib
 from arbjax.agent.ddpg_config import DDPGConfig, default_config
 from arbjax.agent.losses import make_update, optimizers, polyak_update, td_target
 from arbjax.agent.networks import MLP, DDPGNetworks, FeedForwardNetwork, FrozenFeatures, make_networks
@@ -53,7 +54,7 @@ from arbjax.agent.replay import (
     replay_buffer_sample,
 )
 from arbjax.agent.rows import AsIs, Rows
-from arbjax.agent.types import LEARNER_FIELDS, Environment, Params, TrainState
+from arbjax.agent.types import Environment, Parts, TrainState, as_float, with_learner
 
 __all__ = [
     "MLP", "DDPGConfig", "DDPGNetworks", "Environment", "FeedForwardNetwork", "FrozenFeatures", "ReplayBuffer",
@@ -92,12 +93,147 @@ class TrainFns(NamedTuple):
     train: Callable[[jax.Array], tuple[TrainState, dict[str, jax.Array]]]
 
 
-def _as_float(x: jax.typing.ArrayLike) -> jax.Array:
-    return jnp.asarray(x, jnp.float32)
+def init_state(parts: Parts, key: jax.Array) -> TrainState:
+    """Algorithm 1's set-up: the networks (or their given initial parameters), their targets,
+    the optimisers and an empty replay buffer R."""
+    config, env, networks = parts.config, parts.env, parts.networks
+    key, key_actor, key_critic = jax.random.split(key, 3)
+    actor_params = networks.actor_params
+    if actor_params is None:
+        actor_params = networks.actor.init(key_actor)
+    critic_params = networks.critic_params
+    if critic_params is None:
+        critic_params = networks.critic.init(key_critic)
+    # Shapes only: nothing of the reset runs.
+    obs = jax.tree.map(jnp.zeros_like, jax.eval_shape(env.reset, key).obs)
+    scalar = jnp.zeros((), jnp.float32)
+    example = Transition(obs=obs, action=jnp.zeros((env.action_size,), jnp.float32), reward=scalar, next_obs=obs,
+                         terminated=scalar, truncated=scalar, valid=scalar)
+    if networks.features is not None:
+        feats = jax.tree.map(jnp.zeros_like, jax.eval_shape(
+            networks.features.encode, actor_params, critic_params, obs))
+        example = example.replace(features=feats, next_features=feats)
+    return TrainState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=actor_params,
+        target_critic_params=critic_params,
+        actor_opt_state=parts.actor_opt.init(actor_params),
+        critic_opt_state=parts.critic_opt.init(critic_params),
+        buffer=replay_buffer_init(example, config.buffer_size),
+        key=key,
+        episode=jnp.int32(0),
+        env_steps=jnp.int32(0),
+        num_updates=jnp.int32(0),
+    )
 
 
-def _with_learner(train_state: TrainState, learner: tuple) -> TrainState:
-    return train_state.replace(**dict(zip(LEARNER_FIELDS, learner, strict=True)))
+def store_episode(parts: Parts, train_state: TrainState, episode: Transition, env_state: Any
+                  ) -> tuple[Transition, Any]:
+    """Hindsight relabelling (Algorithm 1, after the inner loop): the whole episode buffer R_E
+    at once, then into R: (the stored transitions, the new buffer). Extras are dropped from R:
+    the update never reads them and they would multiply its memory."""
+    horizon, networks = parts.config.episode_length, parts.networks
+    rewards = parts.relabel(episode, env_state)
+    if jnp.shape(rewards) != (horizon,):
+        raise ValueError(f"relabel must return shape ({horizon},), got {jnp.shape(rewards)}")
+    stored = episode.replace(reward=as_float(rewards), extras={})
+    if networks.features is not None:  # the frozen features, once per stored transition
+        encode = networks.features.encode
+        stored = stored.replace(
+            features=encode(train_state.actor_params, train_state.critic_params, episode.obs),
+            next_features=encode(train_state.actor_params, train_state.critic_params, episode.next_obs))
+    return stored, replay_buffer_add(train_state.buffer, stored)
+
+
+def episode_metrics(config: DDPGConfig, episode: Transition, stored: Transition, env_metrics: dict,
+                    gate: jax.Array, update_metrics: dict) -> dict[str, jax.Array]:
+    """An episode's metrics (`make_train`'s list) from its steps' rows."""
+    valid = episode.valid > 0
+    length = jnp.sum(valid, dtype=jnp.int32)
+    update_steps = jnp.sum(gate, dtype=jnp.int32)
+    per_update = jnp.maximum(update_steps, 1)
+
+    def valid_sum(x: jax.Array) -> jax.Array:
+        mask = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
+        return jnp.sum(jnp.where(mask, x, 0.0), axis=0)
+
+    return {
+        "episode_return": valid_sum(episode.reward),
+        "relabelled_return": valid_sum(stored.reward),
+        "episode_length": length,
+        "terminated": valid_sum(episode.terminated),
+        "num_updates": update_steps * config.updates_per_step,
+        "critic_loss": jnp.sum(jnp.where(gate, update_metrics["critic_loss"], 0.0)) / per_update,
+        "actor_loss": jnp.sum(jnp.where(gate, update_metrics["actor_loss"], 0.0)) / per_update,
+        "q_mean": jnp.sum(jnp.where(gate, update_metrics["q_mean"], 0.0)) / per_update,
+        **{f"env/{name}": valid_sum(as_float(value)) for name, value in env_metrics.items()},
+    }
+
+
+def run_episode(parts: Parts, train_state: TrainState, episode_index: jax.Array | None,
+                learning: bool | None = None) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One episode of Algorithm 1: reset, the inner loop of steps (`step.make_env_step`), then
+    the episode relabelled into R (`store_episode`)."""
+    config, env = parts.config, parts.env
+    horizon = config.episode_length
+    key, key_reset, key_batches = jax.random.split(train_state.key, 3)
+    env_state = env.reset(key_reset)
+    alive = 1.0 - as_float(env_state.done)
+    rows, update_rows = Rows(), Rows()
+    env_rows = Rows() if Rows.takes((env_state, alive)) else AsIs()
+    env_step = step_lib.make_env_step(parts, episode_index, learning, env_rows)
+
+    def step_in_rows(carry, xs):
+        # The step's outputs stacked as rows, not ~20 leaves; the update's losses in a row of
+        # their own, so that writing the env step's row does not wait for the update.
+        carry, (transition, env_metrics, gate, update_metrics) = env_step(carry, xs)
+        return carry, (rows.pack((transition, env_metrics, gate)), update_rows.pack(update_metrics))
+
+    # The replay buffer does not change during the episode (R_E joins R after it), so the
+    # minibatches of all its updates are drawn here at once, and no step's update waits
+    # on drawing its own (a chain of small kernels on a GPU's critical path).
+    batch_index = replay_buffer_indices(
+        train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
+    learner = train_state.learner()
+    (train_state, learner, env_packed), stacked = jax.lax.scan(
+        step_in_rows,
+        (train_state.replace(key=key), learner, env_rows.pack((env_state, alive))),
+        (jnp.arange(horizon), batch_index),
+        unroll=config.unroll,
+    )
+    env_state, _ = env_rows.unpack(env_packed)
+    episode, env_metrics, gate = rows.unpack(stacked[0])
+    update_metrics = update_rows.unpack(stacked[1])
+    train_state = with_learner(train_state, learner)
+    stored, buffer = store_episode(parts, train_state, episode, env_state)
+    metrics = episode_metrics(config, episode, stored, env_metrics, gate, update_metrics)
+    train_state = train_state.replace(
+        buffer=buffer,
+        episode=train_state.episode + 1,
+        env_steps=train_state.env_steps + metrics["episode_length"],
+    )
+    return train_state, metrics
+
+
+def run_episodes(parts: Parts, train_state: TrainState, num_episodes: int, start_episode: int | None = None
+                 ) -> tuple[TrainState, dict[str, jax.Array]]:
+    """Algorithm 1's outer loop over `num_episodes` episodes (`TrainFns.run_episodes`)."""
+    if start_episode is None:
+        return jax.lax.scan(lambda ts, ep: run_episode(parts, ts, ep), train_state, None, length=num_episodes)
+    if not is_int(start_episode) or start_episode < 0:
+        raise ValueError(f"start_episode={start_episode!r} is invalid: must be an integer >= 0 (or None)")
+    # The chunk's warm-up episodes (no update) and the rest, each its own scan.
+    warm = min(max(parts.config.warmup_episodes - start_episode, 0), num_episodes)
+    outputs = []
+    for first, count, learning in ((start_episode, warm, False),
+                                   (start_episode + warm, num_episodes - warm, True)):
+        if count or (learning and not outputs):  # (an empty chunk: one empty scan)
+            train_state, metrics = jax.lax.scan(
+                lambda ts, ep, learning=learning: run_episode(parts, ts, ep, learning), train_state,
+                jnp.arange(first, first + count, dtype=jnp.int32))
+            outputs.append(metrics)
+    return train_state, jax.tree.map(lambda *m: jnp.concatenate(m), *outputs)
 
 
 def make_train_fns(
@@ -128,245 +264,18 @@ def make_train_fns(
     relabel = env_rewards if relabel is None else relabel
     networks = make_networks(config, env.observation_size, env.action_size) if networks is None else networks
     actor_opt, critic_opt = optimizers(config, networks)
-    update = make_update(config, networks)
-    horizon = config.episode_length
+    parts = Parts(config, env, relabel, networks, actor_opt, critic_opt, make_update(config, networks))
 
     def init(key: jax.Array) -> TrainState:
-        key, key_actor, key_critic = jax.random.split(key, 3)
-        actor_params = networks.actor_params
-        if actor_params is None:
-            actor_params = networks.actor.init(key_actor)
-        critic_params = networks.critic_params
-        if critic_params is None:
-            critic_params = networks.critic.init(key_critic)
-        # Shapes only: nothing of the reset runs.
-        obs = jax.tree.map(jnp.zeros_like, jax.eval_shape(env.reset, key).obs)
-        scalar = jnp.zeros((), jnp.float32)
-        example = Transition(
-            obs=obs,
-            action=jnp.zeros((env.action_size,), jnp.float32),
-            reward=scalar,
-            next_obs=obs,
-            terminated=scalar,
-            truncated=scalar,
-            valid=scalar,
-        )
-        if networks.features is not None:
-            feats = jax.tree.map(jnp.zeros_like, jax.eval_shape(
-                networks.features.encode, actor_params, critic_params, obs))
-            example = example.replace(features=feats, next_features=feats)
-        return TrainState(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_actor_params=actor_params,
-            target_critic_params=critic_params,
-            actor_opt_state=actor_opt.init(actor_params),
-            critic_opt_state=critic_opt.init(critic_params),
-            buffer=replay_buffer_init(example, config.buffer_size),
-            key=key,
-            episode=jnp.int32(0),
-            env_steps=jnp.int32(0),
-            num_updates=jnp.int32(0),
-        )
+        return init_state(parts, key)
 
-    def learn(train_state: TrainState, learner: tuple, index: jax.Array,
-              actor_gate: jax.Array) -> tuple[tuple, dict[str, jax.Array]]:
-        # index: (updates_per_step, batch_size) buffer slots, drawn before the episode.
-        def one_update(ts: TrainState, rows: jax.Array) -> tuple[TrainState, dict]:
-            return update(ts, replay_buffer_gather(ts.buffer, rows), actor_gate)
-
-        updated, metrics = jax.lax.scan(one_update, _with_learner(train_state, learner), index)
-        return updated.learner(), jax.tree.map(jnp.mean, metrics)
-
-    def act_with(params: Params, obs: jax.Array) -> jax.Array:
-        # Acting reads the actor's parameters through an optimisation barrier: otherwise XLA
-        # may fuse the actor's last layer with the update's Adam step of the same leaves
-        # (a multi-output fusion over their shared operand), which makes the action, and
-        # the whole env step after it, wait for the update's gradients. With the barrier the
-        # two stay independent, for a GPU to overlap.
-        return networks.actor.apply(*jax.lax.optimization_barrier((params, obs)))
-
-    def explore(learner: tuple, obs: Any, noise: jax.Array) -> jax.Array:
-        # clip(mu(obs) + noise, -1, 1), mu the actor of the learner fields (`TrainState.learner()`)
-        return jnp.clip(act_with(learner[0], obs) + noise, -1.0, 1.0)
-
-    def make_env_step(episode: jax.Array | None, learning: bool | None, env_rows: Rows | AsIs):
-        def env_step(carry: tuple, xs: tuple[jax.Array, jax.Array]) -> tuple[tuple, tuple]:
-            # The learner fields live in `learner` during the episode; those of `train_state`
-            # are the episode's first and are not read until `_with_learner`. The env state and
-            # `alive` are carried as `env_rows`' one row, frozen with one select (an env state
-            # with leaves of other dtypes, typed PRNG keys, float16, ..., is carried as it is).
-            train_state, learner, env_packed = carry
-            env_state, alive = env_rows.unpack(env_packed)
-            t, batch_index = xs
-            key, noise = draw_noise(train_state.key)
-            train_state = train_state.replace(key=key)
-            action = explore(learner, env_state.obs, noise)
-            next_state = env.step(env_state, action)
-            terminated = _as_float(next_state.info["terminated"])
-            # The end of the inner scan is a time limit too, so it counts as truncation.
-            cut = (1.0 - terminated) * _as_float(t == horizon - 1)
-            transition = Transition(
-                obs=env_state.obs,
-                action=action,
-                reward=_as_float(next_state.reward),
-                next_obs=next_state.obs,
-                terminated=terminated,
-                truncated=jnp.maximum(_as_float(next_state.info["truncated"]), cut),
-                valid=alive,
-                extras=next_state.info.get("extras", {}),
-            )
-            env_metrics = getattr(next_state, "metrics", None) or {}
-            # Once the episode is over the env state is frozen (steps of a finished
-            # episode may return anything; `where`, unlike a multiply, drops NaNs).
-            alive_next = alive * (1.0 - _as_float(next_state.done))  # (0 where `alive` is)
-            def frozen(new, old):
-                return jax.tree.map(lambda n, o: jnp.where(alive > 0, n, o), new, old)
-
-            env_packed = frozen(env_rows.pack((next_state, alive_next)), env_packed)
-
-            # Update gating: Algorithm 1 updates on every real step once `n` episodes
-            # are in R. Where the gate is per seed (`learning is None`: it comes from the
-            # traced, vmapped `train_state.episode`) a `lax.cond` would run both branches
-            # under `vmap` anyway, so the update is always computed and kept with
-            # `jnp.where` on the learner fields only (O(params), never O(buffer)); the
-            # compute wasted is that of the warm-up episodes and of the masked steps after
-            # an episode's end. Where the caller knows the episode (`run_episodes`'
-            # `start_episode`), whether it learns is a Python bool (`learning`): a warm-up
-            # episode's steps hold no update at all, and no step tests a predicate (a
-            # `lax.cond` per step made the GPU's host read its predicate every step).
-            count = train_state.episode if episode is None else episode
-            learns = count >= config.warmup_episodes if learning is None else learning
-            actor_gate = count >= config.warmup_episodes + config.actor_delay_episodes
-            # Through barriers: where the learner's gate selects read `alive` themselves, XLA may
-            # fuse them with the new `alive` below (a sibling over their shared operand), or it
-            # merges `alive > 0` with `alive * (1 - done)` into one multi-output fusion; either
-            # way the update, which does not depend on this step's env step, would wait for it.
-            valid = jax.lax.optimization_barrier(transition.valid)
-            gate = jax.lax.optimization_barrier(learns & (valid > 0))
-
-            def with_update(operand: tuple) -> tuple[Any, dict[str, jax.Array]]:
-                ts, old = operand
-                new, update_metrics = learn(ts, old, batch_index, actor_gate)
-                return jax.tree.map(lambda n, o: jnp.where(gate, n, o), new, old), update_metrics
-
-            def without_update(operand: tuple) -> tuple[Any, dict[str, jax.Array]]:
-                zero = jnp.zeros((), jnp.float32)
-                return operand[1], {"critic_loss": zero, "actor_loss": zero, "q_mean": zero}
-
-            if learning is False:
-                learner, update_metrics = without_update((train_state, learner))
-            else:
-                learner, update_metrics = with_update((train_state, learner))
-            train_state = train_state.replace(
-                num_updates=train_state.num_updates + gate.astype(jnp.int32) * config.updates_per_step)
-            step_out = (transition, env_metrics, gate, update_metrics)
-            return (train_state, learner, env_packed), step_out
-
-        return env_step
-
-    def draw_noise(key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        # A step's exploration noise: (the key after the step, the noise).
-        key, key_noise = jax.random.split(key)
-        return key, config.exploration_noise * jax.random.normal(key_noise, (env.action_size,), jnp.float32)
-
-    def run_episode(
-        train_state: TrainState, episode_index: jax.Array | None, learning: bool | None = None
-    ) -> tuple[TrainState, dict[str, jax.Array]]:
-        key, key_reset, key_batches = jax.random.split(train_state.key, 3)
-        env_state = env.reset(key_reset)
-        alive = 1.0 - _as_float(env_state.done)
-        rows, update_rows = Rows(), Rows()
-        env_rows = Rows() if Rows.takes((env_state, alive)) else AsIs()
-        env_step = make_env_step(episode_index, learning, env_rows)
-
-        def step_in_rows(carry, xs):
-            # The step's outputs stacked as rows, not ~20 leaves; the update's losses in a row of
-            # their own, so that writing the env step's row does not wait for the update.
-            carry, (transition, env_metrics, gate, update_metrics) = env_step(carry, xs)
-            return carry, (rows.pack((transition, env_metrics, gate)), update_rows.pack(update_metrics))
-
-        # The replay buffer does not change during the episode (R_E joins R after it), so the
-        # minibatches of all its updates are drawn here at once, and no step's update waits
-        # on drawing its own (a chain of small kernels on a GPU's critical path).
-        batch_index = replay_buffer_indices(
-            train_state.buffer, key_batches, (horizon, config.updates_per_step, config.batch_size))
-        learner = train_state.learner()
-        (train_state, learner, env_packed), stacked = jax.lax.scan(
-            step_in_rows,
-            (train_state.replace(key=key), learner, env_rows.pack((env_state, alive))),
-            (jnp.arange(horizon), batch_index),
-            unroll=config.unroll,
-        )
-        env_state, _ = env_rows.unpack(env_packed)
-        episode, env_metrics, gate = rows.unpack(stacked[0])
-        update_metrics = update_rows.unpack(stacked[1])
-        train_state = _with_learner(train_state, learner)
-
-        # Hindsight relabelling (Algorithm 1, after the inner loop): the whole
-        # episode buffer R_E at once, then into R. Extras are dropped from R: the
-        # update never reads them and they would multiply its memory.
-        rewards = relabel(episode, env_state)
-        if jnp.shape(rewards) != (horizon,):
-            raise ValueError(f"relabel must return shape ({horizon},), got {jnp.shape(rewards)}")
-        stored = episode.replace(reward=_as_float(rewards), extras={})
-        if networks.features is not None:  # the frozen features, once per stored transition
-            encode = networks.features.encode
-            stored = stored.replace(
-                features=encode(train_state.actor_params, train_state.critic_params, episode.obs),
-                next_features=encode(train_state.actor_params, train_state.critic_params, episode.next_obs))
-        buffer = replay_buffer_add(train_state.buffer, stored)
-
-        valid = episode.valid > 0
-        length = jnp.sum(valid, dtype=jnp.int32)
-        update_steps = jnp.sum(gate, dtype=jnp.int32)
-        per_update = jnp.maximum(update_steps, 1)
-
-        def valid_sum(x: jax.Array) -> jax.Array:
-            mask = valid.reshape(valid.shape + (1,) * (x.ndim - 1))
-            return jnp.sum(jnp.where(mask, x, 0.0), axis=0)
-
-        metrics = {
-            "episode_return": valid_sum(episode.reward),
-            "relabelled_return": valid_sum(stored.reward),
-            "episode_length": length,
-            "terminated": valid_sum(episode.terminated),
-            "num_updates": update_steps * config.updates_per_step,
-            "critic_loss": jnp.sum(jnp.where(gate, update_metrics["critic_loss"], 0.0)) / per_update,
-            "actor_loss": jnp.sum(jnp.where(gate, update_metrics["actor_loss"], 0.0)) / per_update,
-            "q_mean": jnp.sum(jnp.where(gate, update_metrics["q_mean"], 0.0)) / per_update,
-            **{f"env/{name}": valid_sum(_as_float(value)) for name, value in env_metrics.items()},
-        }
-        train_state = train_state.replace(
-            buffer=buffer,
-            episode=train_state.episode + 1,
-            env_steps=train_state.env_steps + length,
-        )
-        return train_state, metrics
-
-    def run_episodes(
-        train_state: TrainState, num_episodes: int, start_episode: int | None = None
-    ) -> tuple[TrainState, dict[str, jax.Array]]:
-        if start_episode is None:
-            return jax.lax.scan(run_episode, train_state, None, length=num_episodes)
-        if not is_int(start_episode) or start_episode < 0:
-            raise ValueError(f"start_episode={start_episode!r} is invalid: must be an integer >= 0 (or None)")
-        # The chunk's warm-up episodes (no update) and the rest, each its own scan.
-        warm = min(max(config.warmup_episodes - start_episode, 0), num_episodes)
-        outputs = []
-        for first, count, learning in ((start_episode, warm, False),
-                                       (start_episode + warm, num_episodes - warm, True)):
-            if count or (learning and not outputs):  # (an empty chunk: one empty scan)
-                train_state, metrics = jax.lax.scan(
-                    lambda ts, ep, learning=learning: run_episode(ts, ep, learning), train_state,
-                    jnp.arange(first, first + count, dtype=jnp.int32))
-                outputs.append(metrics)
-        return train_state, jax.tree.map(lambda *m: jnp.concatenate(m), *outputs)
+    def run(train_state: TrainState, num_episodes: int, start_episode: int | None = None):
+        return run_episodes(parts, train_state, num_episodes, start_episode)
 
     def train(key: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
-        return run_episodes(init(key), config.num_episodes, 0)
+        return run(init(key), config.num_episodes, 0)
 
-    return TrainFns(init=init, run_episodes=run_episodes, train=train)
+    return TrainFns(init=init, run_episodes=run, train=train)
 
 
 def make_train(

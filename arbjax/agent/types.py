@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from collections.abc import Callable
+from typing import Any, NamedTuple, Protocol
 
 import jax
+import jax.numpy as jnp
 import optax
 from flax import struct
 
-from arbjax.agent.replay import ReplayBuffer
+from arbjax.agent.ddpg_config import DDPGConfig
+from arbjax.agent.networks import DDPGNetworks
+from arbjax.agent.replay import ReplayBuffer, Transition
 
 Params = Any
 PyTree = Any
@@ -56,3 +60,24 @@ LEARNER_FIELDS = (
     "actor_opt_state",
     "critic_opt_state",
 )
+
+
+def as_float(x: jax.typing.ArrayLike) -> jax.Array:
+    return jnp.asarray(x, jnp.float32)
+
+
+def with_learner(train_state: TrainState, learner: tuple) -> TrainState:
+    """`train_state` with the learner fields (`TrainState.learner()`'s order) replaced."""
+    return train_state.replace(**dict(zip(LEARNER_FIELDS, learner, strict=True)))
+
+
+class Parts(NamedTuple):
+    """What Algorithm 1's steps share: the config, the env, the networks and their update."""
+
+    config: DDPGConfig
+    env: Environment
+    relabel: Callable[[Transition, Any], jax.Array]
+    networks: DDPGNetworks
+    actor_opt: Any
+    critic_opt: Any
+    update: Callable
