@@ -27,15 +27,15 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from arbjax import compilation, evaluate
+from arbjax import compilation, evaluate, subpolicy
+from arbjax import env as env_lib
 from arbjax.errors import UsageError, run_cli, write_atomic
 from arbjax.report import tables
 from arbjax.run import folder as runs
-from arbjax.run import options
-from arbjax.run.program import Program, TrainConfig
+from arbjax.run import loading, options
+from arbjax.run.program import TrainConfig, make_task
 from arbjax.task import arbitration, methods
 
 PHASES = 5
@@ -211,26 +211,24 @@ def _main(argv: list[str] | None) -> int:
         if bad or not user_names:
             raise ValueError(f"--users={args.users}: choose from {arbitration.EVAL_USERS}")
         if args.run is not None:
-            run_dir = pathlib.Path(args.run)
-            config = runs.read_config(run_dir)
-            if not runs.checkpoints(run_dir):
-                raise ValueError(f"--run={args.run}: no finished checkpoint")
+            run = loading.load_run(args.run)
+            config = run.config
+            eval_env = run.task(arbitration.EVAL_USERS)
         else:
             config = options.config_from_flags(args, TrainConfig()).replace(seeds=1, variants=("combined",)).validate()
-        program = Program(config)
+            env = env_lib.BaxterReach(config.env_config())
+            eval_env = make_task(config, env, subpolicy.load(config.subpolicy, env.config), arbitration.EVAL_USERS)
     except ValueError as err:
         raise UsageError(str(err)) from None
     compilation.enable_cache()
     t0 = time.time()
-    eval_env = program.arbitration_env(arbitration.EVAL_USERS)
     if args.run is not None:
-        actor_params = runs.restore_latest(run_dir, program.state_shape())[0].actor_params
-        evaluated = tuple(m for m in methods.METHODS if m in config.variants or m not in methods.LEARNED)
+        actor_params, evaluated = run.actor_params, run.methods
         seeds, variants = config.seeds, config.variants
-        out = pathlib.Path(args.out or run_dir / "diagnostics")
-    else:  # the task alone: no actor is read (Direct control and blending)
-        actor = arbitration.actor_for(eval_env).init(jax.random.PRNGKey(0), jnp.zeros(eval_env.observation_size))
-        actor_params = jax.tree_util.tree_map(lambda x: x[None], actor)
+        out = pathlib.Path(args.out or run.path / "diagnostics")
+    else:  # the task alone: no actor is read (Direct control and blending); zeros of its shapes
+        shapes = loading.actor_shapes(config, eval_env)
+        actor_params = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)
         evaluated, seeds, variants = ("direct", "blend"), 1, ("combined",)
         out = pathlib.Path(args.out or "runs/diagnostics")
     ev = evaluate.run_evaluation(eval_env, actor_params, variants, user_names, evaluated, seeds, args.episodes,

@@ -11,10 +11,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from arbjax.run import folder as runs
-from arbjax.run.program import Program
-from arbjax.task import arbitration
-from arbjax.task.methods import LEARNED, METHODS
+from arbjax.run import loading
 from arbjax.teleop import core
 
 
@@ -35,37 +32,34 @@ class LoadedRun:
 
 
 def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun:
-    """Loads a training run's actors as `evaluate` does (config.json, latest finished checkpoint).
+    """A training run's assisting actors, from `arbjax.load_run` (config.json, the newest
+    finished checkpoint's actors): the best seed of each variant, or seed `actor_seed`.
 
     Raises:
       ValueError: the folder is not a run, has no finished checkpoint, or the seed is out of range.
     """
     run_dir = pathlib.Path(run_dir)
-    if not run_dir.is_dir():
-        raise ValueError(f"--run={run_dir}: no such folder")
     try:
-        config = runs.read_config(run_dir)
+        run = loading.load_run(run_dir)
     except ValueError as err:
         raise ValueError(f"--run={run_dir}: {err}") from None
-    if not runs.checkpoints(run_dir):
-        raise ValueError(f"--run={run_dir}: no finished checkpoint in {run_dir / 'checkpoints'}")
-    program = Program(config)
-    state, done, checkpoint = runs.restore_latest(run_dir, program.state_shape())
-    seeds = {}
-    for v in config.variants:
-        if actor_seed == "best":
-            seeds[v] = runs.best_seeds(run_dir, (v,), config.seeds, upto=done)[v]
-        else:
-            seeds[v] = int(actor_seed)
-            if seeds[v] >= config.seeds:
-                raise ValueError(f"--actor-seed={actor_seed}: the run has {config.seeds} seeds")
-    index = {v: config.variants.index(v) * config.seeds + seeds[v] for v in config.variants}
-    pair = [index.get(v, index[config.variants[0]]) for v in ("combined", "env")]
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[jnp.asarray(pair)], state.actor_params)
-    methods = tuple(m for m in METHODS if m in config.variants or m not in LEARNED)
-    task = program.arbitration_env(arbitration.EVAL_USERS)
-    return LoadedRun(run_dir=run_dir, checkpoint=checkpoint, env=program.env, policy=program.policy,
-                     actor_params=params, methods=methods, actor_seeds=seeds, intent_config=task.intent_config,
+    config = run.config
+    if actor_seed == "best":
+        seeds = run.best_seeds()
+    else:
+        try:
+            seeds = {v: int(actor_seed) for v in config.variants}
+        except ValueError:
+            raise ValueError(f"--actor-seed={actor_seed!r}: a seed number, or best") from None
+        if not 0 <= seeds[config.variants[0]] < config.seeds:
+            raise ValueError(f"--actor-seed={actor_seed}: the run has {config.seeds} seeds")
+    # The page's step takes [combined, env]; a run of one variant assists with it in both slots.
+    pair = [run.actor(v if v in config.variants else config.variants[0], seeds.get(v, seeds[config.variants[0]]))
+            for v in ("combined", "env")]
+    params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *pair)
+    task = run.task()
+    return LoadedRun(run_dir=run_dir, checkpoint=run.checkpoint, env=task.env, policy=task.subpolicy,
+                     actor_params=params, methods=run.methods, actor_seeds=seeds, intent_config=task.intent_config,
                      actor_input=task.actor_input, vonmises_config=task.vonmises_config)
 
 
