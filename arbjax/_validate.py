@@ -12,12 +12,21 @@ error names the field and its value the same way, before anything is traced:
     check.choice("method", METHODS)
     check.pair("goal_x_range")
     check.fail("buffer_size", f"must be >= batch_size={self.batch_size}")
+
+A file's reader names its keys and shows their JSON (`where`, the file; `owner=""`, bare keys):
+
+    runs/r/config.json: seeds="twelve": must be an integer
+    check = Fields(raw, "", where="runs/r/config.json", error=UsageError)
+    check.types(typing.get_type_hints(TrainConfig))   # int, float, str, None, tuple[X, ...] fields
 """
 
 from __future__ import annotations
 
+import json
 import math
 import numbers
+import types
+import typing
 from collections.abc import Iterable
 from typing import Any, NoReturn
 
@@ -58,6 +67,7 @@ class Fields:
         line's config).
       flags: {field: flag} for a command line's fields whose flag is not the field's name
         ("rate_hz": "--rate").
+      where: a file the values were read from: errors start with it and show values as JSON.
       placeholders: the config is a pytree re-created under tracing (`__post_init__` of a
         struct dataclass): leaves that are not numbers (tracers, None, the placeholders that
         JAX's tree utilities unflatten with) pass unchecked. Tracers pass in any case: the
@@ -65,8 +75,9 @@ class Fields:
     """
 
     def __init__(self, config: Any, owner: str | None = None, *, error: type[ValueError] = ValueError,
-                 flags: dict[str, str] | None = None, placeholders: bool = False):
+                 flags: dict[str, str] | None = None, placeholders: bool = False, where: str | None = None):
         self.config = config
+        self.where = where
         self.owner = type(config).__name__ if owner is None else owner
         self.error = error
         self.flags = flags or {}
@@ -77,12 +88,26 @@ class Fields:
             return self.flags[field]
         if self.owner == "--":
             return "--" + field.replace("_", "-")
-        return f"{self.owner}.{field}"
+        return f"{self.owner}.{field}" if self.owner else field
 
     def fail(self, field: str, why: str, shown: str | None = None) -> NoReturn:
-        """Raises "<name>=<value>: <why>", the field's value as its repr, or `shown`."""
-        value = repr(getattr(self.config, field)) if shown is None else shown
-        raise self.error(f"{self.name(field)}={value}: {why}")
+        """Raises "<name>=<value>: <why>", the field's value as its repr (as JSON, with `where`
+        before it), or `shown`. The error keeps `field` and `why` as attributes, for a reader
+        that names the field its own way."""
+        value = getattr(self.config, field, None)
+        if shown is None:
+            shown = json.dumps(value, default=repr)[:200] if self.where is not None else repr(value)
+        err = self.error(f"{self.where + ': ' if self.where is not None else ''}{self.name(field)}={shown}: {why}")
+        err.field, err.why = field, why
+        raise err
+
+    def types(self, hints: dict[str, Any]) -> None:
+        """Each field of `hints` (`typing.get_type_hints` of a dataclass) that the config has is of
+        its type: int, float (finite), str, bool, None, their unions and `tuple[X, ...]` (a list
+        or tuple of X). Fields of other types are the config's own validation's to check."""
+        for field, hint in hints.items():
+            if hasattr(self.config, field) and not _of_type(getattr(self.config, field), hint):
+                self.fail(field, f"must be {_type_words(hint)}")
 
     def number(self, *fields: str, low: float = -math.inf, high: float = math.inf,
                open_low: bool = False, open_high: bool = False, scalar: bool = False) -> None:
@@ -145,3 +170,39 @@ class Fields:
                     and all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) for v in r)
                     and r[0] <= r[1]):
                 self.fail(field, f"must be {'None or ' if optional else ''}a finite (low, high) pair")
+
+
+def _of_type(value: Any, hint: Any) -> bool:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is float:
+        if not isinstance(value, numbers.Real) or isinstance(value, (bool, np.bool_)):
+            return False
+        try:
+            return math.isfinite(float(value))
+        except OverflowError:
+            return False
+    if hint is int:
+        return is_int(value)
+    if hint in (str, bool):
+        return isinstance(value, hint)
+    if hint is type(None):
+        return value is None
+    if origin in (typing.Union, types.UnionType):
+        return any(_of_type(value, a) for a in args)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        return isinstance(value, (list, tuple)) and all(_of_type(v, args[0]) for v in value)
+    return True
+
+
+def _type_words(hint: Any) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    words = {float: "a finite number", int: "an integer", str: "a string", bool: "true or false",
+             type(None): "null"}
+    if hint in words:
+        return words[hint]
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_words(a) for a in args)
+    if origin is tuple:
+        plural = {float: "finite numbers", int: "integers", str: "strings"}
+        return f"a list of {plural.get(args[0], _type_words(args[0]))}"
+    return str(hint)

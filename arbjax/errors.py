@@ -6,15 +6,31 @@ turns it into one line on stderr, `error: <message>`, and exit status 2. Any oth
 is a bug in arbjax and keeps its traceback.
 
 `UsageError` is a `ValueError`, so library callers that catch `ValueError` keep working.
+
+Outputs follow one rule: no command deletes, replaces or writes into anything it did not write.
+Every folder arbjax writes holds a marker file, `.arbjax-output` (JSON: which command wrote it).
+A command writes into a folder only if it is new, empty, marked, or an older arbjax output that
+the command's own `legacy` test recognises (written before markers existed: a run folder whose
+`config.json` reads as a run, a sub-policy folder whose `config.json` reads as one, a folder
+holding only the files that command writes); `--overwrite` deletes only such a folder. A scratch
+name beside the user's (`RUN.replaced`) is the first free one (`RUN.replaced`, `RUN.replaced-2`,
+...), claimed with an exclusive `mkdir` before anything moves there.
 """
 
 from __future__ import annotations
 
+import fnmatch
+import json
 import os
 import pathlib
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+
+MARKER = ".arbjax-output"
+# The temporary files arbjax's writers leave if killed mid-write (`write_atomic`'s, a recorded
+# episode's), removed from a folder of arbjax's at the next start (`remove_stale_temps`).
+TEMP_PATTERNS = (".*.tmp",)
 
 
 class UsageError(ValueError):
@@ -76,3 +92,97 @@ def write_atomic(path: pathlib.Path, data: bytes | str) -> None:
         pass
     finally:
         os.close(dir_fd)
+
+
+# ------------------------------------------------------------------ output folders
+def marker(path: pathlib.Path) -> dict | None:
+    """The marker of a folder arbjax wrote ({"written_by": command}), or None."""
+    try:
+        data = json.loads((pathlib.Path(path) / MARKER).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    return data if isinstance(data, dict) and isinstance(data.get("written_by"), str) else None
+
+
+def is_arbjax_output(path: pathlib.Path, legacy: Callable[[pathlib.Path], bool] | None = None) -> bool:
+    """Whether `path` is a folder arbjax wrote: marked, or recognised by `legacy` (see the module)."""
+    path = pathlib.Path(path)
+    if not path.is_dir() or path.is_symlink():
+        return False
+    return marker(path) is not None or (legacy is not None and legacy(path))
+
+
+def only_files(names: Iterable[str]) -> Callable[[pathlib.Path], bool]:
+    """A `legacy` test: the folder holds nothing but these names (shell patterns) and arbjax's temp files."""
+    patterns = (*names, *TEMP_PATTERNS)
+
+    def test(path: pathlib.Path) -> bool:
+        try:
+            entries = [p.name for p in pathlib.Path(path).iterdir()]
+        except OSError:
+            return False
+        return bool(entries) and all(any(fnmatch.fnmatchcase(n, p) for p in patterns) for n in entries)
+    return test
+
+
+def check_output_folder(path: pathlib.Path, flag: str, legacy: Callable[[pathlib.Path], bool] | None = None) -> None:
+    """Before any work: UsageError naming `flag` unless arbjax may write into `path` (new, empty,
+    or arbjax's) and can (`check_writable_folder`)."""
+    path = pathlib.Path(path)
+    check_writable_folder(path, flag)
+    if path.is_symlink() or (path.is_dir() and any(path.iterdir()) and not is_arbjax_output(path, legacy)):
+        raise UsageError(f"{flag}={path}: holds files that arbjax did not write (no {MARKER} there); "
+                         "choose a new or empty folder")
+
+
+def claim_output_folder(path: pathlib.Path, writer: str, flag: str,
+                        legacy: Callable[[pathlib.Path], bool] | None = None) -> pathlib.Path:
+    """Makes `path` (checked as `check_output_folder` does) and marks it as `writer`'s output;
+    removes the temp files a killed writer left there. Returns `path`."""
+    path = pathlib.Path(path)
+    check_output_folder(path, flag, legacy)
+    path.mkdir(parents=True, exist_ok=True)
+    if marker(path) is None:
+        write_atomic(path / MARKER, json.dumps({"written_by": writer}) + "\n")
+    remove_stale_temps(path)
+    return path
+
+
+def remove_stale_temps(path: pathlib.Path) -> list[pathlib.Path]:
+    """Removes the temp files (`TEMP_PATTERNS`) that a kill left in `path`, a folder of arbjax's
+    (marked; nothing is removed elsewhere). Returns what was removed."""
+    path = pathlib.Path(path)
+    if marker(path) is None:
+        return []
+    removed = []
+    for entry in path.iterdir():
+        if any(fnmatch.fnmatchcase(entry.name, p) for p in TEMP_PATTERNS) and entry.is_file() \
+                and not entry.is_symlink():
+            entry.unlink(missing_ok=True)
+            removed.append(entry)
+    return removed
+
+
+def free_name(path: pathlib.Path, suffix: str) -> pathlib.Path:
+    """The first of `path+suffix`, `path+suffix-2`, ... that nothing holds (not even a broken link)."""
+    path = pathlib.Path(path)
+    n = 1
+    while True:
+        candidate = path.with_name(f"{path.name}{suffix}" + (f"-{n}" if n > 1 else ""))
+        if not os.path.lexists(candidate):
+            return candidate
+        n += 1
+
+
+def move_aside(path: pathlib.Path, suffix: str) -> pathlib.Path:
+    """Renames the folder `path` to a free name beside it (`free_name`), claimed first with an
+    exclusive `mkdir` so that nothing another process made there is replaced. Returns the name."""
+    path = pathlib.Path(path)
+    while True:
+        target = free_name(path, suffix)
+        try:
+            os.mkdir(target)
+        except FileExistsError:
+            continue
+        os.rename(path, target)  # onto the empty folder just made: fails rather than replace anything else
+        return target

@@ -25,10 +25,20 @@ import jax
 import numpy as np
 
 from arbjax import compilation, evaluate, sharding, subpolicy
-from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
+from arbjax.errors import (
+    UsageError,
+    check_writable_folder,
+    claim_output_folder,
+    is_arbjax_output,
+    move_aside,
+    run_cli,
+    write_atomic,
+)
 from arbjax.run.folder import (
     append_metrics,
+    is_run_folder,
     read_config,
+    remove_partial_checkpoints,
     read_metrics,
     restore_latest,
     save_checkpoint,
@@ -223,13 +233,22 @@ def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, args: argparse.
         raise UsageError(f"--resume: {run_dir} does not exist (start it without --resume)")
     if args.resume and args.overwrite:
         raise UsageError("--resume and --overwrite: choose one")
-    if (args.resume or args.overwrite) and run_dir.exists():
+    if args.stop_after is not None and args.stop_after < 1:
+        raise UsageError(f"--stop-after={args.stop_after}: must be an integer >= 1 (a checkpoint is written then)")
+    if args.overwrite and run_dir.exists() and not is_arbjax_output(run_dir, is_run_folder):
+        why = "no .arbjax-output marker"
+        try:
+            read_config(run_dir)
+        except UsageError as err:
+            why += f", and {err}"
+        raise UsageError(f"--overwrite: {run_dir} is not a folder arbjax wrote ({why}); --overwrite touches "
+                         "nothing there")
+    if args.resume and run_dir.exists():
         try:
             saved = read_config(run_dir)
         except UsageError as err:
-            flag = "--resume" if args.resume else "--overwrite"
-            raise UsageError(f"{flag}: {err}; {flag} touches nothing there") from None
-        if args.resume and saved != config:
+            raise UsageError(f"--resume: {err}; --resume touches nothing there") from None
+        if saved != config:
             diff = saved.differences(config)
             raise UsageError(f"--resume with other options than the run's (saved, given): {diff}")
     check_writable_folder(run_dir.parent if args.overwrite and run_dir.exists() else run_dir, "--run")
@@ -267,16 +286,14 @@ def _main(argv: list[str] | None) -> int:
         cache = compilation.enable_cache(not args.no_compile_cache)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    # --overwrite keeps the old run aside until the new one has its first checkpoint.
-    replaced = run_dir.with_name(run_dir.name + ".replaced")
+    # --overwrite keeps the old run aside, under a free name, until the new one has its first checkpoint.
+    replaced = None
     if args.overwrite and run_dir.exists() and sharding.is_primary():
-        if replaced.exists():  # an earlier --overwrite that did not get that far: the old run is there
-            shutil.rmtree(run_dir)
-        else:
-            run_dir.rename(replaced)
+        replaced = move_aside(run_dir, ".replaced")
         print(f"--overwrite: the old run is kept in {replaced} until this one's first checkpoint")
     if sharding.is_primary():
-        run_dir.mkdir(parents=True, exist_ok=True)
+        claim_output_folder(run_dir, "arbjax.train", "--run", legacy=is_run_folder)
+        remove_partial_checkpoints(run_dir)
         if not args.resume:  # a resumed run's config.json is the one it was checked against
             write_config(run_dir, config)
 
@@ -315,8 +332,9 @@ def _main(argv: list[str] | None) -> int:
             append_metrics(run_dir, config, metrics, done)
         done += config.chunk
         save_checkpoint(run_dir, state, done)
-        if replaced.exists() and sharding.is_primary():
-            shutil.rmtree(replaced)
+        if replaced is not None and sharding.is_primary():
+            shutil.rmtree(replaced)  # the old run this command moved aside, and nothing else
+            replaced = None
         ok = success_of(metrics).reshape(len(config.variants), config.seeds, -1)
         ret = np.asarray(metrics["episode_return"]).reshape(len(config.variants), config.seeds, -1)
         bar.update(config.chunk)

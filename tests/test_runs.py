@@ -68,10 +68,10 @@ def test_a_config_json_holds_the_whole_ddpg_config():
     assert data["ddpg"]["num_episodes"] == 200 and data["ddpg"]["episode_length"] == 80
     assert runs.config_from_json(json.loads(json.dumps(data))) == PRESETS["paper"]
     for bad, words in (({"colour": 1}, "unknown keys ['ddpg.colour']"), ([], "ddpg=[] is not an object"),
-                       ({"actor_hidden": 16}, "ddpg.actor_hidden=16 is not a list")):
+                       ({"actor_hidden": 16}, "ddpg.actor_hidden=16: must be a list of integers")):
         with pytest.raises(UsageError, match=re.escape(words)):
             runs.config_from_json(data | {"ddpg": bad})
-    with pytest.raises(UsageError, match=re.escape("train_users='straight' is not a list")):
+    with pytest.raises(UsageError, match=re.escape('train_users="straight": must be a list of strings')):
         runs.config_from_json(data | {"train_users": "straight"})
     # A folder written before train_users trained with every user, the default.
     assert runs.config_from_json({k: v for k, v in data.items() if k != "train_users"}).train_users == (

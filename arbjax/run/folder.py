@@ -1,5 +1,6 @@
 """A run folder of `python -m arbjax.train` and every file in it, read and written in one place.
 
+    RUN/.arbjax-output          the marker of a folder arbjax wrote (`arbjax.errors`)
     RUN/config.json             the run's `TrainConfig` (with the folder format's version)
     RUN/metrics.jsonl           one JSON line per (episode, seed, reward variant)
     RUN/checkpoints/NNNNNN/     orbax checkpoints after NNNNNN episodes (`DONE` marks a finished one)
@@ -24,6 +25,8 @@ import pathlib
 import shutil
 import signal
 import sys
+import types
+import typing
 from collections.abc import Callable
 from typing import Any
 
@@ -32,7 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax import sharding
-from arbjax.errors import UsageError, write_atomic
+from arbjax._validate import Fields
+from arbjax.errors import UsageError, marker, write_atomic
 from arbjax.run.program import TrainConfig
 
 RUN_VERSION = 4
@@ -108,14 +112,35 @@ def config_from_json(data: Any, source: str = "config.json") -> TrainConfig:
         f.name for f in dataclasses.fields(base)})
     if unknown:
         raise UsageError(f"{source}: unknown keys {unknown} (written by another version of arbjax?)")
-    for key, value in (*data.items(), *(("ddpg." + k, v) for k, v in ddpg.items())):
-        if key.endswith(("variants", "train_users", "_hidden")) and not isinstance(value, (list, tuple)):
-            raise UsageError(f"{source}: {key}={value!r} is not a list")
-    for key in ("variants", "train_users"):
-        if key in data:
-            data[key] = tuple(data[key])
-    ddpg = {k: tuple(v) if isinstance(v, list) else v for k, v in ddpg.items()}
-    return TrainConfig(**data, ddpg=base.replace(**ddpg))
+    ddpg_names = {new: old for old, new in _V3_DDPG.items()} if version in (1, 2, 3) else {}
+    return _checked(data, ddpg, source, ddpg_names)
+
+
+def _checked(data: dict[str, Any], ddpg: dict[str, Any], source: str, ddpg_names: dict[str, str]) -> TrainConfig:
+    """The config of a file's keys, each checked for its field's type, then by the configs' own
+    validation; UsageError naming `source`, the key and its JSON value."""
+    base = TrainConfig().ddpg
+    check = Fields(types.SimpleNamespace(**data), "", where=source, error=UsageError)
+    check.types(typing.get_type_hints(TrainConfig))
+    # A version-3 file keeps DDPG's settings among the run's keys (`_V3_DDPG`), version 4 under "ddpg".
+    ddpg_check = Fields(types.SimpleNamespace(**ddpg), "" if ddpg_names else "ddpg", where=source,
+                        error=UsageError, flags=ddpg_names)
+    ddpg_check.types(typing.get_type_hints(type(base)))
+    ddpg = base.replace(**{k: tuple(v) if isinstance(v, list) else v for k, v in ddpg.items()})
+    _validated(ddpg.validate, ddpg_check, source)
+    config = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}, ddpg=ddpg)
+    return _validated(config.validate, check, source)
+
+
+def _validated(validate: Callable[[], Any], check: Fields, source: str) -> Any:
+    """`validate()`, its error naming the file's key and JSON value where it names a field of the file."""
+    try:
+        return validate()
+    except ValueError as err:
+        field = getattr(err, "field", None)
+        if field is not None and hasattr(check.config, field):
+            check.fail(field, err.why)
+        raise UsageError(f"{source}: {err}") from None
 
 
 def read_config(run_dir: pathlib.Path) -> TrainConfig:
@@ -170,6 +195,16 @@ def save_checkpoint(run_dir: pathlib.Path, state, episodes_done: int) -> pathlib
         tmp.rename(final)
     sharding.barrier("checkpoint-done")
     return final
+
+
+def remove_partial_checkpoints(run_dir: pathlib.Path) -> None:
+    """Removes the `NNNNNN.partial` folders a kill mid-save left in a run folder of arbjax's."""
+    root = pathlib.Path(run_dir) / "checkpoints"
+    if marker(run_dir) is None or not root.is_dir():
+        return
+    for p in root.iterdir():
+        if p.name.endswith(".partial") and p.name[:-len(".partial")].isdigit() and p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
 
 
 def checkpoints(run_dir: pathlib.Path) -> list[tuple[pathlib.Path, int]]:
