@@ -31,7 +31,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax import compilation, evaluate
-from arbjax.errors import UsageError, run_cli, write_atomic
+from arbjax.errors import (
+    UsageError,
+    check_output_folder,
+    claim_output_folder,
+    only_files,
+    run_cli,
+    write_atomic,
+)
 from arbjax.report import tables
 from arbjax.run import folder as runs
 from arbjax.run.program import Program, TrainConfig
@@ -172,6 +179,10 @@ def compare(run_dirs: list[pathlib.Path], eval_dir: str = "eval") -> str:
     return head + "\n".join(lines) + "\n"
 
 
+# An --out folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
+OUTPUT_FILES = only_files(("diagnostics.json", "diagnostics.md", "diagnostics.png"))
+
+
 def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: _main(argv))
 
@@ -201,6 +212,9 @@ def _main(argv: list[str] | None) -> int:
                         help="with --compare: the evaluation folder inside each run (e.g. one of python -m "
                              "arbjax.evaluate --seed S --out RUN/NAME)")
     args = parser.parse_args(argv)
+    if args.compare is None:  # before the rollouts, not after
+        out = pathlib.Path(args.out or (pathlib.Path(args.run) / "diagnostics" if args.run else "runs/diagnostics"))
+        check_output_folder(out, "--out" if args.out else "--run" if args.run else "--out", OUTPUT_FILES)
     if args.compare is not None:
         try:
             print(compare([pathlib.Path(r) for r in args.compare], args.eval_dir), end="")
@@ -235,12 +249,10 @@ def _main(argv: list[str] | None) -> int:
         actor_params = runs.restore_latest(run_dir, program.state_shape())[0].actor_params
         evaluated = tuple(m for m in methods.METHODS if m in config.variants or m not in methods.LEARNED)
         seeds, variants = config.seeds, config.variants
-        out = pathlib.Path(args.out or run_dir / "diagnostics")
     else:  # the task alone: no actor is read (Direct control and blending)
         actor = arbitration.actor_for(eval_env).init(jax.random.PRNGKey(0), jnp.zeros(eval_env.observation_size))
         actor_params = jax.tree_util.tree_map(lambda x: x[None], actor)
         evaluated, seeds, variants = ("direct", "blend"), 1, ("combined",)
-        out = pathlib.Path(args.out or "runs/diagnostics")
     ev = evaluate.run_evaluation(eval_env, actor_params, variants, user_names, evaluated, seeds, args.episodes,
                                  jax.random.PRNGKey(args.seed))
     summary = summarise(ev)
@@ -249,7 +261,7 @@ def _main(argv: list[str] | None) -> int:
                        "decision_test": config.decision_test, "peak_threshold": config.peak_threshold,
                        "wrong_object_reward": config.wrong_object_reward, "user_set": config.user_set,
                        "subpolicy": str(config.subpolicy or "packaged")}
-    out.mkdir(parents=True, exist_ok=True)
+    claim_output_folder(out, "arbjax.diagnostics", "--out", OUTPUT_FILES)
     write_atomic(out / "diagnostics.json", json.dumps(summary, indent=2))
     table = markdown(summary)
     write_atomic(out / "diagnostics.md", table)

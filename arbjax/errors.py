@@ -174,9 +174,9 @@ def free_name(path: pathlib.Path, suffix: str) -> pathlib.Path:
         n += 1
 
 
-def move_aside(path: pathlib.Path, suffix: str) -> pathlib.Path:
-    """Renames the folder `path` to a free name beside it (`free_name`), claimed first with an
-    exclusive `mkdir` so that nothing another process made there is replaced. Returns the name."""
+def claim_free(path: pathlib.Path, suffix: str) -> pathlib.Path:
+    """A new empty folder beside `path` under a free name (`free_name`), made with an exclusive
+    `mkdir`: no other process's folder of that name is ever written into."""
     path = pathlib.Path(path)
     while True:
         target = free_name(path, suffix)
@@ -184,5 +184,11 @@ def move_aside(path: pathlib.Path, suffix: str) -> pathlib.Path:
             os.mkdir(target)
         except FileExistsError:
             continue
-        os.rename(path, target)  # onto the empty folder just made: fails rather than replace anything else
         return target
+
+
+def move_aside(path: pathlib.Path, suffix: str) -> pathlib.Path:
+    """Renames the folder `path` to a free name beside it (`claim_free`) and returns that name."""
+    target = claim_free(path, suffix)
+    os.rename(path, target)  # onto the empty folder just made: fails rather than replace anything else
+    return target

@@ -39,7 +39,14 @@ import numpy as np
 
 from arbjax import compilation, vonmises
 from arbjax import env as env_lib
-from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
+from arbjax.errors import (
+    UsageError,
+    check_output_folder,
+    claim_output_folder,
+    only_files,
+    run_cli,
+    write_atomic,
+)
 from arbjax.report.figures import plot_authority, plot_trajectories
 from arbjax.report.tables import (
     Evaluation,
@@ -310,6 +317,11 @@ def source_line(checkpoint: pathlib.Path, episodes_done: int, episodes_planned: 
     return line + "."
 
 
+# An --out folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
+OUTPUT_FILES = only_files(("table1_*", "episodes_sound.npz", "authority.png", "trajectories.png", "summary.json",
+                           "recorded_*"))
+
+
 def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: _main(argv))
 
@@ -347,7 +359,8 @@ def _main(argv: list[str] | None) -> int:
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
     runs.read_metrics(run_dir)  # a damaged metrics file is found now, not after the rollouts
     out = run_dir / "eval" if args.out is None else pathlib.Path(args.out)
-    check_writable_folder(out, "--run" if args.out is None else "--out")
+    out_flag = "--run" if args.out is None else "--out"
+    check_output_folder(out, out_flag, OUTPUT_FILES)
     if args.recorded is not None:
         from arbjax.teleop import recording
 
@@ -375,7 +388,7 @@ def _main(argv: list[str] | None) -> int:
                                                     num_goals=c.num_goals, include_aborted=args.include_aborted)
         except ValueError as err:
             raise UsageError(f"--recorded={args.recorded}: {err}") from None
-        out.mkdir(parents=True, exist_ok=True)
+        claim_output_folder(out, "arbjax.evaluate", out_flag, OUTPUT_FILES)
         ev = run_recorded_evaluation(program.env, program.policy, state.actor_params, config.variants,
                                      config.seeds, methods, evalset)
         rows = sound_rows(ev)
@@ -388,7 +401,7 @@ def _main(argv: list[str] | None) -> int:
         print(sound_markdown(rows))
         print(f"{len(evalset.files)} recorded episodes x {config.seeds} seeds; wrote {out} ({time.time() - t0:.1f} s)")
         return 0
-    out.mkdir(parents=True, exist_ok=True)
+    claim_output_folder(out, "arbjax.evaluate", out_flag, OUTPUT_FILES)
 
     ev = run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS, methods,
                         config.seeds, episodes, key)

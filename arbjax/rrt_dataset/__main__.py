@@ -18,12 +18,14 @@ import jax
 import tqdm
 
 from arbjax import env as env_lib
-from arbjax.errors import UsageError, check_writable_folder, run_cli
+from arbjax.errors import UsageError, check_output_folder, claim_output_folder, only_files, run_cli
 from arbjax.rrt_dataset import dataset as dataset_lib
 from arbjax.rrt_dataset import files
 from arbjax.rrt_dataset.config import DatasetConfig
 
 FILE_NAME = "rrt_dataset.npz"
+# An --out folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
+OUTPUT_FILES = only_files((FILE_NAME, "rrt_dataset.json"))
 DEFAULT_REPLAY_NOISE = DatasetConfig().replay_noise
 
 
@@ -59,7 +61,7 @@ def _main(argv: list[str] | None) -> int:
     # Everything is checked before the generation, which takes hours at 24K trajectories.
     if path.exists() and not args.overwrite:
         raise UsageError(f"--out={args.out}: {path} exists; pass --overwrite to replace it")
-    check_writable_folder(args.out, "--out")
+    check_output_folder(args.out, "--out", OUTPUT_FILES)
     batch_size = default_batch_size() if args.batch_size is None else args.batch_size
     try:
         config = DatasetConfig(batch_size=batch_size, replay_noise=args.replay_noise)
@@ -92,7 +94,7 @@ def _main(argv: list[str] | None) -> int:
           + ", ".join(f"{k} {v}" for k, v in discarded.items()))
     print(f"{int(data.length.sum())} samples; {seconds:.1f} s including compilation "
           f"({data.num_trajectories / seconds:.1f} kept trajectories/s)")
-    args.out.mkdir(parents=True, exist_ok=True)
+    claim_output_folder(args.out, "arbjax.rrt_dataset", "--out", OUTPUT_FILES)
     try:
         files.save(data, path, overwrite=args.overwrite)
     except FileExistsError as e:

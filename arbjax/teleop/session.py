@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax._validate import Fields, is_int
-from arbjax.errors import check_writable_folder
+from arbjax.errors import claim_output_folder, only_files
 from arbjax.task.methods import METHOD_LABELS, METHODS
 from arbjax.teleop import core, recording
 from arbjax.teleop.actors import CompiledStep, LoadedRun
@@ -107,7 +107,8 @@ class Session:
         self.env_config = run.env.config
         self.num_goals = self.env_config.num_goals
         self.record_dir = pathlib.Path(self.config.record_dir or (run.run_dir / "teleop"))
-        check_writable_folder(self.record_dir, "--record-dir")  # before a person's first episode, not at its save
+        # Made and marked before a person's first episode, not at its save; a kill's temp files go.
+        claim_output_folder(self.record_dir, "arbjax.teleop", "--record-dir", only_files(("episode_*.npz",)))
         self.compiled = CompiledStep(run) if compiled is None else compiled
         self._reset, self._step = self.compiled.reset, self.compiled.step
         self.compile_s = self.compiled.compile_s

@@ -23,9 +23,10 @@ robot-only control in the environment, and writes an orbax checkpoint with its c
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import glob
 import json
+import os
 import pathlib
 import shutil
 from typing import Any
@@ -38,6 +39,7 @@ import optax
 from flax import struct
 
 from arbjax import env as env_lib
+from arbjax import errors
 from arbjax._validate import Fields
 
 CHECKPOINT_VERSION = 1
@@ -303,26 +305,47 @@ def _config_json(policy_config: SubPolicyConfig, env_config: env_lib.EnvConfig) 
             "env": dataclasses.asdict(env_config)}
 
 
+def is_checkpoint_folder(path: pathlib.Path) -> bool:
+    """Whether `path` holds a sub-policy checkpoint (its `config.json` names a sub-policy): the
+    `legacy` rule of `arbjax.errors` for a folder written before the output markers."""
+    try:
+        meta = json.loads((pathlib.Path(path) / "config.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(meta, dict) and isinstance(meta.get("subpolicy"), dict)
+
+
 def save(policy: SubPolicy, directory: str | pathlib.Path, metrics: dict | None = None,
          overwrite: bool = False) -> pathlib.Path:
-    """Writes an orbax checkpoint of the parameters plus `config.json` (impure)."""
+    """Writes an orbax checkpoint of the parameters plus `config.json` (impure).
+
+    The checkpoint is written into a new folder beside `directory` (`NAME.tmp`, or the first free
+    `NAME.tmp-N`) and renamed into place; with `overwrite`, an existing checkpoint folder of
+    arbjax's is moved aside first and deleted last. A folder arbjax did not write is never
+    replaced, and the unfinished folders of a killed save are removed.
+    """
     import orbax.checkpoint as ocp
 
     directory = pathlib.Path(directory).resolve()
     if directory.exists() and not overwrite:
         raise FileExistsError(f"{directory} exists; pass overwrite=True (--overwrite) to replace it")
-    tmp = directory.with_name(directory.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    ckptr = ocp.PyTreeCheckpointer()
-    ckptr.save(tmp / "params", jax.tree_util.tree_map(np.asarray, policy.params))
+    if os.path.lexists(directory) and not errors.is_arbjax_output(directory, is_checkpoint_folder):
+        raise FileExistsError(f"{directory}: not a sub-policy folder arbjax wrote; nothing there is replaced")
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    for old in directory.parent.glob(glob.escape(directory.name) + ".tmp*"):
+        if old.is_dir() and not old.is_symlink() and (errors.marker(old) or {}).get("unfinished"):
+            shutil.rmtree(old)
+    tmp = errors.claim_free(directory, ".tmp")
+    errors.write_atomic(tmp / errors.MARKER, json.dumps({"written_by": "arbjax.subpolicy", "unfinished": True}))
+    ocp.PyTreeCheckpointer().save(tmp / "params", jax.tree_util.tree_map(np.asarray, policy.params))
     meta = _config_json(policy.config, policy.env_config)
     meta["metrics"] = metrics or {}
-    (tmp / "config.json").write_text(json.dumps(meta, indent=2))
-    if directory.exists():
-        shutil.rmtree(directory)
+    errors.write_atomic(tmp / "config.json", json.dumps(meta, indent=2))
+    errors.write_atomic(tmp / errors.MARKER, json.dumps({"written_by": "arbjax.subpolicy"}))
+    aside = errors.move_aside(directory, ".replaced") if directory.exists() else None
     tmp.rename(directory)
+    if aside is not None:
+        shutil.rmtree(aside)  # the checkpoint this call moved aside, and nothing else
     return directory
 
 
@@ -399,61 +422,3 @@ def _load(directory: pathlib.Path, env_config: env_lib.EnvConfig | None) -> SubP
     if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(params)):
         raise ValueError(f"{directory}: parameters hold non-finite values")
     return SubPolicy(params=params, config=config, env_config=saved_env)
-
-
-def main(argv: list[str] | None = None) -> int:
-    from arbjax.errors import run_cli
-
-    return run_cli(lambda: _main(argv))
-
-
-def _main(argv: list[str] | None) -> int:
-    from arbjax.errors import UsageError, check_writable_folder
-
-    parser = argparse.ArgumentParser(description="Train the goal-conditioned sub-policy by imitation.")
-    parser.add_argument("--dataset", required=True, help="dataset file from `python -m arbjax.rrt_dataset`")
-    parser.add_argument("--out", required=True, help="checkpoint directory to write")
-    parser.add_argument("--steps", type=int, default=default_config().steps)
-    parser.add_argument("--batch-size", type=int, default=default_config().batch_size)
-    parser.add_argument("--hidden", type=int, nargs="+", default=list(default_config().hidden))
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--inputs", default=default_config().inputs, choices=tuple(NUM_FEATURES),
-                        help="the network's state: position (Sec. IV-B) or position_velocity (ablation)")
-    parser.add_argument("--eval-episodes", type=int, default=1000)
-    parser.add_argument("--overwrite", action="store_true")
-    args = parser.parse_args(argv)
-    from arbjax import rrt_dataset
-
-    try:
-        config = default_config().replace(steps=args.steps, batch_size=args.batch_size,
-                                          hidden=tuple(args.hidden), seed=args.seed,
-                                          inputs=args.inputs).validate()
-    except ValueError as err:
-        raise UsageError(str(err)) from None
-    out = pathlib.Path(args.out)
-    if out.exists() and not args.overwrite:  # before hours of training, not after
-        raise UsageError(f"--out={out}: exists; pass --overwrite to replace it")
-    check_writable_folder(out.parent if out.exists() else out, "--out")
-    try:
-        dataset = rrt_dataset.load(args.dataset)
-    except (ValueError, OSError) as err:
-        raise UsageError(f"--dataset={args.dataset}: {err}") from None
-    env_config = dataset.meta.env_config
-    policy, metrics = train(dataset.samples(), env_config, config, progress=True)
-    print(f"held-out imitation MSE {metrics['heldout_mse']:.4f} (normalised action), "
-          f"cosine {metrics['heldout_cosine']:.3f}")
-    env = env_lib.BaxterReach(env_config)
-    stats = summarise_rollouts(robot_only_rollouts(env, policy, jax.random.PRNGKey(args.seed + 1),
-                                                   args.eval_episodes))
-    print(f"robot-only control over {stats['episodes']} episodes: success {stats['success']:.3f}, "
-          f"success without collision {stats['success_without_collision']:.3f}")
-    metrics.update({f"robot_only_{k}": v for k, v in stats.items()})
-    metrics["dataset"] = str(args.dataset)
-    metrics["dataset_trajectories"] = dataset.num_trajectories
-    out = save(policy, args.out, metrics, overwrite=args.overwrite)
-    print(f"wrote {out}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

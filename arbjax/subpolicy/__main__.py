@@ -1,0 +1,92 @@
+"""`python -m arbjax.subpolicy --dataset FILE --out DIR`: train the sub-policy by imitation.
+
+Every option, the dataset and the output folder are checked before the training, which takes
+minutes to hours; the checkpoint is written as `arbjax.subpolicy.save` does (a marked folder,
+renamed into place; `--overwrite` replaces only a checkpoint folder arbjax wrote).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import re
+
+import jax
+
+from arbjax import env as env_lib
+from arbjax import subpolicy
+from arbjax.errors import UsageError, check_writable_folder, is_arbjax_output, run_cli
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(lambda: _main(argv))
+
+
+def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.SubPolicyConfig]:
+    """The options and the network's config, every one checked (UsageError naming the flag)."""
+    defaults = subpolicy.default_config()
+    parser = argparse.ArgumentParser(prog="python -m arbjax.subpolicy",
+                                     description="Train the goal-conditioned sub-policy by imitation.")
+    parser.add_argument("--dataset", required=True, help="dataset file from `python -m arbjax.rrt_dataset`")
+    parser.add_argument("--out", required=True, help="checkpoint directory to write")
+    parser.add_argument("--steps", type=int, default=defaults.steps)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--inputs", default=defaults.inputs, choices=tuple(subpolicy.NUM_FEATURES),
+                        help="the network's state: position (Sec. IV-B) or position_velocity (ablation)")
+    parser.add_argument("--eval-episodes", type=int, default=1000,
+                        help="robot-only episodes rolled out after training (success rates in config.json)")
+    parser.add_argument("--overwrite", action="store_true", help="replace a sub-policy folder arbjax wrote")
+    args = parser.parse_args(argv)
+    try:
+        config = defaults.replace(steps=args.steps, batch_size=args.batch_size, hidden=tuple(args.hidden),
+                                  seed=args.seed, inputs=args.inputs).validate()
+    except ValueError as err:  # only the flags' fields differ from the defaults: name the flag
+        raise UsageError(re.sub(r"SubPolicyConfig\.(\w+)", lambda m: "--" + m.group(1).replace("_", "-"),
+                                str(err))) from None
+    if args.eval_episodes < 1:
+        raise UsageError(f"--eval-episodes={args.eval_episodes}: must be an integer >= 1")
+    if not 0 <= args.seed < 2**32:
+        raise UsageError(f"--seed={args.seed}: must be an integer in [0, 2**32)")
+    out = pathlib.Path(args.out)
+    if os.path.lexists(out) and not args.overwrite:
+        raise UsageError(f"--out={out}: exists; pass --overwrite to replace it")
+    if os.path.lexists(out) and not is_arbjax_output(out, subpolicy.is_checkpoint_folder):
+        raise UsageError(f"--overwrite: {out} is not a sub-policy folder arbjax wrote (no .arbjax-output marker, "
+                         "no sub-policy config.json); --overwrite touches nothing there")
+    check_writable_folder(out.parent, "--out")
+    return args, config
+
+
+def _main(argv: list[str] | None) -> int:
+    from arbjax import rrt_dataset
+
+    args, config = parse_args(argv)
+    try:
+        dataset = rrt_dataset.load(args.dataset)
+    except (ValueError, OSError) as err:
+        raise UsageError(f"--dataset={args.dataset}: {err}") from None
+    env_config = dataset.meta.env_config
+    policy, metrics = subpolicy.train(dataset.samples(), env_config, config, progress=True)
+    print(f"held-out imitation MSE {metrics['heldout_mse']:.4f} (normalised action), "
+          f"cosine {metrics['heldout_cosine']:.3f}")
+    env = env_lib.BaxterReach(env_config)
+    stats = subpolicy.summarise_rollouts(subpolicy.robot_only_rollouts(
+        env, policy, jax.random.PRNGKey(args.seed + 1), args.eval_episodes))
+    print(f"robot-only control over {stats['episodes']} episodes: success {stats['success']:.3f}, "
+          f"success without collision {stats['success_without_collision']:.3f}")
+    metrics.update({f"robot_only_{k}": v for k, v in stats.items()})
+    metrics["dataset"] = str(args.dataset)
+    metrics["dataset_trajectories"] = dataset.num_trajectories
+    try:
+        out = subpolicy.save(policy, args.out, metrics, overwrite=args.overwrite)
+    except FileExistsError as err:  # a folder that appeared during the training
+        raise UsageError(f"--out={args.out}: {err}") from None
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
