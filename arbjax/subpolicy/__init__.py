@@ -44,7 +44,7 @@ from arbjax._validate import Fields
 
 CHECKPOINT_VERSION = 1
 NUM_FEATURES = {"position": 11, "position_velocity": 13}  # network inputs per `SubPolicyConfig.inputs`
-PACKAGED_CHECKPOINT = pathlib.Path(__file__).parent / "data" / "subpolicy"
+PACKAGED_CHECKPOINT = pathlib.Path(__file__).parents[1] / "data" / "subpolicy"
 # The checkpoint shipped for each named scene (`arbjax.env.SCENES`).
 PACKAGED_CHECKPOINTS = {"paper": PACKAGED_CHECKPOINT, "tall": PACKAGED_CHECKPOINT.with_name("subpolicy_tall")}
 
