@@ -518,7 +518,7 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
         raw = socket.create_connection((host, port), timeout=5)
         raw.sendall(f"POST /api HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
                     "Content-Length: \u00b2\r\n\r\n".encode())
-        assert raw.recv(200).startswith(b"HTTP/1.1 411")
+        assert raw.recv(200).startswith(b"HTTP/1.1 400")  # h11: a Content-Length of digits only
         raw.close()
         # Drip-fed headers: more than MAX_PENDING of them; the oldest go, the page still loads,
         # and every one is cut by the header deadline.
@@ -530,7 +530,7 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
         time.sleep(0.3)
         assert srv.connections <= server.MAX_PENDING + 4
         assert request(srv, "GET", "/")[0] == 200
-        time.sleep(server.HEADER_DEADLINE_S + 1.0)
+        time.sleep(server.REQUEST_DEADLINE_S + 1.0)
         for d in drips:
             try:
                 assert d.recv(100) == b""  # closed by the server

@@ -1,4 +1,4 @@
-"""The teleoperation page's HTTP front, on the standard library's threading server. Impure.
+"""The teleoperation page's HTTP front: a threading TCP server, requests framed by h11. Impure.
 
 `make_server` serves the page (`GET /`), a Server-Sent-Events stream of frames (`GET /events`),
 the latest frame (`GET /state`) and messages (`POST /api`, `arbjax.teleop.protocol`) with one
@@ -6,9 +6,12 @@ thread per connection. Each stream thread sends the newest frame when it can and
 ones it missed; a stalled client's writes time out on its own thread, so the simulation never
 waits on a socket.
 
-Every request must carry a `Host` this server answers to and an `Origin` (if any) of this
-server, else 403; beyond loopback also the access token printed at start. What clients can hold
-is bounded (`TeleopServer`): connections, request headers still arriving, live views.
+Each connection carries one request and its response (`arbjax.teleop.framing` reads it as RFC
+9112 section 6 says: a repeated Content-Length or any Transfer-Encoding is a 400, and nothing
+after a request is read as another). Every request must carry a `Host` this server answers to
+and an `Origin` (if any) of this server, else 403; beyond loopback also the access token
+printed at start. What clients can hold is bounded (`TeleopServer`): connections, in all and
+per client address, requests still arriving (each within one deadline, head and body), live views.
 
 The pieces of a session are re-exported here (`Session`, `TeleopConfig`, `load_run`, ...) for the
 callers that build a server from them.
@@ -17,17 +20,19 @@ callers that build a server from them.
 from __future__ import annotations
 
 import hmac
-import http.server
+import http
 import importlib.resources
 import json
 import secrets
 import socket
+import socketserver
 import sys
 import threading
 import time
 import urllib.parse
 from typing import Any
 
+from arbjax.teleop import framing
 from arbjax.teleop.actors import CompiledStep, LoadedRun, load_run
 from arbjax.teleop.protocol import (
     MAX_BODY_BYTES,
@@ -46,9 +51,10 @@ __all__ = ["MAX_BODY_BYTES", "MESSAGE_TYPES", "CompiledStep", "Handler", "Loaded
            "make_server", "page_html", "parse_message", "rounded", "serve_in_thread"]
 
 MAX_STREAMS = 16  # live views (`GET /events`) at once
-MAX_CONNECTIONS = 128  # connections at once; more are answered 503 and closed
-MAX_PENDING = 32  # connections still sending their request's header; more evict the oldest
-HEADER_DEADLINE_S = 3.0  # a request's whole header must arrive within this (slowloris)
+MAX_CONNECTIONS = 128  # connections at once; a newcomer past it takes the oldest unfinished request's, or gets 503
+MAX_PER_CLIENT = 64  # connections at once from one client address; past it likewise
+MAX_PENDING = 32  # connections whose request is still arriving; more evict the oldest
+REQUEST_DEADLINE_S = 3.0  # a request's head and body must arrive within this (slowloris, slow bodies)
 STREAM_STALE_S = 2.0  # a live view whose frame write has been stuck this long gives up its slot
 STREAM_SNDBUF = 64 * 1024  # a live view's send buffer: a reader that stops is seen within seconds
 # Browsers' idle Server-Sent-Events connections get a comment line this often.
@@ -73,11 +79,13 @@ class _Stream:
         self.evicted = False
 
 
-class TeleopServer(http.server.ThreadingHTTPServer):
-    """`ThreadingHTTPServer` holding the session and the names it answers to, with bounds on
-    what clients can hold: `MAX_CONNECTIONS` connections, of which `MAX_PENDING` may be inside
-    a request header (the oldest is dropped for a newcomer, and any after `HEADER_DEADLINE_S`),
-    and `MAX_STREAMS` live views (one stuck for `STREAM_STALE_S` gives its slot to a newcomer)."""
+class TeleopServer(socketserver.ThreadingTCPServer):
+    """A threading TCP server holding the session and the names it answers to, with bounds on
+    what clients can hold: `MAX_CONNECTIONS` connections, `MAX_PER_CLIENT` of one address, of
+    which `MAX_PENDING` may be inside a request (the oldest is dropped for a newcomer, and any
+    after `REQUEST_DEADLINE_S`); a newcomer past a connection bound takes the slot of the oldest
+    unfinished request in that bound, or is answered 503. `MAX_STREAMS` live views (one stuck
+    for `STREAM_STALE_S` gives its slot to a newcomer)."""
 
     daemon_threads = True
     allow_reuse_address = True
@@ -95,8 +103,10 @@ class TeleopServer(http.server.ThreadingHTTPServer):
         self._guard = threading.Lock()
         self.connections = 0
         self.refused = 0
-        self.dropped = 0  # connections cut for a slow header
-        self._pending: dict[socket.socket, float] = {}  # header not yet read: when it started
+        self.dropped = 0  # connections cut for a slow request
+        self._pending: dict[socket.socket, float] = {}  # request not yet read: when it started
+        self._clients: dict[str, int] = {}  # connections per client address
+        self._owner: dict[socket.socket, str] = {}
         self._streams: list[_Stream] = []
         self._watchdog = threading.Thread(target=self._watch, name="teleop-header-deadline", daemon=True)
         self._watchdog.start()
@@ -110,15 +120,29 @@ class TeleopServer(http.server.ThreadingHTTPServer):
 
     # ------------------------------------------------------------ connection bounds
     def process_request(self, request, client_address):
+        client = str(client_address[0])
+        evict = None
         with self._guard:
-            full = self.connections >= MAX_CONNECTIONS
-            if not full:
+            mine = self._clients.get(client, 0)
+            full = self.connections >= MAX_CONNECTIONS or mine >= MAX_PER_CLIENT
+            if full:  # the oldest unfinished request, of this client if its own bound is the one reached
+                held = [s for s in self._pending if mine < MAX_PER_CLIENT or self._owner.get(s) == client]
+                if held:
+                    evict = min(held, key=self._pending.get)
+                    del self._pending[evict]
+                    self.dropped += 1
+                else:
+                    self.refused += 1
+            if not full or evict is not None:
                 self.connections += 1
-            else:
-                self.refused += 1
-        if full:
+                self._clients[client] = mine + 1
+                self._owner[request] = client
+                self._pending[request] = time.monotonic()  # its request must arrive within the deadline
+        if evict is not None:
+            _cut(evict)
+        elif full:
             try:
-                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
+                request.sendall(framing.response(503, "Service Unavailable", []))
             except OSError:
                 pass
             self.shutdown_request(request)
@@ -132,20 +156,27 @@ class TeleopServer(http.server.ThreadingHTTPServer):
             with self._guard:
                 self.connections -= 1
                 self._pending.pop(request, None)
+                client = self._owner.pop(request, None)
+                if client is not None:
+                    self._clients[client] -= 1
+                    if not self._clients[client]:
+                        del self._clients[client]
 
-    def header_started(self, sock: socket.socket) -> None:
-        """A request's header is being read on `sock`: it must arrive within the deadline."""
+    def request_started(self, sock: socket.socket) -> None:
+        """A request is being read on `sock`: it must arrive whole within the deadline, and the
+        oldest unfinished one gives way past `MAX_PENDING`."""
         oldest = None
         with self._guard:
+            started = self._pending.pop(sock, time.monotonic())
             if len(self._pending) >= MAX_PENDING:
                 oldest = min(self._pending, key=self._pending.get)
                 del self._pending[oldest]
                 self.dropped += 1
-            self._pending[sock] = time.monotonic()
+            self._pending[sock] = started
         if oldest is not None:
             _cut(oldest)
 
-    def header_done(self, sock: socket.socket) -> None:
+    def request_done(self, sock: socket.socket) -> None:
         with self._guard:
             self._pending.pop(sock, None)
 
@@ -154,7 +185,7 @@ class TeleopServer(http.server.ThreadingHTTPServer):
             time.sleep(0.25)
             now = time.monotonic()
             with self._guard:
-                late = [s for s, t in self._pending.items() if now - t > HEADER_DEADLINE_S]
+                late = [s for s, t in self._pending.items() if now - t > REQUEST_DEADLINE_S]
                 for sock in late:
                     del self._pending[sock]
                 self.dropped += len(late)
@@ -207,42 +238,56 @@ class TeleopServer(http.server.ThreadingHTTPServer):
         return f"http://{host}:{self.server_address[1]}/{query}"
 
 
-class Handler(http.server.BaseHTTPRequestHandler):
-    """Requests of the page; every one passes the Host and Origin check first."""
+class Handler(socketserver.BaseRequestHandler):
+    """One connection: its request (`framing.read_request`), the Host and Origin check, the
+    response, then the close."""
 
     server: TeleopServer
-    protocol_version = "HTTP/1.1"
     timeout = 5.0  # socket timeout: a stalled client is dropped after this, on its own thread
-    server_version = "arbjax-teleop"
 
-    def log_message(self, format, *args):  # noqa: A002 - the base class's signature
-        pass
-
-    def handle_one_request(self):
-        self.server.header_started(self.connection)
+    def handle(self) -> None:
+        sock = self.request
+        sock.settimeout(self.timeout)
+        self.server.request_started(sock)
         try:
-            super().handle_one_request()
-        except OSError:  # the client left, or its header ran past the deadline: one line, not a traceback
-            self.close_connection = True
+            self.req = framing.read_request(lambda: sock.recv(65536), MAX_BODY_BYTES)
+        except framing.BadRequest as err:
+            self.server.request_done(sock)
+            self._refuse(err.status, err.reason)
+            self._close()
+            return
+        except (framing.ClientGone, OSError):  # the client left, or ran past the deadline: nothing to answer
+            return
         finally:
-            self.server.header_done(self.connection)
+            self.server.request_done(sock)
+        try:
+            if self._origin_ok():
+                {"GET": self.do_GET, "POST": self.do_POST, "OPTIONS": self.do_OPTIONS}.get(
+                    self.req.method, self._no_method)()
+            self._close()
+        except OSError:  # the client left mid-response: one line, not a traceback
+            pass
 
-    def parse_request(self) -> bool:
-        ok = super().parse_request()
-        self.server.header_done(self.connection)  # the header is in: no deadline while the request runs
-        return ok
+    def _close(self) -> None:
+        """Ends the connection after the response: no more is sent, and what the client still
+        sends is read briefly and dropped, so that the response is not lost to a reset."""
+        sock = self.request
+        try:
+            sock.shutdown(socket.SHUT_WR)
+            sock.settimeout(0.5)
+            for _ in range(16):
+                if not sock.recv(65536):
+                    break
+        except OSError:
+            pass
+
+    def _write(self, data: bytes) -> None:
+        self.request.sendall(data)
 
     def _send(self, code: int, body: bytes, content_type: str, extra: dict[str, str] | None = None) -> None:
-        self.send_response(code)
-        self.send_header("Content-Type", content_type)
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
-        self.send_header("X-Content-Type-Options", "nosniff")
-        self.send_header("Referrer-Policy", "no-referrer")
-        for k, v in (extra or {}).items():
-            self.send_header(k, v)
-        self.end_headers()
-        self.wfile.write(body)
+        headers = [("Server", "arbjax-teleop"), ("Content-Type", content_type), ("Cache-Control", "no-store"),
+                   ("X-Content-Type-Options", "nosniff"), ("Referrer-Policy", "no-referrer"), *(extra or {}).items()]
+        self._write(framing.response(code, http.HTTPStatus(code).phrase, headers, body))
 
     def _json(self, code: int, obj: dict[str, Any]) -> None:
         self._send(code, json.dumps(obj).encode(), "application/json")
@@ -252,19 +297,30 @@ class Handler(http.server.BaseHTTPRequestHandler):
             self.server.session.count_rejected()
         self._json(code, {"ok": False, "error": reason})
 
+    def _no_method(self) -> None:
+        self._refuse(405, f"method {self.req.method!r} is not supported")
+
+    @property
+    def path(self) -> str:
+        return self.req.target
+
+    @property
+    def headers(self) -> dict[str, str]:
+        return self.req.headers
+
     def _origin_ok(self) -> bool:
         secret = self.server.access_token
         if secret is not None:
             query = urllib.parse.parse_qs(urllib.parse.urlsplit(self.path).query)
-            given = self.headers.get("X-Arbjax-Access") or (query.get("token") or [""])[0]
+            given = self.headers.get("x-arbjax-access") or (query.get("token") or [""])[0]
             if not hmac.compare_digest(given.encode(), secret.encode()):
                 self._refuse(403, "an access token is required: open the URL the server printed at start")
                 return False
-        host = self.headers.get("Host")
+        host = self.headers.get("host")
         if host is None or host.lower() not in self.server.allowed_hosts:
             self._refuse(403, f"Host {host!r} is not served here")
             return False
-        origin = self.headers.get("Origin")
+        origin = self.headers.get("origin")
         if origin is not None and origin.lower() not in self.server.allowed_origins:
             self._refuse(403, f"Origin {origin!r} refused: only {sorted(self.server.allowed_origins)}")
             return False
@@ -290,26 +346,21 @@ class Handler(http.server.BaseHTTPRequestHandler):
         if self.path.split("?", 1)[0] != "/api":
             self._refuse(404, f"no such endpoint {self.path!r}")
             return
-        ctype = self.headers.get("Content-Type", "")
+        ctype = self.headers.get("content-type", "")
         if ctype.split(";")[0].strip().lower() != "application/json":
             self._refuse(415, f"Content-Type {ctype!r}: expected application/json")
             return
-        length = self.headers.get("Content-Length")
-        if length is None or not (length.isascii() and length.isdigit()) or len(length) > 9:
-            self._refuse(411, f"Content-Length {length!r}: a length in bytes is required")
+        if "content-length" not in self.headers:  # framing.read_request has checked the one given
+            self._refuse(411, "Content-Length: a length in bytes is required")
             return
-        if int(length) > MAX_BODY_BYTES:
-            self.close_connection = True
-            self._refuse(413, f"message of {length} bytes, more than {MAX_BODY_BYTES}")
-            return
-        body = self.rfile.read(int(length))
+        body = self.req.body
         session = self.server.session
         try:
             msg = parse_message(body, session.num_goals, session.run.methods)
         except MessageError as err:
             self._refuse(400, str(err))
             return
-        token = self.headers.get("X-Arbjax-Session")
+        token = self.headers.get("x-arbjax-session")
         if msg["type"] == "claim":
             token, driver = session.claim(token)
             self._json(200, {"ok": True, "driving": token is not None, "token": token, "driver": driver})
@@ -327,31 +378,27 @@ class Handler(http.server.BaseHTTPRequestHandler):
 
     def _events(self) -> None:
         session = self.server.session
-        stream = self.server.open_stream(self.connection)
+        stream = self.server.open_stream(self.request)
         if stream is None:
             self._refuse(503, f"more than {MAX_STREAMS} live views open")
             return
         try:
-            self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, STREAM_SNDBUF)
-            self.connection.settimeout(STREAM_STALE_S + 1.0)
+            self.request.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, STREAM_SNDBUF)
+            self.request.settimeout(STREAM_STALE_S + 1.0)
         except OSError:
             pass
         try:
-            self.send_response(200)
-            self.send_header("Content-Type", "text/event-stream")
-            self.send_header("Cache-Control", "no-store")
-            self.send_header("X-Content-Type-Options", "nosniff")
-            self.send_header("Connection", "close")
-            self.end_headers()
-            self.close_connection = True
+            # No Content-Length: the stream ends when the connection closes (RFC 9112 section 6.3).
+            self._write(b"HTTP/1.1 200 OK\r\nServer: arbjax-teleop\r\nContent-Type: text/event-stream\r\n"
+                        b"Cache-Control: no-store\r\nX-Content-Type-Options: nosniff\r\nConnection: close\r\n\r\n")
             last, idle = 0, time.monotonic()
             while not session.stopping and not stream.evicted:
                 seq, frame = session.wait_frame(last, timeout=1.0)
                 if seq > last:
-                    self.wfile.write(b"data: " + frame + b"\n\n")
+                    self._write(b"data: " + frame + b"\n\n")
                     last, idle = seq, time.monotonic()
                 elif time.monotonic() - idle > KEEPALIVE_S:
-                    self.wfile.write(b": keepalive\n\n")
+                    self._write(b": keepalive\n\n")
                     idle = time.monotonic()
                 stream.progress = time.monotonic()
         except OSError:  # the client left, stalled past the socket timeout, or was evicted
