@@ -1,5 +1,5 @@
-"""The teleop server under load, on loopback: 400 drip-fed connections, then 50 clients for 30 s
-of which one drives. Prints what the server held, whether the page loaded, the tick rate, and
+"""The teleop server under load, on loopback: 140 slow bodies (headers, then a body byte every
+2 s, reconnecting when cut), 400 drip-fed connections, then 50 clients for 30 s of which one drives. Prints what the server held, whether the page loaded, the tick rate, and
 which clients each recording's inputs came from (one, the driver's, if nothing mixed).
 
     python benchmarks/teleop_load.py
@@ -25,6 +25,7 @@ from teleop_fixtures import loaded_run  # noqa: E402
 from arbjax.teleop import recording, server  # noqa: E402
 
 DRIPS, CLIENTS, SECONDS = 400, 50, 30.0
+SLOW_BODIES, SLOW_SECONDS = 140, 12.0
 
 
 def request(address, method, path, body=None, headers=None):
@@ -39,6 +40,47 @@ def request(address, method, path, body=None, headers=None):
     return reply.status, data
 
 
+def slow_bodies(address) -> None:
+    """SLOW_BODIES connections that send a request's head, then one body byte every 2 s (each
+    reconnects when the server cuts it), while the page is loaded every 0.5 s."""
+    head = (b"POST /api HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nContent-Type: application/json\r\n"
+            b"Content-Length: 200\r\n\r\n" % address[1])
+    stop = time.monotonic() + SLOW_SECONDS
+    cut = [0]
+
+    def slow(i):
+        while time.monotonic() < stop:
+            try:
+                s = socket.create_connection(address, timeout=5)
+                s.sendall(head)
+                while time.monotonic() < stop:
+                    time.sleep(2.0)
+                    s.sendall(b" ")
+            except OSError:
+                cut[0] += 1
+                time.sleep(0.1)
+
+    threads = [threading.Thread(target=slow, args=(i,), daemon=True) for i in range(SLOW_BODIES)]
+    for t in threads:
+        t.start()
+    time.sleep(3.0)
+    loads = []
+    while time.monotonic() < stop - 0.5:
+        t0 = time.monotonic()
+        try:
+            status, _ = request(address, "GET", "/")
+        except OSError as err:
+            status = type(err).__name__
+        loads.append((status, time.monotonic() - t0))
+        time.sleep(0.5)
+    for t in threads:
+        t.join()
+    ok = [t for status, t in loads if status == 200]
+    print(f"{SLOW_BODIES} slow bodies for {SLOW_SECONDS:.0f} s ({cut[0]} cut and reconnected): the page loaded "
+          f"{len(ok)} of {len(loads)} times, slowest {max(ok, default=float('nan')):.3f} s; "
+          f"other answers {[s for s, _ in loads if s != 200]}")
+
+
 def main() -> None:
     tmp = pathlib.Path(tempfile.mkdtemp())
     _, run, compiled = loaded_run(types.SimpleNamespace(getbasetemp=lambda: tmp))
@@ -47,6 +89,7 @@ def main() -> None:
     session = server.Session(run, config, compiled)
     srv, thread = server.serve_in_thread(session)
     address = srv.server_address[:2]
+    slow_bodies(address)
 
     drips = []
     for _ in range(DRIPS):

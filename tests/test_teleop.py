@@ -520,6 +520,34 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
                     "Content-Length: \u00b2\r\n\r\n".encode())
         assert raw.recv(200).startswith(b"HTTP/1.1 400")  # h11: a Content-Length of digits only
         raw.close()
+        # Framing (RFC 9112 section 6): each of these is one 400, then the connection closes, and
+        # nothing after it is read as a second request.
+        smuggled = b"GET / HTTP/1.1\r\nHost: 127.0.0.1:%d\r\n\r\n" % port
+        post = b"POST /api HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nContent-Type: application/json\r\n" % port
+        claim_body = b'{"type": "claim"}'
+        for framing_head in (b"Content-Length: 17\r\nContent-Length: 60\r\n",  # conflicting
+                             b"Content-Length: 17\r\nContent-Length: 17\r\n",  # repeated
+                             b"Content-Length: 17, 17\r\n",
+                             b"Content-Length: 17\r\nTransfer-Encoding: chunked\r\n",
+                             b"Transfer-Encoding: chunked\r\n"):
+            raw = socket.create_connection((host, port), timeout=5)
+            raw.sendall(post + framing_head + b"\r\n" + claim_body + smuggled)
+            reply = b""
+            while chunk := raw.recv(65536):
+                reply += chunk
+            raw.close()
+            assert reply.startswith(b"HTTP/1.1 400") and reply.count(b"HTTP/1.1 ") == 1, (framing_head, reply)
+        # A slow body: the one deadline covers the head and the body.
+        slow = socket.create_connection((host, port), timeout=10)
+        slow.sendall(post + b"Content-Length: 17\r\n\r\n{")
+        t0 = time.monotonic()
+        try:
+            while slow.recv(100):
+                pass
+        except ConnectionResetError:
+            pass
+        assert time.monotonic() - t0 < server.REQUEST_DEADLINE_S + 1.5
+        slow.close()
         # Drip-fed headers: more than MAX_PENDING of them; the oldest go, the page still loads,
         # and every one is cut by the header deadline.
         drips = []

@@ -15,8 +15,9 @@ import jax
 import numpy as np
 import pytest
 
-from arbjax import evaluate, train
+from arbjax import diagnostics, evaluate, train
 from arbjax.run import folder as runs
+from arbjax.teleop import __main__ as teleop_cli
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
@@ -248,9 +249,25 @@ def _snapshot(folder):
     return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 
 
+# A config.json value of the wrong type, as a user's edit might leave it: (key, value).
+WRONG_TYPES = {"config-seeds-text": ("seeds", "twelve"), "config-eval-episodes-text": ("eval_episodes", "x"),
+               "config-actor-lr-text": ("ddpg.actor_lr", "NaN")}
+
+
 def _damage(run, what):
     """Damages a copy of a stopped run as a user or a disk might."""
-    if what == "config-truncated":
+    if what in WRONG_TYPES:
+        key, value = WRONG_TYPES[what]
+        data = json.loads((run / "config.json").read_text())
+        (data["ddpg"] if key.startswith("ddpg.") else data)[key.removeprefix("ddpg.")] = value
+        (run / "config.json").write_text(json.dumps(data))
+    elif what == "unmarked-config-truncated":  # a folder arbjax did not mark, its config.json no run's
+        (run / ".arbjax-output").unlink()
+        (run / "config.json").write_text((run / "config.json").read_text()[:40])
+    elif what == "user-folder-in-out":
+        (run / "mine").mkdir()
+        (run / "mine" / "thesis.tex").write_text("mine")
+    elif what == "config-truncated":
         (run / "config.json").write_text((run / "config.json").read_text()[:40])
     elif what == "config-empty":
         (run / "config.json").write_text("")
@@ -271,7 +288,9 @@ FAULTS = [
     ("train", "config-truncated", ["--resume"], "config.json: damaged"),
     ("train", "config-empty", ["--resume"], "config.json: damaged"),
     ("train", "config-unknown-key", ["--resume"], "unknown keys ['learning_speed']"),
-    ("train", "config-truncated", ["--overwrite"], "config.json: damaged"),
+    ("train", "unmarked-config-truncated", ["--overwrite"], "config.json: damaged"),
+    ("train", None, ["--resume", "--stop-after", "-1"], "--stop-after=-1: must be an integer >= 1"),
+    ("train", None, ["--stop-after", "0", "--overwrite"], "--stop-after=0"),
     ("train", "checkpoints-damaged", ["--resume"], "every checkpoint is damaged"),
     ("train", None, ["--resume", "--buffer-size", "1000000000000"], "--buffer-size=1000000000000"),
     ("train", None, ["--resume", "--variants", "combined,combined"], "--variants=combined,combined: names a variant twice"),
@@ -282,6 +301,13 @@ FAULTS = [
     ("evaluate", "metrics-garbled", [], "metrics.jsonl: line 4 is damaged"),
     ("evaluate", "checkpoints-damaged", [], "every checkpoint is damaged"),
     ("evaluate", None, ["--out", "RUN/config.json"], "config.json is a file, not a folder"),
+    ("evaluate", "user-folder-in-out", ["--out", "COPY/mine"], "mine: holds files that arbjax did not write"),
+    *((command, damage, [], f'config.json: {key}={json.dumps(value)}: must be')
+      for command in ("train", "evaluate", "diagnostics", "teleop")
+      for damage, (key, value) in WRONG_TYPES.items()),
+    ("diagnostics", None, ["--out", "RUN/config.json/diag"], "config.json is a file, not a folder"),
+    ("diagnostics", "user-folder-in-out", ["--out", "COPY/mine"], "mine: holds files that arbjax did not write"),
+    ("teleop", "user-folder-in-out", ["--record-dir", "COPY/mine"], "mine: holds files that arbjax did not write"),
 ]
 
 
@@ -294,18 +320,38 @@ def test_bad_inputs_and_damaged_files_are_one_line_and_touch_nothing(stopped_run
     shutil.copytree(stopped_run, run)
     _damage(run, damage)
     before = _snapshot(run)
-    argv = [a.replace("RUN", str(stopped_run)) for a in extra]
+    argv = [a.replace("RUN", str(stopped_run)).replace("COPY", str(run)) for a in extra]
     capsys.readouterr()
     if command == "train":
-        status = train.main(TINY + ["--run", str(run)] + argv)
-    else:
+        status = train.main(TINY + ["--run", str(run)] + (["--resume"] if damage in WRONG_TYPES else []) + argv)
+    elif command == "evaluate":
         status = evaluate.main(["--run", str(run), "--episodes", "2"] + argv)
+    elif command == "diagnostics":
+        status = diagnostics.main(["--run", str(run), "--episodes", "1"] + argv)
+    else:
+        status = teleop_cli.main(["--run", str(run)] + argv)
     err = capsys.readouterr().err
     lines = [line for line in err.splitlines() if line and not line.startswith(("Failed to import", "warning:"))]
     assert status == 2, err
     assert len(lines) == 1 and lines[0].startswith("error: ") and words in lines[0], err
     assert "Traceback" not in err
     assert _snapshot(run) == before
+
+
+def test_overwrite_never_touches_a_folder_the_user_made(stopped_run, tmp_path, capsys):
+    """`--overwrite --run R` keeps the old run in a free name beside it (a user's `R.replaced`
+    stays as it was), and deletes only the old run, once the new one has its first checkpoint."""
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    mine = tmp_path / "run.replaced"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    assert train.main(TINY + ["--run", str(run), "--overwrite", "--stop-after", "2"]) == 0
+    out = capsys.readouterr().out
+    assert f"the old run is kept in {tmp_path / 'run.replaced-2'}" in out
+    assert (mine / "thesis.tex").read_text() == "mine" and sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
+    assert not (tmp_path / "run.replaced-2").exists() and runs.latest_checkpoint(run)[1] == 2
+    assert (run / ".arbjax-output").exists()
 
 
 def test_files_outside_a_run_are_refused_in_one_line(tmp_path, capsys):

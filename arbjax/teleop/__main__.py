@@ -7,10 +7,13 @@ SIGTERM (an episode in progress is then recorded as aborted).
 from __future__ import annotations
 
 import argparse
+import pathlib
 import signal
 import sys
 
+from arbjax.errors import check_output_folder
 from arbjax.task.methods import METHODS
+from arbjax.teleop.session import RECORDINGS
 
 
 def parse_args(argv: list[str] | None):
@@ -50,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args, config = parse_args(argv)
         config.validate()
+        # Before the run is loaded and the step compiled (Session makes and marks the folder).
+        check_output_folder(pathlib.Path(config.record_dir or pathlib.Path(args.run) / "teleop"), "--record-dir",
+                            RECORDINGS)
         run = server.load_run(args.run, config.actor_seed)
         session = server.Session(run, config)
     except (ValueError, OSError) as err:

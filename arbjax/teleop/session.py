@@ -91,6 +91,10 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+# A --record-dir of an arbjax older than the output markers holds only episodes (`arbjax.errors`).
+RECORDINGS = only_files(("episode_*.npz",))
+
+
 class Session:
     """One teleoperation session: the compiled step, the tick thread and the episode records.
 
@@ -108,7 +112,7 @@ class Session:
         self.num_goals = self.env_config.num_goals
         self.record_dir = pathlib.Path(self.config.record_dir or (run.run_dir / "teleop"))
         # Made and marked before a person's first episode, not at its save; a kill's temp files go.
-        claim_output_folder(self.record_dir, "arbjax.teleop", "--record-dir", only_files(("episode_*.npz",)))
+        claim_output_folder(self.record_dir, "arbjax.teleop", "--record-dir", RECORDINGS)
         self.compiled = CompiledStep(run) if compiled is None else compiled
         self._reset, self._step = self.compiled.reset, self.compiled.step
         self.compile_s = self.compiled.compile_s
