@@ -134,7 +134,7 @@ def main() -> None:
         t.join()
     elapsed = time.monotonic() - t0
     print(f"{CLIENTS} clients for {SECONDS:.0f} s: {stats}; {(session.ticks - ticks0) / elapsed:.1f} ticks/s; "
-          f"header connections cut {srv.dropped}, refused {srv.refused}")
+          f"slow requests cut {srv.dropped}, refused {srv.refused}")
     srv.shutdown()
     session.stop()
     srv.server_close()
