@@ -62,6 +62,21 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, env, policy):
         subpolicy.load(bad)
     with pytest.raises(ValueError, match="config.json missing"):
         subpolicy.load(tmp_path / "nowhere")
+    # --overwrite replaces only a checkpoint folder arbjax wrote; a killed save's folder goes.
+    (tmp_path / "ckpt.tmp").mkdir()
+    (tmp_path / "ckpt.tmp" / "thesis.tex").write_text("mine")  # the user's, beside the checkpoint
+    unfinished = tmp_path / "ckpt.tmp-2"
+    unfinished.mkdir()
+    (unfinished / ".arbjax-output").write_text(json.dumps({"written_by": "arbjax.subpolicy", "unfinished": True}))
+    assert subpolicy.save(policy, out, overwrite=True) == out and subpolicy.load(out, env.config)
+    assert (tmp_path / "ckpt.tmp" / "thesis.tex").read_text() == "mine" and not unfinished.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad", "ckpt", "ckpt.tmp"]
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    with pytest.raises(FileExistsError, match="not a sub-policy folder arbjax wrote"):
+        subpolicy.save(policy, mine, overwrite=True)
+    assert sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
 
 
 @pytest.mark.slow

@@ -1,0 +1,74 @@
+"""The output rule (`arbjax.errors`): arbjax writes into, replaces or deletes only folders it wrote."""
+
+import json
+import os
+
+import pytest
+
+from arbjax import errors
+from arbjax.errors import UsageError
+
+
+def test_a_new_or_empty_folder_is_claimed_and_marked(tmp_path):
+    out = errors.claim_output_folder(tmp_path / "a" / "b", "arbjax.test", "--out")
+    assert errors.marker(out) == {"written_by": "arbjax.test"}
+    (tmp_path / "empty").mkdir()
+    assert errors.is_arbjax_output(errors.claim_output_folder(tmp_path / "empty", "arbjax.test", "--out"))
+    errors.check_output_folder(out, "--out")  # marked: arbjax may write there again
+
+
+def test_a_folder_of_the_users_is_refused_and_untouched(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    for check in (lambda: errors.check_output_folder(mine, "--out"),
+                  lambda: errors.claim_output_folder(mine, "arbjax.test", "--out")):
+        with pytest.raises(UsageError, match=r"^--out=.*mine: holds files that arbjax did not write"):
+            check()
+    assert sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(UsageError, match="is a file, not a folder"):
+        errors.check_output_folder(tmp_path / "file" / "out", "--out")
+    os.symlink(mine, tmp_path / "link")
+    with pytest.raises(UsageError, match="holds files that arbjax did not write"):
+        errors.check_output_folder(tmp_path / "link", "--out")
+
+
+def test_an_older_arbjax_output_is_recognised_by_its_files_alone(tmp_path):
+    old = tmp_path / "eval"
+    old.mkdir()
+    (old / "table1_sound.md").write_text("x")
+    legacy = errors.only_files(("table1_*", "summary.json"))
+    assert errors.is_arbjax_output(old, legacy)
+    errors.claim_output_folder(old, "arbjax.evaluate", "--out", legacy)
+    assert errors.marker(old)["written_by"] == "arbjax.evaluate"
+    (tmp_path / "mixed").mkdir()
+    (tmp_path / "mixed" / "table1_sound.md").write_text("x")
+    (tmp_path / "mixed" / "notes.txt").write_text("mine")
+    assert not errors.is_arbjax_output(tmp_path / "mixed", legacy)
+
+
+def test_scratch_names_are_free_and_claimed(tmp_path):
+    run = tmp_path / "R"
+    run.mkdir()
+    (run / "config.json").write_text("{}")
+    (tmp_path / "R.replaced").mkdir()
+    (tmp_path / "R.replaced" / "thesis.tex").write_text("mine")
+    os.symlink(tmp_path / "nowhere", tmp_path / "R.replaced-2")  # a broken link holds its name too
+    assert errors.free_name(run, ".replaced") == tmp_path / "R.replaced-3"
+    aside = errors.move_aside(run, ".replaced")
+    assert aside == tmp_path / "R.replaced-3" and (aside / "config.json").exists() and not run.exists()
+    assert (tmp_path / "R.replaced" / "thesis.tex").read_text() == "mine"
+
+
+def test_a_kills_temp_files_go_at_the_next_start_only_in_arbjaxs_folders(tmp_path):
+    out = errors.claim_output_folder(tmp_path / "out", "arbjax.test", "--out")
+    for name in (".episode.123.456.tmp", ".config.json.abc.tmp", "keep.tmp", "episode_00000.npz"):
+        (out / name).write_text("x")
+    errors.claim_output_folder(out, "arbjax.test", "--out")
+    assert sorted(p.name for p in out.iterdir()) == [errors.MARKER, "episode_00000.npz", "keep.tmp"]
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / ".draft.tmp").write_text("mine")
+    assert errors.remove_stale_temps(mine) == [] and (mine / ".draft.tmp").exists()
+    assert json.loads((out / errors.MARKER).read_text()) == {"written_by": "arbjax.test"}
