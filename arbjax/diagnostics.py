@@ -31,7 +31,14 @@ import numpy as np
 
 from arbjax import compilation, evaluate, subpolicy
 from arbjax import env as env_lib
-from arbjax.errors import UsageError, run_cli, write_atomic
+from arbjax.errors import (
+    UsageError,
+    check_output_folder,
+    claim_output_folder,
+    only_files,
+    run_cli,
+    write_atomic,
+)
 from arbjax.report import tables
 from arbjax.run import folder as runs
 from arbjax.run import loading, options
@@ -173,6 +180,10 @@ def compare(run_dirs: list[pathlib.Path], eval_dir: str = "eval") -> str:
     return head + "\n".join(lines) + "\n"
 
 
+# An --out folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
+OUTPUT_FILES = only_files(("diagnostics.json", "diagnostics.md", "diagnostics.png"))
+
+
 def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: _main(argv))
 
@@ -197,6 +208,9 @@ def parser() -> argparse.ArgumentParser:
 
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
+    if args.compare is None:  # before the rollouts, not after
+        out = pathlib.Path(args.out or (pathlib.Path(args.run) / "diagnostics" if args.run else "runs/diagnostics"))
+        check_output_folder(out, "--out" if args.out else "--run" if args.run else "--out", OUTPUT_FILES)
     if args.compare is not None:
         try:
             print(compare([pathlib.Path(r) for r in args.compare], args.eval_dir), end="")
@@ -225,12 +239,10 @@ def _main(argv: list[str] | None) -> int:
     if args.run is not None:
         actor_params, evaluated = run.actor_params, run.methods
         seeds, variants = config.seeds, config.variants
-        out = pathlib.Path(args.out or run.path / "diagnostics")
     else:  # the task alone: no actor is read (Direct control and blending); zeros of its shapes
         shapes = loading.actor_shapes(config, eval_env)
         actor_params = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)
         evaluated, seeds, variants = ("direct", "blend"), 1, ("combined",)
-        out = pathlib.Path(args.out or "runs/diagnostics")
     ev = evaluate.run_evaluation(eval_env, actor_params, variants, user_names, evaluated, seeds, args.episodes,
                                  jax.random.PRNGKey(args.seed))
     summary = summarise(ev)
@@ -239,7 +251,7 @@ def _main(argv: list[str] | None) -> int:
                        "decision_test": config.decision_test, "peak_threshold": config.peak_threshold,
                        "wrong_object_reward": config.wrong_object_reward, "user_set": config.user_set,
                        "subpolicy": str(config.subpolicy or "packaged")}
-    out.mkdir(parents=True, exist_ok=True)
+    claim_output_folder(out, "arbjax.diagnostics", "--out", OUTPUT_FILES)
     write_atomic(out / "diagnostics.json", json.dumps(summary, indent=2))
     table = markdown(summary)
     write_atomic(out / "diagnostics.md", table)

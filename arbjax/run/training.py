@@ -21,7 +21,14 @@ import jax
 import numpy as np
 
 from arbjax import compilation, sharding, subpolicy
-from arbjax.errors import UsageError, check_writable_folder, write_atomic
+from arbjax.errors import (
+    UsageError,
+    check_writable_folder,
+    claim_output_folder,
+    is_arbjax_output,
+    move_aside,
+    write_atomic,
+)
 from arbjax.run import folder as runs
 from arbjax.run.loading import Run, run_from_state
 from arbjax.run.program import Program, TrainConfig
@@ -62,13 +69,20 @@ def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, o
         raise UsageError(f"--resume: {run_dir} does not exist (start it without --resume)")
     if resume and overwrite:
         raise UsageError("--resume and --overwrite: choose one")
-    if (resume or overwrite) and run_dir.exists():
+    if overwrite and run_dir.exists() and not is_arbjax_output(run_dir, runs.is_run_folder):
+        why = "no .arbjax-output marker"
+        try:
+            runs.read_config(run_dir)
+        except UsageError as err:
+            why += f", and {err}"
+        raise UsageError(f"--overwrite: {run_dir} is not a folder arbjax wrote ({why}); --overwrite touches "
+                         "nothing there")
+    if resume and run_dir.exists():
         try:
             saved = runs.read_config(run_dir)
         except UsageError as err:
-            flag = "--resume" if resume else "--overwrite"
-            raise UsageError(f"{flag}: {err}; {flag} touches nothing there") from None
-        if resume and saved != config:
+            raise UsageError(f"--resume: {err}; --resume touches nothing there") from None
+        if saved != config:
             diff = saved.differences(config)
             raise UsageError(f"--resume with other options than the run's (saved, given): {diff}")
     check_writable_folder(run_dir.parent if overwrite and run_dir.exists() else run_dir, "--run")
@@ -80,7 +94,7 @@ def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite
     config.validate()
     if stop_after is not None and (not isinstance(stop_after, int) or isinstance(stop_after, bool)
                                    or stop_after < 1):
-        raise UsageError(f"--stop-after={stop_after!r}: must be an integer >= 1")
+        raise UsageError(f"--stop-after={stop_after!r}: must be an integer >= 1 (a checkpoint is written then)")
     try:
         sharding.make_mesh(devices)
     except ValueError as err:
@@ -93,18 +107,17 @@ def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite
     check_run_folder(run_dir, config, resume, overwrite)
 
 
-def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, overwrite: bool) -> pathlib.Path:
-    """Makes the run folder; with `overwrite` the old run is set aside (returned) until the new
-    one has its first checkpoint."""
-    replaced = run_dir.with_name(run_dir.name + ".replaced")
+def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, overwrite: bool
+                  ) -> pathlib.Path | None:
+    """Makes (and marks) the run folder; with `overwrite` the old run is moved aside, under a
+    free name (returned), until the new one has its first checkpoint."""
+    replaced = None
     if overwrite and run_dir.exists() and sharding.is_primary():
-        if replaced.exists():  # an earlier --overwrite that did not get that far: the old run is there
-            shutil.rmtree(run_dir)
-        else:
-            run_dir.rename(replaced)
+        replaced = move_aside(run_dir, ".replaced")
         print(f"--overwrite: the old run is kept in {replaced} until this one's first checkpoint")
     if sharding.is_primary():
-        run_dir.mkdir(parents=True, exist_ok=True)
+        claim_output_folder(run_dir, "arbjax.train", "--run", legacy=runs.is_run_folder)
+        runs.remove_partial_checkpoints(run_dir)
         if not resume:  # a resumed run's config.json is the one it was checked against
             runs.write_config(run_dir, config)
     return replaced
@@ -197,9 +210,10 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
         if sharding.is_primary():
             runs.append_metrics(run_dir, config, metrics, done)
         done += config.chunk
-        checkpoint = runs.save_checkpoint(run_dir, state, done)
-        if replaced.exists() and sharding.is_primary():
-            shutil.rmtree(replaced)
+        runs.save_checkpoint(run_dir, state, done)
+        if replaced is not None and sharding.is_primary():
+            shutil.rmtree(replaced)  # the old run this command moved aside, and nothing else
+            replaced = None
         if report is not None:
             report(done, config.ddpg.num_episodes, chunk_summary(config, metrics))
     if close is not None:
