@@ -166,13 +166,23 @@ def scene_config(name: str, episode_end: str = "any_object") -> EnvConfig:
     return SCENES[name].replace(end_at_any_goal=episode_end == "any_object")
 
 
+def workspace_geometry(cfg: EnvConfig) -> tuple:
+    """What reachability depends on: the workspace square, the plane's height, the IK's iterations."""
+    return tuple(cfg.workspace_center), cfg.workspace_size, cfg.plane_height, cfg.ik_iterations
+
+
 @functools.lru_cache(maxsize=64)
 def _check_reachable(cfg: EnvConfig) -> None:
-    """IK to a 5x5 grid over the workspace square: every point reachable, pointing down."""
+    """IK to a 5x5 grid over the workspace square: every point reachable, pointing down.
+
+    The shipped scenes' workspaces are not checked here (and their IK program not compiled at
+    every start): tests/test_env.py checks them on a finer grid."""
+    if workspace_geometry(cfg) in {workspace_geometry(s) for s in SCENES.values()}:
+        return
     (x0, y0), (x1, y1) = cfg.workspace_bounds()
     xy = np.stack(np.meshgrid(np.linspace(x0, x1, 5), np.linspace(y0, y1, 5)), -1).reshape(-1, 2)
     params = kinematics.ArmParams.from_model()
-    _, residual = _grid_ik(params, jnp.asarray(xy, jnp.float32), cfg.plane_height, cfg.ik_iterations)
+    _, residual = _grid_ik(params, jax.device_put(xy.astype(np.float32)), cfg.plane_height, cfg.ik_iterations)
     err = np.abs(np.asarray(residual)).max(-1)
     if not np.all(err < 2e-3):
         bad = xy[np.argmax(err)]
@@ -180,6 +190,16 @@ def _check_reachable(cfg: EnvConfig) -> None:
             f"EnvConfig.workspace_center={cfg.workspace_center!r}, workspace_size={cfg.workspace_size!r}, "
             f"plane_height={cfg.plane_height!r}: the arm cannot reach ({bad[0]:.3f}, {bad[1]:.3f}) "
             f"pointing down (IK error {err.max():.3g})")
+
+
+@functools.cache
+def _initial_data() -> mjx.Data:
+    """The default model's `mjx.make_data`, copied from MuJoCo's own (the same arrays), without
+    the XLA programs `make_data` compiles to fill them."""
+    import mujoco
+
+    cmodel = kinematics.load_model()
+    return mjx.put_data(cmodel, mujoco.MjData(cmodel))
 
 
 @functools.partial(jax.jit, static_argnums=(3,))
@@ -241,7 +261,7 @@ class BaxterReach:
         self.config = (default_config() if config is None else config).validate()
         self.mjx_model = kinematics.load_mjx_model() if model is None else model
         self.arm = kinematics.ArmParams.from_model(self.mjx_model)
-        self._data0 = mjx.make_data(self.mjx_model)
+        self._data0 = _initial_data() if model is None else mjx.make_data(model)
         cmodel = kinematics.load_model()
         self._chain_body_ids = np.array(
             [cmodel.body(n).id for n in kinematics.CHAIN_BODIES])

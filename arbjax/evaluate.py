@@ -40,6 +40,7 @@ import numpy as np
 from arbjax import compilation, vonmises
 from arbjax import env as env_lib
 from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
+from arbjax.report import figure_data
 from arbjax.report.figures import plot_authority, plot_trajectories
 from arbjax.report.tables import (
     Evaluation,
@@ -94,8 +95,13 @@ def episode_stats(trace: dict[str, jax.Array], success: jax.Array, dt: float) ->
     }
 
 
-def make_rollout(arb_env: arbitration.ArbitrationEnv):
-    """rollout(actor_params, method, user, key) -> (episode stats, per-step trace); pure."""
+def make_rollout(arb_env: arbitration.ArbitrationEnv, extras: bool = False):
+    """rollout(actor_params, method, user, key) -> (episode stats, per-step trace); pure.
+
+    With `extras`, a third output: the episode's start (`scene`, `true_goal`) and at every s_t
+    the sub-policy actions (`sub_actions`, (T, G, 2), normalised) and goal scores (`scores`),
+    from which the trajectory figure draws its mixtures (`report.figure_data`).
+    """
     actor = arbitration.actor_for(arb_env)
     g = arb_env.num_goals
     horizon = arb_env.env.config.episode_length
@@ -126,73 +132,109 @@ def make_rollout(arb_env: arbitration.ArbitrationEnv):
         trace["score_entropy"] = score_entropy(scores)
         trace["spread_deg"] = subpolicy_spread(sub)
         success = final.base.metrics["goal_reached"] * final.base.info["terminated"]
+        if extras:
+            start = {"scene": s.base.info["scene"], "true_goal": s.base.info["true_goal"], "sub_actions": sub,
+                     "scores": scores}
+            return episode_stats(trace, success, dt), trace, start
         return episode_stats(trace, success, dt), trace
 
     return rollout
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled_rollout(arb_env: arbitration.ArbitrationEnv):
-    """The rollouts of an evaluation as one program, one per env so that the calls of an
-    evaluation (the sound protocol, then the paper protocol once per method) share its compile
-    cache: vmapped over actors (one per method and seed), and for each actor over its rollouts
-    (users x episodes), which share its parameters, so the actor runs as matrix products over
-    the rollouts rather than one per rollout with per-rollout weights."""
-    rollouts = jax.vmap(make_rollout(arb_env), in_axes=(None, None, 0, 0))
-    return jax.jit(jax.vmap(rollouts, in_axes=(0, 0, 0, 0)))
+def _compiled_rollout(arb_env: arbitration.ArbitrationEnv, keep_trace: bool = True, figure: bool = False):
+    """The rollouts of an evaluation as one program, one per env (and outputs) so that the calls
+    of an evaluation (the paper protocol once per method) share its compile cache: vmapped over
+    actors (one per method and seed), and for each actor over its rollouts (users x episodes),
+    which share its parameters, so the actor runs as matrix products over the rollouts rather
+    than one per rollout with per-rollout weights.
+
+    Everything between the run's arrays and the rollouts runs inside it: each actor's parameters
+    picked from the run's, each rollout's key folded from the evaluation's. `keep_trace`: the
+    per-step traces are outputs; `figure`: so is the trajectory figure's episode
+    (`report.figure_data`), the one `grid["figure"]` names (actor, rollout).
+    """
+    rollouts = jax.vmap(jax.vmap(make_rollout(arb_env, extras=figure), in_axes=(None, None, 0, 0)),
+                        in_axes=(0, 0, 0, 0))
+
+    def program(actor_params, grid, key):
+        params = jax.tree_util.tree_map(lambda x: x[grid["program"]], actor_params)
+        # Common random numbers: the key depends on (user, seed, episode), not on the method.
+        fold = jax.vmap(jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s),
+                                                                    e), in_axes=(0, None, 0)), in_axes=(None, 0, None))
+        keys = fold(grid["user_position"], grid["seed"], grid["episode"])
+        users = jnp.broadcast_to(grid["user"], keys.shape[:2])
+        out = rollouts(params, grid["method"], users, keys)
+        stats, trace = out[0], (out[1] if keep_trace else None)
+        if not figure:
+            return stats, trace
+        actor, rollout = grid["figure"][0], grid["figure"][1]
+        extras = jax.tree_util.tree_map(lambda x: x[actor, rollout], out[2])
+        return stats, trace, figure_data.episode_figure(extras, arb_env.vonmises_config)
+
+    return jax.jit(program)
 
 
 _EXECUTABLES: dict[Any, Any] = {}
 
 
-def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple) -> Any:
-    """The evaluation program compiled for these arguments' shapes, once per env and shapes,
-    with a line saying so (`arbjax.compilation`)."""
-    shapes = jax.tree_util.tree_map(lambda x: (jnp.shape(x), jnp.result_type(x)), args)
-    key = (arb_env, str(jax.tree_util.tree_structure(args)), str(shapes))
+def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple, keep_trace: bool, figure: bool) -> Any:
+    """The evaluation program compiled for these arguments' shapes, once per env, outputs and
+    shapes, with a line saying so (`arbjax.compilation`)."""
+    shapes = jax.tree_util.tree_map(lambda x: (np.shape(x), jnp.result_type(x)), args)
+    key = (arb_env, keep_trace, figure, str(jax.tree_util.tree_structure(args)), str(shapes))
     if key not in _EXECUTABLES:
         if len(_EXECUTABLES) > 16:
             _EXECUTABLES.clear()
-        rollouts = args[2].size
+        rollouts = args[1]["method"].size * args[1]["user"].size
         _EXECUTABLES[key] = compilation.compile_program(
-            f"evaluation program ({rollouts} rollouts)", lambda: _compiled_rollout(arb_env).lower(*args))
+            f"evaluation program ({rollouts} rollouts)",
+            lambda: _compiled_rollout(arb_env, keep_trace, figure).lower(*args))
     return _EXECUTABLES[key]
 
 
 def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, key, keep_trace=True,
-                   seed_index=None):
+                   seed_index=None, figure: tuple[str, str] | None = None):
     """Rolls out users x methods x seeds x episodes in one compiled call.
 
     Args:
       actor_params: the trained actors stacked over programs (variant-major, seeds inner).
       variants: the run's variant names, the order of `actor_params`.
+      key: the evaluation's PRNG key (`jax.random.PRNGKey`).
       seed_index: which trained seeds to evaluate (default all `seeds`).
+      figure: (user, method): the returned `Evaluation.figure` is the trajectory figure's data
+        (`report.figure_data`) of that user's first episode of the first seed under that method.
     """
     args, (m_n, s_n, u_n) = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key,
-                                             seed_index)
-    stats, trace = _executable(arb_env, args)(*args)
+                                             seed_index, figure)
+    out = _executable(arb_env, args, keep_trace, figure is not None)(*args)
 
     def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
         x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])
         return np.moveaxis(x, 2, 0)
 
-    stats = {k: arrange(v) for k, v in stats.items()}
-    trace = {k: arrange(v) for k, v in trace.items()} if keep_trace else None
-    return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace)
+    stats = {k: arrange(v) for k, v in out[0].items()}
+    trace = {k: arrange(v) for k, v in out[1].items()} if keep_trace else None
+    fig = None
+    if figure is not None:
+        fig = {"user": figure[0], "method": figure[1], **jax.tree_util.tree_map(np.asarray, out[2])}
+    return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace, fig)
 
 
 def lower_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes,
-                     platforms: tuple[str, ...] | None = None):
+                     platforms: tuple[str, ...] | None = None, figure: tuple[str, str] | None = None):
     """`run_evaluation`'s program, lowered (`jax.stages.Lowered`) for `platforms`; `actor_params`
     may be shapes (`jax.ShapeDtypeStruct`)."""
     args, _ = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes,
-                               jax.random.PRNGKey(0), None)
-    jitted = _compiled_rollout(arb_env)
+                               np.zeros(2, np.uint32), None, figure)
+    jitted = _compiled_rollout(arb_env, True, figure is not None)
     return jitted.lower(*args) if platforms is None else jitted.trace(*args).lower(lowering_platforms=platforms)
 
 
-def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index):
-    """The evaluation program's arguments and (methods, seeds, users) counts."""
+def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index, figure=None):
+    """The evaluation program's arguments (the run's actors, the grid of index arrays, the key)
+    and (methods, seeds, users) counts. Nothing here runs an XLA program: the arrays are made in
+    numpy and placed."""
     seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
     method_ids, program = [], []
     for m in methods:
@@ -204,16 +246,15 @@ def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, epi
     # Actors: one per (method, seed); rollouts of each: (user, episode).
     actors = np.stack(np.meshgrid(np.arange(m_n), np.arange(s_n), indexing="ij"), -1).reshape(-1, 2)
     runs = np.stack(np.meshgrid(np.arange(u_n), np.arange(episodes), indexing="ij"), -1).reshape(-1, 2)
-    flat_program = np.asarray(program)[actors[:, 0]] * seeds + seed_index[actors[:, 1]]
-    params = jax.tree_util.tree_map(
-        lambda x: jax.ShapeDtypeStruct((len(flat_program),) + x.shape[1:], x.dtype)
-        if isinstance(x, jax.ShapeDtypeStruct) else x[flat_program], actor_params)
-    # Common random numbers: the key depends on (user, seed, episode), not on the method.
-    fold = jax.vmap(jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s), e),
-                             in_axes=(0, None, 0)), in_axes=(None, 0, None))
-    keys = fold(jnp.asarray(runs[:, 0]), jnp.asarray(seed_index[actors[:, 1]]), jnp.asarray(runs[:, 1]))
-    user_grid = jnp.broadcast_to(jnp.asarray(user_ids[runs[:, 0]]), (len(actors), len(runs)))
-    return (params, jnp.asarray(np.asarray(method_ids)[actors[:, 0]]), user_grid, keys), (m_n, s_n, u_n)
+    grid = {"program": np.asarray(program)[actors[:, 0]] * seeds + seed_index[actors[:, 1]],
+            "method": np.asarray(method_ids)[actors[:, 0]], "seed": seed_index[actors[:, 1]],
+            "user_position": runs[:, 0], "user": user_ids[runs[:, 0]], "episode": runs[:, 1]}
+    if figure is not None:  # (actor, rollout) of the method's first seed and the user's first episode
+        grid["figure"] = np.asarray([methods.index(figure[1]) * s_n, users.index(figure[0]) * episodes])
+    grid = jax.device_put({k: v.astype(np.int32) for k, v in grid.items()})
+    if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return (actor_params, grid, jax.device_put(np.asarray(key))), (m_n, s_n, u_n)
 
 
 def make_recorded_rollout(env: env_lib.BaxterReach, policy):
@@ -310,11 +351,24 @@ def source_line(checkpoint: pathlib.Path, episodes_done: int, episodes_planned: 
     return line + "."
 
 
-def main(argv: list[str] | None = None) -> int:
-    return run_cli(lambda: _main(argv))
+@functools.partial(jax.jit, static_argnums=0)
+def protocol_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """The sound protocol's key `PRNGKey(seed)` and the paper protocol's, `fold_in(that, 7)`, as
+    one small program."""
+    key = jax.random.PRNGKey(seed)
+    return key, jax.random.fold_in(key, 7)
 
 
-def _main(argv: list[str] | None) -> int:
+FIGURE_USER = "noisy_0.5"  # the user of trajectories.png
+
+
+def main(argv: list[str] | None = None, program: Program | None = None) -> int:
+    """The command line; `program`: the run's `Program` when the caller has built it (the main
+    job, `arbjax.train`), so that nothing of it is built twice."""
+    return run_cli(lambda: _main(argv, program))
+
+
+def _main(argv: list[str] | None, program: Program | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m arbjax.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", required=True, help="run folder written by python -m arbjax.train")
     parser.add_argument("--episodes", type=int, default=None,
@@ -358,16 +412,17 @@ def _main(argv: list[str] | None) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from None
     t0 = time.time()
-    try:
-        program = Program(config)
-    except ValueError as err:  # the run's sub-policy folder
-        raise UsageError(f"--run={args.run}: {err}") from None
+    if program is None or program.config != config:
+        try:
+            program = Program(config)
+        except ValueError as err:  # the run's sub-policy folder
+            raise UsageError(f"--run={args.run}: {err}") from None
     state, done, checkpoint = runs.restore_latest(run_dir, program.state_shape())
     source = source_line(checkpoint, done, config.ddpg.num_episodes)
     print(source)
     eval_env = program.arbitration_env(arbitration.EVAL_USERS)
     methods = tuple(m for m in METHODS if m in config.variants or m not in LEARNED)
-    key = jax.random.PRNGKey(args.seed)
+    key, paper_key = protocol_keys(args.seed)
     if args.recorded is not None:
         c = program.env.config
         try:
@@ -390,14 +445,15 @@ def _main(argv: list[str] | None) -> int:
         return 0
     out.mkdir(parents=True, exist_ok=True)
 
+    figure = (FIGURE_USER, "combined" if "combined" in methods else methods[0])
     ev = run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS, methods,
-                        config.seeds, episodes, key)
+                        config.seeds, episodes, key, figure=figure)
     rows = sound_rows(ev)
     write_csv(rows, out / "table1_sound.csv")
     write_atomic(out / "table1_sound.md", f"{source}\n\n{sound_markdown(rows)}")
     np.savez_compressed(out / "episodes_sound.npz", **{f"stats_{k}": v for k, v in ev.stats.items()})
     plot_authority(ev, out / "authority.png")
-    plot_trajectories(eval_env, ev, out / "trajectories.png", key)
+    plot_trajectories(program.env.config, ev, out / "trajectories.png")
 
     # Paper protocol: best model per learned method, 15 episodes; baselines use seed 0's scenes.
     best = runs.best_seeds(run_dir, config.variants, config.seeds, upto=done)
@@ -405,7 +461,7 @@ def _main(argv: list[str] | None) -> int:
     for m in methods:
         seed = best.get(m, 0)
         ev_m = run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS, (m,),
-                              config.seeds, args.paper_episodes, jax.random.fold_in(key, 7), keep_trace=False,
+                              config.seeds, args.paper_episodes, paper_key, keep_trace=False,
                               seed_index=[seed])
         paper_tables.append(paper_rows(ev_m))
     prow = [r for ui in range(len(arbitration.EVAL_USERS)) for t in paper_tables for r in t[ui:ui + 1]]

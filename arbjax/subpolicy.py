@@ -387,7 +387,9 @@ def _load(directory: pathlib.Path, env_config: env_lib.EnvConfig | None) -> SubP
         diff = {k: (getattr(saved_env, k), getattr(env_config, k)) for k in dataclasses.asdict(env_config)
                 if getattr(saved_env, k) != getattr(env_config, k)}
         raise ValueError(f"{directory}: trained for another environment config (saved, asked): {diff}")
-    target = jax.tree_util.tree_map(np.asarray, init_params(config, jax.random.PRNGKey(0)))
+    # The parameters' shapes alone (nothing of the network's init runs), as orbax's target.
+    shapes = jax.eval_shape(lambda: init_params(config, jax.random.PRNGKey(0)))
+    target = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), shapes)
     try:
         params = ocp.PyTreeCheckpointer().restore((directory / "params").resolve(), item=target)
     except Exception as err:  # orbax raises many types for damaged files
@@ -395,9 +397,10 @@ def _load(directory: pathlib.Path, env_config: env_lib.EnvConfig | None) -> SubP
     shapes_ok = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: np.shape(a) == np.shape(b), params, target))
     if not shapes_ok:
         raise ValueError(f"{directory}: parameter shapes do not match the config's network {config.hidden}")
-    params = jax.tree_util.tree_map(jnp.asarray, params)
-    if not all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(params)):
+    # Checked and placed on the device as the numbers they are, without an XLA program each.
+    if not all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(params)):
         raise ValueError(f"{directory}: parameters hold non-finite values")
+    params = jax.device_put(jax.tree_util.tree_map(np.asarray, params))
     return SubPolicy(params=params, config=config, env_config=saved_env)
 
 

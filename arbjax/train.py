@@ -336,7 +336,8 @@ def _main(argv: list[str] | None) -> int:
     write_curves_csv(run_dir)
     print(f"wrote {curves}")
     if not args.no_eval:
-        return evaluate.main(["--run", str(run_dir)] + (["--no-compile-cache"] if args.no_compile_cache else []))
+        return evaluate.main(["--run", str(run_dir)] + (["--no-compile-cache"] if args.no_compile_cache else []),
+                             program=program)
     return 0
 
 

@@ -125,6 +125,9 @@ def test_step_reads_the_chain_poses_back_from_the_data(env, params):
 
 
 def test_ik_reaches_the_whole_workspace_pointing_down(params):
+    # The one workspace of every shipped scene, which EnvConfig.validate therefore does not check.
+    assert {env_lib.workspace_geometry(s) for s in env_lib.SCENES.values()} == {
+        env_lib.workspace_geometry(env_lib.default_config())}
     cfg = env_lib.default_config()
     (x0, y0), (x1, y1) = cfg.workspace_bounds()
     xy = np.stack(np.meshgrid(np.linspace(x0, x1, 9), np.linspace(y0, y1, 9)), -1).reshape(-1, 2)

@@ -1,17 +1,15 @@
 """The evaluation's figures: Fig. 3's authority over the episode, and Fig. 2's paths with the
-decision points and polar insets of the mixture."""
+decision points and polar insets of the mixture. Numpy and matplotlib only: what they draw is
+the evaluation program's output (`Evaluation.trace`, `Evaluation.figure`)."""
 
 from __future__ import annotations
 
 import pathlib
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from arbjax import vonmises
+from arbjax.report import figure_data
 from arbjax.report.tables import USER_LABELS, Evaluation
-from arbjax.task import intent as intent_lib
 from arbjax.task.methods import METHOD_LABELS
 
 
@@ -51,10 +49,12 @@ def plot_authority(ev: Evaluation, path: pathlib.Path, bins: int = 20) -> None:
     plt.close(fig)
 
 
-def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, key: jax.Array, user: str = "noisy_0.5") -> None:
+def plot_trajectories(env_config, ev: Evaluation, path: pathlib.Path) -> None:
     """One scene: Direct and Combined paths, decision points (multimodal FVMM), polar insets.
 
-    `key` is the evaluation's key: the scene drawn is that of its first episode of seed 0.
+    The scene and the insets' mixtures are `ev.figure` (`report.figure_data`, computed by the
+    evaluation program): the figure user's first episode of the first seed, whose paths are
+    that episode's in `ev.trace`; the insets are drawn when the figure's method is Combined.
     """
     import matplotlib
 
@@ -63,14 +63,12 @@ def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, key: jax.Arra
 
     from arbjax.report import plotting
 
+    data = ev.figure
+    user = data["user"]
     ui = ev.users.index(user)
-    key = jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, ui), 0), 0)
-    state = arb_env.reset_with_user(key, arb_env.user_names.index(user))
     fig = plt.figure(figsize=(9, 7))
     ax = fig.add_axes([0.08, 0.08, 0.6, 0.85])
-    scene = state.base.info["scene"]
-    # The evaluation's first episode of seed 0 for this user is exactly this scene.
-    plotting.draw_scene(ax, arb_env.env.config, scene, int(state.base.info["true_goal"]))
+    plotting.draw_scene(ax, env_config, data["scene"], int(data["true_goal"]))
     styles = {"direct": ("0.3", "Direct control"), "combined": ("tab:blue", "Combined reward")}
     inset_points = []
     for m, (colour, label) in styles.items():
@@ -82,35 +80,23 @@ def plot_trajectories(arb_env, ev: Evaluation, path: pathlib.Path, key: jax.Arra
         multi = ev.trace["multimodal"][ui, mi, 0, 0][alive]
         plotting.draw_path(ax, pos, colour, label)
         ax.plot(pos[multi, 1], pos[multi, 0], "o", mfc="none", mec="magenta", ms=6, zorder=7)
-        if m == "combined":
+        if m == "combined" and data["method"] == "combined":
             inset_points = [int(i) for i in np.linspace(0, len(pos) - 1, 3).round()]
     ax.plot([], [], "o", mfc="none", mec="magenta", label="decision point (FVMM multimodal)")
     ax.legend(loc="lower left", fontsize=8)
-    # Polar insets: the mixture at a few points of the combined run (recomputed from the env).
+    # Polar insets: the mixture the arbitration saw at a few points of the combined run.
     if inset_points:
-        mi = ev.methods.index("combined")
-        pos = ev.trace["pos"][ui, mi, 0, 0]
-        angles = np.linspace(-np.pi, np.pi, 256)
+        pos = ev.trace["pos"][ui, ev.methods.index("combined"), 0, 0]
+        angles = figure_data.ANGLES
         for j, t in enumerate(inset_points):
-            s = arb_env.reset_with_user(key, arb_env.user_names.index(user))
-            # Recompute sub-policies and scores at that point along the path.
-            obs = s.base.obs.replace(gripper_pos=jnp.asarray(pos[t]))
-            sub = arb_env.subpolicy.all_goals(obs) / arb_env.max_speed
-            ist = intent_lib.init(obs.goal_pos, s.base.obs.gripper_pos, arb_env.intent_config)
-            ist = intent_lib.update(ist, obs.gripper_pos, arb_env.intent_config)
-            scores = intent_lib.scores(ist, arb_env.intent_config)
-            mix = vonmises.from_subpolicies(sub, scores, arb_env.vonmises_config)
-            dens = np.exp(np.asarray(jax.vmap(lambda a: vonmises.mixture_log_prob(a, *mix))(jnp.asarray(angles))))
-            verdict = bool(vonmises.is_multimodal(mix, arb_env.vonmises_config))
             iax = fig.add_axes([0.72, 0.68 - 0.3 * j, 0.25, 0.25], projection="polar")
-            iax.plot(angles, dens, "k--", lw=1)
-            for gi in range(sub.shape[0]):
-                comp = np.exp(np.asarray(vonmises.log_prob(jnp.asarray(angles), mix.locs[gi], mix.concentrations[gi])))
-                iax.plot(angles, float(mix.weights[gi]) * comp, color=plotting.GOAL_COLOURS[gi], lw=1)
+            iax.plot(angles, data["density"][t], "k--", lw=1)
+            for gi, comp in enumerate(data["components"][t]):
+                iax.plot(angles, comp, color=plotting.GOAL_COLOURS[gi], lw=1)
             iax.set_xticklabels([])
             iax.set_yticklabels([])
-            iax.set_title(f"step {t}: {'multimodal' if verdict else 'unimodal'}\nscores "
-                          + "/".join(f"{float(b):.2f}" for b in scores), fontsize=7)
+            iax.set_title(f"step {t}: {'multimodal' if data['multimodal'][t] else 'unimodal'}\nscores "
+                          + "/".join(f"{float(b):.2f}" for b in data["scores"][t]), fontsize=7)
             ax.annotate(str(j + 1), (pos[t, 1], pos[t, 0]), fontsize=9, color="tab:blue", zorder=8,
                         xytext=(4, 4), textcoords="offset points")
             iax.text(0.0, 1.05, str(j + 1), transform=iax.transAxes, fontsize=9, color="tab:blue")

@@ -38,6 +38,7 @@ class Evaluation:
     episodes: int
     stats: dict[str, np.ndarray]  # each (U, M, S, E)
     trace: dict[str, np.ndarray] | None  # each (U, M, S, E, T, ...) or None
+    figure: dict[str, Any] | None = None  # the trajectory figure's episode (report.figure_data) or None
 
 
 def t_interval(values: np.ndarray) -> tuple[float, float]:

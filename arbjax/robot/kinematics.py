@@ -125,7 +125,9 @@ class ArmParams:
         if cmodel.site_bodyid[sid] != bid[-1]:
             raise ValueError("the tool site must be on the hand")
         jids = [mujoco.mj_name2id(cmodel, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
-        f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+        def f32(x):  # placed as float32 without an XLA program (jnp.asarray compiles a conversion)
+            return jax.device_put(np.asarray(x, np.float32))
+
         return cls(
             body_pos=f32(np.stack([body_pos[b] for b in bid])),
             body_rot=f32(rots),

@@ -28,7 +28,6 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from arbjax import sharding
@@ -200,7 +199,7 @@ def load_checkpoint(path: pathlib.Path, shape_tree):
     bad = [jax.tree_util.keystr(p) for (p, a), b in zip(leaves, want) if np.shape(a) != np.shape(b)]
     if bad:
         raise UsageError(f"{path}: shapes differ from this run's program at {bad[:3]}")
-    return jax.tree_util.tree_map(jnp.asarray, state)
+    return jax.device_put(state)  # placed as they are: no XLA program per leaf, as jnp.asarray compiles
 
 
 def restore_latest(run_dir: pathlib.Path, shape_tree, warn: Callable[[str], None] | None = None):

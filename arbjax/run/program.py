@@ -10,11 +10,12 @@ are `arbjax.run`'.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 from typing import Any
 
 import jax
-import jax.numpy as jnp
+import numpy as np
 
 from arbjax import ddpg as ddpg_lib
 from arbjax import env as env_lib
@@ -151,11 +152,11 @@ class Program:
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
         self.arb_env = self.arbitration_env(config.train_users)
         self.trainer = arbitration.make_trainer(self.arb_env, config.ddpg, config.pretrain_config())
-        variants = jnp.asarray([arbitration.VARIANTS.index(v) for v in config.variants], jnp.int32)
+        variants = np.asarray([arbitration.VARIANTS.index(v) for v in config.variants], np.int32)
         # Programs: variant-major, seeds inner; the same seed keys for both variants so the
-        # variants differ only in their reward.
-        self.variant_ids = jnp.repeat(variants, config.seeds)
-        self.seed_ids = jnp.tile(jnp.arange(config.seeds), len(config.variants))
+        # variants differ only in their reward. Made in numpy and placed: no XLA program.
+        self.variant_ids = jax.device_put(np.repeat(variants, config.seeds))
+        self.seed_ids = jax.device_put(np.tile(np.arange(config.seeds, dtype=np.int32), len(config.variants)))
         # Programs are sharded over a one-axis device mesh (padded to a multiple of the device
         # count); on one device this is plain jit(vmap).
         self.mesh = sharding.make_mesh(devices)
@@ -178,14 +179,23 @@ class Program:
                                                   max_speed=c.max_speed, dt=c.dt))
 
     def keys(self) -> jax.Array:
-        base = jax.random.PRNGKey(self.config.seed)
-        return jax.vmap(lambda i: jax.random.fold_in(base, i))(self.seed_ids)
+        """Each program's PRNG key: the run's seed folded with the program's seed index."""
+        return _program_keys(self.config.seed, self.seed_ids)
 
     def initial_state(self):
         return self.init(self.keys(), self.variant_ids)
 
     def state_shape(self):
-        """The training state's shapes and dtypes (traced once, then kept)."""
+        """The training state's shapes and dtypes (kept): `jax.eval_shape` of the trainer's
+        `init_shapes`, which builds the state without tracing the pretraining."""
         if self._state_shape is None:
-            self._state_shape = jax.eval_shape(self.init, self.keys(), self.variant_ids)
+            keys = jax.eval_shape(lambda ids: _program_keys(self.config.seed, ids), self.seed_ids)
+            self._state_shape = jax.eval_shape(jax.vmap(self.trainer.init_shapes), keys, self.variant_ids)
         return self._state_shape
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _program_keys(seed: int, seed_ids: jax.Array) -> jax.Array:
+    """`fold_in(PRNGKey(seed), i)` for each seed index `i`, as one small program."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(seed_ids)

@@ -372,10 +372,14 @@ def default_ddpg_config(episode_length: int) -> ddpg.DDPGConfig:
 
 @struct.dataclass
 class Trainer:
-    """The compiled training program's pieces: `init(key, variant)` and `run_episodes`."""
+    """The compiled training program's pieces: `init(key, variant)` and `run_episodes`;
+    `init_shapes(key, variant)`, for `jax.eval_shape`, is `init`'s state from networks
+    initialised afresh instead of pretrained: the same structure, shapes and dtypes, without
+    tracing the pretraining."""
 
     init: Any = struct.field(pytree_node=False)
     run_episodes: Any = struct.field(pytree_node=False)
+    init_shapes: Any = struct.field(pytree_node=False, default=None)
 
 
 def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
@@ -403,7 +407,10 @@ def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
         actor_params, critic_params = pretrain(arb_env, key_pre, pretrain_config)
         return fns(variant, actor_params, critic_params).init(key_train)
 
+    def init_shapes(key, variant):
+        return fns(variant).init(jax.random.split(key)[1])
+
     def run_episodes(train_state, variant, num_episodes: int, start_episode: int | None = None):
         return fns(variant).run_episodes(train_state, num_episodes, start_episode)
 
-    return Trainer(init=init, run_episodes=run_episodes)
+    return Trainer(init=init, run_episodes=run_episodes, init_shapes=init_shapes)

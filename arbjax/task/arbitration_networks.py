@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from arbjax import ddpg, vonmises
@@ -138,7 +139,7 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int, actor: Actor | None = 
     actor = Actor() if actor is None else actor
     critic = critic_for(actor)
     scores, decision, state = actor.scores, actor.decision, actor.state
-    s0, a0 = jnp.zeros((obs_size,)), jnp.zeros((2,))
+    s0, a0 = np.zeros((obs_size,), np.float32), np.zeros((2,), np.float32)  # numpy: no XLA program to make them
 
     def frozen_head(lr):
         return optax.multi_transform({"train": optax.adam(lr), "frozen": optax.set_to_zero()}, _head_labels)
