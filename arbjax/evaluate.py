@@ -359,7 +359,9 @@ def protocol_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     return key, jax.random.fold_in(key, 7)
 
 
-FIGURE_USER = "noisy_0.5"  # the user of trajectories.png
+def figure_of(methods: tuple[str, ...]) -> tuple[str, str]:
+    """(user, method) of trajectories.png's episode: Noisy 0.5 under Combined (else the first method)."""
+    return "noisy_0.5", "combined" if "combined" in methods else methods[0]
 
 
 def main(argv: list[str] | None = None, program: Program | None = None) -> int:
@@ -445,9 +447,8 @@ def _main(argv: list[str] | None, program: Program | None = None) -> int:
         return 0
     out.mkdir(parents=True, exist_ok=True)
 
-    figure = (FIGURE_USER, "combined" if "combined" in methods else methods[0])
     ev = run_evaluation(eval_env, state.actor_params, config.variants, arbitration.EVAL_USERS, methods,
-                        config.seeds, episodes, key, figure=figure)
+                        config.seeds, episodes, key, figure=figure_of(methods))
     rows = sound_rows(ev)
     write_csv(rows, out / "table1_sound.csv")
     write_atomic(out / "table1_sound.md", f"{source}\n\n{sound_markdown(rows)}")

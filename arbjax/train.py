@@ -58,7 +58,8 @@ def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -
         "training chunk": program.run_chunk.lower(state, program.variant_ids, platforms=platforms),
         "evaluation": evaluate.lower_evaluation(eval_env, state.actor_params, config.variants,
                                                 arbitration.EVAL_USERS, evaluated, config.seeds,
-                                                config.eval_episodes, platforms=platforms),
+                                                config.eval_episodes, platforms=platforms,
+                                                figure=evaluate.figure_of(evaluated)),
     }
 
 # ------------------------------------------------------------------ plots
