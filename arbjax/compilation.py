@@ -17,17 +17,19 @@ seconds (CPU) to minutes (GPU) to compile. So every CLI
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pathlib
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
 
 _HIT, _MISS = "/jax/compilation_cache/cache_hits", "/jax/compilation_cache/cache_misses"
+_BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
 _counts = {_HIT: 0, _MISS: 0}
 _lock = threading.Lock()
 _listening = False
@@ -78,6 +80,24 @@ def enable_cache(enabled: bool = True) -> pathlib.Path | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
+
+
+@contextlib.contextmanager
+def counting_compiles() -> Iterator[list[str]]:
+    """Yields a list that collects the name of every XLA program compiled meanwhile, in this
+    process, loads from the persistent cache included (JAX's backend-compile event, the one
+    JAX_LOG_COMPILES logs as "Finished XLA compilation"); an eager op counts as one program."""
+    names: list[str] = []
+
+    def listen(event: str, duration: float, **kwargs: Any) -> None:
+        if event == _BACKEND_COMPILE:
+            names.append(str(kwargs.get("fun_name", "?")))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield names
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
 
 
 def compile_program(label: str, lower: Callable[[], Any], out=None) -> Any:

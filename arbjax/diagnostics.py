@@ -237,12 +237,14 @@ def _main(argv: list[str] | None) -> int:
         seeds, variants = config.seeds, config.variants
         out = pathlib.Path(args.out or run_dir / "diagnostics")
     else:  # the task alone: no actor is read (Direct control and blending)
-        actor = arbitration.actor_for(eval_env).init(jax.random.PRNGKey(0), jnp.zeros(eval_env.observation_size))
-        actor_params = jax.tree_util.tree_map(lambda x: x[None], actor)
+        # The actor's shapes alone, zeros: Direct control and blending never read its output.
+        actor = jax.eval_shape(lambda: arbitration.actor_for(eval_env).init(
+            jax.random.PRNGKey(0), jnp.zeros(eval_env.observation_size)))
+        actor_params = jax.device_put(jax.tree_util.tree_map(lambda x: np.zeros((1,) + x.shape, x.dtype), actor))
         evaluated, seeds, variants = ("direct", "blend"), 1, ("combined",)
         out = pathlib.Path(args.out or "runs/diagnostics")
     ev = evaluate.run_evaluation(eval_env, actor_params, variants, user_names, evaluated, seeds, args.episodes,
-                                 jax.random.PRNGKey(args.seed))
+                                 evaluate.protocol_keys(args.seed)[0])
     summary = summarise(ev)
     summary["task"] = {"scene": config.scene, "episode_end": config.episode_end, "intent_beta": config.intent_beta,
                        "intent_evidence": config.intent_evidence, "intent_cost": config.intent_cost,

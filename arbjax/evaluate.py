@@ -314,15 +314,16 @@ def run_recorded_evaluation(env, policy, actor_params, variants, seeds, methods,
         return variants.index(v) * seeds + seed
 
     pair = np.stack([program("combined"), program("env")], 1)  # (N, 2)
-    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[jnp.asarray(pair)], actor_params)
+    # The program's inputs gathered in numpy (no XLA program before the one compiled call).
+    params = jax.tree_util.tree_map(lambda x: np.asarray(x)[pair], actor_params)
     e = grid[:, 2]
-    scene = env_lib.Scene(goal_pos=jnp.asarray(evalset.goal_pos[e]), obstacle_pos=jnp.asarray(evalset.obstacle_pos[e]),
-                          obstacle_radius=jnp.asarray(evalset.obstacle_radius[e]),
-                          start_pos=jnp.asarray(evalset.start_pos[e]))
-    method_ids = jnp.asarray(np.asarray([METHODS.index(m) for m in methods])[grid[:, 0]])
+    f32 = functools.partial(np.asarray, dtype=np.float32)
+    scene = env_lib.Scene(goal_pos=f32(evalset.goal_pos[e]), obstacle_pos=f32(evalset.obstacle_pos[e]),
+                          obstacle_radius=f32(evalset.obstacle_radius[e]), start_pos=f32(evalset.start_pos[e]))
+    method_ids = np.asarray([METHODS.index(m) for m in methods], np.int32)[grid[:, 0]]
     fn = jax.jit(jax.vmap(make_recorded_rollout(env, policy)))
-    stats, trace = fn(params, method_ids, scene, jnp.asarray(evalset.true_goal[e]),
-                      jnp.asarray(evalset.human_action[e]), jnp.asarray(evalset.length[e]))
+    stats, trace = fn(params, method_ids, scene, np.asarray(evalset.true_goal[e], np.int32),
+                      f32(evalset.human_action[e]), np.asarray(evalset.length[e], np.int32))
     shape = (1, len(methods), len(seed_index), e_n)
     stats = {k: np.asarray(v).reshape(shape) for k, v in stats.items()}
     trace = {k: np.asarray(v).reshape(shape + v.shape[1:]) for k, v in trace.items()}

@@ -88,3 +88,56 @@ def test_few_seeds_get_a_spread_not_an_interval():
     two, twelve = tables.sound_markdown(rows(2)), tables.sound_markdown(rows(12))
     assert "Mean ± sd over 2 seeds" in two and "50.0 ± 2.0%" in two and "± 30.0" not in two
     assert "sd over" not in twelve and "50.0 ± 30.0%" in twelve
+
+
+def _episode_zero_run(run, config):
+    """A run folder at episode 0: `config.json` and a checkpoint of zeros of the program's state."""
+    import json
+
+    from arbjax.run import folder as runs
+    from arbjax.run.program import Program
+
+    program = Program(config)
+    state = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), program.state_shape())
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps(runs.config_to_json(config)))
+    runs.save_checkpoint(run, state, 0)
+    return program
+
+
+def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, capsys):
+    """`python -m arbjax.evaluate` compiles each of its programs once: the sound protocol's (with
+    the trajectory figure's episode), the paper protocol's (called once per method) and a few
+    small ones. Nothing runs eagerly, op by op, where each op is an XLA program of its own.
+
+    The rollout is a stand-in that returns ones of the real rollout's output shapes (from
+    `jax.eval_shape`, nothing of it compiled), so the two programs compile in a moment; the rest,
+    the run's program, checkpoint, arguments, tables and figures, is the command's own.
+    """
+    from arbjax import compilation
+    from arbjax.run.program import TrainConfig
+
+    config = TrainConfig(seeds=1, chunk=2, eval_episodes=2, pretrain_episodes=2, pretrain_steps=20,
+                         ddpg=TrainConfig().ddpg.replace(num_episodes=2, warmup_episodes=1, actor_delay_episodes=1,
+                                                         batch_size=16, buffer_size=500)).validate()
+    run = tmp_path / "run"
+    _episode_zero_run(run, config)
+    real = evaluate.make_rollout
+    shapes = {}
+
+    def stand_in(arb_env, extras=False):
+        def rollout(params, method, user, key):
+            if arb_env not in shapes:
+                shapes[arb_env] = jax.eval_shape(real(arb_env, extras=True), params, method, user, key)
+            ones = jax.tree_util.tree_map(lambda s: jnp.ones(s.shape, s.dtype), shapes[arb_env])
+            return ones if extras else ones[:2]
+        return rollout
+
+    monkeypatch.setattr(evaluate, "make_rollout", stand_in)
+    with compilation.counting_compiles() as compiled:
+        assert evaluate.main(["--run", str(run), "--paper-episodes", "3", "--no-compile-cache"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("compiling the evaluation program") == 2, out
+    assert len(compiled) <= 6, compiled
+    for name in ("table1_sound.csv", "table1_paper.csv", "authority.png", "trajectories.png", "summary.json"):
+        assert (run / "eval" / name).is_file(), name
