@@ -241,10 +241,10 @@ def _main(argv: list[str] | None) -> int:
         seeds, variants = config.seeds, config.variants
     else:  # the task alone: no actor is read (Direct control and blending); zeros of its shapes
         shapes = loading.actor_shapes(config, eval_env)
-        actor_params = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+        actor_params = jax.device_put(jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes))
         evaluated, seeds, variants = ("direct", "blend"), 1, ("combined",)
     ev = evaluate.run_evaluation(eval_env, actor_params, variants, user_names, evaluated, seeds, args.episodes,
-                                 jax.random.PRNGKey(args.seed))
+                                 evaluate.protocol_keys(args.seed)[0])
     summary = summarise(ev)
     summary["task"] = {"scene": config.scene, "episode_end": config.episode_end, "intent_beta": config.intent_beta,
                        "intent_evidence": config.intent_evidence, "intent_cost": config.intent_cost,

@@ -44,7 +44,8 @@ def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -
         "training chunk": program.run_chunk.lower(state, program.variant_ids, platforms=platforms),
         "evaluation": evaluate.lower_evaluation(eval_env, state.actor_params, config.variants,
                                                 arbitration.EVAL_USERS, evaluated, config.seeds,
-                                                config.eval_episodes, platforms=platforms),
+                                                config.eval_episodes, platforms=platforms,
+                                                figure=evaluate.figure_of(evaluated)),
     }
 
 # ------------------------------------------------------------------ CLI
@@ -128,7 +129,8 @@ def _main(argv: list[str] | None) -> int:
     print(f"wrote {curves.plot_curves(run.path)}")
     curves.write_curves_csv(run.path)
     if not args.no_eval:
-        return evaluate.main(["--run", str(run.path)] + (["--no-compile-cache"] if args.no_compile_cache else []))
+        return evaluate.main(["--run", str(run.path)] + (["--no-compile-cache"] if args.no_compile_cache else []),
+                             program=run.program)
     return 0
 
 

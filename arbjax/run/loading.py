@@ -38,6 +38,8 @@ class Run:
     actor_params: Any
     episodes: int  # episodes trained (the checkpoint's)
     checkpoint: pathlib.Path | None
+    # The training `Program` where this process built it (`train`), for the evaluation to reuse.
+    program: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def methods(self) -> tuple[str, ...]:
@@ -104,7 +106,7 @@ def load_actors(path: pathlib.Path, shapes: Any) -> Any:
            if np.shape(a) != np.shape(b)]
     if bad:
         raise UsageError(f"{path}: shapes differ from this run's actor at {bad[:3]}")
-    return jax.tree_util.tree_map(jnp.asarray, got)
+    return jax.device_put(got)  # placed as they are: no XLA program per leaf
 
 
 def load_run(path: str | os.PathLike, warn=None) -> Run:
@@ -144,9 +146,9 @@ def load_run(path: str | os.PathLike, warn=None) -> Run:
 
 
 def run_from_state(path: pathlib.Path, config: TrainConfig, actor_params: Any, episodes: int,
-                   checkpoint: pathlib.Path | None) -> Run:
+                   checkpoint: pathlib.Path | None, program: Any = None) -> Run:
     """The `Run` of a training that has just finished (its actors still on the devices)."""
-    return Run(pathlib.Path(path), config, actor_params, episodes, checkpoint)
+    return Run(pathlib.Path(path), config, actor_params, episodes, checkpoint, program)
 
 
 def _stderr(message: str) -> None:
