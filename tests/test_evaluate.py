@@ -122,7 +122,9 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
                                                          batch_size=16, buffer_size=500)).validate()
     run = tmp_path / "run"
     _episode_zero_run(run, config)
-    real = evaluate.make_rollout
+    from arbjax.run import rollouts
+
+    real = rollouts.make_rollout
     shapes = {}
 
     def stand_in(arb_env, extras=False):
@@ -133,7 +135,7 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
             return ones if extras else ones[:2]
         return rollout
 
-    monkeypatch.setattr(evaluate, "make_rollout", stand_in)
+    monkeypatch.setattr(rollouts, "make_rollout", stand_in)
     with compilation.counting_compiles() as compiled:
         assert evaluate.main(["--run", str(run), "--paper-episodes", "3", "--no-compile-cache"]) == 0
     out = capsys.readouterr().out

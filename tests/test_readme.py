@@ -3,18 +3,44 @@
 import pathlib
 import re
 
+import jax
 import numpy as np
 import pytest
 
 README = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
 
 
+BLOCKS = re.findall(r"```python\n(.*?)```", README, re.S)
+
+
+def test_every_python_block_is_run_by_a_test():
+    """Each ```python block of the README is one of the blocks the tests below run."""
+    assert len(BLOCKS) == 2
+    assert "arbjax.train(config" in BLOCKS[0] and "ddpg.make_train" in BLOCKS[1]
+
+
+@pytest.mark.slow
+def test_the_paper_task_example_trains_loads_and_evaluates(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # the example writes runs/readme where it runs
+    scope: dict = {}
+    exec(compile(BLOCKS[0], "README.md", "exec"), scope)  # noqa: S102 - our own documentation
+    run, again, tables = scope["run"], scope["again"], scope["tables"]
+    assert run.episodes == again.episodes == 8
+    assert run.methods == again.methods and "blend" in run.methods
+    # The loaded actors are the trained ones, bit for bit.
+    for a, b in zip(jax.tree_util.tree_leaves(run.actor_params), jax.tree_util.tree_leaves(again.actor_params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    users = {r["user"] for r in tables.sound}
+    assert len(tables.sound) == len(users) * len(run.methods) and all(0 <= r["success"] <= 1 for r in tables.sound)
+    for name in ("table1_sound.md", "table1_paper.csv", "authority.png", "trajectories.png", "summary.json"):
+        assert (tmp_path / "runs" / "readme" / "eval_validation" / name).is_file(), name
+    assert "Linear blending" in capsys.readouterr().out
+
+
 @pytest.mark.slow
 def test_the_api_example_trains_on_its_own_environment(capsys):
-    section = README.split("## Your own environment", 1)[1]
-    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
     scope: dict = {}
-    exec(compile(code, "README.md", "exec"), scope)  # noqa: S102 - our own documentation
+    exec(compile(BLOCKS[1], "README.md", "exec"), scope)  # noqa: S102 - our own documentation
     returns = np.asarray(scope["metrics"]["episode_return"])
     assert returns.shape == (4, 30) and np.isfinite(returns).all()
     # Reaching 0 from |x| <= 1 at 0.2 a step: late episodes do better than the first ones.

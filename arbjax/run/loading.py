@@ -81,7 +81,7 @@ def actor_shapes(config: TrainConfig, task: arbitration.ArbitrationEnv) -> Any:
     """The stacked actor parameters' shapes and dtypes of a run of `config`, from the actor's
     init alone."""
     actor = arbitration.actor_for(task)
-    one = jax.eval_shape(actor.init, jax.random.PRNGKey(0), jnp.zeros(task.observation_size))
+    one = jax.eval_shape(lambda: actor.init(jax.random.PRNGKey(0), jnp.zeros(task.observation_size)))
     agents = config.seeds * len(config.variants)
     return jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((agents,) + s.shape, s.dtype), one)
 

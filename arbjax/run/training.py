@@ -224,4 +224,4 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
         write_atomic(run_dir / "timings.json", json.dumps(timings, indent=2))
     latest = runs.latest_checkpoint(run_dir)
     checkpoint = latest[0] if latest else None
-    return run_from_state(run_dir, config, state.actor_params, done, checkpoint, program)
+    return run_from_state(run_dir, config, sharding.unshard(state.actor_params), done, checkpoint, program)

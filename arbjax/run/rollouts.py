@@ -1,0 +1,322 @@
+"""An evaluation's rollouts: users x methods x seeds x episodes of a run's task as one compiled,
+vmapped program (`run_evaluation`), and recorded human episodes replayed under every method
+(`run_recorded_evaluation`). All methods of one (user, seed, episode) see the same scene and
+user noise. `arbjax.run.evaluation` turns them into Table 1; `arbjax.evaluate` is the command.
+"""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from arbjax import compilation, vonmises
+from arbjax import env as env_lib
+from arbjax.report import figure_data
+from arbjax.report.tables import Evaluation
+from arbjax.task import arbitration, users
+from arbjax.task.methods import METHODS, method_action
+
+
+def score_entropy(scores: jax.Array) -> jax.Array:
+    """Entropy of the goal scores over the last axis, divided by log G (1: uniform, 0: certain)."""
+    p = jnp.clip(scores, 1e-12, 1.0)
+    return -jnp.sum(p * jnp.log(p), -1) / np.log(scores.shape[-1])
+
+
+def subpolicy_spread(sub_actions: jax.Array) -> jax.Array:
+    """Largest angle (degrees) between two goals' sub-policy directions: (..., G, 2) -> (...)."""
+    u = sub_actions / jnp.maximum(jnp.linalg.norm(sub_actions, axis=-1, keepdims=True), 1e-9)
+    cos = jnp.einsum("...gi,...hi->...gh", u, u)
+    return jnp.degrees(jnp.arccos(jnp.clip(jnp.min(cos, (-2, -1)), -1.0, 1.0)))
+
+
+def episode_stats(trace: dict[str, jax.Array], success: jax.Array, dt: float) -> dict[str, jax.Array]:
+    """Table 1 metrics of one episode from its per-step trace (pure).
+
+    Args:
+      trace: per step t (leading axis T): `pos` and `next_pos` (2,) gripper before and after
+        the step (m), `alive` (1 while the episode runs), `collision` and `boundary` (0/1
+        after the step), `multimodal` (FVMM verdict at s_t).
+      success: 1 if the episode ended by reaching the true goal.
+      dt: control period (s).
+    """
+    alive = trace["alive"]
+    step = jnp.sqrt(jnp.sum((trace["next_pos"] - trace["pos"]) ** 2, -1) + 1e-18)
+    steps = jnp.sum(alive)
+    collision_steps = jnp.sum(alive * trace["collision"])
+    return {
+        "success": success,
+        "travel_cm": 100.0 * jnp.sum(alive * step),
+        "collision": (collision_steps > 0).astype(jnp.float32),
+        "collision_steps": collision_steps,
+        "boundary": (jnp.sum(alive * trace["boundary"]) > 0).astype(jnp.float32),
+        "time_to_goal_s": jnp.where(success > 0, steps * dt, jnp.nan),
+        "steps": steps,
+        "decision_fraction": jnp.sum(trace["multimodal"] * alive) / jnp.maximum(steps, 1.0),
+    }
+
+
+def make_rollout(arb_env: arbitration.ArbitrationEnv, extras: bool = False):
+    """rollout(actor_params, method, user, key) -> (episode stats, per-step trace); pure.
+
+    With `extras`, a third output: the episode's start (`scene`, `true_goal`) and at every s_t
+    the sub-policy actions (`sub_actions`, (T, G, 2), normalised) and goal scores (`scores`),
+    from which the trajectory figure draws its mixtures (`report.figure_data`).
+    """
+    actor = arbitration.actor_for(arb_env)
+    g = arb_env.num_goals
+    horizon = arb_env.env.config.episode_length
+    dt = arb_env.env.config.dt
+
+    def act(params, method, s):
+        return method_action(method, actor.apply(params, s.obs), s.obs, s.user_action, g)
+
+    def rollout(params, method, user, key):
+        s = arb_env.reset_with_user(key, user)
+
+        def body(s, _):
+            a = act(params, method, s)
+            nxt = arb_env.step(s, a)
+            alive = 1.0 - s.done
+            nxt = env_lib.hold_when_done(s, nxt)
+            trace = {"pos": s.base.obs.gripper_pos, "next_pos": nxt.base.obs.gripper_pos, "alive": alive,
+                     "sub_actions": s.sub_actions, "scores": s.scores, "dist_human": nxt.metrics["dist_to_human"],
+                     "dist_predicted": nxt.metrics["dist_to_predicted"],
+                     "collision": nxt.metrics["collision"], "boundary": nxt.metrics["boundary"]}
+            return nxt, trace
+
+        final, trace = jax.lax.scan(body, s, None, length=horizon)
+        # The FVMM verdict at every s_t, for the whole episode at once after the loop (as the
+        # training program's relabelling does), not on the sequential path of each step.
+        sub, scores = trace.pop("sub_actions"), trace.pop("scores")
+        trace["multimodal"] = vonmises.is_decision_point(sub, scores, arb_env.vonmises_config)
+        trace["score_entropy"] = score_entropy(scores)
+        trace["spread_deg"] = subpolicy_spread(sub)
+        success = final.base.metrics["goal_reached"] * final.base.info["terminated"]
+        if extras:
+            start = {"scene": s.base.info["scene"], "true_goal": s.base.info["true_goal"], "sub_actions": sub,
+                     "scores": scores}
+            return episode_stats(trace, success, dt), trace, start
+        return episode_stats(trace, success, dt), trace
+
+    return rollout
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_rollout(arb_env: arbitration.ArbitrationEnv, keep_trace: bool = True, figure: bool = False):
+    """The rollouts of an evaluation as one program, one per env (and outputs) so that the calls
+    of an evaluation (the paper protocol once per method) share its compile cache: vmapped over
+    actors (one per method and seed), and for each actor over its rollouts (users x episodes),
+    which share its parameters, so the actor runs as matrix products over the rollouts rather
+    than one per rollout with per-rollout weights.
+
+    Everything between the run's arrays and the rollouts runs inside it: each actor's parameters
+    picked from the run's, each rollout's key folded from the evaluation's. `keep_trace`: the
+    per-step traces are outputs; `figure`: so is the trajectory figure's episode
+    (`report.figure_data`), the one `grid["figure"]` names (actor, rollout).
+    """
+    rollouts = jax.vmap(jax.vmap(make_rollout(arb_env, extras=figure), in_axes=(None, None, 0, 0)),
+                        in_axes=(0, 0, 0, 0))
+
+    def program(actor_params, grid, key):
+        params = jax.tree_util.tree_map(lambda x: x[grid["program"]], actor_params)
+        # Common random numbers: the key depends on (user, seed, episode), not on the method.
+        fold = jax.vmap(jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s),
+                                                                    e), in_axes=(0, None, 0)), in_axes=(None, 0, None))
+        keys = fold(grid["user_position"], grid["seed"], grid["episode"])
+        users = jnp.broadcast_to(grid["user"], keys.shape[:2])
+        out = rollouts(params, grid["method"], users, keys)
+        stats, trace = out[0], (out[1] if keep_trace else None)
+        if not figure:
+            return stats, trace
+        actor, rollout = grid["figure"][0], grid["figure"][1]
+        extras = jax.tree_util.tree_map(lambda x: x[actor, rollout], out[2])
+        return stats, trace, figure_data.episode_figure(extras, arb_env.vonmises_config)
+
+    return jax.jit(program)
+
+
+_EXECUTABLES: dict[Any, Any] = {}
+
+
+def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple, keep_trace: bool, figure: bool) -> Any:
+    """The evaluation program compiled for these arguments' shapes, once per env, outputs and
+    shapes, with a line saying so (`arbjax.compilation`)."""
+    shapes = jax.tree_util.tree_map(lambda x: (np.shape(x), jnp.result_type(x)), args)
+    key = (arb_env, keep_trace, figure, str(jax.tree_util.tree_structure(args)), str(shapes))
+    if key not in _EXECUTABLES:
+        if len(_EXECUTABLES) > 16:
+            _EXECUTABLES.clear()
+        rollouts = args[1]["method"].size * args[1]["user"].size
+        _EXECUTABLES[key] = compilation.compile_program(
+            f"evaluation program ({rollouts} rollouts)",
+            lambda: _compiled_rollout(arb_env, keep_trace, figure).lower(*args))
+    return _EXECUTABLES[key]
+
+
+def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, key, keep_trace=True,
+                   seed_index=None, figure: tuple[str, str] | None = None):
+    """Rolls out users x methods x seeds x episodes in one compiled call.
+
+    Args:
+      actor_params: the trained actors stacked over programs (variant-major, seeds inner).
+      variants: the run's variant names, the order of `actor_params`.
+      key: the evaluation's PRNG key (`jax.random.PRNGKey`).
+      seed_index: which trained seeds to evaluate (default all `seeds`).
+      figure: (user, method): the returned `Evaluation.figure` is the trajectory figure's data
+        (`report.figure_data`) of that user's first episode of the first seed under that method.
+    """
+    args, (m_n, s_n, u_n) = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key,
+                                             seed_index, figure)
+    out = _executable(arb_env, args, keep_trace, figure is not None)(*args)
+
+    def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
+        x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])
+        return np.moveaxis(x, 2, 0)
+
+    stats = {k: arrange(v) for k, v in out[0].items()}
+    trace = {k: arrange(v) for k, v in out[1].items()} if keep_trace else None
+    fig = None
+    if figure is not None:
+        fig = {"user": figure[0], "method": figure[1], **jax.tree_util.tree_map(np.asarray, out[2])}
+    return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace, fig)
+
+
+def lower_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes,
+                     platforms: tuple[str, ...] | None = None, figure: tuple[str, str] | None = None):
+    """`run_evaluation`'s program, lowered (`jax.stages.Lowered`) for `platforms`; `actor_params`
+    may be shapes (`jax.ShapeDtypeStruct`)."""
+    args, _ = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes,
+                               np.zeros(2, np.uint32), None, figure)
+    jitted = _compiled_rollout(arb_env, True, figure is not None)
+    return jitted.lower(*args) if platforms is None else jitted.trace(*args).lower(lowering_platforms=platforms)
+
+
+def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index, figure=None):
+    """The evaluation program's arguments (the run's actors, the grid of index arrays, the key)
+    and (methods, seeds, users) counts. Nothing here runs an XLA program: the arrays are made in
+    numpy and placed."""
+    seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
+    method_ids, program = [], []
+    for m in methods:
+        method_ids.append(METHODS.index(m))
+        variant = m if m in variants else variants[0]
+        program.append(variants.index(variant))
+    u_n, m_n, s_n = len(users), len(methods), len(seed_index)
+    user_ids = np.asarray([arb_env.user_names.index(u) for u in users])
+    # Actors: one per (method, seed); rollouts of each: (user, episode).
+    actors = np.stack(np.meshgrid(np.arange(m_n), np.arange(s_n), indexing="ij"), -1).reshape(-1, 2)
+    runs = np.stack(np.meshgrid(np.arange(u_n), np.arange(episodes), indexing="ij"), -1).reshape(-1, 2)
+    grid = {"program": np.asarray(program)[actors[:, 0]] * seeds + seed_index[actors[:, 1]],
+            "method": np.asarray(method_ids)[actors[:, 0]], "seed": seed_index[actors[:, 1]],
+            "user_position": runs[:, 0], "user": user_ids[runs[:, 0]], "episode": runs[:, 1]}
+    if figure is not None:  # (actor, rollout) of the method's first seed and the user's first episode
+        grid["figure"] = np.asarray([methods.index(figure[1]) * s_n, users.index(figure[0]) * episodes])
+    grid = jax.device_put({k: v.astype(np.int32) for k, v in grid.items()})
+    if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return (actor_params, grid, jax.device_put(np.asarray(key))), (m_n, s_n, u_n)
+
+
+def make_recorded_rollout(env: env_lib.BaxterReach, policy):
+    """rollout(actor_pair, method, scene, true_goal, actions, length) -> (stats, trace); pure.
+
+    The recorded human drives the human-in-the-loop step of `arbjax.teleop.core` (the step the
+    teleoperation server runs) from the recorded scene; `actor_pair` stacks the Combined and
+    Environment-reward actors; `actions` (H, 2) are the recorded actions padded to the
+    episode length H, `length` the recorded steps.
+    """
+    from arbjax.teleop import core
+
+    task = core.make(env, policy)
+    horizon, dt = env.config.episode_length, env.config.dt
+
+    def rollout(actor_pair, method, scene, true_goal, actions, length):
+        s = task.reset_to(scene, true_goal)
+
+        def body(s, t):
+            nxt, rec = task.step(actor_pair, s, users.recorded_action(actions, length, t), method)
+            alive = 1.0 - s.done
+            nxt = env_lib.hold_when_done(s, nxt)
+            trace = {"pos": s.base.obs.gripper_pos, "next_pos": nxt.base.obs.gripper_pos, "alive": alive,
+                     "multimodal": rec["multimodal"], "dist_human": rec["dist_to_human"],
+                     "dist_predicted": rec["dist_to_predicted"], "collision": rec["collision"],
+                     "boundary": rec["boundary"]}
+            return nxt, trace
+
+        final, trace = jax.lax.scan(body, s, jnp.arange(horizon))
+        success = final.base.metrics["goal_reached"] * final.base.info["terminated"]
+        return episode_stats(trace, success, dt), trace
+
+    return rollout
+
+
+def run_recorded_evaluation(env, policy, actor_params, variants, seeds, methods, evalset,
+                            seed_index=None) -> Evaluation:
+    """Replays recorded episodes under methods x seeds in one compiled call (user "recorded").
+
+    Args:
+      actor_params: the trained actors stacked over programs (variant-major, seeds inner).
+      variants: the run's variant names; a learned method whose variant the run lacks uses
+        the first variant's actors, as `run_evaluation` does.
+      evalset: an `arbjax.teleop.recording.EvaluationSet`.
+
+    Returns:
+      An `Evaluation` with users ("recorded",), stats (1, M, S, E) and the trace.
+    """
+    seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
+    e_n = len(evalset.files)
+    grid = np.stack(np.meshgrid(np.arange(len(methods)), np.arange(len(seed_index)), np.arange(e_n),
+                                indexing="ij"), -1).reshape(-1, 3)
+    seed = seed_index[grid[:, 1]]
+
+    def program(variant):
+        v = variant if variant in variants else variants[0]
+        return variants.index(v) * seeds + seed
+
+    pair = np.stack([program("combined"), program("env")], 1)  # (N, 2)
+    # The program's inputs gathered in numpy (no XLA program before the one compiled call).
+    params = jax.tree_util.tree_map(lambda x: np.asarray(x)[pair], actor_params)
+    e = grid[:, 2]
+    f32 = functools.partial(np.asarray, dtype=np.float32)
+    scene = env_lib.Scene(goal_pos=f32(evalset.goal_pos[e]), obstacle_pos=f32(evalset.obstacle_pos[e]),
+                          obstacle_radius=f32(evalset.obstacle_radius[e]), start_pos=f32(evalset.start_pos[e]))
+    method_ids = np.asarray([METHODS.index(m) for m in methods], np.int32)[grid[:, 0]]
+    fn = jax.jit(jax.vmap(make_recorded_rollout(env, policy)))
+    stats, trace = fn(params, method_ids, scene, np.asarray(evalset.true_goal[e], np.int32),
+                      f32(evalset.human_action[e]), np.asarray(evalset.length[e], np.int32))
+    shape = (1, len(methods), len(seed_index), e_n)
+    stats = {k: np.asarray(v).reshape(shape) for k, v in stats.items()}
+    trace = {k: np.asarray(v).reshape(shape + v.shape[1:]) for k, v in trace.items()}
+    return Evaluation(("recorded",), tuple(methods), len(seed_index), e_n, stats, trace)
+
+
+def recorded_episode_rows(ev: Evaluation, evalset) -> list[dict[str, Any]]:
+    """Per recorded episode: how it went live, and each method's replay (mean over seeds)."""
+    rows = []
+    for i, f in enumerate(evalset.files):
+        row = {"file": pathlib.Path(f).name, "live_method": evalset.methods[i], "live_outcome": evalset.outcomes[i],
+               "recorded_steps": int(evalset.length[i])}
+        for mi, m in enumerate(ev.methods):
+            row[f"{m}_success"] = float(ev.stats["success"][0, mi, :, i].mean())
+            row[f"{m}_collision"] = float(ev.stats["collision"][0, mi, :, i].mean())
+        rows.append(row)
+    return rows
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def protocol_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """The sound protocol's key `PRNGKey(seed)` and the paper protocol's, `fold_in(that, 7)`, as
+    one small program."""
+    key = jax.random.PRNGKey(seed)
+    return key, jax.random.fold_in(key, 7)
+
+
+def figure_of(methods: tuple[str, ...]) -> tuple[str, str]:
+    """(user, method) of trajectories.png's episode: Noisy 0.5 under Combined (else the first method)."""
+    return "noisy_0.5", "combined" if "combined" in methods else methods[0]
