@@ -614,3 +614,63 @@ def test_access_token_beyond_loopback(loaded, tmp_path):
     wide = server.TeleopServer(("0.0.0.0", 0), untokened)  # bound, never served
     assert wide.access_token and len(wide.access_token) >= 24  # beyond loopback: one is made
     wide.server_close()
+
+
+def _exchange(address, data: bytes) -> bytes:
+    """Sends `data` on a fresh connection and reads until the server closes it."""
+    sock = socket.create_connection(address, timeout=10)
+    try:
+        sock.sendall(data)
+        sock.shutdown(socket.SHUT_WR)
+        reply = b""
+        while chunk := sock.recv(65536):
+            reply += chunk
+    except (ConnectionResetError, BrokenPipeError):
+        pass
+    finally:
+        sock.close()
+    return reply
+
+
+def test_http_front_answers_generated_requests_once_and_never_fails(loaded, tmp_path, capsys):
+    """Generated requests (methods, paths, Host, Origin, framing fields, bodies of the protocol's
+    shape or not) over a real server: each gets exactly one response, never a 5xx (503 only for
+    load, which there is none of here), and the server prints no traceback. The bulk of the
+    framing's inputs are tests/test_properties.py's, without sockets."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    session = make_session(loaded, tmp_path, port=0, method="direct")
+    srv, thread = server.serve_in_thread(session)
+    address = srv.server_address[:2]
+    port = address[1]
+    hosts = st.sampled_from([f"127.0.0.1:{port}", f"localhost:{port}", "evil.example", "", f"127.0.0.1:{port}, x"])
+    fields = st.lists(st.tuples(st.sampled_from(["Origin", "Content-Type", "Content-Length", "Transfer-Encoding",
+                                                 "X-Arbjax-Session", "Host"]),
+                                st.sampled_from([f"http://127.0.0.1:{port}", "http://evil.example", "application/json",
+                                                 "text/plain", "17", "0", "chunked", "abc", "5, 5", ""])), max_size=3)
+    bodies = st.one_of(st.binary(max_size=64), st.sampled_from(
+        [b'{"type": "claim"}', b'{"type": "input", "action": [1, 0]}', b'{"type": "goal", "goal": 9}',
+         b'{"type": "method", "method": "blend"}', b'{"type": "abort"}', b'{"type": "input", "action": [NaN, 0]}']))
+
+    @settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
+    @given(st.sampled_from(["GET", "POST", "OPTIONS", "DELETE"]), st.sampled_from(["/", "/state", "/api", "/x", "/api?a=1"]),
+           hosts, fields, bodies, st.booleans())
+    def check(method, path, host, extra, body, with_length):
+        head = f"{method} {path} HTTP/1.1\r\nHost: {host}\r\n" + "".join(f"{k}: {v}\r\n" for k, v in extra)
+        if with_length:
+            head += f"Content-Length: {len(body)}\r\n"
+        reply = _exchange(address, head.encode("latin-1") + b"\r\n" + body)
+        assert reply.count(b"HTTP/1.1 ") == 1, reply[:300]
+        status = int(reply.split(b" ", 2)[1])
+        assert status < 500 or status == 503, reply[:300]
+
+    try:
+        check()
+    finally:
+        srv.shutdown()
+        session.stop()
+        srv.server_close()
+        thread.join(timeout=5)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err[-3000:]

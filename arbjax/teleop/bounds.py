@@ -50,6 +50,7 @@ class BoundedServer(socketserver.ThreadingTCPServer):
         self.connections = 0
         self.refused = 0
         self.dropped = 0  # connections cut for a slow request
+        self._dropped: set[socket.socket] = set()  # those still open
         self._pending: dict[socket.socket, float] = {}  # request not yet read: when it started
         self._clients: dict[str, int] = {}  # connections per client address
         self._owner: dict[socket.socket, str] = {}
@@ -76,7 +77,7 @@ class BoundedServer(socketserver.ThreadingTCPServer):
                 self._owner[request] = client
                 self._pending[request] = time.monotonic()  # its request must arrive within the deadline
         if evict is not None:
-            cut(evict)
+            self._drop(evict)
         elif full:
             try:
                 request.sendall(framing.response(503, "Service Unavailable", []))
@@ -93,6 +94,7 @@ class BoundedServer(socketserver.ThreadingTCPServer):
             with self._guard:
                 self.connections -= 1
                 self._pending.pop(request, None)
+                self._dropped.discard(request)
                 client = self._owner.pop(request, None)
                 if client is not None:
                     self._clients[client] -= 1
@@ -111,7 +113,17 @@ class BoundedServer(socketserver.ThreadingTCPServer):
                 self.dropped += 1
             self._pending[sock] = started
         if oldest is not None:
-            cut(oldest)
+            self._drop(oldest)
+
+    def _drop(self, sock: socket.socket) -> None:
+        with self._guard:
+            self._dropped.add(sock)
+        cut(sock)
+
+    def was_dropped(self, sock: socket.socket) -> bool:
+        """Whether the server cut `sock` for a slow request (its reader then sees the end of it)."""
+        with self._guard:
+            return sock in self._dropped
 
     def request_done(self, sock: socket.socket) -> None:
         with self._guard:
@@ -127,7 +139,7 @@ class BoundedServer(socketserver.ThreadingTCPServer):
                     del self._pending[sock]
                 self.dropped += len(late)
             for sock in late:
-                cut(sock)
+                self._drop(sock)
 
     def open_stream(self, sock: socket.socket) -> _Stream | None:
         """A live-view slot for `sock`, taken from a stuck one if all are held; None if none is."""

@@ -92,8 +92,8 @@ def _raw_values(head: bytes, name: bytes) -> bytes:
 
 
 def read_request(recv: Callable[[], bytes], max_body: int) -> Request:
-    """The next request from `recv`'s bytes; BadRequest if it is refused, ClientGone if the
-    client closed first. Reads nothing past the request's end."""
+    """The next request from `recv`'s bytes; BadRequest if it is refused or cut short,
+    ClientGone if the client closed before sending any. Reads nothing past the request's end."""
     conn = h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEAD_BYTES)
     raw = bytearray()  # the bytes received up to the end of the head
     request, headers, body = None, {}, bytearray()
@@ -105,8 +105,11 @@ def read_request(recv: Callable[[], bytes], max_body: int) -> Request:
             raise BadRequest(status, f"malformed request: {err}" if str(err) else "malformed request") from None
         if event is h11.NEED_DATA:
             data = recv()
-            if not data:
+            if not data and not raw.strip():  # closed before a request began: nothing to answer
                 raise ClientGone
+            if not data:  # the client stopped sending (it may still read the answer)
+                part = "head" if request is None else "body (shorter than its Content-Length)"
+                raise BadRequest(400, f"the request ended before its {part} was complete")
             if request is None:
                 raw += data
             conn.receive_data(data)

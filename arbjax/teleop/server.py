@@ -127,8 +127,13 @@ class Handler(socketserver.BaseRequestHandler):
             self.req = framing.read_request(lambda: sock.recv(65536), MAX_BODY_BYTES)
         except framing.BadRequest as err:
             self.server.request_done(sock)
-            self._refuse(err.status, err.reason)
-            self._close()
+            if self.server.was_dropped(sock):  # cut for its slowness: no one to answer
+                return
+            try:
+                self._refuse(err.status, err.reason)
+                self._close()
+            except OSError:
+                pass
             return
         except (framing.ClientGone, OSError):  # the client left, or ran past the deadline: nothing to answer
             return
