@@ -46,7 +46,7 @@ shared, so every ratio is measured side by side in one run.
 | `vonmises_throughput.py` | decision-point tests a second, both methods |
 | `rrt_dataset_throughput.py` | planned trajectories a second, batched against a sequential SciPy baseline |
 | `scaling.py` | weak and strong scaling over devices |
-| `teleop_load.py` | the teleop server under 400 drip-fed connections and 50 clients (prints; no record) |
+| `teleop_load.py` | the teleop server under 140 slow bodies, 400 drip-fed connections and 50 clients |
 """
 
 

@@ -4,7 +4,8 @@ which clients each recording's inputs came from (one, the driver's, if nothing m
 
     python benchmarks/teleop_load.py
 
-Uses the tests' tiny run (tests/teleop_fixtures.py); every address is 127.0.0.1.
+Uses the tests' tiny run (tests/teleop_fixtures.py); every address is 127.0.0.1. Records its
+figures in results/ (and this folder's README.md).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import time
 import types
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from _common import append_results, command_line, markdown_table  # noqa: E402
 from teleop_fixtures import loaded_run  # noqa: E402
 
 from arbjax.teleop import recording, server  # noqa: E402
@@ -40,7 +43,7 @@ def request(address, method, path, body=None, headers=None):
     return reply.status, data
 
 
-def slow_bodies(address) -> None:
+def slow_bodies(address) -> list[str]:
     """SLOW_BODIES connections that send a request's head, then one body byte every 2 s (each
     reconnects when the server cuts it), while the page is loaded every 0.5 s."""
     head = (b"POST /api HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nContent-Type: application/json\r\n"
@@ -76,9 +79,12 @@ def slow_bodies(address) -> None:
     for t in threads:
         t.join()
     ok = [t for status, t in loads if status == 200]
+    others = [s for s, _ in loads if s != 200]
     print(f"{SLOW_BODIES} slow bodies for {SLOW_SECONDS:.0f} s ({cut[0]} cut and reconnected): the page loaded "
-          f"{len(ok)} of {len(loads)} times, slowest {max(ok, default=float('nan')):.3f} s; "
-          f"other answers {[s for s, _ in loads if s != 200]}")
+          f"{len(ok)} of {len(loads)} times, slowest {max(ok, default=float('nan')):.3f} s; other answers {others}")
+    return [f"{SLOW_BODIES} slow bodies (a body byte every 2 s) for {SLOW_SECONDS:.0f} s",
+            f"page loaded {len(ok)} of {len(loads)} times, slowest {max(ok, default=float('nan')):.3f} s"
+            + (f"; other answers {sorted(set(map(str, others)))}" if others else "")]
 
 
 def main() -> None:
@@ -89,7 +95,7 @@ def main() -> None:
     session = server.Session(run, config, compiled)
     srv, thread = server.serve_in_thread(session)
     address = srv.server_address[:2]
-    slow_bodies(address)
+    rows = [slow_bodies(address)]
 
     drips = []
     for _ in range(DRIPS):
@@ -104,7 +110,9 @@ def main() -> None:
           f"{threading.active_count()} threads in this process")
     t0 = time.monotonic()
     status, _ = request(address, "GET", "/")
-    print(f"the page meanwhile: HTTP {status} in {time.monotonic() - t0:.3f} s")
+    page_s = time.monotonic() - t0
+    print(f"the page meanwhile: HTTP {status} in {page_s:.3f} s")
+    rows.append([f"{len(drips)} drip-fed headers", f"server holds {srv.connections}; page HTTP {status} in {page_s:.3f} s"])
 
     token = json.loads(request(address, "POST", "/api", b'{"type":"claim"}')[1])["token"]
     stats = {"driver_ok": 0, "others_403": 0, "others_ok": 0, "errors": 0}
@@ -133,8 +141,12 @@ def main() -> None:
     for t in threads:
         t.join()
     elapsed = time.monotonic() - t0
-    print(f"{CLIENTS} clients for {SECONDS:.0f} s: {stats}; {(session.ticks - ticks0) / elapsed:.1f} ticks/s; "
+    rate = (session.ticks - ticks0) / elapsed
+    print(f"{CLIENTS} clients for {SECONDS:.0f} s: {stats}; {rate:.1f} ticks/s; "
           f"slow requests cut {srv.dropped}, refused {srv.refused}")
+    rows.append([f"{CLIENTS} clients for {SECONDS:.0f} s, one driving",
+                 f"driver {stats['driver_ok']} ok, others {stats['others_403']} x 403 and {stats['others_ok']} ok, "
+                 f"{stats['errors']} errors; {rate:.1f} ticks/s (of {config.rate_hz:g})"])
     srv.shutdown()
     session.stop()
     srv.server_close()
@@ -145,6 +157,10 @@ def main() -> None:
     files = recording.episode_files(session.record_dir)
     clients = {tuple(recording.load_episode(f).meta["input_clients"]) for f in files}
     print(f"{len(files)} recordings; their input clients: {sorted(clients)}")
+    rows.append(["recordings", f"{len(files)}, inputs from {len(clients)} client set(s) (1: the driver's alone)"])
+    append_results("teleop server under load", command_line(), markdown_table(["load", "what the server did"], rows),
+                   "Every address is 127.0.0.1, so every connection counts against one client's bound "
+                   f"({server.MAX_PER_CLIENT}); a newcomer takes the slot of the oldest unfinished request.")
 
 
 if __name__ == "__main__":
