@@ -148,3 +148,34 @@ def test_the_paper_state_has_no_velocity_and_each_scene_ships_its_own(env, polic
                          - tall.all_goals(still)).max()) > 1e-3
     with pytest.raises(ValueError, match="no sub-policy ships"):
         subpolicy.load(None, env.config.replace(obstacle_height=0.3))
+
+
+def test_cli_checks_every_option_before_training_in_one_line(tmp_path, capsys):
+    """Bad options are one `error:` line and exit 2 before the dataset is read, with no runpy
+    warning (`python -m arbjax.subpolicy` runs `arbjax/subpolicy/__main__.py`, which the package
+    does not import); nothing of the user's is touched."""
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    from arbjax.subpolicy import __main__ as cli
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    base = ["--dataset", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "out")]
+    for extra, words in ((["--eval-episodes", "0"], "--eval-episodes=0: must be an integer >= 1"),
+                         (["--steps", "0"], "--steps=0: must be an integer >= 1"),
+                         (["--out", str(mine)], "exists; pass --overwrite"),
+                         (["--out", str(mine), "--overwrite"], "is not a sub-policy folder arbjax wrote")):
+        assert cli.main(base + extra) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("error: ") and words in err, err
+    root = pathlib.Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-m", "arbjax.subpolicy", *base, "--eval-episodes", "-1"],
+                          capture_output=True, text=True, cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
+                          timeout=120)
+    lines = [line for line in proc.stderr.splitlines() if line and not line.startswith("Failed to import")]
+    assert proc.returncode == 2 and lines == ["error: --eval-episodes=-1: must be an integer >= 1"], proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"] and (mine / "thesis.tex").read_text() == "mine"
