@@ -23,14 +23,18 @@ import fnmatch
 import json
 import os
 import pathlib
+import re
 import sys
 import tempfile
 from collections.abc import Callable, Iterable
 
 MARKER = ".arbjax-output"
 # The temporary files arbjax's writers leave if killed mid-write (`write_atomic`'s, a recorded
-# episode's), removed from a folder of arbjax's at the next start (`remove_stale_temps`).
+# episode's, a dataset's), removed from a folder of arbjax's at the next start
+# (`remove_stale_temps`). Their names carry the writer's pid (".NAME.PID.XXXX.tmp"): a file of a
+# writer still running (another session recording into the same folder) is left alone.
 TEMP_PATTERNS = (".*.tmp",)
+_TEMP_PID = re.compile(r"\.(\d+)\.[^.]+\.tmp$")
 
 
 class UsageError(ValueError):
@@ -72,7 +76,7 @@ def write_atomic(path: pathlib.Path, data: bytes | str) -> None:
     """Writes `path` whole or not at all: a temporary file beside it, fsync, rename."""
     path = pathlib.Path(path)
     raw = data.encode("utf-8") if isinstance(data, str) else data
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(raw)
@@ -150,17 +154,32 @@ def claim_output_folder(path: pathlib.Path, writer: str, flag: str,
 
 def remove_stale_temps(path: pathlib.Path) -> list[pathlib.Path]:
     """Removes the temp files (`TEMP_PATTERNS`) that a kill left in `path`, a folder of arbjax's
-    (marked; nothing is removed elsewhere). Returns what was removed."""
+    (marked; nothing is removed elsewhere), except those of a writer still running. Returns what
+    was removed."""
     path = pathlib.Path(path)
     if marker(path) is None:
         return []
     removed = []
     for entry in path.iterdir():
         if any(fnmatch.fnmatchcase(entry.name, p) for p in TEMP_PATTERNS) and entry.is_file() \
-                and not entry.is_symlink():
+                and not entry.is_symlink() and not _writer_alive(entry.name):
             entry.unlink(missing_ok=True)
             removed.append(entry)
     return removed
+
+
+def _writer_alive(name: str) -> bool:
+    """Whether the process named in a temp file's name (`_TEMP_PID`) is running."""
+    found = _TEMP_PID.search(name)
+    if found is None:
+        return False
+    try:
+        os.kill(int(found.group(1)), 0)
+    except (ProcessLookupError, OverflowError):  # no such process (or no such pid at all)
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def free_name(path: pathlib.Path, suffix: str) -> pathlib.Path:

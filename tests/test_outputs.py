@@ -2,6 +2,8 @@
 
 import json
 import os
+import subprocess
+import sys
 
 import pytest
 
@@ -62,11 +64,16 @@ def test_scratch_names_are_free_and_claimed(tmp_path):
 
 
 def test_a_kills_temp_files_go_at_the_next_start_only_in_arbjaxs_folders(tmp_path):
+    """A killed writer's temp files go; a running writer's (another session's) and the user's stay."""
     out = errors.claim_output_folder(tmp_path / "out", "arbjax.test", "--out")
-    for name in (".episode.123.456.tmp", ".config.json.abc.tmp", "keep.tmp", "episode_00000.npz"):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid no process has now
+    live = f".episode.{os.getpid()}.7.tmp"
+    for name in (f".episode.{dead.pid}.456.tmp", f".config.json.{dead.pid}.k2j3.tmp", ".config.json.abc.tmp", live,
+                 "keep.tmp", "episode_00000.npz"):
         (out / name).write_text("x")
     errors.claim_output_folder(out, "arbjax.test", "--out")
-    assert sorted(p.name for p in out.iterdir()) == [errors.MARKER, "episode_00000.npz", "keep.tmp"]
+    assert sorted(p.name for p in out.iterdir()) == sorted([errors.MARKER, live, "episode_00000.npz", "keep.tmp"])
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / ".draft.tmp").write_text("mine")

@@ -101,7 +101,7 @@ def _main(argv: list[str] | None) -> int:
         raise UsageError(str(e)) from None
     head = files.read_header(path)
     side = path.with_suffix(".json")
-    tmp = side.with_name(f".{side.name}.tmp")
+    tmp = side.with_name(f".{side.name}.{os.getpid()}.header.tmp")
     tmp.write_text(json.dumps(head, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, side)
     print(f"wrote {path} (sha256 of arrays {head['sha256'][:16]}...) and {side}")

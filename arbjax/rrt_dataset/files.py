@@ -192,7 +192,8 @@ def save(dataset: Dataset, path: str | os.PathLike, *, overwrite: bool = False) 
         raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     head = json.dumps(header(dataset), indent=2, sort_keys=True).encode()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # The writer's pid in the name: `arbjax.errors.remove_stale_temps` leaves a live writer's file.
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         os.chmod(tmp, 0o644)  # mkstemp makes it private (0600); a dataset is for sharing
         with os.fdopen(fd, "w+b") as f:
