@@ -402,8 +402,8 @@ def _load(directory: pathlib.Path, env_config: env_lib.EnvConfig | None) -> SubP
         raise ValueError(f"{directory}: checkpoint version {meta.get('version')!r}, expected {CHECKPOINT_VERSION}")
     try:
         # A checkpoint written before `inputs` existed read the velocity.
-        config = SubPolicyConfig(**{"inputs": "position_velocity", **_tuples(meta["subpolicy"])})
-        saved_env = env_lib.config_from_dict(meta["env"])
+        config = SubPolicyConfig(**{"inputs": "position_velocity", **_tuples(meta["subpolicy"])}).validate()
+        saved_env = env_lib.config_from_dict(meta["env"]).validate()
     except (TypeError, KeyError, ValueError) as err:
         raise ValueError(f"{meta_path}: damaged config ({type(err).__name__}: {err})") from err
     if env_config is not None and _task_fields(saved_env) != _task_fields(env_config):
