@@ -212,15 +212,15 @@ def _main(argv: list[str] | None) -> int:
                         help="with --compare: the evaluation folder inside each run (e.g. one of python -m "
                              "arbjax.evaluate --seed S --out RUN/NAME)")
     args = parser.parse_args(argv)
-    if args.compare is None:  # before the rollouts, not after
-        out = pathlib.Path(args.out or (pathlib.Path(args.run) / "diagnostics" if args.run else "runs/diagnostics"))
-        check_output_folder(out, "--out" if args.out else "--run" if args.run else "--out", OUTPUT_FILES)
     if args.compare is not None:
         try:
             print(compare([pathlib.Path(r) for r in args.compare], args.eval_dir), end="")
         except ValueError as err:
             raise UsageError(f"--compare: {err}") from None
         return 0
+    # The output folder is checked before the rollouts, not after.
+    out = pathlib.Path(args.out or (pathlib.Path(args.run) / "diagnostics" if args.run else "runs/diagnostics"))
+    check_output_folder(out, "--run" if args.run and not args.out else "--out", OUTPUT_FILES)
     try:
         if args.episodes < 1:
             raise ValueError(f"--episodes={args.episodes}: must be >= 1")
