@@ -39,6 +39,8 @@ def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun
       ValueError: the folder is not a run, has no finished checkpoint, or the seed is out of range.
     """
     run_dir = pathlib.Path(run_dir)
+    if not run_dir.is_dir():
+        raise ValueError(f"--run={run_dir}: no such folder")
     try:
         run = loading.load_run(run_dir)
     except ValueError as err:

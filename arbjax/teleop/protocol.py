@@ -136,3 +136,35 @@ def finite(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [finite(v) for v in value]
     return value
+
+
+def task_frame(view: dict[str, Any], steps: list[dict[str, Any]], start_pos: Any, scene: dict[str, Any],
+               env_config: Any, capsule_radius: float) -> dict[str, Any]:
+    """The task's part of a frame (docs/teleop.md's schema): the scene, the arm, the path so far,
+    the sub-policies, scores and mixture density at this state, and the last step's actions."""
+    last = steps[-1] if steps else None
+    (x0, y0), (x1, y1) = env_config.workspace_bounds()
+    path = [start_pos] + [s["gripper_pos"] for s in steps]
+    return {
+        "step": len(steps), "episode_length": env_config.episode_length,
+        "scene": {"goals": rounded(scene["goal_pos"]), "obstacle": rounded(scene["obstacle_pos"]),
+                  "obstacle_radius": rounded(scene["obstacle_radius"]), "start": rounded(scene["start_pos"]),
+                  "goal_radius": env_config.goal_radius, "goal_tolerance": env_config.goal_tolerance,
+                  "workspace": [[x0, y0], [x1, y1]]},
+        "arm": {"a": rounded(view["capsule_a"]), "b": rounded(view["capsule_b"]), "radius": capsule_radius},
+        "gripper": rounded(view["gripper_pos"]),
+        "path": rounded(np.stack(path)),
+        "path_multimodal": [bool(s["multimodal"]) for s in steps],
+        "sub_actions": rounded(view["sub_actions"]), "scores": rounded(view["scores"]),
+        "predicted_goal": int(np.argmax(view["scores"])), "multimodal": bool(view["multimodal"]),
+        "density": rounded(view["density"]),
+        "human_action": rounded(last["user_action"]) if last else [0.0, 0.0],
+        "executed_action": rounded(last["executed_action"]) if last else [0.0, 0.0],
+        "dist_to_human": rounded(last["dist_to_human"]) if last else None,
+        "dist_to_predicted": rounded(last["dist_to_predicted"]) if last else None,
+        "history": {"dist_to_human": [rounded(s["dist_to_human"], 3) for s in steps],
+                    "dist_to_predicted": [rounded(s["dist_to_predicted"], 3) for s in steps]},
+        "collision": bool(last["collision"] > 0) if last else False,
+        "boundary": bool(last["boundary"] > 0) if last else False,
+        "collision_steps": int(sum(float(s["collision"]) for s in steps)),
+    }

@@ -15,10 +15,8 @@ I/O does not delay a tick either.
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import hmac
-import ipaddress
 import json
 import math
 import pathlib
@@ -34,62 +32,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax._validate import Fields, is_int
 from arbjax.errors import claim_output_folder, only_files
-from arbjax.task.methods import METHOD_LABELS, METHODS
-from arbjax.teleop import core, recording
+from arbjax.task.methods import METHOD_LABELS
+from arbjax.teleop import core, protocol, recording
 from arbjax.teleop.actors import CompiledStep, LoadedRun
+from arbjax.teleop.config import TeleopConfig, is_loopback  # noqa: F401 - part of the session's API
 from arbjax.teleop.protocol import NotDriving, client_id, finite, rounded
-
-
-@dataclasses.dataclass(frozen=True)
-class TeleopConfig:
-    """Settings of a teleoperation session (the CLI's options)."""
-
-    host: str = "127.0.0.1"
-    port: int = 8765
-    rate_hz: float = 20.0  # ticks per second; one environment step per tick
-    method: str = "combined"  # assistance method at the start
-    seed: int = 0  # scenes of episode e come from fold_in(PRNGKey(seed), e)
-    assign_goals: bool = False  # the page assigns every goal (else the person picks one)
-    record_dir: str | None = None  # default: <run>/teleop
-    actor_seed: str = "best"  # trained seed whose actors assist: "best" or an index
-    input_timeout_s: float = 0.5  # older input counts as no input (zero action)
-    end_pause_s: float = 1.5  # the outcome stays on screen this long before the next scene
-    allow_hosts: tuple[str, ...] = ()  # further names the server answers to (when not loopback)
-    driver_idle_s: float = 5.0  # a driver silent this long can be replaced by another client
-    access_token: str | None = None  # needed by every request; beyond loopback one is made if None
-
-    def validate(self) -> TeleopConfig:
-        # end_pause_s and driver_idle_s have no flag: they are named as fields.
-        check = Fields(self, "--", flags={"rate_hz": "--rate", "input_timeout_s": "--input-timeout",
-                                          "end_pause_s": "end_pause_s", "driver_idle_s": "driver_idle_s"})
-        if not is_int(self.port) or not 0 <= self.port <= 65535:
-            check.fail("port", "must be an integer in [0, 65535] (0: any free port)")
-        check.number("rate_hz", low=20, high=120)  # ticks per second
-        check.choice("method", METHODS)
-        # The page sends input every 50 ms; a shorter timeout would drop a held key.
-        check.number("input_timeout_s", low=0.1, high=10)  # seconds
-        check.number("end_pause_s", low=0, high=60)
-        check.number("driver_idle_s", low=1, high=600)
-        if not isinstance(self.actor_seed, str) or (self.actor_seed != "best" and not self.actor_seed.isdigit()):
-            check.fail("actor_seed", "'best' or a seed index >= 0")
-        if not isinstance(self.host, str) or not self.host or any(c.isspace() for c in self.host):
-            check.fail("host", "not a host name or address")
-        if self.access_token is not None and (len(self.access_token) < 8 or not self.access_token.isascii()
-                                              or not self.access_token.isprintable()):
-            raise ValueError("--token: at least 8 printable ASCII characters")  # the token is not echoed
-        return self
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
-
 
 # A --record-dir of an arbjax older than the output markers holds only episodes (`arbjax.errors`).
 RECORDINGS = only_files(("episode_*.npz",))
@@ -433,9 +381,6 @@ class Session:
     def frame(self, now: float) -> dict[str, Any]:
         """What the page shows, as plain JSON values (the frame schema of docs/teleop.md)."""
         v, steps = self._view, self._steps
-        last = steps[-1] if steps else None
-        (x0, y0), (x1, y1) = self.env_config.workspace_bounds()
-        path = [self._start_pos] + [s["gripper_pos"] for s in steps]
         with self._lock:
             age = None if self._input_time is None else now - self._input_time
             recordings = len(self.recordings)
@@ -443,31 +388,10 @@ class Session:
             last_file = pathlib.Path(self.recordings[-1]).name if self.recordings else None
         return {
             "tick": self.ticks, "phase": self._phase, "episode": self.episode,
-            "method": self._method, "next_method": self._next_method,
+            "method": self._method, "next_method": self._next_method, "outcome": self._outcome,
             "methods": [{"id": m, "label": METHOD_LABELS[m]} for m in self.run.methods],
             "goal": self._goal, "goal_source": self._goal_source, "assign_goals": self.config.assign_goals,
-            "outcome": self._outcome,
-            "step": len(steps), "episode_length": self.env_config.episode_length,
-            "scene": {"goals": rounded(self._scene["goal_pos"]), "obstacle": rounded(self._scene["obstacle_pos"]),
-                      "obstacle_radius": rounded(self._scene["obstacle_radius"]), "start": rounded(self._scene["start_pos"]),
-                      "goal_radius": self.env_config.goal_radius, "goal_tolerance": self.env_config.goal_tolerance,
-                      "workspace": [[x0, y0], [x1, y1]]},
-            "arm": {"a": rounded(v["capsule_a"]), "b": rounded(v["capsule_b"]), "radius": self._capsule_radius},
-            "gripper": rounded(v["gripper_pos"]),
-            "path": rounded(np.stack(path)),
-            "path_multimodal": [bool(s["multimodal"]) for s in steps],
-            "sub_actions": rounded(v["sub_actions"]), "scores": rounded(v["scores"]),
-            "predicted_goal": int(np.argmax(v["scores"])), "multimodal": bool(v["multimodal"]),
-            "density": rounded(v["density"]),
-            "human_action": rounded(last["user_action"]) if last else [0.0, 0.0],
-            "executed_action": rounded(last["executed_action"]) if last else [0.0, 0.0],
-            "dist_to_human": rounded(last["dist_to_human"]) if last else None,
-            "dist_to_predicted": rounded(last["dist_to_predicted"]) if last else None,
-            "history": {"dist_to_human": [rounded(s["dist_to_human"], 3) for s in steps],
-                        "dist_to_predicted": [rounded(s["dist_to_predicted"], 3) for s in steps]},
-            "collision": bool(last["collision"] > 0) if last else False,
-            "boundary": bool(last["boundary"] > 0) if last else False,
-            "collision_steps": int(sum(float(s["collision"]) for s in steps)),
+            **protocol.task_frame(v, steps, self._start_pos, self._scene, self.env_config, self._capsule_radius),
             "rate_hz": self.config.rate_hz, "measured_hz": round(self._measured_hz, 2),
             "late_ticks": self.late_ticks, "input_age_s": None if age is None else round(age, 3),
             "driver": driver, "driver_active": driver is not None and now - driver_seen <= self.config.driver_idle_s,
