@@ -34,7 +34,7 @@ def test_config_round_trip_and_atomic_write(tmp_path):
 @pytest.mark.parametrize("text, words", [
     (None, "not a run folder"), ("", "damaged, not JSON"), ('{"version": 3, "seeds": 2', "damaged, not JSON"),
     ("[1, 2]", "not a run config"), ('{"version": 3, "colour": "red"}', "unknown keys ['colour']"),
-    ('{"version": 9}', "version 9"), ('{"version": 3, "fused_update": "on"}', "Pallas kernels are gone"),
+    ('{"version": 9}', "version 9"), ('{"version": 3, "fused_update": "on"}', "GPU kernels that arbjax does not have"),
 ])
 def test_a_bad_config_is_one_error_naming_the_file(tmp_path, text, words):
     if text is not None:

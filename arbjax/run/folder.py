@@ -39,17 +39,19 @@ from arbjax.errors import UsageError, marker, write_atomic
 from arbjax.run.program import TrainConfig
 
 RUN_VERSION = 4
-# A version-1 run folder predates the task fields: it ran the "tall" scene, ending only at the
-# true goal, with beta 250 / m read off the executed path and the legacy users (its sub-policy
-# folder, if any, is kept). Versions 1 and 2 predate the cost-to-go around the obstacle.
+# What `migrate` fills in for a folder of an older version: version 1 had no task fields (it ran
+# the "tall" scene, ending only at the true goal, with beta 250 / m read off the executed path
+# and the legacy users; its sub-policy folder, if any, is kept); versions 1 and 2 no intent cost.
 _V1_TASK = {"scene": "tall", "episode_end": "true_goal", "intent_beta": 250.0, "intent_evidence": "path",
             "user_set": "legacy"}
 _V2_TASK = {"intent_cost": "euclidean"}
-# Versions 1 to 3 kept these DDPG settings among the run's own keys (the rest were the task's
-# defaults, `program.TASK_DDPG`); version 4 keeps the whole DDPGConfig under "ddpg".
+# Versions 1 to 3 hold these DDPG settings among the run's own keys (the rest are the task's
+# defaults, `program.TASK_DDPG`); version 4 holds the whole DDPGConfig under "ddpg".
 _V3_DDPG = {"episodes": "num_episodes", **{k: k for k in (
     "warmup_episodes", "actor_delay_episodes", "batch_size", "buffer_size", "actor_lr", "critic_lr", "gamma",
     "tau", "exploration_noise", "unroll")}}
+# Settings of GPU kernels that some folders name; "off" is the only value this arbjax runs.
+_KERNEL_KEYS = ("fused_update", "fused_step")
 
 
 _FAULT_HITS: dict[str, int] = {}
@@ -83,36 +85,38 @@ def config_from_json(data: Any, source: str = "config.json") -> TrainConfig:
     """The `TrainConfig` of a parsed `config.json`; UsageError naming `source` if it is not one."""
     if not isinstance(data, dict):
         raise UsageError(f"{source}: not a run config (a JSON object is expected)")
+    data, ddpg, ddpg_names = migrate(data, source)
+    fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddpg"}
+    unknown = sorted(set(data) - fields) + sorted(f"ddpg.{k}" for k in set(ddpg) - {
+        f.name for f in dataclasses.fields(TrainConfig().ddpg)})
+    if unknown:
+        raise UsageError(f"{source}: unknown keys {unknown} (written by another version of arbjax?)")
+    return _checked(data, ddpg, source, ddpg_names)
+
+
+def migrate(data: dict[str, Any], source: str) -> tuple[dict[str, Any], dict[str, Any], dict[str, str]]:
+    """A `config.json` of any version in this version's layout: (the run's keys, DDPG's keys,
+    {DDPG field: the key the file names it by}); UsageError naming `source` for a version this
+    arbjax cannot read."""
     data = dict(data)
     version = data.pop("version", None)
-    # Folders written while the GPU kernels existed name them; "off" was the only CPU setting.
-    for gone in ("fused_update", "fused_step"):
-        value = data.pop(gone, "off")
+    for key in _KERNEL_KEYS:
+        value = data.pop(key, "off")
         if value != "off":
-            raise UsageError(f"{source}: {gone}={value!r}: the Pallas kernels are gone from arbjax; "
-                             "this run cannot be continued here")
-    if version == 1:
-        data = {**_V1_TASK, **_V2_TASK, **data}
-    elif version == 2:
-        data = {**_V2_TASK, **data}
-    elif version not in (3, RUN_VERSION):
+            raise UsageError(f"{source}: {key}={value!r}: this run used GPU kernels that arbjax does not have; "
+                             "it cannot be continued here")
+    if version not in (1, 2, 3, RUN_VERSION):
         raise UsageError(f"{source}: run folder version {version!r}, expected {RUN_VERSION}")
-    base = TrainConfig().ddpg
-    if version in (1, 2, 3):
-        if "ddpg" in data:
-            raise UsageError(f"{source}: unknown keys ['ddpg'] (written by another version of arbjax?)")
-        ddpg = {new: data.pop(old) for old, new in _V3_DDPG.items() if old in data}
-    else:
+    if version == RUN_VERSION:
         ddpg = data.pop("ddpg", {})
         if not isinstance(ddpg, dict):
             raise UsageError(f"{source}: ddpg={ddpg!r} is not an object")
-    fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"ddpg"}
-    unknown = sorted(set(data) - fields) + sorted(f"ddpg.{k}" for k in set(ddpg) - {
-        f.name for f in dataclasses.fields(base)})
-    if unknown:
-        raise UsageError(f"{source}: unknown keys {unknown} (written by another version of arbjax?)")
-    ddpg_names = {new: old for old, new in _V3_DDPG.items()} if version in (1, 2, 3) else {}
-    return _checked(data, ddpg, source, ddpg_names)
+        return data, ddpg, {}
+    data = {**(_V1_TASK if version == 1 else {}), **(_V2_TASK if version in (1, 2) else {}), **data}
+    if "ddpg" in data:
+        raise UsageError(f"{source}: unknown keys ['ddpg'] (written by another version of arbjax?)")
+    ddpg = {new: data.pop(old) for old, new in _V3_DDPG.items() if old in data}
+    return data, ddpg, {new: old for old, new in _V3_DDPG.items()}
 
 
 def _checked(data: dict[str, Any], ddpg: dict[str, Any], source: str, ddpg_names: dict[str, str]) -> TrainConfig:
