@@ -14,9 +14,9 @@ from typing import Any
 
 from arbjax.run.program import DDPG_FLAGS, PRESETS, TrainConfig
 
-# The options of the task alone (no training): what `arbjax.diagnostics` takes without a run.
-TASK_OPTIONS = ("scene", "episode_end", "wrong_object_reward", "intent_beta", "intent_evidence", "intent_cost",
-                "decision_test", "peak_threshold", "user_set", "subpolicy")
+# The options of the task alone (no training, `program.option`'s `task`): what
+# `arbjax.diagnostics` takes without a run.
+TASK_OPTIONS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.metadata.get("task"))
 # Fields that are not flags: the preset is `--preset`, DDPG's fields have flags of their own.
 _NOT_FLAGS = ("preset", "ddpg")
 

@@ -33,11 +33,14 @@ DDPG_FLAGS = {"num_episodes": "--episodes", "warmup_episodes": "--warmup-episode
               "exploration_noise": "--exploration-noise", "unroll": "--unroll"}
 
 
-def option(default: Any, help: str, choices: Any = None, names: Any = None) -> Any:
+def option(default: Any, help: str, choices: Any = None, names: Any = None, task: bool = False) -> Any:
     """A `TrainConfig` field: its default, its flag's help, and, for a name among `choices` (or
     a comma-separated tuple of `names`), the values it takes; `TrainConfig.validate` checks those,
-    and `arbjax.run.options` makes every command's flags from them."""
-    return dataclasses.field(default=default, metadata={"help": help, "choices": choices, "names": names})
+    and `arbjax.run.options` makes every command's flags from them. `task`: an option of the task
+    itself (the scene, the reward, the predictor, the users), which `arbjax.diagnostics` also
+    takes without a run."""
+    return dataclasses.field(default=default, metadata={"help": help, "choices": choices, "names": names,
+                                                         "task": task})
 
 
 # The task's DDPG settings (Sec. IV-F), sized for 2 CPU cores (the paper preset trains longer on
@@ -63,22 +66,22 @@ class TrainConfig:
     pretrain_steps: int = option(_PRETRAIN.head_steps, "pretraining steps of the head, then of the actor")
     eval_episodes: int = option(20, "evaluation episodes per user and seed (the sound protocol)")
     seed: int = option(0, "PRNG seed of the training")
-    subpolicy: str | None = option(None, "sub-policy checkpoint folder (default: the one shipped for the scene)")
+    subpolicy: str | None = option(None, "sub-policy checkpoint folder (default: the one shipped for the scene)", task=True)
     # The task (docs/results.md's ablation turns these back one at a time):
-    scene: str = option("paper", "the scene: paper, or tall (the earlier 50 cm obstacle)", env_lib.SCENES)
+    scene: str = option("paper", "the scene: paper, or tall (the earlier 50 cm obstacle)", env_lib.SCENES, task=True)
     episode_end: str = option(env_lib.DEFAULT_EPISODE_END, "an episode ends at any object's grasp, or the true goal's",
-                              env_lib.EPISODE_ENDS)
-    wrong_object_reward: float = option(0.0, "R_env of a grasp of another object than the true goal")
-    intent_beta: float = option(intent_lib.IntentConfig().beta, "Dragan-Srinivasa temperature beta (1/m)")
+                              env_lib.EPISODE_ENDS, task=True)
+    wrong_object_reward: float = option(0.0, "R_env of a grasp of another object than the true goal", task=True)
+    intent_beta: float = option(intent_lib.IntentConfig().beta, "Dragan-Srinivasa temperature beta (1/m)", task=True)
     intent_evidence: str = option("user", "intent evidence: the user's commands, or the executed path",
-                                  intent_lib.EVIDENCE)
+                                  intent_lib.EVIDENCE, task=True)
     intent_cost: str = option("euclidean", "intent cost-to-go: in a straight line, or around the obstacle",
-                              intent_lib.COSTS)
+                              intent_lib.COSTS, task=True)
     decision_test: str = option("peak", "decision-point test: the paper's peak rule, or prominence",
-                                vonmises.METHODS)
-    peak_threshold: float = option(vonmises.VonMisesConfig().peak_threshold, "the peak rule's threshold")
+                                vonmises.METHODS, task=True)
+    peak_threshold: float = option(vonmises.VonMisesConfig().peak_threshold, "the peak rule's threshold", task=True)
     user_set: str = option("paper", "simulated users: the paper's, or legacy (Biased offset any way)",
-                           arbitration.USER_SETS)
+                           arbitration.USER_SETS, task=True)
     actor_input: str = option(arbitration.ACTOR_INPUTS[0], "what the actor's layers after the frozen head read: "
                               "paper; scores (the goal scores too); decision (the scores and the decision-point "
                               "verdict); state (all of s_t)", arbitration.ACTOR_INPUTS)

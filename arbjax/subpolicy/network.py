@@ -17,8 +17,10 @@ NUM_FEATURES = {"position": 11, "position_velocity": 13}  # network inputs per `
 def _task_fields(env_config: env_lib.EnvConfig) -> env_lib.EnvConfig:
     """`env_config` without what does not change a sub-policy's demonstrations: the ending rule
     (`end_at_any_goal`; the dataset discards every trajectory that reaches another object,
-    under either rule) and the reward of such an ending."""
-    return env_config.replace(end_at_any_goal=True, reward_wrong_goal=0.0)
+    under either rule) and the rewards (the planner never reads them)."""
+    base = env_lib.EnvConfig()
+    rewards = {f.name: getattr(base, f.name) for f in dataclasses.fields(base) if f.name.startswith("reward_")}
+    return env_config.replace(end_at_any_goal=True, **rewards)
 
 
 @dataclasses.dataclass(frozen=True)
