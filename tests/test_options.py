@@ -86,3 +86,18 @@ def test_comma_separated_names():
 def test_ddpg_errors_name_the_flag():
     with pytest.raises(UsageError, match=r"^--buffer-size=10: must be >= --batch-size=64$"):
         train.parse_args(["--buffer-size", "10"])[0].validate()
+
+
+def test_a_task_option_reaches_the_env_from_every_command():
+    """`collision_reward`: one field of TrainConfig gives train and diagnostics their flag, the
+    check, config.json, and the env's R_env."""
+    from arbjax.run import folder as runs
+
+    config, _ = train.parse_args(["--collision-reward", "-25"])
+    assert config.collision_reward == -25.0 and config.env_config().reward_collision == -25.0
+    assert TrainConfig().env_config().reward_collision == -10.0  # the paper's
+    args = diagnostics.parser().parse_args(["--collision-reward", "-3"])
+    assert options.config_from_flags(args, TrainConfig()).env_config().reward_collision == -3.0
+    assert runs.config_from_json(runs.config_to_json(config)) == config
+    with pytest.raises(UsageError, match="^--collision-reward=nan: "):
+        TrainConfig(collision_reward=float("nan")).validate()

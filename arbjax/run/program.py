@@ -72,6 +72,8 @@ class TrainConfig:
     episode_end: str = option(env_lib.DEFAULT_EPISODE_END, "an episode ends at any object's grasp, or the true goal's",
                               env_lib.EPISODE_ENDS, task=True)
     wrong_object_reward: float = option(0.0, "R_env of a grasp of another object than the true goal", task=True)
+    collision_reward: float = option(env_lib.EnvConfig().reward_collision,
+                                     "R_env per step in collision with the obstacle (the paper's -10)", task=True)
     intent_beta: float = option(intent_lib.IntentConfig().beta, "Dragan-Srinivasa temperature beta (1/m)", task=True)
     intent_evidence: str = option("user", "intent evidence: the user's commands, or the executed path",
                                   intent_lib.EVIDENCE, task=True)
@@ -110,7 +112,7 @@ class TrainConfig:
             if f.metadata.get("names") is not None:
                 check.names(f.name, f.metadata["names"], "variant" if f.name == "variants" else "user")
         check.number("intent_beta", low=0, scalar=True)
-        check.number("wrong_object_reward", scalar=True)
+        check.number("wrong_object_reward", "collision_reward", scalar=True)
         check.number("peak_threshold", low=0, high=1, scalar=True)
         check.choice("preset", PRESETS)
         return self
@@ -132,7 +134,7 @@ class TrainConfig:
     def env_config(self) -> env_lib.EnvConfig:
         """The run's environment: its scene, ending rule and reward for a wrong object."""
         return env_lib.scene_config(self.scene, self.episode_end).replace(
-            reward_wrong_goal=float(self.wrong_object_reward))
+            reward_wrong_goal=float(self.wrong_object_reward), reward_collision=float(self.collision_reward))
 
     def pretrain_config(self) -> arbitration.PretrainConfig:
         return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
