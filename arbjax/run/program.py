@@ -21,7 +21,7 @@ from arbjax import env as env_lib
 from arbjax import sharding, subpolicy, vonmises
 from arbjax._validate import Fields
 from arbjax.errors import UsageError
-from arbjax.task import arbitration
+from arbjax.task import arbitration, authority
 from arbjax.task import intent as intent_lib
 
 # The DDPGConfig fields a run's command line sets, and their flags. The others are the task's:
@@ -77,6 +77,13 @@ class TrainConfig:
     # for every user), or one of them for a model of that user alone (the paper leaves open
     # which its protocol had). Evaluation always covers every user.
     train_users: tuple[str, ...] = arbitration.TRAIN_USERS
+    # Beyond the paper (`--preset beyond`): "authority", the actor outputs the robot's authority w
+    # and a^S = w a^R_pred + (1 - w) a^H (arbitration_networks.Actor); what pretraining imitates
+    # (arbjax.task.authority.TARGETS: "robot", the paper's full robot authority, "blend", Linear
+    # blending's, "lead", the robot leading where the sub-policies agree within lead_angle degrees).
+    actor_output: str = "action"
+    pretrain_target: str = "robot"
+    lead_angle: float = 30.0
 
     def replace(self, **kw: Any) -> TrainConfig:
         return dataclasses.replace(self, **kw)
@@ -99,6 +106,9 @@ class TrainConfig:
         check.choice("scene", env_lib.SCENES)
         check.choice("episode_end", env_lib.EPISODE_ENDS)
         check.choice("actor_input", arbitration.ACTOR_INPUTS)
+        check.choice("actor_output", arbitration.ACTOR_OUTPUTS)
+        check.choice("pretrain_target", authority.TARGETS)
+        check.number("lead_angle", low=0, open_low=True, scalar=True)
         check.names("train_users", arbitration.EVAL_USERS, "user")
         check.choice("user_set", arbitration.USER_SETS)
         check.choice("decision_test", vonmises.METHODS)
@@ -131,7 +141,8 @@ class TrainConfig:
 
     def pretrain_config(self) -> arbitration.PretrainConfig:
         return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
-                                          actor_steps=self.pretrain_steps)
+                                          actor_steps=self.pretrain_steps, target=self.pretrain_target,
+                                          lead_angle=float(self.lead_angle))
 
 
 PRESETS = {
@@ -170,7 +181,7 @@ class Program:
         c = self.env.config
         return arbitration.ArbitrationEnv(
             self.env, self.policy, user_names=user_names, user_set=self.config.user_set,
-            actor_input=self.config.actor_input,
+            actor_input=self.config.actor_input, actor_output=self.config.actor_output,
             vonmises_config=vonmises.VonMisesConfig(method=self.config.decision_test,
                                                     peak_threshold=float(self.config.peak_threshold)),
             intent_config=intent_lib.IntentConfig(evidence=self.config.intent_evidence, cost=self.config.intent_cost,

@@ -31,9 +31,10 @@ from arbjax import ddpg, vonmises
 from arbjax import env as env_lib
 from arbjax._validate import Fields
 from arbjax.subpolicy import SubPolicy
-from arbjax.task import intent, users
+from arbjax.task import authority, intent, users
 from arbjax.task.arbitration_networks import (  # the networks are part of the task's API
     ACTOR_INPUTS,
+    ACTOR_OUTPUTS,
     Head,
     actor_for,
     critic_for,
@@ -135,14 +136,17 @@ class ArbitrationEnv:
                  user_names: tuple[str, ...] = TRAIN_USERS,
                  intent_config: intent.IntentConfig | None = None,
                  vonmises_config: vonmises.VonMisesConfig | None = None,
-                 user_set: str = "paper", actor_input: str = "paper"):
+                 user_set: str = "paper", actor_input: str = "paper", actor_output: str = "action"):
         if actor_input not in ACTOR_INPUTS:
             raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
+        if actor_output not in ACTOR_OUTPUTS:
+            raise ValueError(f"actor_output={actor_output!r}: choose from {ACTOR_OUTPUTS}")
         self.env = env
         self.subpolicy = subpolicy
         self.user_names = tuple(user_names)
         self.user_set = user_set
         self.actor_input = actor_input  # which actor (`actor_for`); s_t is the same either way
+        self.actor_output = actor_output
         self.max_speed = env.config.max_speed
         self.intent_config = intent.default_config() if intent_config is None else intent_config
         self.vonmises_config = vonmises.default_config() if vonmises_config is None else vonmises_config
@@ -272,7 +276,9 @@ def make_relabel(vonmises_config: vonmises.VonMisesConfig, variant: jax.Array):
 # ------------------------------------------------------------------ pretraining
 @dataclasses.dataclass(frozen=True)
 class PretrainConfig:
-    """Sec. IV-F pretraining: the head, then the actor, imitate the highest-score sub-policy."""
+    """Sec. IV-F pretraining: the head imitates the highest-score sub-policy, then the actor
+    imitates `target`'s action (`authority.TARGETS`: "robot", the paper's, is that sub-policy too;
+    "blend" and "lead" are authorities between a^H and it, `lead_angle` the latter's angle)."""
 
     episodes: int = 32  # rollouts whose states are the pretraining data
     head_steps: int = 1500
@@ -280,12 +286,16 @@ class PretrainConfig:
     batch_size: int = 256
     learning_rate: float = 3e-3
     robot_share: float = 0.5  # rollouts move with a^R_{argmax b} mixed in this share with a^H
+    target: str = "robot"
+    lead_angle: float = 30.0  # degrees
 
     def validate(self) -> PretrainConfig:
         check = Fields(self)
         check.integer("episodes", "head_steps", "actor_steps", "batch_size", low=1)
         check.number("learning_rate", low=0, high=1, open_low=True, open_high=True)
         check.number("robot_share", low=0, high=1)
+        check.choice("target", authority.TARGETS)
+        check.number("lead_angle", low=0, open_low=True)
         return self
 
 
@@ -315,10 +325,11 @@ def collect_states(arb_env: ArbitrationEnv, key: jax.Array, episodes: int, robot
 
 
 def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | None = None):
-    """Pretrained (actor_params, critic_params): full robot authority at the start of training.
+    """Pretrained (actor_params, critic_params): full robot authority at the start of training
+    (or the authority of `config.target`).
 
     1. the head learns to output a^R_{argmax b} from s_t without a^H;
-    2. with the head frozen, the rest of the actor learns to output it too;
+    2. with the head frozen, the rest of the actor learns to output it too (or the target's action);
     3. the critic's head is the pretrained head (the rest of the critic is freshly drawn).
     Pure and jit/vmap-able (one per seed).
     """
@@ -326,6 +337,9 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
     key_data, key_actor, key_critic, key_head, key_act = jax.random.split(key, 5)
     states = collect_states(arb_env, key_data, config.episodes, config.robot_share)
     target = predicted_action(states, arb_env.num_goals)
+    # What the actor imitates: the head's target itself (the paper's), or the target authority's.
+    actor_target = target if config.target == "robot" else authority.target_action(
+        states, arb_env.num_goals, config.target, config.lead_angle)
     actor = actor_for(arb_env)
     critic = critic_for(actor)
     actor_params = actor.init(key_actor, states[0])
@@ -333,7 +347,7 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
     n = states.shape[0]
     head = Head()
 
-    def fit(params, loss_fn, steps, key):
+    def fit(params, loss_fn, steps, key, target):
         opt = optax.adam(config.learning_rate)
 
         def step(carry, key):
@@ -347,7 +361,7 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
 
     head_params = fit(actor_params["params"]["head"],
                       lambda p, s, t: jnp.mean(jnp.sum((head.apply({"params": p}, s[:, 2:]) - t) ** 2, -1)),
-                      config.head_steps, key_head)
+                      config.head_steps, key_head, target)
     actor_params = {"params": {**actor_params["params"], "head": head_params}}
     rest = {k: v for k, v in actor_params["params"].items() if k != "head"}
 
@@ -355,7 +369,7 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
         full = {"params": {**p, "head": jax.lax.stop_gradient(head_params)}}
         return jnp.mean(jnp.sum((actor.apply(full, s) - t) ** 2, -1))
 
-    rest = fit(rest, actor_loss, config.actor_steps, key_act)
+    rest = fit(rest, actor_loss, config.actor_steps, key_act, actor_target)
     actor_params = {"params": {**rest, "head": head_params}}
     critic_params = {"params": {**critic_params["params"], "head": head_params}}
     return actor_params, critic_params

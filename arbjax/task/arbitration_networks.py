@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import optax
 
 from arbjax import ddpg, vonmises
+from arbjax.task import authority as authority_lib
 
 if TYPE_CHECKING:
     from arbjax.task.arbitration import ArbitrationEnv
@@ -27,14 +28,19 @@ class Head(nn.Module):
 
 
 ACTOR_INPUTS = ("paper", "scores", "decision", "state")  # what the layers after the frozen head read (`Actor`)
+# What the actor's last layer outputs (`Actor.output`): a^S itself (the paper's), or the robot's
+# authority w over [a^H, a^R_pred] (`arbjax.task.authority`).
+ACTOR_OUTPUTS = ("action", "authority")
 
 
-def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None, state: bool = False):
+def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None, state: bool = False,
+               mix: int = 0):
     """[head(s_t \\ a^H), a^H]: the head's output on s_t without a^H (its first two entries),
     then a^H; with `state`, s_t without a^H after them; with `scores` = G > 0 the G goal scores b
-    of s_t after that; with `decision` (a `VonMisesConfig`, needs `scores`) last the FVMM's verdict
+    of s_t after that; with `decision` (a `VonMisesConfig`, needs `scores`) the FVMM's verdict
     on s_t's sub-policies and scores, 1.0 at a decision point, the same test Algorithm 2's reward
-    makes."""
+    makes; with `mix` = G > 0 last the G sub-policies' actions and the G scores, which an actor
+    that outputs an authority mixes (`Actor.output`)."""
     parts = [head(s[..., 2:]), s[..., :2]] + ([s[..., 2:]] if state else [])
     if scores:
         b = s[..., 2 + 2 * scores:2 + 3 * scores]
@@ -42,15 +48,18 @@ def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | Non
         if decision is not None:
             sub = s[..., 2:2 + 2 * scores].reshape(s.shape[:-1] + (scores, 2))
             parts.append(vonmises.is_decision_point(sub, b, decision)[..., None].astype(s.dtype))
+    if mix:
+        parts.append(s[..., 2:2 + 3 * mix])
     return jnp.concatenate(parts, -1)
 
 
 def head_features(params, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None,
-                  state: bool = False):
-    """[head(s_t \\ a^H), a^H (, s_t \\ a^H) (, b (, decision point))]: what the actor's and the
-    critic's layers after the head read, from the `params` of either network (their "head"
-    entry)."""
-    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s, scores, decision, state)
+                  state: bool = False, mix: int = 0):
+    """[head(s_t \\ a^H), a^H (, s_t \\ a^H) (, b (, decision point)) (, a^R_1..G, b)]: what the
+    actor's and the critic's layers after the head read, from the `params` of either network
+    (their "head" entry)."""
+    return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s, scores, decision, state,
+                      mix)
 
 
 class Actor(nn.Module):
@@ -65,20 +74,34 @@ class Actor(nn.Module):
       its two targets applies.
     - `state` (`state`): all of s_t, the G sub-policies' actions among it, so the layers can weigh
       every goal's action by its score, where the head hands them only the leading one.
+    The last layer (`output`, `--actor-output`): "action", a^S = tanh(.) (the paper's); or
+    "authority", w = sigmoid(.) and a^S = w a^R_pred + (1 - w) a^H (`authority.authority_action`),
+    so that Direct control (w = 0), full robot authority (w = 1) and Linear blending (w = alpha)
+    are among its policies, a^S always lies between the human's action and the prediction, and the
+    authority is readable at every step (`authority=True` returns w). It reads the G sub-policy
+    actions and scores of s_t (`mix` = G) beside the other features.
     `features` (optional) are `head_features` computed beforehand (s is then not read)."""
 
     scores: int = 0
     decision: vonmises.VonMisesConfig | None = None
     state: bool = False
+    output: str = "action"
+    mix: int = 0  # G where `output` is "authority", else 0
 
     @nn.compact
-    def __call__(self, s, features=None):
+    def __call__(self, s, features=None, authority: bool = False):
         if features is None:
-            features = _join_head(Head(name="head"), s, self.scores, self.decision, self.state)
+            features = _join_head(Head(name="head"), s, self.scores, self.decision, self.state, self.mix)
         x = features
         for _ in range(3):
             x = nn.relu(nn.Dense(16)(x))
-        return jnp.tanh(nn.Dense(2)(x))
+        if self.output == "action":
+            return jnp.tanh(nn.Dense(2)(x))
+        g = self.mix
+        a_h, tail = features[..., 2:4], features[..., features.shape[-1] - 3 * g:]
+        sub, b = tail[..., :2 * g].reshape(tail.shape[:-1] + (g, 2)), tail[..., 2 * g:]
+        w = jax.nn.sigmoid(nn.Dense(1)(x))
+        return w[..., 0] if authority else authority_lib.authority_action(w, a_h, sub, b)
 
 
 class Critic(nn.Module):
@@ -101,24 +124,29 @@ class Critic(nn.Module):
         return nn.Dense(1)(x)[..., 0]
 
 
-def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMisesConfig | None = None) -> Actor:
+def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMisesConfig | None = None,
+               actor_output: str = "action") -> Actor:
     """The actor module of an `actor_input` of `ACTOR_INPUTS` (the paper's, with the scores, with
-    the scores and the decision-point verdict of `vonmises_config`, or with all of s_t)."""
+    the scores and the decision-point verdict of `vonmises_config`, or with all of s_t) and an
+    `actor_output` of `ACTOR_OUTPUTS`."""
     if actor_input not in ACTOR_INPUTS:
         raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
+    if actor_output not in ACTOR_OUTPUTS:
+        raise ValueError(f"actor_output={actor_output!r}: choose from {ACTOR_OUTPUTS}")
+    out = {} if actor_output == "action" else {"output": actor_output, "mix": num_goals}
     if actor_input == "paper":
-        return Actor()
+        return Actor(**out)
     if actor_input == "state":
-        return Actor(state=True)
+        return Actor(state=True, **out)
     decision = None
     if actor_input == "decision":
         decision = vonmises.default_config() if vonmises_config is None else vonmises_config
-    return Actor(scores=num_goals, decision=decision)
+    return Actor(scores=num_goals, decision=decision, **out)
 
 
 def actor_for(arb_env: ArbitrationEnv) -> Actor:
-    """The actor module of `arb_env`'s `actor_input` (`make_actor`)."""
-    return make_actor(arb_env.actor_input, arb_env.num_goals, arb_env.vonmises_config)
+    """The actor module of `arb_env`'s `actor_input` and `actor_output` (`make_actor`)."""
+    return make_actor(arb_env.actor_input, arb_env.num_goals, arb_env.vonmises_config, arb_env.actor_output)
 
 
 def critic_for(actor: Actor) -> Critic:
@@ -137,7 +165,7 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int, actor: Actor | None = 
     module (`make_actor`; the paper's when None), the critic reads what it reads."""
     actor = Actor() if actor is None else actor
     critic = critic_for(actor)
-    scores, decision, state = actor.scores, actor.decision, actor.state
+    scores, decision, state, mix = actor.scores, actor.decision, actor.state, actor.mix
     s0, a0 = jnp.zeros((obs_size,)), jnp.zeros((2,))
 
     def frozen_head(lr):
@@ -145,7 +173,7 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int, actor: Actor | None = 
 
     # The heads are frozen, so the replay buffer caches their features (ddpg.FrozenFeatures).
     features = ddpg.FrozenFeatures(
-        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s, scores, decision, state),
+        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s, scores, decision, state, mix),
                                                        head_features(critic_params, s, scores, decision, state)),
         actor=lambda params, f: actor.apply(params, None, features=f),
         critic=lambda params, f, a: critic.apply(params, None, a, features=f))

@@ -4,7 +4,10 @@
 - `direct`: Direct control, a^S = a^H;
 - `blend`: linear policy blending after Dragan & Srinivasa, a^S = alpha a^R_pred + (1 - alpha)
   a^H, with alpha = (b_max - 1/G) / (1 - 1/G), the prediction's confidence. The paper does not
-  run it; it is the baseline a learned arbitration should beat.
+  run it; it is the baseline a learned arbitration should beat;
+- `hindsight`: shared autonomy after Javdani, Srinivasa & Bagnell's hindsight optimisation,
+  which assists toward every goal at once, weighted by the belief, instead of toward the most
+  likely one: a^S = alpha sum_g b_g a^R_g + (1 - alpha) a^H (`authority.hindsight_action`).
 
 Shared by the evaluation (`arbjax.evaluate`) and the teleoperation page (`arbjax.teleop`).
 """
@@ -14,12 +17,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from arbjax.task import arbitration
+from arbjax.task import arbitration, authority
 
-METHODS = ("combined", "env", "direct", "blend")
+METHODS = ("combined", "env", "direct", "blend", "hindsight")
 LEARNED = ("combined", "env")  # the methods that need a trained actor, in METHODS' order
 METHOD_LABELS = {"combined": "Combined reward", "env": "Environment reward", "direct": "Direct control",
-                 "blend": "Linear blending"}
+                 "blend": "Linear blending", "hindsight": "Hindsight optimisation"}
 
 
 def blend_action(obs_vec: jax.Array, user_action: jax.Array, num_goals: int) -> jax.Array:
@@ -29,9 +32,18 @@ def blend_action(obs_vec: jax.Array, user_action: jax.Array, num_goals: int) -> 
     return alpha * arbitration.predicted_action(obs_vec, num_goals) + (1.0 - alpha) * user_action
 
 
+def hindsight_action(obs_vec: jax.Array, user_action: jax.Array, num_goals: int) -> jax.Array:
+    """Javdani et al.'s assistance toward every goal, weighted by the scores, blended with a^H."""
+    _, sub, scores = authority.split_state(obs_vec, num_goals)
+    return authority.hindsight_action(user_action, sub, scores)
+
+
 def method_action(method: jax.Array, learned: jax.Array, obs_vec: jax.Array, user_action: jax.Array,
                   num_goals: int) -> jax.Array:
     """a^S of assistance method `method` (an index into `METHODS`, may be traced): the learned
-    actor's action for the two learned methods, a^H for Direct control, else linear blending."""
+    actor's action for the two learned methods, a^H for Direct control, linear blending, or
+    hindsight optimisation."""
     blend = blend_action(obs_vec, user_action, num_goals)
-    return jnp.where(method < 2, learned, jnp.where(method == 2, user_action, blend))
+    hindsight = hindsight_action(obs_vec, user_action, num_goals)
+    return jnp.where(method < 2, learned, jnp.where(method == 2, user_action,
+                                                    jnp.where(method == 3, blend, hindsight)))

@@ -1,0 +1,94 @@
+"""The robot's authority over the arbitrated action, and the target authorities pretraining aims at.
+
+An authority w in [0, 1] mixes the human's action with the predicted sub-policy's,
+
+    a^S = w a^R_pred + (1 - w) a^H,        a^R_pred = a^R_{argmax b},
+
+so w = 0 is Direct control and w = 1 full robot authority, exactly. Linear blending (Dragan &
+Srinivasa) is w = alpha, the prediction's confidence alpha = clip((b_max - 1/G) / (1 - 1/G), 0, 1).
+
+Pretraining targets (`TARGETS`, what the actor imitates before DDPG refines it):
+- "robot": w = 1, full robot authority (the paper's pretraining, Sec. IV-F);
+- "blend": w = alpha, Linear blending;
+- "lead": w = alpha + (1 - alpha) lead(s), where lead is 1 while every sub-policy points within
+  `lead_angle` degrees of every other and falls linearly to 0 at twice that angle. Where the
+  sub-policies agree, as beside the obstacle or at the start, the predicted goal does not matter:
+  every goal's sub-policy goes the same way, and the robot can lead whatever the goal, which is
+  what keeps the Straight user off the obstacle. Where they disagree, a decision point, the
+  authority is blending's confidence.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+TARGETS = ("robot", "blend", "lead")
+
+
+def blend_weight(scores: jax.Array) -> jax.Array:
+    """Linear blending's authority alpha over the last axis of the G scores b: (..., G) -> (...)."""
+    g = scores.shape[-1]
+    return jnp.clip((jnp.max(scores, -1) - 1.0 / g) / (1.0 - 1.0 / g), 0.0, 1.0)
+
+
+def predicted(sub: jax.Array, scores: jax.Array) -> jax.Array:
+    """a^R_pred, the highest-score goal's sub-policy action: (..., G, 2), (..., G) -> (..., 2)."""
+    idx = jnp.argmax(scores, -1)
+    return jnp.take_along_axis(sub, idx[..., None, None], axis=-2)[..., 0, :]
+
+
+def authority_action(w: jax.Array, user_action: jax.Array, sub: jax.Array, scores: jax.Array) -> jax.Array:
+    """a^S = w a^R_pred + (1 - w) a^H for an authority w (..., 1) in [0, 1]."""
+    return w * predicted(sub, scores) + (1.0 - w) * user_action
+
+
+def hindsight_action(user_action: jax.Array, sub: jax.Array, scores: jax.Array) -> jax.Array:
+    """Shared autonomy toward every goal at once, after Javdani, Srinivasa & Bagnell's hindsight
+    optimisation: the belief-weighted sum of every goal's sub-policy action, sum_g b_g a^R_g,
+    blended with a^H by the prediction's confidence alpha (`blend_weight`). With a one-hot belief
+    it is Linear blending toward that goal."""
+    b = scores / jnp.maximum(jnp.sum(scores, -1, keepdims=True), 1e-12)
+    assist = jnp.einsum("...g,...gi->...i", b, sub)
+    alpha = blend_weight(scores)[..., None]
+    return alpha * assist + (1.0 - alpha) * user_action
+
+
+def spread_degrees(sub: jax.Array, min_norm: float = 1e-6) -> jax.Array:
+    """The largest angle (degrees) between two sub-policies' directions: (..., G, 2) -> (...)."""
+    u = sub / jnp.maximum(jnp.linalg.norm(sub, axis=-1, keepdims=True), min_norm)
+    cos = jnp.einsum("...gi,...hi->...gh", u, u)
+    return jnp.degrees(jnp.arccos(jnp.clip(jnp.min(cos, (-2, -1)), -1.0, 1.0)))
+
+
+def lead_share(sub: jax.Array, lead_angle: float) -> jax.Array:
+    """1 where the sub-policies' spread is within `lead_angle` degrees, 0 past twice that, linear
+    between: (..., G, 2) -> (...)."""
+    return jnp.clip(2.0 - spread_degrees(sub) / lead_angle, 0.0, 1.0)
+
+
+def target_authority(sub: jax.Array, scores: jax.Array, target: str, lead_angle: float = 30.0) -> jax.Array:
+    """The authority w (...) of pretraining target `target` (`TARGETS`) for sub-policy actions
+    (..., G, 2) and scores (..., G)."""
+    if target not in TARGETS:
+        raise ValueError(f"target={target!r}: choose from {TARGETS}")
+    if target == "robot":
+        return jnp.ones(scores.shape[:-1], scores.dtype)
+    alpha = blend_weight(scores)
+    if target == "blend":
+        return alpha
+    return alpha + (1.0 - alpha) * lead_share(sub, lead_angle)
+
+
+def split_state(obs_vec: jax.Array, num_goals: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(a^H (..., 2), a^R (..., G, 2), b (..., G)) read off s_t (`arbitration.state_vector`)."""
+    g = num_goals
+    sub = obs_vec[..., 2:2 + 2 * g].reshape(obs_vec.shape[:-1] + (g, 2))
+    return obs_vec[..., :2], sub, obs_vec[..., 2 + 2 * g:2 + 3 * g]
+
+
+def target_action(obs_vec: jax.Array, num_goals: int, target: str, lead_angle: float = 30.0) -> jax.Array:
+    """The action a^S of pretraining target `target` at s_t (..., obs) -> (..., 2)."""
+    a_h, sub, b = split_state(obs_vec, num_goals)
+    w = target_authority(sub, b, target, lead_angle)[..., None]
+    return authority_action(w, a_h, sub, b)

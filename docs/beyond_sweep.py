@@ -1,0 +1,188 @@
+"""The validation sweep behind `--preset beyond` (docs/results.md, "Beyond the paper: better than
+blending"). Every number it prints is on validation episodes (`--seed 777` by default), never on
+the held-out ones (1234) that the docs' Table 1 reports.
+
+    python docs/beyond_sweep.py rules [--out DIR]         # fixed authority rules, no training
+    python docs/beyond_sweep.py train [--out DIR] [NAME ...]   # trained candidates (`CANDIDATES`)
+
+`rules` rolls out fixed authorities (Direct control, Linear blending, hindsight optimisation,
+full robot authority, and `authority.target_authority`'s "lead" at several angles) in one
+compiled program over rules x users x 12 seeds x 100 episodes: it picks the pretraining target's
+angle. `train` trains each candidate with `python -m arbjax.train` (training seed 1, so that the
+preset's own runs, seed 0, are fresh) and evaluates it with `python -m arbjax.evaluate --seed
+777`, then prints `python -m arbjax.diagnostics --compare` of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# The sweep runs from the repository's root.
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+
+from arbjax import env as env_lib  # noqa: E402
+from arbjax import evaluate  # noqa: E402
+from arbjax.report.tables import USER_LABELS, t_interval  # noqa: E402
+from arbjax.run.program import PRESETS, Program  # noqa: E402
+from arbjax.task import arbitration, authority  # noqa: E402
+from arbjax.task.methods import LEARNED, METHODS  # noqa: E402
+
+LEAD_ANGLES = (15.0, 30.0, 45.0, 60.0)
+RULES = ("direct", "blend", "hindsight", "robot") + tuple(f"lead_{a:g}" for a in LEAD_ANGLES)
+
+# The trained candidates: flags over `--preset paper`. "base" is the full method, the others
+# remove or change one ingredient each.
+BASE = ["--actor-output", "authority", "--pretrain-target", "lead", "--lead-angle", "30"]
+CANDIDATES = {
+    "paper": [],
+    "base": BASE,
+    "base_lr1e-4": BASE + ["--actor-lr", "0.0001"],
+    "base_scores": BASE + ["--actor-input", "scores"],
+    "base_400ep": BASE + ["--episodes", "400"],
+    "no_lead": ["--actor-output", "authority", "--pretrain-target", "blend"],
+    "no_authority": ["--pretrain-target", "lead", "--lead-angle", "30"],
+    "robot_target": ["--actor-output", "authority"],
+}
+
+
+def rule_action(rule: jax.Array, angle: jax.Array, s, num_goals: int) -> jax.Array:
+    """a^S of fixed rule `rule` (0 direct, 1 blend, 2 hindsight, 3 robot, 4 lead at `angle`)."""
+    a_h, sub, b = authority.split_state(s.obs, num_goals)
+    lead = authority.authority_action(authority.target_authority(sub, b, "lead", angle)[..., None], a_h, sub, b)
+    blend = authority.authority_action(authority.blend_weight(b)[..., None], a_h, sub, b)
+    options = jnp.stack([a_h, blend, authority.hindsight_action(a_h, sub, b), authority.predicted(sub, b), lead])
+    return options[rule]
+
+
+def rules_sweep(seed: int, seeds: int, episodes: int) -> str:
+    program = Program(PRESETS["paper"])
+    arb = program.arbitration_env(arbitration.EVAL_USERS)
+    g, horizon, dt = arb.num_goals, arb.env.config.episode_length, arb.env.config.dt
+    kind = np.asarray([RULES.index(r) if not r.startswith("lead") else 4 for r in RULES])
+    angle = np.asarray([float(r.split("_")[1]) if r.startswith("lead") else 30.0 for r in RULES], np.float32)
+
+    def rollout(rule, ang, user, key):
+        s = arb.reset_with_user(key, user)
+
+        def body(s, _):
+            nxt = arb.step(s, rule_action(rule, ang, s, g))
+            alive = 1.0 - s.done
+            nxt = env_lib.hold_when_done(s, nxt)
+            return nxt, {"pos": s.base.obs.gripper_pos, "next_pos": nxt.base.obs.gripper_pos, "alive": alive,
+                         "collision": nxt.metrics["collision"], "boundary": nxt.metrics["boundary"],
+                         "multimodal": jnp.zeros(())}
+
+        final, trace = jax.lax.scan(body, s, None, length=horizon)
+        success = final.base.metrics["goal_reached"] * final.base.info["terminated"]
+        return evaluate.episode_stats(trace, success, dt)
+
+    users = np.arange(len(arbitration.EVAL_USERS))
+    grid = np.stack(np.meshgrid(users, np.arange(seeds), np.arange(episodes), indexing="ij"), -1).reshape(-1, 3)
+    base = jax.random.PRNGKey(seed)  # the keys of `evaluate.run_evaluation`: (user, seed, episode)
+    keys = jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(base, u), s), e))(
+        *(jnp.asarray(grid[:, i]) for i in range(3)))
+    run = jax.jit(jax.vmap(jax.vmap(rollout, in_axes=(None, None, 0, 0)), in_axes=(0, 0, None, None)))
+    t0 = time.time()
+    stats = jax.device_get(run(jnp.asarray(kind), jnp.asarray(angle), jnp.asarray(grid[:, 0]), keys))
+    lines = [f"rules x {len(users)} users x {seeds} seeds x {episodes} episodes, seed {seed}, "
+             f"{jax.devices()[0].device_kind}, {time.time() - t0:.1f} s", "",
+             "| rule | " + " | ".join(USER_LABELS[u] for u in arbitration.EVAL_USERS) + " | mean |",
+             "|---" * (len(users) + 2) + "|"]
+    for ri, r in enumerate(RULES):
+        cells, means = [], []
+        for ui in users:
+            sel = grid[:, 0] == ui
+            per_seed = stats["success"][ri][sel].reshape(seeds, episodes).mean(1)
+            col = stats["collision"][ri][sel].mean()
+            m, h = t_interval(100 * per_seed)
+            means.append(per_seed)
+            cells.append(f"{m:.1f} ± {h:.1f}% ({100 * col:.1f})")
+        m, h = t_interval(100 * np.mean(means, 0))
+        lines.append(f"| {r} | " + " | ".join(cells) + f" | {m:.1f} ± {h:.1f}% |")
+    return "\n".join(lines)
+
+
+def summary(ev, methods: tuple[str, ...] = ("combined", "env", "blend", "hindsight")) -> list[str]:
+    """Markdown rows: per method, success (collisions) per user over the seeds with 95% intervals,
+    and the mean over the six users (per seed, then the interval over seeds)."""
+    rows = []
+    for m in methods:
+        if m not in ev.methods:
+            continue
+        mi = ev.methods.index(m)
+        per_seed = 100 * ev.stats["success"][:, mi].mean(-1)  # (U, S)
+        cells = []
+        for ui in range(len(ev.users)):
+            mean, half = t_interval(per_seed[ui])
+            cells.append(f"{mean:.1f} ± {half:.1f}% ({100 * ev.stats['collision'][ui, mi].mean():.1f})")
+        mean, half = t_interval(per_seed.mean(0))
+        rows.append(f"| {m} | " + " | ".join(cells) + f" | {mean:.1f} ± {half:.1f}% |")
+    return rows
+
+
+def header(first: str) -> list[str]:
+    users = arbitration.EVAL_USERS
+    return ["| " + first + " | " + " | ".join(USER_LABELS[u] for u in users) + " | mean |",
+            "|---" * (len(users) + 2) + "|"]
+
+
+def evaluate_state(program, state, seed: int, episodes: int, keep_trace: bool = False):
+    """The sound protocol's evaluation of a trained state on the episodes of PRNG seed `seed`."""
+    config = program.config
+    methods = tuple(m for m in METHODS if m in config.variants or m not in LEARNED)
+    return evaluate.run_evaluation(program.arbitration_env(arbitration.EVAL_USERS), state.actor_params,
+                                   config.variants, arbitration.EVAL_USERS, methods, config.seeds, episodes,
+                                   jax.random.PRNGKey(seed), keep_trace=keep_trace)
+
+
+def train_sweep(out: pathlib.Path, names: list[str], seed: int, episodes: int) -> str:
+    """Trains each candidate (training seed 1) in this process, the programs `python -m
+    arbjax.train` runs, and evaluates it on the validation episodes of `seed`."""
+    from arbjax import train
+
+    lines = [f"candidates over `--preset paper --seed 1`, validation seed {seed}, {episodes} episodes per "
+             f"seed and user, {jax.devices()[0].device_kind}; success (collisions %)", ""]
+    table = header("candidate: method")
+    for name in names:
+        t0 = time.time()
+        config, _ = train.parse_args(["--preset", "paper", "--seed", "1"] + CANDIDATES[name])
+        program = Program(config.validate())
+        state = program.init(program.keys(), program.variant_ids)
+        for _ in range(config.ddpg.num_episodes // config.chunk):
+            state, _ = program.run_chunk(state, program.variant_ids)
+        ev = evaluate_state(program, state, seed, episodes)
+        rows = summary(ev, ("combined", "env") if table[2:] else ("combined", "env", "blend", "hindsight", "direct"))
+        table += [r.replace("| ", f"| {name}: ", 1) for r in rows]
+        print(f"{name} ({' '.join(CANDIDATES[name])}): {time.time() - t0:.1f} s", flush=True)
+        print("\n".join(table[-len(rows):]), flush=True)
+    return "\n".join(lines + table)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("what", choices=("rules", "train"))
+    parser.add_argument("names", nargs="*", help=f"train: candidates (default all of {tuple(CANDIDATES)})")
+    parser.add_argument("--out", default="runs/beyond_sweep")
+    parser.add_argument("--seed", type=int, default=777, help="validation episodes' PRNG seed")
+    parser.add_argument("--seeds", type=int, default=12)
+    parser.add_argument("--episodes", type=int, default=100)
+    args = parser.parse_args()
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.what == "rules":
+        text = rules_sweep(args.seed, args.seeds, args.episodes)
+    else:
+        text = train_sweep(out, args.names or list(CANDIDATES), args.seed, args.episodes)
+    (out / f"{args.what}.md").write_text(text + "\n", encoding="utf-8")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""The authority actor and its pretraining targets (`arbjax.task.authority`, `--actor-output
+authority`), hindsight optimisation (`methods.hindsight_action`), and `--preset beyond`."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from arbjax import env as env_lib
+from arbjax import subpolicy
+from arbjax.task import arbitration, authority, methods
+
+G = 3
+
+
+def state(a_h, sub, scores, rest=None):
+    """s_t (17,) with these a^H, a^R (G, 2) and scores; the gripper and distances `rest`."""
+    rest = jnp.zeros(2 + G + 1) if rest is None else rest
+    return jnp.concatenate([jnp.asarray(a_h), jnp.ravel(jnp.asarray(sub)), jnp.asarray(scores), rest])
+
+
+SUB = jnp.asarray([[0.6, 0.2], [-0.3, 0.7], [0.1, -0.9]])
+A_H = jnp.asarray([0.4, -0.5])
+
+
+def saturated(params, bias):
+    """`params` with the authority layer's output pinned at sigmoid(bias): its kernel zeroed."""
+    last = dict(params["params"]["Dense_3"])
+    last = {"kernel": jnp.zeros_like(last["kernel"]), "bias": jnp.full_like(last["bias"], bias)}
+    return {"params": {**params["params"], "Dense_3": last}}
+
+
+@pytest.mark.parametrize("actor_input", ["paper", "scores", "decision", "state"])
+def test_authority_zero_is_the_human_and_one_the_prediction_exactly(actor_input):
+    actor = arbitration.make_actor(actor_input, G, actor_output="authority")
+    s = jnp.stack([state(A_H, SUB, b) for b in ([0.2, 0.5, 0.3], [0.7, 0.2, 0.1], [0.1, 0.1, 0.8])])
+    params = actor.init(jax.random.PRNGKey(0), s[0])
+    human = actor.apply(saturated(params, -1e3), s)
+    robot = actor.apply(saturated(params, 1e3), s)
+    np.testing.assert_array_equal(human, jnp.broadcast_to(A_H, (3, 2)))
+    np.testing.assert_array_equal(robot, SUB[jnp.asarray([1, 0, 2])])
+    np.testing.assert_array_equal(actor.apply(saturated(params, 1e3), s, authority=True), 1.0)
+    # Any authority lies on the segment between a^H and a^R_pred, and is what it returns as w.
+    w = actor.apply(params, s, authority=True)
+    np.testing.assert_allclose(actor.apply(params, s), w[:, None] * robot + (1 - w[:, None]) * human, atol=1e-6)
+    # The cached features (the replay buffer's) give the same action.
+    feats = arbitration.head_features(params, s, actor.scores, actor.decision, actor.state, actor.mix)
+    np.testing.assert_allclose(actor.apply(params, None, features=feats), actor.apply(params, s), atol=1e-6)
+
+
+def test_blending_is_the_authority_alpha_and_hindsight_blends_toward_every_goal():
+    for b in ([1 / 3, 1 / 3, 1 / 3], [0.7, 0.2, 0.1], [0.2, 0.3, 0.5], [1.0, 0.0, 0.0]):
+        s = state(A_H, SUB, b)
+        b = jnp.asarray(b)
+        w = authority.blend_weight(b)
+        np.testing.assert_allclose(authority.authority_action(w[None], A_H, SUB, b),
+                                   methods.blend_action(s, A_H, G), atol=1e-7)
+        np.testing.assert_allclose(methods.hindsight_action(s, A_H, G),
+                                   w * jnp.einsum("g,gi->i", b / b.sum(), SUB) + (1 - w) * A_H, atol=1e-6)
+    # A one-hot belief: hindsight optimisation is Linear blending toward that goal (here a^R_g).
+    for g in range(G):
+        s = state(A_H, SUB, jnp.eye(G)[g])
+        np.testing.assert_allclose(methods.hindsight_action(s, A_H, G), SUB[g], atol=1e-7)
+        np.testing.assert_allclose(methods.hindsight_action(s, A_H, G), methods.blend_action(s, A_H, G), atol=1e-7)
+    # Uniform belief: no confidence, the human's action.
+    np.testing.assert_allclose(methods.hindsight_action(state(A_H, SUB, [1 / 3] * 3), A_H, G), A_H, atol=1e-6)
+    # The method index of Table 1.
+    s = state(A_H, SUB, [0.2, 0.5, 0.3])
+    np.testing.assert_allclose(methods.method_action(jnp.asarray(methods.METHODS.index("hindsight")), A_H * 0, s,
+                                                     A_H, G), methods.hindsight_action(s, A_H, G))
+    assert methods.METHOD_LABELS["hindsight"] == "Hindsight optimisation"
+
+
+def test_target_authorities():
+    b = jnp.asarray([0.5, 0.3, 0.2])
+    alpha = authority.blend_weight(b)
+    np.testing.assert_allclose(alpha, (0.5 - 1 / 3) / (2 / 3), rtol=1e-6)
+    np.testing.assert_array_equal(authority.target_authority(SUB, b, "robot"), 1.0)
+    np.testing.assert_allclose(authority.target_authority(SUB, b, "blend"), alpha)
+    # Sub-policies 10 degrees apart: the robot leads; 90 degrees apart: blending's confidence.
+    def at(deg):
+        r = jnp.deg2rad(jnp.asarray(deg))
+        return jnp.stack([jnp.cos(r), jnp.sin(r)], -1)
+
+    agree, disagree, between = at([0.0, 5.0, 10.0]), at([0.0, 45.0, 90.0]), at([0.0, 22.5, 45.0])
+    np.testing.assert_allclose(authority.spread_degrees(agree), 10.0, atol=1e-3)
+    np.testing.assert_allclose(authority.target_authority(agree, b, "lead", 30.0), 1.0)
+    np.testing.assert_allclose(authority.target_authority(disagree, b, "lead", 30.0), alpha)
+    # 45 degrees with an angle of 30: halfway between 30 and 60, so half the way from alpha to 1.
+    np.testing.assert_allclose(authority.target_authority(between, b, "lead", 30.0), alpha + 0.5 * (1 - alpha),
+                               rtol=1e-4)
+    s = state(A_H, agree, b)
+    np.testing.assert_allclose(authority.target_action(s, G, "lead", 30.0), authority.predicted(agree, b), atol=1e-6)
+    with pytest.raises(ValueError, match="target='nope'"):
+        authority.target_authority(SUB, b, "nope")
+    with pytest.raises(ValueError, match="actor_output='nope'"):
+        arbitration.make_actor("paper", G, actor_output="nope")
+
+
+@pytest.fixture(scope="module")
+def arb_env():
+    env = env_lib.BaxterReach()
+    return arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config), actor_output="authority")
+
+
+@pytest.mark.parametrize("target", ["blend", "lead"])
+def test_pretraining_toward_a_target_authority_reproduces_it(arb_env, target):
+    config = arbitration.PretrainConfig(episodes=8, head_steps=400, actor_steps=800, target=target)
+    actor_params, _ = jax.jit(lambda k: arbitration.pretrain(arb_env, k, config))(jax.random.PRNGKey(0))
+    states = jax.jit(lambda k: arbitration.collect_states(arb_env, k, 4, 0.5))(jax.random.PRNGKey(3))
+    actor = arbitration.actor_for(arb_env)
+    a_h, sub, b = authority.split_state(states, G)
+    want = authority.target_authority(sub, b, target)
+    got = actor.apply(actor_params, states, authority=True)
+    action_err = jnp.linalg.norm(actor.apply(actor_params, states) - authority.target_action(states, G, target), axis=-1)
+    # Measured (2-core CPU, jax 0.10.2): blend 0.03 / 0.01, lead 0.05 / 0.02 (authority error,
+    # mean; action error, mean); the authority is unconstrained where a^H = a^R_pred.
+    assert float(jnp.mean(jnp.abs(got - want))) < 0.1, float(jnp.mean(jnp.abs(got - want)))
+    assert float(jnp.mean(action_err)) < 0.05, float(jnp.mean(action_err))
