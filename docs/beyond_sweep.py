@@ -40,15 +40,15 @@ RULES = ("direct", "blend", "hindsight", "robot") + tuple(f"lead_{a:g}" for a in
 # The trained candidates: flags over `--preset paper`. "base" is the full method, the others
 # remove or change one ingredient each.
 BASE = ["--actor-output", "authority", "--pretrain-target", "lead", "--lead-angle", "30"]
-CANDIDATES = {
-    "paper": [],
+CANDIDATES = {  # in the order they run
     "base": BASE,
-    "base_lr1e-4": BASE + ["--actor-lr", "0.0001"],
+    "lead_15": ["--actor-output", "authority", "--pretrain-target", "lead", "--lead-angle", "15"],
     "base_scores": BASE + ["--actor-input", "scores"],
-    "base_400ep": BASE + ["--episodes", "400"],
     "no_lead": ["--actor-output", "authority", "--pretrain-target", "blend"],
     "no_authority": ["--pretrain-target", "lead", "--lead-angle", "30"],
     "robot_target": ["--actor-output", "authority"],
+    "base_lr1e-4": BASE + ["--actor-lr", "0.0001"],
+    "paper": [],
 }
 
 
@@ -142,17 +142,30 @@ def evaluate_state(program, state, seed: int, episodes: int, keep_trace: bool = 
                                    jax.random.PRNGKey(seed), keep_trace=keep_trace)
 
 
-def train_sweep(out: pathlib.Path, names: list[str], seed: int, episodes: int) -> str:
+def choose(results: dict[str, tuple[float, float]]) -> str:
+    """The winner, fixed before any result: the highest validation mean success over the six users
+    (combined reward) among the candidates whose collisions stay within 2% for every user, else
+    the highest mean. `results`: name -> (mean success, worst user's collision share)."""
+    within = {n: r for n, r in results.items() if r[1] <= 0.02} or results
+    return max(within, key=lambda n: within[n][0])
+
+
+def train_sweep(out: pathlib.Path, names: list[str], seed: int, episodes: int, extra: list[str],
+                budget_s: float) -> tuple[str, dict[str, tuple[float, float]]]:
     """Trains each candidate (training seed 1) in this process, the programs `python -m
-    arbjax.train` runs, and evaluates it on the validation episodes of `seed`."""
+    arbjax.train` runs, and evaluates it on the validation episodes of `seed`; no candidate
+    starts after `budget_s` seconds."""
     from arbjax import train
 
     lines = [f"candidates over `--preset paper --seed 1`, validation seed {seed}, {episodes} episodes per "
              f"seed and user, {jax.devices()[0].device_kind}; success (collisions %)", ""]
-    table = header("candidate: method")
+    table, results, start = header("candidate: method"), {}, time.time()
     for name in names:
+        if time.time() - start > budget_s:
+            print(f"{name}: not run (past the {budget_s:.0f} s budget)", flush=True)
+            continue
         t0 = time.time()
-        config, _ = train.parse_args(["--preset", "paper", "--seed", "1"] + CANDIDATES[name])
+        config, _ = train.parse_args(["--preset", "paper", "--seed", "1"] + CANDIDATES[name] + extra)
         program = Program(config.validate())
         state = program.init(program.keys(), program.variant_ids)
         for _ in range(config.ddpg.num_episodes // config.chunk):
@@ -160,9 +173,39 @@ def train_sweep(out: pathlib.Path, names: list[str], seed: int, episodes: int) -
         ev = evaluate_state(program, state, seed, episodes)
         rows = summary(ev, ("combined", "env") if table[2:] else ("combined", "env", "blend", "hindsight", "direct"))
         table += [r.replace("| ", f"| {name}: ", 1) for r in rows]
+        mi = ev.methods.index("combined")
+        results[name] = (float(ev.stats["success"][:, mi].mean()),
+                         float(ev.stats["collision"][:, mi].mean((1, 2)).max()))
         print(f"{name} ({' '.join(CANDIDATES[name])}): {time.time() - t0:.1f} s", flush=True)
         print("\n".join(table[-len(rows):]), flush=True)
-    return "\n".join(lines + table)
+    return "\n".join(lines + table), results
+
+
+def run_summary(run: pathlib.Path, eval_dir: str = "eval") -> list[str]:
+    """`summary` of a run folder's evaluation (its `episodes_sound.npz`)."""
+    from arbjax.report.tables import Evaluation
+    from arbjax.run import folder as runs
+
+    config = runs.read_config(run)
+    methods = tuple(m for m in METHODS if m in config.variants or m not in LEARNED)
+    data = np.load(run / eval_dir / "episodes_sound.npz")
+    stats = {k[len("stats_"):]: data[k] for k in data.files}
+    ev = Evaluation(arbitration.EVAL_USERS, methods, config.seeds, stats["success"].shape[-1], stats, None)
+    return header("method") + summary(ev, ("combined", "env", "direct", "blend", "hindsight"))
+
+
+def final(out: pathlib.Path, name: str, extra: list[str]) -> str:
+    """The winner trained again with the preset's own seed (0) and evaluated on the held-out
+    episodes by `python -m arbjax.train`, timed."""
+    from arbjax import train
+
+    run, t0 = out / "final", time.time()
+    flags = ["--preset", "paper", "--run", str(run), "--overwrite"] + CANDIDATES[name] + extra
+    assert train.main(flags) == 0
+    wall = time.time() - t0
+    lines = [f"final: `python -m arbjax.train {' '.join(flags)}`: {wall:.1f} s train + evaluate on "
+             f"{jax.devices()[0].device_kind}", ""] + run_summary(run)
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -173,13 +216,22 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=777, help="validation episodes' PRNG seed")
     parser.add_argument("--seeds", type=int, default=12)
     parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--train-flags", default="", help="train: flags added to every candidate's (a quick check)")
+    parser.add_argument("--budget-s", type=float, default=1e9, help="train: start no candidate after this long")
+    parser.add_argument("--final", action="store_true",
+                        help="train: then train the winner (`choose`) again with seed 0 and evaluate it held out")
     args = parser.parse_args()
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.what == "rules":
         text = rules_sweep(args.seed, args.seeds, args.episodes)
     else:
-        text = train_sweep(out, args.names or list(CANDIDATES), args.seed, args.episodes)
+        extra = args.train_flags.split()
+        text, results = train_sweep(out, args.names or list(CANDIDATES), args.seed, args.episodes, extra,
+                                    args.budget_s)
+        if args.final:
+            winner = choose(results)
+            text += f"\n\nwinner: {winner}\n\n" + final(out, winner, extra)
     (out / f"{args.what}.md").write_text(text + "\n", encoding="utf-8")
     print(text)
 
