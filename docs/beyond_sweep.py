@@ -49,6 +49,10 @@ CANDIDATES = {  # in the order they run
     "robot_target": ["--actor-output", "authority"],
     "base_lr1e-4": BASE + ["--actor-lr", "0.0001"],
     "paper": [],
+    # The second round, around the first round's winner (base_scores).
+    "scores_lr1e-4": BASE + ["--actor-input", "scores", "--actor-lr", "0.0001"],
+    "scores_lr3e-4": BASE + ["--actor-input", "scores", "--actor-lr", "0.0003"],
+    "scores_100ep": BASE + ["--actor-input", "scores", "--episodes", "100"],
 }
 
 
@@ -218,6 +222,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--train-flags", default="", help="train: flags added to every candidate's (a quick check)")
     parser.add_argument("--budget-s", type=float, default=1e9, help="train: start no candidate after this long")
+    parser.add_argument("--prior", action="append", default=[], metavar="NAME:MEAN:COLLISION",
+                        help="train: an earlier round's result for `choose` (its final is not run again)")
     parser.add_argument("--final", action="store_true",
                         help="train: then train the winner (`choose`) again with seed 0 and evaluate it held out")
     args = parser.parse_args()
@@ -229,9 +235,11 @@ def main() -> None:
         extra = args.train_flags.split()
         text, results = train_sweep(out, args.names or list(CANDIDATES), args.seed, args.episodes, extra,
                                     args.budget_s)
+        prior = {p.split(":")[0]: (float(p.split(":")[1]), float(p.split(":")[2])) for p in args.prior}
         if args.final:
-            winner = choose(results)
-            text += f"\n\nwinner: {winner}\n\n" + final(out, winner, extra)
+            winner = choose({**prior, **results})
+            text += f"\n\nwinner: {winner}\n\n"
+            text += "(an earlier round's: its final is that round's)" if winner in prior else final(out, winner, extra)
     (out / f"{args.what}.md").write_text(text + "\n", encoding="utf-8")
     print(text)
 
