@@ -151,6 +151,14 @@ PRESETS = {
                              num_episodes=200, batch_size=128, buffer_size=50_000),
                          pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100),
 }
+# Beyond the paper (docs/results.md, "Beyond the paper: better than blending"): the paper preset
+# with an actor that outputs the robot's authority, reads the goal scores, is pretrained toward
+# the robot leading where the sub-policies agree within 30 degrees (Linear blending's authority
+# elsewhere), and is refined by DDPG at a third of the paper's actor learning rate; chosen on
+# validation episodes by docs/beyond_sweep.py.
+PRESETS["beyond"] = PRESETS["paper"].replace(
+    preset="beyond", actor_input="scores", actor_output="authority", pretrain_target="lead", lead_angle=30.0,
+    ddpg=PRESETS["paper"].ddpg.replace(actor_lr=3e-4))
 
 
 class Program:
