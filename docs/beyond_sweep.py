@@ -4,6 +4,7 @@ the held-out ones (1234) that the docs' Table 1 reports.
 
     python docs/beyond_sweep.py rules [--out DIR]         # fixed authority rules, no training
     python docs/beyond_sweep.py train [--out DIR] [NAME ...]   # trained candidates (`CANDIDATES`)
+    python docs/beyond_sweep.py figure --run RUN --out DIR # learned authority against blending's
 
 `rules` rolls out fixed authorities (Direct control, Linear blending, hindsight optimisation,
 full robot authority, and `authority.target_authority`'s "lead" at several angles) in one
@@ -212,9 +213,72 @@ def final(out: pathlib.Path, name: str, extra: list[str]) -> str:
     return "\n".join(lines)
 
 
+def authority_figure(run: pathlib.Path, out: pathlib.Path, seed: int, episodes: int) -> str:
+    """The combined agents' authority w over the episode against Linear blending's alpha and the
+    pretraining target's, for the Straight and Noisy 1.0 users (every seed, `episodes` each):
+    means over the steps of each tenth of the episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from arbjax.run import folder as runs
+
+    config = runs.read_config(run)
+    program = Program(config)
+    state, _, _ = runs.restore_latest(run, program.state_shape())
+    arb = program.arbitration_env(arbitration.EVAL_USERS)
+    actor = arbitration.actor_for(arb)
+    g, horizon = arb.num_goals, arb.env.config.episode_length
+    params = jax.tree.map(lambda x: x[:config.seeds], state.actor_params)  # combined: the first variant
+
+    def rollout(p, user, key):
+        s = arb.reset_with_user(key, user)
+
+        def body(s, _):
+            _, sub, b = authority.split_state(s.obs, g)
+            rec = {"w": actor.apply(p, s.obs, authority=True), "alpha": authority.blend_weight(b),
+                   "target": authority.target_authority(sub, b, config.pretrain_target, config.lead_angle),
+                   "alive": 1.0 - s.done}
+            return env_lib.hold_when_done(s, arb.step(s, actor.apply(p, s.obs))), rec
+
+        return jax.lax.scan(body, s, None, length=horizon)[1]
+
+    users = ("straight", "noisy_1.0")
+    fig, axes = plt.subplots(1, len(users), figsize=(10, 3.6), sharey=True)
+    lines = ["| user | curve | " + " | ".join(f"{10 * i}-{10 * i + 10}%" for i in range(10)) + " |",
+             "|---" * 12 + "|"]
+    for ax, user in zip(axes, users):
+        ui = arbitration.EVAL_USERS.index(user)
+        keys = jax.vmap(lambda sd: jax.vmap(lambda e: jax.random.fold_in(jax.random.fold_in(
+            jax.random.fold_in(jax.random.PRNGKey(seed), ui), sd), e))(jnp.arange(episodes)))(jnp.arange(config.seeds))
+        trace = jax.device_get(jax.jit(jax.vmap(jax.vmap(rollout, in_axes=(None, None, 0)), in_axes=(0, None, 0)))(
+            params, ui, keys))
+        alive = trace["alive"].reshape(-1, horizon)
+        steps = alive.sum(-1, keepdims=True)
+        phase = np.minimum((10 * np.arange(horizon)[None] / np.maximum(steps, 1)).astype(int), 9)
+        for name, colour in (("w", "tab:blue"), ("alpha", "tab:orange"), ("target", "tab:green")):
+            v = trace[name].reshape(-1, horizon)
+            means = [float((v * alive * (phase == i)).sum() / max((alive * (phase == i)).sum(), 1)) for i in range(10)]
+            label = {"w": "learned authority w", "alpha": "Linear blending's alpha",
+                     "target": "pretraining target"}[name]
+            ax.plot(np.arange(10) * 10 + 5, means, "o-", color=colour, label=label)
+            lines.append(f"| {USER_LABELS[user]} | {label} | " + " | ".join(f"{m:.2f}" for m in means) + " |")
+        ax.set_title(f"{USER_LABELS[user]} ({config.seeds} seeds x {episodes} episodes)")
+        ax.set_xlabel("% of the episode")
+        ax.set_ylim(-0.02, 1.02)
+    axes[0].set_ylabel("robot's authority")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "authority_beyond.png", dpi=110)
+    plt.close(fig)
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("what", choices=("rules", "train"))
+    parser.add_argument("what", choices=("rules", "train", "figure"))
+    parser.add_argument("--run", default="runs/beyond", help="figure: the trained run folder")
     parser.add_argument("names", nargs="*", help=f"train: candidates (default all of {tuple(CANDIDATES)})")
     parser.add_argument("--out", default="runs/beyond_sweep")
     parser.add_argument("--seed", type=int, default=777, help="validation episodes' PRNG seed")
@@ -231,6 +295,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     if args.what == "rules":
         text = rules_sweep(args.seed, args.seeds, args.episodes)
+    elif args.what == "figure":
+        text = authority_figure(pathlib.Path(args.run), out, args.seed, args.episodes)
     else:
         extra = args.train_flags.split()
         text, results = train_sweep(out, args.names or list(CANDIDATES), args.seed, args.episodes, extra,

@@ -120,3 +120,55 @@ def test_pretraining_toward_a_target_authority_reproduces_it(arb_env, target):
     assert float(jnp.mean(jnp.abs(got - want))) < 0.12, float(jnp.mean(jnp.abs(got - want)))
     assert float(jnp.mean(action_err)) < 0.1, float(jnp.mean(action_err))
     assert float(jnp.median(action_err)) < 0.03, float(jnp.median(action_err))
+
+
+# The options `--preset beyond` sets over `--preset paper`, as docs/results.md states them.
+BEYOND_FLAGS = "--actor-input scores --actor-output authority --pretrain-target lead --lead-angle 30 --actor-lr 0.0003"
+
+
+def test_the_beyond_preset_is_what_the_docs_say():
+    import pathlib
+
+    from arbjax import train
+    from arbjax.run.program import PRESETS
+
+    beyond, paper = PRESETS["beyond"], PRESETS["paper"]
+    assert beyond.differences(paper) == {
+        "preset": ("beyond", "paper"), "actor_input": ("scores", "paper"), "actor_output": ("authority", "action"),
+        "pretrain_target": ("lead", "robot"), "actor_lr": (0.0003, 0.001)}
+    assert beyond.lead_angle == 30.0 and beyond.validate() is beyond
+    # The paper preset is the reproduction's: the paper's actor, output and pretraining.
+    assert (paper.actor_input, paper.actor_output, paper.pretrain_target) == ("paper", "action", "robot")
+    # The flags the docs give over --preset paper make the same config.
+    config, _ = train.parse_args(["--preset", "paper"] + BEYOND_FLAGS.split())
+    assert config.replace(preset="beyond") == beyond
+    docs = (pathlib.Path(__file__).parents[1] / "docs" / "results.md").read_text(encoding="utf-8")
+    assert f"--preset paper {BEYOND_FLAGS}" in docs
+    assert "python -m arbjax.train --preset beyond" in docs
+
+
+@pytest.mark.slow
+def test_the_beyond_preset_learns():
+    """A tiny `--preset beyond` run (one seed, the combined reward, 8 episodes): the pretrained
+    authority actor succeeds from the start, DDPG's critic fits its returns (its loss falls), and
+    the actor's authority layer moves while the frozen head does not."""
+    from arbjax.run.program import PRESETS, Program
+
+    base = PRESETS["beyond"]
+    config = base.replace(seeds=1, variants=("combined",), chunk=4, pretrain_episodes=4, pretrain_steps=300,
+                          ddpg=base.ddpg.replace(num_episodes=8, warmup_episodes=1, actor_delay_episodes=1,
+                                                 batch_size=32, buffer_size=2000))
+    program = Program(config.validate())
+    state0 = program.initial_state()
+    state, first = program.run_chunk(state0, program.variant_ids)
+    state, second = program.run_chunk(state, program.variant_ids)
+    success = np.concatenate([np.asarray(first["env/goal_reached"]), np.asarray(second["env/goal_reached"])], -1)
+    loss = np.concatenate([np.asarray(first["critic_loss"]), np.asarray(second["critic_loss"])], -1)[0]
+    assert (success > 0).mean() >= 0.6, success
+    updated = loss[loss > 0]
+    assert updated[-2:].mean() < updated[:2].mean(), loss
+    head0, head = state0.actor_params["params"]["head"], state.actor_params["params"]["head"]
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(head0), jax.tree.leaves(head)))
+    moved = np.abs(np.asarray(state.actor_params["params"]["Dense_3"]["kernel"])
+                   - np.asarray(state0.actor_params["params"]["Dense_3"]["kernel"])).max()
+    assert moved > 0
