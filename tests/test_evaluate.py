@@ -68,14 +68,14 @@ def test_evaluation_is_one_deterministic_program():
     ev2 = evaluate.run_evaluation(*args)
     for k in ev1.stats:
         np.testing.assert_array_equal(ev1.stats[k], ev2.stats[k])
-    assert ev1.stats["success"].shape == (2, 4, 1, 3)
+    assert ev1.stats["success"].shape == (2, len(methods.METHODS), 1, 3)
     # Common random numbers: every method starts from the same scenes.
     start = ev1.trace["pos"][:, :, :, :, 0]
     np.testing.assert_allclose(start, np.broadcast_to(start[:, :1], start.shape))
     # Direct control with the Straight user reaches the goal (straight lines are feasible).
     assert ev1.stats["success"][0, methods.METHODS.index("direct")].mean() == 1.0
     rows = tables.sound_rows(ev1)
-    assert len(rows) == 8 and all(0 <= r["success"] <= 1 for r in rows)
+    assert len(rows) == 2 * len(methods.METHODS) and all(0 <= r["success"] <= 1 for r in rows)
 
 
 def test_few_seeds_get_a_spread_not_an_interval():
