@@ -21,7 +21,7 @@ from arbjax import env as env_lib
 from arbjax import sharding, subpolicy, vonmises
 from arbjax._validate import Fields
 from arbjax.errors import UsageError
-from arbjax.task import arbitration
+from arbjax.task import arbitration, authority
 from arbjax.task import intent as intent_lib
 
 # The DDPGConfig fields a run's command line sets, and their flags. The others are the task's:
@@ -90,6 +90,14 @@ class TrainConfig:
     train_users: tuple[str, ...] = option(
         arbitration.TRAIN_USERS, "simulated users training draws from, one per episode (evaluation covers every "
         "user): the four of Table 1, or one for a model of that user alone", names=arbitration.EVAL_USERS)
+    # Beyond the paper (`--preset beyond`): what the actor outputs and what its pretraining imitates.
+    actor_output: str = option(arbitration.ACTOR_OUTPUTS[0], "what the actor outputs: action (a^S, the paper's); "
+                               "authority (the robot's authority w, a^S = w a^R_pred + (1 - w) a^H)",
+                               arbitration.ACTOR_OUTPUTS)
+    pretrain_target: str = option(authority.TARGETS[0], "what the actor's pretraining imitates: robot (full robot "
+                                  "authority, the paper's); blend (Linear blending's authority); lead (the robot "
+                                  "leads where the sub-policies agree within --lead-angle)", authority.TARGETS)
+    lead_angle: float = option(30.0, "pretrain target lead: the angle (degrees) within which the sub-policies agree")
 
     def replace(self, **kw: Any) -> TrainConfig:
         return dataclasses.replace(self, **kw)
@@ -111,6 +119,7 @@ class TrainConfig:
                 check.choice(f.name, f.metadata["choices"])
             if f.metadata.get("names") is not None:
                 check.names(f.name, f.metadata["names"], "variant" if f.name == "variants" else "user")
+        check.number("lead_angle", low=0, open_low=True, scalar=True)
         check.number("intent_beta", low=0, scalar=True)
         check.number("wrong_object_reward", "collision_reward", scalar=True)
         check.number("peak_threshold", low=0, high=1, scalar=True)
@@ -138,7 +147,8 @@ class TrainConfig:
 
     def pretrain_config(self) -> arbitration.PretrainConfig:
         return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
-                                          actor_steps=self.pretrain_steps)
+                                          actor_steps=self.pretrain_steps, target=self.pretrain_target,
+                                          lead_angle=float(self.lead_angle))
 
 
 PRESETS = {
@@ -147,6 +157,14 @@ PRESETS = {
                          ddpg=TASK_DDPG.replace(num_episodes=200, batch_size=128, buffer_size=50_000),
                          pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100),
 }
+# Beyond the paper (docs/results.md, "Beyond the paper: better than blending"): the paper preset
+# with an actor that outputs the robot's authority, reads the goal scores, is pretrained toward
+# the robot leading where the sub-policies agree within 30 degrees (Linear blending's authority
+# elsewhere), and is refined by DDPG at a third of the paper's actor learning rate; chosen on
+# validation episodes by docs/beyond_sweep.py.
+PRESETS["beyond"] = PRESETS["paper"].replace(
+    preset="beyond", actor_input="scores", actor_output="authority", pretrain_target="lead", lead_angle=30.0,
+    ddpg=PRESETS["paper"].ddpg.replace(actor_lr=3e-4))
 
 
 def make_task(config: TrainConfig, env: env_lib.BaxterReach, policy: subpolicy.SubPolicy,
@@ -156,7 +174,7 @@ def make_task(config: TrainConfig, env: env_lib.BaxterReach, policy: subpolicy.S
     c = env.config
     return arbitration.ArbitrationEnv(
         env, policy, user_names=user_names, user_set=config.user_set, actor_input=config.actor_input,
-        vonmises_config=vonmises.VonMisesConfig(method=config.decision_test,
+        actor_output=config.actor_output, vonmises_config=vonmises.VonMisesConfig(method=config.decision_test,
                                                 peak_threshold=float(config.peak_threshold)),
         intent_config=intent_lib.IntentConfig(evidence=config.intent_evidence, cost=config.intent_cost,
                                               beta=float(config.intent_beta), max_speed=c.max_speed, dt=c.dt))
