@@ -27,8 +27,9 @@ from arbjax.robot.kinematics import ArmParams, forward_kinematics
 from arbjax.run.loading import Run, load_run
 from arbjax.run.program import PRESETS, TrainConfig
 from arbjax.subpolicy import SubPolicy
-from arbjax.task import arbitration, intent, users
-from arbjax.task.arbitration import ArbitrationEnv, agreement_reward, make_relabel, make_trainer, pretrain
+from arbjax.task import arbitration, intent, learning, users
+from arbjax.task.arbitration import ArbitrationEnv, agreement_reward, make_relabel
+from arbjax.task.learning import make_trainer, pretrain
 from arbjax.task.users import UserConfig, make_user
 from arbjax.vonmises import (
     VonMisesConfig,
@@ -73,6 +74,7 @@ __all__ = [
     "VonMisesConfig",
     "agreement_reward",
     "arbitration",
+    "learning",
     "ddpg",
     "default_env_config",
     "forward_kinematics",

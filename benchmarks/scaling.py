@@ -1,7 +1,7 @@
 """Training throughput of the arbitration program against the number of devices.
 
 Builds the training program as `arbjax.train.Program` does (BaxterReach, the packaged
-sub-policy, `ArbitrationEnv`, `arbitration.make_trainer` with a small DDPG config) and times one
+sub-policy, `ArbitrationEnv`, `learning.make_trainer` with a small DDPG config) and times one
 call of `--episodes` training episodes for every program, sharded over 1, 2, 4, 8 devices
 (those available) with `arbjax.sharding.sharded_vmap`:
 
@@ -37,7 +37,10 @@ from _common import append_results, command_line, format_rate, markdown_table, t
 from arbjax import env as env_lib  # noqa: E402
 from arbjax import sharding, subpolicy  # noqa: E402
 from arbjax.run.program import TASK_DDPG
-from arbjax.task import arbitration  # noqa: E402
+from arbjax.task import (
+    arbitration,  # noqa: E402
+    learning,
+)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -73,7 +76,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def build_trainer(args: argparse.Namespace) -> tuple[arbitration.Trainer, int]:
+def build_trainer(args: argparse.Namespace) -> tuple[learning.Trainer, int]:
     """The trainer of `train.Program`, with the benchmark's small DDPG and pretraining settings."""
     env = env_lib.BaxterReach()
     policy = subpolicy.load(None, env.config)
@@ -81,9 +84,9 @@ def build_trainer(args: argparse.Namespace) -> tuple[arbitration.Trainer, int]:
     config = TASK_DDPG.replace(episode_length=env.config.episode_length,
         num_episodes=args.episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=args.batch_size,
         buffer_size=args.buffer_size, unroll=args.unroll)
-    pretrain = arbitration.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
+    pretrain = learning.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
                                           actor_steps=args.pretrain_steps)
-    return arbitration.make_trainer(arb_env, config, pretrain), env.config.episode_length
+    return learning.make_trainer(arb_env, config, pretrain), env.config.episode_length
 
 
 def time_chunks(trainer, args, num_devices: int, state, variants) -> tuple[float, float]:

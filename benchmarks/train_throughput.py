@@ -29,7 +29,7 @@ except ImportError:  # run as a script from the benchmarks folder
 from arbjax import env as env_lib
 from arbjax import sharding, subpolicy
 from arbjax.run.program import TASK_DDPG
-from arbjax.task import arbitration
+from arbjax.task import arbitration, learning
 
 
 def setup(episodes: int, unroll: int):
@@ -41,7 +41,7 @@ def setup(episodes: int, unroll: int):
         num_episodes=episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=128, buffer_size=20_000,
         unroll=unroll)
     networks = arbitration.make_networks(cfg, arb.observation_size)
-    trainer = arbitration.make_trainer(arb, cfg, arbitration.PretrainConfig(episodes=4, head_steps=50, actor_steps=50),
+    trainer = learning.make_trainer(arb, cfg, learning.PretrainConfig(episodes=4, head_steps=50, actor_steps=50),
                                        networks=networks)
     return arb, cfg, trainer, networks
 

@@ -2,7 +2,7 @@
 
 Both learn the same task, with the same reward and the same budget:
 
-* arbjax: `arbitration.make_trainer` (Sec. IV-F pretraining, then DDPG with the hindsight
+* arbjax: `learning.make_trainer` (Sec. IV-F pretraining, then DDPG with the hindsight
   relabel of Algorithm 2), the paper's networks, one compiled program vmapped over seeds
   (`paper` row); and, with `--arbjax-nets paper,mlp`, `ddpg.make_train_fns` with plain MLPs of
   the sizes SB3 gets and no pretraining (`mlp` row: the like-for-like network).
@@ -45,7 +45,7 @@ import numpy as np
 
 from arbjax import ddpg, sharding, train
 from arbjax.run.program import TASK_DDPG
-from arbjax.task import arbitration, gym_adapter
+from arbjax.task import arbitration, gym_adapter, learning
 
 try:
     from benchmarks import _common
@@ -100,9 +100,9 @@ def make_arbjax(arb_env, args, networks: str):
     config = ddpg_config(args, arb_env.env.config.episode_length)
     combined = jnp.int32(arbitration.VARIANTS.index("combined"))
     if networks == "paper":
-        pretrain = arbitration.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
+        pretrain = learning.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
                                               actor_steps=args.pretrain_steps)
-        trainer = arbitration.make_trainer(arb_env, config, pretrain)
+        trainer = learning.make_trainer(arb_env, config, pretrain)
         init = jax.vmap(lambda key: trainer.init(key, combined))
         run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=0))
         return init, run, arbitration.Actor().apply

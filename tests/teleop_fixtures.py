@@ -3,7 +3,7 @@
 Training even the smallest run compiles the whole DDPG program (about 40 s on 2 cores), while
 teleoperation reads only the actors. So the folder is a run at episode 0: `config.json` of a
 tiny config and a checkpoint `000000` whose actors are the ones `Program.init` pretrains (the
-same key, `arbitration.pretrain` with the run's pretraining config, for both variants as
+same key, `learning.pretrain` with the run's pretraining config, for both variants as
 `init` gives them), the rest of the training state zeros. It loads through the same path as
 any run (`runs.latest_checkpoint`, `runs.load_checkpoint`). Built once per pytest session
 (under the session's base temp folder) and reused, as are its loaded actors and compiled step.
@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from arbjax import train
 from arbjax.run import folder as runs
-from arbjax.task import arbitration
+from arbjax.task import learning
 from arbjax.teleop import server
 
 CONFIG = train.TrainConfig(seeds=1, chunk=2, pretrain_episodes=8, pretrain_steps=600, ddpg=train.TrainConfig().ddpg.replace(
@@ -33,7 +33,7 @@ def tiny_run(tmp_path_factory) -> pathlib.Path:
     config = CONFIG.validate()
     program = train.Program(config)
     key_pre, _ = jax.random.split(program.keys()[0])  # Program.init's split of seed 0's key
-    actor, _ = jax.jit(lambda k: arbitration.pretrain(program.arb_env, k, config.pretrain_config()))(key_pre)
+    actor, _ = jax.jit(lambda k: learning.pretrain(program.arb_env, k, config.pretrain_config()))(key_pre)
     state = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), program.state_shape())
     programs = len(config.variants) * config.seeds
     state = state.replace(actor_params=jax.tree_util.tree_map(lambda a: jnp.stack([a] * programs), actor))

@@ -9,7 +9,7 @@ import pytest
 from arbjax import ddpg, subpolicy, vonmises
 from arbjax import env as env_lib
 from arbjax.run.program import TASK_DDPG
-from arbjax.task import arbitration
+from arbjax.task import arbitration, learning
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +149,7 @@ def short_training(arb_env):
     the pretraining, frozen-head and cached-feature tests."""
     cfg = TASK_DDPG.replace(episode_length=arb_env.env.config.episode_length,
         num_episodes=3, warmup_episodes=1, actor_delay_episodes=0, batch_size=32, buffer_size=2000)
-    trainer = arbitration.make_trainer(arb_env, cfg, arbitration.PretrainConfig(episodes=8, head_steps=600,
+    trainer = learning.make_trainer(arb_env, cfg, learning.PretrainConfig(episodes=8, head_steps=600,
                                                                                actor_steps=600))
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(2), jnp.int32(0))
     ts2, metrics = jax.jit(lambda s: trainer.run_episodes(s, jnp.int32(0), 3))(ts)
@@ -160,7 +160,7 @@ def short_training(arb_env):
 def test_pretraining_gives_full_robot_authority_and_training_keeps_the_head_frozen(arb_env, short_training):
     _, ts, ts2, metrics = short_training
     actor_params, critic_params = ts.actor_params, ts.critic_params  # as Trainer.init pretrained them
-    states = jax.jit(lambda k: arbitration.collect_states(arb_env, k, 4, 0.5))(jax.random.PRNGKey(3))
+    states = jax.jit(lambda k: learning.collect_states(arb_env, k, 4, 0.5))(jax.random.PRNGKey(3))
     target = arbitration.predicted_action(states, 3)
     pred = arbitration.Actor().apply(actor_params, states)
     mse = float(jnp.mean(jnp.sum((pred - target) ** 2, -1)))

@@ -8,7 +8,7 @@ import pytest
 
 from arbjax import env as env_lib
 from arbjax import subpolicy
-from arbjax.task import arbitration, authority, methods
+from arbjax.task import arbitration, authority, learning, methods
 
 G = 3
 
@@ -105,9 +105,9 @@ def arb_env():
 
 @pytest.mark.parametrize("target", ["blend", "lead"])
 def test_pretraining_toward_a_target_authority_reproduces_it(arb_env, target):
-    config = arbitration.PretrainConfig(episodes=8, head_steps=400, actor_steps=800, target=target)
-    actor_params, _ = jax.jit(lambda k: arbitration.pretrain(arb_env, k, config))(jax.random.PRNGKey(0))
-    states = jax.jit(lambda k: arbitration.collect_states(arb_env, k, 4, 0.5))(jax.random.PRNGKey(3))
+    config = learning.PretrainConfig(episodes=8, head_steps=400, actor_steps=800, target=target)
+    actor_params, _ = jax.jit(lambda k: learning.pretrain(arb_env, k, config))(jax.random.PRNGKey(0))
+    states = jax.jit(lambda k: learning.collect_states(arb_env, k, 4, 0.5))(jax.random.PRNGKey(3))
     actor = arbitration.actor_for(arb_env)
     a_h, sub, b = authority.split_state(states, G)
     want = authority.target_authority(sub, b, target)

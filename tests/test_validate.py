@@ -16,7 +16,7 @@ from arbjax._validate import Fields, describe
 from arbjax.errors import UsageError
 from arbjax.rrt_dataset.config import DatasetConfig
 from arbjax.run.program import TrainConfig
-from arbjax.task import arbitration, intent, users
+from arbjax.task import intent, learning, users
 from arbjax.teleop.session import TeleopConfig
 
 
@@ -119,7 +119,7 @@ BAD = [
     (lambda: intent.IntentConfig(beta=-1.0), "IntentConfig.beta=-1.0: "),
     (lambda: users.UserConfig(lag_prob=1.5), "UserConfig.lag_prob=1.5: "),
     (lambda: vonmises.VonMisesConfig(method="shape"), "VonMisesConfig.method='shape': "),
-    (lambda: arbitration.PretrainConfig(robot_share=2.0).validate(), "PretrainConfig.robot_share=2.0: "),
+    (lambda: learning.PretrainConfig(robot_share=2.0).validate(), "PretrainConfig.robot_share=2.0: "),
     (lambda: subpolicy.SubPolicyConfig(hidden=()).validate(), "SubPolicyConfig.hidden=(): "),
     (lambda: DatasetConfig(damping_up=1.0).validate(), "DatasetConfig.damping_up=1.0: "),
     (lambda: TeleopConfig(rate_hz=5.0).validate(), "--rate=5.0: "),

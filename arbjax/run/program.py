@@ -1,7 +1,7 @@
 """What a run is: its config (`TrainConfig`, the presets) and the compiled programs it builds.
 
 `Program(config)` loads the run's scene and sub-policy and builds the per-seed training
-program (`arbitration.make_trainer`), vmapped and sharded over seeds x reward variants. The
+program (`learning.make_trainer`), vmapped and sharded over seeds x reward variants. The
 command line (`arbjax.train`), the evaluation (`arbjax.evaluate`) and the teleoperation page
 (`arbjax.teleop`) all rebuild a run's task from its config this way; the run folder's files
 are `arbjax.run`'.
@@ -21,7 +21,7 @@ from arbjax import env as env_lib
 from arbjax import sharding, subpolicy, vonmises
 from arbjax._validate import Fields
 from arbjax.errors import UsageError
-from arbjax.task import arbitration, authority
+from arbjax.task import arbitration, authority, learning
 from arbjax.task import intent as intent_lib
 
 # The DDPGConfig fields a run's command line sets, and their flags. The others are the task's:
@@ -48,7 +48,7 @@ def option(default: Any, help: str, choices: Any = None, names: Any = None, task
 TASK_DDPG = ddpg_lib.DDPGConfig(
     episode_length=env_lib.EnvConfig().episode_length, num_episodes=100, warmup_episodes=5,
     actor_delay_episodes=10, buffer_size=20_000, batch_size=64, actor_lr=1e-3, gamma=0.95)
-_PRETRAIN = arbitration.PretrainConfig()
+_PRETRAIN = learning.PretrainConfig()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,8 +145,8 @@ class TrainConfig:
         return env_lib.scene_config(self.scene, self.episode_end).replace(
             reward_wrong_goal=float(self.wrong_object_reward), reward_collision=float(self.collision_reward))
 
-    def pretrain_config(self) -> arbitration.PretrainConfig:
-        return arbitration.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
+    def pretrain_config(self) -> learning.PretrainConfig:
+        return learning.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
                                           actor_steps=self.pretrain_steps, target=self.pretrain_target,
                                           lead_angle=float(self.lead_angle))
 
@@ -188,7 +188,7 @@ class Program:
         self.env = env_lib.BaxterReach(config.env_config())
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
         self.arb_env = self.arbitration_env(config.train_users)
-        self.trainer = arbitration.make_trainer(self.arb_env, config.ddpg, config.pretrain_config())
+        self.trainer = learning.make_trainer(self.arb_env, config.ddpg, config.pretrain_config())
         variants = np.asarray([arbitration.VARIANTS.index(v) for v in config.variants], np.int32)
         # Programs: variant-major, seeds inner; the same seed keys for both variants so the
         # variants differ only in their reward. Made in numpy and placed: no XLA program.
