@@ -145,7 +145,7 @@ def _decision_fraction(run: pathlib.Path, eval_dir: str = "eval") -> list[float]
     (axes: `arbitration.EVAL_USERS`, the evaluated methods in `methods.METHODS` order, seeds,
     episodes)."""
     config = runs.read_config(run)
-    evaluated = [m for m in methods.METHODS if m in config.variants or m not in methods.LEARNED]
+    evaluated = list(loading.run_methods(config))
     stats = np.load(run / eval_dir / "episodes_sound.npz")["stats_decision_fraction"]
     m = evaluated.index("combined")
     return [float(stats[arbitration.EVAL_USERS.index(u), m].mean()) for u in TABLE1_USERS]

@@ -17,12 +17,13 @@ import pathlib
 import jax
 import jax.numpy as jnp
 
+import arbjax
 from arbjax import train
 from arbjax.run import folder as runs
 from arbjax.task import learning
 from arbjax.teleop import server
 
-CONFIG = train.TrainConfig(seeds=1, chunk=2, pretrain_episodes=8, pretrain_steps=600, ddpg=train.TrainConfig().ddpg.replace(
+CONFIG = arbjax.TrainConfig(seeds=1, chunk=2, pretrain_episodes=8, pretrain_steps=600, ddpg=arbjax.TrainConfig().ddpg.replace(
     num_episodes=2, warmup_episodes=2, actor_delay_episodes=0, batch_size=16, buffer_size=500))
 
 

@@ -16,7 +16,7 @@ import pytest
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
 import compile_time  # noqa: E402
 
-from arbjax import train  # noqa: E402
+import arbjax
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
@@ -30,7 +30,7 @@ MARGIN = 0.05
 
 @pytest.fixture(scope="module")
 def sizes():
-    return compile_time.sizes(train.PRESETS["paper"])
+    return compile_time.sizes(arbjax.PRESETS["paper"])
 
 
 @pytest.mark.parametrize("program", sorted(PINNED))

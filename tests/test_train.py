@@ -15,6 +15,7 @@ import jax
 import numpy as np
 import pytest
 
+import arbjax
 from arbjax import diagnostics, evaluate, train
 from arbjax.run import folder as runs
 from arbjax.teleop import __main__ as teleop_cli
@@ -145,7 +146,7 @@ def test_a_run_folder_of_version_1_reads_as_the_earlier_task():
     config = runs.config_from_json(old)
     assert (config.scene, config.episode_end, config.intent_beta, config.intent_evidence, config.user_set) == (
         "tall", "true_goal", 250.0, "path", "legacy")
-    assert runs.config_from_json(runs.config_to_json(train.TrainConfig())) == train.TrainConfig()
+    assert runs.config_from_json(runs.config_to_json(arbjax.TrainConfig())) == arbjax.TrainConfig()
 
 
 def test_main_job_says_what_it_compiles(short_run):
