@@ -50,6 +50,7 @@ from arbjax.report.tables import (
     sound_rows,
     write_csv,
 )
+from arbjax.run import exported
 from arbjax.run import folder as runs
 from arbjax.run.program import Program
 from arbjax.task import arbitration, users
@@ -187,9 +188,9 @@ def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple, keep_trace: bo
         if len(_EXECUTABLES) > 16:
             _EXECUTABLES.clear()
         rollouts = args[1]["method"].size * args[1]["user"].size
-        _EXECUTABLES[key] = compilation.compile_program(
-            f"evaluation program ({rollouts} rollouts)",
-            lambda: _compiled_rollout(arb_env, keep_trace, figure).lower(*args))
+        _EXECUTABLES[key] = exported.compile_exported(
+            f"evaluation program ({rollouts} rollouts)", _compiled_rollout(arb_env, keep_trace, figure), args,
+            key=("evaluation", keep_trace, figure, exported.env_key(arb_env)))
     return _EXECUTABLES[key]
 
 

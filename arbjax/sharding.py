@@ -207,7 +207,8 @@ def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] =
 
     Returns:
         A function of the same arguments with (programs, ...) mapped inputs, returning
-        (programs, ...) outputs. `jax.eval_shape` works on it (static arguments fixed, e.g. by a
+        (programs, ...) outputs; its `placed(args)` gives the `jax.jit` function it calls and
+        the arguments placed for it. `jax.eval_shape` works on it (static arguments fixed, e.g. by a
         lambda).
     """
     static = (static_argnums,) if isinstance(static_argnums, int) else tuple(static_argnums)
@@ -259,7 +260,7 @@ def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] =
             raise ValueError("bind: a program with static arguments")
         return lambda *args: compiled(*placed(args)[1])
 
-    call.lower, call.bind = lower, bind
+    call.lower, call.bind, call.placed = lower, bind, placed
     return call
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from arbjax import compilation, evaluate, sharding, subpolicy
 from arbjax.errors import UsageError, check_writable_folder, run_cli, write_atomic
+from arbjax.run import exported
 from arbjax.run.folder import (
     append_metrics,
     read_config,
@@ -61,6 +62,16 @@ def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -
                                                 config.eval_episodes, platforms=platforms,
                                                 figure=evaluate.figure_of(evaluated)),
     }
+
+def compiled_program(program: Program, label: str, fn, args: tuple, compiler_options=None):
+    """`fn` (a `sharding.sharded_vmap` function of `program`) compiled for `args`, through a kept
+    `jax.export` artifact where one device runs it (`arbjax.run.exported`); returns a function of
+    arguments shaped as `args`."""
+    jitted, placed = fn.placed(args)
+    call = exported.compile_exported(label, jitted, tuple(placed), compiler_options=compiler_options,
+                                     key=(label, repr(program.config), exported.env_key(program.arb_env)))
+    return lambda *a: call(*fn.placed(a)[1])
+
 
 # ------------------------------------------------------------------ plots
 def plot_curves(run_dir: pathlib.Path, window: int = 10) -> pathlib.Path:
@@ -295,8 +306,8 @@ def _main(argv: list[str] | None) -> int:
             truncate_metrics(run_dir, done)
         print(f"resumed {run_dir} at episode {done}")
     else:
-        init = program.init.bind(compilation.compile_program(
-            "set-up program (pretraining, replay buffers)", lambda: program.init.lower(keys, program.variant_ids)))
+        init = compiled_program(program, "set-up program (pretraining, replay buffers)", program.init,
+                                (keys, program.variant_ids))
         state = init(keys, program.variant_ids)
         done = 0
         if sharding.is_primary():
@@ -304,8 +315,8 @@ def _main(argv: list[str] | None) -> int:
     stop = config.ddpg.num_episodes if args.stop_after is None else min(config.ddpg.num_episodes, args.stop_after)
     programs = config.seeds * len(config.variants)
     print(f"{programs} agents on {program.mesh.size} {program.mesh.devices.flat[0].platform} device(s)")
-    run_chunk = program.run_chunk.bind(compilation.compile_program(
-        f"training program ({config.chunk} episodes a call)", lambda: program.run_chunk.lower(state, program.variant_ids)))
+    run_chunk = compiled_program(program, f"training program ({config.chunk} episodes a call)", program.run_chunk,
+                                 (state, program.variant_ids), sharding.LOOP_COMPILER_OPTIONS)
     timings = {"setup_s": time.time() - t0}
     bar = tqdm(total=config.ddpg.num_episodes, initial=done, desc=f"{programs} agents", unit="ep")
     t_train = time.time()

@@ -1,0 +1,138 @@
+"""Programs kept as `jax.export` artifacts beside the compilation cache, so a warm start neither
+traces nor lowers them.
+
+The persistent compilation cache (`arbjax.compilation`) keys an executable by the lowered
+program, so even a warm run traces and lowers every program before it can look it up: seconds
+per program. `compile_exported` keeps the lowered program itself (`jax.export`, StableHLO) in
+`cache_dir()/exported`, keyed by everything it is made from: the caller's key (the run's config
+and what else the program closes over), the arguments' shapes, the digest of arbjax's own files
+(code, model, packaged sub-policies), JAX's version, the backend and the JAX settings that change
+a lowering. A warm start reads it back (milliseconds), lowers a call of it (a fraction of a
+second) and loads the executable from the compilation cache.
+
+Used on one device in one process (the CPU default and one GPU); a sharded program, a missing
+serialiser (the `flatbuffers` package) or a cache turned off compiles as before. The exported
+program is the jitted one's (flattened arguments and outputs); tests/test_evaluate.py checks
+that its outputs are bitwise the jitted program's.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pathlib
+import pickle
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+from arbjax import compilation
+
+_PACKAGE = pathlib.Path(__file__).resolve().parents[1]
+_SETTINGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_threefry_partitionable",
+             "jax_threefry_gpu_kernel_lowering", "jax_default_prng_impl")
+
+
+@functools.cache
+def package_digest() -> str:
+    """sha256 of every file of the arbjax package (its path and bytes)."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in _PACKAGE.rglob("*") if p.is_file() and "__pycache__" not in p.parts):
+        h.update(str(f.relative_to(_PACKAGE)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def env_key(arb_env) -> tuple:
+    """What an `ArbitrationEnv` puts into a program, repr-stable across processes: its configs,
+    users and the sub-policy (settings and a digest of its parameters)."""
+    policy = arb_env.subpolicy
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(policy.params):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return (repr(arb_env.env.config), arb_env.user_names, arb_env.user_set, arb_env.actor_input,
+            repr(arb_env.intent_config), repr(arb_env.vonmises_config), repr(policy.config), h.hexdigest())
+
+
+def usable() -> bool:
+    """Whether programs can be kept: a persistent cache in use, one device, one process, and
+    JAX's serialiser importable."""
+    if not jax.config.jax_compilation_cache_dir or jax.process_count() > 1 or jax.device_count() > 1:
+        return False
+    try:
+        import flatbuffers  # noqa: F401  (jax.export's serialiser)
+    except ImportError:
+        return False
+    return True
+
+
+def _artifact(label: str, key: Any, leaves: list) -> pathlib.Path:
+    device = jax.devices()[0]
+    parts = (label, repr(key), [(np.shape(x), str(x.dtype)) for x in leaves], package_digest(), jax.__version__,
+             device.platform, device.device_kind, [(s, repr(getattr(jax.config, s, None))) for s in _SETTINGS])
+    digest = hashlib.sha256(repr(parts).encode()).hexdigest()[:32]
+    name = "".join(c if c.isalnum() else "-" for c in label)[:40]
+    return pathlib.Path(jax.config.jax_compilation_cache_dir) / "exported" / f"{name}-{digest}.bin"
+
+
+def _export(jitted, in_tree, shapes):
+    out_tree = []
+    # The function `jax.jit` wraps: its compile options are given to the call's jit instead (a
+    # nested jit may not have any), and its shardings are those of the one device.
+    fn = getattr(jitted, "__wrapped__", jitted)
+
+    def flat(*xs):
+        leaves, tree = jax.tree_util.tree_flatten(fn(*jax.tree_util.tree_unflatten(in_tree, xs)))
+        out_tree.append(tree)
+        return leaves
+
+    exported = jax.export.export(jax.jit(flat))(*shapes)
+    # The output structure as a pytree of leaf numbers (arbjax's own node types pickle; JAX's
+    # serialiser knows only its built-in ones).
+    return exported, jax.tree_util.tree_unflatten(out_tree[0], list(range(out_tree[0].num_leaves)))
+
+
+def _load_or_export(path: pathlib.Path, jitted, in_tree, shapes):
+    if path.is_file():
+        try:
+            blob, example = pickle.loads(path.read_bytes())
+            return jax.export.deserialize(blob), example
+        except Exception:  # noqa: BLE001 - a damaged or foreign file: export again
+            pass
+    exported, example = _export(jitted, in_tree, shapes)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    tmp.write_bytes(pickle.dumps((exported.serialize(), example)))
+    os.replace(tmp, path)
+    return exported, example
+
+
+def compile_exported(label: str, jitted: Callable, args: tuple, key: Any,
+                     compiler_options: dict[str, Any] | None = None, out=None) -> Callable:
+    """`jitted` (a `jax.jit` function) compiled for `args` (arrays or `jax.ShapeDtypeStruct`s),
+    saying so as `compilation.compile_program` does; returns a function of arguments shaped as
+    `args`. `key`: a repr-stable value naming everything `jitted` closes over (e.g. the run's
+    config and its sub-policy's digest). Through a kept `jax.export` artifact where `usable()`."""
+    leaves, in_tree = jax.tree_util.tree_flatten(args)
+    if not usable():
+        compiled = compilation.compile_program(label, lambda: jitted.lower(*args), out=out)
+        return compiled
+    shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
+    found = {}
+
+    def lower():
+        exported, example = _load_or_export(_artifact(label, key, leaves), jitted, in_tree, shapes)
+        found["out_tree"] = jax.tree_util.tree_structure(example)
+        return jax.jit(exported.call, compiler_options=compiler_options).lower(*shapes)
+
+    compiled = compilation.compile_program(label, lower, out=out if out is not None else sys.stdout)
+    out_tree = found["out_tree"]
+
+    def call(*call_args):
+        return jax.tree_util.tree_unflatten(out_tree, compiled(*jax.tree_util.tree_leaves(call_args)))
+
+    return call
