@@ -141,3 +141,36 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
     assert len(compiled) <= 6, compiled
     for name in ("table1_sound.csv", "table1_paper.csv", "authority.png", "trajectories.png", "summary.json"):
         assert (run / "eval" / name).is_file(), name
+
+
+def test_a_kept_program_is_the_jitted_one_without_a_trace(tmp_path, monkeypatch):
+    """`run.exported.compile_exported`: the first compile exports the program, the next reads it
+    back instead of tracing the function again (it is not called), and both give the jitted
+    program's outputs bitwise, arbjax's own pytree nodes (an `env.Scene`) included."""
+    from arbjax.run import exported
+
+    monkeypatch.setattr(exported, "folder", lambda: tmp_path)
+    assert exported.usable()  # the test session's compilation cache is on (conftest.py)
+    traced = []
+
+    def program(x, key):
+        traced.append(1)
+        noise = jax.random.normal(key, x.shape)
+        return {"scene": env_lib.Scene(goal_pos=x * 2, obstacle_pos=x[0], obstacle_radius=jnp.sum(noise),
+                                       start_pos=jnp.sin(x[1]) + noise[0])}, jnp.cumsum(x)
+
+    args = (np.linspace(0, 1, 6, dtype=np.float32).reshape(3, 2), np.asarray([0, 7], np.uint32))
+    want = jax.jit(program)(*args)
+    outs = []
+    for _ in range(2):
+        call = exported.compile_exported("probe program", jax.jit(program), args, key=("probe", 1))
+        outs.append(call(*args))
+    assert len(traced) == 2  # the jit above and the export; the second compile read the file
+    assert len(list(tmp_path.glob("probe-program-*.bin"))) == 1
+    for got in outs:
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_array_equal(a, b)
+    # Another key is another program.
+    exported.compile_exported("probe program", jax.jit(program), args, key=("probe", 2))
+    assert len(traced) == 3

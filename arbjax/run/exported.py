@@ -76,7 +76,12 @@ def _artifact(label: str, key: Any, leaves: list) -> pathlib.Path:
              device.platform, device.device_kind, [(s, repr(getattr(jax.config, s, None))) for s in _SETTINGS])
     digest = hashlib.sha256(repr(parts).encode()).hexdigest()[:32]
     name = "".join(c if c.isalnum() else "-" for c in label)[:40]
-    return pathlib.Path(jax.config.jax_compilation_cache_dir) / "exported" / f"{name}-{digest}.bin"
+    return folder() / f"{name}-{digest}.bin"
+
+
+def folder() -> pathlib.Path:
+    """Where the programs are kept: `exported/` in the compilation cache's folder."""
+    return pathlib.Path(jax.config.jax_compilation_cache_dir) / "exported"
 
 
 def _export(jitted, in_tree, shapes):
