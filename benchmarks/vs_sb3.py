@@ -34,16 +34,19 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import json
 import os
 import pathlib
+import tempfile
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import ddpg, sharding, train
+from arbjax import compilation, ddpg, sharding, train
+from arbjax.run import exported
 from arbjax.task import arbitration, gym_adapter
 
 try:
@@ -95,7 +98,8 @@ def ddpg_config(args, episode_length: int) -> ddpg.DDPGConfig:
 
 
 def make_arbjax(arb_env, args, networks: str):
-    """(init(keys) -> states, run(states) -> (states, metrics), actor apply), all vmapped."""
+    """(init(keys) -> states, run(states) -> (states, metrics), actor apply, shapes(keys) -> the
+    states' shapes without tracing the pretraining), all vmapped."""
     config = ddpg_config(args, arb_env.env.config.episode_length)
     combined = jnp.int32(arbitration.VARIANTS.index("combined"))
     if networks == "paper":
@@ -104,10 +108,11 @@ def make_arbjax(arb_env, args, networks: str):
         trainer = arbitration.make_trainer(arb_env, config, pretrain)
         init = jax.vmap(lambda key: trainer.init(key, combined))
         run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=0))
-        return init, run, arbitration.Actor().apply
+        return init, run, arbitration.Actor().apply, jax.vmap(lambda key: trainer.init_shapes(key, combined))
     fns = ddpg.make_train_fns(config, arb_env, relabel=arbitration.make_relabel(arb_env.vonmises_config, combined))
     actor = ddpg.make_networks(config, arb_env.observation_size, arb_env.action_size).actor
-    return jax.vmap(fns.init), jax.vmap(lambda s: fns.run_episodes(s, args.episodes, 0)), actor.apply
+    init = jax.vmap(fns.init)
+    return init, jax.vmap(lambda s: fns.run_episodes(s, args.episodes, 0)), actor.apply, init
 
 
 def make_evaluate(arb_env, actor_apply):
@@ -134,9 +139,14 @@ def eval_keys(args) -> jax.Array:
     return jnp.stack([gym_adapter.first_episode_key(args.eval_seed + i) for i in range(args.eval_episodes)])
 
 
-def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarray]:
-    """Trains `seeds` agents in one compiled program; returns the run and per-seed warm-up steps."""
-    init, run, actor_apply = make_arbjax(arb_env, args, networks)
+def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> tuple[Run, np.ndarray]:
+    """Trains `seeds` agents in one compiled program; returns the run and per-seed warm-up steps.
+
+    The programs are compiled as the main job compiles its own (`arbjax.run.exported`): a cold
+    row exports them and fills the persistent cache; a `warm` row, run after the cold one,
+    reads the kept programs and loads their executables from that cache.
+    """
+    init, run, actor_apply, shapes_of = make_arbjax(arb_env, args, networks)
     base = jax.random.PRNGKey(args.seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(seeds))
     # Seeds split over the devices (one per core on a CPU), where they divide evenly.
@@ -144,11 +154,19 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     split = sharding.program_sharding(sharding.make_mesh(devices))
     keys = jax.device_put(keys, split)
     start = time.perf_counter()
-    init_c = jax.jit(init, in_shardings=split, out_shardings=split).lower(keys).compile()
-    state_shape = jax.eval_shape(init, keys)
-    run_c = jax.jit(run, in_shardings=split, out_shardings=split,
-                    compiler_options=dict(sharding.LOOP_COMPILER_OPTIONS)).lower(state_shape).compile()
+    key = ("vs_sb3", networks, seeds, devices, args.unroll, {n: getattr(args, n) for n in _RUN_ARGS},
+           exported.env_key(arb_env))
+    quiet = io.StringIO()  # the compile lines of arbjax.compilation; this benchmark prints its own
+    init_c = exported.compile_exported(f"vs_sb3 {networks} x{seeds} init",
+                                       jax.jit(init, in_shardings=split, out_shardings=split), (keys,), key, out=quiet)
+    state_shape = jax.eval_shape(shapes_of, keys)
+    options = dict(sharding.LOOP_COMPILER_OPTIONS)
+    run_c = exported.compile_exported(f"vs_sb3 {networks} x{seeds} run",
+                                      jax.jit(run, in_shardings=split, out_shardings=split, compiler_options=options),
+                                      (state_shape,), key, compiler_options=options, out=quiet)
     compile_s = time.perf_counter() - start
+    if warm and "(from the cache)" not in quiet.getvalue():
+        raise RuntimeError(f"the warm {networks} x{seeds} row compiled instead of loading: {quiet.getvalue()}")
     start = time.perf_counter()
     state = jax.block_until_ready(init_c(keys))
     pretrain_s = time.perf_counter() - start
@@ -157,7 +175,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int) -> tuple[Run, np.ndarra
     train_s = time.perf_counter() - start
     success = make_evaluate(arb_env, actor_apply)(state.actor_params, eval_keys(args))
     lengths = np.asarray(metrics["episode_length"])  # (seeds, episodes)
-    name = "arbjax (JAX)" + (f", unroll {args.unroll}" if args.unroll > 1 else "")
+    name = "arbjax (JAX)" + (f", unroll {args.unroll}" if args.unroll > 1 else "") + (", warm" if warm else "")
     result = Run(name=name, networks="paper" if networks == "paper" else "MLP", seeds=seeds, devices=devices,
                  env_steps=np.asarray(state.env_steps),
                  updates=np.asarray(state.num_updates), compile_s=compile_s,
@@ -320,6 +338,11 @@ def main(argv=None):
     if args.rows_from and not (args.sb3_from and args.skip_sb3):
         parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
+    if not args.rows_from:  # before any compile: the cold rows fill a fresh persistent cache, the warm rows load it
+        compilation.configure()
+        jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="arbjax-vs-sb3-cache-"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     arb_env = gym_adapter.default_arb_env()
     runs: list[Run] = []
     warmup_steps = {}
@@ -331,12 +354,18 @@ def main(argv=None):
         runs = [Run.from_json(d) for d in rows_record["runs"] if not d["name"].startswith("SB3")]
     for seeds in () if args.rows_from else (1, args.seeds):
         for net in nets:
-            run, warm = run_arbjax(arb_env, args, net, seeds)
-            runs.append(run)
-            warmup_steps[(net, seeds)] = warm
-            print(f"arbjax {net} x{seeds}: compile {run.compile_s:.1f} s, pretrain {_fmt_s(run.pretrain_s)} s, "
-                  f"train {run.train_s:.1f} s, {int(run.env_steps.sum())} steps, success {run.success.mean():.2f}",
-                  flush=True)
+            for warm in (False, True):
+                run, warmup = run_arbjax(arb_env, args, net, seeds, warm=warm)
+                runs.append(run)
+                if warm:  # the same program from the cache: the same agents
+                    cold = runs[-2]
+                    if not (np.array_equal(cold.env_steps, run.env_steps) and np.array_equal(cold.success, run.success)):
+                        raise RuntimeError(f"{net} x{seeds}: the warm row trained other agents than the cold one")
+                else:
+                    warmup_steps[(net, seeds)] = warmup
+                print(f"{run.name} {net} x{seeds}: compile {run.compile_s:.1f} s, pretrain {_fmt_s(run.pretrain_s)} "
+                      f"s, train {run.train_s:.1f} s, {int(run.env_steps.sum())} steps, success "
+                      f"{run.success.mean():.2f}", flush=True)
 
     sb3: dict[int, Run] = {}
     notes_sb3 = ""
@@ -416,7 +445,10 @@ def main(argv=None):
         f"gamma {args.gamma:g}, tau {args.tau:g}, Gaussian action noise std {args.noise:g}; reward: combined "
         f"(R_agree + R_speed + R_env). Eval: {args.eval_episodes} deterministic episodes, the same ones for "
         f"every policy (gym seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}). "
-        "arbjax compile = AOT compile of init and of the whole training run; pretrain = the compiled init "
+        "arbjax compile = AOT compile of init and of the whole training run, as the main job compiles its programs "
+        "(`arbjax.run.exported`): cold rows export them and fill an empty persistent compilation cache (a fresh "
+        "folder), the `warm` rows after them read the kept programs (no trace) and load the executables from "
+        "that cache, and train the same agents again; pretrain = the compiled init "
         f"(Sec. IV-F, {args.pretrain_episodes} rollouts, {args.pretrain_steps} steps per stage; `paper` only); "
         "train = the compiled run of all episodes. Networks: `paper` = the paper's actor (frozen pretrained "
         "head 3x32 on s_t without a^H, then [head, a^H] -> 3x16 -> tanh) and critic (frozen head, then "

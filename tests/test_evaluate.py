@@ -115,6 +115,7 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
     the run's program, checkpoint, arguments, tables and figures, is the command's own.
     """
     from arbjax import compilation
+    from arbjax.run import exported
     from arbjax.run.program import TrainConfig
 
     config = TrainConfig(seeds=1, chunk=2, eval_episodes=2, pretrain_episodes=2, pretrain_steps=20,
@@ -134,6 +135,9 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
         return rollout
 
     monkeypatch.setattr(evaluate, "make_rollout", stand_in)
+    # The stand-in's programs are kept apart from the session's (arbjax.run.exported keys a
+    # program by the code's files, which a monkeypatch does not change).
+    monkeypatch.setattr(exported, "folder", lambda: tmp_path / "exported")
     with compilation.counting_compiles() as compiled:
         assert evaluate.main(["--run", str(run), "--paper-episodes", "3", "--no-compile-cache"]) == 0
     out = capsys.readouterr().out
