@@ -8,7 +8,9 @@ seconds (CPU) to minutes (GPU) to compile. So every CLI
   `$ARBJAX_CACHE_DIR`, else `$XDG_CACHE_HOME/arbjax/jax`, else `~/.cache/arbjax/jax`), so the
   second run of a preset loads them instead of compiling (`--no-compile-cache` opts out);
 - compiles each program ahead of its first call and says so: ``compiling the training program
-  ... done in 12.3 s (cached next time)``, or ``... (from the cache)``;
+  ... done in 12.3 s (cached next time)``, or ``... (from the cache)``; the main job's and the
+  evaluation's programs go through `arbjax.run.exported`, which keeps the lowered program too,
+  so that a warm start loads it instead of tracing and lowering it first;
 - lowers JAX's threefry PRNG on GPUs to its one-kernel form (`jax_threefry_gpu_kernel_lowering`,
   the same bits) instead of the rounds unrolled into XLA ops: the CPU's lowering is a loop, so
   without it a GPU compiles 10-40% more ops than the CPU for the same program
