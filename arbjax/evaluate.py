@@ -150,30 +150,34 @@ def _compiled_rollout(arb_env: arbitration.ArbitrationEnv, keep_trace: bool = Tr
     which share its parameters, so the actor runs as matrix products over the rollouts rather
     than one per rollout with per-rollout weights.
 
-    Everything between the run's arrays and the rollouts runs inside it: each actor's parameters
-    picked from the run's, each rollout's key folded from the evaluation's. `keep_trace`: the
-    per-step traces are outputs; `figure`: so is the trajectory figure's episode
-    (`report.figure_data`), the one `grid["figure"]` names (actor, rollout).
+    Each actor's parameters are picked from the run's inside it; the rollouts' keys are
+    `episode_keys`'. `keep_trace`: the per-step traces are outputs; `figure`: so are the extras
+    (`make_rollout`) of the trajectory figure's episode, the one `grid["figure"]` names (actor,
+    rollout).
     """
     rollouts = jax.vmap(jax.vmap(make_rollout(arb_env, extras=figure), in_axes=(None, None, 0, 0)),
                         in_axes=(0, 0, 0, 0))
 
-    def program(actor_params, grid, key):
+    def program(actor_params, grid, keys):
         params = jax.tree_util.tree_map(lambda x: x[grid["program"]], actor_params)
-        # Common random numbers: the key depends on (user, seed, episode), not on the method.
-        fold = jax.vmap(jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s),
-                                                                    e), in_axes=(0, None, 0)), in_axes=(None, 0, None))
-        keys = fold(grid["user_position"], grid["seed"], grid["episode"])
         users = jnp.broadcast_to(grid["user"], keys.shape[:2])
         out = rollouts(params, grid["method"], users, keys)
         stats, trace = out[0], (out[1] if keep_trace else None)
         if not figure:
             return stats, trace
         actor, rollout = grid["figure"][0], grid["figure"][1]
-        extras = jax.tree_util.tree_map(lambda x: x[actor, rollout], out[2])
-        return stats, trace, figure_data.episode_figure(extras, arb_env.vonmises_config)
+        return stats, trace, jax.tree_util.tree_map(lambda x: x[actor, rollout], out[2])
 
     return jax.jit(program)
+
+
+@jax.jit
+def episode_keys(key: jax.Array, grid: dict[str, jax.Array]) -> jax.Array:
+    """(actors, rollouts) keys of an evaluation, one small program: common random numbers, the
+    key depends on (user, seed, episode), not on the method."""
+    fold = jax.vmap(jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s), e),
+                             in_axes=(0, None, 0)), in_axes=(None, 0, None))
+    return fold(grid["user_position"], grid["seed"], grid["episode"])
 
 
 _EXECUTABLES: dict[Any, Any] = {}
@@ -218,7 +222,8 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
     trace = {k: arrange(v) for k, v in out[1].items()} if keep_trace else None
     fig = None
     if figure is not None:
-        fig = {"user": figure[0], "method": figure[1], **jax.tree_util.tree_map(np.asarray, out[2])}
+        fig = {"user": figure[0], "method": figure[1],
+               **jax.tree_util.tree_map(np.asarray, figure_data.episode_figure(out[2], arb_env.vonmises_config))}
     return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace, fig)
 
 
@@ -227,15 +232,16 @@ def lower_evaluation(arb_env, actor_params, variants, users, methods, seeds, epi
     """`run_evaluation`'s program, lowered (`jax.stages.Lowered`) for `platforms`; `actor_params`
     may be shapes (`jax.ShapeDtypeStruct`)."""
     args, _ = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes,
-                               np.zeros(2, np.uint32), None, figure)
+                               np.zeros(2, np.uint32), None, figure, shapes_only=True)
     jitted = _compiled_rollout(arb_env, True, figure is not None)
     return jitted.lower(*args) if platforms is None else jitted.trace(*args).lower(lowering_platforms=platforms)
 
 
-def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index, figure=None):
-    """The evaluation program's arguments (the run's actors, the grid of index arrays, the key)
-    and (methods, seeds, users) counts. Nothing here runs an XLA program: the arrays are made in
-    numpy and placed."""
+def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index, figure=None,
+                     shapes_only=False):
+    """The evaluation program's arguments (the run's actors, the grid of index arrays, the
+    rollouts' keys) and (methods, seeds, users) counts. The arrays are made in numpy and placed;
+    the keys are `episode_keys`' (their shapes alone with `shapes_only`)."""
     seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
     method_ids, program = [], []
     for m in methods:
@@ -255,7 +261,9 @@ def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, epi
     grid = jax.device_put({k: v.astype(np.int32) for k, v in grid.items()})
     if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)
-    return (actor_params, grid, jax.device_put(np.asarray(key))), (m_n, s_n, u_n)
+    key = jax.device_put(np.asarray(key))
+    keys = jax.eval_shape(episode_keys, key, grid) if shapes_only else episode_keys(key, grid)
+    return (actor_params, grid, keys), (m_n, s_n, u_n)
 
 
 def make_recorded_rollout(env: env_lib.BaxterReach, policy):

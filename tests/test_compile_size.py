@@ -23,7 +23,10 @@ pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "
 PINNED = {  # program: (ops for the CPU, ops for CUDA)
     "set-up": (8348, 6844),
     "training chunk": (9203, 8775),
-    "evaluation": (6562, 6206),
+    # The evaluation picks each actor's parameters itself and returns the trajectory figure's
+    # episode (its start, sub-policy actions and scores), so that no figure or argument of the
+    # evaluation runs op by op: +5% over the program without them.
+    "evaluation": (6887, 6531),
 }
 MARGIN = 0.05
 

@@ -1,10 +1,11 @@
-"""What the trajectory figure draws beyond the evaluation's trace, computed inside the evaluation
-program (pure JAX) so that the figure itself is numpy and matplotlib alone.
+"""What the trajectory figure draws beyond the evaluation's trace, computed by compiled programs
+(pure JAX) so that the figure itself is numpy and matplotlib alone.
 
 For one episode (the figure's: one user, one method, the first episode of the first seed) the
-evaluation program returns its start (scene, true goal) and, at every step s_t, the arbitration's
+evaluation program returns its start (scene, true goal) and its per-step sub-policy actions and
+goal scores; one small program of this module makes of them, at every step s_t, the arbitration's
 mixture: the FVMM of the sub-policy actions and goal scores the agent saw (`vonmises`), its
-density over `ANGLES`, each component's weighted density, the goal scores and the verdict.
+density over `ANGLES`, each component's weighted density and the goal scores.
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ def mixtures(sub_actions: jax.Array, scores: jax.Array, config: vonmises.VonMise
       config: the run's decision-point test.
 
     Returns:
-      `density` (T, A) over `ANGLES`, `components` (T, G, A) each w_g f(. | mu_g, kappa_g),
-      `scores` (T, G) and `multimodal` (T,) the verdict.
+      `density` (T, A) over `ANGLES`, `components` (T, G, A) each w_g f(. | mu_g, kappa_g) and
+      `scores` (T, G); the verdict at each step is the trace's `multimodal`.
     """
     angles = jnp.asarray(ANGLES, jnp.float32)
 
@@ -39,13 +40,16 @@ def mixtures(sub_actions: jax.Array, scores: jax.Array, config: vonmises.VonMise
         density = jnp.exp(jax.vmap(lambda a: vonmises.mixture_log_prob(a, *mix))(angles))
         components = mix.weights[:, None] * jnp.exp(
             jax.vmap(lambda loc, kappa: vonmises.log_prob(angles, loc, kappa))(mix.locs, mix.concentrations))
-        return {"density": density, "components": components, "scores": b,
-                "multimodal": vonmises.is_multimodal(mix, config)}
+        return {"density": density, "components": components, "scores": b}
 
     return jax.vmap(at)(sub_actions, scores)
 
 
 def episode_figure(extras: dict[str, Any], config: vonmises.VonMisesConfig) -> dict[str, Any]:
-    """The figure's data of one episode from its rollout's extras (`evaluate.make_rollout`)."""
+    """The figure's data of one episode from its rollout's extras (`evaluate.make_rollout`), the
+    mixtures as a small program of their own (not in the evaluation program it would enlarge)."""
     return {"scene": extras["scene"], "true_goal": extras["true_goal"],
-            **mixtures(extras["sub_actions"], extras["scores"], config)}
+            **_mixtures(extras["sub_actions"], extras["scores"], config)}
+
+
+_mixtures = jax.jit(mixtures, static_argnums=2)

@@ -87,6 +87,7 @@ def plot_trajectories(env_config, ev: Evaluation, path: pathlib.Path) -> None:
     # Polar insets: the mixture the arbitration saw at a few points of the combined run.
     if inset_points:
         pos = ev.trace["pos"][ui, ev.methods.index("combined"), 0, 0]
+        verdicts = ev.trace["multimodal"][ui, ev.methods.index("combined"), 0, 0]
         angles = figure_data.ANGLES
         for j, t in enumerate(inset_points):
             iax = fig.add_axes([0.72, 0.68 - 0.3 * j, 0.25, 0.25], projection="polar")
@@ -95,7 +96,7 @@ def plot_trajectories(env_config, ev: Evaluation, path: pathlib.Path) -> None:
                 iax.plot(angles, comp, color=plotting.GOAL_COLOURS[gi], lw=1)
             iax.set_xticklabels([])
             iax.set_yticklabels([])
-            iax.set_title(f"step {t}: {'multimodal' if data['multimodal'][t] else 'unimodal'}\nscores "
+            iax.set_title(f"step {t}: {'multimodal' if verdicts[t] else 'unimodal'}\nscores "
                           + "/".join(f"{float(b):.2f}" for b in data["scores"][t]), fontsize=7)
             ax.annotate(str(j + 1), (pos[t, 1], pos[t, 0]), fontsize=9, color="tab:blue", zorder=8,
                         xytext=(4, 4), textcoords="offset points")
