@@ -165,7 +165,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
                                       jax.jit(run, in_shardings=split, out_shardings=split, compiler_options=options),
                                       (state_shape,), key, compiler_options=options, out=quiet)
     compile_s = time.perf_counter() - start
-    if warm and "(from the cache)" not in quiet.getvalue():
+    if warm and quiet.getvalue().count("(from the cache)") < 2:
         raise RuntimeError(f"the warm {networks} x{seeds} row compiled instead of loading: {quiet.getvalue()}")
     start = time.perf_counter()
     state = jax.block_until_ready(init_c(keys))
@@ -339,10 +339,10 @@ def main(argv=None):
         parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
     if not args.rows_from:  # before any compile: the cold rows fill a fresh persistent cache, the warm rows load it
-        compilation.configure()
         jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="arbjax-vs-sb3-cache-"))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        compilation.enable_cache()  # that folder (set above), and the compile messages' cache counts
     arb_env = gym_adapter.default_arb_env()
     runs: list[Run] = []
     warmup_steps = {}
