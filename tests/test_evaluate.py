@@ -142,7 +142,7 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
         assert evaluate.main(["--run", str(run), "--paper-episodes", "3", "--no-compile-cache"]) == 0
     out = capsys.readouterr().out
     assert out.count("compiling the evaluation program") == 2, out
-    assert len(compiled) <= 6, compiled
+    assert len(compiled) <= 8, compiled  # 6 now: the two programs, their keys, the protocols' keys, the mixtures
     for name in ("table1_sound.csv", "table1_paper.csv", "authority.png", "trajectories.png", "summary.json"):
         assert (run / "eval" / name).is_file(), name
 
