@@ -54,6 +54,7 @@ from arbjax.run.program import Program
 
 # The rollouts' API, re-exported for the benchmarks and tests that call it through this module.
 from arbjax.run.rollouts import (  # noqa: F401
+    episode_keys,
     episode_stats,
     figure_of,
     lower_evaluation,

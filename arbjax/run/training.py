@@ -29,6 +29,7 @@ from arbjax.errors import (
     move_aside,
     write_atomic,
 )
+from arbjax.run import exported
 from arbjax.run import folder as runs
 from arbjax.run.loading import Run, run_from_state
 from arbjax.run.program import Program, TrainConfig
@@ -123,6 +124,16 @@ def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, over
     return replaced
 
 
+def compiled_program(program: Program, label: str, fn, args: tuple, compiler_options=None):
+    """`fn` (a `sharding.sharded_vmap` function of `program`) compiled for `args`, through a kept
+    `jax.export` artifact where one device runs it (`arbjax.run.exported`); returns a function of
+    arguments shaped as `args`."""
+    jitted, placed = fn.placed(args)
+    call = exported.compile_exported(label, jitted, tuple(placed), compiler_options=compiler_options,
+                                     key=(label, repr(program.config), exported.env_key(program.arb_env)))
+    return lambda *a: call(*fn.placed(a)[1])
+
+
 def _initial_state(program: Program, run_dir: pathlib.Path, resume: bool):
     """(state, episodes done): the checkpoint's for a resumed run, else the set-up program's
     (pretraining, empty replay buffers)."""
@@ -134,8 +145,8 @@ def _initial_state(program: Program, run_dir: pathlib.Path, resume: bool):
         print(f"resumed {run_dir} at episode {done}")
         return state, done
     keys = program.keys()
-    init = program.init.bind(compilation.compile_program(
-        "set-up program (pretraining, replay buffers)", lambda: program.init.lower(keys, program.variant_ids)))
+    init = compiled_program(program, "set-up program (pretraining, replay buffers)", program.init,
+                            (keys, program.variant_ids))
     if sharding.is_primary():
         (run_dir / "metrics.jsonl").unlink(missing_ok=True)
     return init(keys, program.variant_ids), 0
@@ -199,8 +210,8 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     stop = config.ddpg.num_episodes if stop_after is None else min(config.ddpg.num_episodes, stop_after)
     print(f"{config.seeds * len(config.variants)} agents on {program.mesh.size} "
           f"{program.mesh.devices.flat[0].platform} device(s)")
-    run_chunk = program.run_chunk.bind(compilation.compile_program(
-        f"training program ({config.chunk} episodes a call)", lambda: program.run_chunk.lower(state, program.variant_ids)))
+    run_chunk = compiled_program(program, f"training program ({config.chunk} episodes a call)", program.run_chunk,
+                                 (state, program.variant_ids), sharding.LOOP_COMPILER_OPTIONS)
     timings = {"setup_s": time.time() - t0}
     report, close = progress_bar(config, done) if progress is True else (progress or None, None)
     t_train = time.time()
