@@ -1,4 +1,4 @@
-"""A teleoperation session's settings (`TeleopConfig`, the command line's options), checked
+"""The settings of a teleoperation `Session` (`TeleopConfig`, the command line's options), checked
 before anything starts."""
 
 from __future__ import annotations

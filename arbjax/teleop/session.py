@@ -36,7 +36,7 @@ from arbjax.errors import claim_output_folder, only_files
 from arbjax.task.methods import METHOD_LABELS
 from arbjax.teleop import core, protocol, recording
 from arbjax.teleop.actors import CompiledStep, LoadedRun
-from arbjax.teleop.config import TeleopConfig, is_loopback  # noqa: F401 - part of the session's API
+from arbjax.teleop.config import TeleopConfig, is_loopback  # noqa: F401 - re-exported beside Session
 from arbjax.teleop.protocol import NotDriving, client_id, finite, rounded
 
 # A --record-dir of an arbjax older than the output markers holds only episodes (`arbjax.errors`).
