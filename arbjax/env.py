@@ -37,6 +37,7 @@ from mujoco import mjx
 from arbjax.robot import command, geometry, kinematics
 from arbjax.robot.workspace import (  # noqa: F401 - the env's settings and scenes are part of its API
     DEFAULT_EPISODE_END,
+    DEFAULT_SCENE,
     EPISODE_ENDS,
     SCENES,
     UNTUCKED_QPOS,

@@ -101,3 +101,23 @@ def test_a_task_option_reaches_the_env_from_every_command():
     assert runs.config_from_json(runs.config_to_json(config)) == config
     with pytest.raises(UsageError, match="^--collision-reward=nan: "):
         TrainConfig(collision_reward=float("nan")).validate()
+
+
+def test_the_other_commands_take_their_defaults_from_their_configs():
+    """subpolicy's flags are SubPolicyConfig's defaults, rrt_dataset's scene the env's default,
+    teleop's TeleopConfig's: none is written a second time."""
+    from arbjax import env as env_lib
+    from arbjax import subpolicy
+    from arbjax.rrt_dataset import __main__ as rrt_cli
+    from arbjax.subpolicy import __main__ as subpolicy_cli
+    from arbjax.teleop import __main__ as teleop_cli
+    from arbjax.teleop.config import TeleopConfig
+
+    _, config = subpolicy_cli.parse_args(["--dataset", "d.npz", "--out", "o"])
+    assert config == subpolicy.default_config()
+    assert rrt_cli.parser().parse_args(["--out", "o"]).scene == env_lib.DEFAULT_SCENE == TrainConfig().scene
+    teleop = {a.dest: a.default for a in teleop_cli.parser()._actions}
+    defaults = TeleopConfig()
+    for dest, field in (("host", "host"), ("port", "port"), ("rate", "rate_hz"), ("method", "method"),
+                        ("seed", "seed"), ("actor_seed", "actor_seed"), ("input_timeout", "input_timeout_s")):
+        assert teleop[dest] == getattr(defaults, field), dest

@@ -130,6 +130,7 @@ SCENES = {
     "paper": EnvConfig(),
     "tall": EnvConfig(obstacle_height=0.50),
 }
+DEFAULT_SCENE = "paper"  # the scene of the paper, what every command runs unless told
 EPISODE_ENDS = ("any_object", "true_goal")  # EnvConfig.end_at_any_goal True / False
 
 

@@ -34,14 +34,18 @@ def default_batch_size() -> int:
     return 256 if jax.default_backend() == "cpu" else 8192
 
 
+PAPER_TRAJECTORIES = 24000  # the dataset's size in the paper (Sec. IV-B)
+
+
 def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: _main(argv))
 
 
-def _main(argv: list[str] | None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line's flags."""
     parser = argparse.ArgumentParser(prog="python -m arbjax.rrt_dataset", description=__doc__)
-    parser.add_argument("--num-trajectories", type=int, default=24000,
-                        help="kept trajectories to write (default: 24000, the paper's)")
+    parser.add_argument("--num-trajectories", type=int, default=PAPER_TRAJECTORIES,
+                        help=f"kept trajectories to write (default: {PAPER_TRAJECTORIES}, the paper's)")
     parser.add_argument("--out", type=pathlib.Path, required=True, help="output directory")
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed of the problem stream")
     parser.add_argument("--batch-size", type=int, default=None,
@@ -49,13 +53,17 @@ def _main(argv: list[str] | None) -> int:
                              "the dataset does not depend on it")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing dataset in --out")
-    parser.add_argument("--scene", default="paper", choices=tuple(env_lib.SCENES),
+    parser.add_argument("--scene", default=env_lib.DEFAULT_SCENE, choices=tuple(env_lib.SCENES),
                         help="the env scene the problems are drawn in (arbjax.env.SCENES)")
     parser.add_argument("--replay-noise", type=float, default=DEFAULT_REPLAY_NOISE,
                         help="DART noise of the replay, per-axis std as a multiple of max_speed (0: none)")
     parser.add_argument("--env-starts", action="store_true",
                         help="start problems in the env's own start box, not over the workspace")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _main(argv: list[str] | None) -> int:
+    args = parser().parse_args(argv)
 
     path = args.out / FILE_NAME
     # Everything is checked before the generation, which takes hours at 24K trajectories.

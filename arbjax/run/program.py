@@ -68,7 +68,7 @@ class TrainConfig:
     seed: int = option(0, "PRNG seed of the training")
     subpolicy: str | None = option(None, "sub-policy checkpoint folder (default: the one shipped for the scene)", task=True)
     # The task (docs/results.md's ablation turns these back one at a time):
-    scene: str = option("paper", "the scene: paper, or tall (the earlier 50 cm obstacle)", env_lib.SCENES, task=True)
+    scene: str = option(env_lib.DEFAULT_SCENE, "the scene: paper, or tall (the earlier 50 cm obstacle)", env_lib.SCENES, task=True)
     episode_end: str = option(env_lib.DEFAULT_EPISODE_END, "an episode ends at any object's grasp, or the true goal's",
                               env_lib.EPISODE_ENDS, task=True)
     wrong_object_reward: float = option(0.0, "R_env of a grasp of another object than the true goal", task=True)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
-import re
 
 import jax
 
@@ -23,6 +22,9 @@ def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: _main(argv))
 
 
+EVAL_EPISODES = 1000  # robot-only episodes rolled out after training
+
+
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.SubPolicyConfig]:
     """The options and the network's config, every one checked (UsageError naming the flag)."""
     defaults = subpolicy.default_config()
@@ -33,19 +35,16 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.Su
     parser.add_argument("--steps", type=int, default=defaults.steps)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden))
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--inputs", default=defaults.inputs, choices=tuple(subpolicy.NUM_FEATURES),
                         help="the network's state: position (Sec. IV-B) or position_velocity (ablation)")
-    parser.add_argument("--eval-episodes", type=int, default=1000,
+    parser.add_argument("--eval-episodes", type=int, default=EVAL_EPISODES,
                         help="robot-only episodes rolled out after training (success rates in config.json)")
     parser.add_argument("--overwrite", action="store_true", help="replace a sub-policy folder arbjax wrote")
     args = parser.parse_args(argv)
-    try:
-        config = defaults.replace(steps=args.steps, batch_size=args.batch_size, hidden=tuple(args.hidden),
-                                  seed=args.seed, inputs=args.inputs).validate()
-    except ValueError as err:  # only the flags' fields differ from the defaults: name the flag
-        raise UsageError(re.sub(r"SubPolicyConfig\.(\w+)", lambda m: "--" + m.group(1).replace("_", "-"),
-                                str(err))) from None
+    flags = {f: "--" + f.replace("_", "-") for f in ("steps", "batch_size", "hidden", "seed", "inputs")}
+    config = defaults.replace(steps=args.steps, batch_size=args.batch_size, hidden=tuple(args.hidden),
+                              seed=args.seed, inputs=args.inputs).validate(flags=flags, error=UsageError)
     if args.eval_episodes < 1:
         raise UsageError(f"--eval-episodes={args.eval_episodes}: must be an integer >= 1")
     if not 0 <= args.seed < 2**32:

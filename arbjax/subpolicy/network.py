@@ -44,8 +44,10 @@ class SubPolicyConfig:
     def replace(self, **kwargs: Any) -> SubPolicyConfig:
         return dataclasses.replace(self, **kwargs)
 
-    def validate(self) -> SubPolicyConfig:
-        check = Fields(self)
+    def validate(self, flags: dict[str, str] | None = None, error: type[ValueError] = ValueError) -> SubPolicyConfig:
+        """Raises `error` naming the first bad field (by its name in `flags` where given, e.g. a
+        command line's flag), else returns self."""
+        check = Fields(self, error=error, flags=flags)
         check.integers("hidden", nonempty=True)
         check.number("learning_rate", "final_learning_rate", low=0, open_low=True)
         check.integer("steps", "batch_size", low=1)

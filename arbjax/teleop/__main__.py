@@ -13,12 +13,12 @@ import sys
 
 from arbjax.errors import check_output_folder
 from arbjax.task.methods import METHODS
+from arbjax.teleop.config import TeleopConfig
 from arbjax.teleop.session import RECORDINGS
 
 
-def parse_args(argv: list[str] | None):
-    from arbjax.teleop.server import TeleopConfig
-
+def parser() -> argparse.ArgumentParser:
+    """The command line's flags, their defaults `TeleopConfig`'s."""
     d = TeleopConfig()
     parser = argparse.ArgumentParser(prog="python -m arbjax.teleop", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -39,7 +39,11 @@ def parse_args(argv: list[str] | None):
     parser.add_argument("--token", default=None,
                         help="access secret every request must carry (default: none on loopback, else a new one, "
                              "printed in the URL)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: list[str] | None):
+    args = parser().parse_args(argv)
     config = TeleopConfig(host=args.host, port=args.port, rate_hz=args.rate, method=args.method,
                           seed=args.seed, assign_goals=args.assign_goals, record_dir=args.record_dir,
                           actor_seed=args.actor_seed, input_timeout_s=args.input_timeout,
