@@ -301,7 +301,7 @@ def test_session_records_an_episode_and_replays_it(loaded, run, tmp_path):
     assert [(r["live_method"], r["live_outcome"]) for r in per_file] == [("direct", "success"), ("combined", end2["outcome"])]
     with np.load(run / "eval" / "recorded_episodes.npz") as z:
         methods, next_pos, alive, success = list(z["methods"]), z["trace_next_pos"], z["trace_alive"], z["stats_success"]
-    assert success.shape == (1, 4, 1, 2)
+    assert success.shape == (1, len(methods_lib.METHODS), 1, 2)
     for e, f in enumerate(files):  # each recording under its own method: the same path and outcome
         rec = recording.load_episode(f)
         mi = methods.index(rec.meta["method"])
