@@ -29,7 +29,7 @@ METHOD_LABELS = {"combined": "Combined reward", "env": "Environment reward", "di
 def blend_action(obs_vec: jax.Array, user_action: jax.Array, num_goals: int) -> jax.Array:
     """Dragan & Srinivasa linear blending toward the most likely goal's sub-policy."""
     scores = s_t.unpack(obs_vec, num_goals).scores
-    alpha = jnp.clip((jnp.max(scores) - 1.0 / num_goals) / (1.0 - 1.0 / num_goals), 0.0, 1.0)
+    alpha = authority.blend_weight(scores)
     return alpha * arbitration.predicted_action(obs_vec, num_goals) + (1.0 - alpha) * user_action
 
 
