@@ -7,7 +7,7 @@ import json
 import math
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from arbjax.errors import UsageError
@@ -69,11 +69,16 @@ def requests(draw):
 
 @EXAMPLES
 @given(requests(), st.lists(st.integers(0, 2000), max_size=6))
+@example((b"GET /api HTTP/1.1\r\nHost: 127.0.0.1:8000\r\nContent-Type: \n\r\nHost: 0\r\n\r\n",
+          [("Host", "127.0.0.1:8000"), ("Content-Type", "\n"), ("Host", "0")], b""), [])
 def test_framing_follows_rfc_9112_section_6(built, cuts):
-    """A repeated Content-Length or any Transfer-Encoding is a 400; one Content-Length frames
-    exactly that many bytes of body, and no byte beyond."""
+    """A repeated Content-Length or any Transfer-Encoding is a 400, and so is a head line not
+    ended by CRLF; one Content-Length frames exactly that many bytes of body, and no byte beyond."""
     data, fields, body = built
     out = _read(data, cuts)
+    if any("\r" in v or "\n" in v for _, v in fields):  # a bare CR or LF inside the head
+        assert isinstance(out, framing.BadRequest) and out.status == 400
+        return
     names = [k.lower() for k, _ in fields]
     lengths = [v for k, v in fields if k.lower() == "content-length"]
     if isinstance(out, framing.Request):

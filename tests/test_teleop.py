@@ -529,7 +529,10 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
                              b"Content-Length: 17\r\nContent-Length: 17\r\n",  # repeated
                              b"Content-Length: 17, 17\r\n",
                              b"Content-Length: 17\r\nTransfer-Encoding: chunked\r\n",
-                             b"Transfer-Encoding: chunked\r\n"):
+                             b"Transfer-Encoding: chunked\r\n",
+                             b"X-Pad: \n\r\nContent-Length: 17\r\n",  # a bare LF that ends the head early
+                             b"Content-Length: 17\n",  # a line ended by a bare LF
+                             b"X-Pad: a\rContent-Length: 17\r\n"):  # a bare CR
             raw = socket.create_connection((host, port), timeout=5)
             raw.sendall(post + framing_head + b"\r\n" + claim_body + smuggled)
             reply = b""

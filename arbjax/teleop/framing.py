@@ -7,6 +7,9 @@ what the page's server is stricter about than h11 (RFC 9112 lets a server refuse
   - any Transfer-Encoding (no client of the page sends one; a body is framed by exactly one
     Content-Length): 400;
   - a repeated Host (RFC 9112 section 3.2): 400;
+  - a line of the head not ended by CRLF: a bare LF or a bare CR (RFC 9112 section 2.2 lets a
+    server read a bare LF as a line's end; a proxy in front may not, and the two would then
+    disagree on where a field, or the head, ends): 400;
   - a body over `max_body` bytes: 413, refused before the body is read.
 
 Every refusal is a `BadRequest` (status and reason) after which the server answers once and
@@ -66,6 +69,18 @@ def _field_counts(head: bytes) -> dict[bytes, int]:
     return counts
 
 
+_BARE_LF = re.compile(rb"(?<!\r)\n")
+_BARE_CR = re.compile(rb"\r(?!\n)")
+
+
+def check_line_ends(head: bytes) -> None:
+    """BadRequest unless every line of the head, its empty last line included, ends in CRLF."""
+    if _BARE_LF.search(head):
+        raise BadRequest(400, "a line of the request head ends in a bare LF: lines end in CRLF")
+    if _BARE_CR.search(head):
+        raise BadRequest(400, "the request head holds a bare CR: lines end in CRLF")
+
+
 def check_framing(event: h11.Request, head: bytes, max_body: int) -> dict[str, str]:
     """The request's header fields by name, or BadRequest for the framings refused above."""
     counts = _field_counts(head)
@@ -115,6 +130,7 @@ def read_request(recv: Callable[[], bytes], max_body: int) -> Request:
             conn.receive_data(data)
         elif isinstance(event, h11.Request):
             match = _HEAD_END.search(raw)
+            check_line_ends(bytes(raw[:match.end()] if match else raw))
             head = bytes(raw[:match.start()] if match else raw)
             headers = check_framing(event, head, max_body)
             request = event
