@@ -112,7 +112,7 @@ def _recorded(run: loading.Run, args: argparse.Namespace, out: pathlib.Path, out
     except ValueError as err:
         raise UsageError(f"--recorded={args.recorded}: {err}") from None
     claim_output_folder(out, "arbjax.evaluate", out_flag, OUTPUT_FILES)
-    ev = run_recorded_evaluation(task.env, task.subpolicy, run.actor_params, run.config.variants, run.config.seeds,
+    ev = run_recorded_evaluation(task, run.actor_params, run.config.variants, run.config.seeds,
                                  run.methods, evalset)
     rows = sound_rows(ev)
     source = source_line(run.checkpoint, run.episodes, run.config.ddpg.num_episodes)

@@ -36,7 +36,11 @@ from arbjax.task import arbitration, authority  # noqa: E402
 from arbjax.task.methods import LEARNED, METHODS  # noqa: E402
 
 LEAD_ANGLES = (15.0, 30.0, 45.0, 60.0)
-RULES = ("direct", "blend", "hindsight", "robot") + tuple(f"lead_{a:g}" for a in LEAD_ANGLES)
+# "steady_<angle>_<scale>": `authority.target_authority`'s "steady" target, on s_t with the user's
+# unsteadiness of memory `--memory`.
+STEADY = tuple(f"steady_{a:g}_{c:g}" for a in (15.0, 30.0) for c in (0.25, 0.35, 0.45))
+RULES = ("direct", "blend", "hindsight", "robot") + tuple(f"lead_{a:g}" for a in LEAD_ANGLES) + STEADY
+KINDS = ("direct", "blend", "hindsight", "robot", "lead", "steady")
 
 # The trained candidates: flags over `--preset paper`. "base" is the full method, the others
 # remove or change one ingredient each.
@@ -57,27 +61,41 @@ CANDIDATES = {  # in the order they run
 }
 
 
-def rule_action(rule: jax.Array, angle: jax.Array, s, num_goals: int) -> jax.Array:
-    """a^S of fixed rule `rule` (0 direct, 1 blend, 2 hindsight, 3 robot, 4 lead at `angle`)."""
+def rule_spec(name: str) -> tuple[int, float, float]:
+    """(kind index in `KINDS`, lead angle, steady scale) of a rule's name."""
+    kind, *args = name.split("_")
+    angle = float(args[0]) if args else 30.0
+    return KINDS.index(kind), angle, float(args[1]) if len(args) > 1 else 0.35
+
+
+def rule_action(rule: jax.Array, angle: jax.Array, scale: jax.Array, s, num_goals: int) -> jax.Array:
+    """a^S of fixed rule `rule` (`KINDS`: 0 direct, 1 blend, 2 hindsight, 3 robot, 4 lead at
+    `angle`, 5 steady at `angle` and `scale`)."""
     a_h, sub, b = authority.split_state(s.obs, num_goals)
-    lead = authority.authority_action(authority.target_authority(sub, b, "lead", angle)[..., None], a_h, sub, b)
+
+    def target(name, **kw):
+        return authority.authority_action(authority.target_authority(sub, b, name, angle, **kw)[..., None],
+                                          a_h, sub, b)
+
     blend = authority.authority_action(authority.blend_weight(b)[..., None], a_h, sub, b)
-    options = jnp.stack([a_h, blend, authority.hindsight_action(a_h, sub, b), authority.predicted(sub, b), lead])
+    steady = target("steady", unsteadiness=s.unsteadiness, steady_scale=scale)
+    options = jnp.stack([a_h, blend, authority.hindsight_action(a_h, sub, b), authority.predicted(sub, b),
+                         target("lead"), steady])
     return options[rule]
 
 
-def rules_sweep(seed: int, seeds: int, episodes: int) -> str:
-    program = Program(PRESETS["paper"])
+def rules_sweep(seed: int, seeds: int, episodes: int, memory: float) -> str:
+    program = Program(PRESETS["paper"].replace(unsteadiness_memory=memory))
     arb = program.arbitration_env(arbitration.EVAL_USERS)
     g, horizon, dt = arb.num_goals, arb.env.config.episode_length, arb.env.config.dt
-    kind = np.asarray([RULES.index(r) if not r.startswith("lead") else 4 for r in RULES])
-    angle = np.asarray([float(r.split("_")[1]) if r.startswith("lead") else 30.0 for r in RULES], np.float32)
+    spec = np.asarray([rule_spec(r) for r in RULES], np.float32)
+    kind, angle, scale = spec[:, 0].astype(np.int32), spec[:, 1], spec[:, 2]
 
-    def rollout(rule, ang, user, key):
+    def rollout(rule, ang, sc, user, key):
         s = arb.reset_with_user(key, user)
 
         def body(s, _):
-            nxt = arb.step(s, rule_action(rule, ang, s, g))
+            nxt = arb.step(s, rule_action(rule, ang, sc, s, g))
             alive = 1.0 - s.done
             nxt = env_lib.hold_when_done(s, nxt)
             return nxt, {"pos": s.base.obs.gripper_pos, "next_pos": nxt.base.obs.gripper_pos, "alive": alive,
@@ -93,10 +111,12 @@ def rules_sweep(seed: int, seeds: int, episodes: int) -> str:
     base = jax.random.PRNGKey(seed)  # the keys of `evaluate.run_evaluation`: (user, seed, episode)
     keys = jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(base, u), s), e))(
         *(jnp.asarray(grid[:, i]) for i in range(3)))
-    run = jax.jit(jax.vmap(jax.vmap(rollout, in_axes=(None, None, 0, 0)), in_axes=(0, 0, None, None)))
+    run = jax.jit(jax.vmap(jax.vmap(rollout, in_axes=(None, None, None, 0, 0)), in_axes=(0, 0, 0, None, None)))
     t0 = time.time()
-    stats = jax.device_get(run(jnp.asarray(kind), jnp.asarray(angle), jnp.asarray(grid[:, 0]), keys))
-    lines = [f"rules x {len(users)} users x {seeds} seeds x {episodes} episodes, seed {seed}, "
+    stats = jax.device_get(run(jnp.asarray(kind), jnp.asarray(angle), jnp.asarray(scale), jnp.asarray(grid[:, 0]),
+                               keys))
+    lines = [f"rules x {len(users)} users x {seeds} seeds x {episodes} episodes, seed {seed}, unsteadiness "
+             f"memory {memory:g}, "
              f"{jax.devices()[0].device_kind}, {time.time() - t0:.1f} s", "",
              "| rule | " + " | ".join(USER_LABELS[u] for u in arbitration.EVAL_USERS) + " | mean |",
              "|---" * (len(users) + 2) + "|"]
@@ -283,6 +303,7 @@ def main() -> None:
     parser.add_argument("--out", default="runs/beyond_sweep")
     parser.add_argument("--seed", type=int, default=777, help="validation episodes' PRNG seed")
     parser.add_argument("--seeds", type=int, default=12)
+    parser.add_argument("--memory", type=float, default=0.95, help="rules: the unsteadiness's memory (steady rules)")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--train-flags", default="", help="train: flags added to every candidate's (a quick check)")
     parser.add_argument("--budget-s", type=float, default=1e9, help="train: start no candidate after this long")
@@ -294,7 +315,7 @@ def main() -> None:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.what == "rules":
-        text = rules_sweep(args.seed, args.seeds, args.episodes)
+        text = rules_sweep(args.seed, args.seeds, args.episodes, args.memory)
     elif args.what == "figure":
         text = authority_figure(pathlib.Path(args.run), out, args.seed, args.episodes)
     else:

@@ -96,8 +96,16 @@ class TrainConfig:
                                arbitration.ACTOR_OUTPUTS)
     pretrain_target: str = option(authority.TARGETS[0], "what the actor's pretraining imitates: robot (full robot "
                                   "authority, the paper's); blend (Linear blending's authority); lead (the robot "
-                                  "leads where the sub-policies agree within --lead-angle)", authority.TARGETS)
-    lead_angle: float = option(30.0, "pretrain target lead: the angle (degrees) within which the sub-policies agree")
+                                  "leads where the sub-policies agree within --lead-angle); steady (lead, and "
+                                  "elsewhere full authority for a steady user, alpha^2 for an unsteady one; needs "
+                                  "--unsteadiness-memory)", authority.TARGETS)
+    lead_angle: float = option(30.0, "pretrain targets lead and steady: the angle (degrees) within which the "
+                               "sub-policies agree")
+    unsteadiness_memory: float = option(0.0, "s_t ends with the user's unsteadiness, a moving average of how far "
+                                        "each fresh command moves from the last, with this memory in (0, 1); 0: "
+                                        "the paper's s_t, without it")
+    steady_scale: float = option(_PRETRAIN.steady_scale, "pretrain target steady: the unsteadiness (units of the "
+                                 "top speed) from which the user is not trusted to be steady")
 
     def replace(self, **kw: Any) -> TrainConfig:
         return dataclasses.replace(self, **kw)
@@ -119,7 +127,10 @@ class TrainConfig:
                 check.choice(f.name, f.metadata["choices"])
             if f.metadata.get("names") is not None:
                 check.names(f.name, f.metadata["names"], "variant" if f.name == "variants" else "user")
-        check.number("lead_angle", low=0, open_low=True, scalar=True)
+        check.number("lead_angle", "steady_scale", low=0, open_low=True, scalar=True)
+        check.number("unsteadiness_memory", low=0, high=1, open_high=True, scalar=True)
+        if self.pretrain_target == "steady" and not self.unsteadiness_memory:
+            check.fail("pretrain_target", "steady reads the user's unsteadiness: set --unsteadiness-memory too")
         check.number("intent_beta", low=0, scalar=True)
         check.number("wrong_object_reward", "collision_reward", scalar=True)
         check.number("peak_threshold", low=0, high=1, scalar=True)
@@ -148,7 +159,7 @@ class TrainConfig:
     def pretrain_config(self) -> learning.PretrainConfig:
         return learning.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
                                           actor_steps=self.pretrain_steps, target=self.pretrain_target,
-                                          lead_angle=float(self.lead_angle))
+                                          lead_angle=float(self.lead_angle), steady_scale=float(self.steady_scale))
 
 
 PRESETS = {
@@ -174,7 +185,8 @@ def make_task(config: TrainConfig, env: env_lib.BaxterReach, policy: subpolicy.S
     c = env.config
     return arbitration.ArbitrationEnv(
         env, policy, user_names=user_names, user_set=config.user_set, actor_input=config.actor_input,
-        actor_output=config.actor_output, vonmises_config=vonmises.VonMisesConfig(method=config.decision_test,
+        actor_output=config.actor_output, unsteadiness_memory=float(config.unsteadiness_memory),
+        vonmises_config=vonmises.VonMisesConfig(method=config.decision_test,
                                                 peak_threshold=float(config.peak_threshold)),
         intent_config=intent_lib.IntentConfig(evidence=config.intent_evidence, cost=config.intent_cost,
                                               beta=float(config.intent_beta), max_speed=c.max_speed, dt=c.dt))

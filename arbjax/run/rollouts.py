@@ -232,17 +232,18 @@ def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, epi
     return (actor_params, grid, keys), (m_n, s_n, u_n)
 
 
-def make_recorded_rollout(env: env_lib.BaxterReach, policy):
+def make_recorded_rollout(task):
     """rollout(actor_pair, method, scene, true_goal, actions, length) -> (stats, trace); pure.
 
     The recorded human drives the human-in-the-loop step of `arbjax.teleop.core` (the step the
-    teleoperation server runs) from the recorded scene; `actor_pair` stacks the Combined and
+    teleoperation server runs, with every option of the run's `task`) from the recorded scene; `actor_pair` stacks the Combined and
     Environment-reward actors; `actions` (H, 2) are the recorded actions padded to the
     episode length H, `length` the recorded steps.
     """
     from arbjax.teleop import core
 
-    task = core.make(env, policy)
+    env = task.env
+    task = core.from_task(task)
     horizon, dt = env.config.episode_length, env.config.dt
 
     def rollout(actor_pair, method, scene, true_goal, actions, length):
@@ -265,11 +266,12 @@ def make_recorded_rollout(env: env_lib.BaxterReach, policy):
     return rollout
 
 
-def run_recorded_evaluation(env, policy, actor_params, variants, seeds, methods, evalset,
+def run_recorded_evaluation(task, actor_params, variants, seeds, methods, evalset,
                             seed_index=None) -> Evaluation:
     """Replays recorded episodes under methods x seeds in one compiled call (user "recorded").
 
     Args:
+      task: the run's `ArbitrationEnv` (its env, sub-policy, predictor, decision test and actor).
       actor_params: the trained actors stacked over programs (variant-major, seeds inner).
       variants: the run's variant names; a learned method whose variant the run lacks uses
         the first variant's actors, as `run_evaluation` does.
@@ -296,7 +298,7 @@ def run_recorded_evaluation(env, policy, actor_params, variants, seeds, methods,
     scene = env_lib.Scene(goal_pos=f32(evalset.goal_pos[e]), obstacle_pos=f32(evalset.obstacle_pos[e]),
                           obstacle_radius=f32(evalset.obstacle_radius[e]), start_pos=f32(evalset.start_pos[e]))
     method_ids = np.asarray([METHODS.index(m) for m in methods], np.int32)[grid[:, 0]]
-    fn = jax.jit(jax.vmap(make_recorded_rollout(env, policy)))
+    fn = jax.jit(jax.vmap(make_recorded_rollout(task)))
     stats, trace = fn(params, method_ids, scene, np.asarray(evalset.true_goal[e], np.int32),
                       f32(evalset.human_action[e]), np.asarray(evalset.length[e], np.int32))
     shape = (1, len(methods), len(seed_index), e_n)

@@ -96,6 +96,7 @@ class ArbState:
     user_action: jax.Array  # (2,) a^H_t, normalised
     sub_actions: jax.Array  # (G, 2) a^R_{t,g}, normalised
     scores: jax.Array  # (G,) b_{t,g}
+    unsteadiness: jax.Array  # () u_t, the user's unsteadiness (`arbjax.task.state`); 0 without memory
     key: jax.Array
     obs: jax.Array  # (observation_size,) s_t
     reward: jax.Array  # () R_env of the last step
@@ -109,19 +110,24 @@ class ArbitrationEnv:
 
     The action is a^S, normalised: the gripper moves with velocity `max_speed * a^S` (norm
     clipped to `max_speed`). One simulated user of `user_names` is drawn per episode, or
-    fixed with `reset_with_user`.
+    fixed with `reset_with_user`. With `unsteadiness_memory` lam in (0, 1), s_t ends with the
+    user's unsteadiness u_t (`arbjax.task.state`); 0 (the paper's s_t) leaves it out.
     """
 
     def __init__(self, env: env_lib.BaxterReach, subpolicy: SubPolicy,
                  user_names: tuple[str, ...] = TRAIN_USERS,
                  intent_config: intent.IntentConfig | None = None,
                  vonmises_config: vonmises.VonMisesConfig | None = None,
-                 user_set: str = "paper", actor_input: str = "paper", actor_output: str = "action"):
+                 user_set: str = "paper", actor_input: str = "paper", actor_output: str = "action",
+                 unsteadiness_memory: float = 0.0):
         if actor_input not in ACTOR_INPUTS:
             raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
         if actor_output not in ACTOR_OUTPUTS:
             raise ValueError(f"actor_output={actor_output!r}: choose from {ACTOR_OUTPUTS}")
+        if not 0.0 <= unsteadiness_memory < 1.0:
+            raise ValueError(f"unsteadiness_memory={unsteadiness_memory!r}: in [0, 1) (0: s_t without it)")
         self.env = env
+        self.unsteadiness_memory = float(unsteadiness_memory)
         self.subpolicy = subpolicy
         self.user_names = tuple(user_names)
         self.user_set = user_set
@@ -138,14 +144,20 @@ class ArbitrationEnv:
         return self.env.config.num_goals
 
     @property
+    def memory(self) -> bool:
+        """Whether s_t ends with the user's unsteadiness."""
+        return self.unsteadiness_memory > 0.0
+
+    @property
     def observation_size(self) -> int:
-        return s_t.size(self.num_goals)
+        return s_t.size(self.num_goals, self.memory)
 
     @property
     def action_size(self) -> int:
         return 2
 
-    def _observe(self, base: env_lib.State, user_state, intent_state, user_index, key):
+    def _observe(self, base: env_lib.State, user_state, intent_state, user_index, key, previous=None,
+                 unsteadiness=None):
         # One batched sub-policy pass for the G goals and the user's own query (the goal the
         # user steers for, or a biased user's misperceived one), not a second network pass.
         user, true_goal = self._users(user_index), base.info["true_goal"]
@@ -155,8 +167,11 @@ class ArbitrationEnv:
         scores = intent.scores(intent_state, self.intent_config)
         a_h, user_state = user.act_given(key, base.obs, true_goal, user_state, every[-1])
         a_h = a_h / self.max_speed
-        vec = state_vector(a_h, sub, scores, base.obs, self.env.config)
-        return a_h, sub, scores, user_state, vec
+        u = jnp.zeros((), jnp.float32)
+        if self.memory and previous is not None:
+            u = s_t.next_unsteadiness(unsteadiness, previous, a_h, self.unsteadiness_memory)
+        vec = state_vector(a_h, sub, scores, base.obs, self.env.config, u if self.memory else None)
+        return a_h, sub, scores, user_state, vec, u
 
     def reset(self, key: jax.Array) -> ArbState:
         key_user, key = jax.random.split(key)
@@ -173,11 +188,11 @@ class ArbitrationEnv:
         user_state = self._users(user_index).init(key_init, base.obs, base.info["true_goal"])
         intent_state = intent.init(base.obs.goal_pos, base.obs.gripper_pos, self.intent_config,
                                    obstacle=(base.obs.obstacle_pos, base.obs.obstacle_radius))
-        a_h, sub, scores, user_state, vec = self._observe(base, user_state, intent_state, user_index, key_act)
+        a_h, sub, scores, user_state, vec, u = self._observe(base, user_state, intent_state, user_index, key_act)
         zero = jnp.zeros((), jnp.float32)
         return ArbState(
             base=base, user_state=user_state, intent_state=intent_state, user_index=user_index,
-            user_action=a_h, sub_actions=sub, scores=scores, key=key, obs=vec, reward=zero, done=zero,
+            user_action=a_h, sub_actions=sub, scores=scores, unsteadiness=u, key=key, obs=vec, reward=zero, done=zero,
             info=self._info(base, a_h, sub, scores, jnp.zeros(2, jnp.float32), user_index),
             metrics=self._metrics(base.metrics, zero, jnp.zeros(2), a_h, sub, scores))
 
@@ -205,13 +220,14 @@ class ArbitrationEnv:
                                           state.user_action, action)
         travel = jnp.linalg.norm(base.obs.gripper_pos - state.base.obs.gripper_pos, axis=-1)
         key_act, key = jax.random.split(state.key)
-        a_h, sub, scores, user_state, vec = self._observe(base, state.user_state, intent_state,
-                                                          state.user_index, key_act)
+        a_h, sub, scores, user_state, vec, u = self._observe(base, state.user_state, intent_state,
+                                                             state.user_index, key_act, state.user_action,
+                                                             state.unsteadiness)
         info = self._info(base, state.user_action, state.sub_actions, state.scores, a_s, state.user_index)
         metrics = self._metrics(base.metrics, travel, a_s, state.user_action, state.sub_actions, state.scores)
         return state.replace(
             base=base, user_state=user_state, intent_state=intent_state, user_action=a_h,
-            sub_actions=sub, scores=scores, key=key, obs=vec, reward=base.reward, done=base.done,
+            sub_actions=sub, scores=scores, unsteadiness=u, key=key, obs=vec, reward=base.reward, done=base.done,
             info=info, metrics=metrics)
 
 

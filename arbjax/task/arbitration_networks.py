@@ -21,6 +21,7 @@ class ActorOptions(Protocol):
 
     actor_input: str
     actor_output: str
+    memory: bool
     num_goals: int
     vonmises_config: vonmises.VonMisesConfig
 
@@ -42,13 +43,14 @@ ACTOR_OUTPUTS = ("action", "authority")
 
 
 def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None, state: bool = False,
-               mix: int = 0):
+               mix: int = 0, memory: int = 0):
     """[head(s_t \\ a^H), a^H]: the head's output on s_t without a^H (its first two entries),
     then a^H; with `state`, s_t without a^H after them; with `scores` = G > 0 the G goal scores b
     of s_t after that; with `decision` (a `VonMisesConfig`, needs `scores`) the FVMM's verdict
     on s_t's sub-policies and scores, 1.0 at a decision point, the same test Algorithm 2's reward
-    makes; with `mix` = G > 0 last the G sub-policies' actions and the G scores, which an actor
-    that outputs an authority mixes (`Actor.output`)."""
+    makes; with `memory` = G > 0 the user's unsteadiness u_t, s_t's last entry; with `mix` = G > 0
+    last the G sub-policies' actions and the G scores, which an actor that outputs an authority
+    mixes (`Actor.output`)."""
     rest = s_t.without_user(s)
     parts = [head(rest), s[..., :s_t.USER]] + ([rest] if state else [])
     if scores:
@@ -56,6 +58,11 @@ def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | Non
         parts.append(p.scores)
         if decision is not None:
             parts.append(vonmises.is_decision_point(p.sub_actions, p.scores, decision)[..., None].astype(s.dtype))
+    if memory:
+        u = s_t.unpack(s, memory).unsteadiness
+        if u.shape[-1] != 1:
+            raise ValueError(f"s_t of length {s.shape[-1]} holds no unsteadiness entry for {memory} goals")
+        parts.append(u)
     if mix:
         p = s_t.unpack(s, mix)
         parts.append(jnp.concatenate([p.sub_actions.reshape(s.shape[:-1] + (2 * mix,)), p.scores], -1))
@@ -63,12 +70,12 @@ def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | Non
 
 
 def head_features(params, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None,
-                  state: bool = False, mix: int = 0):
-    """[head(s_t \\ a^H), a^H (, s_t \\ a^H) (, b (, decision point)) (, a^R_1..G, b)]: what the
-    actor's and the critic's layers after the head read, from the `params` of either network
+                  state: bool = False, mix: int = 0, memory: int = 0):
+    """[head(s_t \\ a^H), a^H (, s_t \\ a^H) (, b (, decision point)) (, u) (, a^R_1..G, b)]: what
+    the actor's and the critic's layers after the head read, from the `params` of either network
     (their "head" entry)."""
     return _join_head(lambda x: Head().apply({"params": params["params"]["head"]}, x), s, scores, decision, state,
-                      mix)
+                      mix, memory)
 
 
 class Actor(nn.Module):
@@ -83,6 +90,8 @@ class Actor(nn.Module):
       its two targets applies.
     - `state` (`state`): all of s_t, the G sub-policies' actions among it, so the layers can weigh
       every goal's action by its score, where the head hands them only the leading one.
+    - `memory` = G > 0: the user's unsteadiness u_t, where s_t holds it (`ArbitrationEnv`'s
+      `unsteadiness_memory`), so the authority can depend on how steady the user has been.
     The last layer (`output`, `--actor-output`): "action", a^S = tanh(.) (the paper's); or
     "authority", w = sigmoid(.) and a^S = w a^R_pred + (1 - w) a^H (`authority.authority_action`),
     so that Direct control (w = 0), full robot authority (w = 1) and Linear blending (w = alpha)
@@ -96,11 +105,13 @@ class Actor(nn.Module):
     state: bool = False
     output: str = "action"
     mix: int = 0  # G where `output` is "authority", else 0
+    memory: int = 0  # G where s_t ends with the user's unsteadiness, else 0
 
     @nn.compact
     def __call__(self, s, features=None, authority: bool = False):
         if features is None:
-            features = _join_head(Head(name="head"), s, self.scores, self.decision, self.state, self.mix)
+            features = _join_head(Head(name="head"), s, self.scores, self.decision, self.state, self.mix,
+                                  self.memory)
         x = features
         for _ in range(3):
             x = nn.relu(nn.Dense(16)(x))
@@ -122,11 +133,12 @@ class Critic(nn.Module):
     scores: int = 0
     decision: vonmises.VonMisesConfig | None = None
     state: bool = False
+    memory: int = 0
 
     @nn.compact
     def __call__(self, s, a, features=None):
         if features is None:
-            features = _join_head(Head(name="head"), s, self.scores, self.decision, self.state)
+            features = _join_head(Head(name="head"), s, self.scores, self.decision, self.state, memory=self.memory)
         x = jnp.concatenate([features, a], -1)
         for _ in range(2):
             x = nn.relu(nn.Dense(128)(x))
@@ -134,15 +146,17 @@ class Critic(nn.Module):
 
 
 def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMisesConfig | None = None,
-               actor_output: str = "action") -> Actor:
+               actor_output: str = "action", memory: bool = False) -> Actor:
     """The actor module of an `actor_input` of `ACTOR_INPUTS` (the paper's, with the scores, with
     the scores and the decision-point verdict of `vonmises_config`, or with all of s_t) and an
-    `actor_output` of `ACTOR_OUTPUTS`."""
+    `actor_output` of `ACTOR_OUTPUTS`; with `memory`, it reads s_t's unsteadiness entry too."""
     if actor_input not in ACTOR_INPUTS:
         raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
     if actor_output not in ACTOR_OUTPUTS:
         raise ValueError(f"actor_output={actor_output!r}: choose from {ACTOR_OUTPUTS}")
     out = {} if actor_output == "action" else {"output": actor_output, "mix": num_goals}
+    if memory:
+        out["memory"] = num_goals
     if actor_input == "paper":
         return Actor(**out)
     if actor_input == "state":
@@ -155,12 +169,13 @@ def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMi
 
 def actor_for(arb_env: ActorOptions) -> Actor:
     """The actor module of `arb_env`'s `actor_input` and `actor_output` (`make_actor`)."""
-    return make_actor(arb_env.actor_input, arb_env.num_goals, arb_env.vonmises_config, arb_env.actor_output)
+    return make_actor(arb_env.actor_input, arb_env.num_goals, arb_env.vonmises_config, arb_env.actor_output,
+                      arb_env.memory)
 
 
 def critic_for(actor: Actor) -> Critic:
     """The critic that reads what `actor` reads."""
-    return Critic(scores=actor.scores, decision=actor.decision, state=actor.state)
+    return Critic(scores=actor.scores, decision=actor.decision, state=actor.state, memory=actor.memory)
 
 
 def _head_labels(params):
@@ -174,7 +189,7 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int, actor: Actor | None = 
     module (`make_actor`; the paper's when None), the critic reads what it reads."""
     actor = Actor() if actor is None else actor
     critic = critic_for(actor)
-    scores, decision, state, mix = actor.scores, actor.decision, actor.state, actor.mix
+    scores, decision, state, mix, memory = actor.scores, actor.decision, actor.state, actor.mix, actor.memory
     s0, a0 = np.zeros((obs_size,), np.float32), np.zeros((2,), np.float32)  # numpy: no XLA program to make them
 
     def frozen_head(lr):
@@ -182,8 +197,9 @@ def make_networks(config: ddpg.DDPGConfig, obs_size: int, actor: Actor | None = 
 
     # The heads are frozen, so the replay buffer caches their features (ddpg.FrozenFeatures).
     features = ddpg.FrozenFeatures(
-        encode=lambda actor_params, critic_params, s: (head_features(actor_params, s, scores, decision, state, mix),
-                                                       head_features(critic_params, s, scores, decision, state)),
+        encode=lambda actor_params, critic_params, s: (
+            head_features(actor_params, s, scores, decision, state, mix, memory),
+            head_features(critic_params, s, scores, decision, state, memory=memory)),
         actor=lambda params, f: actor.apply(params, None, features=f),
         critic=lambda params, f, a: critic.apply(params, None, a, features=f))
     return ddpg.DDPGNetworks(

@@ -16,6 +16,12 @@ Pretraining targets (`TARGETS`, what the actor imitates before DDPG refines it):
   every goal's sub-policy goes the same way, and the robot can lead whatever the goal, which is
   what keeps the Straight user off the obstacle. Where they disagree, a decision point, the
   authority is blending's confidence.
+- "steady": w = lead + (1 - lead) (sigma + (1 - sigma) alpha^2), sigma = clip(1 - u / `steady_scale`,
+  0, 1), with u the user's unsteadiness (`arbjax.task.state`; s_t must hold it). Outside the
+  lead, a steady user (u near 0: a user who misperceives the goal, or drives straight at it)
+  gets the robot's full authority, which corrects a steady error; an unsteady one (u at or past
+  `steady_scale`) gets alpha^2, less than blending's alpha, since its own command averaged over
+  steps already heads for its goal and a confident but wrong prediction is what costs it.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import jax.numpy as jnp
 
 from arbjax.task import state as s_t
 
-TARGETS = ("robot", "blend", "lead")
+TARGETS = ("robot", "blend", "lead", "steady")
 
 
 def blend_weight(scores: jax.Array) -> jax.Array:
@@ -69,9 +75,15 @@ def lead_share(sub: jax.Array, lead_angle: float) -> jax.Array:
     return jnp.clip(2.0 - spread_degrees(sub) / lead_angle, 0.0, 1.0)
 
 
-def target_authority(sub: jax.Array, scores: jax.Array, target: str, lead_angle: float = 30.0) -> jax.Array:
+def steady_share(unsteadiness: jax.Array, steady_scale: float) -> jax.Array:
+    """sigma = clip(1 - u / steady_scale, 0, 1): 1 for a steady user, 0 from `steady_scale` on."""
+    return jnp.clip(1.0 - unsteadiness / steady_scale, 0.0, 1.0)
+
+
+def target_authority(sub: jax.Array, scores: jax.Array, target: str, lead_angle: float = 30.0,
+                     unsteadiness: jax.Array | None = None, steady_scale: float = 0.35) -> jax.Array:
     """The authority w (...) of pretraining target `target` (`TARGETS`) for sub-policy actions
-    (..., G, 2) and scores (..., G)."""
+    (..., G, 2), scores (..., G) and, for "steady", the user's unsteadiness (...)."""
     if target not in TARGETS:
         raise ValueError(f"target={target!r}: choose from {TARGETS}")
     if target == "robot":
@@ -79,7 +91,13 @@ def target_authority(sub: jax.Array, scores: jax.Array, target: str, lead_angle:
     alpha = blend_weight(scores)
     if target == "blend":
         return alpha
-    return alpha + (1.0 - alpha) * lead_share(sub, lead_angle)
+    lead = lead_share(sub, lead_angle)
+    if target == "lead":
+        return alpha + (1.0 - alpha) * lead
+    if unsteadiness is None:
+        raise ValueError("target 'steady' reads the user's unsteadiness: s_t must hold it")
+    sigma = steady_share(unsteadiness, steady_scale)
+    return lead + (1.0 - lead) * (sigma + (1.0 - sigma) * jnp.square(alpha))
 
 
 def split_state(obs_vec: jax.Array, num_goals: int) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -88,8 +106,11 @@ def split_state(obs_vec: jax.Array, num_goals: int) -> tuple[jax.Array, jax.Arra
     return parts.user_action, parts.sub_actions, parts.scores
 
 
-def target_action(obs_vec: jax.Array, num_goals: int, target: str, lead_angle: float = 30.0) -> jax.Array:
+def target_action(obs_vec: jax.Array, num_goals: int, target: str, lead_angle: float = 30.0,
+                  steady_scale: float = 0.35) -> jax.Array:
     """The action a^S of pretraining target `target` at s_t (..., obs) -> (..., 2)."""
-    a_h, sub, b = split_state(obs_vec, num_goals)
-    w = target_authority(sub, b, target, lead_angle)[..., None]
+    parts = s_t.unpack(obs_vec, num_goals)
+    a_h, sub, b = parts.user_action, parts.sub_actions, parts.scores
+    u = parts.unsteadiness[..., 0] if parts.unsteadiness.shape[-1] else None
+    w = target_authority(sub, b, target, lead_angle, u, steady_scale)[..., None]
     return authority_action(w, a_h, sub, b)

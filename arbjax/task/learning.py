@@ -31,7 +31,8 @@ from arbjax.task.arbitration import (
 class PretrainConfig:
     """Sec. IV-F pretraining: the head imitates the highest-score sub-policy, then the actor
     imitates `target`'s action (`authority.TARGETS`: "robot", the paper's, is that sub-policy too;
-    "blend" and "lead" are authorities between a^H and it, `lead_angle` the latter's angle)."""
+    "blend", "lead" and "steady" are authorities between a^H and it, `lead_angle` the angle of
+    the last two, `steady_scale` the unsteadiness at which "steady" stops trusting the user)."""
 
     episodes: int = 16  # rollouts whose states are the pretraining data
     head_steps: int = 800
@@ -41,6 +42,7 @@ class PretrainConfig:
     robot_share: float = 0.5  # rollouts move with a^R_{argmax b} mixed in this share with a^H
     target: str = "robot"
     lead_angle: float = 30.0  # degrees
+    steady_scale: float = 0.35  # units of the top speed
 
     def validate(self) -> PretrainConfig:
         check = Fields(self)
@@ -48,7 +50,7 @@ class PretrainConfig:
         check.number("learning_rate", low=0, high=1, open_low=True, open_high=True)
         check.number("robot_share", low=0, high=1)
         check.choice("target", authority.TARGETS)
-        check.number("lead_angle", low=0, open_low=True)
+        check.number("lead_angle", "steady_scale", low=0, open_low=True)
         return self
 
 
@@ -79,12 +81,15 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
     Pure and jit/vmap-able (one per seed).
     """
     config = (PretrainConfig() if config is None else config).validate()
+    if config.target == "steady" and not arb_env.memory:
+        raise ValueError("pretraining target 'steady' reads the user's unsteadiness: the task needs "
+                         "unsteadiness_memory > 0")
     key_data, key_actor, key_critic, key_head, key_act = jax.random.split(key, 5)
     states = collect_states(arb_env, key_data, config.episodes, config.robot_share)
     target = predicted_action(states, arb_env.num_goals)
     # What the actor imitates: the head's target itself (the paper's), or the target authority's.
     actor_target = target if config.target == "robot" else authority.target_action(
-        states, arb_env.num_goals, config.target, config.lead_angle)
+        states, arb_env.num_goals, config.target, config.lead_angle, config.steady_scale)
     actor = actor_for(arb_env)
     critic = critic_for(actor)
     actor_params = actor.init(key_actor, states[0])

@@ -29,6 +29,8 @@ class LoadedRun:
     intent_config: Any = None  # the run's predictor (None: arbjax.task.intent's defaults)
     actor_input: str = "paper"  # the run's actor (arbitration.ACTOR_INPUTS)
     vonmises_config: Any = None  # the run's decision-point test (None: arbjax.vonmises' defaults)
+    actor_output: str = "action"  # arbitration.ACTOR_OUTPUTS
+    unsteadiness_memory: float = 0.0  # s_t's unsteadiness entry (0: none)
 
 
 def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun:
@@ -62,7 +64,8 @@ def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun
     task = run.task()
     return LoadedRun(run_dir=run_dir, checkpoint=run.checkpoint, env=task.env, policy=task.subpolicy,
                      actor_params=params, methods=run.methods, actor_seeds=seeds, intent_config=task.intent_config,
-                     actor_input=task.actor_input, vonmises_config=task.vonmises_config)
+                     actor_input=task.actor_input, vonmises_config=task.vonmises_config,
+                     actor_output=task.actor_output, unsteadiness_memory=task.unsteadiness_memory)
 
 
 class CompiledStep:
@@ -73,7 +76,8 @@ class CompiledStep:
     """
 
     def __init__(self, run: LoadedRun):
-        task = core.make(run.env, run.policy, run.intent_config, run.vonmises_config, actor_input=run.actor_input)
+        task = core.make(run.env, run.policy, run.intent_config, run.vonmises_config, run.actor_input,
+                         run.actor_output, run.unsteadiness_memory)
 
         def reset_fn(key, goal):
             state = task.reset(key, goal)

@@ -27,6 +27,7 @@ from arbjax import env as env_lib
 from arbjax import vonmises
 from arbjax.robot import kinematics
 from arbjax.task import arbitration, intent, users
+from arbjax.task import state as s_t_lib
 from arbjax.task.methods import METHODS, method_action
 
 DENSITY_ANGLES = 64  # directions of the FVMM density sent to the page's polar plot
@@ -41,6 +42,8 @@ class TeleopState:
     sub_actions: jax.Array  # (G, 2) a^R at this state, normalised by max_speed
     scores: jax.Array  # (G,) b at this state
     multimodal: jax.Array  # () bool, the FVMM decision-point verdict at this state
+    user_action: jax.Array  # (2,) the last a^H (zero before the first), for the unsteadiness
+    unsteadiness: jax.Array  # () u before this tick (`arbjax.task.state`); 0 without memory
 
     @property
     def done(self) -> jax.Array:
@@ -73,17 +76,21 @@ STEP_FIELDS = ("user_action", "executed_action", "sub_actions", "scores", "multi
 
 
 def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | None = None,
-         vonmises_config: vonmises.VonMisesConfig | None = None, actor_input: str = "paper") -> HumanInTheLoop:
-    """Builds the task's functions for an environment and its sub-policy.
+         vonmises_config: vonmises.VonMisesConfig | None = None, actor_input: str = "paper",
+         actor_output: str = "action", unsteadiness_memory: float = 0.0) -> HumanInTheLoop:
+    """Builds the task's functions for an environment and its sub-policy (`from_task`: those of
+    a run's `ArbitrationEnv`).
 
     Args:
       env: the BaxterReach the run was trained in.
       policy: the run's `SubPolicy`.
-      intent_config, vonmises_config, actor_input: as `ArbitrationEnv`'s (its defaults when None).
+      intent_config, vonmises_config, actor_input, actor_output, unsteadiness_memory: as
+        `ArbitrationEnv`'s (its defaults when None).
     """
     intent_config = intent.default_config() if intent_config is None else intent_config
     vonmises_config = vonmises.default_config() if vonmises_config is None else vonmises_config
-    actor = arbitration.make_actor(actor_input, env.config.num_goals, vonmises_config)
+    memory = unsteadiness_memory > 0.0
+    actor = arbitration.make_actor(actor_input, env.config.num_goals, vonmises_config, actor_output, memory)
     g = env.config.num_goals
     max_speed = env.config.max_speed
 
@@ -91,7 +98,8 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
         sub = policy.all_goals(base.obs) / max_speed
         scores = intent.scores(intent_state, intent_config)
         return TeleopState(base=base, intent_state=intent_state, sub_actions=sub, scores=scores,
-                           multimodal=vonmises.is_decision_point(sub, scores, vonmises_config))
+                           multimodal=vonmises.is_decision_point(sub, scores, vonmises_config),
+                           user_action=jnp.zeros(2, jnp.float32), unsteadiness=jnp.zeros((), jnp.float32))
 
     def reset_to(scene, true_goal):
         base = env.reset_to(scene, jnp.asarray(true_goal, jnp.int32))
@@ -104,11 +112,17 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
     def step(actor_params, state: TeleopState, human_action, method):
         a_h = users.unit_command(jnp.asarray(human_action, jnp.float32))
         method = jnp.asarray(method, jnp.int32)
-        s_t = arbitration.state_vector(a_h, state.sub_actions, state.scores, state.base.obs, env.config)
+        # u_t as `ArbitrationEnv` keeps it: 0 at the episode's first command.
+        u = jnp.zeros((), jnp.float32)
+        if memory:
+            u = s_t_lib.next_unsteadiness(state.unsteadiness, state.user_action, a_h, unsteadiness_memory)
+            u = jnp.where(state.base.info["step"] == 0, 0.0, u)
+        s_t = arbitration.state_vector(a_h, state.sub_actions, state.scores, state.base.obs, env.config,
+                                       u if memory else None)
         params = jax.tree_util.tree_map(lambda x: x[jnp.clip(method, 0, 1)], actor_params)
         command = method_action(method, actor.apply(params, s_t), s_t, a_h, g)
         base, intent_state, a_s = arbitration.advance(env, intent_config, state.base, state.intent_state, a_h, command)
-        nxt = observe(base, intent_state)
+        nxt = observe(base, intent_state).replace(user_action=a_h, unsteadiness=u)
         predicted = jnp.argmax(state.scores)
         record = {
             "user_action": a_h,
@@ -145,6 +159,12 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
         }
 
     return HumanInTheLoop(reset=reset, reset_to=reset_to, step=step, view=view)
+
+
+def from_task(task: arbitration.ArbitrationEnv) -> HumanInTheLoop:
+    """`make` with every option of a run's task (`arbjax.load_run(...).task()`)."""
+    return make(task.env, task.subpolicy, task.intent_config, task.vonmises_config, task.actor_input,
+                task.actor_output, task.unsteadiness_memory)
 
 
 def method_index(name: str) -> int:
