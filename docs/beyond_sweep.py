@@ -45,6 +45,8 @@ KINDS = ("direct", "blend", "hindsight", "robot", "lead", "steady")
 # The trained candidates: flags over `--preset paper`. "base" is the full method, the others
 # remove or change one ingredient each.
 BASE = ["--actor-output", "authority", "--pretrain-target", "lead", "--lead-angle", "30"]
+# The second round's winner, the `beyond` preset of that round.
+BEYOND2 = ["--actor-output", "authority", "--actor-input", "scores", "--actor-lr", "0.0003"]
 CANDIDATES = {  # in the order they run
     "base": BASE,
     "lead_15": ["--actor-output", "authority", "--pretrain-target", "lead", "--lead-angle", "15"],
@@ -58,6 +60,17 @@ CANDIDATES = {  # in the order they run
     "scores_lr1e-4": BASE + ["--actor-input", "scores", "--actor-lr", "0.0001"],
     "scores_lr3e-4": BASE + ["--actor-input", "scores", "--actor-lr", "0.0003"],
     "scores_100ep": BASE + ["--actor-input", "scores", "--episodes", "100"],
+    # The third round: the user's unsteadiness in s_t, and the "steady" target that reads it
+    # (its memory, scale and angle from `rules --memory 0.95` and `--memory 0.9`).
+    "m95_s25": BEYOND2 + ["--unsteadiness-memory", "0.95", "--pretrain-target", "steady", "--steady-scale", "0.25",
+                          "--lead-angle", "15"],
+    "m90_s35": BEYOND2 + ["--unsteadiness-memory", "0.9", "--pretrain-target", "steady", "--steady-scale", "0.35",
+                          "--lead-angle", "15"],
+    "m95_s35": BEYOND2 + ["--unsteadiness-memory", "0.95", "--pretrain-target", "steady", "--steady-scale", "0.35",
+                          "--lead-angle", "15"],
+    "m95_s25_lr1e-4": BEYOND2[:-1] + ["0.0001", "--unsteadiness-memory", "0.95", "--pretrain-target", "steady",
+                                      "--steady-scale", "0.25", "--lead-angle", "15"],
+    "m95_lead": BEYOND2 + ["--unsteadiness-memory", "0.95", "--pretrain-target", "lead", "--lead-angle", "30"],
 }
 
 
