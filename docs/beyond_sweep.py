@@ -47,6 +47,8 @@ KINDS = ("direct", "blend", "hindsight", "robot", "lead", "steady")
 BASE = ["--actor-output", "authority", "--pretrain-target", "lead", "--lead-angle", "30"]
 # The second round's winner, the `beyond` preset of that round.
 BEYOND2 = ["--actor-output", "authority", "--actor-input", "scores", "--actor-lr", "0.0003"]
+RESIDUAL = ["--actor-output", "residual", "--actor-input", "scores", "--actor-lr", "0.0003", "--unsteadiness-memory",
+            "0.95", "--pretrain-target", "steady", "--steady-scale", "0.25", "--lead-angle", "15"]
 CANDIDATES = {  # in the order they run
     "base": BASE,
     "lead_15": ["--actor-output", "authority", "--pretrain-target", "lead", "--lead-angle", "15"],
@@ -71,6 +73,10 @@ CANDIDATES = {  # in the order they run
     "m95_s25_lr1e-4": BEYOND2[:-1] + ["0.0001", "--unsteadiness-memory", "0.95", "--pretrain-target", "steady",
                                       "--steady-scale", "0.25", "--lead-angle", "15"],
     "m95_lead": BEYOND2 + ["--unsteadiness-memory", "0.95", "--pretrain-target", "lead", "--lead-angle", "30"],
+    # The fourth round: DDPG refines the steady rule within a bound (`--actor-output residual`),
+    # since with a free authority (m95_s25) it trades the Noisy users for Biased again.
+    "res_b20": RESIDUAL + ["--residual-bound", "0.2"],
+    "res_b10": RESIDUAL + ["--residual-bound", "0.1"],
 }
 
 
@@ -248,7 +254,7 @@ def final(out: pathlib.Path, name: str, extra: list[str]) -> str:
 
 def authority_figure(run: pathlib.Path, out: pathlib.Path, seed: int, episodes: int) -> str:
     """The combined agents' authority w over the episode against Linear blending's alpha and the
-    pretraining target's, for the Straight and Noisy 1.0 users (every seed, `episodes` each):
+    pretraining target's, for the Straight, Noisy 1.0 and Biased users (every seed, `episodes` each):
     means over the steps of each tenth of the episode."""
     import matplotlib
 
@@ -271,14 +277,15 @@ def authority_figure(run: pathlib.Path, out: pathlib.Path, seed: int, episodes: 
         def body(s, _):
             _, sub, b = authority.split_state(s.obs, g)
             rec = {"w": actor.apply(p, s.obs, authority=True), "alpha": authority.blend_weight(b),
-                   "target": authority.target_authority(sub, b, config.pretrain_target, config.lead_angle),
+                   "target": authority.target_authority(sub, b, config.pretrain_target, config.lead_angle,
+                                                        s.unsteadiness, config.steady_scale),
                    "alive": 1.0 - s.done}
             return env_lib.hold_when_done(s, arb.step(s, actor.apply(p, s.obs))), rec
 
         return jax.lax.scan(body, s, None, length=horizon)[1]
 
-    users = ("straight", "noisy_1.0")
-    fig, axes = plt.subplots(1, len(users), figsize=(10, 3.6), sharey=True)
+    users = ("straight", "noisy_1.0", "biased")
+    fig, axes = plt.subplots(1, len(users), figsize=(15, 3.6), sharey=True)
     lines = ["| user | curve | " + " | ".join(f"{10 * i}-{10 * i + 10}%" for i in range(10)) + " |",
              "|---" * 12 + "|"]
     for ax, user in zip(axes, users):

@@ -149,3 +149,44 @@ def test_pretraining_toward_the_steady_target_reproduces_it(policy_env):
     with pytest.raises(ValueError, match="unsteadiness_memory > 0"):
         learning.pretrain(arbitration.ArbitrationEnv(env, policy, actor_output="authority"), jax.random.PRNGKey(0),
                           learning.PretrainConfig(target="steady"))
+
+
+def _saturated(params, bias):
+    """`params` with the last layer's output pinned at `bias`: its kernel zeroed."""
+    last = {"kernel": jnp.zeros_like(params["params"]["Dense_3"]["kernel"]),
+            "bias": jnp.full_like(params["params"]["Dense_3"]["bias"], bias)}
+    return {"params": {**params["params"], "Dense_3": last}}
+
+
+def test_the_residual_actor_is_its_rule_at_zero_and_stays_within_its_bound():
+    rule = authority.Rule("steady", 15.0, 0.25, 0.2)
+    actor = arbitration.make_actor("scores", G, actor_output="residual", memory=True, rule=rule)
+    rng = np.random.default_rng(0)
+    sub = jnp.asarray(rng.normal(size=(64, G, 2)), jnp.float32)
+    b = jnp.asarray(rng.dirichlet(np.ones(G), 64), jnp.float32)
+    u = jnp.asarray(rng.uniform(0, 0.6, 64), jnp.float32)
+    a_h = jnp.asarray(rng.normal(size=(64, 2)), jnp.float32)
+    s = jnp.concatenate([a_h, sub.reshape(64, -1), b, jnp.zeros((64, 2 + G + 1)), u[:, None]], -1)
+    params = actor.init(jax.random.PRNGKey(0), s[0])
+    base = authority.target_authority(sub, b, "steady", 15.0, u, 0.25)
+    np.testing.assert_allclose(actor.apply(_saturated(params, 0.0), s, authority=True), base, atol=1e-6)
+    np.testing.assert_allclose(actor.apply(_saturated(params, 1e3), s, authority=True), np.minimum(base + 0.2, 1.0),
+                               atol=1e-6)
+    np.testing.assert_allclose(actor.apply(_saturated(params, -1e3), s, authority=True),
+                               np.maximum(base - 0.2, 0.0), atol=1e-6)
+    # Any parameters: within the bound of the rule, and a^S on the segment [a^H, a^R_pred].
+    for seed in range(3):
+        p = actor.init(jax.random.PRNGKey(seed + 1), s[0])
+        p = jax.tree.map(lambda x: 5.0 * x, p)
+        w = actor.apply(p, s, authority=True)
+        assert float(jnp.max(jnp.abs(w - base))) <= 0.2 + 1e-6 and float(jnp.min(w)) >= 0 and float(jnp.max(w)) <= 1
+        np.testing.assert_allclose(actor.apply(p, s), authority.authority_action(w[:, None], a_h, sub, b), atol=1e-5)
+    # The cached features (the replay buffer's) give the same action.
+    feats = arbitration.head_features(params, s, actor.scores, actor.decision, actor.state, actor.mix, actor.memory)
+    np.testing.assert_allclose(actor.apply(params, None, features=feats), actor.apply(params, s), atol=1e-6)
+    with pytest.raises(ValueError, match="needs memory"):
+        arbitration.make_actor("scores", G, actor_output="residual", rule=rule)
+    config = PRESETS["paper"].replace(actor_output="residual", pretrain_target="lead", residual_bound=0.3)
+    assert config.validate().rule() == authority.Rule("lead", 30.0, 0.35, 0.3) and PRESETS["paper"].rule() is None
+    with pytest.raises(UsageError, match="--residual-bound=1.5"):
+        config.replace(residual_bound=1.5).validate()

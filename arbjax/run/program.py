@@ -92,8 +92,11 @@ class TrainConfig:
         "user): the four of Table 1, or one for a model of that user alone", names=arbitration.EVAL_USERS)
     # Beyond the paper (`--preset beyond`): what the actor outputs and what its pretraining imitates.
     actor_output: str = option(arbitration.ACTOR_OUTPUTS[0], "what the actor outputs: action (a^S, the paper's); "
-                               "authority (the robot's authority w, a^S = w a^R_pred + (1 - w) a^H)",
+                               "authority (the robot's authority w, a^S = w a^R_pred + (1 - w) a^H); residual "
+                               "(w within --residual-bound of the --pretrain-target's authority)",
                                arbitration.ACTOR_OUTPUTS)
+    residual_bound: float = option(authority.Rule().bound, "actor output residual: how far (in authority) the "
+                                   "actor may move from its pretraining target's")
     pretrain_target: str = option(authority.TARGETS[0], "what the actor's pretraining imitates: robot (full robot "
                                   "authority, the paper's); blend (Linear blending's authority); lead (the robot "
                                   "leads where the sub-policies agree within --lead-angle); steady (lead, and "
@@ -129,6 +132,7 @@ class TrainConfig:
                 check.names(f.name, f.metadata["names"], "variant" if f.name == "variants" else "user")
         check.number("lead_angle", "steady_scale", low=0, open_low=True, scalar=True)
         check.number("unsteadiness_memory", low=0, high=1, open_high=True, scalar=True)
+        check.number("residual_bound", low=0, high=1, scalar=True)
         if self.pretrain_target == "steady" and not self.unsteadiness_memory:
             check.fail("pretrain_target", "steady reads the user's unsteadiness: set --unsteadiness-memory too")
         check.number("intent_beta", low=0, scalar=True)
@@ -155,6 +159,14 @@ class TrainConfig:
         """The run's environment: its scene, ending rule and reward for a wrong object."""
         return env_lib.scene_config(self.scene, self.episode_end).replace(
             reward_wrong_goal=float(self.wrong_object_reward), reward_collision=float(self.collision_reward))
+
+    def rule(self) -> authority.Rule | None:
+        """The rule a residual actor refines: its pretraining target's authority (None unless
+        --actor-output residual)."""
+        if self.actor_output != "residual":
+            return None
+        return authority.Rule(self.pretrain_target, float(self.lead_angle), float(self.steady_scale),
+                              float(self.residual_bound))
 
     def pretrain_config(self) -> learning.PretrainConfig:
         return learning.PretrainConfig(episodes=self.pretrain_episodes, head_steps=self.pretrain_steps,
@@ -186,6 +198,7 @@ def make_task(config: TrainConfig, env: env_lib.BaxterReach, policy: subpolicy.S
     return arbitration.ArbitrationEnv(
         env, policy, user_names=user_names, user_set=config.user_set, actor_input=config.actor_input,
         actor_output=config.actor_output, unsteadiness_memory=float(config.unsteadiness_memory),
+        rule=config.rule(),
         vonmises_config=vonmises.VonMisesConfig(method=config.decision_test,
                                                 peak_threshold=float(config.peak_threshold)),
         intent_config=intent_lib.IntentConfig(evidence=config.intent_evidence, cost=config.intent_cost,

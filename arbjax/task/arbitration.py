@@ -28,7 +28,7 @@ from flax import struct
 from arbjax import ddpg, vonmises
 from arbjax import env as env_lib
 from arbjax.subpolicy import SubPolicy
-from arbjax.task import intent, users
+from arbjax.task import authority, intent, users
 from arbjax.task import state as s_t
 from arbjax.task.arbitration_networks import (  # noqa: F401 - the networks are part of the task's API
     ACTOR_INPUTS,
@@ -111,7 +111,8 @@ class ArbitrationEnv:
     The action is a^S, normalised: the gripper moves with velocity `max_speed * a^S` (norm
     clipped to `max_speed`). One simulated user of `user_names` is drawn per episode, or
     fixed with `reset_with_user`. With `unsteadiness_memory` lam in (0, 1), s_t ends with the
-    user's unsteadiness u_t (`arbjax.task.state`); 0 (the paper's s_t) leaves it out.
+    user's unsteadiness u_t (`arbjax.task.state`); 0 (the paper's s_t) leaves it out. `rule`: what
+    a "residual" actor refines (`authority.Rule`).
     """
 
     def __init__(self, env: env_lib.BaxterReach, subpolicy: SubPolicy,
@@ -119,7 +120,7 @@ class ArbitrationEnv:
                  intent_config: intent.IntentConfig | None = None,
                  vonmises_config: vonmises.VonMisesConfig | None = None,
                  user_set: str = "paper", actor_input: str = "paper", actor_output: str = "action",
-                 unsteadiness_memory: float = 0.0):
+                 unsteadiness_memory: float = 0.0, rule: authority.Rule | None = None):
         if actor_input not in ACTOR_INPUTS:
             raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
         if actor_output not in ACTOR_OUTPUTS:
@@ -128,6 +129,7 @@ class ArbitrationEnv:
             raise ValueError(f"unsteadiness_memory={unsteadiness_memory!r}: in [0, 1) (0: s_t without it)")
         self.env = env
         self.unsteadiness_memory = float(unsteadiness_memory)
+        self.rule = rule
         self.subpolicy = subpolicy
         self.user_names = tuple(user_names)
         self.user_set = user_set

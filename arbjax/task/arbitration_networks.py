@@ -22,6 +22,7 @@ class ActorOptions(Protocol):
     actor_input: str
     actor_output: str
     memory: bool
+    rule: authority_lib.Rule | None
     num_goals: int
     vonmises_config: vonmises.VonMisesConfig
 
@@ -37,9 +38,10 @@ class Head(nn.Module):
 
 
 ACTOR_INPUTS = ("paper", "scores", "decision", "state")  # what the layers after the frozen head read (`Actor`)
-# What the actor's last layer outputs (`Actor.output`): a^S itself (the paper's), or the robot's
-# authority w over [a^H, a^R_pred] (`arbjax.task.authority`).
-ACTOR_OUTPUTS = ("action", "authority")
+# What the actor's last layer outputs (`Actor.output`): a^S itself (the paper's), the robot's
+# authority w over [a^H, a^R_pred] (`arbjax.task.authority`), or a bounded residual over a rule's
+# authority (`authority.Rule`).
+ACTOR_OUTPUTS = ("action", "authority", "residual")
 
 
 def _join_head(head, s, scores: int = 0, decision: vonmises.VonMisesConfig | None = None, state: bool = False,
@@ -97,7 +99,9 @@ class Actor(nn.Module):
     so that Direct control (w = 0), full robot authority (w = 1) and Linear blending (w = alpha)
     are among its policies, a^S always lies between the human's action and the prediction, and the
     authority is readable at every step (`authority=True` returns w). It reads the G sub-policy
-    actions and scores of s_t (`mix` = G) beside the other features.
+    actions and scores of s_t (`mix` = G) beside the other features. "residual": w = clip(w* +
+    bound tanh(.), 0, 1) around the authority w* of `rule` (`authority.Rule`), so DDPG refines the
+    rule within `bound` of it and z = 0 is the rule exactly.
     `features` (optional) are `head_features` computed beforehand (s is then not read)."""
 
     scores: int = 0
@@ -106,6 +110,7 @@ class Actor(nn.Module):
     output: str = "action"
     mix: int = 0  # G where `output` is "authority", else 0
     memory: int = 0  # G where s_t ends with the user's unsteadiness, else 0
+    rule: authority_lib.Rule | None = None  # the rule a "residual" output refines
 
     @nn.compact
     def __call__(self, s, features=None, authority: bool = False):
@@ -117,10 +122,15 @@ class Actor(nn.Module):
             x = nn.relu(nn.Dense(16)(x))
         if self.output == "action":
             return jnp.tanh(nn.Dense(2)(x))
-        g = self.mix
-        a_h, tail = features[..., 2:4], features[..., features.shape[-1] - 3 * g:]
+        g, n = self.mix, features.shape[-1]
+        a_h, tail = features[..., 2:4], features[..., n - 3 * g:]
         sub, b = tail[..., :2 * g].reshape(tail.shape[:-1] + (g, 2)), tail[..., 2 * g:]
-        w = jax.nn.sigmoid(nn.Dense(1)(x))
+        z = nn.Dense(1)(x)
+        if self.output == "authority":
+            w = jax.nn.sigmoid(z)
+        else:
+            u = features[..., n - 3 * g - 1] if self.memory else None
+            w = self.rule.refine(self.rule.authority(sub, b, u)[..., None], z)
         return w[..., 0] if authority else authority_lib.authority_action(w, a_h, sub, b)
 
 
@@ -146,10 +156,11 @@ class Critic(nn.Module):
 
 
 def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMisesConfig | None = None,
-               actor_output: str = "action", memory: bool = False) -> Actor:
+               actor_output: str = "action", memory: bool = False, rule: authority_lib.Rule | None = None) -> Actor:
     """The actor module of an `actor_input` of `ACTOR_INPUTS` (the paper's, with the scores, with
     the scores and the decision-point verdict of `vonmises_config`, or with all of s_t) and an
-    `actor_output` of `ACTOR_OUTPUTS`; with `memory`, it reads s_t's unsteadiness entry too."""
+    `actor_output` of `ACTOR_OUTPUTS` ("residual" refines `rule`, `authority.Rule()` when None);
+    with `memory`, it reads s_t's unsteadiness entry too."""
     if actor_input not in ACTOR_INPUTS:
         raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
     if actor_output not in ACTOR_OUTPUTS:
@@ -157,6 +168,10 @@ def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMi
     out = {} if actor_output == "action" else {"output": actor_output, "mix": num_goals}
     if memory:
         out["memory"] = num_goals
+    if actor_output == "residual":
+        out["rule"] = authority_lib.Rule() if rule is None else rule
+        if out["rule"].target == "steady" and not memory:
+            raise ValueError("a residual over the 'steady' rule reads the user's unsteadiness: needs memory")
     if actor_input == "paper":
         return Actor(**out)
     if actor_input == "state":
@@ -170,7 +185,7 @@ def make_actor(actor_input: str, num_goals: int, vonmises_config: vonmises.VonMi
 def actor_for(arb_env: ActorOptions) -> Actor:
     """The actor module of `arb_env`'s `actor_input` and `actor_output` (`make_actor`)."""
     return make_actor(arb_env.actor_input, arb_env.num_goals, arb_env.vonmises_config, arb_env.actor_output,
-                      arb_env.memory)
+                      arb_env.memory, arb_env.rule)
 
 
 def critic_for(actor: Actor) -> Critic:

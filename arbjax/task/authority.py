@@ -26,12 +26,32 @@ Pretraining targets (`TARGETS`, what the actor imitates before DDPG refines it):
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
 from arbjax.task import state as s_t
 
 TARGETS = ("robot", "blend", "lead", "steady")
+
+
+@dataclasses.dataclass(frozen=True)
+class Rule:
+    """A target authority (`target_authority`'s arguments but the state's): what a residual actor
+    (`--actor-output residual`) refines, w = clip(w*(s) + bound tanh(z), 0, 1)."""
+
+    target: str = "lead"
+    lead_angle: float = 30.0
+    steady_scale: float = 0.35
+    bound: float = 0.2
+
+    def authority(self, sub: jax.Array, scores: jax.Array, unsteadiness: jax.Array | None = None) -> jax.Array:
+        return target_authority(sub, scores, self.target, self.lead_angle, unsteadiness, self.steady_scale)
+
+    def refine(self, base: jax.Array, z: jax.Array) -> jax.Array:
+        """w = clip(base + bound tanh(z), 0, 1): within `bound` of the rule's authority."""
+        return jnp.clip(base + self.bound * jnp.tanh(z), 0.0, 1.0)
 
 
 def blend_weight(scores: jax.Array) -> jax.Array:

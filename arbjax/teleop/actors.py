@@ -31,6 +31,7 @@ class LoadedRun:
     vonmises_config: Any = None  # the run's decision-point test (None: arbjax.vonmises' defaults)
     actor_output: str = "action"  # arbitration.ACTOR_OUTPUTS
     unsteadiness_memory: float = 0.0  # s_t's unsteadiness entry (0: none)
+    rule: Any = None  # what a residual actor refines (arbjax.task.authority.Rule)
 
 
 def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun:
@@ -65,7 +66,7 @@ def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun
     return LoadedRun(run_dir=run_dir, checkpoint=run.checkpoint, env=task.env, policy=task.subpolicy,
                      actor_params=params, methods=run.methods, actor_seeds=seeds, intent_config=task.intent_config,
                      actor_input=task.actor_input, vonmises_config=task.vonmises_config,
-                     actor_output=task.actor_output, unsteadiness_memory=task.unsteadiness_memory)
+                     actor_output=task.actor_output, unsteadiness_memory=task.unsteadiness_memory, rule=task.rule)
 
 
 class CompiledStep:
@@ -77,7 +78,7 @@ class CompiledStep:
 
     def __init__(self, run: LoadedRun):
         task = core.make(run.env, run.policy, run.intent_config, run.vonmises_config, run.actor_input,
-                         run.actor_output, run.unsteadiness_memory)
+                         run.actor_output, run.unsteadiness_memory, run.rule)
 
         def reset_fn(key, goal):
             state = task.reset(key, goal)

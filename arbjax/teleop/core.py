@@ -77,20 +77,20 @@ STEP_FIELDS = ("user_action", "executed_action", "sub_actions", "scores", "multi
 
 def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | None = None,
          vonmises_config: vonmises.VonMisesConfig | None = None, actor_input: str = "paper",
-         actor_output: str = "action", unsteadiness_memory: float = 0.0) -> HumanInTheLoop:
+         actor_output: str = "action", unsteadiness_memory: float = 0.0, rule=None) -> HumanInTheLoop:
     """Builds the task's functions for an environment and its sub-policy (`from_task`: those of
     a run's `ArbitrationEnv`).
 
     Args:
       env: the BaxterReach the run was trained in.
       policy: the run's `SubPolicy`.
-      intent_config, vonmises_config, actor_input, actor_output, unsteadiness_memory: as
+      intent_config, vonmises_config, actor_input, actor_output, unsteadiness_memory, rule: as
         `ArbitrationEnv`'s (its defaults when None).
     """
     intent_config = intent.default_config() if intent_config is None else intent_config
     vonmises_config = vonmises.default_config() if vonmises_config is None else vonmises_config
     memory = unsteadiness_memory > 0.0
-    actor = arbitration.make_actor(actor_input, env.config.num_goals, vonmises_config, actor_output, memory)
+    actor = arbitration.make_actor(actor_input, env.config.num_goals, vonmises_config, actor_output, memory, rule)
     g = env.config.num_goals
     max_speed = env.config.max_speed
 
@@ -164,7 +164,7 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
 def from_task(task: arbitration.ArbitrationEnv) -> HumanInTheLoop:
     """`make` with every option of a run's task (`arbjax.load_run(...).task()`)."""
     return make(task.env, task.subpolicy, task.intent_config, task.vonmises_config, task.actor_input,
-                task.actor_output, task.unsteadiness_memory)
+                task.actor_output, task.unsteadiness_memory, task.rule)
 
 
 def method_index(name: str) -> int:
