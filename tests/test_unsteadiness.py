@@ -111,12 +111,13 @@ def test_the_environment_keeps_it_as_recomputed_from_its_own_commands(policy_env
 
 def test_the_human_in_the_loop_step_keeps_the_same_value(policy_env):
     env, policy = policy_env
+    rule = authority.Rule("steady", 15.0, 0.25, 0.3)
     arb = arbitration.ArbitrationEnv(env, policy, user_names=("noisy_1.0",), actor_input="scores",
-                                     actor_output="authority", unsteadiness_memory=MEMORY)
+                                     actor_output="residual", unsteadiness_memory=MEMORY, rule=rule)
     actor = arbitration.actor_for(arb)
     params = actor.init(jax.random.PRNGKey(1), jnp.zeros(arb.observation_size))
     pair = jax.tree.map(lambda x: jnp.stack([x, x]), params)
-    task = core.make(env, policy, arb.intent_config, arb.vonmises_config, "scores", "authority", MEMORY)
+    task = core.from_task(arb)
     key = jax.random.PRNGKey(5)
     s = jax.jit(arb.reset_with_user)(key, 0)
     env_step = jax.jit(lambda s: arb.step(s, actor.apply(params, s.obs)))

@@ -181,13 +181,15 @@ PRESETS = {
                          pretrain_episodes=64, pretrain_steps=2000, eval_episodes=100),
 }
 # Beyond the paper (docs/results.md, "Beyond the paper: better than blending"): the paper preset
-# with an actor that outputs the robot's authority, reads the goal scores, is pretrained toward
-# the robot leading where the sub-policies agree within 30 degrees (Linear blending's authority
-# elsewhere), and is refined by DDPG at a third of the paper's actor learning rate; chosen on
-# validation episodes by docs/beyond_sweep.py.
+# with s_t ending with the user's unsteadiness (memory 0.95), and an actor that reads the goal
+# scores and outputs the robot's authority within 0.1 of the "steady" rule's (the robot leads
+# where the sub-policies agree within 15 degrees; elsewhere full authority for a steady user and
+# alpha^2 for an unsteady one, from an unsteadiness of 0.25 on), pretrained toward that rule and
+# refined by DDPG at a third of the paper's actor learning rate; chosen on validation episodes by
+# docs/beyond_sweep.py.
 PRESETS["beyond"] = PRESETS["paper"].replace(
-    preset="beyond", actor_input="scores", actor_output="authority", pretrain_target="lead", lead_angle=30.0,
-    ddpg=PRESETS["paper"].ddpg.replace(actor_lr=3e-4))
+    preset="beyond", actor_input="scores", actor_output="residual", residual_bound=0.1, unsteadiness_memory=0.95,
+    pretrain_target="steady", steady_scale=0.25, lead_angle=15.0, ddpg=PRESETS["paper"].ddpg.replace(actor_lr=3e-4))
 
 
 def make_task(config: TrainConfig, env: env_lib.BaxterReach, policy: subpolicy.SubPolicy,
