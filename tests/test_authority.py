@@ -123,7 +123,8 @@ def test_pretraining_toward_a_target_authority_reproduces_it(arb_env, target):
 
 
 # The options `--preset beyond` sets over `--preset paper`, as docs/results.md states them.
-BEYOND_FLAGS = "--actor-input scores --actor-output authority --pretrain-target lead --lead-angle 30 --actor-lr 0.0003"
+BEYOND_FLAGS = ("--actor-input scores --actor-output residual --residual-bound 0.1 --unsteadiness-memory 0.95 "
+                "--pretrain-target steady --steady-scale 0.25 --lead-angle 15 --actor-lr 0.0003")
 
 
 def test_the_beyond_preset_is_what_the_docs_say():
@@ -134,11 +135,13 @@ def test_the_beyond_preset_is_what_the_docs_say():
 
     beyond, paper = PRESETS["beyond"], PRESETS["paper"]
     assert beyond.differences(paper) == {
-        "preset": ("beyond", "paper"), "actor_input": ("scores", "paper"), "actor_output": ("authority", "action"),
-        "pretrain_target": ("lead", "robot"), "actor_lr": (0.0003, 0.001)}
-    assert beyond.lead_angle == 30.0 and beyond.validate() is beyond
-    # The paper preset is the reproduction's: the paper's actor, output and pretraining.
+        "preset": ("beyond", "paper"), "actor_input": ("scores", "paper"), "actor_output": ("residual", "action"),
+        "residual_bound": (0.1, 0.2), "unsteadiness_memory": (0.95, 0.0), "pretrain_target": ("steady", "robot"),
+        "steady_scale": (0.25, 0.35), "lead_angle": (15.0, 30.0), "actor_lr": (0.0003, 0.001)}
+    assert beyond.validate() is beyond and beyond.rule() == authority.Rule("steady", 15.0, 0.25, 0.1)
+    # The paper preset is the reproduction's: the paper's actor, output, s_t and pretraining.
     assert (paper.actor_input, paper.actor_output, paper.pretrain_target) == ("paper", "action", "robot")
+    assert paper.unsteadiness_memory == 0.0 and paper.rule() is None
     # The flags the docs give over --preset paper make the same config.
     config, _ = train.parse_args(["--preset", "paper"] + BEYOND_FLAGS.split())
     assert config.replace(preset="beyond") == beyond
