@@ -145,7 +145,7 @@ def test_pretraining_toward_the_steady_target_reproduces_it(policy_env):
     got = arbitration.actor_for(arb).apply(actor_params, states, authority=True)
     err = float(jnp.mean(jnp.abs(got - want)))
     constant = float(jnp.mean(jnp.abs(want - jnp.median(want))))  # the best constant authority's error
-    # Measured (2-core CPU): 0.115, against 0.33 for the best constant.
+    # Measured (2-core CPU, jax 0.10.2): 0.115, against 0.263 for the best constant.
     assert err < 0.12 and err < 0.5 * constant, (err, constant)
     with pytest.raises(ValueError, match="unsteadiness_memory > 0"):
         learning.pretrain(arbitration.ArbitrationEnv(env, policy, actor_output="authority"), jax.random.PRNGKey(0),
