@@ -9,7 +9,9 @@ time. Subprocesses a test starts do not inherit it unless they are given it.
 
 The suite runs in two processes (pytest-xdist, `-n 2 --dist loadfile` in pyproject.toml: each
 test file in one of them, so a file's fixtures are built once); both share the one cache
-folder, named after the run, and the first process to start makes it.
+folder, named after the run, and the first process to start makes it. The files are handed out
+longest first (`FILE_SECONDS`, `--no-loadscope-reorder`), so that the last file to start is a
+short one and the two processes end together, instead of one running a long file alone.
 
 Shared fixtures: `env` (the paper scene) and `policy` (its packaged sub-policy).
 """
@@ -30,6 +32,28 @@ else:
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+# Seconds each file took on 2 busy CPU cores (--dist loadfile, a cold compilation cache), for the
+# order the files are handed out in: longest first; a file not named here goes last. Rough is
+# enough, only the order counts.
+FILE_SECONDS = {
+    "test_train.py": 350, "test_authority.py": 300, "test_ddpg.py": 290, "test_arbitration.py": 200,
+    "test_readme.py": 145, "test_rrt_dataset.py": 130, "test_env.py": 125, "test_task_structure.py": 120,
+    "test_subpolicy.py": 115, "test_evaluate.py": 105, "test_gym_adapter.py": 90, "test_teleop.py": 85,
+    "test_properties.py": 80, "test_compile_size.py": 65, "test_vonmises.py": 65, "test_diagnostics.py": 55,
+    "test_users.py": 40, "test_sharding.py": 35, "test_intent.py": 30, "test_teleop_browser.py": 15,
+}
+
+
+def pytest_collection_modifyitems(items):
+    """Longest files first (`FILE_SECONDS`), each file's tests in their own order: the order in
+    which `--dist loadfile` hands the files to the processes (pyproject.toml turns off its own
+    reordering, by the number of tests)."""
+    first = {}
+    for i, item in enumerate(items):
+        first.setdefault(item.path, i)
+    items.sort(key=lambda item: (-FILE_SECONDS.get(item.path.name, 0), first[item.path]))
 
 
 @pytest.fixture(scope="module")
