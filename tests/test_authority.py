@@ -103,6 +103,7 @@ def arb_env():
     return arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config), actor_output="authority")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target", ["blend", "lead"])
 def test_pretraining_toward_a_target_authority_reproduces_it(arb_env, target):
     config = learning.PretrainConfig(episodes=8, head_steps=400, actor_steps=800, target=target)
