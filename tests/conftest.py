@@ -42,7 +42,7 @@ FILE_SECONDS = {
     "test_readme.py": 145, "test_rrt_dataset.py": 130, "test_env.py": 125, "test_task_structure.py": 120,
     "test_subpolicy.py": 115, "test_evaluate.py": 105, "test_gym_adapter.py": 90, "test_teleop.py": 85,
     "test_properties.py": 80, "test_compile_size.py": 65, "test_vonmises.py": 65, "test_diagnostics.py": 55,
-    "test_users.py": 40, "test_sharding.py": 35, "test_intent.py": 30, "test_teleop_browser.py": 15,
+    "test_users.py": 40, "test_unsteadiness.py": 80, "test_sharding.py": 35, "test_intent.py": 30, "test_teleop_browser.py": 15,
 }
 
 

@@ -133,6 +133,7 @@ def test_the_human_in_the_loop_step_keeps_the_same_value(policy_env):
     assert float(s.unsteadiness) > 0.3
 
 
+@pytest.mark.slow
 def test_pretraining_toward_the_steady_target_reproduces_it(policy_env):
     env, policy = policy_env
     arb = arbitration.ArbitrationEnv(env, policy, actor_input="scores", actor_output="authority",
