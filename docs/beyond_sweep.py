@@ -347,7 +347,8 @@ def main() -> None:
             winner = choose({**prior, **results})
             text += f"\n\nwinner: {winner}\n\n"
             text += "(an earlier round's: its final is that round's)" if winner in prior else final(out, winner, extra)
-    (out / f"{args.what}.md").write_text(text + "\n", encoding="utf-8")
+    name = "authority_beyond" if args.what == "figure" else args.what  # the figure's table beside its png
+    (out / f"{name}.md").write_text(text + "\n", encoding="utf-8")
     print(text)
 
 
