@@ -110,7 +110,7 @@ def make_arbjax(arb_env, args, networks: str):
         init = jax.vmap(lambda key: trainer.init(key, combined))
         run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=0))
         return init, run, arbitration.Actor().apply, jax.vmap(lambda key: trainer.init_shapes(key, combined))
-    fns = ddpg.make_train_fns(config, arb_env, relabel=arbitration.make_relabel(arb_env.vonmises_config, combined))
+    fns = ddpg.make_train_fns(config, arb_env, relabel=arb_env.relabel(combined))
     actor = ddpg.make_networks(config, arb_env.observation_size, arb_env.action_size).actor
     init = jax.vmap(fns.init)
     return init, jax.vmap(lambda s: fns.run_episodes(s, args.episodes, 0)), actor.apply, init

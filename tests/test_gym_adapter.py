@@ -55,7 +55,7 @@ def test_per_step_reward_equals_hindsight_relabel(arb_env):
         _, reward_env, _ = jax.jit(_rollout, static_argnums=0)(arb_env, jax.random.PRNGKey(3), 0.0)
     valid = np.asarray(episode.valid) > 0
     # Training's relabel (one compiled program for both variants: the variant is traced).
-    relabel_fn = jax.jit(lambda episode, i: arbitration.make_relabel(arb_env.vonmises_config, i)(episode, None))
+    relabel_fn = jax.jit(lambda episode, i: arb_env.relabel(i)(episode, None))
     relabel = {v: relabel_fn(episode, jnp.int32(i)) for i, v in enumerate(arbitration.VARIANTS)}
     chex.assert_tree_all_finite((reward, relabel))
     np.testing.assert_allclose(np.asarray(reward)[valid], np.asarray(relabel["combined"])[valid], atol=1e-6)
@@ -78,20 +78,19 @@ def test_step_reward_golden_values(arb_env):
                   "scores": jnp.asarray(scores), "executed_action": a_s, "true_goal": jnp.int32(1)}
         return state.replace(reward=jnp.float32(10.0), info={**state.info, "extras": extras})
 
-    config = arb_env.vonmises_config
     # Co-directed sub-policies, one dominant score: one tall peak, unimodal, so R_agree aims at
     # a^R_{g*} = (0, 1): R_agree = -(0.6^2 + 0.2^2) = -0.4; R_speed = -|1 - 1| = 0; r = 10 - 0.4.
     agree = with_step([[0.0, 1.0]] * 3, [0.1, 0.8, 0.1])
     # Three directions 90 and 180 degrees apart, equal scores: no significant peak, multimodal,
     # so R_agree aims at a^H = (1, 0): -(0.4^2 + 0.8^2) = -0.8; r = 10 - 0.8.
     decide = with_step([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]], [1 / 3, 1 / 3, 1 / 3])
-    step_reward = jax.jit(gym_adapter.step_reward)  # one program: the variant weight is traced
+    step_reward = jax.jit(arb_env.step_reward)  # one program: the variant weight is traced
     for nxt, multimodal, expected in ((agree, False, 9.6), (decide, True, 9.2)):
-        reward, terms = step_reward(nxt, config, 1.0)
+        reward, terms = step_reward(nxt, 1.0)
         assert bool(terms["decision_point"]) is multimodal
         assert float(reward) == pytest.approx(expected, abs=1e-5)
         # The env variant pays R_env alone.
-        assert float(step_reward(nxt, config, 0.0)[0]) == pytest.approx(10.0)
+        assert float(step_reward(nxt, 0.0)[0]) == pytest.approx(10.0)
 
 
 def test_seed_keys_use_every_bit_of_the_seed():

@@ -114,10 +114,10 @@ def test_the_human_in_the_loop_step_keeps_the_same_value(policy_env):
     rule = authority.Rule("steady", 15.0, 0.25, 0.3)
     arb = arbitration.ArbitrationEnv(env, policy, user_names=("noisy_1.0",), actor_input="scores",
                                      actor_output="residual", unsteadiness_memory=MEMORY, rule=rule)
-    actor = arbitration.actor_for(arb)
+    actor = arb.actor()
     params = actor.init(jax.random.PRNGKey(1), jnp.zeros(arb.observation_size))
     pair = jax.tree.map(lambda x: jnp.stack([x, x]), params)
-    task = core.from_task(arb)
+    task = core.make(arb)
     key = jax.random.PRNGKey(5)
     s = jax.jit(arb.reset_with_user)(key, 0)
     env_step = jax.jit(lambda s: arb.step(s, actor.apply(params, s.obs)))
@@ -143,7 +143,7 @@ def test_pretraining_toward_the_steady_target_reproduces_it(policy_env):
     states = jax.jit(lambda k: learning.collect_states(arb, k, 4, 0.5))(jax.random.PRNGKey(3))
     parts = s_t.unpack(states, G)
     want = authority.target_authority(parts.sub_actions, parts.scores, "steady", 15.0, parts.unsteadiness[:, 0])
-    got = arbitration.actor_for(arb).apply(actor_params, states, authority=True)
+    got = arb.actor().apply(actor_params, states, authority=True)
     err = float(jnp.mean(jnp.abs(got - want)))
     constant = float(jnp.mean(jnp.abs(want - jnp.median(want))))  # the best constant authority's error
     # Measured (2-core CPU, jax 0.10.2): 0.115, against 0.263 for the best constant.

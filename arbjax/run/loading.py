@@ -80,7 +80,7 @@ def run_methods(config: TrainConfig) -> tuple[str, ...]:
 def actor_shapes(config: TrainConfig, task: arbitration.ArbitrationEnv) -> Any:
     """The stacked actor parameters' shapes and dtypes of a run of `config`, from the actor's
     init alone."""
-    actor = arbitration.actor_for(task)
+    actor = task.actor()
     one = jax.eval_shape(lambda: actor.init(jax.random.PRNGKey(0), jnp.zeros(task.observation_size)))
     agents = config.seeds * len(config.variants)
     return jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((agents,) + s.shape, s.dtype), one)

@@ -69,7 +69,7 @@ def make_rollout(arb_env: arbitration.ArbitrationEnv, extras: bool = False):
     the sub-policy actions (`sub_actions`, (T, G, 2), normalised) and goal scores (`scores`),
     from which the trajectory figure draws its mixtures (`report.figure_data`).
     """
-    actor = arbitration.actor_for(arb_env)
+    actor = arb_env.actor()
     g = arb_env.num_goals
     horizon = arb_env.env.config.episode_length
     dt = arb_env.env.config.dt
@@ -243,7 +243,7 @@ def make_recorded_rollout(task):
     from arbjax.teleop import core
 
     env = task.env
-    task = core.from_task(task)
+    task = core.make(task)
     horizon, dt = env.config.episode_length, env.config.dt
 
     def rollout(actor_pair, method, scene, true_goal, actions, length):

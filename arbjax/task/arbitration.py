@@ -169,11 +169,43 @@ class ArbitrationEnv:
         scores = intent.scores(intent_state, self.intent_config)
         a_h, user_state = user.act_given(key, base.obs, true_goal, user_state, every[-1])
         a_h = a_h / self.max_speed
+        vec, u = self.observe_user(base.obs, a_h, sub, scores, previous, unsteadiness)
+        return a_h, sub, scores, user_state, vec, u
+
+    def observe_user(self, obs: env_lib.Observation, user_action: jax.Array, sub_actions: jax.Array,
+                     scores: jax.Array, previous: jax.Array | None = None, unsteadiness: jax.Array | None = None,
+                     first: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+        """(s_t, u_t) once the user's command a^H_t is known, whoever the user is (a simulated
+        one here, a person in `arbjax.teleop.core`). `previous`, `unsteadiness`: a^H_{t-1} and
+        u_{t-1}, None at an episode's first command; `first` (traced bool): the first command
+        all the same. u_t is 0 at the first command, and always without memory."""
         u = jnp.zeros((), jnp.float32)
         if self.memory and previous is not None:
-            u = s_t.next_unsteadiness(unsteadiness, previous, a_h, self.unsteadiness_memory)
-        vec = state_vector(a_h, sub, scores, base.obs, self.env.config, u if self.memory else None)
-        return a_h, sub, scores, user_state, vec, u
+            u = s_t.next_unsteadiness(unsteadiness, previous, user_action, self.unsteadiness_memory)
+            if first is not None:
+                u = jnp.where(first, 0.0, u)
+        vec = state_vector(user_action, sub_actions, scores, obs, self.env.config, u if self.memory else None)
+        return vec, u
+
+    def actor(self):
+        """The actor module of this task's `actor_input`, `actor_output`, s_t and rule."""
+        return actor_for(self)
+
+    def relabel(self, variant: jax.Array):
+        """This task's Algorithm 2 in hindsight (`make_relabel`)."""
+        return make_relabel(self.vonmises_config, variant)
+
+    def step_reward(self, next_state: ArbState, combined: jax.typing.ArrayLike) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """r_t of the step that returned `next_state`: Algorithm 2 for one step, equal to
+        `relabel` of that step's row of the episode buffer (`info["extras"]`: a^H_t, a^R_t, b_t of
+        s_t, the executed a^S_t and g*). `combined` (traced): 1 for R_agree + R_speed + R_env, 0
+        for R_env alone. Returns (reward (), terms: `r_env`, `r_agree_speed`, `decision_point`)."""
+        ex = next_state.info["extras"]
+        multimodal = vonmises.is_decision_point(ex["sub_actions"], ex["scores"], self.vonmises_config)
+        agree = agreement_reward(ex["user_action"], ex["sub_actions"], ex["scores"], ex["executed_action"],
+                                 ex["true_goal"], multimodal)
+        reward = next_state.reward + jnp.asarray(combined, jnp.float32) * agree
+        return reward, {"r_env": next_state.reward, "r_agree_speed": agree, "decision_point": multimodal}
 
     def reset(self, key: jax.Array) -> ArbState:
         key_user, key = jax.random.split(key)

@@ -11,7 +11,7 @@ the intent scores and a simulated user drawn per episode) behind `gymnasium.Env`
 * `terminated` when the true goal is reached, `truncated` at the time limit (80 steps).
 
 Per-step reward equals the hindsight relabel. Algorithm 2 is computed in hindsight in arbjax
-(`arbitration.make_relabel`) only because the *agent* may not see the true goal g* during
+(`ArbitrationEnv.relabel`) only because the *agent* may not see the true goal g* during
 the episode. Every term of it is a function of step t alone: a^H_t, a^R_t, b_t of s_t, the
 executed a^S_t, the FVMM verdict at (a^R_t, b_t), and g*, which the environment knows from
 the reset on. So the environment can pay it at step t:
@@ -19,7 +19,7 @@ the reset on. So the environment can pay it at step t:
     multimodal_t = vonmises.is_decision_point(a^R_t, b_t)
     r_t = R_env,t + [variant = combined] * agreement_reward(a^H_t, a^R_t, b_t, a^S_t, g*, multimodal_t)
 
-`step_reward` is exactly `make_relabel` applied to one row of the episode buffer, so an SB3
+`ArbitrationEnv.step_reward` is exactly its `relabel` applied to one row of the episode buffer, so an SB3
 agent on this env sees the rewards arbjax's DDPG writes into its replay buffer
 (`tests/test_gym_adapter.py` checks this on a rollout). g* never reaches the observation.
 
@@ -27,7 +27,7 @@ Under the hood one jitted reset and one jitted step per `ArbitrationEnv` (shared
 adapter built on it, compiled on first use); each `step` is one dispatch and one small
 device-to-host copy.
 
-The pure core (`make_core`, `step_reward`, `first_episode_key`) needs only JAX. The
+The pure core (`make_core`, `first_episode_key`) needs only JAX. The
 `gymnasium.Env` class needs gymnasium (`pip install "gymnasium>=1.0,<2"`, or the `bench`
 extra); the `arbjax` package never imports this module, so gymnasium stays optional.
 """
@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from arbjax import env as env_lib
-from arbjax import subpolicy, vonmises
+from arbjax import subpolicy
 from arbjax.task import arbitration
 
 try:
@@ -57,37 +57,13 @@ except ImportError:  # the pure core works without gymnasium; the Env class rais
 ENV_ID = "arbjax/Arbitration-v0"
 
 
-def step_reward(next_state: arbitration.ArbState, vonmises_config: vonmises.VonMisesConfig,
-                combined: jax.typing.ArrayLike) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """r_t of the step that returned `next_state` (Algorithm 2 for one step; pure).
-
-    Reads the step's record `next_state.info["extras"]` (a^H_t, a^R_t, b_t of s_t, the
-    executed a^S_t and g*), the same record `make_relabel` reads from the episode buffer.
-
-    Args:
-      next_state: the state `ArbitrationEnv.step` returned.
-      vonmises_config: the FVMM and decision-point settings.
-      combined: 1 for R_agree + R_speed + R_env, 0 for R_env alone (traced).
-
-    Returns:
-      (reward (), terms): terms holds `r_env`, `r_agree_speed` and `decision_point` ().
-    """
-    ex = next_state.info["extras"]
-    multimodal = vonmises.is_decision_point(ex["sub_actions"], ex["scores"], vonmises_config)
-    agree = arbitration.agreement_reward(ex["user_action"], ex["sub_actions"], ex["scores"],
-                                         ex["executed_action"], ex["true_goal"], multimodal)
-    combined = jnp.asarray(combined, jnp.float32)
-    reward = next_state.reward + combined * agree
-    return reward, {"r_env": next_state.reward, "r_agree_speed": agree, "decision_point": multimodal}
-
-
 class Core(NamedTuple):
     """The pure single-environment functions the adapter jits.
 
     Attributes:
       reset: `reset(key) -> ArbState`.
       step: `step(state, action (2,), combined ()) -> (state, reward (), terms)`; `action`
-        is clipped to `[-1, 1]` first (DDPG's action box), `terms` as in `step_reward`.
+        is clipped to `[-1, 1]` first (DDPG's action box), `terms` as in `ArbitrationEnv.step_reward`.
     """
 
     reset: Callable[[jax.Array], arbitration.ArbState]
@@ -100,7 +76,7 @@ def make_core(arb_env: arbitration.ArbitrationEnv) -> Core:
     def step(state, action, combined):
         action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
         next_state = arb_env.step(state, action)
-        reward, terms = step_reward(next_state, arb_env.vonmises_config, combined)
+        reward, terms = arb_env.step_reward(next_state, combined)
         return next_state, reward, terms
 
     return Core(reset=arb_env.reset, step=step)

@@ -19,10 +19,8 @@ from arbjax.task import state as s_t
 from arbjax.task.arbitration import (
     ArbitrationEnv,
     Head,
-    actor_for,
     critic_for,
     make_networks,
-    make_relabel,
     predicted_action,
 )
 
@@ -90,7 +88,7 @@ def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | N
     # What the actor imitates: the head's target itself (the paper's), or the target authority's.
     actor_target = target if config.target == "robot" else authority.target_action(
         states, arb_env.num_goals, config.target, config.lead_angle, config.steady_scale)
-    actor = actor_for(arb_env)
+    actor = arb_env.actor()
     critic = critic_for(actor)
     actor_params = actor.init(key_actor, states[0])
     critic_params = critic.init(key_critic, states[0], jnp.zeros(2))
@@ -151,10 +149,10 @@ def make_trainer(arb_env: ArbitrationEnv, config: ddpg.DDPGConfig,
     """
     pretrain_config = (PretrainConfig() if pretrain_config is None else pretrain_config).validate()
     if networks is None:
-        networks = make_networks(config, arb_env.observation_size, actor_for(arb_env))
+        networks = make_networks(config, arb_env.observation_size, arb_env.actor())
 
     def fns(variant, actor_params=None, critic_params=None):
-        relabel = make_relabel(arb_env.vonmises_config, variant)
+        relabel = arb_env.relabel(variant)
         nets = networks.replace(actor_params=actor_params, critic_params=critic_params)
         return ddpg.make_train_fns(config, arb_env, relabel=relabel, networks=nets)
 

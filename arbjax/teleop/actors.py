@@ -17,21 +17,24 @@ from arbjax.teleop import core
 
 @dataclasses.dataclass(frozen=True)
 class LoadedRun:
-    """A run's environment, sub-policy and assisting actors (Combined, Environment reward)."""
+    """A run's task (every user of Table 1) and assisting actors (Combined, Environment reward)."""
 
     run_dir: pathlib.Path
     checkpoint: pathlib.Path
-    env: Any
-    policy: Any
+    task: Any  # the run's arbitration.ArbitrationEnv (`arbjax.load_run(...).task()`)
     actor_params: Any  # leaves (2, ...): [combined, env]
     methods: tuple[str, ...]  # the methods this run can assist with
     actor_seeds: dict[str, int]
-    intent_config: Any = None  # the run's predictor (None: arbjax.task.intent's defaults)
-    actor_input: str = "paper"  # the run's actor (arbitration.ACTOR_INPUTS)
-    vonmises_config: Any = None  # the run's decision-point test (None: arbjax.vonmises' defaults)
-    actor_output: str = "action"  # arbitration.ACTOR_OUTPUTS
-    unsteadiness_memory: float = 0.0  # s_t's unsteadiness entry (0: none)
-    rule: Any = None  # what a residual actor refines (arbjax.task.authority.Rule)
+
+    @property
+    def env(self) -> Any:
+        """The run's BaxterReach."""
+        return self.task.env
+
+    @property
+    def policy(self) -> Any:
+        """The run's sub-policy."""
+        return self.task.subpolicy
 
 
 def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun:
@@ -62,11 +65,8 @@ def load_run(run_dir: str | pathlib.Path, actor_seed: str = "best") -> LoadedRun
     pair = [run.actor(v if v in config.variants else config.variants[0], seeds.get(v, seeds[config.variants[0]]))
             for v in ("combined", "env")]
     params = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *pair)
-    task = run.task()
-    return LoadedRun(run_dir=run_dir, checkpoint=run.checkpoint, env=task.env, policy=task.subpolicy,
-                     actor_params=params, methods=run.methods, actor_seeds=seeds, intent_config=task.intent_config,
-                     actor_input=task.actor_input, vonmises_config=task.vonmises_config,
-                     actor_output=task.actor_output, unsteadiness_memory=task.unsteadiness_memory, rule=task.rule)
+    return LoadedRun(run_dir=run_dir, checkpoint=run.checkpoint, task=run.task(), actor_params=params,
+                     methods=run.methods, actor_seeds=seeds)
 
 
 class CompiledStep:
@@ -77,8 +77,7 @@ class CompiledStep:
     """
 
     def __init__(self, run: LoadedRun):
-        task = core.make(run.env, run.policy, run.intent_config, run.vonmises_config, run.actor_input,
-                         run.actor_output, run.unsteadiness_memory, run.rule)
+        task = core.make(run.task)
 
         def reset_fn(key, goal):
             state = task.reset(key, goal)

@@ -27,7 +27,6 @@ from arbjax import env as env_lib
 from arbjax import vonmises
 from arbjax.robot import kinematics
 from arbjax.task import arbitration, intent, users
-from arbjax.task import state as s_t_lib
 from arbjax.task.methods import METHODS, method_action
 
 DENSITY_ANGLES = 64  # directions of the FVMM density sent to the page's polar plot
@@ -75,22 +74,14 @@ STEP_FIELDS = ("user_action", "executed_action", "sub_actions", "scores", "multi
                "done", "terminated", "truncated", "gripper_pos", "qpos")
 
 
-def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | None = None,
-         vonmises_config: vonmises.VonMisesConfig | None = None, actor_input: str = "paper",
-         actor_output: str = "action", unsteadiness_memory: float = 0.0, rule=None) -> HumanInTheLoop:
-    """Builds the task's functions for an environment and its sub-policy (`from_task`: those of
-    a run's `ArbitrationEnv`).
-
-    Args:
-      env: the BaxterReach the run was trained in.
-      policy: the run's `SubPolicy`.
-      intent_config, vonmises_config, actor_input, actor_output, unsteadiness_memory, rule: as
-        `ArbitrationEnv`'s (its defaults when None).
+def make(task: arbitration.ArbitrationEnv) -> HumanInTheLoop:
+    """Builds the functions of a run's task (`arbjax.load_run(...).task()`) with a person in
+    the loop: its environment, sub-policy, predictor, decision-point test, actor and s_t, all
+    read off `task`, so every option of the task holds here as in its training.
     """
-    intent_config = intent.default_config() if intent_config is None else intent_config
-    vonmises_config = vonmises.default_config() if vonmises_config is None else vonmises_config
-    memory = unsteadiness_memory > 0.0
-    actor = arbitration.make_actor(actor_input, env.config.num_goals, vonmises_config, actor_output, memory, rule)
+    env, policy = task.env, task.subpolicy
+    intent_config, vonmises_config = task.intent_config, task.vonmises_config
+    actor = task.actor()
     g = env.config.num_goals
     max_speed = env.config.max_speed
 
@@ -112,13 +103,8 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
     def step(actor_params, state: TeleopState, human_action, method):
         a_h = users.unit_command(jnp.asarray(human_action, jnp.float32))
         method = jnp.asarray(method, jnp.int32)
-        # u_t as `ArbitrationEnv` keeps it: 0 at the episode's first command.
-        u = jnp.zeros((), jnp.float32)
-        if memory:
-            u = s_t_lib.next_unsteadiness(state.unsteadiness, state.user_action, a_h, unsteadiness_memory)
-            u = jnp.where(state.base.info["step"] == 0, 0.0, u)
-        s_t = arbitration.state_vector(a_h, state.sub_actions, state.scores, state.base.obs, env.config,
-                                       u if memory else None)
+        s_t, u = task.observe_user(state.base.obs, a_h, state.sub_actions, state.scores, state.user_action,
+                                   state.unsteadiness, first=state.base.info["step"] == 0)
         params = jax.tree_util.tree_map(lambda x: x[jnp.clip(method, 0, 1)], actor_params)
         command = method_action(method, actor.apply(params, s_t), s_t, a_h, g)
         base, intent_state, a_s = arbitration.advance(env, intent_config, state.base, state.intent_state, a_h, command)
@@ -159,12 +145,6 @@ def make(env: env_lib.BaxterReach, policy, intent_config: intent.IntentConfig | 
         }
 
     return HumanInTheLoop(reset=reset, reset_to=reset_to, step=step, view=view)
-
-
-def from_task(task: arbitration.ArbitrationEnv) -> HumanInTheLoop:
-    """`make` with every option of a run's task (`arbjax.load_run(...).task()`)."""
-    return make(task.env, task.subpolicy, task.intent_config, task.vonmises_config, task.actor_input,
-                task.actor_output, task.unsteadiness_memory, task.rule)
 
 
 def method_index(name: str) -> int:
