@@ -94,6 +94,31 @@ def test_relabel_follows_the_human_at_decision_points_and_the_env_variant():
     np.testing.assert_allclose(arbitration.make_relabel(cfg, jnp.int32(1))(ep, None), [-10.0], atol=1e-6)
 
 
+def test_speed_reward_weight_reaches_the_tasks_reward(env, policy):
+    """--speed-reward-weight c: r = R_agree + c R_speed + R_env, in the task's relabel and in its
+    per-step reward alike; the paper's c = 1 by default; a negative c is refused by its flag."""
+    from arbjax import train
+    from arbjax.errors import UsageError
+    from arbjax.run import program
+
+    sub = jnp.array([[[0.0, 1.0], [0.0, -1.0], [0.0, 1.0]]])
+    scores = jnp.array([[0.45, 0.45, 0.10]])
+    a_h, a_s = jnp.array([[1.0, 0.0]]), jnp.array([[0.0, 0.0]])
+    ep = _episode(0, scores, sub, a_s, a_h, jnp.array([-10.0]))  # a decision point: R_agree -1, R_speed -1
+    for flags, expected in (([], -12.0), (["--speed-reward-weight", "0"], -11.0),
+                            (["--speed-reward-weight", "2.5"], -13.5)):
+        config, _ = train.parse_args(flags)
+        task = program.make_task(config, env, policy, arbitration.TRAIN_USERS)
+        np.testing.assert_allclose(task.relabel(jnp.int32(0))(ep, None), [expected], atol=1e-6)
+        np.testing.assert_allclose(task.relabel(jnp.int32(1))(ep, None), [-10.0], atol=1e-6)
+        state = task.reset(jax.random.PRNGKey(0))
+        row = {k: v[0] for k, v in ep.extras.items()}
+        stepped = state.replace(reward=jnp.float32(-10.0), info={**state.info, "extras": row})
+        assert float(task.step_reward(stepped, 1.0)[0]) == pytest.approx(expected, abs=1e-5)
+    with pytest.raises(UsageError, match=r"^--speed-reward-weight=-1.0: must be a finite number"):
+        train.parse_args(["--speed-reward-weight", "-1"])[0].validate()
+
+
 @pytest.mark.slow
 def test_step_records_what_algorithm_2_needs(arb_env):
     state = jax.jit(arb_env.reset)(jax.random.PRNGKey(1))

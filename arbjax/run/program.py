@@ -74,6 +74,8 @@ class TrainConfig:
     wrong_object_reward: float = option(0.0, "R_env of a grasp of another object than the true goal", task=True)
     collision_reward: float = option(env_lib.EnvConfig().reward_collision,
                                      "R_env per step in collision with the obstacle (the paper's -10)", task=True)
+    speed_reward_weight: float = option(1.0, "Algorithm 2's weight c of R_speed in the combined reward "
+                                        "R_agree + c R_speed + R_env (the paper's 1)", task=True)
     intent_beta: float = option(intent_lib.IntentConfig().beta, "Dragan-Srinivasa temperature beta (1/m)", task=True)
     intent_evidence: str = option("user", "intent evidence: the user's commands, or the executed path",
                                   intent_lib.EVIDENCE, task=True)
@@ -137,6 +139,7 @@ class TrainConfig:
             check.fail("pretrain_target", "steady reads the user's unsteadiness: set --unsteadiness-memory too")
         check.number("intent_beta", low=0, scalar=True)
         check.number("wrong_object_reward", "collision_reward", scalar=True)
+        check.number("speed_reward_weight", low=0, scalar=True)
         check.number("peak_threshold", low=0, high=1, scalar=True)
         check.choice("preset", PRESETS)
         return self
@@ -200,7 +203,7 @@ def make_task(config: TrainConfig, env: env_lib.BaxterReach, policy: subpolicy.S
     return arbitration.ArbitrationEnv(
         env, policy, user_names=user_names, user_set=config.user_set, actor_input=config.actor_input,
         actor_output=config.actor_output, unsteadiness_memory=float(config.unsteadiness_memory),
-        rule=config.rule(),
+        rule=config.rule(), speed_reward_weight=float(config.speed_reward_weight),
         vonmises_config=vonmises.VonMisesConfig(method=config.decision_test,
                                                 peak_threshold=float(config.peak_threshold)),
         intent_config=intent_lib.IntentConfig(evidence=config.intent_evidence, cost=config.intent_cost,

@@ -11,14 +11,15 @@ episode at once, once its true goal g* is known:
 
     R_agree = -||a^H - a^S||^2          where the FVMM of (a^R, b) is multimodal,
             = -||a^R_{g*} - a^S||^2      where it is unimodal,
-    R_speed = -| ||a^H|| - ||a^S|| |,    r = R_agree + R_speed + R_env,
+    R_speed = -| ||a^H|| - ||a^S|| |,    r = R_agree + c R_speed + R_env,
 
 with the environment-reward ablation r = R_env selected by a traced flag, so both variants
-train in one compiled program.
+train in one compiled program. The paper weighs R_speed by c = 1 (`speed_reward_weight`).
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -112,7 +113,7 @@ class ArbitrationEnv:
     clipped to `max_speed`). One simulated user of `user_names` is drawn per episode, or
     fixed with `reset_with_user`. With `unsteadiness_memory` lam in (0, 1), s_t ends with the
     user's unsteadiness u_t (`arbjax.task.state`); 0 (the paper's s_t) leaves it out. `rule`: what
-    a "residual" actor refines (`authority.Rule`).
+    a "residual" actor refines (`authority.Rule`). `speed_reward_weight`: c of the reward.
     """
 
     def __init__(self, env: env_lib.BaxterReach, subpolicy: SubPolicy,
@@ -120,7 +121,8 @@ class ArbitrationEnv:
                  intent_config: intent.IntentConfig | None = None,
                  vonmises_config: vonmises.VonMisesConfig | None = None,
                  user_set: str = "paper", actor_input: str = "paper", actor_output: str = "action",
-                 unsteadiness_memory: float = 0.0, rule: authority.Rule | None = None):
+                 unsteadiness_memory: float = 0.0, rule: authority.Rule | None = None,
+                 speed_reward_weight: float = 1.0):
         if actor_input not in ACTOR_INPUTS:
             raise ValueError(f"actor_input={actor_input!r}: choose from {ACTOR_INPUTS}")
         if actor_output not in ACTOR_OUTPUTS:
@@ -128,6 +130,7 @@ class ArbitrationEnv:
         if not 0.0 <= unsteadiness_memory < 1.0:
             raise ValueError(f"unsteadiness_memory={unsteadiness_memory!r}: in [0, 1) (0: s_t without it)")
         self.env = env
+        self.speed_reward_weight = float(speed_reward_weight)
         self.unsteadiness_memory = float(unsteadiness_memory)
         self.rule = rule
         self.subpolicy = subpolicy
@@ -193,7 +196,7 @@ class ArbitrationEnv:
 
     def relabel(self, variant: jax.Array):
         """This task's Algorithm 2 in hindsight (`make_relabel`)."""
-        return make_relabel(self.vonmises_config, variant)
+        return make_relabel(self.vonmises_config, variant, self.speed_reward_weight)
 
     def step_reward(self, next_state: ArbState, combined: jax.typing.ArrayLike) -> tuple[jax.Array, dict[str, jax.Array]]:
         """r_t of the step that returned `next_state`: Algorithm 2 for one step, equal to
@@ -203,7 +206,7 @@ class ArbitrationEnv:
         ex = next_state.info["extras"]
         multimodal = vonmises.is_decision_point(ex["sub_actions"], ex["scores"], self.vonmises_config)
         agree = agreement_reward(ex["user_action"], ex["sub_actions"], ex["scores"], ex["executed_action"],
-                                 ex["true_goal"], multimodal)
+                                 ex["true_goal"], multimodal, self.speed_reward_weight)
         reward = next_state.reward + jnp.asarray(combined, jnp.float32) * agree
         return reward, {"r_env": next_state.reward, "r_agree_speed": agree, "decision_point": multimodal}
 
@@ -280,34 +283,37 @@ def advance(env: env_lib.BaxterReach, intent_config: intent.IntentConfig, base: 
     return base, intent.update_step(intent_state, base.obs.gripper_pos, user_step, intent_config), a_s
 
 
-def agreement_reward(user_action, sub_actions, scores, executed_action, true_goal, multimodal):
-    """R_agree + R_speed of Algorithm 2 for one step (normalised actions).
+def agreement_reward(user_action, sub_actions, scores, executed_action, true_goal, multimodal,
+                     speed_weight: float = 1.0):
+    """R_agree + c R_speed of Algorithm 2 for one step (normalised actions).
 
     Args:
       user_action: a^H (2,); sub_actions: a^R (G, 2); scores: b (G,) (unused here, the
       verdict is passed in); executed_action: a^S (2,); true_goal: g* index;
-      multimodal: the FVMM verdict (bool).
+      multimodal: the FVMM verdict (bool); speed_weight: c (a Python number; the paper's 1
+      adds no product to the program).
     """
     del scores
     target = jnp.where(multimodal, user_action, sub_actions[true_goal])
     r_agree = -jnp.sum((target - executed_action) ** 2)
     r_speed = -jnp.abs(jnp.linalg.norm(user_action) - jnp.linalg.norm(executed_action))
-    return r_agree + r_speed
+    return r_agree + (r_speed if speed_weight == 1.0 else speed_weight * r_speed)
 
 
-def make_relabel(vonmises_config: vonmises.VonMisesConfig, variant: jax.Array):
+def make_relabel(vonmises_config: vonmises.VonMisesConfig, variant: jax.Array, speed_weight: float = 1.0):
     """Hindsight relabelling (Algorithm 1, after the episode): r_t for a whole episode.
 
-    `variant` (traced): 0 for the combined reward R_agree + R_speed + R_env, 1 for R_env only.
-    The true goal is read from the episode's own record (known once the episode is over).
+    `variant` (traced): 0 for the combined reward R_agree + c R_speed + R_env, 1 for R_env only;
+    `speed_weight`: c. The true goal is read from the episode's own record (known once the
+    episode is over).
     """
 
     def relabel(episode: ddpg.Transition, final_state) -> jax.Array:
         del final_state
         ex = episode.extras
         multimodal = vonmises.is_decision_point(ex["sub_actions"], ex["scores"], vonmises_config)
-        agree = jax.vmap(agreement_reward)(ex["user_action"], ex["sub_actions"], ex["scores"],
-                                           ex["executed_action"], ex["true_goal"], multimodal)
+        agree = jax.vmap(functools.partial(agreement_reward, speed_weight=speed_weight))(
+            ex["user_action"], ex["sub_actions"], ex["scores"], ex["executed_action"], ex["true_goal"], multimodal)
         combined = jnp.asarray(variant == 0, jnp.float32)
         return episode.reward + combined * agree
 
