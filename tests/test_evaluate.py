@@ -180,3 +180,44 @@ def test_a_kept_program_is_the_jitted_one_without_a_trace(tmp_path, monkeypatch)
     # Another key is another program.
     exported.compile_exported("probe program", jax.jit(program), args, key=("probe", 2))
     assert len(traced) == 3
+
+
+def _another(field, value):
+    """A value of a `TrainConfig` field other than `value` (for the key test below)."""
+    choices = field.metadata.get("choices") or field.metadata.get("names")
+    if field.metadata.get("names") is not None:
+        return tuple(value[:1]) if len(value) > 1 else tuple(choices[:2])
+    if choices is not None:
+        return next(c for c in choices if c != value)
+    if isinstance(value, bool) or value is None:
+        return None if value is not None else "elsewhere"
+    if isinstance(value, (int, float)):
+        return type(value)(value * 0.5 + 0.25) if isinstance(value, float) else value + 1
+    return value
+
+
+def test_a_kept_evaluation_program_is_keyed_by_every_option_of_its_task(env, policy):
+    """`exported.env_key`: a program kept for one task is never read back for a task that differs
+    in any option, whichever field of the config set it (a beyond run's residual bound, lead angle
+    or unsteadiness memory included), or a new one."""
+    import dataclasses
+
+    from arbjax.run import exported, program
+
+    base = program.PRESETS["beyond"]
+    task = program.make_task(base, env, policy, arbitration.EVAL_USERS)
+    key = exported.env_key(task)
+    assert exported.env_key(program.make_task(base, env, policy, arbitration.EVAL_USERS)) == key
+    changed = 0
+    for field in dataclasses.fields(base):
+        if field.name in ("subpolicy", "scene", "preset", "ddpg"):  # another file, scene or DDPG
+            continue
+        other = base.replace(**{field.name: _another(field, getattr(base, field.name))})
+        if other == base:
+            continue
+        other_task = program.make_task(other, env, policy, arbitration.EVAL_USERS)
+        attrs = lambda t: {k: repr(v) for k, v in vars(t).items() if not k.startswith("_") and k != "subpolicy"}
+        if attrs(other_task) != attrs(task):  # (the scene's options key it through its env's config)
+            changed += 1
+            assert exported.env_key(other_task) != key, field.name
+    assert changed >= 12  # the task's own options, not only the training's

@@ -48,14 +48,17 @@ def package_digest() -> str:
 
 
 def env_key(arb_env) -> tuple:
-    """What an `ArbitrationEnv` puts into a program, repr-stable across processes: its configs,
-    users and the sub-policy (settings and a digest of its parameters)."""
+    """What an `ArbitrationEnv` puts into a program, repr-stable across processes: the scene's
+    config, the sub-policy (settings and a digest of its parameters) and every other option the
+    task holds (each public attribute, by name), so that a new option of the task keys its
+    programs without being named here."""
     policy = arb_env.subpolicy
     h = hashlib.sha256()
     for leaf in jax.tree_util.tree_leaves(policy.params):
         h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
-    return (repr(arb_env.env.config), arb_env.user_names, arb_env.user_set, arb_env.actor_input,
-            repr(arb_env.intent_config), repr(arb_env.vonmises_config), repr(policy.config), h.hexdigest())
+    options = tuple((name, repr(value)) for name, value in sorted(vars(arb_env).items())
+                    if not name.startswith("_") and name not in ("env", "subpolicy"))
+    return (repr(arb_env.env.config), repr(policy.config), h.hexdigest(), options)
 
 
 def usable() -> bool:
