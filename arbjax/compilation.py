@@ -7,10 +7,14 @@ seconds (CPU) to minutes (GPU) to compile. So every CLI
 - keeps XLA's executables in a persistent cache in the user's cache folder (`cache_dir`:
   `$ARBJAX_CACHE_DIR`, else `$XDG_CACHE_HOME/arbjax/jax`, else `~/.cache/arbjax/jax`), so the
   second run of a preset loads them instead of compiling (`--no-compile-cache` opts out);
-- compiles each program ahead of its first call and says so: ``compiling the training program
-  ... done in 12.3 s (cached next time)``, or ``... (from the cache)``; the main job's and the
-  evaluation's programs go through `arbjax.run.exported`, which keeps the lowered program too,
-  so that a warm start loads it instead of tracing and lowering it first;
+- compiles each program ahead of its first call and says so, in one line once it is done:
+  ``compiling the training program ... done in 12.3 s (cached next time)``, or ``... (from the
+  cache)``; the main job's and the evaluation's programs go through `arbjax.run.exported`, which
+  keeps the lowered program too, so that a warm start loads it instead of tracing and lowering
+  it first;
+- compiles the programs that do not need each other's results at the same time (`ahead`: XLA
+  compiles outside Python's lock), so the main job's cold start waits for its longest compile
+  rather than for the sum of them;
 - lowers JAX's threefry PRNG on GPUs to its one-kernel form (`jax_threefry_gpu_kernel_lowering`,
   the same bits) instead of the rounds unrolled into XLA ops: the CPU's lowering is a loop, so
   without it a GPU compiles 10-40% more ops than the CPU for the same program
@@ -19,6 +23,7 @@ seconds (CPU) to minutes (GPU) to compile. So every CLI
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import os
 import pathlib
@@ -32,9 +37,10 @@ import jax
 
 _HIT, _MISS = "/jax/compilation_cache/cache_hits", "/jax/compilation_cache/cache_misses"
 _BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
-_counts = {_HIT: 0, _MISS: 0}
-_lock = threading.Lock()
+_local = threading.local()  # each thread's cache hits and misses (its compiles' own)
 _listening = False
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
 
 
 def cache_dir() -> pathlib.Path:
@@ -45,10 +51,15 @@ def cache_dir() -> pathlib.Path:
     return pathlib.Path(base) / "arbjax" / "jax"
 
 
+def _counts() -> dict[str, int]:
+    if not hasattr(_local, "counts"):
+        _local.counts = {_HIT: 0, _MISS: 0}
+    return _local.counts
+
+
 def _listen(event: str, **_: Any) -> None:
-    if event in _counts:
-        with _lock:
-            _counts[event] += 1
+    if event in (_HIT, _MISS):  # JAX records them in the thread that compiles
+        _counts()[event] += 1
 
 
 def configure() -> None:
@@ -109,19 +120,29 @@ def compile_program(label: str, lower: Callable[[], Any], out=None) -> Any:
     Returns the compiled executable.
     """
     out = sys.stdout if out is None else out
-    print(f"compiling the {label} ...", end=" ", file=out, flush=True)
-    with _lock:
-        before = dict(_counts)
+    before = dict(_counts())
     start = time.perf_counter()
     compiled = lower().compile()
     seconds = time.perf_counter() - start
-    with _lock:
-        hits, misses = _counts[_HIT] - before[_HIT], _counts[_MISS] - before[_MISS]
+    hits, misses = _counts()[_HIT] - before[_HIT], _counts()[_MISS] - before[_MISS]
     if hits and not misses:
         how = " (from the cache)"
     elif jax.config.jax_compilation_cache_dir and seconds >= jax.config.jax_persistent_cache_min_compile_time_secs:
         how = " (cached next time)"
     else:
         how = ""
-    print(f"done in {seconds:.1f} s{how}", file=out, flush=True)
+    print(f"compiling the {label} ... done in {seconds:.1f} s{how}", file=out, flush=True)
     return compiled
+
+
+def ahead(fn: Callable[..., Any], *args: Any) -> concurrent.futures.Future:
+    """`fn(*args)` (a compile: `compile_program`, `arbjax.run.exported.compile_exported`) in a
+    worker thread, begun now; `.result()` waits for it and returns what it returned (or raises
+    what it raised). At most one for every two of this process's cores (one XLA compile keeps
+    more than a core busy), at least one, and 4; with the calling thread's own compile beside them."""
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+            _pool = concurrent.futures.ThreadPoolExecutor(max(1, min(4, cores // 2)), thread_name_prefix="arbjax-compile")
+    return _pool.submit(fn, *args)

@@ -22,7 +22,7 @@ import jax
 from arbjax import evaluate, sharding
 from arbjax.errors import UsageError, run_cli
 from arbjax.report import curves
-from arbjax.run import options, training
+from arbjax.run import evaluation, options, training
 from arbjax.run.loading import run_methods
 from arbjax.run.program import PRESETS, Program, TrainConfig
 from arbjax.task import arbitration
@@ -119,8 +119,11 @@ def _main(argv: list[str] | None) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from None
     sharding.initialize_distributed_from_env()
+    # The evaluation's programs compile while the training's compile and run (unless the run
+    # stops early, or only on the first of several processes, which evaluates).
+    ahead = None if args.no_eval or args.stop_after is not None or not sharding.is_primary() else evaluation.compile_ahead
     run = training.train(config, args.run, resume=args.resume, overwrite=args.overwrite, devices=args.devices,
-                         stop_after=args.stop_after, compile_cache=not args.no_compile_cache)
+                         stop_after=args.stop_after, compile_cache=not args.no_compile_cache, ahead=ahead)
     if not sharding.is_primary():  # the first process writes files, plots and evaluates
         return 0
     if run.episodes < config.ddpg.num_episodes:

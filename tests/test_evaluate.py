@@ -105,10 +105,13 @@ def _episode_zero_run(run, config):
     return program
 
 
-def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("ahead", [False, True], ids=["in-evaluate", "compiled-ahead"])
+def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, capsys, ahead):
     """`python -m arbjax.evaluate` compiles each of its programs once: the sound protocol's (with
     the trajectory figure's episode), the paper protocol's (called once per method) and a few
     small ones. Nothing runs eagerly, op by op, where each op is an XLA program of its own.
+    `ahead`: the main job's way, the two programs begun in worker threads from the training
+    program's shapes (`evaluation.compile_ahead`) before the evaluation, which then uses them.
 
     The rollout is a stand-in that returns ones of the real rollout's output shapes (from
     `jax.eval_shape`, nothing of it compiled), so the two programs compile in a moment; the rest,
@@ -122,8 +125,8 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
                          ddpg=TrainConfig().ddpg.replace(num_episodes=2, warmup_episodes=1, actor_delay_episodes=1,
                                                          batch_size=16, buffer_size=500)).validate()
     run = tmp_path / "run"
-    _episode_zero_run(run, config)
-    from arbjax.run import rollouts
+    program = _episode_zero_run(run, config)
+    from arbjax.run import evaluation, rollouts
 
     real = rollouts.make_rollout
     shapes = {}
@@ -141,8 +144,13 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
     # program by the code's files, which a monkeypatch does not change).
     monkeypatch.setattr(exported, "folder", lambda: tmp_path / "exported")
     with compilation.counting_compiles() as compiled:
-        assert evaluate.main(["--run", str(run), "--paper-episodes", "3", "--no-compile-cache"]) == 0
+        if ahead:
+            futures = evaluation.compile_ahead(program, paper_episodes=3)
+        assert evaluate.main(["--run", str(run), "--paper-episodes", "3", "--no-compile-cache"],
+                             program=program if ahead else None) == 0
     out = capsys.readouterr().out
+    if ahead:
+        assert all(f.done() and f.exception() is None for f in futures)
     assert out.count("compiling the evaluation program") == 2, out
     assert len(compiled) <= 8, compiled  # 6 now: the two programs, their keys, the protocols' keys, the mixtures
     for name in ("table1_sound.csv", "table1_paper.csv", "authority.png", "trajectories.png", "summary.json"):
@@ -196,6 +204,10 @@ def _another(field, value):
     return value
 
 
+def _options(task):
+    return {k: repr(v) for k, v in vars(task).items() if not k.startswith("_") and k != "subpolicy"}
+
+
 def test_a_kept_evaluation_program_is_keyed_by_every_option_of_its_task(env, policy):
     """`exported.env_key`: a program kept for one task is never read back for a task that differs
     in any option, whichever field of the config set it (a beyond run's residual bound, lead angle
@@ -216,8 +228,7 @@ def test_a_kept_evaluation_program_is_keyed_by_every_option_of_its_task(env, pol
         if other == base:
             continue
         other_task = program.make_task(other, env, policy, arbitration.EVAL_USERS)
-        attrs = lambda t: {k: repr(v) for k, v in vars(t).items() if not k.startswith("_") and k != "subpolicy"}
-        if attrs(other_task) != attrs(task):  # (the scene's options key it through its env's config)
+        if _options(other_task) != _options(task):  # (the scene's options key it through its env's config)
             changed += 1
             assert exported.env_key(other_task) != key, field.name
     assert changed >= 12  # the task's own options, not only the training's

@@ -27,8 +27,8 @@ import numpy as np
 from arbjax.errors import UsageError, claim_output_folder, only_files, write_atomic
 from arbjax.report.figures import plot_authority, plot_trajectories
 from arbjax.report.tables import Evaluation, paper_markdown, paper_rows, sound_markdown, sound_rows, write_csv
-from arbjax.run.loading import Run
-from arbjax.run.rollouts import figure_of, protocol_keys, run_evaluation
+from arbjax.run.loading import Run, run_methods
+from arbjax.run.rollouts import compile_evaluation, figure_of, protocol_keys, run_evaluation
 from arbjax.task import arbitration
 
 # An output folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
@@ -91,6 +91,23 @@ def task_of(run: Run) -> arbitration.ArbitrationEnv:
     if run.program is not None and run.program.config == run.config:
         return run.program.arbitration_env(arbitration.EVAL_USERS)
     return run.task(arbitration.EVAL_USERS)
+
+
+def compile_ahead(program: Any, episodes: int | None = None, paper_episodes: int = PAPER_EPISODES) -> list:
+    """Begins compiling, in worker threads, the two programs `evaluate` will call for a run of
+    the training `program` (`arbjax.run.program.Program`): the sound protocol's and the paper
+    protocol's, on the actors' shapes; `evaluate` then waits for them instead of compiling.
+    Returns their Futures."""
+    config = program.config
+    episodes = config.eval_episodes if episodes is None else episodes
+    task = program.arbitration_env(arbitration.EVAL_USERS)
+    actors = program.state_shape().actor_params
+    methods = run_methods(config)
+    users = arbitration.EVAL_USERS
+    return [compile_evaluation(task, actors, config.variants, users, methods, config.seeds, episodes,
+                               figure=figure_of(methods)),
+            compile_evaluation(task, actors, config.variants, users, methods[:1], config.seeds, paper_episodes,
+                               keep_trace=False, seed_index=[0])]
 
 
 def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,

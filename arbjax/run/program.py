@@ -217,6 +217,7 @@ class Program:
         self.config = config
         self.env = env_lib.BaxterReach(config.env_config())
         self.policy = subpolicy.load(config.subpolicy, self.env.config)
+        self._tasks: dict[tuple[str, ...], arbitration.ArbitrationEnv] = {}
         self.arb_env = self.arbitration_env(config.train_users)
         self.trainer = learning.make_trainer(self.arb_env, config.ddpg, config.pretrain_config())
         variants = np.asarray([arbitration.VARIANTS.index(v) for v in config.variants], np.int32)
@@ -234,8 +235,12 @@ class Program:
         self._state_shape = None
 
     def arbitration_env(self, user_names: tuple[str, ...]) -> arbitration.ArbitrationEnv:
-        """The run's task (scene, sub-policy, intent, user set) with these users."""
-        return make_task(self.config, self.env, self.policy, user_names)
+        """The run's task (scene, sub-policy, intent, user set) with these users; one object per
+        set of users (the evaluation's compiled programs are kept per task object)."""
+        user_names = tuple(user_names)
+        if user_names not in self._tasks:
+            self._tasks[user_names] = make_task(self.config, self.env, self.policy, user_names)
+        return self._tasks[user_names]
 
     def keys(self) -> jax.Array:
         """Each program's PRNG key: the run's seed folded with the program's seed index."""

@@ -6,16 +6,18 @@ user noise. `arbjax.run.evaluation` turns them into Table 1; `arbjax.evaluate` i
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import pathlib
+import threading
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from arbjax import compilation, vonmises
 from arbjax import env as env_lib
-from arbjax import vonmises
 from arbjax.report import figure_data
 from arbjax.report.tables import Evaluation
 from arbjax.run import exported
@@ -146,22 +148,49 @@ def episode_keys(key: jax.Array, grid: dict[str, jax.Array]) -> jax.Array:
     return fold(grid["user_position"], grid["seed"], grid["episode"])
 
 
-_EXECUTABLES: dict[Any, Any] = {}
+_EXECUTABLES: dict[Any, Any] = {}  # (task, outputs, shapes) -> the compile's Future
+_EXECUTABLES_LOCK = threading.Lock()
 
 
-def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple, keep_trace: bool, figure: bool) -> Any:
-    """The evaluation program compiled for these arguments' shapes, once per env, outputs and
-    shapes, with a line saying so (`arbjax.compilation`)."""
-    shapes = jax.tree_util.tree_map(lambda x: (np.shape(x), jnp.result_type(x)), args)
+def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple, keep_trace: bool, figure: bool,
+                background: bool = False) -> Any:
+    """The evaluation program compiled for these arguments' shapes (arrays or
+    `jax.ShapeDtypeStruct`s), once per task, outputs and shapes, with a line saying so
+    (`arbjax.compilation`): a Future of it, begun in a worker thread where `background`."""
+    shapes = jax.tree_util.tree_map(lambda x: (tuple(np.shape(x)), str(np.dtype(x.dtype))), args)
     key = (arb_env, keep_trace, figure, str(jax.tree_util.tree_structure(args)), str(shapes))
-    if key not in _EXECUTABLES:
-        if len(_EXECUTABLES) > 16:
-            _EXECUTABLES.clear()
-        rollouts = args[1]["method"].size * args[1]["user"].size
-        _EXECUTABLES[key] = exported.compile_exported(
-            f"evaluation program ({rollouts} rollouts)", _compiled_rollout(arb_env, keep_trace, figure), args,
-            key=("evaluation", keep_trace, figure, exported.env_key(arb_env)))
+    with _EXECUTABLES_LOCK:
+        if key not in _EXECUTABLES:
+            if len(_EXECUTABLES) > 16:
+                _EXECUTABLES.clear()
+            rollouts = args[1]["method"].size * args[1]["user"].size
+            compile_args = (f"evaluation program ({rollouts} rollouts)", _compiled_rollout(arb_env, keep_trace, figure),
+                            args, ("evaluation", keep_trace, figure, exported.env_key(arb_env)))
+            if background:
+                _EXECUTABLES[key] = compilation.ahead(exported.compile_exported, *compile_args)
+            else:
+                done = concurrent.futures.Future()
+                _EXECUTABLES[key] = done
+        else:
+            return _EXECUTABLES[key]
+    if not background:
+        try:
+            done.set_result(exported.compile_exported(*compile_args))
+        except BaseException as err:
+            done.set_exception(err)
+            with _EXECUTABLES_LOCK:
+                _EXECUTABLES.pop(key, None)
+            raise
     return _EXECUTABLES[key]
+
+
+def compile_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, keep_trace=True,
+                       seed_index=None, figure: tuple[str, str] | None = None) -> concurrent.futures.Future:
+    """Begins compiling, in a worker thread, the program `run_evaluation` will call with these
+    arguments (`actor_params` may be shapes, `jax.ShapeDtypeStruct`s); a Future of it."""
+    args, _ = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes,
+                               np.zeros(2, np.uint32), seed_index, figure, shapes_only=True)
+    return _executable(arb_env, args, keep_trace, figure is not None, background=True)
 
 
 def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, key, keep_trace=True,
@@ -178,7 +207,7 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
     """
     args, (m_n, s_n, u_n) = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key,
                                              seed_index, figure)
-    out = _executable(arb_env, args, keep_trace, figure is not None)(*args)
+    out = _executable(arb_env, args, keep_trace, figure is not None).result()(*args)
 
     def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
         x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])

@@ -125,9 +125,9 @@ def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, over
 
 
 def compiled_program(program: Program, label: str, fn, args: tuple, compiler_options=None):
-    """`fn` (a `sharding.sharded_vmap` function of `program`) compiled for `args`, through a kept
-    `jax.export` artifact where one device runs it (`arbjax.run.exported`); returns a function of
-    arguments shaped as `args`."""
+    """`fn` (a `sharding.sharded_vmap` function of `program`) compiled for `args` (arrays or
+    `jax.ShapeDtypeStruct`s), through a kept `jax.export` artifact where one device runs it
+    (`arbjax.run.exported`); returns a function of arguments shaped as `args`."""
     jitted, placed = fn.placed(args)
     call = exported.compile_exported(label, jitted, tuple(placed), compiler_options=compiler_options,
                                      key=(label, repr(program.config), exported.env_key(program.arb_env)))
@@ -178,7 +178,8 @@ def progress_bar(config: TrainConfig, done: int) -> tuple[Progress, Callable[[],
 
 def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: bool = False,
           overwrite: bool = False, progress: bool | Progress = True, devices: int | None = None,
-          stop_after: int | None = None, compile_cache: bool = True) -> Run:
+          stop_after: int | None = None, compile_cache: bool = True,
+          ahead: Callable[[Program], Any] | None = None) -> Run:
     """Trains `config.seeds` agents per reward variant of `config` into the run folder `run`
     (default `runs/<preset>`) and returns the `Run`.
 
@@ -191,6 +192,9 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
       devices: devices to shard the seeds x variants over (default: all JAX sees).
       stop_after: stop after this many episodes (a checkpoint is written; resume continues).
       compile_cache: keep compiled programs in the persistent cache (`arbjax.compilation`).
+      ahead: called with the training `Program` once it is built, before the set-up runs: to
+        begin compiling what follows the training meanwhile (`python -m arbjax.train` begins
+        the evaluation's programs, `arbjax.run.evaluation.compile_ahead`).
 
     Raises:
       UsageError: naming the bad option or file, before any file is touched.
@@ -206,12 +210,18 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
         print(f"compilation cache: {cache}")
     t0 = time.time()
     program = Program(config, devices)
+    # The training program compiles (on the state's shapes) while the set-up program compiles
+    # and runs, and `ahead` may start the programs that follow the training (the evaluation's).
+    chunk_label = f"training program ({config.chunk} episodes a call)"
+    pending = compilation.ahead(compiled_program, program, chunk_label, program.run_chunk,
+                                (program.state_shape(), program.variant_ids), sharding.LOOP_COMPILER_OPTIONS)
+    if ahead is not None:
+        ahead(program)
     state, done = _initial_state(program, run_dir, resume)
     stop = config.ddpg.num_episodes if stop_after is None else min(config.ddpg.num_episodes, stop_after)
     print(f"{config.seeds * len(config.variants)} agents on {program.mesh.size} "
           f"{program.mesh.devices.flat[0].platform} device(s)")
-    run_chunk = compiled_program(program, f"training program ({config.chunk} episodes a call)", program.run_chunk,
-                                 (state, program.variant_ids), sharding.LOOP_COMPILER_OPTIONS)
+    run_chunk = pending.result()
     timings = {"setup_s": time.time() - t0}
     report, close = progress_bar(config, done) if progress is True else (progress or None, None)
     t_train = time.time()
