@@ -23,18 +23,18 @@ step() {  # step NAME SECONDS COMMAND...: one bounded step, its wall time and ex
   echo "$name rc=$rc wall_s=$(python3 -c "print(round($(date +%s.%N) - $t0, 1))")" | tee -a "$OUT/steps.txt"
 }
 
-step paper_cold 150 python3 -m arbjax.train --preset paper --run "$work/paper_cold"
-step paper_warm 90 python3 -m arbjax.train --preset paper --run "$work/paper_warm"
+step paper_cold 120 python3 -m arbjax.train --preset paper --run "$work/paper_cold"
+step paper_warm 60 python3 -m arbjax.train --preset paper --run "$work/paper_warm"
 cp -r "$work/paper_warm/eval" "$OUT/paper_warm_eval" 2>/dev/null
 for r in paper_cold paper_warm; do cp "$work/$r/timings.json" "$OUT/${r}_timings.json" 2>/dev/null; done
-step vs_sb3 150 python3 benchmarks/vs_sb3.py --skip-sb3
+step vs_sb3 120 python3 benchmarks/vs_sb3.py --skip-sb3
 cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
-step compile_time 90 python3 benchmarks/compile_time.py --presets paper
+step compile_time 80 python3 benchmarks/compile_time.py --presets paper
 cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
 step train_throughput 60 python3 benchmarks/train_throughput.py
 cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
 cp benchmarks/README.md "$OUT/benchmarks_README.md" 2>/dev/null
-ARBJAX_CACHE_DIR=$(mktemp -d) step beyond_cold 150 python3 -m arbjax.train --preset beyond --run "$work/beyond"
+ARBJAX_CACHE_DIR=$(mktemp -d) step beyond_cold 120 python3 -m arbjax.train --preset beyond --run "$work/beyond"
 cp -r "$work/beyond/eval" "$OUT/beyond_eval" 2>/dev/null
 cp "$work/beyond/timings.json" "$OUT/beyond_timings.json" 2>/dev/null
 exit 0
