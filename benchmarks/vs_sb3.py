@@ -158,13 +158,15 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
     key = ("vs_sb3", networks, seeds, devices, args.unroll, {n: getattr(args, n) for n in _RUN_ARGS},
            exported.env_key(arb_env))
     quiet = io.StringIO()  # the compile lines of arbjax.compilation; this benchmark prints its own
-    init_c = exported.compile_exported(f"vs_sb3 {networks} x{seeds} init",
-                                       jax.jit(init, in_shardings=split, out_shardings=split), (keys,), key, out=quiet)
+    # The two programs compile side by side, as the main job's do (`arbjax.compilation.ahead`).
+    init_c = compilation.ahead(exported.compile_exported, f"vs_sb3 {networks} x{seeds} init",
+                               jax.jit(init, in_shardings=split, out_shardings=split), (keys,), key, None, quiet)
     state_shape = jax.eval_shape(shapes_of, keys)
     options = dict(sharding.LOOP_COMPILER_OPTIONS)
     run_c = exported.compile_exported(f"vs_sb3 {networks} x{seeds} run",
                                       jax.jit(run, in_shardings=split, out_shardings=split, compiler_options=options),
                                       (state_shape,), key, compiler_options=options, out=quiet)
+    init_c = init_c.result()
     compile_s = time.perf_counter() - start
     if warm and quiet.getvalue().count("(from the cache)") < 2:
         raise RuntimeError(f"the warm {networks} x{seeds} row compiled instead of loading: {quiet.getvalue()}")
