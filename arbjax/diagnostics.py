@@ -182,6 +182,7 @@ def compare(run_dirs: list[pathlib.Path], eval_dir: str = "eval") -> str:
 
 # An --out folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
 OUTPUT_FILES = only_files(("diagnostics.json", "diagnostics.md", "diagnostics.png"))
+WRITER = "arbjax.diagnostics"  # the name in the marker of an --out folder (`arbjax.errors`)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -216,7 +217,7 @@ def _main(argv: list[str] | None) -> int:
         return 0
     # The output folder is checked before the rollouts, not after.
     out = pathlib.Path(args.out or (pathlib.Path(args.run) / "diagnostics" if args.run else "runs/diagnostics"))
-    check_output_folder(out, "--run" if args.run and not args.out else "--out", OUTPUT_FILES)
+    check_output_folder(out, "--run" if args.run and not args.out else "--out", OUTPUT_FILES, WRITER)
     try:
         if args.episodes < 1:
             raise ValueError(f"--episodes={args.episodes}: must be >= 1")
@@ -251,7 +252,7 @@ def _main(argv: list[str] | None) -> int:
                        "decision_test": config.decision_test, "peak_threshold": config.peak_threshold,
                        "wrong_object_reward": config.wrong_object_reward, "user_set": config.user_set,
                        "subpolicy": str(config.subpolicy or "packaged")}
-    claim_output_folder(out, "arbjax.diagnostics", "--out", OUTPUT_FILES)
+    claim_output_folder(out, WRITER, "--out", OUTPUT_FILES)
     write_atomic(out / "diagnostics.json", json.dumps(summary, indent=2))
     table = markdown(summary)
     write_atomic(out / "diagnostics.md", table)

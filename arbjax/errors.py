@@ -9,10 +9,11 @@ is a bug in arbjax and keeps its traceback.
 
 Outputs follow one rule: no command deletes, replaces or writes into anything it did not write.
 Every folder arbjax writes holds a marker file, `.arbjax-output` (JSON: which command wrote it).
-A command writes into a folder only if it is new, empty, marked, or an older arbjax output that
-the command's own `legacy` test recognises (written before markers existed: a run folder whose
-`config.json` reads as a run, a sub-policy folder whose `config.json` reads as one, a folder
-holding only the files that command writes); `--overwrite` deletes only such a folder. A scratch
+A command writes into a folder only if it is new, empty, marked as that command's, or unmarked
+and an older arbjax output that the command's own `legacy` test recognises (written before
+markers existed: a run folder whose `config.json` reads as a run, a folder holding only the
+files that command writes). `--overwrite` deletes or replaces only a folder marked as that
+command's (`check_overwrite`): what a folder's files look like never counts there. A scratch
 name beside the user's (`RUN.replaced`) is the first free one (`RUN.replaced`, `RUN.replaced-2`,
 ...), claimed with an exclusive `mkdir` before anything moves there.
 """
@@ -132,12 +133,23 @@ def marker(path: pathlib.Path) -> dict | None:
     return data if isinstance(data, dict) and isinstance(data.get("written_by"), str) else None
 
 
-def is_arbjax_output(path: pathlib.Path, legacy: Callable[[pathlib.Path], bool] | None = None) -> bool:
-    """Whether `path` is a folder arbjax wrote: marked, or recognised by `legacy` (see the module)."""
+def written_by(path: pathlib.Path) -> str | None:
+    """The command whose marker `path` holds, or None."""
+    found = marker(path)
+    return None if found is None else found["written_by"]
+
+
+def is_arbjax_output(path: pathlib.Path, legacy: Callable[[pathlib.Path], bool] | None = None,
+                     writer: str | None = None) -> bool:
+    """Whether `path` is a folder arbjax wrote (`writer` wrote, where given): marked, or unmarked
+    and recognised by `legacy` (see the module)."""
     path = pathlib.Path(path)
     if not path.is_dir() or path.is_symlink():
         return False
-    return marker(path) is not None or (legacy is not None and legacy(path))
+    by = written_by(path)
+    if by is not None:
+        return writer is None or by == writer
+    return legacy is not None and legacy(path)
 
 
 def only_files(names: Iterable[str]) -> Callable[[pathlib.Path], bool]:
@@ -153,14 +165,36 @@ def only_files(names: Iterable[str]) -> Callable[[pathlib.Path], bool]:
     return test
 
 
-def check_output_folder(path: pathlib.Path, flag: str, legacy: Callable[[pathlib.Path], bool] | None = None) -> None:
-    """Before any work: UsageError naming `flag` unless arbjax may write into `path` (new, empty,
-    or arbjax's) and can (`check_writable_folder`)."""
+def check_output_folder(path: pathlib.Path, flag: str, legacy: Callable[[pathlib.Path], bool] | None = None,
+                        writer: str | None = None) -> None:
+    """Before any work: UsageError naming `flag` unless arbjax (the command `writer`, where given)
+    may write into `path` (new, empty, or its own) and can (`check_writable_folder`)."""
     path = pathlib.Path(path)
     check_writable_folder(path, flag)
-    if path.is_symlink() or (path.is_dir() and any(path.iterdir()) and not is_arbjax_output(path, legacy)):
+    by = written_by(path) if path.is_dir() and not path.is_symlink() else None
+    if by is not None and writer is not None and by != writer:
+        raise UsageError(f"{flag}={path}: written by {by}, not {writer}; choose a new or empty folder")
+    if path.is_symlink() or (path.is_dir() and any(path.iterdir()) and not is_arbjax_output(path, legacy, writer)):
         raise UsageError(f"{flag}={path}: holds files that arbjax did not write (no {MARKER} there); "
                          "choose a new or empty folder")
+
+
+def check_overwrite(path: pathlib.Path, writer: str, flag: str = "--overwrite", detail: str = "") -> None:
+    """Before any work: UsageError naming `flag` unless `path` is absent or a folder marked as
+    `writer`'s, the only folders `flag` may replace (`detail`: more on a folder without the marker)."""
+    path = pathlib.Path(path)
+    end = f"; {flag} touches nothing there"
+    if path.is_symlink():
+        raise UsageError(f"{flag}: {path} is a link, not a folder arbjax wrote{end}")
+    if not path.exists():
+        return
+    if not path.is_dir():
+        raise UsageError(f"{flag}: {path} is a file, not a folder{end}")
+    by = written_by(path)
+    if by is None:
+        raise UsageError(f"{flag}: {path}: no {MARKER} marker{detail}, so not a folder arbjax wrote{end}")
+    if by != writer:
+        raise UsageError(f"{flag}: {path}: written by {by}, not {writer}{end}")
 
 
 def claim_output_folder(path: pathlib.Path, writer: str, flag: str,
@@ -168,7 +202,7 @@ def claim_output_folder(path: pathlib.Path, writer: str, flag: str,
     """Makes `path` (checked as `check_output_folder` does) and marks it as `writer`'s output;
     removes the temp files a killed writer left there. Returns `path`."""
     path = pathlib.Path(path)
-    check_output_folder(path, flag, legacy)
+    check_output_folder(path, flag, legacy, writer)
     path.mkdir(parents=True, exist_ok=True)
     if marker(path) is None:
         write_atomic(path / MARKER, json.dumps({"written_by": writer}) + "\n")

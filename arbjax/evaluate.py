@@ -140,7 +140,7 @@ def _main(argv: list[str] | None, program: Program | None = None) -> int:
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
     out = run_dir / "eval" if args.out is None else pathlib.Path(args.out)
     out_flag = "--run" if args.out is None else "--out"
-    check_output_folder(out, out_flag, OUTPUT_FILES)
+    check_output_folder(out, out_flag, OUTPUT_FILES, "arbjax.evaluate")
     if args.recorded is not None:
         from arbjax.teleop import recording
 

@@ -58,7 +58,9 @@ def parser() -> argparse.ArgumentParser:
                         help="starting point for every other option: cpu (2 cores, minutes) or paper (GPU)")
     parser.add_argument("--run", default=None, help="run folder (default: runs/<preset>)")
     parser.add_argument("--resume", action="store_true", help="continue the run folder from its last checkpoint")
-    parser.add_argument("--overwrite", action="store_true", help="delete an existing run folder first")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="start a run folder this command wrote again (the old run goes once the new one has "
+                             "its first checkpoint)")
     parser.add_argument("--no-eval", action="store_true", help="skip the evaluation at the end")
     parser.add_argument("--devices", type=int, default=None,
                         help="devices to shard the seeds x variants over (default: all JAX sees)")

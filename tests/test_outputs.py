@@ -79,3 +79,38 @@ def test_a_kills_temp_files_go_at_the_next_start_only_in_arbjaxs_folders(tmp_pat
     (mine / ".draft.tmp").write_text("mine")
     assert errors.remove_stale_temps(mine) == [] and (mine / ".draft.tmp").exists()
     assert json.loads((out / errors.MARKER).read_text()) == {"written_by": "arbjax.test"}
+
+
+def test_a_folder_another_command_wrote_is_not_written_into(tmp_path):
+    """A marker names its writer: a folder one command wrote (a run) is not another's output
+    folder (a diagnostics --out, a sub-policy --out), and --overwrite replaces only the same
+    command's folder."""
+    run = errors.claim_output_folder(tmp_path / "run", "arbjax.train", "--run")
+    (run / "config.json").write_text("{}")
+    before = sorted(p.name for p in run.iterdir())
+    for check in (lambda: errors.check_output_folder(run, "--out", writer="arbjax.diagnostics"),
+                  lambda: errors.claim_output_folder(run, "arbjax.diagnostics", "--out")):
+        with pytest.raises(UsageError, match=r"^--out=.*run: written by arbjax.train, not arbjax.diagnostics"):
+            check()
+    with pytest.raises(UsageError, match=r"^--overwrite: .*run: written by arbjax.train, not arbjax.subpolicy"):
+        errors.check_overwrite(run, "arbjax.subpolicy")
+    errors.check_overwrite(run, "arbjax.train")
+    errors.claim_output_folder(run, "arbjax.train", "--run")  # its own writer writes there again
+    assert sorted(p.name for p in run.iterdir()) == before and errors.marker(run)["written_by"] == "arbjax.train"
+
+
+def test_overwrite_needs_the_marker_even_where_the_files_look_like_arbjaxs(tmp_path):
+    """An unmarked folder is written into where its files are all an older arbjax's (`legacy`),
+    but never replaced: --overwrite deletes only what the marker says arbjax wrote."""
+    old = tmp_path / "eval"
+    old.mkdir()
+    (old / "table1_sound.md").write_text("x")
+    with pytest.raises(UsageError, match=r"^--overwrite: .*eval: no \.arbjax-output marker"):
+        errors.check_overwrite(old, "arbjax.evaluate")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(UsageError, match="is a file, not a folder"):
+        errors.check_overwrite(tmp_path / "file", "arbjax.evaluate")
+    os.symlink(errors.claim_output_folder(tmp_path / "mine", "arbjax.evaluate", "--out"), tmp_path / "link")
+    with pytest.raises(UsageError, match="is a link"):
+        errors.check_overwrite(tmp_path / "link", "arbjax.evaluate")
+    assert sorted(p.name for p in old.iterdir()) == ["table1_sound.md"]

@@ -443,3 +443,24 @@ def test_cli_writes_a_dataset_and_refuses_to_overwrite(env, tmp_path, capsys, mo
         err = capsys.readouterr().err
         assert err.startswith("error: --out=") and err.count("\n") == 1 and "kept" not in err
     assert cli.main([*args, "--overwrite"]) == 0
+
+
+def test_cli_overwrite_replaces_only_a_dataset_folder_it_marked(tmp_path, capsys, monkeypatch):
+    """--overwrite refuses, before any generation, a folder without the marker (even one that
+    holds only a dataset's files) and one another command wrote; nothing there changes."""
+    from arbjax.rrt_dataset import __main__ as cli
+
+    monkeypatch.setattr(cli.dataset_lib, "generate", lambda *a, **k: pytest.fail("generation started"))
+    unmarked = tmp_path / "unmarked"
+    unmarked.mkdir()
+    (unmarked / cli.FILE_NAME).write_bytes(b"the user's own file")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".arbjax-output").write_text(json.dumps({"written_by": "arbjax.train"}))
+    (run / cli.FILE_NAME).write_bytes(b"x")
+    for out, words in ((unmarked, "no .arbjax-output marker"), (run, "written by arbjax.train, not arbjax.rrt_dataset")):
+        before = sorted((p.name, p.read_bytes()) for p in out.iterdir())
+        assert cli.main(["--num-trajectories", "2", "--out", str(out), "--overwrite"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --overwrite: ") and err.count("\n") == 1 and words in err, err
+        assert sorted((p.name, p.read_bytes()) for p in out.iterdir()) == before

@@ -77,6 +77,11 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, env, policy):
     with pytest.raises(FileExistsError, match="not a sub-policy folder arbjax wrote"):
         subpolicy.save(policy, mine, overwrite=True)
     assert sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
+    # A checkpoint without the marker (an older arbjax's, or copied by hand) is not replaced either.
+    (out / ".arbjax-output").unlink()
+    with pytest.raises(FileExistsError, match="not a sub-policy folder arbjax wrote"):
+        subpolicy.save(policy, out, overwrite=True)
+    assert subpolicy.load(out, env.config) and not (out / ".arbjax-output").exists()
 
 
 @pytest.mark.slow
@@ -164,11 +169,20 @@ def test_cli_checks_every_option_before_training_in_one_line(tmp_path, capsys):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "thesis.tex").write_text("mine")
+    # A folder another command of arbjax's wrote (a run), and an unmarked one that looks like a checkpoint.
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".arbjax-output").write_text(json.dumps({"written_by": "arbjax.train"}))
+    unmarked = tmp_path / "unmarked"
+    unmarked.mkdir()
+    (unmarked / "config.json").write_text(json.dumps({"subpolicy": {}}))
     base = ["--dataset", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "out")]
     for extra, words in ((["--eval-episodes", "0"], "--eval-episodes=0: must be an integer >= 1"),
                          (["--steps", "0"], "--steps=0: must be an integer >= 1"),
                          (["--out", str(mine)], "exists; pass --overwrite"),
-                         (["--out", str(mine), "--overwrite"], "is not a sub-policy folder arbjax wrote")):
+                         (["--out", str(mine), "--overwrite"], "no .arbjax-output marker"),
+                         (["--out", str(run), "--overwrite"], "written by arbjax.train, not arbjax.subpolicy"),
+                         (["--out", str(unmarked), "--overwrite"], "no .arbjax-output marker")):
         assert cli.main(base + extra) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("error: ") and words in err, err
@@ -178,4 +192,5 @@ def test_cli_checks_every_option_before_training_in_one_line(tmp_path, capsys):
                           timeout=120)
     lines = [line for line in proc.stderr.splitlines() if line and not line.startswith("Failed to import")]
     assert proc.returncode == 2 and lines == ["error: --eval-episodes=-1: must be an integer >= 1"], proc.stderr
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"] and (mine / "thesis.tex").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "run", "unmarked"]
+    assert (mine / "thesis.tex").read_text() == "mine" and sorted(p.name for p in run.iterdir()) == [".arbjax-output"]

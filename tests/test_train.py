@@ -265,6 +265,11 @@ def _damage(run, what):
     elif what == "unmarked-config-truncated":  # a folder arbjax did not mark, its config.json no run's
         (run / ".arbjax-output").unlink()
         (run / "config.json").write_text((run / "config.json").read_text()[:40])
+    elif what == "marked-by-dataset":  # a folder another command of arbjax's wrote
+        (run / ".arbjax-output").write_text(json.dumps({"written_by": "arbjax.rrt_dataset"}))
+    elif what == "unmarked-with-users-file":  # a run without the marker, and a file of the user's in it
+        (run / ".arbjax-output").unlink()
+        (run / "thesis.tex").write_text("mine")
     elif what == "user-folder-in-out":
         (run / "mine").mkdir()
         (run / "mine" / "thesis.tex").write_text("mine")
@@ -290,6 +295,8 @@ FAULTS = [
     ("train", "config-empty", ["--resume"], "config.json: damaged"),
     ("train", "config-unknown-key", ["--resume"], "unknown keys ['learning_speed']"),
     ("train", "unmarked-config-truncated", ["--overwrite"], "config.json: damaged"),
+    ("train", "unmarked-with-users-file", ["--overwrite"], "no .arbjax-output marker"),
+    ("train", "marked-by-dataset", ["--overwrite"], "written by arbjax.rrt_dataset, not arbjax.train"),
     ("train", None, ["--resume", "--stop-after", "-1"], "--stop-after=-1: must be an integer >= 1"),
     ("train", None, ["--stop-after", "0", "--overwrite"], "--stop-after=0"),
     ("train", "checkpoints-damaged", ["--resume"], "every checkpoint is damaged"),
@@ -309,6 +316,10 @@ FAULTS = [
     ("diagnostics", None, ["--out", "RUN/config.json/diag"], "config.json is a file, not a folder"),
     ("diagnostics", "user-folder-in-out", ["--out", "COPY/mine"], "mine: holds files that arbjax did not write"),
     ("teleop", "user-folder-in-out", ["--record-dir", "COPY/mine"], "mine: holds files that arbjax did not write"),
+    # Another command's folder (the run itself) as an output folder: nothing is written there.
+    ("evaluate", None, ["--out", "COPY"], "written by arbjax.train, not arbjax.evaluate"),
+    ("diagnostics", None, ["--out", "COPY"], "written by arbjax.train, not arbjax.diagnostics"),
+    ("teleop", None, ["--record-dir", "COPY", "--actor-seed", "7"], "written by arbjax.train, not arbjax.teleop"),
 ]
 
 

@@ -18,7 +18,14 @@ import jax
 import tqdm
 
 from arbjax import env as env_lib
-from arbjax.errors import UsageError, check_output_folder, claim_output_folder, only_files, run_cli
+from arbjax.errors import (
+    UsageError,
+    check_output_folder,
+    check_overwrite,
+    claim_output_folder,
+    only_files,
+    run_cli,
+)
 from arbjax.rrt_dataset import dataset as dataset_lib
 from arbjax.rrt_dataset import files
 from arbjax.rrt_dataset.config import DatasetConfig
@@ -26,6 +33,7 @@ from arbjax.rrt_dataset.config import DatasetConfig
 FILE_NAME = "rrt_dataset.npz"
 # An --out folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
 OUTPUT_FILES = only_files((FILE_NAME, "rrt_dataset.json"))
+WRITER = "arbjax.rrt_dataset"  # the name in the marker of an --out folder
 DEFAULT_REPLAY_NOISE = DatasetConfig().replay_noise
 
 
@@ -52,7 +60,7 @@ def parser() -> argparse.ArgumentParser:
                         help="problems per compiled call (default: 256 on CPU, 8192 otherwise); "
                              "the dataset does not depend on it")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing dataset in --out")
+                        help="replace the dataset in an --out folder this command wrote")
     parser.add_argument("--scene", default=env_lib.DEFAULT_SCENE, choices=tuple(env_lib.SCENES),
                         help="the env scene the problems are drawn in (arbjax.env.SCENES)")
     parser.add_argument("--replay-noise", type=float, default=DEFAULT_REPLAY_NOISE,
@@ -69,7 +77,9 @@ def _main(argv: list[str] | None) -> int:
     # Everything is checked before the generation, which takes hours at 24K trajectories.
     if path.exists() and not args.overwrite:
         raise UsageError(f"--out={args.out}: {path} exists; pass --overwrite to replace it")
-    check_output_folder(args.out, "--out", OUTPUT_FILES)
+    if path.exists():  # --overwrite replaces a dataset only in a folder this command marked
+        check_overwrite(args.out, WRITER)
+    check_output_folder(args.out, "--out", OUTPUT_FILES, WRITER)
     batch_size = default_batch_size() if args.batch_size is None else args.batch_size
     try:
         config = DatasetConfig(batch_size=batch_size, replay_noise=args.replay_noise)
@@ -102,7 +112,7 @@ def _main(argv: list[str] | None) -> int:
           + ", ".join(f"{k} {v}" for k, v in discarded.items()))
     print(f"{int(data.length.sum())} samples; {seconds:.1f} s including compilation "
           f"({data.num_trajectories / seconds:.1f} kept trajectories/s)")
-    claim_output_folder(args.out, "arbjax.rrt_dataset", "--out", OUTPUT_FILES)
+    claim_output_folder(args.out, WRITER, "--out", OUTPUT_FILES)
     try:
         files.save(data, path, overwrite=args.overwrite)
     except FileExistsError as e:

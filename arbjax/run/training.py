@@ -23,9 +23,9 @@ import numpy as np
 from arbjax import compilation, sharding, subpolicy
 from arbjax.errors import (
     UsageError,
+    check_overwrite,
     check_writable_folder,
     claim_output_folder,
-    is_arbjax_output,
     move_aside,
     write_atomic,
 )
@@ -38,6 +38,7 @@ from arbjax.run.program import Program, TrainConfig
 # head features, the episode extras), for the paper's networks; tests/test_train.py pins it
 # against the program's state shapes.
 REPLAY_BYTES_PER_TRANSITION = 400
+WRITER = "arbjax.train"  # the name in a run folder's marker (`arbjax.errors`)
 
 # progress(episodes done, episodes planned, the last chunk's metrics per variant: success, R_env)
 Progress = Callable[[int, int, dict[str, dict[str, float]]], None]
@@ -70,14 +71,8 @@ def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, o
         raise UsageError(f"--resume: {run_dir} does not exist (start it without --resume)")
     if resume and overwrite:
         raise UsageError("--resume and --overwrite: choose one")
-    if overwrite and run_dir.exists() and not is_arbjax_output(run_dir, runs.is_run_folder):
-        why = "no .arbjax-output marker"
-        try:
-            runs.read_config(run_dir)
-        except UsageError as err:
-            why += f", and {err}"
-        raise UsageError(f"--overwrite: {run_dir} is not a folder arbjax wrote ({why}); --overwrite touches "
-                         "nothing there")
+    if overwrite:
+        check_overwrite(run_dir, WRITER, detail=_unmarked_detail(run_dir))
     if resume and run_dir.exists():
         try:
             saved = runs.read_config(run_dir)
@@ -87,6 +82,15 @@ def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, o
             diff = saved.differences(config)
             raise UsageError(f"--resume with other options than the run's (saved, given): {diff}")
     check_writable_folder(run_dir.parent if overwrite and run_dir.exists() else run_dir, "--run")
+
+
+def _unmarked_detail(run_dir: pathlib.Path) -> str:
+    """What a folder without the marker holds, for --overwrite's refusal: a run's config.json, or why not."""
+    try:
+        runs.read_config(run_dir)
+    except UsageError as err:
+        return f" (and {err})"
+    return " (a run of an older arbjax, or copied without it: move or delete it yourself)"
 
 
 def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite: bool, devices: int | None,
@@ -117,7 +121,7 @@ def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, over
         replaced = move_aside(run_dir, ".replaced")
         print(f"--overwrite: the old run is kept in {replaced} until this one's first checkpoint")
     if sharding.is_primary():
-        claim_output_folder(run_dir, "arbjax.train", "--run", legacy=runs.is_run_folder)
+        claim_output_folder(run_dir, WRITER, "--run", legacy=runs.is_run_folder)
         runs.remove_partial_checkpoints(run_dir)
         if not resume:  # a resumed run's config.json is the one it was checked against
             runs.write_config(run_dir, config)

@@ -25,7 +25,7 @@ from arbjax.subpolicy.checkpoint import (  # noqa: F401 - the package's API
     CHECKPOINT_VERSION,
     PACKAGED_CHECKPOINT,
     PACKAGED_CHECKPOINTS,
-    is_checkpoint_folder,
+    WRITER,
     load,
     packaged_checkpoint,
     save,

@@ -15,7 +15,7 @@ import jax
 
 from arbjax import env as env_lib
 from arbjax import subpolicy
-from arbjax.errors import UsageError, check_writable_folder, is_arbjax_output, run_cli
+from arbjax.errors import UsageError, check_overwrite, check_writable_folder, run_cli
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,9 +52,7 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.Su
     out = pathlib.Path(args.out)
     if os.path.lexists(out) and not args.overwrite:
         raise UsageError(f"--out={out}: exists; pass --overwrite to replace it")
-    if os.path.lexists(out) and not is_arbjax_output(out, subpolicy.is_checkpoint_folder):
-        raise UsageError(f"--overwrite: {out} is not a sub-policy folder arbjax wrote (no .arbjax-output marker, "
-                         "no sub-policy config.json); --overwrite touches nothing there")
+    check_overwrite(out, subpolicy.WRITER)
     check_writable_folder(out.parent, "--out")
     return args, config
 

@@ -19,6 +19,7 @@ from arbjax import errors
 from arbjax.subpolicy.network import SubPolicy, SubPolicyConfig, _task_fields, init_params
 
 CHECKPOINT_VERSION = 1
+WRITER = "arbjax.subpolicy"  # the name in a checkpoint folder's marker (`arbjax.errors`)
 PACKAGED_CHECKPOINT = pathlib.Path(__file__).parents[1] / "data" / "subpolicy"
 # The checkpoint shipped for each named scene (`arbjax.env.SCENES`).
 PACKAGED_CHECKPOINTS = {"paper": PACKAGED_CHECKPOINT, "tall": PACKAGED_CHECKPOINT.with_name("subpolicy_tall")}
@@ -41,43 +42,35 @@ def _config_json(policy_config: SubPolicyConfig, env_config: env_lib.EnvConfig) 
             "env": dataclasses.asdict(env_config)}
 
 
-def is_checkpoint_folder(path: pathlib.Path) -> bool:
-    """Whether `path` holds a sub-policy checkpoint (its `config.json` names a sub-policy): the
-    `legacy` rule of `arbjax.errors` for a folder written before the output markers."""
-    try:
-        meta = json.loads((pathlib.Path(path) / "config.json").read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError):
-        return False
-    return isinstance(meta, dict) and isinstance(meta.get("subpolicy"), dict)
-
-
 def save(policy: SubPolicy, directory: str | pathlib.Path, metrics: dict | None = None,
          overwrite: bool = False) -> pathlib.Path:
     """Writes an orbax checkpoint of the parameters plus `config.json` (impure).
 
     The checkpoint is written into a new folder beside `directory` (`NAME.tmp`, or the first free
-    `NAME.tmp-N`) and renamed into place; with `overwrite`, an existing checkpoint folder of
-    arbjax's is moved aside first and deleted last. A folder arbjax did not write is never
-    replaced, and the unfinished folders of a killed save are removed.
+    `NAME.tmp-N`) and renamed into place; with `overwrite`, an existing checkpoint folder (one
+    whose marker names `WRITER`) is moved aside first and deleted last. Any other folder is
+    never replaced, and the unfinished folders of a killed save are removed.
     """
     import orbax.checkpoint as ocp
 
     directory = pathlib.Path(directory).resolve()
     if directory.exists() and not overwrite:
         raise FileExistsError(f"{directory} exists; pass overwrite=True (--overwrite) to replace it")
-    if os.path.lexists(directory) and not errors.is_arbjax_output(directory, is_checkpoint_folder):
-        raise FileExistsError(f"{directory}: not a sub-policy folder arbjax wrote; nothing there is replaced")
+    if os.path.lexists(directory) and not (directory.is_dir() and not directory.is_symlink()
+                                           and errors.written_by(directory) == WRITER):
+        raise FileExistsError(f"{directory}: not a sub-policy folder arbjax wrote (no {errors.MARKER} marker of "
+                              f"{WRITER}); nothing there is replaced")
     directory.parent.mkdir(parents=True, exist_ok=True)
     for old in directory.parent.glob(glob.escape(directory.name) + ".tmp*"):
         if old.is_dir() and not old.is_symlink() and (errors.marker(old) or {}).get("unfinished"):
             shutil.rmtree(old)
     tmp = errors.claim_free(directory, ".tmp")
-    errors.write_atomic(tmp / errors.MARKER, json.dumps({"written_by": "arbjax.subpolicy", "unfinished": True}))
+    errors.write_atomic(tmp / errors.MARKER, json.dumps({"written_by": WRITER, "unfinished": True}))
     ocp.PyTreeCheckpointer().save(tmp / "params", jax.tree_util.tree_map(np.asarray, policy.params))
     meta = _config_json(policy.config, policy.env_config)
     meta["metrics"] = metrics or {}
     errors.write_atomic(tmp / "config.json", json.dumps(meta, indent=2))
-    errors.write_atomic(tmp / errors.MARKER, json.dumps({"written_by": "arbjax.subpolicy"}))
+    errors.write_atomic(tmp / errors.MARKER, json.dumps({"written_by": WRITER}))
     aside = errors.move_aside(directory, ".replaced") if directory.exists() else None
     tmp.rename(directory)
     if aside is not None:

@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         config.validate()
         # Before the run is loaded and the step compiled (Session makes and marks the folder).
         check_output_folder(pathlib.Path(config.record_dir or pathlib.Path(args.run) / "teleop"), "--record-dir",
-                            RECORDINGS)
+                            RECORDINGS, "arbjax.teleop")
         run = server.load_run(args.run, config.actor_seed)
         session = server.Session(run, config)
     except (ValueError, OSError) as err:
