@@ -71,6 +71,7 @@ from arbjax.run.rollouts import (  # noqa: F401
 evaluate = evaluation.evaluate
 
 OUTPUT_FILES = evaluation.OUTPUT_FILES
+WRITER = "arbjax.evaluate"  # the name in the marker of an --out folder
 
 
 def parser() -> argparse.ArgumentParser:
@@ -94,6 +95,15 @@ def parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_output(run_dir: pathlib.Path, out: str | None = None) -> tuple[pathlib.Path, str]:
+    """The evaluation's output folder (`out`, default RUN/eval) and the flag that names it,
+    checked before any work: new, empty, or the evaluation's own (`arbjax.errors`)."""
+    path = pathlib.Path(run_dir) / "eval" if out is None else pathlib.Path(out)
+    flag = "--run" if out is None else "--out"
+    check_output_folder(path, flag, OUTPUT_FILES, WRITER)
+    return path, flag
+
+
 def main(argv: list[str] | None = None, program: Program | None = None) -> int:
     """The command line; `program`: the run's `Program` when the caller has built it (the main
     job, `arbjax.train`), so that nothing of it is built twice."""
@@ -111,7 +121,7 @@ def _recorded(run: loading.Run, args: argparse.Namespace, out: pathlib.Path, out
                                                 num_goals=c.num_goals, include_aborted=args.include_aborted)
     except ValueError as err:
         raise UsageError(f"--recorded={args.recorded}: {err}") from None
-    claim_output_folder(out, "arbjax.evaluate", out_flag, OUTPUT_FILES)
+    claim_output_folder(out, WRITER, out_flag, OUTPUT_FILES)
     ev = run_recorded_evaluation(task, run.actor_params, run.config.variants, run.config.seeds,
                                  run.methods, evalset)
     rows = sound_rows(ev)
@@ -138,9 +148,7 @@ def _main(argv: list[str] | None, program: Program | None = None) -> int:
     evaluation.check_episodes(episodes, args.paper_episodes)
     if not runs.checkpoints(run_dir):
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
-    out = run_dir / "eval" if args.out is None else pathlib.Path(args.out)
-    out_flag = "--run" if args.out is None else "--out"
-    check_output_folder(out, out_flag, OUTPUT_FILES, "arbjax.evaluate")
+    out, out_flag = check_output(run_dir, args.out)
     if args.recorded is not None:
         from arbjax.teleop import recording
 
@@ -160,7 +168,7 @@ def _main(argv: list[str] | None, program: Program | None = None) -> int:
     print(source_line(run.checkpoint, run.episodes, config.ddpg.num_episodes))
     if args.recorded is not None:
         return _recorded(run, args, out, out_flag, t0)
-    claim_output_folder(out, "arbjax.evaluate", out_flag, OUTPUT_FILES)
+    claim_output_folder(out, WRITER, out_flag, OUTPUT_FILES)
     tables: Tables = evaluate(run, episodes, args.seed, args.paper_episodes)
     tables.write(out, out_flag)
     print(tables.sound_markdown())

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import pathlib
 import sys
 import types
 from typing import Any
@@ -120,6 +121,8 @@ def _main(argv: list[str] | None) -> int:
             set_cpu_devices(cpu_device_count(args.cpu_devices), explicit=True)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    if args.resume and not args.no_eval:  # the evaluation's folder, before any training (a new run's is new)
+        evaluate.check_output(pathlib.Path(args.run or f"runs/{config.preset}"))
     sharding.initialize_distributed_from_env()
     run = training.train(config, args.run, resume=args.resume, overwrite=args.overwrite, devices=args.devices,
                          stop_after=args.stop_after, compile_cache=not args.no_compile_cache)

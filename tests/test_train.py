@@ -366,6 +366,23 @@ def test_overwrite_never_touches_a_folder_the_user_made(stopped_run, tmp_path, c
     assert (run / ".arbjax-output").exists()
 
 
+def test_the_evaluation_folder_is_checked_before_the_training(stopped_run, tmp_path, capsys):
+    """The evaluation at the end writes RUN/eval: a folder of the user's there is refused in one
+    line before any episode is trained, and nothing of the run or of that folder changes."""
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    (run / "eval").mkdir()
+    (run / "eval" / "thesis.tex").write_text("mine")
+    before = _snapshot(run)
+    capsys.readouterr()
+    assert train.main([a for a in TINY if a != "--no-eval"] + ["--run", str(run), "--resume"]) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line and not line.startswith("Failed to import")]
+    assert lines == [f"error: --run={run / 'eval'}: holds files that arbjax did not write (no .arbjax-output "
+                     "there); choose a new or empty folder"], err
+    assert _snapshot(run) == before
+
+
 def test_files_outside_a_run_are_refused_in_one_line(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("mine")
     assert train.main(TINY + ["--run", str(tmp_path / "notes.txt"), "--overwrite"]) == 2
