@@ -58,6 +58,10 @@ def requests(draw):
     """A request built from fields that smuggling attempts use, and what it must be read as."""
     method = draw(st.sampled_from(["GET", "POST", "OPTIONS", "PUT", "G\x00T"]))
     fields = [("Host", "127.0.0.1:8000")] + draw(st.lists(st.tuples(NAMES, VALUES), max_size=5))
+    # A field's value may go on over a line that starts with a space or tab (obs-fold).
+    folds = draw(st.lists(st.sampled_from(["", "", "", " x", "\t", "  17"]), min_size=len(fields),
+                          max_size=len(fields)))
+    fields = [(k, v + ("\r\n" + f if f else "")) for (k, v), f in zip(fields, folds)]
     body = draw(st.binary(max_size=MAX_BODY + 64))
     head = f"{method} /api HTTP/1.1\r\n" + "".join(f"{k}: {v}\r\n" for k, v in fields) + "\r\n"
     try:
@@ -71,12 +75,15 @@ def requests(draw):
 @given(requests(), st.lists(st.integers(0, 2000), max_size=6))
 @example((b"GET /api HTTP/1.1\r\nHost: 127.0.0.1:8000\r\nContent-Type: \n\r\nHost: 0\r\n\r\n",
           [("Host", "127.0.0.1:8000"), ("Content-Type", "\n"), ("Host", "0")], b""), [])
+@example((b"POST /api HTTP/1.1\r\nHost: 127.0.0.1:8000\r\nContent-Length:\r\n 3\r\n\r\nabc",
+          [("Host", "127.0.0.1:8000"), ("Content-Length", "\r\n 3")], b"abc"), [])
 def test_framing_follows_rfc_9112_section_6(built, cuts):
     """A repeated Content-Length or any Transfer-Encoding is a 400, and so is a head line not
-    ended by CRLF; one Content-Length frames exactly that many bytes of body, and no byte beyond."""
+    ended by CRLF or a field folded over two lines (obs-fold); one Content-Length frames exactly
+    that many bytes of body, and no byte beyond."""
     data, fields, body = built
     out = _read(data, cuts)
-    if any("\r" in v or "\n" in v for _, v in fields):  # a bare CR or LF inside the head
+    if any("\r" in v or "\n" in v for _, v in fields):  # a bare CR or LF, or a folded field, inside the head
         assert isinstance(out, framing.BadRequest) and out.status == 400
         return
     names = [k.lower() for k, _ in fields]

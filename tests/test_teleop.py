@@ -532,7 +532,10 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
                              b"Transfer-Encoding: chunked\r\n",
                              b"X-Pad: \n\r\nContent-Length: 17\r\n",  # a bare LF that ends the head early
                              b"Content-Length: 17\n",  # a line ended by a bare LF
-                             b"X-Pad: a\rContent-Length: 17\r\n"):  # a bare CR
+                             b"X-Pad: a\rContent-Length: 17\r\n",  # a bare CR
+                             b"X-Pad: a\r\n b\r\nContent-Length: 17\r\n",  # a field folded onto the next line
+                             b"Content-Length:\r\n 17\r\n",  # Content-Length itself folded
+                             b"Content-Length: 17\r\n\tX-Pad: a\r\n"):  # folded with a tab
             raw = socket.create_connection((host, port), timeout=5)
             raw.sendall(post + framing_head + b"\r\n" + claim_body + smuggled)
             reply = b""

@@ -10,6 +10,9 @@ what the page's server is stricter about than h11 (RFC 9112 lets a server refuse
   - a line of the head not ended by CRLF: a bare LF or a bare CR (RFC 9112 section 2.2 lets a
     server read a bare LF as a line's end; a proxy in front may not, and the two would then
     disagree on where a field, or the head, ends): 400;
+  - a field folded onto the next line, which starts with a space or a tab (obs-fold; RFC 9112
+    section 5.2 lets a server unfold it, as h11 does, or refuse it; a proxy that does neither
+    reads another field, or none): 400;
   - a body over `max_body` bytes: 413, refused before the body is read.
 
 Every refusal is a `BadRequest` (status and reason) after which the server answers once and
@@ -71,14 +74,19 @@ def _field_counts(head: bytes) -> dict[bytes, int]:
 
 _BARE_LF = re.compile(rb"(?<!\r)\n")
 _BARE_CR = re.compile(rb"\r(?!\n)")
+_FOLD = re.compile(rb"\n[ \t]")
 
 
 def check_line_ends(head: bytes) -> None:
-    """BadRequest unless every line of the head, its empty last line included, ends in CRLF."""
+    """BadRequest unless every line of the head, its empty last line included, ends in CRLF,
+    and no line after the request line starts with a space or a tab (obs-fold)."""
     if _BARE_LF.search(head):
         raise BadRequest(400, "a line of the request head ends in a bare LF: lines end in CRLF")
     if _BARE_CR.search(head):
         raise BadRequest(400, "the request head holds a bare CR: lines end in CRLF")
+    if _FOLD.search(head):
+        raise BadRequest(400, "a header field is folded onto a line that starts with a space or tab (obs-fold): "
+                              "send each field on one line")
 
 
 def check_framing(event: h11.Request, head: bytes, max_body: int) -> dict[str, str]:
