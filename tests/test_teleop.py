@@ -543,16 +543,20 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
                 reply += chunk
             raw.close()
             assert reply.startswith(b"HTTP/1.1 400") and reply.count(b"HTTP/1.1 ") == 1, (framing_head, reply)
-        # A slow body: the one deadline covers the head and the body.
-        slow = socket.create_connection((host, port), timeout=10)
-        slow.sendall(post + b"Content-Length: 17\r\n\r\n{")
+        # A slow head, then a slow body: one deadline, from the connection's start, covers both.
         t0 = time.monotonic()
-        try:
-            while slow.recv(100):
-                pass
-        except ConnectionResetError:
-            pass
-        assert time.monotonic() - t0 < server.REQUEST_DEADLINE_S + 1.5
+        slow = socket.create_connection((host, port), timeout=10)
+        slow_head = post + b"Content-Length: 17\r\n\r\n"
+        for i in range(0, len(slow_head), len(slow_head) // 8 + 1):  # the head over 2 s
+            slow.sendall(slow_head[i:i + len(slow_head) // 8 + 1])
+            time.sleep(0.25)
+        while time.monotonic() - t0 < server.REQUEST_DEADLINE_S + 3 and _is_open(slow):
+            try:
+                slow.sendall(b" ")  # a body byte every 0.2 s
+            except OSError:
+                break
+            time.sleep(0.2)
+        assert server.REQUEST_DEADLINE_S - 0.5 < time.monotonic() - t0 < server.REQUEST_DEADLINE_S + 1.2
         slow.close()
         # Drip-fed headers: more than MAX_PENDING of them; the oldest go, the page still loads,
         # and every one is cut by the header deadline.
@@ -599,6 +603,58 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
         srv.server_close()
         thread.join(timeout=5)
     assert "Traceback" not in capsys.readouterr().err
+
+
+def _is_open(sock) -> bool:
+    """Whether the server has not closed `sock` (nothing to read yet, and no end of stream)."""
+    sock.setblocking(False)
+    try:
+        return sock.recv(1, socket.MSG_PEEK) != b""
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        sock.setblocking(True)
+
+
+def test_http_front_caps_the_connections_of_one_client(loaded, tmp_path, monkeypatch):
+    """One client address holds at most MAX_PER_CLIENT connections: past it, its newcomer takes
+    the slot of its own oldest unfinished request, and another client's requests are not cut."""
+    from arbjax.teleop import bounds
+
+    monkeypatch.setattr(bounds, "MAX_PER_CLIENT", 4)
+    session = make_session(loaded, tmp_path, port=0, method="direct")
+    srv, thread = server.serve_in_thread(session)
+    port = srv.server_address[1]
+    head = (b"POST /api HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nContent-Type: application/json\r\n"
+            b"Content-Length: 17\r\n\r\n{" % port)
+
+    def slow_request(source):
+        sock = socket.socket()
+        sock.settimeout(5)
+        sock.bind((source, 0))
+        sock.connect(("127.0.0.1", port))
+        sock.sendall(head)
+        time.sleep(0.05)  # accepted in this order
+        return sock
+
+    try:
+        other = [slow_request("127.0.0.3") for _ in range(2)]
+        flood = [slow_request("127.0.0.2") for _ in range(10)]
+        time.sleep(0.5)
+        assert [_is_open(s) for s in flood] == [False] * 6 + [True] * 4
+        assert all(_is_open(s) for s in other)  # not cut for the other client's flood
+        for sock in (other[0], flood[-1]):
+            sock.sendall(b'"type": "claim"}')
+            assert sock.recv(200).startswith(b"HTTP/1.1 200")
+        for sock in other + flood:
+            sock.close()
+    finally:
+        srv.shutdown()
+        session.stop()
+        srv.server_close()
+        thread.join(timeout=5)
 
 
 def test_access_token_beyond_loopback(loaded, tmp_path):
