@@ -36,6 +36,7 @@ from arbjax.errors import (
     check_output_folder,
     claim_output_folder,
     only_files,
+    remove_stale_temps,
     run_cli,
     write_atomic,
 )
@@ -235,6 +236,7 @@ def _main(argv: list[str] | None) -> int:
             eval_env = make_task(config, env, subpolicy.load(config.subpolicy, env.config), arbitration.EVAL_USERS)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    remove_stale_temps(out)  # what a killed run left half-written, before the rollouts
     compilation.enable_cache()
     t0 = time.time()
     if args.run is not None:

@@ -229,10 +229,15 @@ def remove_stale_temps(path: pathlib.Path) -> list[pathlib.Path]:
 def _writer_alive(name: str) -> bool:
     """Whether the process named in a temp file's name (`_TEMP_PID`) is running."""
     found = _TEMP_PID.search(name)
-    if found is None:
+    return found is not None and process_alive(int(found.group(1)))
+
+
+def process_alive(pid: object) -> bool:
+    """Whether `pid` (an integer; anything else is no process) names a running process."""
+    if not isinstance(pid, int) or isinstance(pid, bool) or pid <= 0:
         return False
     try:
-        os.kill(int(found.group(1)), 0)
+        os.kill(pid, 0)
     except (ProcessLookupError, OverflowError):  # no such process (or no such pid at all)
         return False
     except PermissionError:  # another user's process

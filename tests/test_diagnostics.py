@@ -1,11 +1,13 @@
 """`python -m arbjax.diagnostics`: phase statistics with known answers, and the command itself."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
-from arbjax import diagnostics, evaluate
+from arbjax import diagnostics, errors, evaluate
 
 
 def test_phase_means_of_hand_made_episodes():
@@ -66,3 +68,20 @@ def test_compare_reads_each_runs_evaluation_folder(tmp_path):
     assert "| b | 80.0 ± 2.0% / 1.0% |" in diagnostics.compare([b], "eval_validation")
     with pytest.raises(ValueError, match=r"b/eval/table1_sound.csv: missing"):
         diagnostics.compare([a, b])
+
+
+def test_a_kills_temp_files_go_before_the_rollouts(tmp_path, monkeypatch):
+    """A diagnostics.json a kill left half-written (its temp file) in --out is removed at the
+    next start, before the rollouts, not after them."""
+    out = errors.claim_output_folder(tmp_path / "diag", diagnostics.WRITER, "--out")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid no process has now
+    stale = out / f".diagnostics.json.{dead.pid}.x1y2.tmp"
+    stale.write_text("{half")
+
+    def rollouts(*args, **kwargs):
+        raise RuntimeError(f"rollouts started; the temp file {'is still there' if stale.exists() else 'is gone'}")
+
+    monkeypatch.setattr(diagnostics.evaluate, "run_evaluation", rollouts)
+    with pytest.raises(RuntimeError, match="the temp file is gone"):
+        diagnostics.main(["--episodes", "1", "--users", "straight", "--out", str(out)])

@@ -464,3 +464,26 @@ def test_cli_overwrite_replaces_only_a_dataset_folder_it_marked(tmp_path, capsys
         err = capsys.readouterr().err
         assert err.startswith("error: --overwrite: ") and err.count("\n") == 1 and words in err, err
         assert sorted((p.name, p.read_bytes()) for p in out.iterdir()) == before
+
+
+def test_cli_removes_a_kills_temp_files_before_the_generation(tmp_path, monkeypatch):
+    """The dataset a kill left half-written (its temp file, hundreds of MB at 24K trajectories)
+    goes at the next start, before the hours of generation, not after them."""
+    import subprocess
+    import sys
+
+    from arbjax import errors
+    from arbjax.rrt_dataset import __main__ as cli
+
+    out = errors.claim_output_folder(tmp_path / "ds", cli.WRITER, "--out")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid no process has now
+    stale = out / f".{cli.FILE_NAME}.{dead.pid}.k2j3.tmp"
+    stale.write_bytes(b"PK half a zip")
+
+    def generate(*args, **kwargs):
+        raise RuntimeError(f"generation started; the temp file {'is still there' if stale.exists() else 'is gone'}")
+
+    monkeypatch.setattr(cli.dataset_lib, "generate", generate)
+    with pytest.raises(RuntimeError, match="the temp file is gone"):
+        cli.main(["--num-trajectories", "2", "--batch-size", "4", "--out", str(out)])

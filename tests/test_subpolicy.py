@@ -194,3 +194,36 @@ def test_cli_checks_every_option_before_training_in_one_line(tmp_path, capsys):
     assert proc.returncode == 2 and lines == ["error: --eval-episodes=-1: must be an integer >= 1"], proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "run", "unmarked"]
     assert (mine / "thesis.tex").read_text() == "mine" and sorted(p.name for p in run.iterdir()) == [".arbjax-output"]
+
+
+def test_cli_removes_a_killed_saves_folder_before_training(tmp_path, monkeypatch):
+    """The folder a save killed midway left beside --out (`OUT.tmp`, marked unfinished) goes at
+    the next start, before the training; one of a save still running, and the user's, stay."""
+    import os
+    import subprocess
+    import sys
+    import types
+
+    import arbjax.rrt_dataset
+    from arbjax.subpolicy import __main__ as cli
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid no process has now
+    killed, running, mine = tmp_path / "out.tmp", tmp_path / "out.tmp-2", tmp_path / "out.tmp-3"
+    for folder, pid in ((killed, dead.pid), (running, os.getpid())):
+        folder.mkdir()
+        (folder / ".arbjax-output").write_text(json.dumps({"written_by": "arbjax.subpolicy", "unfinished": True,
+                                                           "pid": pid}))
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    fake = types.SimpleNamespace(meta=types.SimpleNamespace(env_config=None), samples=dict, num_trajectories=1)
+    monkeypatch.setattr(arbjax.rrt_dataset, "load", lambda path: fake)
+
+    def train(*args, **kwargs):
+        left = sorted(p.name for p in tmp_path.iterdir())
+        raise RuntimeError(f"training started beside {left}")
+
+    monkeypatch.setattr(subpolicy, "train", train)
+    with pytest.raises(RuntimeError, match=r"training started beside \['out.tmp-2', 'out.tmp-3'\]"):
+        cli.main(["--dataset", str(tmp_path / "ds.npz"), "--out", str(tmp_path / "out")])
+    assert (mine / "thesis.tex").read_text() == "mine"

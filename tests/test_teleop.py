@@ -220,6 +220,27 @@ def test_recording_round_trip_never_overwrites(tmp_path, monkeypatch):
     assert len(list(tmp_path.iterdir())) == 3
 
 
+def test_a_session_removes_a_killed_recordings_temp_file_at_its_start(loaded, tmp_path):
+    """An episode a kill left half-written (`.episode.PID.N.tmp`) goes when the next session
+    starts; one of a session still recording into the folder, and the episodes, stay."""
+    import os
+    import subprocess
+    import sys
+
+    from arbjax import errors
+
+    rec = errors.claim_output_folder(tmp_path / "rec", "arbjax.teleop", "--record-dir")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid no process has now
+    names = [f".episode.{dead.pid}.140211.tmp", f".episode.{os.getpid()}.77.tmp", "episode_00001.npz"]
+    for name in names:
+        (rec / name).write_bytes(b"x")
+    session = make_session(loaded, tmp_path)
+    assert session.record_dir == rec
+    assert sorted(p.name for p in rec.iterdir()) == sorted([errors.MARKER, *names[1:]])
+    session.stop()
+
+
 def _rewrite(path, **changes):
     with np.load(path) as z:
         entries = {k: z[k] for k in z.files}

@@ -383,6 +383,22 @@ def test_the_evaluation_folder_is_checked_before_the_training(stopped_run, tmp_p
     assert _snapshot(run) == before
 
 
+def test_a_kills_temp_files_go_at_the_next_start(stopped_run, tmp_path):
+    """What a kill mid-write left in a run folder (a config.json or metrics.jsonl half-written
+    beside the file, a checkpoint half-saved) goes when the run is resumed; the run's own files stay."""
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid no process has now
+    for name in (f".config.json.{dead.pid}.k2j3.tmp", f".metrics.jsonl.{dead.pid}.x9.tmp"):
+        (run / name).write_text("{half")
+    (run / "checkpoints" / "000004.partial").mkdir()
+    (run / "checkpoints" / "000004.partial" / "_METADATA").write_text("{half")
+    before = set(_snapshot(stopped_run))
+    assert train.main(TINY + ["--run", str(run), "--resume", "--stop-after", "2"]) == 0  # nothing left to train
+    assert set(_snapshot(run)) == before
+
+
 def test_files_outside_a_run_are_refused_in_one_line(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("mine")
     assert train.main(TINY + ["--run", str(tmp_path / "notes.txt"), "--overwrite"]) == 2

@@ -24,6 +24,7 @@ from arbjax.errors import (
     check_overwrite,
     claim_output_folder,
     only_files,
+    remove_stale_temps,
     run_cli,
 )
 from arbjax.rrt_dataset import dataset as dataset_lib
@@ -90,6 +91,7 @@ def _main(argv: list[str] | None) -> int:
             raise ValueError(f"--num-trajectories={args.num_trajectories} must be >= 1")
     except ValueError as e:
         raise UsageError(str(e)) from None
+    remove_stale_temps(args.out)  # a killed run's half-written dataset, before the generation
     env = env_lib.BaxterReach(env_lib.scene_config(args.scene))
     print(f"devices: {jax.devices()}; batch size {batch_size}", flush=True)
 

@@ -28,6 +28,7 @@ from arbjax.subpolicy.checkpoint import (  # noqa: F401 - the package's API
     WRITER,
     load,
     packaged_checkpoint,
+    remove_unfinished,
     save,
 )
 from arbjax.subpolicy.network import (  # noqa: F401

@@ -66,6 +66,7 @@ def _main(argv: list[str] | None) -> int:
     except (ValueError, OSError) as err:
         raise UsageError(f"--dataset={args.dataset}: {err}") from None
     env_config = dataset.meta.env_config
+    subpolicy.remove_unfinished(args.out)  # a killed save's folder, before the training
     policy, metrics = subpolicy.train(dataset.samples(), env_config, config, progress=True)
     print(f"held-out imitation MSE {metrics['heldout_mse']:.4f} (normalised action), "
           f"cosine {metrics['heldout_cosine']:.3f}")

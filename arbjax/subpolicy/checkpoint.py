@@ -42,6 +42,20 @@ def _config_json(policy_config: SubPolicyConfig, env_config: env_lib.EnvConfig) 
             "env": dataclasses.asdict(env_config)}
 
 
+def remove_unfinished(directory: str | pathlib.Path) -> list[pathlib.Path]:
+    """Removes the folders that killed saves of `directory` left beside it (`NAME.tmp`,
+    `NAME.tmp-N`, marked unfinished), except a save's still running. Returns what was removed."""
+    directory = pathlib.Path(directory).resolve()
+    removed = []
+    for old in directory.parent.glob(glob.escape(directory.name) + ".tmp*"):
+        meta = errors.marker(old) or {}
+        if (old.is_dir() and not old.is_symlink() and meta.get("written_by") == WRITER and meta.get("unfinished")
+                and not errors.process_alive(meta.get("pid"))):
+            shutil.rmtree(old)
+            removed.append(old)
+    return removed
+
+
 def save(policy: SubPolicy, directory: str | pathlib.Path, metrics: dict | None = None,
          overwrite: bool = False) -> pathlib.Path:
     """Writes an orbax checkpoint of the parameters plus `config.json` (impure).
@@ -61,11 +75,10 @@ def save(policy: SubPolicy, directory: str | pathlib.Path, metrics: dict | None 
         raise FileExistsError(f"{directory}: not a sub-policy folder arbjax wrote (no {errors.MARKER} marker of "
                               f"{WRITER}); nothing there is replaced")
     directory.parent.mkdir(parents=True, exist_ok=True)
-    for old in directory.parent.glob(glob.escape(directory.name) + ".tmp*"):
-        if old.is_dir() and not old.is_symlink() and (errors.marker(old) or {}).get("unfinished"):
-            shutil.rmtree(old)
+    remove_unfinished(directory)
     tmp = errors.claim_free(directory, ".tmp")
-    errors.write_atomic(tmp / errors.MARKER, json.dumps({"written_by": WRITER, "unfinished": True}))
+    errors.write_atomic(tmp / errors.MARKER, json.dumps({"written_by": WRITER, "unfinished": True,
+                                                         "pid": os.getpid()}))
     ocp.PyTreeCheckpointer().save(tmp / "params", jax.tree_util.tree_map(np.asarray, policy.params))
     meta = _config_json(policy.config, policy.env_config)
     meta["metrics"] = metrics or {}
