@@ -38,10 +38,15 @@ def describe(low: float = -math.inf, high: float = math.inf, open_low: bool = Fa
              open_high: bool = False) -> str:
     """The interval in words: "> 0", ">= 0", "in (0, 1]", ... ("" for the whole line)."""
     if high == math.inf:
-        return "" if low == -math.inf else f"{'>' if open_low else '>='} {low:g}"
+        return "" if low == -math.inf else f"{'>' if open_low else '>='} {_bound(low)}"
     if low == -math.inf:
-        return f"{'<' if open_high else '<='} {high:g}"
-    return f"in {'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
+        return f"{'<' if open_high else '<='} {_bound(high)}"
+    return f"in {'(' if open_low else '['}{_bound(low)}, {_bound(high)}{')' if open_high else ']'}"
+
+
+def _bound(x: float) -> str:
+    """An interval's end: an integer in full ("2147483647"), any other number as "%g" does."""
+    return str(x) if is_int(x) else f"{x:g}"
 
 
 def within(x: Any, low: float, high: float, open_low: bool, open_high: bool) -> Any:

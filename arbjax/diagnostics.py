@@ -43,7 +43,7 @@ from arbjax.errors import (
 from arbjax.report import tables
 from arbjax.run import folder as runs
 from arbjax.run import loading, options
-from arbjax.run.program import TrainConfig, make_task
+from arbjax.run.program import MAX_COUNT, TrainConfig, make_task
 from arbjax.task import arbitration, methods
 
 PHASES = 5
@@ -220,8 +220,8 @@ def _main(argv: list[str] | None) -> int:
     out = pathlib.Path(args.out or (pathlib.Path(args.run) / "diagnostics" if args.run else "runs/diagnostics"))
     check_output_folder(out, "--run" if args.run and not args.out else "--out", OUTPUT_FILES, WRITER)
     try:
-        if args.episodes < 1:
-            raise ValueError(f"--episodes={args.episodes}: must be >= 1")
+        if not 1 <= args.episodes <= MAX_COUNT:
+            raise ValueError(f"--episodes={args.episodes}: must be an integer in [1, {MAX_COUNT}]")
         user_names = tuple(u for u in args.users.split(",") if u)
         bad = [u for u in user_names if u not in arbitration.EVAL_USERS]
         if bad or not user_names:

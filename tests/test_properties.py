@@ -165,7 +165,9 @@ def test_a_config_json_reads_as_a_valid_config_or_one_line_naming_the_file(chang
     ("ddpg.actor_lr", math.nan, "ddpg.actor_lr=NaN: must be a finite number"),
     ("subpolicy", 5, "subpolicy=5: must be a string or null"),
     ("variants", "combined", 'variants="combined": must be a list of strings'),
-    ("seeds", 0, "seeds=0: must be an integer >= 1"),
+    ("seeds", 0, "seeds=0: must be an integer in [1, 2147483647]"),
+    ("seeds", 10**24, "seeds=1000000000000000000000000: must be an integer in [1, 2147483647]"),
+    ("seed", 2**64, "seed=18446744073709551616: must be an integer in [-9223372036854775808, 9223372036854775807]"),
 ])
 def test_the_config_reader_names_the_file_key_and_value(key, value, words):
     data = json.loads(json.dumps(VALID))

@@ -83,6 +83,8 @@ def sharded_runs(request, tmp_path_factory):
         (["--wrong-object-reward", "nan"], "--wrong-object-reward=nan"),
         (["--train-users", "noisy_1.0,robot"], "--train-users=noisy_1.0,robot: choose from"),
         (["--train-users", "biased,biased"], "--train-users=biased,biased: names a user twice"),
+        (["--seed", str(10**23)], f"--seed={10**23}: must be an integer in"),
+        (["--seeds", str(2**40)], f"--seeds={2**40}: must be an integer in [1, 2147483647]"),
     ],
 )
 def test_bad_options_are_rejected_before_compiling(argv, message, tmp_path, capsys):
@@ -253,12 +255,14 @@ def _snapshot(folder):
 # A config.json value of the wrong type, as a user's edit might leave it: (key, value).
 WRONG_TYPES = {"config-seeds-text": ("seeds", "twelve"), "config-eval-episodes-text": ("eval_episodes", "x"),
                "config-actor-lr-text": ("ddpg.actor_lr", "NaN")}
+# Values of the right type that no run has: past the programs' int32 counts, or not its checkpoint's.
+WRONG_SIZES = {"config-seeds-huge": ("seeds", 10**24), "config-seeds-not-the-checkpoints": ("seeds", 2**30)}
 
 
 def _damage(run, what):
     """Damages a copy of a stopped run as a user or a disk might."""
-    if what in WRONG_TYPES:
-        key, value = WRONG_TYPES[what]
+    if what in WRONG_TYPES or what in WRONG_SIZES:
+        key, value = {**WRONG_TYPES, **WRONG_SIZES}[what]
         data = json.loads((run / "config.json").read_text())
         (data["ddpg"] if key.startswith("ddpg.") else data)[key.removeprefix("ddpg.")] = value
         (run / "config.json").write_text(json.dumps(data))
@@ -313,6 +317,12 @@ FAULTS = [
     *((command, damage, [], f'config.json: {key}={json.dumps(value)}: must be')
       for command in ("train", "evaluate", "diagnostics", "teleop")
       for damage, (key, value) in WRONG_TYPES.items()),
+    *((command, damage, [], words) for command in ("evaluate", "diagnostics", "teleop") for damage, words in (
+        ("config-seeds-huge", "config.json: seeds=1000000000000000000000000: must be an integer in [1, 2147483647]"),
+        ("config-seeds-not-the-checkpoints", f"000002: holds 2 agents' actors, and config.json's seeds x variants is "
+                                             f"{2**31}"))),
+    ("evaluate", None, ["--episodes", str(2**40)], f"--episodes={2**40}: must be an integer in [2, 2147483647]"),
+    ("diagnostics", None, ["--episodes", str(2**40)], f"--episodes={2**40}: must be an integer in [1, 2147483647]"),
     ("diagnostics", None, ["--out", "RUN/config.json/diag"], "config.json is a file, not a folder"),
     ("diagnostics", "user-folder-in-out", ["--out", "COPY/mine"], "mine: holds files that arbjax did not write"),
     ("teleop", "user-folder-in-out", ["--record-dir", "COPY/mine"], "mine: holds files that arbjax did not write"),

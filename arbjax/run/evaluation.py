@@ -28,6 +28,7 @@ from arbjax.errors import UsageError, claim_output_folder, only_files, write_ato
 from arbjax.report.figures import plot_authority, plot_trajectories
 from arbjax.report.tables import Evaluation, paper_markdown, paper_rows, sound_markdown, sound_rows, write_csv
 from arbjax.run.loading import Run
+from arbjax.run.program import MAX_COUNT
 from arbjax.run.rollouts import figure_of, protocol_keys, run_evaluation
 from arbjax.task import arbitration
 
@@ -81,9 +82,11 @@ def source_line(checkpoint: pathlib.Path, episodes_done: int, episodes_planned: 
 
 
 def check_episodes(episodes: int, paper_episodes: int) -> None:
+    """UsageError naming the flag unless each count is an integer in [2, MAX_COUNT] (the
+    evaluation program's int32 indices)."""
     for flag, value in (("--episodes", episodes), ("--paper-episodes", paper_episodes)):
-        if not isinstance(value, int) or isinstance(value, bool) or value < 2:
-            raise UsageError(f"{flag}={value!r}: must be an integer >= 2")
+        if not isinstance(value, int) or isinstance(value, bool) or not 2 <= value <= MAX_COUNT:
+            raise UsageError(f"{flag}={value!r}: must be an integer in [2, {MAX_COUNT}]")
 
 
 def task_of(run: Run) -> arbitration.ArbitrationEnv:

@@ -86,10 +86,33 @@ def actor_shapes(config: TrainConfig, task: arbitration.ArbitrationEnv) -> Any:
     return jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct((agents,) + s.shape, s.dtype), one)
 
 
+class NotTheConfigs(UsageError):
+    """A checkpoint that reads, of another number of agents than the run's config.json names."""
+
+
+def check_agents(path: pathlib.Path, shapes: Any) -> None:
+    """UsageError unless the checkpoint at `path` holds as many agents' actors as `shapes`
+    (the config's seeds x variants), read off its metadata before any array is made."""
+    import orbax.checkpoint as ocp
+
+    try:
+        meta = ocp.PyTreeCheckpointer().metadata(pathlib.Path(path).resolve())
+        stored = meta.item_metadata["actor_params"]
+        held = {int(leaf.shape[0]) for leaf in jax.tree_util.tree_leaves(stored) if len(leaf.shape)}
+    except Exception as err:  # orbax raises many types for damaged or foreign files
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise UsageError(f"{path}: damaged, or not a checkpoint of this run's program ({first[:200]})") from err
+    want = {int(s.shape[0]) for s in jax.tree_util.tree_leaves(shapes)}
+    if len(held) == 1 and held != want:
+        raise NotTheConfigs(f"{path}: holds {held.pop()} agents' actors, and config.json's seeds x variants is "
+                            f"{want.pop()}")
+
+
 def load_actors(path: pathlib.Path, shapes: Any) -> Any:
     """The `actor_params` of the checkpoint at `path`, checked against `shapes`."""
     import orbax.checkpoint as ocp
 
+    check_agents(path, shapes)
     target = {"actor_params": jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shapes)}
     try:
         restored = ocp.PyTreeCheckpointer().restore(
@@ -136,6 +159,8 @@ def load_run(path: str | os.PathLike, warn=None) -> Run:
     for checkpoint, episodes in reversed(found):
         try:
             params = load_actors(checkpoint, shapes)
+        except NotTheConfigs as err:  # the config.json is what is wrong: no older checkpoint is tried
+            raise UsageError(f"{run_dir}: {err}") from None
         except UsageError as err:
             damaged.append(err)
             continue

@@ -49,6 +49,8 @@ TASK_DDPG = ddpg_lib.DDPGConfig(
     episode_length=env_lib.EnvConfig().episode_length, num_episodes=100, warmup_episodes=5,
     actor_delay_episodes=10, buffer_size=20_000, batch_size=64, actor_lr=1e-3, gamma=0.95)
 _PRETRAIN = learning.PretrainConfig()
+# The most agents, episodes or steps a count may name: the programs index them with int32.
+MAX_COUNT = 2**31 - 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +119,8 @@ class TrainConfig:
         check = Fields(self, "--", error=UsageError, flags={"ddpg": "ddpg"})
         if not isinstance(self.ddpg, ddpg_lib.DDPGConfig):
             check.fail("ddpg", "must be a DDPGConfig")
-        check.integer("seeds", "chunk", "pretrain_episodes", "pretrain_steps", "eval_episodes", low=1)
+        check.integer("seeds", "chunk", "pretrain_episodes", "pretrain_steps", "eval_episodes", low=1, high=MAX_COUNT)
+        check.integer("seed", low=-2**63, high=2**63 - 1)  # a PRNG key's seed is an int64
         self.ddpg.validate(flags={f: DDPG_FLAGS.get(f, "ddpg." + f) for f in ddpg_lib.DDPGConfig.__dataclass_fields__},
                            error=UsageError)
         episode_length = env_lib.scene_config(self.scene).episode_length if self.scene in env_lib.SCENES else None
