@@ -3,11 +3,12 @@ request framing, its message protocol, and a run folder's config.json. Thousands
 inputs each; every one is either accepted or refused with the reader's own error, never a
 traceback. Each suite runs in seconds on 2 cores (the parsers are called directly, no sockets)."""
 
+import datetime
 import json
 import math
 
 import pytest
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from arbjax.errors import UsageError
@@ -15,8 +16,10 @@ from arbjax.run import folder as runs
 from arbjax.run.program import PRESETS, TrainConfig
 from arbjax.teleop import framing, protocol
 
-EXAMPLES = settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow],
-                    database=None)
+# Every health check on; an input that takes a second (a hundred times the slowest seen) fails
+# as a slow parse would, yet a busy 2-core machine's pauses do not.
+DEADLINE = datetime.timedelta(seconds=1)
+EXAMPLES = settings(max_examples=2000, deadline=DEADLINE, database=None)
 MAX_BODY = protocol.MAX_BODY_BYTES
 
 

@@ -720,7 +720,9 @@ def test_http_front_answers_generated_requests_once_and_never_fails(loaded, tmp_
     shape or not) over a real server: each gets exactly one response, never a 5xx (503 only for
     load, which there is none of here), and the server prints no traceback. The bulk of the
     framing's inputs are tests/test_properties.py's, without sockets."""
-    from hypothesis import HealthCheck, given, settings
+    import datetime
+
+    from hypothesis import given, settings
     from hypothesis import strategies as st
 
     session = make_session(loaded, tmp_path, port=0, method="direct")
@@ -736,7 +738,7 @@ def test_http_front_answers_generated_requests_once_and_never_fails(loaded, tmp_
         [b'{"type": "claim"}', b'{"type": "input", "action": [1, 0]}', b'{"type": "goal", "goal": 9}',
          b'{"type": "method", "method": "blend"}', b'{"type": "abort"}', b'{"type": "input", "action": [NaN, 0]}']))
 
-    @settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
+    @settings(max_examples=2000, deadline=datetime.timedelta(seconds=1), database=None)
     @given(st.sampled_from(["GET", "POST", "OPTIONS", "DELETE"]), st.sampled_from(["/", "/state", "/api", "/x", "/api?a=1"]),
            hosts, fields, bodies, st.booleans())
     def check(method, path, host, extra, body, with_length):
