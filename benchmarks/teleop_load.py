@@ -2,7 +2,8 @@
 2 s, reconnecting when cut), 400 drip-fed connections, then 50 clients for 30 s of which one drives. Prints what the server held, whether the page loaded, the tick rate, and
 which clients each recording's inputs came from (one, the driver's, if nothing mixed).
 
-    python benchmarks/teleop_load.py
+    python benchmarks/teleop_load.py                     # every phase; records the figures
+    python benchmarks/teleop_load.py --only slow-bodies  # the slow bodies alone (12 s); records nothing
 
 Uses the tests' tiny run (tests/teleop_fixtures.py); every address is 127.0.0.1. Records its
 figures in results/ (and this folder's README.md).
@@ -10,6 +11,7 @@ figures in results/ (and this folder's README.md).
 
 from __future__ import annotations
 
+import argparse
 import http.client
 import json
 import pathlib
@@ -88,6 +90,10 @@ def slow_bodies(address) -> list[str]:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--only", choices=("slow-bodies",), default=None,
+                        help="run this phase alone and print its figures (nothing is recorded)")
+    args = parser.parse_args()
     tmp = pathlib.Path(tempfile.mkdtemp())
     _, run, compiled = loaded_run(types.SimpleNamespace(getbasetemp=lambda: tmp))
     config = server.TeleopConfig(record_dir=str(tmp / "rec"), end_pause_s=0.0, port=0, method="direct",
@@ -96,6 +102,12 @@ def main() -> None:
     srv, thread = server.serve_in_thread(session)
     address = srv.server_address[:2]
     rows = [slow_bodies(address)]
+    if args.only == "slow-bodies":
+        srv.shutdown()
+        session.stop()
+        srv.server_close()
+        thread.join(timeout=5)
+        return
 
     drips = []
     for _ in range(DRIPS):
