@@ -85,3 +85,17 @@ def test_a_kills_temp_files_go_before_the_rollouts(tmp_path, monkeypatch):
     monkeypatch.setattr(diagnostics.evaluate, "run_evaluation", rollouts)
     with pytest.raises(RuntimeError, match="the temp file is gone"):
         diagnostics.main(["--episodes", "1", "--users", "straight", "--out", str(out)])
+
+
+def test_an_out_folder_it_cannot_write_is_refused_before_the_rollouts(tmp_path, monkeypatch, capsys):
+    """--out in a folder this process may not write (as a user's read-only folder is; simulated,
+    since root may write anywhere): one line and exit 2 at once, not a traceback after the rollouts."""
+    real_access = errors.os.access
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    monkeypatch.setattr(errors.os, "access", lambda p, mode: False if str(p) == str(locked) else real_access(p, mode))
+    monkeypatch.setattr(diagnostics.evaluate, "run_evaluation", lambda *a, **k: pytest.fail("rollouts started"))
+    for out in (locked, locked / "diag"):
+        assert diagnostics.main(["--episodes", "1", "--users", "straight", "--out", str(out)]) == 2
+        assert capsys.readouterr().err == f"error: --out={out}: {locked} is not writable\n"
+    assert list(locked.iterdir()) == []

@@ -84,6 +84,7 @@ def sharded_runs(request, tmp_path_factory):
         (["--train-users", "noisy_1.0,robot"], "--train-users=noisy_1.0,robot: choose from"),
         (["--train-users", "biased,biased"], "--train-users=biased,biased: names a user twice"),
         (["--seed", str(10**23)], f"--seed={10**23}: must be an integer in"),
+        (["--stop-after", "-1"], "--stop-after=-1: must be an integer >= 1"),  # no run folder without a checkpoint
         (["--seeds", str(2**40)], f"--seeds={2**40}: must be an integer in [1, 2147483647]"),
     ],
 )
