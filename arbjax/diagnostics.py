@@ -208,6 +208,14 @@ def parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _load_run(path: str) -> loading.Run:
+    """The run of --run, its errors naming the flag as the other commands' do."""
+    try:
+        return loading.load_run(path)
+    except UsageError as err:
+        raise UsageError(f"--run={path}: {err}") from None
+
+
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     if args.compare is not None:
@@ -227,7 +235,7 @@ def _main(argv: list[str] | None) -> int:
         if bad or not user_names:
             raise ValueError(f"--users={args.users}: choose from {arbitration.EVAL_USERS}")
         if args.run is not None:
-            run = loading.load_run(args.run)
+            run = _load_run(args.run)
             config = run.config
             eval_env = run.task(arbitration.EVAL_USERS)
         else:
