@@ -36,13 +36,14 @@ from arbjax.errors import (
     check_output_folder,
     claim_output_folder,
     only_files,
+    remove_stale_temps,
     run_cli,
     write_atomic,
 )
 from arbjax.report import tables
 from arbjax.run import folder as runs
 from arbjax.run import loading, options
-from arbjax.run.program import TrainConfig, make_task
+from arbjax.run.program import MAX_COUNT, TrainConfig, make_task
 from arbjax.task import arbitration, methods
 
 PHASES = 5
@@ -182,6 +183,7 @@ def compare(run_dirs: list[pathlib.Path], eval_dir: str = "eval") -> str:
 
 # An --out folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
 OUTPUT_FILES = only_files(("diagnostics.json", "diagnostics.md", "diagnostics.png"))
+WRITER = "arbjax.diagnostics"  # the name in the marker of an --out folder (`arbjax.errors`)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -206,6 +208,14 @@ def parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _load_run(path: str) -> loading.Run:
+    """The run of --run, its errors naming the flag as the other commands' do."""
+    try:
+        return loading.load_run(path)
+    except UsageError as err:
+        raise UsageError(f"--run={path}: {err}") from None
+
+
 def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     if args.compare is not None:
@@ -216,16 +226,16 @@ def _main(argv: list[str] | None) -> int:
         return 0
     # The output folder is checked before the rollouts, not after.
     out = pathlib.Path(args.out or (pathlib.Path(args.run) / "diagnostics" if args.run else "runs/diagnostics"))
-    check_output_folder(out, "--run" if args.run and not args.out else "--out", OUTPUT_FILES)
+    check_output_folder(out, "--run" if args.run and not args.out else "--out", OUTPUT_FILES, WRITER)
     try:
-        if args.episodes < 1:
-            raise ValueError(f"--episodes={args.episodes}: must be >= 1")
+        if not 1 <= args.episodes <= MAX_COUNT:
+            raise ValueError(f"--episodes={args.episodes}: must be an integer in [1, {MAX_COUNT}]")
         user_names = tuple(u for u in args.users.split(",") if u)
         bad = [u for u in user_names if u not in arbitration.EVAL_USERS]
         if bad or not user_names:
             raise ValueError(f"--users={args.users}: choose from {arbitration.EVAL_USERS}")
         if args.run is not None:
-            run = loading.load_run(args.run)
+            run = _load_run(args.run)
             config = run.config
             eval_env = run.task(arbitration.EVAL_USERS)
         else:
@@ -234,6 +244,7 @@ def _main(argv: list[str] | None) -> int:
             eval_env = make_task(config, env, subpolicy.load(config.subpolicy, env.config), arbitration.EVAL_USERS)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    remove_stale_temps(out)  # what a killed run left half-written, before the rollouts
     compilation.enable_cache()
     t0 = time.time()
     if args.run is not None:
@@ -251,7 +262,7 @@ def _main(argv: list[str] | None) -> int:
                        "decision_test": config.decision_test, "peak_threshold": config.peak_threshold,
                        "wrong_object_reward": config.wrong_object_reward, "user_set": config.user_set,
                        "subpolicy": str(config.subpolicy or "packaged")}
-    claim_output_folder(out, "arbjax.diagnostics", "--out", OUTPUT_FILES)
+    claim_output_folder(out, WRITER, "--out", OUTPUT_FILES)
     write_atomic(out / "diagnostics.json", json.dumps(summary, indent=2))
     table = markdown(summary)
     write_atomic(out / "diagnostics.md", table)

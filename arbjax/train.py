@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import pathlib
 import sys
 import types
 from typing import Any
@@ -58,7 +59,9 @@ def parser() -> argparse.ArgumentParser:
                         help="starting point for every other option: cpu (2 cores, minutes) or paper (GPU)")
     parser.add_argument("--run", default=None, help="run folder (default: runs/<preset>)")
     parser.add_argument("--resume", action="store_true", help="continue the run folder from its last checkpoint")
-    parser.add_argument("--overwrite", action="store_true", help="delete an existing run folder first")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="start a run folder this command wrote again (the old run goes once the new one has "
+                             "its first checkpoint)")
     parser.add_argument("--no-eval", action="store_true", help="skip the evaluation at the end")
     parser.add_argument("--devices", type=int, default=None,
                         help="devices to shard the seeds x variants over (default: all JAX sees)")
@@ -118,6 +121,8 @@ def _main(argv: list[str] | None) -> int:
             set_cpu_devices(cpu_device_count(args.cpu_devices), explicit=True)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    if args.resume and not args.no_eval:  # the evaluation's folder, before any training (a new run's is new)
+        evaluate.check_output(pathlib.Path(args.run or f"runs/{config.preset}"))
     sharding.initialize_distributed_from_env()
     # The evaluation's programs compile while the training's compile and run (unless the run
     # stops early, or only on the first of several processes, which evaluates).

@@ -1,11 +1,13 @@
 """`python -m arbjax.diagnostics`: phase statistics with known answers, and the command itself."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
-from arbjax import diagnostics, evaluate
+from arbjax import diagnostics, errors, evaluate
 
 
 def test_phase_means_of_hand_made_episodes():
@@ -66,3 +68,34 @@ def test_compare_reads_each_runs_evaluation_folder(tmp_path):
     assert "| b | 80.0 ± 2.0% / 1.0% |" in diagnostics.compare([b], "eval_validation")
     with pytest.raises(ValueError, match=r"b/eval/table1_sound.csv: missing"):
         diagnostics.compare([a, b])
+
+
+def test_a_kills_temp_files_go_before_the_rollouts(tmp_path, monkeypatch):
+    """A diagnostics.json a kill left half-written (its temp file) in --out is removed at the
+    next start, before the rollouts, not after them."""
+    out = errors.claim_output_folder(tmp_path / "diag", diagnostics.WRITER, "--out")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid no process has now
+    stale = out / f".diagnostics.json.{dead.pid}.x1y2.tmp"
+    stale.write_text("{half")
+
+    def rollouts(*args, **kwargs):
+        raise RuntimeError(f"rollouts started; the temp file {'is still there' if stale.exists() else 'is gone'}")
+
+    monkeypatch.setattr(diagnostics.evaluate, "run_evaluation", rollouts)
+    with pytest.raises(RuntimeError, match="the temp file is gone"):
+        diagnostics.main(["--episodes", "1", "--users", "straight", "--out", str(out)])
+
+
+def test_an_out_folder_it_cannot_write_is_refused_before_the_rollouts(tmp_path, monkeypatch, capsys):
+    """--out in a folder this process may not write (as a user's read-only folder is; simulated,
+    since root may write anywhere): one line and exit 2 at once, not a traceback after the rollouts."""
+    real_access = errors.os.access
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    monkeypatch.setattr(errors.os, "access", lambda p, mode: False if str(p) == str(locked) else real_access(p, mode))
+    monkeypatch.setattr(diagnostics.evaluate, "run_evaluation", lambda *a, **k: pytest.fail("rollouts started"))
+    for out in (locked, locked / "diag"):
+        assert diagnostics.main(["--episodes", "1", "--users", "straight", "--out", str(out)]) == 2
+        assert capsys.readouterr().err == f"error: --out={out}: {locked} is not writable\n"
+    assert list(locked.iterdir()) == []

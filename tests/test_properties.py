@@ -3,11 +3,12 @@ request framing, its message protocol, and a run folder's config.json. Thousands
 inputs each; every one is either accepted or refused with the reader's own error, never a
 traceback. Each suite runs in seconds on 2 cores (the parsers are called directly, no sockets)."""
 
+import datetime
 import json
 import math
 
 import pytest
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from arbjax.errors import UsageError
@@ -15,8 +16,10 @@ from arbjax.run import folder as runs
 from arbjax.run.program import PRESETS, TrainConfig
 from arbjax.teleop import framing, protocol
 
-EXAMPLES = settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow],
-                    database=None)
+# Every health check on; an input that takes a second (a hundred times the slowest seen) fails
+# as a slow parse would, yet a busy 2-core machine's pauses do not.
+DEADLINE = datetime.timedelta(seconds=1)
+EXAMPLES = settings(max_examples=2000, deadline=DEADLINE, database=None)
 MAX_BODY = protocol.MAX_BODY_BYTES
 
 
@@ -58,6 +61,10 @@ def requests(draw):
     """A request built from fields that smuggling attempts use, and what it must be read as."""
     method = draw(st.sampled_from(["GET", "POST", "OPTIONS", "PUT", "G\x00T"]))
     fields = [("Host", "127.0.0.1:8000")] + draw(st.lists(st.tuples(NAMES, VALUES), max_size=5))
+    # A field's value may go on over a line that starts with a space or tab (obs-fold).
+    folds = draw(st.lists(st.sampled_from(["", "", "", " x", "\t", "  17"]), min_size=len(fields),
+                          max_size=len(fields)))
+    fields = [(k, v + ("\r\n" + f if f else "")) for (k, v), f in zip(fields, folds)]
     body = draw(st.binary(max_size=MAX_BODY + 64))
     head = f"{method} /api HTTP/1.1\r\n" + "".join(f"{k}: {v}\r\n" for k, v in fields) + "\r\n"
     try:
@@ -71,12 +78,15 @@ def requests(draw):
 @given(requests(), st.lists(st.integers(0, 2000), max_size=6))
 @example((b"GET /api HTTP/1.1\r\nHost: 127.0.0.1:8000\r\nContent-Type: \n\r\nHost: 0\r\n\r\n",
           [("Host", "127.0.0.1:8000"), ("Content-Type", "\n"), ("Host", "0")], b""), [])
+@example((b"POST /api HTTP/1.1\r\nHost: 127.0.0.1:8000\r\nContent-Length:\r\n 3\r\n\r\nabc",
+          [("Host", "127.0.0.1:8000"), ("Content-Length", "\r\n 3")], b"abc"), [])
 def test_framing_follows_rfc_9112_section_6(built, cuts):
     """A repeated Content-Length or any Transfer-Encoding is a 400, and so is a head line not
-    ended by CRLF; one Content-Length frames exactly that many bytes of body, and no byte beyond."""
+    ended by CRLF or a field folded over two lines (obs-fold); one Content-Length frames exactly
+    that many bytes of body, and no byte beyond."""
     data, fields, body = built
     out = _read(data, cuts)
-    if any("\r" in v or "\n" in v for _, v in fields):  # a bare CR or LF inside the head
+    if any("\r" in v or "\n" in v for _, v in fields):  # a bare CR or LF, or a folded field, inside the head
         assert isinstance(out, framing.BadRequest) and out.status == 400
         return
     names = [k.lower() for k, _ in fields]
@@ -158,7 +168,9 @@ def test_a_config_json_reads_as_a_valid_config_or_one_line_naming_the_file(chang
     ("ddpg.actor_lr", math.nan, "ddpg.actor_lr=NaN: must be a finite number"),
     ("subpolicy", 5, "subpolicy=5: must be a string or null"),
     ("variants", "combined", 'variants="combined": must be a list of strings'),
-    ("seeds", 0, "seeds=0: must be an integer >= 1"),
+    ("seeds", 0, "seeds=0: must be an integer in [1, 2147483647]"),
+    ("seeds", 10**24, "seeds=1000000000000000000000000: must be an integer in [1, 2147483647]"),
+    ("seed", 2**64, "seed=18446744073709551616: must be an integer in [-9223372036854775808, 9223372036854775807]"),
 ])
 def test_the_config_reader_names_the_file_key_and_value(key, value, words):
     data = json.loads(json.dumps(VALID))

@@ -220,6 +220,27 @@ def test_recording_round_trip_never_overwrites(tmp_path, monkeypatch):
     assert len(list(tmp_path.iterdir())) == 3
 
 
+def test_a_session_removes_a_killed_recordings_temp_file_at_its_start(loaded, tmp_path):
+    """An episode a kill left half-written (`.episode.PID.N.tmp`) goes when the next session
+    starts; one of a session still recording into the folder, and the episodes, stay."""
+    import os
+    import subprocess
+    import sys
+
+    from arbjax import errors
+
+    rec = errors.claim_output_folder(tmp_path / "rec", "arbjax.teleop", "--record-dir")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid no process has now
+    names = [f".episode.{dead.pid}.140211.tmp", f".episode.{os.getpid()}.77.tmp", "episode_00001.npz"]
+    for name in names:
+        (rec / name).write_bytes(b"x")
+    session = make_session(loaded, tmp_path)
+    assert session.record_dir == rec
+    assert sorted(p.name for p in rec.iterdir()) == sorted([errors.MARKER, *names[1:]])
+    session.stop()
+
+
 def _rewrite(path, **changes):
     with np.load(path) as z:
         entries = {k: z[k] for k in z.files}
@@ -532,7 +553,10 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
                              b"Transfer-Encoding: chunked\r\n",
                              b"X-Pad: \n\r\nContent-Length: 17\r\n",  # a bare LF that ends the head early
                              b"Content-Length: 17\n",  # a line ended by a bare LF
-                             b"X-Pad: a\rContent-Length: 17\r\n"):  # a bare CR
+                             b"X-Pad: a\rContent-Length: 17\r\n",  # a bare CR
+                             b"X-Pad: a\r\n b\r\nContent-Length: 17\r\n",  # a field folded onto the next line
+                             b"Content-Length:\r\n 17\r\n",  # Content-Length itself folded
+                             b"Content-Length: 17\r\n\tX-Pad: a\r\n"):  # folded with a tab
             raw = socket.create_connection((host, port), timeout=5)
             raw.sendall(post + framing_head + b"\r\n" + claim_body + smuggled)
             reply = b""
@@ -540,16 +564,20 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
                 reply += chunk
             raw.close()
             assert reply.startswith(b"HTTP/1.1 400") and reply.count(b"HTTP/1.1 ") == 1, (framing_head, reply)
-        # A slow body: the one deadline covers the head and the body.
-        slow = socket.create_connection((host, port), timeout=10)
-        slow.sendall(post + b"Content-Length: 17\r\n\r\n{")
+        # A slow head, then a slow body: one deadline, from the connection's start, covers both.
         t0 = time.monotonic()
-        try:
-            while slow.recv(100):
-                pass
-        except ConnectionResetError:
-            pass
-        assert time.monotonic() - t0 < server.REQUEST_DEADLINE_S + 1.5
+        slow = socket.create_connection((host, port), timeout=10)
+        slow_head = post + b"Content-Length: 17\r\n\r\n"
+        for i in range(0, len(slow_head), len(slow_head) // 8 + 1):  # the head over 2 s
+            slow.sendall(slow_head[i:i + len(slow_head) // 8 + 1])
+            time.sleep(0.25)
+        while time.monotonic() - t0 < server.REQUEST_DEADLINE_S + 3 and _is_open(slow):
+            try:
+                slow.sendall(b" ")  # a body byte every 0.2 s
+            except OSError:
+                break
+            time.sleep(0.2)
+        assert server.REQUEST_DEADLINE_S - 0.5 < time.monotonic() - t0 < server.REQUEST_DEADLINE_S + 1.2
         slow.close()
         # Drip-fed headers: more than MAX_PENDING of them; the oldest go, the page still loads,
         # and every one is cut by the header deadline.
@@ -598,6 +626,58 @@ def test_http_front_bounds_hostile_clients(loaded, tmp_path, capsys):
     assert "Traceback" not in capsys.readouterr().err
 
 
+def _is_open(sock) -> bool:
+    """Whether the server has not closed `sock` (nothing to read yet, and no end of stream)."""
+    sock.setblocking(False)
+    try:
+        return sock.recv(1, socket.MSG_PEEK) != b""
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        sock.setblocking(True)
+
+
+def test_http_front_caps_the_connections_of_one_client(loaded, tmp_path, monkeypatch):
+    """One client address holds at most MAX_PER_CLIENT connections: past it, its newcomer takes
+    the slot of its own oldest unfinished request, and another client's requests are not cut."""
+    from arbjax.teleop import bounds
+
+    monkeypatch.setattr(bounds, "MAX_PER_CLIENT", 4)
+    session = make_session(loaded, tmp_path, port=0, method="direct")
+    srv, thread = server.serve_in_thread(session)
+    port = srv.server_address[1]
+    head = (b"POST /api HTTP/1.1\r\nHost: 127.0.0.1:%d\r\nContent-Type: application/json\r\n"
+            b"Content-Length: 17\r\n\r\n{" % port)
+
+    def slow_request(source):
+        sock = socket.socket()
+        sock.settimeout(5)
+        sock.bind((source, 0))
+        sock.connect(("127.0.0.1", port))
+        sock.sendall(head)
+        time.sleep(0.05)  # accepted in this order
+        return sock
+
+    try:
+        other = [slow_request("127.0.0.3") for _ in range(2)]
+        flood = [slow_request("127.0.0.2") for _ in range(10)]
+        time.sleep(0.5)
+        assert [_is_open(s) for s in flood] == [False] * 6 + [True] * 4
+        assert all(_is_open(s) for s in other)  # not cut for the other client's flood
+        for sock in (other[0], flood[-1]):
+            sock.sendall(b'"type": "claim"}')
+            assert sock.recv(200).startswith(b"HTTP/1.1 200")
+        for sock in other + flood:
+            sock.close()
+    finally:
+        srv.shutdown()
+        session.stop()
+        srv.server_close()
+        thread.join(timeout=5)
+
+
 def test_access_token_beyond_loopback(loaded, tmp_path):
     session = make_session(loaded, tmp_path, port=0, method="direct", access_token="correct-horse-battery")
     srv, thread = server.serve_in_thread(session)
@@ -640,7 +720,9 @@ def test_http_front_answers_generated_requests_once_and_never_fails(loaded, tmp_
     shape or not) over a real server: each gets exactly one response, never a 5xx (503 only for
     load, which there is none of here), and the server prints no traceback. The bulk of the
     framing's inputs are tests/test_properties.py's, without sockets."""
-    from hypothesis import HealthCheck, given, settings
+    import datetime
+
+    from hypothesis import given, settings
     from hypothesis import strategies as st
 
     session = make_session(loaded, tmp_path, port=0, method="direct")
@@ -656,7 +738,7 @@ def test_http_front_answers_generated_requests_once_and_never_fails(loaded, tmp_
         [b'{"type": "claim"}', b'{"type": "input", "action": [1, 0]}', b'{"type": "goal", "goal": 9}',
          b'{"type": "method", "method": "blend"}', b'{"type": "abort"}', b'{"type": "input", "action": [NaN, 0]}']))
 
-    @settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
+    @settings(max_examples=2000, deadline=datetime.timedelta(seconds=1), database=None)
     @given(st.sampled_from(["GET", "POST", "OPTIONS", "DELETE"]), st.sampled_from(["/", "/state", "/api", "/x", "/api?a=1"]),
            hosts, fields, bodies, st.booleans())
     def check(method, path, host, extra, body, with_length):

@@ -83,6 +83,9 @@ def sharded_runs(request, tmp_path_factory):
         (["--wrong-object-reward", "nan"], "--wrong-object-reward=nan"),
         (["--train-users", "noisy_1.0,robot"], "--train-users=noisy_1.0,robot: choose from"),
         (["--train-users", "biased,biased"], "--train-users=biased,biased: names a user twice"),
+        (["--seed", str(10**23)], f"--seed={10**23}: must be an integer in"),
+        (["--stop-after", "-1"], "--stop-after=-1: must be an integer >= 1"),  # no run folder without a checkpoint
+        (["--seeds", str(2**40)], f"--seeds={2**40}: must be an integer in [1, 2147483647]"),
     ],
 )
 def test_bad_options_are_rejected_before_compiling(argv, message, tmp_path, capsys):
@@ -253,18 +256,25 @@ def _snapshot(folder):
 # A config.json value of the wrong type, as a user's edit might leave it: (key, value).
 WRONG_TYPES = {"config-seeds-text": ("seeds", "twelve"), "config-eval-episodes-text": ("eval_episodes", "x"),
                "config-actor-lr-text": ("ddpg.actor_lr", "NaN")}
+# Values of the right type that no run has: past the programs' int32 counts, or not its checkpoint's.
+WRONG_SIZES = {"config-seeds-huge": ("seeds", 10**24), "config-seeds-not-the-checkpoints": ("seeds", 2**30)}
 
 
 def _damage(run, what):
     """Damages a copy of a stopped run as a user or a disk might."""
-    if what in WRONG_TYPES:
-        key, value = WRONG_TYPES[what]
+    if what in WRONG_TYPES or what in WRONG_SIZES:
+        key, value = {**WRONG_TYPES, **WRONG_SIZES}[what]
         data = json.loads((run / "config.json").read_text())
         (data["ddpg"] if key.startswith("ddpg.") else data)[key.removeprefix("ddpg.")] = value
         (run / "config.json").write_text(json.dumps(data))
     elif what == "unmarked-config-truncated":  # a folder arbjax did not mark, its config.json no run's
         (run / ".arbjax-output").unlink()
         (run / "config.json").write_text((run / "config.json").read_text()[:40])
+    elif what == "marked-by-dataset":  # a folder another command of arbjax's wrote
+        (run / ".arbjax-output").write_text(json.dumps({"written_by": "arbjax.rrt_dataset"}))
+    elif what == "unmarked-with-users-file":  # a run without the marker, and a file of the user's in it
+        (run / ".arbjax-output").unlink()
+        (run / "thesis.tex").write_text("mine")
     elif what == "user-folder-in-out":
         (run / "mine").mkdir()
         (run / "mine" / "thesis.tex").write_text("mine")
@@ -290,6 +300,8 @@ FAULTS = [
     ("train", "config-empty", ["--resume"], "config.json: damaged"),
     ("train", "config-unknown-key", ["--resume"], "unknown keys ['learning_speed']"),
     ("train", "unmarked-config-truncated", ["--overwrite"], "config.json: damaged"),
+    ("train", "unmarked-with-users-file", ["--overwrite"], "no .arbjax-output marker"),
+    ("train", "marked-by-dataset", ["--overwrite"], "written by arbjax.rrt_dataset, not arbjax.train"),
     ("train", None, ["--resume", "--stop-after", "-1"], "--stop-after=-1: must be an integer >= 1"),
     ("train", None, ["--stop-after", "0", "--overwrite"], "--stop-after=0"),
     ("train", "checkpoints-damaged", ["--resume"], "every checkpoint is damaged"),
@@ -306,9 +318,19 @@ FAULTS = [
     *((command, damage, [], f'config.json: {key}={json.dumps(value)}: must be')
       for command in ("train", "evaluate", "diagnostics", "teleop")
       for damage, (key, value) in WRONG_TYPES.items()),
+    *((command, damage, [], words) for command in ("evaluate", "diagnostics", "teleop") for damage, words in (
+        ("config-seeds-huge", "config.json: seeds=1000000000000000000000000: must be an integer in [1, 2147483647]"),
+        ("config-seeds-not-the-checkpoints", f"000002: holds 2 agents' actors, and config.json's seeds x variants is "
+                                             f"{2**31}"))),
+    ("evaluate", None, ["--episodes", str(2**40)], f"--episodes={2**40}: must be an integer in [2, 2147483647]"),
+    ("diagnostics", None, ["--episodes", str(2**40)], f"--episodes={2**40}: must be an integer in [1, 2147483647]"),
     ("diagnostics", None, ["--out", "RUN/config.json/diag"], "config.json is a file, not a folder"),
     ("diagnostics", "user-folder-in-out", ["--out", "COPY/mine"], "mine: holds files that arbjax did not write"),
     ("teleop", "user-folder-in-out", ["--record-dir", "COPY/mine"], "mine: holds files that arbjax did not write"),
+    # Another command's folder (the run itself) as an output folder: nothing is written there.
+    ("evaluate", None, ["--out", "COPY"], "written by arbjax.train, not arbjax.evaluate"),
+    ("diagnostics", None, ["--out", "COPY"], "written by arbjax.train, not arbjax.diagnostics"),
+    ("teleop", None, ["--record-dir", "COPY", "--actor-seed", "7"], "written by arbjax.train, not arbjax.teleop"),
 ]
 
 
@@ -353,6 +375,39 @@ def test_overwrite_never_touches_a_folder_the_user_made(stopped_run, tmp_path, c
     assert (mine / "thesis.tex").read_text() == "mine" and sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
     assert not (tmp_path / "run.replaced-2").exists() and runs.latest_checkpoint(run)[1] == 2
     assert (run / ".arbjax-output").exists()
+
+
+def test_the_evaluation_folder_is_checked_before_the_training(stopped_run, tmp_path, capsys):
+    """The evaluation at the end writes RUN/eval: a folder of the user's there is refused in one
+    line before any episode is trained, and nothing of the run or of that folder changes."""
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    (run / "eval").mkdir()
+    (run / "eval" / "thesis.tex").write_text("mine")
+    before = _snapshot(run)
+    capsys.readouterr()
+    assert train.main([a for a in TINY if a != "--no-eval"] + ["--run", str(run), "--resume"]) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line and not line.startswith("Failed to import")]
+    assert lines == [f"error: --run={run / 'eval'}: holds files that arbjax did not write (no .arbjax-output "
+                     "there); choose a new or empty folder"], err
+    assert _snapshot(run) == before
+
+
+def test_a_kills_temp_files_go_at_the_next_start(stopped_run, tmp_path):
+    """What a kill mid-write left in a run folder (a config.json or metrics.jsonl half-written
+    beside the file, a checkpoint half-saved) goes when the run is resumed; the run's own files stay."""
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()  # a pid no process has now
+    for name in (f".config.json.{dead.pid}.k2j3.tmp", f".metrics.jsonl.{dead.pid}.x9.tmp"):
+        (run / name).write_text("{half")
+    (run / "checkpoints" / "000004.partial").mkdir()
+    (run / "checkpoints" / "000004.partial" / "_METADATA").write_text("{half")
+    before = set(_snapshot(stopped_run))
+    assert train.main(TINY + ["--run", str(run), "--resume", "--stop-after", "2"]) == 0  # nothing left to train
+    assert set(_snapshot(run)) == before
 
 
 def test_files_outside_a_run_are_refused_in_one_line(tmp_path, capsys):

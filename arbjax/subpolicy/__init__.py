@@ -25,9 +25,10 @@ from arbjax.subpolicy.checkpoint import (  # noqa: F401 - the package's API
     CHECKPOINT_VERSION,
     PACKAGED_CHECKPOINT,
     PACKAGED_CHECKPOINTS,
-    is_checkpoint_folder,
+    WRITER,
     load,
     packaged_checkpoint,
+    remove_unfinished,
     save,
 )
 from arbjax.subpolicy.network import (  # noqa: F401
