@@ -146,6 +146,7 @@ def _main(argv: list[str] | None, program: Program | None = None) -> int:
         raise UsageError(f"--run={args.run}: {err}") from None
     episodes = config.eval_episodes if args.episodes is None else args.episodes
     evaluation.check_episodes(episodes, args.paper_episodes)
+    evaluation.check_memory(config, episodes)
     if not runs.checkpoints(run_dir):
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
     out, out_flag = check_output(run_dir, args.out)

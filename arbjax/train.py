@@ -123,6 +123,8 @@ def _main(argv: list[str] | None) -> int:
         raise UsageError(str(err)) from None
     if args.resume and not args.no_eval:  # the evaluation's folder, before any training (a new run's is new)
         evaluate.check_output(pathlib.Path(args.run or f"runs/{config.preset}"))
+    if not args.no_eval:  # the evaluation that follows the training is checked before it
+        evaluation.check_memory(config.validate(), config.eval_episodes, "--eval-episodes")
     sharding.initialize_distributed_from_env()
     # The evaluation's programs compile while the training's compile and run (unless the run
     # stops early, or only on the first of several processes, which evaluates).

@@ -232,3 +232,39 @@ def test_a_kept_evaluation_program_is_keyed_by_every_option_of_its_task(env, pol
             changed += 1
             assert exported.env_key(other_task) != key, field.name
     assert changed >= 12  # the task's own options, not only the training's
+
+
+def test_the_trace_sizes_the_memory_check_uses_are_the_rollouts(env, policy):
+    """`evaluation.TRACE_BYTES_PER_STEP` and `STATS_BYTES_PER_EPISODE` cover the rollout's
+    outputs (by `jax.eval_shape`), for the paper's task and the beyond preset's, within 10%."""
+    from arbjax.run import evaluation, program, rollouts
+
+    for preset in ("paper", "beyond"):
+        task = program.make_task(program.PRESETS[preset], env, policy, arbitration.EVAL_USERS)
+        actor = task.actor()
+        params = jax.eval_shape(lambda k: actor.init(k, jnp.zeros(task.observation_size)), jax.random.PRNGKey(0))
+        stats, trace = jax.eval_shape(rollouts.make_rollout(task), params, jnp.int32(0), jnp.int32(0),
+                                      jax.random.PRNGKey(0))
+        size = lambda tree: sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree))  # noqa: E731
+        per_step = size(trace) / env.config.episode_length
+        assert per_step <= evaluation.TRACE_BYTES_PER_STEP <= 1.1 * per_step, (preset, per_step)
+        assert size(stats) <= evaluation.STATS_BYTES_PER_EPISODE <= 1.1 * size(stats), (preset, size(stats))
+
+
+def test_episodes_past_the_machines_memory_are_refused_before_any_work(tmp_path, capsys):
+    """evaluate --episodes and train's --eval-episodes: one error line naming the flag and the
+    memory, exit 2, before the run is loaded or anything trained (train makes no folder)."""
+    from arbjax import train
+    from arbjax.run.program import TrainConfig
+
+    run = tmp_path / "run"
+    _episode_zero_run(run, TrainConfig(seeds=1, chunk=2, ddpg=TrainConfig().ddpg.replace(
+        num_episodes=2, warmup_episodes=1, actor_delay_episodes=1)).validate())
+    assert evaluate.main(["--run", str(run), "--episodes", str(10**8)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --episodes=100000000: the evaluation's per-step traces need about "), err
+    assert not (run / "eval").exists()
+    assert train.main(["--eval-episodes", str(10**8), "--run", str(tmp_path / "new")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --eval-episodes=100000000: the evaluation's"), err
+    assert not (tmp_path / "new").exists()

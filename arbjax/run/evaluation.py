@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 import time
 from typing import Any
@@ -89,6 +90,29 @@ def check_episodes(episodes: int, paper_episodes: int) -> None:
             raise UsageError(f"{flag}={value!r}: must be an integer in [2, {MAX_COUNT}]")
 
 
+# Bytes of the sound protocol's per-step trace per step and rollout (45 for the paper's task:
+# positions, actions, flags, the decision-point verdict and its measures), and of its per-episode
+# statistics; tests/test_evaluate.py pins them against the rollout's output shapes.
+TRACE_BYTES_PER_STEP = 48
+STATS_BYTES_PER_EPISODE = 32
+
+
+def check_memory(config: Any, episodes: int, flag: str = "--episodes") -> None:
+    """UsageError naming `flag` if the sound protocol's traces cannot fit in this machine's
+    memory: every user x method x seed x episode, each step's trace, held by the program's
+    output and by its host copy."""
+    rollouts = len(arbitration.EVAL_USERS) * len(run_methods(config)) * config.seeds * episodes
+    need = 2 * rollouts * (config.ddpg.episode_length * TRACE_BYTES_PER_STEP + STATS_BYTES_PER_EPISODE)
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > 0.8 * have:
+        raise UsageError(f"{flag}={episodes}: the evaluation's per-step traces need about {need / 2**30:.1f} GiB "
+                         f"({rollouts} rollouts x {config.ddpg.episode_length} steps, twice), more than this "
+                         f"machine's {have / 2**30:.1f} GiB allows")
+
+
 def task_of(run: Run) -> arbitration.ArbitrationEnv:
     """The run's task with every simulated user; the training program's, where `run` has it."""
     if run.program is not None and run.program.config == run.config:
@@ -129,6 +153,7 @@ def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,
     config = run.config
     episodes = config.eval_episodes if episodes is None else episodes
     check_episodes(episodes, paper_episodes)
+    check_memory(config, episodes)
     t0 = time.time()
     task = task_of(run)
     methods = run.methods
