@@ -73,12 +73,20 @@ def check_writable_folder(path: pathlib.Path, flag: str) -> None:
         raise UsageError(f"{flag}={path}: {probe} is not writable")
 
 
+# The process's umask, read once at import (reading it means setting it, which another thread
+# creating a file at that moment would see).
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 def write_atomic(path: pathlib.Path, data: bytes | str) -> None:
-    """Writes `path` whole or not at all: a temporary file beside it, fsync, rename."""
+    """Writes `path` whole or not at all: a temporary file beside it, fsync, rename. The file gets
+    the permissions a plain `open` would give it (0666 less the umask), not mkstemp's 0600."""
     path = pathlib.Path(path)
     raw = data.encode("utf-8") if isinstance(data, str) else data
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
             f.write(raw)
             f.flush()

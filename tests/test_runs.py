@@ -23,6 +23,18 @@ def _write(run, rows, tail=""):
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + tail)
 
 
+def test_an_atomic_write_has_the_permissions_of_a_plain_write(tmp_path):
+    """write_atomic's file is readable as `open(path, "w")`'s would be (0666 less the umask),
+    not only by its owner (mkstemp's 0600)."""
+    import os
+    import stat
+
+    write_atomic(tmp_path / "atomic.txt", "x")
+    (tmp_path / "plain.txt").write_text("x")
+    mode = lambda name: stat.S_IMODE(os.stat(tmp_path / name).st_mode)  # noqa: E731
+    assert mode("atomic.txt") == mode("plain.txt")
+
+
 def test_config_round_trip_and_atomic_write(tmp_path):
     config = PRESETS["paper"].replace(actor_input="scores", train_users=("noisy_1.0",))
     runs.write_config(tmp_path, config)
