@@ -146,7 +146,6 @@ def _main(argv: list[str] | None, program: Program | None = None) -> int:
         raise UsageError(f"--run={args.run}: {err}") from None
     episodes = config.eval_episodes if args.episodes is None else args.episodes
     evaluation.check_episodes(episodes, args.paper_episodes)
-    evaluation.check_memory(config, episodes)
     if not runs.checkpoints(run_dir):
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
     out, out_flag = check_output(run_dir, args.out)
@@ -164,6 +163,8 @@ def _main(argv: list[str] | None, program: Program | None = None) -> int:
         run = loading.load_run(run_dir)
     except UsageError as err:
         raise UsageError(f"--run={args.run}: {err}") from None
+    if args.recorded is None:  # once the run is read: its seeds are its checkpoint's
+        evaluation.check_memory(config, episodes)
     if program is not None:
         run = loading.Run(run.path, run.config, run.actor_params, run.episodes, run.checkpoint, program)
     print(source_line(run.checkpoint, run.episodes, config.ddpg.num_episodes))
