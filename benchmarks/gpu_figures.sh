@@ -4,7 +4,7 @@
 #   1. the paper preset's main job, cold cache then warm (`python -m arbjax.train --preset paper`);
 #   2. benchmarks/vs_sb3.py --skip-sb3 (cold and warm rows), compile_time.py --presets paper,
 #      train_throughput.py: their tables go to benchmarks/results/*_gpu.json;
-#   3. `--preset beyond`, train and evaluate, cold.
+#   3. `--preset beyond`, train and evaluate, cold (run second, before the benchmarks).
 # Logs and the *_gpu.json tables are copied to $OUT (default /tmp/gpu_figures).
 # Run from the repository root, with mujoco and mujoco-mjx importable (../shared/tools/device-wheels.sh).
 set -u
@@ -27,14 +27,14 @@ step paper_cold 120 python3 -m arbjax.train --preset paper --run "$work/paper_co
 step paper_warm 60 python3 -m arbjax.train --preset paper --run "$work/paper_warm"
 cp -r "$work/paper_warm/eval" "$OUT/paper_warm_eval" 2>/dev/null
 for r in paper_cold paper_warm; do cp "$work/$r/timings.json" "$OUT/${r}_timings.json" 2>/dev/null; done
-step vs_sb3 120 python3 benchmarks/vs_sb3.py --skip-sb3
-cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
-step compile_time 80 python3 benchmarks/compile_time.py --presets paper
-cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
-step train_throughput 60 python3 benchmarks/train_throughput.py
-cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
-cp benchmarks/README.md "$OUT/benchmarks_README.md" 2>/dev/null
 ARBJAX_CACHE_DIR=$(mktemp -d) step beyond_cold 120 python3 -m arbjax.train --preset beyond --run "$work/beyond"
 cp -r "$work/beyond/eval" "$OUT/beyond_eval" 2>/dev/null
 cp "$work/beyond/timings.json" "$OUT/beyond_timings.json" 2>/dev/null
+step vs_sb3 160 python3 benchmarks/vs_sb3.py --skip-sb3
+cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
+step compile_time 100 python3 benchmarks/compile_time.py --presets paper
+cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
+step train_throughput 170 python3 benchmarks/train_throughput.py
+cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
+cp benchmarks/README.md "$OUT/benchmarks_README.md" 2>/dev/null
 exit 0
