@@ -172,6 +172,30 @@ def test_resumed_run_ends_with_the_same_metrics(short_run, stopped_run, tmp_path
     assert train.main(TINY + ["--run", str(split), "--resume", "--gamma", "0.5"]) == 2
 
 
+def test_each_chunk_starts_before_the_last_ones_checkpoint_is_written(short_run, tmp_path, monkeypatch):
+    """The training loop dispatches chunk k + 1 before it writes chunk k's metrics and
+    checkpoint (the devices train while the host writes), and the run is the uninterrupted one's."""
+    from arbjax.run import training
+
+    events = []
+    compiled = training.compiled_program
+
+    def recording_program(program, label, *args, **kw):
+        call = compiled(program, label, *args, **kw)
+        return (lambda *a: (events.append("chunk"), call(*a))[1]) if label.startswith("training") else call
+
+    save = runs.save_checkpoint
+    monkeypatch.setattr(training, "compiled_program", recording_program)
+    monkeypatch.setattr(runs, "save_checkpoint", lambda run, state, done: (events.append(f"save {done}"),
+                                                                              save(run, state, done))[1])
+    run = tmp_path / "r"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert train.main(TINY + ["--run", str(run)]) == 0
+    assert events == ["chunk", "chunk", "save 2", "save 4"]
+    assert runs.read_metrics(run) == runs.read_metrics(short_run)
+    assert [n for _, n in runs.checkpoints(run)] == [2, 4]
+
+
 def test_corrupt_checkpoint_is_detected(stopped_run, tmp_path):
     run = tmp_path / "r"
     shutil.copytree(stopped_run, run)

@@ -2,9 +2,9 @@
 
 The library's entry point behind `python -m arbjax.train`. It checks everything first (the
 options, the memory the replay buffers need, the sub-policy, the run folder, the cache folder),
-then runs the compiled program (`Program.run_chunk`) in chunks of episodes; between chunks it
+then runs the compiled program (`Program.run_chunk`) in chunks of episodes; after each chunk it
 appends the metrics, saves a checkpoint (a later `resume=True` continues from it exactly) and
-reports progress. The `Run` it returns holds the trained actors (`arbjax.run.loading`).
+reports progress, while the next chunk runs. The `Run` it returns holds the trained actors (`arbjax.run.loading`).
 """
 
 from __future__ import annotations
@@ -229,8 +229,13 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     timings = {"setup_s": time.time() - t0}
     report, close = progress_bar(config, done) if progress is True else (progress or None, None)
     t_train = time.time()
-    while done < stop:
-        state, metrics = run_chunk(state, program.variant_ids)
+    # Each chunk is dispatched before the last one's metrics and checkpoint are written, so the
+    # devices train while the host writes (no buffer is donated: the checkpoint reads the state
+    # the running chunk started from).
+    pending = run_chunk(state, program.variant_ids) if done < stop else None
+    while pending is not None:
+        state, metrics = pending
+        pending = run_chunk(state, program.variant_ids) if done + config.chunk < stop else None
         metrics = sharding.unshard(metrics)
         if sharding.is_primary():
             runs.append_metrics(run_dir, config, metrics, done)
