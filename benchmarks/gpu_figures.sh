@@ -5,7 +5,8 @@
 #   2. benchmarks/vs_sb3.py --skip-sb3 (cold and warm rows), compile_time.py --presets paper,
 #      train_throughput.py: their tables go to benchmarks/results/*_gpu.json;
 #   3. `--preset beyond`, train and evaluate, cold (run second, before the benchmarks).
-# Logs and the *_gpu.json tables are copied to $OUT (default /tmp/gpu_figures).
+# Logs and the *_gpu.json tables are copied to $OUT (default /tmp/gpu_figures). STEPS="name ..."
+# runs only the steps named (default: all of them).
 # Run from the repository root, with mujoco and mujoco-mjx importable (../shared/tools/device-wheels.sh).
 set -u
 OUT=${OUT:-/tmp/gpu_figures}
@@ -17,12 +18,16 @@ python3 -c 'import jax; print(jax.devices())' > "$OUT/devices.txt" 2>&1
 
 step() {  # step NAME SECONDS COMMAND...: one bounded step, its wall time and exit status logged
   local name=$1 limit=$2; shift 2
+  case " ${STEPS:-all} " in *" all "*|*" $name "*) ;; *) return 0 ;; esac
   local t0=$(date +%s.%N)
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
   local rc=$?
   echo "$name rc=$rc wall_s=$(python3 -c "print(round($(date +%s.%N) - $t0, 1))")" | tee -a "$OUT/steps.txt"
 }
 
+# What a run waits for before its first program: the imports, and the backend's start.
+step startup 60 python3 -c "import time; t = time.time(); import arbjax.train, arbjax.evaluate; t1 = time.time()
+import jax; jax.numpy.zeros(1).block_until_ready(); print(f'imports {t1 - t:.1f} s, backend {time.time() - t1:.1f} s')"
 step paper_cold 120 python3 -m arbjax.train --preset paper --run "$work/paper_cold"
 step paper_warm 60 python3 -m arbjax.train --preset paper --run "$work/paper_warm"
 cp -r "$work/paper_warm/eval" "$OUT/paper_warm_eval" 2>/dev/null
@@ -30,11 +35,11 @@ for r in paper_cold paper_warm; do cp "$work/$r/timings.json" "$OUT/${r}_timings
 ARBJAX_CACHE_DIR=$(mktemp -d) step beyond_cold 120 python3 -m arbjax.train --preset beyond --run "$work/beyond"
 cp -r "$work/beyond/eval" "$OUT/beyond_eval" 2>/dev/null
 cp "$work/beyond/timings.json" "$OUT/beyond_timings.json" 2>/dev/null
-step vs_sb3 160 python3 benchmarks/vs_sb3.py --skip-sb3
+step vs_sb3 240 python3 benchmarks/vs_sb3.py --skip-sb3
 cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
 step compile_time 100 python3 benchmarks/compile_time.py --presets paper
 cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
-step train_throughput 170 python3 benchmarks/train_throughput.py
+step train_throughput 240 python3 benchmarks/train_throughput.py
 cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
 cp benchmarks/README.md "$OUT/benchmarks_README.md" 2>/dev/null
 exit 0

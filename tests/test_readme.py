@@ -7,6 +7,8 @@ import jax
 import numpy as np
 import pytest
 
+from arbjax import train
+
 README = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
 
 
@@ -21,11 +23,16 @@ def test_every_python_block_is_run_by_a_test():
 
 @pytest.mark.slow
 def test_the_paper_task_example_trains_loads_and_evaluates(tmp_path, monkeypatch, capsys):
+    """The README's first example, as written. Its run is test_train.py's TINY (the same
+    config), so the two share their compiled programs through the session's cache."""
     monkeypatch.chdir(tmp_path)  # the example writes runs/readme where it runs
     scope: dict = {}
     exec(compile(BLOCKS[0], "README.md", "exec"), scope)  # noqa: S102 - our own documentation
     run, again, tables = scope["run"], scope["again"], scope["tables"]
-    assert run.episodes == again.episodes == 8
+    from tiny import TINY
+
+    assert scope["config"] == train.parse_args(TINY)[0], "the example's run is no longer TINY's"
+    assert run.episodes == again.episodes == 4
     assert run.methods == again.methods and "blend" in run.methods
     # The loaded actors are the trained ones, bit for bit.
     for a, b in zip(jax.tree_util.tree_leaves(run.actor_params), jax.tree_util.tree_leaves(again.actor_params)):

@@ -161,3 +161,44 @@ def test_the_task_options_reach_the_environment_and_the_decision_test():
     picked = jax.jit(jax.vmap(lambda k: alone.arb_env.reset(k).user_index))(jax.random.split(jax.random.key(0), 16))
     assert set(np.asarray(picked).tolist()) == {0}
     assert program.arbitration_env(arbitration.EVAL_USERS).vonmises_config.peak_threshold == 0.6
+
+
+def test_checkpoints_pass_over_a_state_while_the_last_write_goes_on_and_always_write_the_last(tmp_path,
+                                                                                               monkeypatch):
+    """`training.Checkpoints`: a state offered while a write is going is passed over (the training
+    does not wait), the last one waits for that write and is written, a write's error reaches the
+    training, and over several processes (every_chunk) each state is written in turn."""
+    import threading
+
+    from arbjax.run import training
+
+    release, writes = threading.Event(), []
+
+    def slow_save(run, state, done):
+        assert release.wait(10)
+        writes.append((run, state, done))
+
+    monkeypatch.setattr(runs, "save_checkpoint", slow_save)
+    checkpoints = training.Checkpoints(tmp_path)
+    assert checkpoints.offer("s2", 2)
+    assert not checkpoints.offer("s4", 4) and not checkpoints.offer("s6", 6)  # the first write still goes on
+    release.set()
+    assert checkpoints.offer("s8", 8, last=True)
+    checkpoints.close()
+    assert writes == [(tmp_path, "s2", 2), (tmp_path, "s8", 8)] and checkpoints.written == [2, 8]
+
+    def full_disk(run, state, done):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(runs, "save_checkpoint", full_disk)
+    failing = training.Checkpoints(tmp_path)
+    failing.offer("s2", 2)
+    with pytest.raises(OSError, match="No space left"):
+        failing.close()
+    assert failing.written == []
+
+    writes.clear()
+    monkeypatch.setattr(runs, "save_checkpoint", lambda run, state, done: writes.append(done))
+    every = training.Checkpoints(tmp_path, every_chunk=True)
+    assert all(every.offer(f"s{d}", d) for d in (2, 4, 6)) and writes == [2, 4, 6]
+    every.close()

@@ -19,14 +19,10 @@ import arbjax
 from arbjax import diagnostics, evaluate, train
 from arbjax.run import folder as runs
 from arbjax.teleop import __main__ as teleop_cli
+from tiny import TINY  # the runs below (tests/tiny.py)
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
-# The runs below: two chunks, the first holding the end of the warm-up (episode 1) and ending
-# with the actor's delay (episode 2), so that a resume starts where both learn.
-TINY = ["--episodes", "4", "--chunk", "2", "--warmup-episodes", "1", "--actor-delay-episodes", "1",
-        "--seeds", "1", "--pretrain-episodes", "2", "--pretrain-steps", "20", "--batch-size", "16",
-        "--buffer-size", "500", "--no-eval"]
 
 SHARDED = ("--cpu-devices", "XLA_FLAGS")  # the two ways test_cpu_devices_shard_the_main_job splits the CPU
 

@@ -3,12 +3,13 @@
 The library's entry point behind `python -m arbjax.train`. It checks everything first (the
 options, the memory the replay buffers need, the sub-policy, the run folder, the cache folder),
 then runs the compiled program (`Program.run_chunk`) in chunks of episodes; after each chunk it
-appends the metrics, saves a checkpoint (a later `resume=True` continues from it exactly) and
-reports progress, while the next chunk runs. The `Run` it returns holds the trained actors (`arbjax.run.loading`).
+appends the metrics, checkpoints (`Checkpoints`: a later `resume=True` continues from any
+checkpoint exactly) and reports progress, while the next chunk runs. The `Run` it returns holds the trained actors (`arbjax.run.loading`).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
 import pathlib
@@ -180,6 +181,58 @@ def progress_bar(config: TrainConfig, done: int) -> tuple[Progress, Callable[[],
     return update, bar.close
 
 
+class Checkpoints:
+    """The training's checkpoints, written in a worker thread while the training goes on.
+
+    Each chunk's state is offered (`offer`). It is written unless the last write is still going,
+    in which case it is passed over for a later one; the run's last state is always written,
+    once the write before it is done. So a host that writes slower than the devices train
+    checkpoints every few chunks instead of holding the training back, and one that keeps up
+    checkpoints every chunk. Over several processes every chunk's state is written, in the
+    calling thread (their saves meet at barriers, so they must make the same choices).
+    `written`: the episode counts of the finished writes, in order.
+    """
+
+    def __init__(self, run_dir: pathlib.Path, every_chunk: bool | None = None):
+        self.run_dir = run_dir
+        self.every_chunk = jax.process_count() > 1 if every_chunk is None else every_chunk
+        self.written: list[int] = []
+        self._pool = None if self.every_chunk else concurrent.futures.ThreadPoolExecutor(
+            1, thread_name_prefix="arbjax-checkpoint")
+        self._writing: concurrent.futures.Future | None = None
+
+    def _write(self, state, done: int) -> None:
+        runs.save_checkpoint(self.run_dir, state, done)
+        self.written.append(done)
+
+    def offer(self, state, done: int, last: bool = False) -> bool:
+        """Writes `state` as the checkpoint after `done` episodes, or passes it over (returns
+        False) while the last write is still going, unless `last`. Raises what an earlier
+        write raised."""
+        if self._pool is None:
+            self._write(state, done)
+            return True
+        if self._writing is not None and not self._writing.done() and not last:
+            return False
+        self.wait()
+        self._writing = self._pool.submit(self._write, state, done)
+        return True
+
+    def wait(self) -> None:
+        """Waits for the write in progress, if any; raises what it raised."""
+        writing, self._writing = self._writing, None
+        if writing is not None:
+            writing.result()
+
+    def close(self) -> None:
+        """`wait`, then ends the worker thread."""
+        try:
+            self.wait()
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown()
+
+
 def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: bool = False,
           overwrite: bool = False, progress: bool | Progress = True, devices: int | None = None,
           stop_after: int | None = None, compile_cache: bool = True,
@@ -229,9 +282,10 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     timings = {"setup_s": time.time() - t0}
     report, close = progress_bar(config, done) if progress is True else (progress or None, None)
     t_train = time.time()
-    # Each chunk is dispatched before the last one's metrics and checkpoint are written, so the
-    # devices train while the host writes (no buffer is donated: the checkpoint reads the state
-    # the running chunk started from).
+    # Each chunk is dispatched before the last one's metrics are written, and the checkpoints
+    # are written by `Checkpoints`' worker thread, so the devices train while the host writes (no
+    # buffer is donated: a checkpoint reads a state a running chunk started from).
+    checkpoints = Checkpoints(run_dir)
     pending = run_chunk(state, program.variant_ids) if done < stop else None
     while pending is not None:
         state, metrics = pending
@@ -240,12 +294,15 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
         if sharding.is_primary():
             runs.append_metrics(run_dir, config, metrics, done)
         done += config.chunk
-        runs.save_checkpoint(run_dir, state, done)
-        if replaced is not None and sharding.is_primary():
+        checkpoints.offer(state, done, last=pending is None)
+        if replaced is not None and checkpoints.written and sharding.is_primary():
             shutil.rmtree(replaced)  # the old run this command moved aside, and nothing else
             replaced = None
         if report is not None:
             report(done, config.ddpg.num_episodes, chunk_summary(config, metrics))
+    checkpoints.close()
+    if replaced is not None and checkpoints.written and sharding.is_primary():
+        shutil.rmtree(replaced)
     if close is not None:
         close()
     timings["train_s"] = time.time() - t_train
