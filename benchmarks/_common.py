@@ -47,6 +47,7 @@ shared, so every ratio is measured side by side in one run.
 | `rrt_dataset_throughput.py` | planned trajectories a second, batched against a sequential SciPy baseline |
 | `scaling.py` | weak and strong scaling over devices |
 | `teleop_load.py` | the teleop server under 140 slow bodies, 400 drip-fed connections and 50 clients |
+| `opt_level.py` | the main job's programs at XLA's backend optimisation levels: compile seconds against run seconds |
 """
 
 
