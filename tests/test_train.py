@@ -14,12 +14,12 @@ import sys
 import jax
 import numpy as np
 import pytest
+from tiny import TINY  # the runs below (tests/tiny.py)
 
 import arbjax
 from arbjax import diagnostics, evaluate, train
 from arbjax.run import folder as runs
 from arbjax.teleop import __main__ as teleop_cli
-from tiny import TINY  # the runs below (tests/tiny.py)
 
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 

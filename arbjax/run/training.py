@@ -4,7 +4,8 @@ The library's entry point behind `python -m arbjax.train`. It checks everything 
 options, the memory the replay buffers need, the sub-policy, the run folder, the cache folder),
 then runs the compiled program (`Program.run_chunk`) in chunks of episodes; after each chunk it
 appends the metrics, checkpoints (`Checkpoints`: a later `resume=True` continues from any
-checkpoint exactly) and reports progress, while the next chunk runs. The `Run` it returns holds the trained actors (`arbjax.run.loading`).
+checkpoint exactly) and reports progress, while the next chunk runs. The `Run` it returns holds
+the trained actors (`arbjax.run.loading`).
 """
 
 from __future__ import annotations
