@@ -57,6 +57,7 @@ except ImportError:  # run as a script from the benchmarks folder
 
 # SB3 MLPs as close to the paper's networks as an MLP gets (see the notes of the table):
 # actor: head 3 x 32 -> 3 x 16 -> tanh; critic: head 3 x 32 -> 2 x 128.
+_CACHE_READ = "/jax/compilation_cache/cache_retrieval_time_sec"
 MLP_ACTOR = (32, 32, 32, 16, 16, 16)
 MLP_CRITIC = (32, 32, 32, 128, 128)
 
@@ -78,6 +79,7 @@ class Run:
     env_s: float | None = None  # SB3 rows: the part of train_s its gym env steps took (measured rate)
     devices: int = 1  # devices the seeds were split over
     device: str = ""  # e.g. "cpu" or "NVIDIA H100 80GB HBM3"
+    cache_reads_s: list[float] | None = None  # warm rows: each program's read from the compilation cache
 
     def to_json(self) -> dict:
         out = dataclasses.asdict(self)
@@ -158,6 +160,13 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
     key = ("vs_sb3", networks, seeds, devices, args.unroll, {n: getattr(args, n) for n in _RUN_ARGS},
            exported.env_key(arb_env))
     quiet = io.StringIO()  # the compile lines of arbjax.compilation; this benchmark prints its own
+    reads: list[float] = []  # JAX's own timing of each executable read from the persistent cache
+
+    def on_read(event: str, seconds: float, **_) -> None:
+        if event == _CACHE_READ:
+            reads.append(round(seconds, 2))
+
+    jax.monitoring.register_event_duration_secs_listener(on_read)
     # The two programs compile side by side, as the main job's do (`arbjax.compilation.ahead`).
     init_c = compilation.ahead(exported.compile_exported, f"vs_sb3 {networks} x{seeds} init",
                                jax.jit(init, in_shardings=split, out_shardings=split), (keys,), key, None, quiet)
@@ -168,6 +177,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
                                       (state_shape,), key, compiler_options=options, out=quiet)
     init_c = init_c.result()
     compile_s = time.perf_counter() - start
+    jax.monitoring.unregister_event_duration_listener(on_read)
     if warm and quiet.getvalue().count("(from the cache)") < 2:
         raise RuntimeError(f"the warm {networks} x{seeds} row compiled instead of loading: {quiet.getvalue()}")
     start = time.perf_counter()
@@ -183,7 +193,8 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
                  env_steps=np.asarray(state.env_steps),
                  updates=np.asarray(state.num_updates), compile_s=compile_s,
                  pretrain_s=pretrain_s if networks == "paper" else None, train_s=train_s,
-                 success=np.asarray(success).mean(axis=1), device=_device_name())
+                 success=np.asarray(success).mean(axis=1), device=_device_name(),
+                 cache_reads_s=sorted(reads) if warm else None)
     return result, lengths[:, : args.warmup_episodes].sum(axis=1)
 
 
@@ -274,6 +285,16 @@ def table_rows(runs: list[Run], sb3: dict[int, Run]) -> list[list[str]]:
                      _fmt_s(r.pretrain_s), f"{r.train_s:.1f}", _common.format_rate(steps / r.train_s),
                      ratio, ratio_learner, ratio_total, f"{r.success.mean():.2f}{spread}"])
     return rows
+
+
+def _cache_reads_note(runs: list[Run]) -> str:
+    """What the warm rows' compile spent reading executables from the cache (JAX's own timing)."""
+    rows = [f"{r.networks} x{r.seeds} {' / '.join(f'{s:.2f}' for s in r.cache_reads_s)} s"
+            for r in runs if r.cache_reads_s]
+    if not rows:
+        return ""
+    return (" Of a warm row's compile, reading each executable from the persistent cache took (JAX's "
+            f"`{_CACHE_READ}`; init and run read side by side): " + ", ".join(rows) + ".")
 
 
 def parameter_counts(arb_env, args) -> dict[str, int]:
@@ -368,7 +389,8 @@ def main(argv=None):
                     warmup_steps[(net, seeds)] = warmup
                 print(f"{run.name} {net} x{seeds}: compile {run.compile_s:.1f} s, pretrain {_fmt_s(run.pretrain_s)} "
                       f"s, train {run.train_s:.1f} s, {int(run.env_steps.sum())} steps, success "
-                      f"{run.success.mean():.2f}", flush=True)
+                      f"{run.success.mean():.2f}"
+                      + (f", cache reads {run.cache_reads_s} s" if run.cache_reads_s else ""), flush=True)
 
     sb3: dict[int, Run] = {}
     notes_sb3 = ""
@@ -468,6 +490,7 @@ def main(argv=None):
         "tests/test_gym_adapter.py)." + notes_sb3
         + (f" arbjax's seeds are split over {args.devices} devices (`--devices`; a seed count they do not divide "
            "runs on one)." if args.devices > 1 else "")
+        + _cache_reads_note(runs)
         + f" Host load average (1 min) at the start and the end: {load_start:.1f}, {os.getloadavg()[0]:.1f}.")
     if args.save_json:
         record = {"command": _common.command_line(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
