@@ -34,6 +34,7 @@ import pathlib
 import sys
 import time
 import types
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -104,10 +105,12 @@ def check_output(run_dir: pathlib.Path, out: str | None = None) -> tuple[pathlib
     return path, flag
 
 
-def main(argv: list[str] | None = None, program: Program | None = None) -> int:
+def main(argv: list[str] | None = None, program: Program | None = None,
+         meanwhile: Callable[[], Any] | None = None) -> int:
     """The command line; `program`: the run's `Program` when the caller has built it (the main
-    job, `arbjax.train`), so that nothing of it is built twice."""
-    return run_cli(lambda: _main(argv, program))
+    job, `arbjax.train`), so that nothing of it is built twice; `meanwhile`: the caller's host
+    work, done while the device rolls out (`arbjax.run.evaluation.evaluate`)."""
+    return run_cli(lambda: _main(argv, program, meanwhile))
 
 
 def _recorded(run: loading.Run, args: argparse.Namespace, out: pathlib.Path, out_flag: str, t0: float) -> int:
@@ -137,7 +140,7 @@ def _recorded(run: loading.Run, args: argparse.Namespace, out: pathlib.Path, out
     return 0
 
 
-def _main(argv: list[str] | None, program: Program | None = None) -> int:
+def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Callable[[], Any] | None = None) -> int:
     args = parser().parse_args(argv)
     run_dir = pathlib.Path(args.run)
     try:
@@ -171,7 +174,7 @@ def _main(argv: list[str] | None, program: Program | None = None) -> int:
     if args.recorded is not None:
         return _recorded(run, args, out, out_flag, t0)
     claim_output_folder(out, WRITER, out_flag, OUTPUT_FILES)
-    tables: Tables = evaluate(run, episodes, args.seed, args.paper_episodes)
+    tables: Tables = evaluate(run, episodes, args.seed, args.paper_episodes, meanwhile=meanwhile)
     tables.write(out, out_flag)
     print(tables.sound_markdown())
     print(tables.source)

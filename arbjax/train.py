@@ -136,12 +136,24 @@ def _main(argv: list[str] | None) -> int:
     if run.episodes < config.ddpg.num_episodes:
         print(f"stopped at episode {run.episodes} of {config.ddpg.num_episodes}; --resume continues from the checkpoint")
         return 0
-    print(f"wrote {curves.plot_curves(run.path)}")
-    curves.write_curves_csv(run.path)
-    if not args.no_eval:
+    plotted = []
+
+    def plot() -> None:
+        plotted.append(True)  # once, even if it fails
+        print(f"wrote {curves.plot_curves(run.path)}")
+        curves.write_curves_csv(run.path)
+
+    if args.no_eval:
+        plot()
+        return 0
+    # The curves are drawn while the device rolls the evaluation out (or after an evaluation that
+    # stopped before it began).
+    try:
         return evaluate.main(["--run", str(run.path)] + (["--no-compile-cache"] if args.no_compile_cache else []),
-                             program=run.program)
-    return 0
+                             program=run.program, meanwhile=plot)
+    finally:
+        if not plotted:
+            plot()
 
 
 train = training.train

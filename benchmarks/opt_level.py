@@ -72,6 +72,9 @@ def main(argv=None):
     program = Program(PRESETS["cpu"])
     lowered = train.lower_main_job(program)
     keys, ids = program.keys(), program.variant_ids
+    # An untimed compile first: the process's first compile also starts XLA's compiler (a few
+    # seconds), which would otherwise count against the first row alone.
+    lowered["evaluation"].compile()
     rows, reference = [], None
     for label, options in settings:
         compiled, compile_s = {}, {}
@@ -100,7 +103,8 @@ def main(argv=None):
         _common.append_results(
             "XLA backend optimisation level (benchmarks/opt_level.py)", _common.command_line(), table,
             notes="The `cpu` preset's programs, each compiled without a persistent cache with each setting, one "
-                  "after the other; a chunk is its second call (10 episodes of 4 agents). The preset's job compiles "
+                  "after the other, after an untimed compile of the evaluation; a chunk is its second call (10 episodes "
+                  "of 4 agents). The preset's job compiles "
                   "each program once and runs the set-up once and the chunk 10 times. Bits: a digest of the set-up's "
                   "state and the second chunk's outputs against the default row's (`-` without one).")
 

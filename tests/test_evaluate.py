@@ -105,20 +105,13 @@ def _episode_zero_run(run, config):
     return program
 
 
-@pytest.mark.parametrize("ahead", [False, True], ids=["in-evaluate", "compiled-ahead"])
-def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, capsys, ahead):
-    """`python -m arbjax.evaluate` compiles each of its programs once: the sound protocol's (with
-    the trajectory figure's episode), the paper protocol's (called once per method) and a few
-    small ones. Nothing runs eagerly, op by op, where each op is an XLA program of its own.
-    `ahead`: the main job's way, the two programs begun in worker threads from the training
-    program's shapes (`evaluation.compile_ahead`) before the evaluation, which then uses them.
-
-    The rollout is a stand-in that returns ones of the real rollout's output shapes (from
-    `jax.eval_shape`, nothing of it compiled), so the two programs compile in a moment; the rest,
-    the run's program, checkpoint, arguments, tables and figures, is the command's own.
-    """
-    from arbjax import compilation
-    from arbjax.run import exported
+@pytest.fixture
+def stand_in_run(tmp_path, monkeypatch):
+    """(run folder at episode 0, its Program) of a small config, whose evaluation rollout is a
+    stand-in that returns ones of the real rollout's output shapes (from `jax.eval_shape`,
+    nothing of it compiled), so the evaluation's programs compile in a moment; the rest, the
+    run's program, checkpoint, arguments, tables and figures, is the command's own."""
+    from arbjax.run import exported, rollouts
     from arbjax.run.program import TrainConfig
 
     config = TrainConfig(seeds=1, chunk=2, eval_episodes=2, pretrain_episodes=2, pretrain_steps=20,
@@ -126,8 +119,6 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
                                                          batch_size=16, buffer_size=500)).validate()
     run = tmp_path / "run"
     program = _episode_zero_run(run, config)
-    from arbjax.run import evaluation, rollouts
-
     real = rollouts.make_rollout
     shapes = {}
 
@@ -143,6 +134,21 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
     # The stand-in's programs are kept apart from the session's (arbjax.run.exported keys a
     # program by the code's files, which a monkeypatch does not change).
     monkeypatch.setattr(exported, "folder", lambda: tmp_path / "exported")
+    return run, program
+
+
+@pytest.mark.parametrize("ahead", [False, True], ids=["in-evaluate", "compiled-ahead"])
+def test_the_evaluation_compiles_a_handful_of_programs(stand_in_run, capsys, ahead):
+    """`python -m arbjax.evaluate` compiles each of its programs once: the sound protocol's (with
+    the trajectory figure's episode), the paper protocol's (called once per method) and a few
+    small ones. Nothing runs eagerly, op by op, where each op is an XLA program of its own.
+    `ahead`: the main job's way, the two programs begun in worker threads from the training
+    program's shapes (`evaluation.compile_ahead`) before the evaluation, which then uses them.
+    """
+    from arbjax import compilation
+    from arbjax.run import evaluation
+
+    run, program = stand_in_run
     with compilation.counting_compiles() as compiled:
         if ahead:
             futures = evaluation.compile_ahead(program, paper_episodes=3)
@@ -155,6 +161,25 @@ def test_the_evaluation_compiles_a_handful_of_programs(tmp_path, monkeypatch, ca
     assert len(compiled) <= 8, compiled  # 6 now: the two programs, their keys, the protocols' keys, the mixtures
     for name in ("table1_sound.csv", "table1_paper.csv", "authority.png", "trajectories.png", "summary.json"):
         assert (run / "eval" / name).is_file(), name
+
+
+def test_the_host_works_while_every_evaluation_program_runs(stand_in_run, monkeypatch):
+    """The sound protocol's and every paper-protocol call are dispatched before any result is
+    read, and the caller's host work (`meanwhile`: the main job's training curves) runs once, in
+    between: the device rolls them out back to back while the host draws."""
+    from arbjax.run import evaluation, rollouts
+    from arbjax.run.loading import run_methods
+
+    run, program = stand_in_run
+    events = []
+    start, result = rollouts.start_evaluation, rollouts.PendingEvaluation.result
+    monkeypatch.setattr(evaluation, "start_evaluation", lambda *a, **k: events.append("start") or start(*a, **k))
+    monkeypatch.setattr(rollouts.PendingEvaluation, "result", lambda self: events.append("result") or result(self))
+    assert evaluate.main(["--run", str(run), "--paper-episodes", "3", "--no-compile-cache"], program=program,
+                         meanwhile=lambda: events.append("meanwhile")) == 0
+    calls = 1 + len(run_methods(program.config))  # the sound protocol's, then the paper protocol's per method
+    assert events == ["start"] * calls + ["meanwhile"] + ["result"] * calls, events
+    assert (run / "eval" / "table1_paper.csv").is_file()
 
 
 def test_a_kept_program_is_the_jitted_one_without_a_trace(tmp_path, monkeypatch):

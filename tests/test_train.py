@@ -154,6 +154,24 @@ def test_main_job_says_what_it_compiles(short_run):
         assert f"compiling the {program} ... done in" in out, out
 
 
+def test_the_curves_are_drawn_even_where_the_evaluation_stops_first(stopped_run, tmp_path, monkeypatch, capsys):
+    """The main job draws its training curves while the evaluation's programs run; an evaluation
+    that stops before it dispatches them still leaves the curves."""
+    from arbjax.errors import UsageError
+    from arbjax.run import evaluation
+
+    def refuse(*args, **kwargs):
+        raise UsageError("the evaluation stops here")
+
+    monkeypatch.setattr(evaluation, "compile_ahead", lambda *args, **kwargs: [])  # nothing compiled for it
+    monkeypatch.setattr(evaluate, "evaluate", refuse)
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    assert train.main([a for a in TINY if a != "--no-eval"] + ["--run", str(run), "--resume"]) == 2
+    assert "the evaluation stops here" in capsys.readouterr().err
+    assert (run / "training_curves.png").is_file() and (run / "training_curves.csv").is_file()
+
+
 def test_resumed_run_ends_with_the_same_metrics(short_run, stopped_run, tmp_path):
     full, split = short_run, tmp_path / "split"
     shutil.copytree(stopped_run, split)

@@ -20,6 +20,7 @@ import json
 import os
 import pathlib
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -30,7 +31,7 @@ from arbjax.report.figures import plot_authority, plot_trajectories
 from arbjax.report.tables import Evaluation, paper_markdown, paper_rows, sound_markdown, sound_rows, write_csv
 from arbjax.run.loading import Run, run_methods
 from arbjax.run.program import MAX_COUNT
-from arbjax.run.rollouts import compile_evaluation, figure_of, protocol_keys, run_evaluation
+from arbjax.run.rollouts import compile_evaluation, figure_of, protocol_keys, start_evaluation
 from arbjax.task import arbitration
 
 # An output folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
@@ -138,14 +139,19 @@ def compile_ahead(program: Any, episodes: int | None = None, paper_episodes: int
 
 
 def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,
-             paper_episodes: int = PAPER_EPISODES) -> Tables:
+             paper_episodes: int = PAPER_EPISODES, meanwhile: Callable[[], Any] | None = None) -> Tables:
     """Table 1 of `run` (a `Run`, from `arbjax.train` or `arbjax.load_run`) under both protocols.
+
+    Both protocols' programs are dispatched first and waited for after, so that the device
+    rolls them out back to back while the host turns the results into tables.
 
     Args:
       episodes: the sound protocol's episodes per seed and user (default: the run's
         `eval_episodes`).
       seed: PRNG seed of the evaluation episodes (`HELD_OUT_SEED` gives the held-out ones).
       paper_episodes: the paper protocol's episodes per user.
+      meanwhile: host work to do while the device rolls out (the main job draws the training
+        curves), called once every program is dispatched.
 
     Raises:
       UsageError: naming a bad count.
@@ -158,15 +164,18 @@ def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,
     task = task_of(run)
     methods = run.methods
     key, paper_key = protocol_keys(seed)
-    ev = run_evaluation(task, run.actor_params, config.variants, arbitration.EVAL_USERS, methods,
-                        config.seeds, episodes, key, figure=figure_of(methods))
+    sound = start_evaluation(task, run.actor_params, config.variants, arbitration.EVAL_USERS, methods,
+                             config.seeds, episodes, key, figure=figure_of(methods))
     # Paper protocol: best model per learned method; the baselines use seed 0's scenes.
     best = run.best_seeds()
-    paper_tables = []
-    for m in methods:
-        ev_m = run_evaluation(task, run.actor_params, config.variants, arbitration.EVAL_USERS, (m,),
-                              config.seeds, paper_episodes, paper_key, keep_trace=False, seed_index=[best.get(m, 0)])
-        paper_tables.append(paper_rows(ev_m))
+    pending = [start_evaluation(task, run.actor_params, config.variants, arbitration.EVAL_USERS, (m,),
+                                config.seeds, paper_episodes, paper_key, keep_trace=False,
+                                seed_index=[best.get(m, 0)])
+               for m in methods]
+    if meanwhile is not None:
+        meanwhile()
+    ev = sound.result()
+    paper_tables = [paper_rows(p.result()) for p in pending]
     paper = [r for ui in range(len(arbitration.EVAL_USERS)) for t in paper_tables for r in t[ui:ui + 1]]
     summary = {
         "checkpoint": str(run.checkpoint), "episodes_trained": run.episodes,

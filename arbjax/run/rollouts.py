@@ -205,21 +205,44 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
       figure: (user, method): the returned `Evaluation.figure` is the trajectory figure's data
         (`report.figure_data`) of that user's first episode of the first seed under that method.
     """
-    args, (m_n, s_n, u_n) = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key,
-                                             seed_index, figure)
+    return start_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, key, keep_trace,
+                            seed_index, figure).result()
+
+
+class PendingEvaluation:
+    """An evaluation program's call, dispatched (its device work under way); `result()` waits for
+    it and returns the `Evaluation`."""
+
+    def __init__(self, arb_env, out, users, methods, counts: tuple[int, int, int], episodes: int,
+                 keep_trace: bool, figure: tuple[str, str] | None):
+        self._arb_env, self._out, self._users, self._methods = arb_env, out, tuple(users), tuple(methods)
+        self._counts, self._episodes, self._keep_trace, self._figure = counts, episodes, keep_trace, figure
+
+    def result(self) -> Evaluation:
+        (m_n, s_n, u_n), episodes, out, figure = self._counts, self._episodes, self._out, self._figure
+
+        def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
+            x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])
+            return np.moveaxis(x, 2, 0)
+
+        stats = {k: arrange(v) for k, v in out[0].items()}
+        trace = {k: arrange(v) for k, v in out[1].items()} if self._keep_trace else None
+        fig = None
+        if figure is not None:
+            fig = {"user": figure[0], "method": figure[1],
+                   **jax.tree_util.tree_map(np.asarray, figure_data.episode_figure(out[2],
+                                                                                   self._arb_env.vonmises_config))}
+        return Evaluation(self._users, self._methods, s_n, episodes, stats, trace, fig)
+
+
+def start_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, key, keep_trace=True,
+                     seed_index=None, figure: tuple[str, str] | None = None) -> PendingEvaluation:
+    """`run_evaluation`'s call dispatched and not waited for: the host is free (to draw, or to
+    dispatch the next evaluation) while the device rolls out; `.result()` is `run_evaluation`'s."""
+    args, counts = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key,
+                                    seed_index, figure)
     out = _executable(arb_env, args, keep_trace, figure is not None).result()(*args)
-
-    def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
-        x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])
-        return np.moveaxis(x, 2, 0)
-
-    stats = {k: arrange(v) for k, v in out[0].items()}
-    trace = {k: arrange(v) for k, v in out[1].items()} if keep_trace else None
-    fig = None
-    if figure is not None:
-        fig = {"user": figure[0], "method": figure[1],
-               **jax.tree_util.tree_map(np.asarray, figure_data.episode_figure(out[2], arb_env.vonmises_config))}
-    return Evaluation(tuple(users), tuple(methods), s_n, episodes, stats, trace, fig)
+    return PendingEvaluation(arb_env, out, users, methods, counts, episodes, keep_trace, figure)
 
 
 def lower_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes,
