@@ -73,8 +73,9 @@ def main(argv=None):
     lowered = train.lower_main_job(program)
     keys, ids = program.keys(), program.variant_ids
     # An untimed compile first: the process's first compile also starts XLA's compiler (a few
-    # seconds), which would otherwise count against the first row alone.
-    lowered["evaluation"].compile()
+    # seconds), which would otherwise count against the first row alone. With an option of its
+    # own, so that no row's compile is this one's, kept in memory.
+    lowered["evaluation"].compile(compiler_options={"xla_cpu_enable_fast_min_max": False})
     rows, reference = [], None
     for label, options in settings:
         compiled, compile_s = {}, {}
