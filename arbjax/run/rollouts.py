@@ -7,6 +7,7 @@ user noise. `arbjax.run.evaluation` turns them into Table 1; `arbjax.evaluate` i
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import functools
 import pathlib
 import threading
@@ -209,30 +210,35 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
                             seed_index, figure).result()
 
 
+@dataclasses.dataclass(frozen=True)
 class PendingEvaluation:
     """An evaluation program's call, dispatched (its device work under way); `result()` waits for
     it and returns the `Evaluation`."""
 
-    def __init__(self, arb_env, out, users, methods, counts: tuple[int, int, int], episodes: int,
-                 keep_trace: bool, figure: tuple[str, str] | None):
-        self._arb_env, self._out, self._users, self._methods = arb_env, out, tuple(users), tuple(methods)
-        self._counts, self._episodes, self._keep_trace, self._figure = counts, episodes, keep_trace, figure
+    arb_env: Any
+    out: Any  # the program's outputs, not yet waited for
+    users: tuple[str, ...]
+    methods: tuple[str, ...]
+    counts: tuple[int, int, int]  # methods, seeds, users
+    episodes: int
+    keep_trace: bool
+    figure: tuple[str, str] | None
 
     def result(self) -> Evaluation:
-        (m_n, s_n, u_n), episodes, out, figure = self._counts, self._episodes, self._out, self._figure
+        (m_n, s_n, u_n), episodes, out, figure = self.counts, self.episodes, self.out, self.figure
 
         def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
             x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])
             return np.moveaxis(x, 2, 0)
 
         stats = {k: arrange(v) for k, v in out[0].items()}
-        trace = {k: arrange(v) for k, v in out[1].items()} if self._keep_trace else None
+        trace = {k: arrange(v) for k, v in out[1].items()} if self.keep_trace else None
         fig = None
         if figure is not None:
             fig = {"user": figure[0], "method": figure[1],
                    **jax.tree_util.tree_map(np.asarray, figure_data.episode_figure(out[2],
-                                                                                   self._arb_env.vonmises_config))}
-        return Evaluation(self._users, self._methods, s_n, episodes, stats, trace, fig)
+                                                                                   self.arb_env.vonmises_config))}
+        return Evaluation(self.users, self.methods, s_n, episodes, stats, trace, fig)
 
 
 def start_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, key, keep_trace=True,
@@ -242,7 +248,7 @@ def start_evaluation(arb_env, actor_params, variants, users, methods, seeds, epi
     args, counts = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key,
                                     seed_index, figure)
     out = _executable(arb_env, args, keep_trace, figure is not None).result()(*args)
-    return PendingEvaluation(arb_env, out, users, methods, counts, episodes, keep_trace, figure)
+    return PendingEvaluation(arb_env, out, tuple(users), tuple(methods), counts, episodes, keep_trace, figure)
 
 
 def lower_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes,
