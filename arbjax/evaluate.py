@@ -59,6 +59,7 @@ from arbjax.run.rollouts import (  # noqa: F401
     episode_stats,
     figure_of,
     lower_evaluation,
+    lower_protocols,
     make_recorded_rollout,
     make_rollout,
     protocol_keys,
@@ -66,6 +67,7 @@ from arbjax.run.rollouts import (  # noqa: F401
     run_evaluation,
     run_recorded_evaluation,
     score_entropy,
+    start_protocols,
     subpolicy_spread,
 )
 
@@ -167,7 +169,7 @@ def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Cal
     except UsageError as err:
         raise UsageError(f"--run={args.run}: {err}") from None
     if args.recorded is None:  # once the run is read: its seeds are its checkpoint's
-        evaluation.check_memory(config, episodes)
+        evaluation.check_memory(config, episodes, paper_episodes=args.paper_episodes)
     if program is not None:
         run = loading.Run(run.path, run.config, run.actor_params, run.episodes, run.checkpoint, program)
     print(source_line(run.checkpoint, run.episodes, config.ddpg.num_episodes))

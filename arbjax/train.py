@@ -34,7 +34,7 @@ REPLAY_BYTES_PER_TRANSITION = training.REPLAY_BYTES_PER_TRANSITION
 
 def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -> dict[str, Any]:
     """The main job's programs lowered on shapes alone, nothing run: "set-up" (pretraining and
-    replay buffers), "training chunk" and "evaluation" (the sound protocol's), each a
+    replay buffers), "training chunk" and "evaluation" (both protocols' rollouts), each a
     `jax.stages.Lowered` for `platforms` (default: the devices')."""
     config = program.config
     state = program.state_shape()
@@ -43,10 +43,10 @@ def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -
     return {
         "set-up": program.init.lower(program.keys(), program.variant_ids, platforms=platforms),
         "training chunk": program.run_chunk.lower(state, program.variant_ids, platforms=platforms),
-        "evaluation": evaluate.lower_evaluation(eval_env, state.actor_params, config.variants,
-                                                arbitration.EVAL_USERS, evaluated, config.seeds,
-                                                config.eval_episodes, platforms=platforms,
-                                                figure=evaluate.figure_of(evaluated)),
+        "evaluation": evaluate.lower_protocols(eval_env, state.actor_params, config.variants,
+                                               arbitration.EVAL_USERS, evaluated, config.seeds,
+                                               config.eval_episodes, evaluation.PAPER_EPISODES,
+                                               platforms=platforms, figure=evaluate.figure_of(evaluated)),
     }
 
 # ------------------------------------------------------------------ CLI

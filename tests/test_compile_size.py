@@ -25,8 +25,9 @@ PINNED = {  # program: (ops for the CPU, ops for CUDA)
     "training chunk": (9203, 8775),
     # The evaluation picks each actor's parameters itself and returns the trajectory figure's
     # episode (its start, sub-policy actions and scores), so that no figure or argument of the
-    # evaluation runs op by op: +5% over the program without them.
-    "evaluation": (6887, 6531),
+    # evaluation runs op by op: +5% over the program without them. It rolls out both protocols,
+    # each actor from its own protocol's key, and returns the sound protocol's traces alone.
+    "evaluation": (6933, 6577),
 }
 MARGIN = 0.05
 

@@ -78,6 +78,49 @@ def test_evaluation_is_one_deterministic_program():
     assert len(rows) == 2 * len(methods.METHODS) and all(0 <= r["success"] <= 1 for r in rows)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("paper_episodes", [2, 4])
+def test_both_protocols_in_one_call_are_each_protocols_own_rollouts(paper_episodes):
+    """`start_protocols` rolls out the sound protocol and the paper protocol in one program: its
+    sound results are `run_evaluation`'s, and each method's paper results are that method's
+    rollouts of its paper seed from the paper key, here the sound key itself, so they are the
+    sound protocol's first episodes of that seed. With more paper episodes than sound ones the
+    sound actors' extra rollouts are dropped."""
+    from arbjax.run import rollouts
+
+    env = env_lib.BaxterReach()
+    arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config), user_names=arbitration.EVAL_USERS)
+    actor = arbitration.Actor()
+    params = jax.jit(jax.vmap(lambda k: actor.init(k, jnp.zeros(17))))(jax.random.split(jax.random.PRNGKey(0), 4))
+    variants, users, key = ("combined", "env"), ("straight", "noisy_1.0"), jax.random.PRNGKey(5)
+    sound_only = evaluate.run_evaluation(arb, params, variants, users, methods.METHODS, 2, 3, key,
+                                         figure=("straight", "combined"))
+    paper_seeds = [1, 0, 1, 0, 1][:len(methods.METHODS)]
+    sound, paper = rollouts.start_protocols(arb, params, variants, users, methods.METHODS, 2, 3, key, paper_episodes,
+                                            key, paper_seeds, figure=("straight", "combined"))
+    both = sound.result()
+    assert both.stats["success"].shape == (2, len(methods.METHODS), 2, 3) and both.trace["pos"].shape[:4] == (
+        2, len(methods.METHODS), 2, 3)
+    # The same rollouts, vmapped over other batch sizes: equal up to float32 rounding, which the
+    # noisy user's 80 steps grow to a few micrometres of position (measured: 5.5e-6 m at most).
+    for k in sound_only.stats:
+        np.testing.assert_allclose(both.stats[k], sound_only.stats[k], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(both.trace["pos"], sound_only.trace["pos"], atol=1e-4)
+    assert both.figure.keys() == sound_only.figure.keys()
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4),
+                           {k: v for k, v in both.figure.items() if k not in ("user", "method")},
+                           {k: v for k, v in sound_only.figure.items() if k not in ("user", "method")})
+    assert len(paper) == len(methods.METHODS)
+    common = min(paper_episodes, 3)
+    for i, pending in enumerate(paper):
+        ev = pending.result()
+        assert ev.methods == (methods.METHODS[i],) and ev.trace is None
+        assert ev.stats["success"].shape == (2, 1, 1, paper_episodes)
+        for k in ev.stats:
+            np.testing.assert_allclose(ev.stats[k][:, 0, 0, :common], sound_only.stats[k][:, i, paper_seeds[i], :common],
+                                       rtol=1e-4, atol=1e-4)
+
+
 def test_few_seeds_get_a_spread_not_an_interval():
     def rows(seeds):
         r = {"user": "straight", "method": "direct", "seeds": seeds, "episodes_per_seed": 20}
@@ -139,11 +182,11 @@ def stand_in_run(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("ahead", [False, True], ids=["in-evaluate", "compiled-ahead"])
 def test_the_evaluation_compiles_a_handful_of_programs(stand_in_run, capsys, ahead):
-    """`python -m arbjax.evaluate` compiles each of its programs once: the sound protocol's (with
-    the trajectory figure's episode), the paper protocol's (called once per method) and a few
-    small ones. Nothing runs eagerly, op by op, where each op is an XLA program of its own.
-    `ahead`: the main job's way, the two programs begun in worker threads from the training
-    program's shapes (`evaluation.compile_ahead`) before the evaluation, which then uses them.
+    """`python -m arbjax.evaluate` compiles each of its programs once: one for both protocols'
+    rollouts (with the trajectory figure's episode) and a few small ones. Nothing runs eagerly,
+    op by op, where each op is an XLA program of its own. `ahead`: the main job's way, the
+    rollouts' program begun in a worker thread from the training program's shapes
+    (`evaluation.compile_ahead`) before the evaluation, which then uses it.
     """
     from arbjax import compilation
     from arbjax.run import evaluation
@@ -157,28 +200,28 @@ def test_the_evaluation_compiles_a_handful_of_programs(stand_in_run, capsys, ahe
     out = capsys.readouterr().out
     if ahead:
         assert all(f.done() and f.exception() is None for f in futures)
-    assert out.count("compiling the evaluation program") == 2, out
-    assert len(compiled) <= 8, compiled  # 6 now: the two programs, their keys, the protocols' keys, the mixtures
+    assert out.count("compiling the evaluation program") == 1, out
+    assert len(compiled) <= 6, compiled  # 4 now: the rollouts, their keys, the protocols' keys, the mixtures
     for name in ("table1_sound.csv", "table1_paper.csv", "authority.png", "trajectories.png", "summary.json"):
         assert (run / "eval" / name).is_file(), name
 
 
 def test_the_host_works_while_every_evaluation_program_runs(stand_in_run, monkeypatch):
-    """The sound protocol's and every paper-protocol call are dispatched before any result is
-    read, and the caller's host work (`meanwhile`: the main job's training curves) runs once, in
-    between: the device rolls them out back to back while the host draws."""
+    """Both protocols' rollouts are dispatched, as one call, before any result is read, and the
+    caller's host work (`meanwhile`: the main job's training curves) runs once, in between: the
+    device rolls out while the host draws."""
     from arbjax.run import evaluation, rollouts
     from arbjax.run.loading import run_methods
 
     run, program = stand_in_run
     events = []
-    start, result = rollouts.start_evaluation, rollouts.PendingEvaluation.result
-    monkeypatch.setattr(evaluation, "start_evaluation", lambda *a, **k: events.append("start") or start(*a, **k))
+    start, result = rollouts.start_protocols, rollouts.PendingEvaluation.result
+    monkeypatch.setattr(evaluation, "start_protocols", lambda *a, **k: events.append("start") or start(*a, **k))
     monkeypatch.setattr(rollouts.PendingEvaluation, "result", lambda self: events.append("result") or result(self))
     assert evaluate.main(["--run", str(run), "--paper-episodes", "3", "--no-compile-cache"], program=program,
                          meanwhile=lambda: events.append("meanwhile")) == 0
-    calls = 1 + len(run_methods(program.config))  # the sound protocol's, then the paper protocol's per method
-    assert events == ["start"] * calls + ["meanwhile"] + ["result"] * calls, events
+    results = 1 + len(run_methods(program.config))  # the sound protocol's, then the paper protocol's per method
+    assert events == ["start", "meanwhile"] + ["result"] * results, events
     assert (run / "eval" / "table1_paper.csv").is_file()
 
 

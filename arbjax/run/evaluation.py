@@ -31,7 +31,7 @@ from arbjax.report.figures import plot_authority, plot_trajectories
 from arbjax.report.tables import Evaluation, paper_markdown, paper_rows, sound_markdown, sound_rows, write_csv
 from arbjax.run.loading import Run, run_methods
 from arbjax.run.program import MAX_COUNT
-from arbjax.run.rollouts import compile_evaluation, figure_of, protocol_keys, start_evaluation
+from arbjax.run.rollouts import compile_protocols, figure_of, protocol_keys, start_protocols
 from arbjax.task import arbitration
 
 # An output folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
@@ -98,11 +98,12 @@ TRACE_BYTES_PER_STEP = 48
 STATS_BYTES_PER_EPISODE = 32
 
 
-def check_memory(config: Any, episodes: int, flag: str = "--episodes") -> None:
+def check_memory(config: Any, episodes: int, flag: str = "--episodes", paper_episodes: int = PAPER_EPISODES) -> None:
     """UsageError naming `flag` if the sound protocol's traces cannot fit in this machine's
-    memory: every user x method x seed x episode, each step's trace, held by the program's
-    output and by its host copy."""
-    rollouts = len(arbitration.EVAL_USERS) * len(run_methods(config)) * config.seeds * episodes
+    memory: every user x method x seed x episode (at least `paper_episodes`, as the program
+    that also rolls out the paper protocol gives each), each step's trace, held by the
+    program's output and by its host copy."""
+    rollouts = len(arbitration.EVAL_USERS) * len(run_methods(config)) * config.seeds * max(episodes, paper_episodes)
     need = 2 * rollouts * (config.ddpg.episode_length * TRACE_BYTES_PER_STEP + STATS_BYTES_PER_EPISODE)
     try:
         have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
@@ -122,28 +123,24 @@ def task_of(run: Run) -> arbitration.ArbitrationEnv:
 
 
 def compile_ahead(program: Any, episodes: int | None = None, paper_episodes: int = PAPER_EPISODES) -> list:
-    """Begins compiling, in worker threads, the two programs `evaluate` will call for a run of
-    the training `program` (`arbjax.run.program.Program`): the sound protocol's and the paper
-    protocol's, on the actors' shapes; `evaluate` then waits for them instead of compiling.
-    Returns their Futures."""
+    """Begins compiling, in a worker thread, the program `evaluate` will call for a run of the
+    training `program` (`arbjax.run.program.Program`): both protocols' rollouts, on the actors'
+    shapes; `evaluate` then waits for it instead of compiling. Returns its Future, in a list."""
     config = program.config
     episodes = config.eval_episodes if episodes is None else episodes
     task = program.arbitration_env(arbitration.EVAL_USERS)
     actors = program.state_shape().actor_params
     methods = run_methods(config)
-    users = arbitration.EVAL_USERS
-    return [compile_evaluation(task, actors, config.variants, users, methods, config.seeds, episodes,
-                               figure=figure_of(methods)),
-            compile_evaluation(task, actors, config.variants, users, methods[:1], config.seeds, paper_episodes,
-                               keep_trace=False, seed_index=[0])]
+    return [compile_protocols(task, actors, config.variants, arbitration.EVAL_USERS, methods, config.seeds, episodes,
+                              paper_episodes, figure=figure_of(methods))]
 
 
 def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,
              paper_episodes: int = PAPER_EPISODES, meanwhile: Callable[[], Any] | None = None) -> Tables:
     """Table 1 of `run` (a `Run`, from `arbjax.train` or `arbjax.load_run`) under both protocols.
 
-    Both protocols' programs are dispatched first and waited for after, so that the device
-    rolls them out back to back while the host turns the results into tables.
+    Both protocols' rollouts are one program (`rollouts.start_protocols`), dispatched first and
+    waited for after, so that the host does `meanwhile`'s work while the device rolls out.
 
     Args:
       episodes: the sound protocol's episodes per seed and user (default: the run's
@@ -151,7 +148,7 @@ def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,
       seed: PRNG seed of the evaluation episodes (`HELD_OUT_SEED` gives the held-out ones).
       paper_episodes: the paper protocol's episodes per user.
       meanwhile: host work to do while the device rolls out (the main job draws the training
-        curves), called once every program is dispatched.
+        curves), called once the program is dispatched.
 
     Raises:
       UsageError: naming a bad count.
@@ -159,19 +156,17 @@ def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,
     config = run.config
     episodes = config.eval_episodes if episodes is None else episodes
     check_episodes(episodes, paper_episodes)
-    check_memory(config, episodes)
+    check_memory(config, episodes, paper_episodes=paper_episodes)
     t0 = time.time()
     task = task_of(run)
     methods = run.methods
     key, paper_key = protocol_keys(seed)
-    sound = start_evaluation(task, run.actor_params, config.variants, arbitration.EVAL_USERS, methods,
-                             config.seeds, episodes, key, figure=figure_of(methods))
-    # Paper protocol: best model per learned method; the baselines use seed 0's scenes.
+    # Paper protocol: best model per learned method; the baselines use seed 0's scenes. Both
+    # protocols' rollouts are one program's call.
     best = run.best_seeds()
-    pending = [start_evaluation(task, run.actor_params, config.variants, arbitration.EVAL_USERS, (m,),
-                                config.seeds, paper_episodes, paper_key, keep_trace=False,
-                                seed_index=[best.get(m, 0)])
-               for m in methods]
+    sound, pending = start_protocols(task, run.actor_params, config.variants, arbitration.EVAL_USERS, methods,
+                                     config.seeds, episodes, key, paper_episodes, paper_key,
+                                     [best.get(m, 0) for m in methods], figure=figure_of(methods))
     if meanwhile is not None:
         meanwhile()
     ev = sound.result()

@@ -112,15 +112,17 @@ def make_rollout(arb_env: arbitration.ArbitrationEnv, extras: bool = False):
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled_rollout(arb_env: arbitration.ArbitrationEnv, keep_trace: bool = True, figure: bool = False):
-    """The rollouts of an evaluation as one program, one per env (and outputs) so that the calls
-    of an evaluation (the paper protocol once per method) share its compile cache: vmapped over
-    actors (one per method and seed), and for each actor over its rollouts (users x episodes),
-    which share its parameters, so the actor runs as matrix products over the rollouts rather
-    than one per rollout with per-rollout weights.
+def _compiled_rollout(arb_env: arbitration.ArbitrationEnv, keep_trace: bool = True, figure: bool = False,
+                      trace_actors: int | None = None):
+    """The rollouts of an evaluation as one program, one per env (and outputs) so that every
+    evaluation of a task and shape shares its compile cache: vmapped over actors (one per method
+    and seed), and for each actor over its rollouts (users x episodes), which share its
+    parameters, so the actor runs as matrix products over the rollouts rather than one per
+    rollout with per-rollout weights.
 
     Each actor's parameters are picked from the run's inside it; the rollouts' keys are
-    `episode_keys`'. `keep_trace`: the per-step traces are outputs; `figure`: so are the extras
+    `episode_keys`'. `keep_trace`: the per-step traces are outputs (of the first `trace_actors`
+    actors only, where given: `start_protocols`' sound protocol); `figure`: so are the extras
     (`make_rollout`) of the trajectory figure's episode, the one `grid["figure"]` names (actor,
     rollout).
     """
@@ -132,6 +134,8 @@ def _compiled_rollout(arb_env: arbitration.ArbitrationEnv, keep_trace: bool = Tr
         users = jnp.broadcast_to(grid["user"], keys.shape[:2])
         out = rollouts(params, grid["method"], users, keys)
         stats, trace = out[0], (out[1] if keep_trace else None)
+        if trace is not None and trace_actors is not None:
+            trace = jax.tree_util.tree_map(lambda x: x[:trace_actors], trace)
         if not figure:
             return stats, trace
         actor, rollout = grid["figure"][0], grid["figure"][1]
@@ -143,10 +147,12 @@ def _compiled_rollout(arb_env: arbitration.ArbitrationEnv, keep_trace: bool = Tr
 @jax.jit
 def episode_keys(key: jax.Array, grid: dict[str, jax.Array]) -> jax.Array:
     """(actors, rollouts) keys of an evaluation, one small program: common random numbers, the
-    key depends on (user, seed, episode), not on the method."""
-    fold = jax.vmap(jax.vmap(lambda u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(key, u), s), e),
-                             in_axes=(0, None, 0)), in_axes=(None, 0, None))
-    return fold(grid["user_position"], grid["seed"], grid["episode"])
+    key depends on (user, seed, episode), not on the method. `key`: one key data (2,) for every
+    actor, or one per actor (actors, 2) (`start_protocols`: the two protocols' keys)."""
+    keys = jnp.broadcast_to(key, grid["seed"].shape + key.shape[-1:]) if key.ndim == 1 else key
+    fold = jax.vmap(jax.vmap(lambda k, u, s, e: jax.random.fold_in(jax.random.fold_in(jax.random.fold_in(k, u), s), e),
+                             in_axes=(None, 0, None, 0)), in_axes=(0, None, 0, None))
+    return fold(keys, grid["user_position"], grid["seed"], grid["episode"])
 
 
 _EXECUTABLES: dict[Any, Any] = {}  # (task, outputs, shapes) -> the compile's Future
@@ -154,19 +160,20 @@ _EXECUTABLES_LOCK = threading.Lock()
 
 
 def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple, keep_trace: bool, figure: bool,
-                background: bool = False) -> Any:
+                background: bool = False, trace_actors: int | None = None) -> Any:
     """The evaluation program compiled for these arguments' shapes (arrays or
     `jax.ShapeDtypeStruct`s), once per task, outputs and shapes, with a line saying so
     (`arbjax.compilation`): a Future of it, begun in a worker thread where `background`."""
     shapes = jax.tree_util.tree_map(lambda x: (tuple(np.shape(x)), str(np.dtype(x.dtype))), args)
-    key = (arb_env, keep_trace, figure, str(jax.tree_util.tree_structure(args)), str(shapes))
+    key = (arb_env, keep_trace, figure, trace_actors, str(jax.tree_util.tree_structure(args)), str(shapes))
     with _EXECUTABLES_LOCK:
         if key not in _EXECUTABLES:
             if len(_EXECUTABLES) > 16:
                 _EXECUTABLES.clear()
             rollouts = args[1]["method"].size * args[1]["user"].size
-            compile_args = (f"evaluation program ({rollouts} rollouts)", _compiled_rollout(arb_env, keep_trace, figure),
-                            args, ("evaluation", keep_trace, figure, exported.env_key(arb_env)))
+            compile_args = (f"evaluation program ({rollouts} rollouts)",
+                            _compiled_rollout(arb_env, keep_trace, figure, trace_actors), args,
+                            ("evaluation", keep_trace, figure, trace_actors, exported.env_key(arb_env)))
             if background:
                 _EXECUTABLES[key] = compilation.ahead(exported.compile_exported, *compile_args)
             else:
@@ -213,7 +220,9 @@ def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episo
 @dataclasses.dataclass(frozen=True)
 class PendingEvaluation:
     """An evaluation program's call, dispatched (its device work under way); `result()` waits for
-    it and returns the `Evaluation`."""
+    it and returns the `Evaluation`. Several may share one call (`start_protocols`): each reads
+    its own actors, `actors` (first, last + 1) of the call's, and the first `episodes` of the
+    `padded` rollouts per user the call gave each of them."""
 
     arb_env: Any
     out: Any  # the program's outputs, not yet waited for
@@ -223,12 +232,16 @@ class PendingEvaluation:
     episodes: int
     keep_trace: bool
     figure: tuple[str, str] | None
+    actors: tuple[int, int] | None = None  # default: all the call's
+    padded: int | None = None  # default: `episodes`
 
     def result(self) -> Evaluation:
         (m_n, s_n, u_n), episodes, out, figure = self.counts, self.episodes, self.out, self.figure
+        first, last = self.actors if self.actors is not None else (0, m_n * s_n)
+        padded = episodes if self.padded is None else self.padded
 
-        def arrange(x):  # (M S, U E, ...) -> (U, M, S, E, ...)
-            x = np.asarray(x).reshape((m_n, s_n, u_n, episodes) + x.shape[2:])
+        def arrange(x):  # (A, U E', ...) -> (U, M, S, E, ...)
+            x = np.asarray(x)[first:last].reshape((m_n, s_n, u_n, padded) + x.shape[2:])[:, :, :, :episodes]
             return np.moveaxis(x, 2, 0)
 
         stats = {k: arrange(v) for k, v in out[0].items()}
@@ -251,6 +264,38 @@ def start_evaluation(arb_env, actor_params, variants, users, methods, seeds, epi
     return PendingEvaluation(arb_env, out, tuple(users), tuple(methods), counts, episodes, keep_trace, figure)
 
 
+def compile_protocols(arb_env, actor_params, variants, users, methods, seeds, episodes, paper_episodes,
+                      figure: tuple[str, str] | None = None) -> concurrent.futures.Future:
+    """Begins compiling, in a worker thread, the program `start_protocols` will call with these
+    arguments (`actor_params` may be shapes); a Future of it."""
+    args, _ = _protocol_args(arb_env, actor_params, variants, users, methods, seeds, episodes, None,
+                             paper_episodes, None, [0] * len(methods), figure, shapes_only=True)
+    return _executable(arb_env, args, True, figure is not None, background=True,
+                       trace_actors=len(methods) * seeds)
+
+
+def start_protocols(arb_env, actor_params, variants, users, methods, seeds, episodes, key, paper_episodes,
+                    paper_key, paper_seeds, figure: tuple[str, str] | None = None
+                    ) -> tuple[PendingEvaluation, list[PendingEvaluation]]:
+    """Both protocols of an evaluation as one compiled call, dispatched and not waited for:
+    the sound protocol's rollouts (`start_evaluation`'s, with the per-step traces and `figure`)
+    and the paper protocol's, for each method `paper_episodes` episodes per user of its seed
+    `paper_seeds[i]` from `paper_key`. One program instead of two: every actor of the call
+    gets max(`episodes`, `paper_episodes`) rollouts per user, the extra ones rolled out and not
+    read. Returns (the sound protocol's `PendingEvaluation`, the paper protocol's per method),
+    whose results are those of `start_evaluation` called once for each."""
+    args, counts = _protocol_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key,
+                                  paper_episodes, paper_key, paper_seeds, figure)
+    sound_actors = len(methods) * seeds
+    out = _executable(arb_env, args, True, figure is not None, trace_actors=sound_actors).result()(*args)
+    padded, users, methods = max(episodes, paper_episodes), tuple(users), tuple(methods)
+    sound = PendingEvaluation(arb_env, out, users, methods, counts, episodes, True, figure, (0, sound_actors),
+                              padded)
+    paper = [PendingEvaluation(arb_env, out, users, (m,), (1, 1, len(users)), paper_episodes, False, None,
+                               (sound_actors + i, sound_actors + i + 1), padded) for i, m in enumerate(methods)]
+    return sound, paper
+
+
 def lower_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes,
                      platforms: tuple[str, ...] | None = None, figure: tuple[str, str] | None = None):
     """`run_evaluation`'s program, lowered (`jax.stages.Lowered`) for `platforms`; `actor_params`
@@ -261,33 +306,70 @@ def lower_evaluation(arb_env, actor_params, variants, users, methods, seeds, epi
     return jitted.lower(*args) if platforms is None else jitted.trace(*args).lower(lowering_platforms=platforms)
 
 
-def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index, figure=None,
-                     shapes_only=False):
-    """The evaluation program's arguments (the run's actors, the grid of index arrays, the
-    rollouts' keys) and (methods, seeds, users) counts. The arrays are made in numpy and placed;
-    the keys are `episode_keys`' (their shapes alone with `shapes_only`)."""
-    seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
-    method_ids, program = [], []
-    for m in methods:
-        method_ids.append(METHODS.index(m))
-        variant = m if m in variants else variants[0]
-        program.append(variants.index(variant))
-    u_n, m_n, s_n = len(users), len(methods), len(seed_index)
-    user_ids = np.asarray([arb_env.user_names.index(u) for u in users])
-    # Actors: one per (method, seed); rollouts of each: (user, episode).
-    actors = np.stack(np.meshgrid(np.arange(m_n), np.arange(s_n), indexing="ij"), -1).reshape(-1, 2)
-    runs = np.stack(np.meshgrid(np.arange(u_n), np.arange(episodes), indexing="ij"), -1).reshape(-1, 2)
-    grid = {"program": np.asarray(program)[actors[:, 0]] * seeds + seed_index[actors[:, 1]],
-            "method": np.asarray(method_ids)[actors[:, 0]], "seed": seed_index[actors[:, 1]],
-            "user_position": runs[:, 0], "user": user_ids[runs[:, 0]], "episode": runs[:, 1]}
-    if figure is not None:  # (actor, rollout) of the method's first seed and the user's first episode
-        grid["figure"] = np.asarray([methods.index(figure[1]) * s_n, users.index(figure[0]) * episodes])
-    grid = jax.device_put({k: v.astype(np.int32) for k, v in grid.items()})
+def lower_protocols(arb_env, actor_params, variants, users, methods, seeds, episodes, paper_episodes,
+                    platforms: tuple[str, ...] | None = None, figure: tuple[str, str] | None = None):
+    """`start_protocols`' program, lowered (`jax.stages.Lowered`) for `platforms`; `actor_params`
+    may be shapes (`jax.ShapeDtypeStruct`)."""
+    args, _ = _protocol_args(arb_env, actor_params, variants, users, methods, seeds, episodes, None,
+                             paper_episodes, None, [0] * len(methods), figure, shapes_only=True)
+    jitted = _compiled_rollout(arb_env, True, figure is not None, len(methods) * seeds)
+    return jitted.lower(*args) if platforms is None else jitted.trace(*args).lower(lowering_platforms=platforms)
+
+
+def _key_data(key) -> np.ndarray:
+    """A PRNG key (typed, or raw uint32 data) as its uint32 data, on the host."""
     if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)
-    key = jax.device_put(np.asarray(key))
-    keys = jax.eval_shape(episode_keys, key, grid) if shapes_only else episode_keys(key, grid)
-    return (actor_params, grid, keys), (m_n, s_n, u_n)
+    return np.asarray(key)
+
+
+def _grid_args(arb_env, actor_params, variants, users, actors, seeds, episodes, keys, figure, shapes_only):
+    """The evaluation program's arguments (the run's actors, the grid of index arrays, the
+    rollouts' keys) for `actors`, (method, seed) pairs, each rolled out `episodes` times per
+    user. `keys`: one key for every actor, or one per actor (`episode_keys`). `figure`: the
+    (actor, user) of the trajectory figure's episode, its first. The arrays are made in numpy
+    and placed; the keys are `episode_keys`' (their shapes alone with `shapes_only`)."""
+    method_ids = np.asarray([METHODS.index(m) for m, _ in actors])
+    program = np.asarray([variants.index(m if m in variants else variants[0]) for m, _ in actors])
+    seed = np.asarray([s for _, s in actors])
+    user_ids = np.asarray([arb_env.user_names.index(u) for u in users])
+    runs = np.stack(np.meshgrid(np.arange(len(users)), np.arange(episodes), indexing="ij"), -1).reshape(-1, 2)
+    grid = {"program": program * seeds + seed, "method": method_ids, "seed": seed,
+            "user_position": runs[:, 0], "user": user_ids[runs[:, 0]], "episode": runs[:, 1]}
+    if figure is not None:
+        grid["figure"] = np.asarray([figure[0], users.index(figure[1]) * episodes])
+    grid = jax.device_put({k: v.astype(np.int32) for k, v in grid.items()})
+    keys = jax.device_put(keys)
+    keys = jax.eval_shape(episode_keys, keys, grid) if shapes_only else episode_keys(keys, grid)
+    return actor_params, grid, keys
+
+
+def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index, figure=None,
+                     shapes_only=False):
+    """`start_evaluation`'s program arguments and (methods, seeds, users) counts: actors one
+    per (method, seed), methods outer."""
+    seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
+    actors = [(m, int(s)) for m in methods for s in seed_index]
+    fig = None if figure is None else (methods.index(figure[1]) * len(seed_index), figure[0])
+    args = _grid_args(arb_env, actor_params, variants, users, actors, seeds, episodes, _key_data(key), fig,
+                      shapes_only)
+    return args, (len(methods), len(seed_index), len(users))
+
+
+def _protocol_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, paper_episodes,
+                   paper_key, paper_seeds, figure=None, shapes_only=False):
+    """`start_protocols`' program arguments and the sound protocol's (methods, seeds, users)
+    counts: the sound protocol's actors (`_evaluation_args`') then one per method, its paper
+    seed, each actor with its protocol's key (zeros for `None`: shapes only)."""
+    actors = [(m, s) for m in methods for s in range(seeds)] + [(m, int(s)) for m, s in zip(methods, paper_seeds)]
+    zero = np.zeros(2, np.uint32)
+    sound_key = zero if key is None else _key_data(key)
+    paper_key = zero if paper_key is None else _key_data(paper_key)
+    keys = np.stack([sound_key] * (len(methods) * seeds) + [paper_key] * len(methods))
+    fig = None if figure is None else (methods.index(figure[1]) * seeds, figure[0])
+    args = _grid_args(arb_env, actor_params, variants, users, actors, seeds, max(episodes, paper_episodes), keys,
+                      fig, shapes_only)
+    return args, (len(methods), seeds, len(users))
 
 
 def make_recorded_rollout(task):
