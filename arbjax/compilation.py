@@ -135,14 +135,20 @@ def compile_program(label: str, lower: Callable[[], Any], out=None) -> Any:
     return compiled
 
 
+def workers() -> int:
+    """How many compiles `ahead` runs at once: one for every two of this process's cores (one
+    XLA compile keeps more than a core busy), at least one, at most 4."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(4, cores // 2))
+
+
 def ahead(fn: Callable[..., Any], *args: Any) -> concurrent.futures.Future:
     """`fn(*args)` (a compile: `compile_program`, `arbjax.run.exported.compile_exported`) in a
-    worker thread, begun now; `.result()` waits for it and returns what it returned (or raises
-    what it raised). At most one for every two of this process's cores (one XLA compile keeps
-    more than a core busy), at least one, and 4; with the calling thread's own compile beside them."""
+    worker thread, begun now or once one of the `workers()` is free; `.result()` waits for it and
+    returns what it returned (or raises what it raised). The calling thread's own compile runs
+    beside them."""
     global _pool
     with _pool_lock:
         if _pool is None:
-            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-            _pool = concurrent.futures.ThreadPoolExecutor(max(1, min(4, cores // 2)), thread_name_prefix="arbjax-compile")
+            _pool = concurrent.futures.ThreadPoolExecutor(workers(), thread_name_prefix="arbjax-compile")
     return _pool.submit(fn, *args)

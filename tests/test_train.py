@@ -148,6 +148,31 @@ def test_a_run_folder_of_version_1_reads_as_the_earlier_task():
     assert runs.config_from_json(runs.config_to_json(arbjax.TrainConfig())) == arbjax.TrainConfig()
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_what_follows_the_training_compiles_after_the_set_up_where_cores_are_few(tmp_path, monkeypatch, workers):
+    """`train(ahead=)` begins the programs that follow the training (the main job's evaluation)
+    beside the set-up's and the chunk's compiles where `compilation.workers()` allows a third
+    compile, and else once the set-up is compiled, so that on two cores the two compiles the
+    training waits for have the cores to themselves."""
+    from arbjax import compilation
+    from arbjax.run import training
+
+    events = []
+    compiled = training.compiled_program
+
+    def logged(program, label, *args, **kwargs):
+        out = compiled(program, label, *args, **kwargs)
+        if label.startswith("set-up"):
+            events.append("set-up compiled")
+        return out
+
+    monkeypatch.setattr(compilation, "workers", lambda: workers)
+    monkeypatch.setattr(training, "compiled_program", logged)
+    config, _ = train.parse_args(TINY)
+    training.train(config, tmp_path / "run", progress=False, stop_after=2, ahead=lambda program: events.append("ahead"))
+    assert events == (["ahead", "set-up compiled"] if workers > 1 else ["set-up compiled", "ahead"]), events
+
+
 def test_main_job_says_what_it_compiles(short_run):
     out = (short_run / "stdout.txt").read_text()
     for program in ("set-up program (pretraining, replay buffers)", "training program (2 episodes a call)"):

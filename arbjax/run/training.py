@@ -269,13 +269,18 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     t0 = time.time()
     program = Program(config, devices)
     # The training program compiles (on the state's shapes) while the set-up program compiles
-    # and runs, and `ahead` may start the programs that follow the training (the evaluation's).
+    # and runs, and `ahead` may start the programs that follow the training (the evaluation's):
+    # at once where the cores allow a third compile beside those two, else once the set-up is
+    # compiled, so that the two the training waits for have the cores to themselves.
     chunk_label = f"training program ({config.chunk} episodes a call)"
     pending = compilation.ahead(compiled_program, program, chunk_label, program.run_chunk,
                                 (program.state_shape(), program.variant_ids), sharding.LOOP_COMPILER_OPTIONS)
-    if ahead is not None:
+    early = compilation.workers() > 1
+    if ahead is not None and early:
         ahead(program)
     state, done = _initial_state(program, run_dir, resume)
+    if ahead is not None and not early:
+        ahead(program)
     stop = config.ddpg.num_episodes if stop_after is None else min(config.ddpg.num_episodes, stop_after)
     print(f"{config.seeds * len(config.variants)} agents on {program.mesh.size} "
           f"{program.mesh.devices.flat[0].platform} device(s)")
