@@ -58,7 +58,6 @@ from arbjax.run.rollouts import (  # noqa: F401
     episode_keys,
     episode_stats,
     figure_of,
-    lower_evaluation,
     lower_protocols,
     make_recorded_rollout,
     make_rollout,

@@ -192,15 +192,6 @@ def _executable(arb_env: arbitration.ArbitrationEnv, args: tuple, keep_trace: bo
     return _EXECUTABLES[key]
 
 
-def compile_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, keep_trace=True,
-                       seed_index=None, figure: tuple[str, str] | None = None) -> concurrent.futures.Future:
-    """Begins compiling, in a worker thread, the program `run_evaluation` will call with these
-    arguments (`actor_params` may be shapes, `jax.ShapeDtypeStruct`s); a Future of it."""
-    args, _ = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes,
-                               np.zeros(2, np.uint32), seed_index, figure, shapes_only=True)
-    return _executable(arb_env, args, keep_trace, figure is not None, background=True)
-
-
 def run_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes, key, keep_trace=True,
                    seed_index=None, figure: tuple[str, str] | None = None):
     """Rolls out users x methods x seeds x episodes in one compiled call.
@@ -296,16 +287,6 @@ def start_protocols(arb_env, actor_params, variants, users, methods, seeds, epis
     return sound, paper
 
 
-def lower_evaluation(arb_env, actor_params, variants, users, methods, seeds, episodes,
-                     platforms: tuple[str, ...] | None = None, figure: tuple[str, str] | None = None):
-    """`run_evaluation`'s program, lowered (`jax.stages.Lowered`) for `platforms`; `actor_params`
-    may be shapes (`jax.ShapeDtypeStruct`)."""
-    args, _ = _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes,
-                               np.zeros(2, np.uint32), None, figure, shapes_only=True)
-    jitted = _compiled_rollout(arb_env, True, figure is not None)
-    return jitted.lower(*args) if platforms is None else jitted.trace(*args).lower(lowering_platforms=platforms)
-
-
 def lower_protocols(arb_env, actor_params, variants, users, methods, seeds, episodes, paper_episodes,
                     platforms: tuple[str, ...] | None = None, figure: tuple[str, str] | None = None):
     """`start_protocols`' program, lowered (`jax.stages.Lowered`) for `platforms`; `actor_params`
@@ -344,15 +325,13 @@ def _grid_args(arb_env, actor_params, variants, users, actors, seeds, episodes, 
     return actor_params, grid, keys
 
 
-def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index, figure=None,
-                     shapes_only=False):
+def _evaluation_args(arb_env, actor_params, variants, users, methods, seeds, episodes, key, seed_index, figure=None):
     """`start_evaluation`'s program arguments and (methods, seeds, users) counts: actors one
     per (method, seed), methods outer."""
     seed_index = np.arange(seeds) if seed_index is None else np.asarray(seed_index)
     actors = [(m, int(s)) for m in methods for s in seed_index]
     fig = None if figure is None else (methods.index(figure[1]) * len(seed_index), figure[0])
-    args = _grid_args(arb_env, actor_params, variants, users, actors, seeds, episodes, _key_data(key), fig,
-                      shapes_only)
+    args = _grid_args(arb_env, actor_params, variants, users, actors, seeds, episodes, _key_data(key), fig, False)
     return args, (len(methods), len(seed_index), len(users))
 
 
