@@ -21,13 +21,15 @@ import arbjax
 pytestmark = pytest.mark.slow  # whole training runs, planning or servers: `-m "not slow"` skips them
 
 PINNED = {  # program: (ops for the CPU, ops for CUDA)
-    "set-up": (8348, 6844),
-    "training chunk": (9203, 8775),
+    # Each program resets episodes, whose IK's Newton step is in it once: one loop over both
+    # halves of the iterations (-7% to -10% over one loop per half).
+    "set-up": (7657, 6153),
+    "training chunk": (8532, 8104),
     # The evaluation picks each actor's parameters itself and returns the trajectory figure's
     # episode (its start, sub-policy actions and scores), so that no figure or argument of the
     # evaluation runs op by op: +5% over the program without them. It rolls out both protocols,
     # each actor from its own protocol's key, and returns the sound protocol's traces alone.
-    "evaluation": (6933, 6577),
+    "evaluation": (6242, 5886),
 }
 MARGIN = 0.05
 

@@ -140,6 +140,36 @@ def test_ik_reaches_the_whole_workspace_pointing_down(params):
     assert np.all(np.asarray(q) >= jr[:, 0]) and np.all(np.asarray(q) <= jr[:, 1])
 
 
+def test_ik_in_one_loop_is_the_two_halves_bit_for_bit(params):
+    """`solve_ik` runs its two halves (posture pull and damping 0.05, then neither) as one loop
+    that picks each iteration's constants; a reference with a loop per half, as the method
+    reads, gives the same bits."""
+    cfg, gains = env_lib.default_config(), kinematics.DLSGains()
+    (x0, y0), (x1, y1) = cfg.workspace_bounds()
+    xy = jnp.asarray(np.random.default_rng(0).uniform((x0, y0), (x1, y1), (64, 2)), jnp.float32)
+    seed = jnp.asarray(env_lib.UNTUCKED_QPOS, jnp.float32)
+    height, n = jnp.float32(cfg.plane_height), cfg.ik_iterations
+
+    def two_loops(target_xy):
+        target = jnp.concatenate([target_xy, jnp.reshape(height, (1,))])
+
+        def newton(q, posture, damping):
+            kin = kinematics.forward_kinematics(params, q)
+            err = jnp.concatenate([target - kin.tool_pos, kinematics.pointing_error(kin.tool_rot)])
+            jac = kinematics.task_jacobian(kin)
+            gram = jac @ jac.T + damping**2 * jnp.eye(5, dtype=jac.dtype)
+            pull = posture * (seed - q)
+            dq = pull + jac.T @ kinematics.spd_solve(gram, err - jac @ pull)
+            return jnp.clip(q + 0.5 * dq, params.joint_range[:, 0], params.joint_range[:, 1])
+
+        q = jax.lax.fori_loop(0, n // 2, lambda _, q: newton(q, 0.1, gains.damping), seed)
+        return jax.lax.fori_loop(0, n - n // 2, lambda _, q: newton(q, 0.0, 1e-3), q)
+
+    want = jax.jit(jax.vmap(two_loops))(xy)
+    got = jax.jit(jax.vmap(lambda p: kinematics.solve_ik(params, p, height, seed, gains, n)[0]))(xy)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
 def test_dls_step_moves_in_commanded_direction(env):
     cfg = env.config
     reset, step = jax.jit(env.reset), jax.jit(env.step)

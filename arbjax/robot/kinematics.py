@@ -344,16 +344,23 @@ def solve_ik(
         kin = forward_kinematics(params, q)
         return kin, jnp.concatenate([target - kin.tool_pos, pointing_error(kin.tool_rot)])
 
-    def newton(q, posture, damping):
+    def newton(q, posture, damping_sq):
         kin, err = residual(q)
         jac = task_jacobian(kin)
-        gram = jac @ jac.T + damping**2 * jnp.eye(5, dtype=jac.dtype)
+        gram = jac @ jac.T + damping_sq * jnp.eye(5, dtype=jac.dtype)
         pull = posture * (seed_qpos - q)
         dq = pull + jac.T @ spd_solve(gram, err - jac @ pull)
         return jnp.clip(q + step * dq, params.joint_range[:, 0], params.joint_range[:, 1])
 
     # A damped pseudo-inverse leaks the posture term into the task, so the posture pull is
     # only used to choose the branch (first half); the second half converges the task alone.
-    q = jax.lax.fori_loop(0, iterations // 2, lambda _, q: newton(q, 0.1, gains.damping), seed_qpos)
-    q = jax.lax.fori_loop(0, iterations - iterations // 2, lambda _, q: newton(q, 0.0, 1e-3), q)
+    # One loop whose iteration picks its half's constants: the Newton step is in the program
+    # once, not once per half (a smaller program to compile, the same values).
+    damping_sq = (gains.damping**2, 1e-3**2)
+
+    def iteration(i, q):
+        first = i < iterations // 2
+        return newton(q, jnp.where(first, 0.1, 0.0), jnp.where(first, damping_sq[0], damping_sq[1]))
+
+    q = jax.lax.fori_loop(0, iterations, iteration, seed_qpos)
     return q, residual(q)[1]
