@@ -54,17 +54,15 @@ from arbjax.run.evaluation import Tables, source_line
 from arbjax.run.program import Program
 
 # The rollouts' API, re-exported for the benchmarks and tests that call it through this module.
+from arbjax.run.recorded import make_recorded_rollout, recorded_episode_rows, run_recorded_evaluation  # noqa: F401
 from arbjax.run.rollouts import (  # noqa: F401
     episode_keys,
     episode_stats,
     figure_of,
     lower_protocols,
-    make_recorded_rollout,
     make_rollout,
     protocol_keys,
-    recorded_episode_rows,
     run_evaluation,
-    run_recorded_evaluation,
     score_entropy,
     start_protocols,
     subpolicy_spread,
