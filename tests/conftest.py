@@ -14,9 +14,16 @@ longest first (`FILE_SECONDS`, `--no-loadscope-reorder`), so that the last file 
 short one and the two processes end together, instead of one running a long file alone.
 
 Shared fixtures: `env` (the paper scene) and `policy` (its packaged sub-policy).
+
+`ARBJAX_TEST_COMPILE_LOG=FILE` appends a JSON line per XLA program each test compiles or reads
+back from the cache (its name, its cache key, whether it was a hit, the seconds): where the
+suite's compile time goes, and which tests could share a program.
 """
 
+import json
+import logging
 import os
+import re
 import shutil
 import tempfile
 
@@ -32,6 +39,44 @@ else:
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+_LOG = os.environ.get("ARBJAX_TEST_COMPILE_LOG")
+
+
+class _CompileLog(logging.Handler):
+    """The compiler's cache-hit and cache-miss lines (their keys), then JAX's backend-compile
+    event (its seconds), written as one JSON line for the test that is running."""
+
+    _KEY = re.compile(r"(hit|MISS) for '([^']*)' with key '?([0-9a-zA-Z_-]+)")
+
+    def __init__(self, path):
+        super().__init__(logging.DEBUG)
+        self.path, self.test, self.pending = path, None, []
+
+    def emit(self, record):
+        m = self._KEY.search(record.getMessage())
+        if m:
+            self.pending.append((m.group(1) == "hit", m.group(2), m.group(3)))
+
+    def compiled(self, event, seconds, **kwargs):
+        if event != "/jax/core/compile/backend_compile_duration":
+            return
+        hit, module, key = self.pending.pop() if self.pending else (None, kwargs.get("fun_name"), None)
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"test": self.test, "module": module, "key": key, "hit": hit,
+                                "seconds": round(seconds, 3), "pid": os.getpid()}) + "\n")
+
+
+if _LOG:
+    _HANDLER = _CompileLog(_LOG)
+    _logger = logging.getLogger("jax._src.compiler")
+    _logger.setLevel(logging.DEBUG)
+    _logger.addHandler(_HANDLER)
+    jax.monitoring.register_event_duration_secs_listener(_HANDLER.compiled)
+
+    @pytest.hookimpl(tryfirst=True)
+    def pytest_runtest_setup(item):
+        _HANDLER.test = item.nodeid
 
 
 # Seconds each file took on 2 busy CPU cores (--dist loadfile, a cold compilation cache), for the
