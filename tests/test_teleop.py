@@ -287,6 +287,20 @@ def test_recording_corruption_is_detected(tmp_path):
 
 
 # ------------------------------------------------------------------ the session
+def test_the_measured_rate_is_the_inverse_of_the_mean_tick_interval(loaded, tmp_path, monkeypatch):
+    """Ticks 80 ms and 20 ms apart in turn (a late wake-up, then a short wait to keep the
+    schedule) run at 20 Hz: the frame says 20, not the 31 that an average of 1 / dt reads."""
+    from arbjax.teleop import session as session_lib
+
+    session = make_session(loaded, tmp_path)
+    clock = iter(np.cumsum([0.0] + [0.08, 0.02] * 40))
+    monkeypatch.setattr(session_lib.time, "monotonic", lambda: float(next(clock)))
+    for _ in range(81):
+        session.tick()
+    monkeypatch.undo()
+    assert frame(session)["measured_hz"] == pytest.approx(20.0, abs=1.0)  # a moving average: 20.65 on a short tick
+
+
 def test_session_records_an_episode_and_replays_it(loaded, run, tmp_path):
     """Direct and Combined episodes driven by hand; their replay under the same method
     (`evaluate --recorded`) retraces the recorded path."""

@@ -88,7 +88,7 @@ class Session:
         self.last_error: str | None = None
         self.rejected = 0
         self.recordings: list[str] = []
-        self._measured_hz = 0.0
+        self._mean_dt = 0.0  # moving average of the tick interval (s); the measured rate is its inverse
         self._last_tick_t: float | None = None
         self._seq = 0
         self._frame = b"{}"
@@ -242,7 +242,9 @@ class Session:
         if self._last_tick_t is not None:
             dt = now - self._last_tick_t
             if dt > 0:
-                self._measured_hz = 1.0 / dt if self._measured_hz == 0 else 0.9 * self._measured_hz + 0.1 / dt
+                # The average interval, not the average of 1 / dt: a late tick and the quick ones
+                # that catch up after it would pull an average rate above the true one.
+                self._mean_dt = dt if self._mean_dt == 0 else 0.9 * self._mean_dt + 0.1 * dt
         self._last_tick_t = now
         self.ticks += 1
         self._publish(now)
@@ -392,7 +394,7 @@ class Session:
             "methods": [{"id": m, "label": METHOD_LABELS[m]} for m in self.run.methods],
             "goal": self._goal, "goal_source": self._goal_source, "assign_goals": self.config.assign_goals,
             **protocol.task_frame(v, steps, self._start_pos, self._scene, self.env_config, self._capsule_radius),
-            "rate_hz": self.config.rate_hz, "measured_hz": round(self._measured_hz, 2),
+            "rate_hz": self.config.rate_hz, "measured_hz": round(1.0 / self._mean_dt, 2) if self._mean_dt else 0.0,
             "late_ticks": self.late_ticks, "input_age_s": None if age is None else round(age, 3),
             "driver": driver, "driver_active": driver is not None and now - driver_seen <= self.config.driver_idle_s,
             "recordings": recordings, "last_recording": last_file, "errors": self.errors,
