@@ -105,13 +105,15 @@ def test_speed_reward_weight_reaches_the_tasks_reward(env, policy):
     scores = jnp.array([[0.45, 0.45, 0.10]])
     a_h, a_s = jnp.array([[1.0, 0.0]]), jnp.array([[0.0, 0.0]])
     ep = _episode(0, scores, sub, a_s, a_h, jnp.array([-10.0]))  # a decision point: R_agree -1, R_speed -1
+    # A state to step from (reset does not read c): one compiled reset, not an eager one per c.
+    state = jax.jit(program.make_task(train.parse_args([])[0], env, policy, arbitration.TRAIN_USERS).reset)(
+        jax.random.PRNGKey(0))
     for flags, expected in (([], -12.0), (["--speed-reward-weight", "0"], -11.0),
                             (["--speed-reward-weight", "2.5"], -13.5)):
         config, _ = train.parse_args(flags)
         task = program.make_task(config, env, policy, arbitration.TRAIN_USERS)
         np.testing.assert_allclose(task.relabel(jnp.int32(0))(ep, None), [expected], atol=1e-6)
         np.testing.assert_allclose(task.relabel(jnp.int32(1))(ep, None), [-10.0], atol=1e-6)
-        state = task.reset(jax.random.PRNGKey(0))
         row = {k: v[0] for k, v in ep.extras.items()}
         stepped = state.replace(reward=jnp.float32(-10.0), info={**state.info, "extras": row})
         assert float(task.step_reward(stepped, 1.0)[0]) == pytest.approx(expected, abs=1e-5)

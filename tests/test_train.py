@@ -179,6 +179,23 @@ def test_main_job_says_what_it_compiles(short_run):
         assert f"compiling the {program} ... done in" in out, out
 
 
+def test_a_second_run_in_one_process_uses_the_programs_compiled_for_the_first(stopped_run, tmp_path, capsys):
+    """A run from Python with a config this process has compiled before (`stopped_run`'s) takes
+    its programs from memory (`arbjax.run.exported._KEPT`): nothing compiled or read back from
+    the cache, the same metrics."""
+    from arbjax import compilation
+
+    assert train.main(TINY + ["--run", str(tmp_path / "first"), "--stop-after", "2"]) == 0
+    capsys.readouterr()
+    with compilation.counting_compiles() as compiled:
+        assert train.main(TINY + ["--run", str(tmp_path / "again"), "--stop-after", "2"]) == 0
+    out = capsys.readouterr().out
+    for program in ("set-up program (pretraining, replay buffers)", "training program (2 episodes a call)"):
+        assert f"compiling the {program} ... done in 0.0 s (compiled before in this process)" in out, out
+    assert "jit_call" not in compiled, compiled
+    assert runs.read_metrics(tmp_path / "again") == runs.read_metrics(stopped_run)
+
+
 def test_the_curves_are_drawn_even_where_the_evaluation_stops_first(stopped_run, tmp_path, monkeypatch, capsys):
     """The main job draws its training curves while the evaluation's programs run; an evaluation
     that stops before it dispatches them still leaves the curves."""

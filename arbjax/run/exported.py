@@ -8,7 +8,9 @@ per program. `compile_exported` keeps the lowered program itself (`jax.export`, 
 and what else the program closes over), the arguments' shapes, the digest of arbjax's own files
 (code, model, packaged sub-policies), JAX's version, the backend and the JAX settings that change
 a lowering. A warm start reads it back (milliseconds), lowers a call of it (a fraction of a
-second) and loads the executable from the compilation cache.
+second) and loads the executable from the compilation cache. Within one process a program asked
+for again (a second run from Python, with the same config) is the one compiled before, kept in
+memory (`_KEPT`, the last `KEEP` programs): not read back again.
 
 Used on one device in one process (the CPU default and one GPU); a sharded program, a missing
 serialiser (the `flatbuffers` package) or a cache turned off compiles as before. The exported
@@ -24,6 +26,7 @@ import os
 import pathlib
 import pickle
 import sys
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -59,6 +62,11 @@ def env_key(arb_env) -> tuple:
     options = tuple((name, repr(value)) for name, value in sorted(vars(arb_env).items())
                     if not name.startswith("_") and name not in ("env", "subpolicy"))
     return (repr(arb_env.env.config), repr(policy.config), h.hexdigest(), options)
+
+
+KEEP = 8  # programs kept in memory, newest last
+_KEPT: dict[Any, Callable] = {}
+_KEPT_LOCK = threading.Lock()
 
 
 def usable() -> bool:
@@ -130,10 +138,20 @@ def compile_exported(label: str, jitted: Callable, args: tuple, key: Any,
         compiled = compilation.compile_program(label, lambda: jitted.lower(*args), out=out)
         return compiled
     shapes = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
+    path = _artifact(label, key, leaves)
+    kept_as = (path, repr(sorted((compiler_options or {}).items())), str(in_tree))
+    with _KEPT_LOCK:
+        kept = _KEPT.pop(kept_as, None)
+        if kept is not None:
+            _KEPT[kept_as] = kept  # the newest again
+    if kept is not None:
+        print(f"compiling the {label} ... done in 0.0 s (compiled before in this process)",
+              file=out if out is not None else sys.stdout, flush=True)
+        return kept
     found = {}
 
     def lower():
-        exported, example = _load_or_export(_artifact(label, key, leaves), jitted, in_tree, shapes)
+        exported, example = _load_or_export(path, jitted, in_tree, shapes)
         found["out_tree"] = jax.tree_util.tree_structure(example)
         return jax.jit(exported.call, compiler_options=compiler_options).lower(*shapes)
 
@@ -143,4 +161,8 @@ def compile_exported(label: str, jitted: Callable, args: tuple, key: Any,
     def call(*call_args):
         return jax.tree_util.tree_unflatten(out_tree, compiled(*jax.tree_util.tree_leaves(call_args)))
 
+    with _KEPT_LOCK:
+        _KEPT[kept_as] = call
+        while len(_KEPT) > KEEP:
+            _KEPT.pop(next(iter(_KEPT)))
     return call
