@@ -184,6 +184,7 @@ def test_a_second_run_in_one_process_uses_the_programs_compiled_for_the_first(st
     its programs from memory (`arbjax.run.exported._KEPT`): nothing compiled or read back from
     the cache, the same metrics."""
     from arbjax import compilation
+    from arbjax.run import exported
 
     assert train.main(TINY + ["--run", str(tmp_path / "first"), "--stop-after", "2"]) == 0
     capsys.readouterr()
@@ -194,6 +195,10 @@ def test_a_second_run_in_one_process_uses_the_programs_compiled_for_the_first(st
         assert f"compiling the {program} ... done in 0.0 s (compiled before in this process)" in out, out
     assert "jit_call" not in compiled, compiled
     assert runs.read_metrics(tmp_path / "again") == runs.read_metrics(stopped_run)
+    # Forgotten (a benchmark's warm row), they are read back from the persistent cache instead.
+    exported.forget()
+    assert train.main(TINY + ["--run", str(tmp_path / "read"), "--stop-after", "2"]) == 0
+    assert capsys.readouterr().out.count("(from the cache)") == 2
 
 
 def test_the_curves_are_drawn_even_where_the_evaluation_stops_first(stopped_run, tmp_path, monkeypatch, capsys):

@@ -69,6 +69,13 @@ _KEPT: dict[Any, Callable] = {}
 _KEPT_LOCK = threading.Lock()
 
 
+def forget() -> None:
+    """Drops the programs kept in memory: the next `compile_exported` of each reads it back from
+    the caches on disk, as a fresh process would (a benchmark's warm row)."""
+    with _KEPT_LOCK:
+        _KEPT.clear()
+
+
 def usable() -> bool:
     """Whether programs can be kept: a persistent cache in use, one device, one process, and
     JAX's serialiser importable."""

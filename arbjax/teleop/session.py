@@ -241,9 +241,7 @@ class Session:
                 traceback.print_exc()
         if self._last_tick_t is not None:
             dt = now - self._last_tick_t
-            if dt > 0:
-                # The average interval, not the average of 1 / dt: a late tick and the quick ones
-                # that catch up after it would pull an average rate above the true one.
+            if dt > 0:  # the mean interval: a mean of 1 / dt reads high where intervals vary
                 self._mean_dt = dt if self._mean_dt == 0 else 0.9 * self._mean_dt + 0.1 * dt
         self._last_tick_t = now
         self.ticks += 1
