@@ -167,7 +167,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
             reads.append(round(seconds, 2))
 
     jax.monitoring.register_event_duration_secs_listener(on_read)
-    exported.forget()  # a warm row reads its programs from the disk caches, as a new process does
+    exported.forget()  # each row compiles or reads back its programs as a new process would, none from memory
     # The two programs compile side by side, as the main job's do (`arbjax.compilation.ahead`).
     init_c = compilation.ahead(exported.compile_exported, f"vs_sb3 {networks} x{seeds} init",
                                jax.jit(init, in_shardings=split, out_shardings=split), (keys,), key, None, quiet)
