@@ -19,6 +19,7 @@ and the teleoperation page.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -119,16 +120,19 @@ def migrate(data: dict[str, Any], source: str) -> tuple[dict[str, Any], dict[str
     return data, ddpg, {new: old for old, new in _V3_DDPG.items()}
 
 
+_hints = functools.cache(typing.get_type_hints)  # a config class's field types, read once
+
+
 def _checked(data: dict[str, Any], ddpg: dict[str, Any], source: str, ddpg_names: dict[str, str]) -> TrainConfig:
     """The config of a file's keys, each checked for its field's type, then by the configs' own
     validation; UsageError naming `source`, the key and its JSON value."""
     base = TrainConfig().ddpg
     check = Fields(types.SimpleNamespace(**data), "", where=source, error=UsageError)
-    check.types(typing.get_type_hints(TrainConfig))
+    check.types(_hints(TrainConfig))
     # A version-3 file keeps DDPG's settings among the run's keys (`_V3_DDPG`), version 4 under "ddpg".
     ddpg_check = Fields(types.SimpleNamespace(**ddpg), "" if ddpg_names else "ddpg", where=source,
                         error=UsageError, flags=ddpg_names)
-    ddpg_check.types(typing.get_type_hints(type(base)))
+    ddpg_check.types(_hints(type(base)))
     ddpg = base.replace(**{k: tuple(v) if isinstance(v, list) else v for k, v in ddpg.items()})
     _validated(ddpg.validate, ddpg_check, source)
     config = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}, ddpg=ddpg)
