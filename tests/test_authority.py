@@ -103,12 +103,40 @@ def arb_env():
     return arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config), actor_output="authority")
 
 
+PRETRAIN_TARGETS = ("blend", "lead")
+
+
+@pytest.fixture(scope="module")
+def pretrained_toward_targets(arb_env):
+    """Actor params pretrained toward each of PRETRAIN_TARGETS, and held-out s_t, in one program:
+    the pretraining vmapped over a traced choice of target, its 8 episodes of data and the 4
+    held-out ones one rollout (the episodes `pretrain(key 0)` and `collect_states(key 3, 4)` roll
+    out)."""
+    config = learning.PretrainConfig(episodes=8, head_steps=400, actor_steps=800)
+    key, held_out_key = jax.random.PRNGKey(0), jax.random.PRNGKey(3)
+    keys = jnp.concatenate([jax.random.split(jax.random.split(key, 5)[0], config.episodes),
+                            jax.random.split(held_out_key, 4)])
+    fit = config.episodes * arb_env.env.config.episode_length
+
+    def run(choice):
+        states = learning.collect_states_from(arb_env, keys, config.robot_share)
+
+        def actor_target(s):
+            each = [authority.target_action(s, G, target, config.lead_angle) for target in PRETRAIN_TARGETS]
+            return jnp.stack(each)[choice]
+
+        params, _ = learning.pretrain(arb_env, key, config, states=states[:fit], actor_target=actor_target)
+        return params, states[fit:]
+
+    params, held_out = jax.jit(jax.vmap(run))(jnp.arange(len(PRETRAIN_TARGETS)))
+    return params, held_out[0]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("target", ["blend", "lead"])
-def test_pretraining_toward_a_target_authority_reproduces_it(arb_env, target):
-    config = learning.PretrainConfig(episodes=8, head_steps=400, actor_steps=800, target=target)
-    actor_params, _ = jax.jit(lambda k: learning.pretrain(arb_env, k, config))(jax.random.PRNGKey(0))
-    states = jax.jit(lambda k: learning.collect_states(arb_env, k, 4, 0.5))(jax.random.PRNGKey(3))
+@pytest.mark.parametrize("target", PRETRAIN_TARGETS)
+def test_pretraining_toward_a_target_authority_reproduces_it(arb_env, pretrained_toward_targets, target):
+    params, states = pretrained_toward_targets
+    actor_params = jax.tree.map(lambda x: x[PRETRAIN_TARGETS.index(target)], params)
     actor = arbitration.actor_for(arb_env)
     a_h, sub, b = authority.split_state(states, G)
     want = authority.target_authority(sub, b, target)

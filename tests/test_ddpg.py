@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -25,6 +27,12 @@ def small_config(**changes) -> ddpg.DDPGConfig:
         critic_hidden=(16,),
     )
     return config.replace(**changes)
+
+
+# The config of the chunk, phase, delay and frozen-layer tests: they share its programs (the
+# persistent cache keys a program by its HLO, so the same config and function names compile once).
+# Its 2 warm-up episodes and 1 delay episode end inside a 3-episode chunk.
+SHARED = small_config(num_episodes=6, warmup_episodes=2, actor_delay_episodes=1)
 
 
 def assert_trees_equal(a, b) -> None:
@@ -302,8 +310,8 @@ def test_point_mass_reaches_goal():
     fns = ddpg.make_train_fns(config, env)
     networks = ddpg.make_networks(config, env.observation_size, env.action_size)
     keys = jax.random.split(jax.random.key(1), 2)
-    state, metrics = jax.jit(jax.vmap(fns.train))(keys)
-    initial = jax.jit(jax.vmap(fns.init))(keys)
+    # The initial actors come out of the training program (`train` begins with `init`).
+    (state, metrics), initial_actor = jax.jit(jax.vmap(lambda k: (fns.train(k), fns.init(k).actor_params)))(keys)
 
     key_eval = jax.random.key(123)
 
@@ -314,7 +322,7 @@ def test_point_mass_reaches_goal():
         return success_rate(env, lambda obs, key: networks.actor.apply(params, obs), key_eval)
 
     success = np.asarray(greedy_success(state.actor_params))
-    initial_success = np.asarray(greedy_success(initial.actor_params))
+    initial_success = np.asarray(greedy_success(initial_actor))
     random_success = jax.jit(lambda key: success_rate(
         env, lambda obs, key: jax.random.uniform(key, (2,), minval=-1.0, maxval=1.0), key))(key_eval)
     assert np.all(success >= 0.8), success
@@ -386,7 +394,7 @@ def test_episode_flags_in_buffer():
 @pytest.mark.slow
 def test_chunked_run_equals_uninterrupted():
     env = PointMass()
-    config = small_config(num_episodes=6, warmup_episodes=2)
+    config = SHARED
     fns = ddpg.make_train_fns(config, env)
     key = jax.random.key(5)
     full_state, full_metrics = jax.jit(fns.train)(key)
@@ -409,7 +417,7 @@ def test_chunked_run_equals_uninterrupted():
 @pytest.mark.slow
 def test_vmap_seeds_are_independent_without_key_reuse():
     env = PointMass()
-    config = small_config(num_episodes=6, warmup_episodes=2)  # one seed: test_chunked_run_equals_uninterrupted's program
+    config = SHARED  # one seed: test_chunked_run_equals_uninterrupted's program
     train = ddpg.make_train(config, env)
     keys = jax.random.split(jax.random.key(6), 3)
     key_1 = jax.random.split(jax.random.key(6), 3)[1]  # a fresh copy of keys[1]
@@ -484,7 +492,7 @@ def test_pretrained_params_and_frozen_layers():
 @pytest.mark.slow
 def test_jit_shapes_and_finiteness():
     env = PointMass()
-    config = small_config(num_episodes=6, warmup_episodes=2)  # test_chunked_run_equals_uninterrupted's program
+    config = SHARED  # test_chunked_run_equals_uninterrupted's program
     state, metrics = jax.jit(ddpg.make_train(config, env))(jax.random.key(10))
     for name in (
         "episode_return",
@@ -516,18 +524,20 @@ def test_jit_shapes_and_finiteness():
 @pytest.mark.slow
 def test_actor_waits_while_the_critic_warms_up():
     env = PointMass()
-    config = small_config(num_episodes=3, warmup_episodes=1, actor_delay_episodes=1)
+    config = SHARED
     fns = ddpg.make_train_fns(config, env)
     state = jax.jit(fns.init)(jax.random.key(9))
-    run = jax.jit(fns.run_episodes, static_argnums=1)
-    after_warmup, _ = run(state, 1)  # episode 1: warm-up, nothing learns
-    after_delay, _ = run(after_warmup, 1)  # episode 2: the critic learns, the actor waits
+    run = jax.jit(fns.run_episodes, static_argnums=1)  # test_chunked_run_equals_uninterrupted's program
+    # Episodes 1-2: warm-up, nothing learns; episode 3: the critic learns, the actor waits.
+    after_delay, metrics = run(state, 3)
+    np.testing.assert_array_equal(metrics["num_updates"][:2], 0)
+    assert int(metrics["num_updates"][2]) > 0
     assert_trees_equal(after_delay.actor_params, state.actor_params)
     assert_trees_equal(after_delay.target_actor_params, state.target_actor_params)
     assert_trees_equal(after_delay.actor_opt_state, state.actor_opt_state)
     moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), after_delay.critic_params, state.critic_params)
     assert max(jax.tree.leaves(moved)) > 0
-    after_both, _ = run(after_delay, 1)  # episode 3: both learn
+    after_both, _ = run(after_delay, 3)  # episodes 4-6: both learn
     moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), after_both.actor_params, state.actor_params)
     assert max(jax.tree.leaves(moved)) > 0
 
@@ -535,28 +545,37 @@ def test_actor_waits_while_the_critic_warms_up():
 @pytest.mark.slow
 def test_known_start_episode_skips_masked_work_with_the_same_result():
     env = PointMass()
-    config = small_config(num_episodes=7, warmup_episodes=2, actor_delay_episodes=2)
+    config = SHARED  # test_chunked_run_equals_uninterrupted's programs, but for the two phased chunks
     fns = ddpg.make_train_fns(config, env)
-    state = jax.jit(fns.init)(jax.random.key(11))
-    auto = jax.jit(lambda s: fns.run_episodes(s, 7))
-    phased = jax.jit(lambda s, start, n: fns.run_episodes(s, n, start), static_argnums=(1, 2))
-    want, want_metrics = auto(state)
-    got, got_metrics = phased(state, 0, 7)
+    key = jax.random.key(11)
+    state = jax.jit(fns.init)(key)
+    auto = jax.jit(fns.run_episodes, static_argnums=1)  # no known start: every episode's work masked
+    want, first = auto(state, 3)
+    want, second = auto(want, 3)
+    want_metrics = jax.tree.map(lambda *m: jnp.concatenate(m), first, second)
+    train = jax.jit(fns.train)  # init, then the episodes from a known start (0)
+    got, got_metrics = train(key)
     assert_trees_equal(got, want)
-    # Chunks of a phased run compose like unphased ones (4 + 3 straddles every boundary).
-    mid, m1 = phased(state, 0, 4)
-    end, m2 = phased(mid, 4, 3)
+    # Chunks of a phased run compose like unphased ones (3 + 3 straddles every boundary: the first
+    # chunk holds the warm-up's end and ends at the delay's).
+    phased = jax.jit(lambda s, start, n: fns.run_episodes(s, n, start), static_argnums=(1, 2))
+    mid, m1 = phased(state, 0, 3)
+    end, m2 = phased(mid, 3, 3)
     assert_trees_equal(end, want)
     for name in want_metrics:
         np.testing.assert_allclose(np.concatenate([m1[name], m2[name]]), want_metrics[name], rtol=1e-5, atol=1e-6,
                                    err_msg=name)
         np.testing.assert_allclose(got_metrics[name], want_metrics[name], rtol=1e-5, atol=1e-6, err_msg=name)
-    # The warm-up episodes run no update: the chunk is two episode loops (2 warm-up episodes,
-    # then 5), and no step tests a predicate (a per-step cond made a GPU's host read it).
-    seeds = jax.eval_shape(jax.vmap(fns.init), jax.random.split(jax.random.key(12), 3))  # to lower: shapes only
-    hlo = jax.jit(jax.vmap(lambda s: fns.run_episodes(s, 7, 0))).lower(seeds).compile().as_text()
+    # The warm-up episodes run no update: the run is two episode loops (2 warm-up episodes, then
+    # 4), and no step tests a predicate (a per-step cond made a GPU's host read it). The episode
+    # loops are the while loops that carry the replay buffer (f32[buffer_size, obs]) and do not run
+    # an episode's steps. (The program is the one `train` ran: lowering it compiles nothing.)
+    hlo = train.lower(key).compile().as_text()
     assert "conditional" not in hlo
-    assert '"known_trip_count":{"n":"2"}' in hlo and '"known_trip_count":{"n":"5"}' in hlo
+    buffer = f"f32[{config.buffer_size},{env.observation_size}]"
+    trips = [int(n) for line in hlo.splitlines() if " while(" in line and buffer in line.split(" while(")[0]
+             for n in re.findall(r'"known_trip_count":\{"n":"(\d+)"\}', line)]
+    assert sorted(n for n in trips if n != config.episode_length) == [2, 4], trips
     # Each step loop stacks its outputs as two int32 rows, the env step's (transition, metrics,
     # gate) and the update's losses (each stacked output costs a dynamic-update-slice per step,
     # a kernel on a GPU; the env step's row does not wait for the update).
@@ -567,7 +586,7 @@ def test_known_start_episode_skips_masked_work_with_the_same_result():
             for sub in jax.core.jaxprs_in_params(eqn.params):
                 yield from step_loops(sub)
 
-    loops = list(step_loops(jax.make_jaxpr(lambda s: fns.run_episodes(s, 7, 0))(state).jaxpr))
+    loops = list(step_loops(jax.make_jaxpr(lambda s: fns.run_episodes(s, 6, 0))(state).jaxpr))
     assert len(loops) == 2
     for eqn in loops:
         stacked = eqn.outvars[eqn.params["num_carry"]:]
@@ -632,7 +651,7 @@ def test_env_state_of_other_dtypes_is_carried_as_it_is():
 @pytest.mark.slow
 def test_frozen_leaves_pass_through_the_update_with_fewer_instructions():
     env = PointMass()
-    config = small_config(num_episodes=3, warmup_episodes=1)
+    config = SHARED
     default = ddpg.make_networks(config, env.observation_size, env.action_size)
 
     def labels(params):
@@ -644,8 +663,13 @@ def test_frozen_leaves_pass_through_the_update_with_fewer_instructions():
 
     masked = default.replace(actor_optimizer=optimizer(1e-3), critic_optimizer=optimizer(1e-3))
     frozen = masked.replace(frozen=lambda p: jax.tree.map(lambda label: label == "frozen", labels(p)))
-    fns = ddpg.make_train_fns(config, env, networks=masked)
-    state, _ = jax.jit(fns.train)(jax.random.key(3))
+    # A state with a filled buffer (test_chunked_run_equals_uninterrupted's program), as training
+    # with the masked optimisers leaves it: their optimiser states, and the frozen layers the same
+    # in each network and its target (here every layer, as at the start).
+    state, _ = jax.jit(ddpg.make_train(config, env))(jax.random.key(3))
+    state = state.replace(actor_opt_state=masked.actor_optimizer.init(state.actor_params),
+                          critic_opt_state=masked.critic_optimizer.init(state.critic_params),
+                          target_actor_params=state.actor_params, target_critic_params=state.critic_params)
     batch = ddpg.replay_buffer_sample(state.buffer, jax.random.key(4), config.batch_size)
     results, sizes = [], []
     for networks in (masked, frozen):

@@ -5,6 +5,7 @@ which `arbjax.run.program.Program` vmaps over seeds and reward variants."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -54,6 +55,11 @@ class PretrainConfig:
 
 def collect_states(arb_env: ArbitrationEnv, key: jax.Array, episodes: int, robot_share: float) -> jax.Array:
     """s_t of rollouts that blend the user with the predicted sub-policy: (episodes * T, obs)."""
+    return collect_states_from(arb_env, jax.random.split(key, episodes), robot_share)
+
+
+def collect_states_from(arb_env: ArbitrationEnv, keys: jax.Array, robot_share: float) -> jax.Array:
+    """`collect_states` of one episode for each of `keys` (episodes, ...): (episodes * T, obs)."""
     horizon = arb_env.env.config.episode_length
 
     def episode(key):
@@ -66,28 +72,37 @@ def collect_states(arb_env: ArbitrationEnv, key: jax.Array, episodes: int, robot
 
         return jax.lax.scan(body, state, None, length=horizon)[1]
 
-    return jax.vmap(episode)(jax.random.split(key, episodes)).reshape(-1, arb_env.observation_size)
+    return jax.vmap(episode)(keys).reshape(-1, arb_env.observation_size)
 
 
-def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | None = None):
+def pretrain(arb_env: ArbitrationEnv, key: jax.Array, config: PretrainConfig | None = None, *,
+             states: jax.Array | None = None, actor_target: Callable[[jax.Array], jax.Array] | None = None):
     """Pretrained (actor_params, critic_params): full robot authority at the start of training
     (or the authority of `config.target`).
 
     1. the head learns to output a^R_{argmax b} from s_t without a^H;
     2. with the head frozen, the rest of the actor learns to output it too (or the target's action);
     3. the critic's head is the pretrained head (the rest of the critic is freshly drawn).
-    Pure and jit/vmap-able (one per seed).
+    Pure and jit/vmap-able (one per seed). `states` (N, obs) are the s_t to fit instead of
+    `collect_states` of `config.episodes` rollouts; `actor_target(states) -> (N, 2)` is the action
+    the actor imitates instead of `config.target`'s (a traced choice of target, say).
     """
     config = (PretrainConfig() if config is None else config).validate()
-    if config.target == "steady" and not arb_env.memory:
+    if config.target == "steady" and not arb_env.memory and actor_target is None:
         raise ValueError("pretraining target 'steady' reads the user's unsteadiness: the task needs "
                          "unsteadiness_memory > 0")
     key_data, key_actor, key_critic, key_head, key_act = jax.random.split(key, 5)
-    states = collect_states(arb_env, key_data, config.episodes, config.robot_share)
+    if states is None:
+        states = collect_states(arb_env, key_data, config.episodes, config.robot_share)
     target = predicted_action(states, arb_env.num_goals)
     # What the actor imitates: the head's target itself (the paper's), or the target authority's.
-    actor_target = target if config.target == "robot" else authority.target_action(
-        states, arb_env.num_goals, config.target, config.lead_angle, config.steady_scale)
+    if actor_target is not None:
+        actor_target = actor_target(states)
+    elif config.target == "robot":
+        actor_target = target
+    else:
+        actor_target = authority.target_action(states, arb_env.num_goals, config.target, config.lead_angle,
+                                               config.steady_scale)
     actor = arb_env.actor()
     critic = critic_for(actor)
     actor_params = actor.init(key_actor, states[0])
