@@ -1,6 +1,7 @@
 """The authority actor and its pretraining targets (`arbjax.task.authority`, `--actor-output
 authority`), hindsight optimisation (`methods.hindsight_action`), and `--preset beyond`."""
 
+import held_out
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,9 +114,8 @@ def pretrained_toward_targets(arb_env):
     held-out ones one rollout (the episodes `pretrain(key 0)` and `collect_states(key 3, 4)` roll
     out)."""
     config = learning.PretrainConfig(episodes=8, head_steps=400, actor_steps=800)
-    key, held_out_key = jax.random.PRNGKey(0), jax.random.PRNGKey(3)
-    keys = jnp.concatenate([jax.random.split(jax.random.split(key, 5)[0], config.episodes),
-                            jax.random.split(held_out_key, 4)])
+    key = jax.random.PRNGKey(0)
+    keys = held_out.episode_keys(key, config.episodes, jax.random.PRNGKey(3), 4)
     fit = config.episodes * arb_env.env.config.episode_length
 
     def run(choice):
@@ -128,8 +128,8 @@ def pretrained_toward_targets(arb_env):
         params, _ = learning.pretrain(arb_env, key, config, states=states[:fit], actor_target=actor_target)
         return params, states[fit:]
 
-    params, held_out = jax.jit(jax.vmap(run))(jnp.arange(len(PRETRAIN_TARGETS)))
-    return params, held_out[0]
+    params, states = jax.jit(jax.vmap(run))(jnp.arange(len(PRETRAIN_TARGETS)))
+    return params, states[0]
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@ pretraining target that reads it (`arbjax.task.authority`): golden values, parit
 environment's running value with a recomputation from its own a^H, the same value in the
 human-in-the-loop step, and the pretraining that imitates the target."""
 
+import held_out
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -139,8 +140,15 @@ def test_pretraining_toward_the_steady_target_reproduces_it(policy_env):
     arb = arbitration.ArbitrationEnv(env, policy, actor_input="scores", actor_output="authority",
                                      unsteadiness_memory=MEMORY)
     config = learning.PretrainConfig(episodes=8, head_steps=400, actor_steps=800, target="steady", lead_angle=15.0)
-    actor_params, _ = jax.jit(lambda k: learning.pretrain(arb, k, config))(jax.random.PRNGKey(0))
-    states = jax.jit(lambda k: learning.collect_states(arb, k, 4, 0.5))(jax.random.PRNGKey(3))
+    # The pretraining's data (8 episodes) and 4 held-out ones from one rollout, in its program.
+    keys = held_out.episode_keys(jax.random.PRNGKey(0), config.episodes, jax.random.PRNGKey(3), 4)
+    fit = config.episodes * env.config.episode_length
+
+    def run(key):
+        states = learning.collect_states_from(arb, keys, config.robot_share)
+        return learning.pretrain(arb, key, config, states=states[:fit])[0], states[fit:]
+
+    actor_params, states = jax.jit(run)(jax.random.PRNGKey(0))
     parts = s_t.unpack(states, G)
     want = authority.target_authority(parts.sub_actions, parts.scores, "steady", 15.0, parts.unsteadiness[:, 0])
     got = arb.actor().apply(actor_params, states, authority=True)
