@@ -263,8 +263,9 @@ def test_dart_replay_records_the_correction_from_where_the_noise_led(env, scene)
     state = env.reset_to(scene, jnp.asarray(1))
     goal = scene.goal_pos[1]
     reference = state.obs.gripper_pos + jnp.linspace(0.0, 1.0, 12)[:, None] * 0.12 * (goal - state.obs.gripper_pos)
-    clean = jax.jit(lambda s, r: ds.replay(env, s, r))(state, reference)
-    noisy = jax.jit(lambda s, r, k: ds.replay(env, s, r, k, 0.5))(state, reference, jax.random.PRNGKey(2))
+    replay = jax.jit(lambda s, r, k, noise: ds.replay(env, s, r, k, noise))  # one program for both
+    clean = replay(state, reference, jax.random.PRNGKey(2), 0.0)
+    noisy = replay(state, reference, jax.random.PRNGKey(2), 0.5)
     want = (reference[1:] - noisy.obs.gripper_pos) / c.dt
     want = want * np.minimum(1.0, c.max_speed / np.linalg.norm(want, axis=-1, keepdims=True))
     np.testing.assert_allclose(noisy.action, want, atol=1e-5)

@@ -95,7 +95,8 @@ def replay(env: env_lib.BaxterReach, state: env_lib.State, reference: jax.Array,
     """
     c = env.config
     steps = reference.shape[0] - 1
-    kicks = (jnp.zeros((steps, 2), jnp.float32) if key is None or noise == 0
+    # (A traced `noise` draws the kicks whatever its value: a noise of 0 adds zeros.)
+    kicks = (jnp.zeros((steps, 2), jnp.float32) if key is None or (isinstance(noise, int | float) and noise == 0)
              else noise * c.max_speed * jax.random.normal(key, (steps, 2), jnp.float32))
 
     def clip(a):
