@@ -67,6 +67,9 @@ def configure() -> None:
     jax.config.update("jax_threefry_gpu_kernel_lowering", True)
 
 
+MIN_CACHED_COMPILE_S = 0.1  # compiles shorter than this are not written to the persistent cache
+
+
 def enable_cache(enabled: bool = True) -> pathlib.Path | None:
     """Turns the persistent cache on in `cache_dir()` unless this process already set one (a
     pytest run's, or JAX_COMPILATION_CACHE_DIR); returns the folder in use, or None.
@@ -90,7 +93,9 @@ def enable_cache(enabled: bool = True) -> pathlib.Path | None:
         raise ValueError(f"compilation cache {path}: cannot create it ({err.strerror}); set ARBJAX_CACHE_DIR "
                          "or pass --no-compile-cache") from None
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # Small programs too (the evaluation's episode keys and decision-point mixtures compile in
+    # 0.2-0.4 s on a CPU, longer on a GPU; read back they take milliseconds).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_CACHED_COMPILE_S)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
 

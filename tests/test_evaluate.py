@@ -206,6 +206,43 @@ def test_the_evaluation_compiles_a_handful_of_programs(stand_in_run, capsys, ahe
         assert (run / "eval" / name).is_file(), name
 
 
+_SMALL_PROGRAM = """
+import jax, jax.numpy as jnp
+from arbjax import compilation, vonmises
+from arbjax.report import figure_data
+compilation.enable_cache()
+hits, compiled = [], []
+jax.monitoring.register_event_listener(lambda event, **_: hits.append(event) if event.endswith("cache_hits") else None)
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, seconds, **_: compiled.append(seconds) if event == "/jax/core/compile/backend_compile_duration" else None)
+jax.block_until_ready(figure_data._mixtures(jnp.ones((80, 3, 2)) / 2**0.5, jnp.full((80, 3), 1 / 3),
+                                           vonmises.VonMisesConfig()))
+print(len(hits), sum(compiled))
+"""
+
+
+def test_the_main_jobs_cache_keeps_the_evaluations_small_programs(tmp_path):
+    """The main job's persistent cache (`compilation.enable_cache`) keeps programs that compile in
+    `MIN_CACHED_COMPILE_S` or more, so a warm start reads back the evaluation's small ones (the
+    figure's mixtures here, 0.2-0.4 s of compile on 2 CPU cores) instead of compiling them again:
+    JAX's own threshold, 1 s, left them out. Two fresh processes on one new cache."""
+    import os
+    import subprocess
+    import sys
+
+    from arbjax import compilation
+
+    env = {**os.environ, "ARBJAX_CACHE_DIR": str(tmp_path / "cache")}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    runs = [subprocess.run([sys.executable, "-c", _SMALL_PROGRAM], capture_output=True, text=True, env=env,
+                           timeout=300) for _ in range(2)]
+    (cold_hits, cold_s), (warm_hits, _) = [tuple(map(float, r.stdout.split())) for r in runs]
+    assert cold_hits == 0, runs[0]
+    assert compilation.MIN_CACHED_COMPILE_S <= 0.1
+    # Read back, unless this machine compiled it in under 0.1 s (then keeping it gains nothing).
+    assert warm_hits == 1 or cold_s < 0.1, (runs, cold_s)
+
+
 def test_the_host_works_while_every_evaluation_program_runs(stand_in_run, monkeypatch):
     """Both protocols' rollouts are dispatched, as one call, before any result is read, and the
     caller's host work (`meanwhile`: the main job's training curves) runs once, in between: the

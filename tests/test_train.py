@@ -201,6 +201,27 @@ def test_a_second_run_in_one_process_uses_the_programs_compiled_for_the_first(st
     assert capsys.readouterr().out.count("(from the cache)") == 2
 
 
+def test_a_warm_start_reads_the_state_shapes_from_the_kept_set_up_program(stopped_run, monkeypatch):
+    """Where the set-up program is kept (`stopped_run` exported it), the training state's shapes,
+    which the training program compiles for, are its outputs read back: nothing traced, and the
+    same shapes and dtypes as the trace of `Program.state_shape`."""
+    from arbjax.run import training
+    from arbjax.run.program import Program
+
+    config, _ = train.parse_args(TINY)
+    traced = Program(config).state_shape()
+    calls = []
+    eval_shape = jax.eval_shape
+    monkeypatch.setattr(jax, "eval_shape", lambda *a, **k: calls.append(a[0]) or eval_shape(*a, **k))
+    read = training.state_shape(Program(config))
+    assert calls == [], calls
+    assert jax.tree.structure(read) == jax.tree.structure(traced)
+    assert [(x.shape, x.dtype) for x in jax.tree.leaves(read)] == [(x.shape, x.dtype) for x in jax.tree.leaves(traced)]
+    # Without a kept set-up program (another config), the shapes are traced as before.
+    other = Program(config.replace(seed=config.seed + 1))
+    assert training.state_shape(other) is not None and calls
+
+
 def test_the_curves_are_drawn_even_where_the_evaluation_stops_first(stopped_run, tmp_path, monkeypatch, capsys):
     """The main job draws its training curves while the evaluation's programs run; an evaluation
     that stops before it dispatches them still leaves the curves."""

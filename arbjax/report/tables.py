@@ -43,7 +43,9 @@ class Evaluation:
 
 def t_interval(values: np.ndarray) -> tuple[float, float]:
     """Mean and 95% half-width (Student's t over the given independent values)."""
-    from scipy import stats as st  # scipy is a test/eval extra; imported lazily
+    # Student's t quantile as scipy.stats.t.ppf computes it (scipy.special.stdtrit), without
+    # importing scipy.stats (0.6 s).
+    from scipy.special import stdtrit
 
     values = np.asarray(values, np.float64)
     values = values[np.isfinite(values)]
@@ -51,7 +53,7 @@ def t_interval(values: np.ndarray) -> tuple[float, float]:
         return float("nan"), float("nan")
     if values.size == 1:
         return float(values[0]), float("nan")
-    half = st.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size)
+    half = stdtrit(values.size - 1, 0.975) * values.std(ddof=1) / math.sqrt(values.size)
     return float(values.mean()), float(half)
 
 

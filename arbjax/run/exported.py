@@ -119,19 +119,41 @@ def _export(jitted, in_tree, shapes):
     return exported, jax.tree_util.tree_unflatten(out_tree[0], list(range(out_tree[0].num_leaves)))
 
 
+def _read(path: pathlib.Path):
+    """(exported, example) of a kept artifact, or None where there is none or it is damaged."""
+    if not path.is_file():
+        return None
+    try:
+        blob, example = pickle.loads(path.read_bytes())
+        return jax.export.deserialize(blob), example
+    except Exception:  # noqa: BLE001 - a damaged or foreign file: export again
+        return None
+
+
 def _load_or_export(path: pathlib.Path, jitted, in_tree, shapes):
-    if path.is_file():
-        try:
-            blob, example = pickle.loads(path.read_bytes())
-            return jax.export.deserialize(blob), example
-        except Exception:  # noqa: BLE001 - a damaged or foreign file: export again
-            pass
+    found = _read(path)
+    if found is not None:
+        return found
     exported, example = _export(jitted, in_tree, shapes)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
     tmp.write_bytes(pickle.dumps((exported.serialize(), example)))
     os.replace(tmp, path)
     return exported, example
+
+
+def output_shapes(label: str, args: tuple, key: Any) -> Any | None:
+    """The outputs' shapes and dtypes (a pytree of `jax.ShapeDtypeStruct`s) of the program that
+    `compile_exported(label, ..., args, key)` keeps, read from its artifact, nothing traced; None
+    where none is kept (a cold start) or programs are not kept here."""
+    if not usable():
+        return None
+    found = _read(_artifact(label, key, jax.tree_util.tree_leaves(args)))
+    if found is None:
+        return None
+    exported, example = found
+    avals = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exported.out_avals]
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(example), avals)
 
 
 def compile_exported(label: str, jitted: Callable, args: tuple, key: Any,

@@ -252,9 +252,12 @@ class Program:
     def initial_state(self):
         return self.init(self.keys(), self.variant_ids)
 
-    def state_shape(self):
-        """The training state's shapes and dtypes (kept): `jax.eval_shape` of the trainer's
+    def state_shape(self, known=None):
+        """The training state's shapes and dtypes (kept): `known` where given (the kept set-up
+        program's outputs, `arbjax.run.training`), else `jax.eval_shape` of the trainer's
         `init_shapes`, which builds the state without tracing the pretraining."""
+        if self._state_shape is None and known is not None:
+            self._state_shape = known
         if self._state_shape is None:
             keys = jax.eval_shape(lambda ids: _program_keys(self.config.seed, ids), self.seed_ids)
             self._state_shape = jax.eval_shape(jax.vmap(self.trainer.init_shapes), keys, self.variant_ids)

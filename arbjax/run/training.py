@@ -130,14 +130,28 @@ def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, over
     return replaced
 
 
+SETUP_LABEL = "set-up program (pretraining, replay buffers)"
+
+
+def _program_key(program: Program, label: str) -> tuple:
+    return (label, repr(program.config), exported.env_key(program.arb_env))
+
+
 def compiled_program(program: Program, label: str, fn, args: tuple, compiler_options=None):
     """`fn` (a `sharding.sharded_vmap` function of `program`) compiled for `args` (arrays or
     `jax.ShapeDtypeStruct`s), through a kept `jax.export` artifact where one device runs it
     (`arbjax.run.exported`); returns a function of arguments shaped as `args`."""
     jitted, placed = fn.placed(args)
     call = exported.compile_exported(label, jitted, tuple(placed), compiler_options=compiler_options,
-                                     key=(label, repr(program.config), exported.env_key(program.arb_env)))
+                                     key=_program_key(program, label))
     return lambda *a: call(*fn.placed(a)[1])
+
+
+def state_shape(program: Program):
+    """The training state's shapes and dtypes: the kept set-up program's outputs where there is
+    one (a warm start traces nothing for them), else `Program.state_shape`'s trace."""
+    _, placed = program.init.placed((program.keys(), program.variant_ids))
+    return program.state_shape(exported.output_shapes(SETUP_LABEL, tuple(placed), _program_key(program, SETUP_LABEL)))
 
 
 def _initial_state(program: Program, run_dir: pathlib.Path, resume: bool):
@@ -151,8 +165,7 @@ def _initial_state(program: Program, run_dir: pathlib.Path, resume: bool):
         print(f"resumed {run_dir} at episode {done}")
         return state, done
     keys = program.keys()
-    init = compiled_program(program, "set-up program (pretraining, replay buffers)", program.init,
-                            (keys, program.variant_ids))
+    init = compiled_program(program, SETUP_LABEL, program.init, (keys, program.variant_ids))
     if sharding.is_primary():
         (run_dir / "metrics.jsonl").unlink(missing_ok=True)
     return init(keys, program.variant_ids), 0
@@ -274,7 +287,7 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     # compiled, so that the two the training waits for have the cores to themselves.
     chunk_label = f"training program ({config.chunk} episodes a call)"
     pending = compilation.ahead(compiled_program, program, chunk_label, program.run_chunk,
-                                (program.state_shape(), program.variant_ids), sharding.LOOP_COMPILER_OPTIONS)
+                                (state_shape(program), program.variant_ids), sharding.LOOP_COMPILER_OPTIONS)
     early = compilation.workers() > 1
     if ahead is not None and early:
         ahead(program)
