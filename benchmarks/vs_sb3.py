@@ -169,9 +169,13 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
     jax.monitoring.register_event_duration_secs_listener(on_read)
     exported.forget()  # each row compiles or reads back its programs as a new process would, none from memory
     # The two programs compile side by side, as the main job's do (`arbjax.compilation.ahead`).
-    init_c = compilation.ahead(exported.compile_exported, f"vs_sb3 {networks} x{seeds} init",
+    init_label = f"vs_sb3 {networks} x{seeds} init"
+    init_c = compilation.ahead(exported.compile_exported, init_label,
                                jax.jit(init, in_shardings=split, out_shardings=split), (keys,), key, None, quiet)
-    state_shape = jax.eval_shape(shapes_of, keys)
+    # The state's shapes as the main job reads them: the kept init program's outputs, else a trace.
+    state_shape = exported.output_shapes(init_label, (keys,), key)
+    if state_shape is None:
+        state_shape = jax.eval_shape(shapes_of, keys)
     options = dict(sharding.LOOP_COMPILER_OPTIONS)
     run_c = exported.compile_exported(f"vs_sb3 {networks} x{seeds} run",
                                       jax.jit(run, in_shardings=split, out_shardings=split, compiler_options=options),
@@ -473,8 +477,8 @@ def main(argv=None):
         f"every policy (gym seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}). "
         "arbjax compile = AOT compile of init and of the whole training run, as the main job compiles its programs "
         "(`arbjax.run.exported`): cold rows export them and fill an empty persistent compilation cache (a fresh "
-        "folder), the `warm` rows after them read the kept programs (no trace) and load the executables from "
-        "that cache, and train the same agents again; pretrain = the compiled init "
+        "folder), the `warm` rows after them read the kept programs (no trace; the state's shapes are the kept "
+        "init program's outputs) and load the executables from that cache, and train the same agents again; pretrain = the compiled init "
         f"(Sec. IV-F, {args.pretrain_episodes} rollouts, {args.pretrain_steps} steps per stage; `paper` only); "
         "train = the compiled run of all episodes. Networks: `paper` = the paper's actor (frozen pretrained "
         "head 3x32 on s_t without a^H, then [head, a^H] -> 3x16 -> tanh) and critic (frozen head, then "
