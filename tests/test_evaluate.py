@@ -121,6 +121,22 @@ def test_both_protocols_in_one_call_are_each_protocols_own_rollouts(paper_episod
                                        rtol=1e-4, atol=1e-4)
 
 
+def test_the_interval_is_students_t_as_scipy_stats_gives_it():
+    """`tables.t_interval` (scipy.special's t quantile, without importing scipy.stats) is the
+    textbook mean +- t_{0.975, n-1} s / sqrt(n) of scipy.stats, bit for bit; NaNs are dropped."""
+    from scipy import stats
+
+    rng = np.random.default_rng(0)
+    for n in (2, 3, 5, 12, 30, 100, 1200):
+        values = rng.normal(size=n)
+        mean, half = tables.t_interval(values)
+        assert mean == values.mean()
+        assert half == stats.t.ppf(0.975, n - 1) * values.std(ddof=1) / np.sqrt(n)
+    mean, half = tables.t_interval(np.array([1.0, np.nan, 3.0]))
+    assert mean == 2.0 and half == stats.t.ppf(0.975, 1) * np.std([1.0, 3.0], ddof=1) / np.sqrt(2)
+    assert np.isnan(tables.t_interval(np.array([4.0]))[1])
+
+
 def test_few_seeds_get_a_spread_not_an_interval():
     def rows(seeds):
         r = {"user": "straight", "method": "direct", "seeds": seeds, "episodes_per_seed": 20}
