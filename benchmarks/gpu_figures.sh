@@ -25,7 +25,10 @@ step() {  # step NAME SECONDS COMMAND...: one bounded step, its wall time and ex
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
   local rc=$?
   echo "$name rc=$rc wall_s=$(python3 -c "print(round($(date +%s.%N) - $t0, 1))")" | tee -a "$OUT/steps.txt"
-  # PACK=FILE.tgz: $OUT packed after every step, so a call cut short still returns what finished.
+  pack
+}
+
+pack() {  # PACK=FILE.tgz: $OUT packed after every step and its copies, so a call cut short still returns what finished
   if [ -n "${PACK:-}" ]; then tar czf "$PACK.tmp" -C "$(dirname "$OUT")" "$(basename "$OUT")" && mv "$PACK.tmp" "$PACK"; fi
 }
 
@@ -41,10 +44,11 @@ ARBJAX_CACHE_DIR=$(mktemp -d) step beyond_cold 120 python3 -m arbjax.train --pre
 cp -r "$work/beyond/eval" "$OUT/beyond_eval" 2>/dev/null
 cp "$work/beyond/timings.json" "$OUT/beyond_timings.json" 2>/dev/null
 step vs_sb3 240 python3 benchmarks/vs_sb3.py --skip-sb3 ${VS_SB3_ARGS:-}
-cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
+cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null; pack
 step compile_time 100 python3 benchmarks/compile_time.py --presets paper
-cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
+cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null; pack
 step train_throughput 240 python3 benchmarks/train_throughput.py ${TRAIN_THROUGHPUT_ARGS:-}
-cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null
+cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null; pack
 cp benchmarks/README.md "$OUT/benchmarks_README.md" 2>/dev/null
+pack
 exit 0
