@@ -105,11 +105,14 @@ def check_output(run_dir: pathlib.Path, out: str | None = None) -> tuple[pathlib
 
 
 def main(argv: list[str] | None = None, program: Program | None = None,
-         meanwhile: Callable[[], Any] | None = None) -> int:
+         meanwhile: Callable[[], Any] | None = None, trained: loading.Run | None = None) -> int:
     """The command line; `program`: the run's `Program` when the caller has built it (the main
     job, `arbjax.train`), so that nothing of it is built twice; `meanwhile`: the caller's host
-    work, done while the device rolls out (`arbjax.run.evaluation.evaluate`)."""
-    return run_cli(lambda: _main(argv, program, meanwhile))
+    work, done while the device rolls out (`arbjax.run.evaluation.evaluate`); `trained`: the
+    `Run` the caller has just trained into `--run` (`arbjax.train`'s, its actors in memory),
+    evaluated as it is where its checkpoint is the folder's newest, instead of reading that
+    checkpoint back."""
+    return run_cli(lambda: _main(argv, program, meanwhile, trained))
 
 
 def _recorded(run: loading.Run, args: argparse.Namespace, out: pathlib.Path, out_flag: str, t0: float) -> int:
@@ -139,7 +142,8 @@ def _recorded(run: loading.Run, args: argparse.Namespace, out: pathlib.Path, out
     return 0
 
 
-def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Callable[[], Any] | None = None) -> int:
+def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Callable[[], Any] | None = None,
+          trained: loading.Run | None = None) -> int:
     args = parser().parse_args(argv)
     run_dir = pathlib.Path(args.run)
     try:
@@ -148,7 +152,8 @@ def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Cal
         raise UsageError(f"--run={args.run}: {err}") from None
     episodes = config.eval_episodes if args.episodes is None else args.episodes
     evaluation.check_episodes(episodes, args.paper_episodes)
-    if not runs.checkpoints(run_dir):
+    found = runs.checkpoints(run_dir)
+    if not found:
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
     out, out_flag = check_output(run_dir, args.out)
     if args.recorded is not None:
@@ -161,10 +166,13 @@ def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Cal
     except ValueError as err:
         raise UsageError(str(err)) from None
     t0 = time.time()
-    try:
-        run = loading.load_run(run_dir)
-    except UsageError as err:
-        raise UsageError(f"--run={args.run}: {err}") from None
+    if _is_newest(trained, run_dir, config, found):
+        run = trained
+    else:
+        try:
+            run = loading.load_run(run_dir)
+        except UsageError as err:
+            raise UsageError(f"--run={args.run}: {err}") from None
     if args.recorded is None:  # once the run is read: its seeds are its checkpoint's
         evaluation.check_memory(config, episodes, paper_episodes=args.paper_episodes)
     if program is not None:
@@ -179,6 +187,15 @@ def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Cal
     print(tables.source)
     print(f"wrote {out} ({time.time() - t0:.1f} s)")
     return 0
+
+
+def _is_newest(trained: loading.Run | None, run_dir: pathlib.Path, config, found) -> bool:
+    """Whether `trained` is the run in `run_dir` as its newest finished checkpoint holds it."""
+    if trained is None or trained.checkpoint is None or trained.config != config:
+        return False
+    newest, episodes = found[-1]
+    return (pathlib.Path(trained.path).resolve() == run_dir.resolve() and trained.episodes == episodes
+            and pathlib.Path(trained.checkpoint).resolve() == pathlib.Path(newest).resolve())
 
 
 class _Callable(types.ModuleType):

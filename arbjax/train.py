@@ -12,9 +12,11 @@ Presets: `cpu` (default; 2 CPU cores, a few minutes) and `paper` (12 seeds, both
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import pathlib
 import sys
+import threading
 import types
 from typing import Any
 
@@ -126,6 +128,8 @@ def _main(argv: list[str] | None) -> int:
     if not args.no_eval:  # the evaluation that follows the training is checked before it
         evaluation.check_memory(config.validate(), config.eval_episodes, "--eval-episodes")
     sharding.initialize_distributed_from_env()
+    if not args.no_eval and sharding.is_primary():
+        prefetch_plotting()
     # The evaluation's programs compile while the training's compile and run (unless the run
     # stops early, or only on the first of several processes, which evaluates).
     ahead = None if args.no_eval or args.stop_after is not None or not sharding.is_primary() else evaluation.compile_ahead
@@ -150,10 +154,30 @@ def _main(argv: list[str] | None) -> int:
     # stopped before it began).
     try:
         return evaluate.main(["--run", str(run.path)] + (["--no-compile-cache"] if args.no_compile_cache else []),
-                             program=run.program, meanwhile=plot)
+                             program=run.program, meanwhile=plot, trained=run)
     finally:
         if not plotted:
             plot()
+
+
+def prefetch_plotting() -> threading.Thread | None:
+    """Imports matplotlib and the scene drawing (`arbjax.report.plotting`, about 0.8 s) in a
+    worker thread where the training runs on an accelerator, whose host waits on it meanwhile; the
+    curves and the evaluation's figures then find them imported. On the CPU the training takes the
+    cores that an import would, and the curves are drawn while the evaluation runs, so nothing is
+    begun there. The thread imports only: what fails is raised by the drawing's own import."""
+    if jax.default_backend() == "cpu":
+        return None
+
+    def load() -> None:
+        try:
+            importlib.import_module("arbjax.report.plotting")
+        except Exception:  # noqa: BLE001 - the drawing's own import says what is wrong
+            pass
+
+    thread = threading.Thread(target=load, name="arbjax-plotting-import", daemon=True)
+    thread.start()
+    return thread
 
 
 train = training.train

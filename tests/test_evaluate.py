@@ -278,6 +278,38 @@ def test_the_host_works_while_every_evaluation_program_runs(stand_in_run, monkey
     assert (run / "eval" / "table1_paper.csv").is_file()
 
 
+def test_the_run_just_trained_is_evaluated_without_reading_its_checkpoint_back(stand_in_run, tmp_path, monkeypatch):
+    """`evaluate.main(trained=)`, the main job's way: the `Run` the training has just returned is
+    evaluated from its actors in memory where its checkpoint is the folder's newest (the bits
+    that checkpoint holds), and the folder's newest checkpoint is read back where it is not."""
+    import dataclasses
+
+    from arbjax.run import loading
+
+    run, program = stand_in_run
+    trained = loading.load_run(run)
+    read, evaluated = [], []
+    real_load, real_evaluate = loading.load_run, evaluate.evaluate
+    monkeypatch.setattr(loading, "load_run", lambda *a, **k: read.append(a) or real_load(*a, **k))
+    monkeypatch.setattr(evaluate, "evaluate", lambda r, *a, **k: evaluated.append(r) or real_evaluate(r, *a, **k))
+
+    def main(out, given):
+        return evaluate.main(["--run", str(run), "--paper-episodes", "3", "--no-compile-cache", "--out", str(out)],
+                             program=program, trained=given)
+
+    assert main(tmp_path / "eval_trained", trained) == 0
+    assert read == [] and evaluated[-1].actor_params is trained.actor_params
+    stale = [dataclasses.replace(trained, episodes=trained.episodes + 2),  # a newer checkpoint than it
+             dataclasses.replace(trained, checkpoint=None),
+             dataclasses.replace(trained, path=tmp_path / "elsewhere"),
+             dataclasses.replace(trained, config=trained.config.replace(seed=trained.config.seed + 1))]
+    for i, given in enumerate(stale):
+        assert main(tmp_path / f"eval_{i}", given) == 0
+        assert len(read) == i + 1 and evaluated[-1].actor_params is not given.actor_params, given
+    want = (tmp_path / "eval_trained" / "table1_sound.csv").read_bytes()
+    assert all((tmp_path / f"eval_{i}" / "table1_sound.csv").read_bytes() == want for i in range(len(stale)))
+
+
 def test_a_kept_program_is_the_jitted_one_without_a_trace(tmp_path, monkeypatch):
     """`run.exported.compile_exported`: the first compile exports the program, the next reads it
     back instead of tracing the function again (it is not called), and both give the jitted

@@ -326,6 +326,32 @@ def test_cpu_preset_learns_with_the_combined_reward(tmp_path):
     assert mean("env/goal_reached", "combined", 61, 100) >= 0.8
 
 
+def test_plotting_is_imported_beside_the_training_on_an_accelerator_only(monkeypatch):
+    """`train.prefetch_plotting`: on an accelerator, whose host waits while the training runs,
+    matplotlib and the scene drawing are imported in a worker thread, and an import that fails
+    there is left for the drawing's own import to report; on the CPU nothing is begun."""
+    import importlib
+    import threading
+
+    imported = []
+    monkeypatch.setattr(importlib, "import_module", lambda name: imported.append(name))
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+    assert train.prefetch_plotting() is None and imported == []
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    thread = train.prefetch_plotting()
+    thread.join(10)
+    assert imported == ["arbjax.report.plotting"] and thread.daemon
+
+    def broken(name):
+        raise ImportError("no matplotlib here")
+
+    raised = []
+    monkeypatch.setattr(importlib, "import_module", broken)
+    monkeypatch.setattr(threading, "excepthook", lambda args: raised.append(args.exc_value))
+    train.prefetch_plotting().join(10)
+    assert raised == []
+
+
 def test_cpu_devices_option():
     assert train.cpu_device_count(None) == 1
     assert train.cpu_device_count(3) == 3
