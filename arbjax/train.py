@@ -128,13 +128,12 @@ def _main(argv: list[str] | None) -> int:
     if not args.no_eval:  # the evaluation that follows the training is checked before it
         evaluation.check_memory(config.validate(), config.eval_episodes, "--eval-episodes")
     sharding.initialize_distributed_from_env()
-    if not args.no_eval and sharding.is_primary():
-        prefetch_plotting()
     # The evaluation's programs compile while the training's compile and run (unless the run
     # stops early, or only on the first of several processes, which evaluates).
     ahead = None if args.no_eval or args.stop_after is not None or not sharding.is_primary() else evaluation.compile_ahead
     run = training.train(config, args.run, resume=args.resume, overwrite=args.overwrite, devices=args.devices,
-                         stop_after=args.stop_after, compile_cache=not args.no_compile_cache, ahead=ahead)
+                         stop_after=args.stop_after, compile_cache=not args.no_compile_cache, ahead=ahead,
+                         meanwhile=None if ahead is None else prefetch_plotting)
     if not sharding.is_primary():  # the first process writes files, plots and evaluates
         return 0
     if run.episodes < config.ddpg.num_episodes:
@@ -162,10 +161,12 @@ def _main(argv: list[str] | None) -> int:
 
 def prefetch_plotting() -> threading.Thread | None:
     """Imports matplotlib and the scene drawing (`arbjax.report.plotting`, about 0.8 s) in a
-    worker thread where the training runs on an accelerator, whose host waits on it meanwhile; the
-    curves and the evaluation's figures then find them imported. On the CPU the training takes the
-    cores that an import would, and the curves are drawn while the evaluation runs, so nothing is
-    begun there. The thread imports only: what fails is raised by the drawing's own import."""
+    worker thread where the training runs on an accelerator: the main job calls it once the first
+    training chunk is dispatched (`training.train(meanwhile=)`), while its host waits on the
+    devices, so that the curves and the evaluation's figures find them imported. On the CPU the
+    training takes the cores that an import would, and the curves are drawn while the
+    evaluation runs, so nothing is begun there. The thread imports only: what fails is raised
+    by the drawing's own import."""
     if jax.default_backend() == "cpu":
         return None
 

@@ -9,10 +9,11 @@
 # BASE=DIR names a folder holding the base commit's arbjax/ package, made before the call (the
 # device's copy of the repository may lack newer commits' objects, so git is not asked there):
 #   mkdir -p .side/base && git archive COMMIT arbjax | tar -x -C .side/base
-# (an untracked folder that git does not ignore travels with the working tree). Run from the
+# (.side/ is ignored by git: name it in the lent call's `carry`, beside .whl). Run from the
 # repository root, with mujoco and mujoco-mjx importable (../shared/tools/device-wheels.sh).
 set -u
 OUT=${OUT:-/tmp/gpu_side_by_side}
+mkdir -p "$OUT" && OUT=$(cd "$OUT" && pwd)  # absolute: each run starts from its tree's folder
 : "${BASE:?BASE=DIR, a folder with the base arbjax/ package}"
 BASE=$(cd "$BASE" && pwd) || exit 2
 ROOT=$PWD
@@ -31,11 +32,14 @@ one() {  # one NAME TREE LABEL: the main job with TREE's arbjax first on the pat
   local rc=$?
   echo "$1 $3 rc=$rc wall_s=$(python3 -c "print(round($(date +%s.%N) - $t0, 2))")" \
     "eval=$(grep -o 'eval ([0-9.]* s)' "$OUT/side/$1_$3.log" | tail -1)" \
-    "$(tr -d '\n ' < "$runs/$1_$3/timings.json" 2>/dev/null)" | tee -a "$OUT/side/steps.txt"
+    "$(tr -d '\n ' 2>/dev/null < "$runs/$1_$3/timings.json")" | tee -a "$OUT/side/steps.txt"
   pack
 }
 one new "$ROOT" cold
 one base "$BASE" prime
 for i in $(seq 1 "${ROUNDS:-3}"); do one base "$BASE" "$i"; one new "$ROOT" "$i"; done
-if [ -n "${STEPS:-}" ]; then OUT="$OUT/figures" PACK="$OUT/figures.tgz" bash benchmarks/gpu_figures.sh; fi
+# The figures' steps with a cache of their own (their cold steps start cold), packed beside $OUT/figures.
+if [ -n "${STEPS:-}" ]; then
+  PACK="$OUT/figures.tgz" OUT="$OUT/figures" ARBJAX_CACHE_DIR=$(mktemp -d) bash benchmarks/gpu_figures.sh
+fi
 exit 0

@@ -306,8 +306,8 @@ def test_the_run_just_trained_is_evaluated_without_reading_its_checkpoint_back(s
     for i, given in enumerate(stale):
         assert main(tmp_path / f"eval_{i}", given) == 0
         assert len(read) == i + 1 and evaluated[-1].actor_params is not given.actor_params, given
-    want = (tmp_path / "eval_trained" / "table1_sound.csv").read_bytes()
-    assert all((tmp_path / f"eval_{i}" / "table1_sound.csv").read_bytes() == want for i in range(len(stale)))
+    # That the training's own `Run` is its newest checkpoint, with its bits, is
+    # tests/test_train.py's (this stand-in's tables do not depend on the actors).
 
 
 def test_a_kept_program_is_the_jitted_one_without_a_trace(tmp_path, monkeypatch):

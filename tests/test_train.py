@@ -278,6 +278,34 @@ def test_each_chunk_starts_before_the_last_ones_checkpoint_is_written(short_run,
     assert [n for _, n in runs.checkpoints(run)] == [2, 4]
 
 
+def test_the_returned_run_is_the_newest_checkpoint_and_meanwhile_follows_the_first_dispatch(
+        short_run, tmp_path, monkeypatch):
+    """`training.train` returns the `Run` that `evaluate.main(trained=)` takes as its folder's
+    newest checkpoint, so the main job's evaluation reads nothing back, with that checkpoint's
+    actors bit for bit; and `train(meanwhile=)` is called once, right after the first chunk is
+    dispatched (the main job's plotting import on an accelerator)."""
+    from arbjax.run import loading, training
+
+    events = []
+    compiled = training.compiled_program
+
+    def recording_program(program, label, *args, **kw):
+        call = compiled(program, label, *args, **kw)
+        return (lambda *a: (events.append("chunk"), call(*a))[1]) if label.startswith("training") else call
+
+    monkeypatch.setattr(training, "compiled_program", recording_program)
+    config, _ = train.parse_args(TINY + ["--run", str(tmp_path / "r")])
+    with contextlib.redirect_stdout(io.StringIO()):
+        run = training.train(config, tmp_path / "r", progress=False, meanwhile=lambda: events.append("meanwhile"))
+    assert events == ["chunk", "meanwhile", "chunk"]
+    assert runs.read_metrics(run.path) == runs.read_metrics(short_run)
+    found = runs.checkpoints(run.path)
+    assert evaluate._is_newest(run, run.path, runs.read_config(run.path), found)
+    read = loading.load_run(run.path).actor_params
+    for got, want in zip(jax.tree_util.tree_leaves(run.actor_params), jax.tree_util.tree_leaves(read)):
+        assert np.asarray(got).tobytes() == np.asarray(want).tobytes()
+
+
 def test_corrupt_checkpoint_is_detected(stopped_run, tmp_path):
     run = tmp_path / "r"
     shutil.copytree(stopped_run, run)

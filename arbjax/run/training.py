@@ -250,7 +250,7 @@ class Checkpoints:
 def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: bool = False,
           overwrite: bool = False, progress: bool | Progress = True, devices: int | None = None,
           stop_after: int | None = None, compile_cache: bool = True,
-          ahead: Callable[[Program], Any] | None = None) -> Run:
+          ahead: Callable[[Program], Any] | None = None, meanwhile: Callable[[], Any] | None = None) -> Run:
     """Trains `config.seeds` agents per reward variant of `config` into the run folder `run`
     (default `runs/<preset>`) and returns the `Run`.
 
@@ -266,6 +266,9 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
       ahead: called with the training `Program` once it is built, before the set-up runs: to
         begin compiling what follows the training meanwhile (`python -m arbjax.train` begins
         the evaluation's programs, `arbjax.run.evaluation.compile_ahead`).
+      meanwhile: called once, right after the first training chunk is dispatched: the caller's
+        host work while the devices train (`python -m arbjax.train` begins importing its
+        plotting there on an accelerator).
 
     Raises:
       UsageError: naming the bad option or file, before any file is touched.
@@ -306,6 +309,8 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     # buffer is donated: a checkpoint reads a state a running chunk started from).
     checkpoints = Checkpoints(run_dir)
     pending = run_chunk(state, program.variant_ids) if done < stop else None
+    if meanwhile is not None and pending is not None:
+        meanwhile()
     while pending is not None:
         state, metrics = pending
         pending = run_chunk(state, program.variant_ids) if done + config.chunk < stop else None
