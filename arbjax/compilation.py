@@ -15,6 +15,8 @@ seconds (CPU) to minutes (GPU) to compile. So every CLI
 - compiles the programs that do not need each other's results at the same time (`ahead`: XLA
   compiles outside Python's lock), so the main job's cold start waits for its longest compile
   rather than for the sum of them;
+- compiles every program with `COMPILER_OPTIONS`: on a GPU, matrix products go to cuBLAS rather
+  than to Triton kernels tuned at compile time (the CPU ignores the option);
 - lowers JAX's threefry PRNG on GPUs to its one-kernel form (`jax_threefry_gpu_kernel_lowering`,
   the same bits) instead of the rounds unrolled into XLA ops: the CPU's lowering is a loop, so
   without it a GPU compiles 10-40% more ops than the CPU for the same program
@@ -65,6 +67,23 @@ def _listen(event: str, **_: Any) -> None:
 def configure() -> None:
     """The compile settings every program of arbjax is built with (module docstring)."""
     jax.config.update("jax_threefry_gpu_kernel_lowering", True)
+
+
+COMPILER_OPTIONS: dict[str, Any] = {"xla_gpu_enable_triton_gemm": False}
+"""XLA options every program `compile_program` compiles is built with, beside a program's own.
+
+The networks' matrix products are small (a batch of 128 rows through layers of 16-128 units).
+With Triton GEMM fusions on, XLA's GPU compiler tunes Triton kernels for each of them at every
+cold compile, and that search is most of a cold compile: on an H100 the paper preset's set-up,
+training chunk and evaluation compile in 6.8 / 11.0 / 8.1 s without it against 15.9 / 16.9 /
+15.5 s with it (`benchmarks/gpu_xla_flags.sh`, docs/performance.md). cuBLAS runs them instead.
+The CPU ignores the option: its programs, and their results, are the same bit for bit
+(`tests/test_compile_size.py`)."""
+
+
+def compile_lowered(lowered: Any) -> Any:
+    """`lowered.compile()` with `COMPILER_OPTIONS` added to the program's own options."""
+    return lowered.compile(dict(COMPILER_OPTIONS))
 
 
 MIN_CACHED_COMPILE_S = 0.1  # compiles shorter than this are not written to the persistent cache
@@ -127,7 +146,7 @@ def compile_program(label: str, lower: Callable[[], Any], out=None) -> Any:
     out = sys.stdout if out is None else out
     before = dict(_counts())
     start = time.perf_counter()
-    compiled = lower().compile()
+    compiled = compile_lowered(lower())
     seconds = time.perf_counter() - start
     hits, misses = _counts()[_HIT] - before[_HIT], _counts()[_MISS] - before[_MISS]
     if hits and not misses:

@@ -60,7 +60,7 @@ def compile_seconds(config: train.TrainConfig) -> dict[str, dict[str, float]]:
         program = train.Program(config)  # new jitted functions: nothing in memory
         for name, lowered in train.lower_main_job(program).items():
             start = time.perf_counter()
-            lowered.compile()
+            compilation.compile_lowered(lowered)
             out.setdefault(name, {})[state] = time.perf_counter() - start
     return out
 

@@ -39,7 +39,7 @@ def _child(mode: str, cache: str, preset: str, signal_dir: str | None) -> None:
         while not pathlib.Path(signal_dir, "go").exists():
             time.sleep(0.01)
     start = time.perf_counter()
-    lowered.compile()
+    compilation.compile_lowered(lowered)
     print(f"{mode} {time.perf_counter() - start:.3f}", flush=True)
     if signal_dir is not None:
         while not pathlib.Path(signal_dir, "done").exists():  # until perf has stopped

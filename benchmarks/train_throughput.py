@@ -27,7 +27,7 @@ except ImportError:  # run as a script from the benchmarks folder
     import _common
 
 from arbjax import env as env_lib
-from arbjax import sharding, subpolicy
+from arbjax import compilation, sharding, subpolicy
 from arbjax.run.program import TASK_DDPG
 from arbjax.task import arbitration, learning
 
@@ -51,7 +51,7 @@ def build(programs: int, episodes: int, unroll: int):
     env = arb.env
     keys = jax.random.split(jax.random.PRNGKey(0), programs)
     variants = jnp.arange(programs) % 2
-    init = jax.jit(jax.vmap(trainer.init))
+    init = jax.jit(jax.vmap(trainer.init), compiler_options=dict(compilation.COMPILER_OPTIONS))
     run = jax.jit(jax.vmap(lambda s, v: trainer.run_episodes(s, v, episodes)),
                   compiler_options=dict(sharding.LOOP_COMPILER_OPTIONS))
     return init, run, keys, variants, env.config.episode_length
@@ -61,7 +61,7 @@ def compile_seconds(programs: int, episodes: int, unroll: int) -> float:
     init, run, keys, variants, _ = build(programs, episodes, unroll)
     state = init(keys, variants)
     start = time.perf_counter()
-    run.lower(state, variants).compile()
+    compilation.compile_lowered(run.lower(state, variants))
     return time.perf_counter() - start
 
 
@@ -81,7 +81,7 @@ def main(argv=None):
         init, run, keys, variants, horizon = build(n, args.episodes, args.unroll)
         state = init(keys, variants)
         t0 = time.perf_counter()
-        compiled = run.lower(state, variants).compile()
+        compiled = compilation.compile_lowered(run.lower(state, variants))
         compile_s = time.perf_counter() - t0
         state, metrics = compiled(state, variants)  # first chunk: warm-up and buffer fill
         jax.block_until_ready(metrics)

@@ -279,6 +279,33 @@ def test_sharded_vmap_passes_compiler_options_to_xla():
         sharding.sharded_vmap(lambda v: 3.0 * v, mesh, compiler_options=bad)(x)
 
 
+def test_every_program_is_compiled_with_the_compilation_options_and_the_cpu_ignores_them(monkeypatch):
+    """`compilation.compile_program` adds `COMPILER_OPTIONS` to a program's own (here the
+    training program's `LOOP_COMPILER_OPTIONS`): XLA reads them (a wrong value fails the
+    compile, naming it), and on the CPU the executable computes the same bits as one compiled
+    without them."""
+    from arbjax import compilation
+
+    assert compilation.COMPILER_OPTIONS == {"xla_gpu_enable_triton_gemm": False}
+    mesh = sharding.make_mesh(1)
+    w = jax.random.normal(jax.random.PRNGKey(0), (16, 32))
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 5, 16))
+
+    def net(v):
+        return jnp.tanh(jnp.tanh(v @ w) @ w.T).sum(-1)
+
+    f = sharding.sharded_vmap(net, mesh, compiler_options=sharding.LOOP_COMPILER_OPTIONS)
+    jitted, placed = f.placed((x,))
+    quiet = open(os.devnull, "w")
+    with_options = compilation.compile_program("probe", lambda: jitted.lower(*placed), out=quiet)
+    without = jax.jit(jax.vmap(net)).lower(x).compile()
+    np.testing.assert_array_equal(np.asarray(with_options(*placed)), np.asarray(without(x)))
+    monkeypatch.setattr(compilation, "COMPILER_OPTIONS", {"xla_gpu_enable_triton_gemm": "sometimes"})
+    with pytest.raises(Exception, match="sometimes"):
+        compilation.compile_program("probe", lambda: jitted.lower(*placed), out=quiet)
+    quiet.close()
+
+
 def test_initialize_distributed_from_env(monkeypatch):
     calls = []
     monkeypatch.setattr(jax.distributed, "initialize", lambda **kw: calls.append(kw))
