@@ -26,8 +26,8 @@ try:
 except ImportError:  # run as a script from the benchmarks folder
     import _common
 
-from arbjax import env as env_lib
 from arbjax import compilation, sharding, subpolicy
+from arbjax import env as env_lib
 from arbjax.run.program import TASK_DDPG
 from arbjax.task import arbitration, learning
 
