@@ -70,7 +70,8 @@ def configure() -> None:
 
 
 COMPILER_OPTIONS: dict[str, Any] = {"xla_gpu_enable_triton_gemm": False}
-"""XLA options every program `compile_program` compiles is built with, beside a program's own.
+"""XLA options every program of arbjax is compiled with, beside a program's own: the ones
+`compile_program` compiles ahead, and the ones made with `jit`.
 
 The networks' matrix products are small (a batch of 128 rows through layers of 16-128 units).
 With Triton GEMM fusions on, XLA's GPU compiler tunes Triton kernels for each of them at every
@@ -84,6 +85,14 @@ The CPU ignores the option: its programs, and their results, are the same bit fo
 def compile_lowered(lowered: Any) -> Any:
     """`lowered.compile()` with `COMPILER_OPTIONS` added to the program's own options."""
     return lowered.compile(dict(COMPILER_OPTIONS))
+
+
+def jit(fn: Callable[..., Any], **kwargs: Any) -> Any:
+    """`jax.jit(fn, **kwargs)` compiled with `COMPILER_OPTIONS` beside `kwargs`' own
+    `compiler_options`: for the programs that are called rather than compiled ahead through
+    `compile_program` (the teleop server's, the gym adapter's, the figures', the data's)."""
+    own = kwargs.pop("compiler_options", None) or {}
+    return jax.jit(fn, compiler_options={**COMPILER_OPTIONS, **own}, **kwargs)
 
 
 MIN_CACHED_COMPILE_S = 0.1  # compiles shorter than this are not written to the persistent cache

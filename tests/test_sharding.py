@@ -281,9 +281,9 @@ def test_sharded_vmap_passes_compiler_options_to_xla():
 
 def test_every_program_is_compiled_with_the_compilation_options_and_the_cpu_ignores_them(monkeypatch):
     """`compilation.compile_program` adds `COMPILER_OPTIONS` to a program's own (here the
-    training program's `LOOP_COMPILER_OPTIONS`): XLA reads them (a wrong value fails the
-    compile, naming it), and on the CPU the executable computes the same bits as one compiled
-    without them."""
+    training program's `LOOP_COMPILER_OPTIONS`), and `compilation.jit` to a jitted function's:
+    XLA reads them (a wrong value fails the compile, naming it), and on the CPU the executable
+    computes the same bits as one compiled without them."""
     from arbjax import compilation
 
     assert compilation.COMPILER_OPTIONS == {"xla_gpu_enable_triton_gemm": False}
@@ -300,9 +300,13 @@ def test_every_program_is_compiled_with_the_compilation_options_and_the_cpu_igno
     with_options = compilation.compile_program("probe", lambda: jitted.lower(*placed), out=quiet)
     without = jax.jit(jax.vmap(net)).lower(x).compile()
     np.testing.assert_array_equal(np.asarray(with_options(*placed)), np.asarray(without(x)))
+    # The programs that are called rather than compiled ahead (`compilation.jit`) too.
+    np.testing.assert_array_equal(np.asarray(compilation.jit(jax.vmap(net))(x)), np.asarray(without(x)))
     monkeypatch.setattr(compilation, "COMPILER_OPTIONS", {"xla_gpu_enable_triton_gemm": "sometimes"})
     with pytest.raises(Exception, match="sometimes"):
         compilation.compile_program("probe", lambda: jitted.lower(*placed), out=quiet)
+    with pytest.raises(Exception, match="sometimes"):
+        compilation.jit(lambda v: 2.0 * v)(x)
     quiet.close()
 
 

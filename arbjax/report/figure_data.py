@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from arbjax import vonmises
+from arbjax import compilation, vonmises
 
 ANGLES = np.linspace(-np.pi, np.pi, 256)  # directions (rad) of the insets' polar plots
 
@@ -52,4 +52,4 @@ def episode_figure(extras: dict[str, Any], config: vonmises.VonMisesConfig) -> d
             **_mixtures(extras["sub_actions"], extras["scores"], config)}
 
 
-_mixtures = jax.jit(mixtures, static_argnums=2)
+_mixtures = compilation.jit(mixtures, static_argnums=2)

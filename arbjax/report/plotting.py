@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib import patches  # noqa: E402
 
+from arbjax import compilation  # noqa: E402
 from arbjax import env as env_lib  # noqa: E402
 from arbjax.robot import kinematics  # noqa: E402
 
@@ -86,7 +87,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     env = env_lib.BaxterReach()
-    start, final, path, qpos, collision, done = jax.jit(straight_line_rollout, static_argnums=0)(
+    start, final, path, qpos, collision, done = compilation.jit(straight_line_rollout, static_argnums=0)(
         env, jax.random.PRNGKey(args.seed))
     scene = start.info["scene"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 5.5))

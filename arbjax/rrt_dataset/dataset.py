@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from arbjax import compilation
 from arbjax import env as env_lib
 from arbjax.robot import kinematics
 from arbjax.rrt_dataset import optimise, rrt
@@ -203,7 +204,7 @@ def make_generate_batch(env: env_lib.BaxterReach, config: DatasetConfig
     differently from the CPU; "highest" makes every device compute in float32.
     """
     config.validate().check_env(env.config)
-    jitted = jax.jit(jax.vmap(lambda key: solve_problem(env, config, key)))
+    jitted = compilation.jit(jax.vmap(lambda key: solve_problem(env, config, key)))
 
     @functools.wraps(jitted)
     def generate_batch(keys: jax.Array) -> Batch:

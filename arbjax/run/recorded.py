@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from arbjax import compilation
 from arbjax import env as env_lib
 from arbjax.report.tables import Evaluation
 from arbjax.run.rollouts import episode_stats
@@ -86,7 +87,7 @@ def run_recorded_evaluation(task, actor_params, variants, seeds, methods, evalse
     scene = env_lib.Scene(goal_pos=f32(evalset.goal_pos[e]), obstacle_pos=f32(evalset.obstacle_pos[e]),
                           obstacle_radius=f32(evalset.obstacle_radius[e]), start_pos=f32(evalset.start_pos[e]))
     method_ids = np.asarray([METHODS.index(m) for m in methods], np.int32)[grid[:, 0]]
-    fn = jax.jit(jax.vmap(make_recorded_rollout(task)))
+    fn = compilation.jit(jax.vmap(make_recorded_rollout(task)))
     stats, trace = fn(params, method_ids, scene, np.asarray(evalset.true_goal[e], np.int32),
                       f32(evalset.human_action[e]), np.asarray(evalset.length[e], np.int32))
     shape = (1, len(methods), len(seed_index), e_n)

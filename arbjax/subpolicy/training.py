@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from arbjax import compilation
 from arbjax import env as env_lib
 from arbjax.subpolicy.network import (
     MLP,
@@ -121,7 +122,7 @@ def robot_only_rollouts(env: env_lib.BaxterReach, policy: SubPolicy, key: jax.Ar
         return {"success": success, "collision_steps": col.sum(), "boundary_steps": bnd.sum(),
                 "steps": final.info["step"].astype(jnp.float32)}
 
-    return jax.jit(jax.vmap(episode))(jax.random.split(key, num_episodes))
+    return compilation.jit(jax.vmap(episode))(jax.random.split(key, num_episodes))
 
 
 def summarise_rollouts(stats) -> dict[str, float]:

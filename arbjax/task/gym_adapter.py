@@ -43,8 +43,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from arbjax import compilation, subpolicy
 from arbjax import env as env_lib
-from arbjax import subpolicy
 from arbjax.task import arbitration
 
 try:
@@ -130,7 +130,7 @@ def compiled_core(arb_env: arbitration.ArbitrationEnv) -> _Compiled:
                    "goal_reached": state.base.metrics["goal_reached"]}
             return state, out
 
-        _COMPILED[arb_env] = _Compiled(reset=jax.jit(reset), step=jax.jit(step))
+        _COMPILED[arb_env] = _Compiled(reset=compilation.jit(reset), step=compilation.jit(step))
     return _COMPILED[arb_env]
 
 

@@ -11,6 +11,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from arbjax import compilation
 from arbjax.run import loading
 from arbjax.teleop import core
 
@@ -87,8 +88,8 @@ class CompiledStep:
             nxt, rec = task.step(params, state, action, method)
             return nxt, rec, task.view(nxt)
 
-        self.reset = jax.jit(reset_fn)
-        self.step = jax.jit(tick_fn)
+        self.reset = compilation.jit(reset_fn)
+        self.step = compilation.jit(tick_fn)
         t0 = time.perf_counter()
         state, _ = self.reset(jax.random.PRNGKey(0), jnp.int32(0))
         jax.block_until_ready(self.step(run.actor_params, state, jnp.zeros(2, jnp.float32), jnp.int32(0)))
