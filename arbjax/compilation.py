@@ -15,8 +15,9 @@ seconds (CPU) to minutes (GPU) to compile. So every CLI
 - compiles the programs that do not need each other's results at the same time (`ahead`: XLA
   compiles outside Python's lock), so the main job's cold start waits for its longest compile
   rather than for the sum of them;
-- compiles every program with `COMPILER_OPTIONS`: on a GPU, matrix products go to cuBLAS rather
-  than to Triton kernels tuned at compile time (the CPU ignores the option);
+- compiles the programs that run the networks with `COMPILER_OPTIONS` (`compile_program`,
+  `jit`): on a GPU, matrix products go to cuBLAS rather than to Triton kernels tuned at compile
+  time, unless `XLA_FLAGS` says otherwise (the CPU ignores the option);
 - lowers JAX's threefry PRNG on GPUs to its one-kernel form (`jax_threefry_gpu_kernel_lowering`,
   the same bits) instead of the rounds unrolled into XLA ops: the CPU's lowering is a loop, so
   without it a GPU compiles 10-40% more ops than the CPU for the same program
@@ -29,6 +30,7 @@ import concurrent.futures
 import contextlib
 import os
 import pathlib
+import re
 import sys
 import threading
 import time
@@ -70,29 +72,39 @@ def configure() -> None:
 
 
 COMPILER_OPTIONS: dict[str, Any] = {"xla_gpu_enable_triton_gemm": False}
-"""XLA options every program of arbjax is compiled with, beside a program's own: the ones
-`compile_program` compiles ahead, and the ones made with `jit`.
+"""XLA options the programs that run the networks are compiled with, beside a program's own:
+the ones `compile_program` compiles ahead (the main job's, the evaluation's) and the ones made
+with `jit` (the rest). An option that `XLA_FLAGS` names is left to `XLA_FLAGS` (`options`).
 
 The networks' matrix products are small (a batch of 128 rows through layers of 16-128 units).
-With Triton GEMM fusions on, XLA's GPU compiler tunes Triton kernels for each of them at every
-cold compile, and that search is most of a cold compile: on an H100 the paper preset's set-up,
-training chunk and evaluation compile in 6.8 / 11.0 / 8.1 s without it against 15.9 / 16.9 /
-15.5 s with it (`benchmarks/gpu_xla_flags.sh`, docs/performance.md). cuBLAS runs them instead.
-The CPU ignores the option: its programs, and their results, are the same bit for bit
-(`tests/test_compile_size.py`)."""
+With Triton GEMM fusions on, XLA's GPU compiler tunes a Triton kernel for each of them at every
+cold compile, and that search is most of a cold compile; cuBLAS runs them instead (the figures:
+docs/performance.md, `benchmarks/gpu_xla_flags.sh`). The CPU ignores the option: its programs,
+and their results, are the same bit for bit (`tests/test_sharding.py`)."""
+
+
+def options() -> dict[str, Any]:
+    """`COMPILER_OPTIONS` less those that `$XLA_FLAGS` sets: the user's flag wins (XLA applies
+    a compile's options over its flags)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    return {k: v for k, v in COMPILER_OPTIONS.items() if not re.search(rf"--{re.escape(k)}(=|\s|$)", flags)}
 
 
 def compile_lowered(lowered: Any) -> Any:
-    """`lowered.compile()` with `COMPILER_OPTIONS` added to the program's own options."""
-    return lowered.compile(dict(COMPILER_OPTIONS))
+    """`lowered.compile()` with `options()` added to the program's own options."""
+    return lowered.compile(options())
 
 
 def jit(fn: Callable[..., Any], **kwargs: Any) -> Any:
-    """`jax.jit(fn, **kwargs)` compiled with `COMPILER_OPTIONS` beside `kwargs`' own
-    `compiler_options`: for the programs that are called rather than compiled ahead through
-    `compile_program` (the teleop server's, the gym adapter's, the figures', the data's)."""
+    """`jax.jit(fn, **kwargs)` compiled with `options()` beside `kwargs`' own
+    `compiler_options`, for the programs that are called rather than compiled ahead through
+    `compile_program`: the teleop server's, the gym adapter's, the figures' mixtures and the
+    drawing's rollout, the evaluation's recorded rollouts, the RRT data's, and the sub-policy's
+    data and training. Called at the top level only: JAX refuses compiler options on a function
+    traced inside another (`sharding.sharded_vmap`'s are traced so, and go through
+    `compile_program` instead)."""
     own = kwargs.pop("compiler_options", None) or {}
-    return jax.jit(fn, compiler_options={**COMPILER_OPTIONS, **own}, **kwargs)
+    return jax.jit(fn, compiler_options={**options(), **own}, **kwargs)
 
 
 MIN_CACHED_COMPILE_S = 0.1  # compiles shorter than this are not written to the persistent cache

@@ -69,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"], choices=tuple(train.PRESETS))
     parser.add_argument("--sizes-only", action="store_true", help="HLO sizes only, no compile")
+    parser.add_argument("--no-append", action="store_true", help="print only, record nothing (benchmarks/results, README.md)")
     args = parser.parse_args(argv)
     compilation.configure()
     cache = tempfile.mkdtemp(prefix="arbjax-compile-bench-")
@@ -93,8 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     notes = ("Ops: StableHLO ops of each program lowered on shapes alone (`train.lower_main_job`); CUDA's with "
              "JAX's one-kernel threefry (`arbjax.compilation`). Cold: compiled with an empty persistent cache; "
              "warm: loaded from the cache the cold compile filled.")
-    out = _common.append_results("Compile time", _common.command_line(), table, notes)
-    print(f"wrote {out}")
+    if not args.no_append:
+        out = _common.append_results("Compile time", _common.command_line(), table, notes)
+        print(f"wrote {out}")
     shutil.rmtree(cache, ignore_errors=True)
     return 0
 

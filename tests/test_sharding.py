@@ -279,7 +279,7 @@ def test_sharded_vmap_passes_compiler_options_to_xla():
         sharding.sharded_vmap(lambda v: 3.0 * v, mesh, compiler_options=bad)(x)
 
 
-def test_every_program_is_compiled_with_the_compilation_options_and_the_cpu_ignores_them(monkeypatch):
+def test_compile_program_and_jit_add_the_compilation_options_and_the_cpu_ignores_them(monkeypatch):
     """`compilation.compile_program` adds `COMPILER_OPTIONS` to a program's own (here the
     training program's `LOOP_COMPILER_OPTIONS`), and `compilation.jit` to a jitted function's:
     XLA reads them (a wrong value fails the compile, naming it), and on the CPU the executable
@@ -296,18 +296,57 @@ def test_every_program_is_compiled_with_the_compilation_options_and_the_cpu_igno
 
     f = sharding.sharded_vmap(net, mesh, compiler_options=sharding.LOOP_COMPILER_OPTIONS)
     jitted, placed = f.placed((x,))
-    quiet = open(os.devnull, "w")
-    with_options = compilation.compile_program("probe", lambda: jitted.lower(*placed), out=quiet)
-    without = jax.jit(jax.vmap(net)).lower(x).compile()
-    np.testing.assert_array_equal(np.asarray(with_options(*placed)), np.asarray(without(x)))
-    # The programs that are called rather than compiled ahead (`compilation.jit`) too.
-    np.testing.assert_array_equal(np.asarray(compilation.jit(jax.vmap(net))(x)), np.asarray(without(x)))
-    monkeypatch.setattr(compilation, "COMPILER_OPTIONS", {"xla_gpu_enable_triton_gemm": "sometimes"})
-    with pytest.raises(Exception, match="sometimes"):
-        compilation.compile_program("probe", lambda: jitted.lower(*placed), out=quiet)
-    with pytest.raises(Exception, match="sometimes"):
-        compilation.jit(lambda v: 2.0 * v)(x)
-    quiet.close()
+    with open(os.devnull, "w") as quiet:
+        with_options = compilation.compile_program("probe", lambda: jitted.lower(*placed), out=quiet)
+        without = jax.jit(jax.vmap(net)).lower(x).compile()
+        np.testing.assert_array_equal(np.asarray(with_options(*placed)), np.asarray(without(x)))
+        # The programs that are called rather than compiled ahead (`compilation.jit`) too.
+        np.testing.assert_array_equal(np.asarray(compilation.jit(jax.vmap(net))(x)), np.asarray(without(x)))
+        monkeypatch.setattr(compilation, "COMPILER_OPTIONS", {"xla_gpu_enable_triton_gemm": "sometimes"})
+        with pytest.raises(Exception, match="sometimes"):
+            compilation.compile_program("probe", lambda: jitted.lower(*placed), out=quiet)
+        with pytest.raises(Exception, match="sometimes"):
+            compilation.jit(lambda v: 2.0 * v)(x)
+
+
+def test_a_flag_of_the_users_own_wins_over_the_compilation_options(monkeypatch):
+    """An option `XLA_FLAGS` names is left out of `compilation.options()`, so the user's flag
+    decides it (XLA would apply the compile's option over the flag); the others stay."""
+    from arbjax import compilation
+
+    monkeypatch.setattr(compilation, "COMPILER_OPTIONS", {"xla_gpu_enable_triton_gemm": "sometimes",
+                                                          "xla_gpu_autotune_level": 0})
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1 --xla_gpu_enable_triton_gemm=true")
+    assert compilation.options() == {"xla_gpu_autotune_level": 0}
+    x = jnp.arange(3.0)
+    np.testing.assert_array_equal(compilation.jit(lambda v: 2.0 * v)(x), 2.0 * x)  # the bad value is not passed
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_enable_triton_gemm_any=true")  # another flag, a longer name
+    assert "xla_gpu_enable_triton_gemm" in compilation.options()
+
+
+def test_the_packages_programs_are_made_through_arbjax_compilation():
+    """Every `jax.jit` in arbjax/'s code is one that `compile_program` compiles ahead (it adds
+    the options then), one traced inside other programs (JAX takes no options there), or a small
+    program of keys or IK without a matrix product; the rest use `compilation.jit`."""
+    import ast
+
+    root = pathlib.Path(sharding.__file__).parent
+    allowed = {
+        "compilation.py": 1,  # compilation.jit itself
+        "sharding.py": 2,  # sharded_vmap: traced under eval_shape, compiled ahead by compile_program
+        "run/exported.py": 2,  # the export's trace, and its call compiled by compile_program
+        "run/rollouts.py": 3,  # the evaluation program (compile_exported); its two key programs
+        "run/program.py": 1,  # the seeds' keys, traced under eval_shape too
+        "robot/workspace.py": 1,  # the workspace check's IK grid: no matrix product
+    }
+    found = {}
+    for path in sorted(root.rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        n = sum(isinstance(node, ast.Attribute) and node.attr == "jit" and isinstance(node.value, ast.Name)
+                and node.value.id == "jax" for node in ast.walk(tree))
+        if n:
+            found[path.relative_to(root).as_posix()] = n
+    assert found == allowed
 
 
 def test_initialize_distributed_from_env(monkeypatch):

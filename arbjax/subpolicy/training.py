@@ -69,7 +69,7 @@ def train(samples: dict[str, np.ndarray], env_config: env_lib.EnvConfig, config:
 
     chunk = min(1000, config.steps)
 
-    @jax.jit
+    @compilation.jit
     def run_chunk(carry, keys):
         return jax.lax.scan(step, carry, keys)
 
