@@ -326,6 +326,8 @@ def main(argv=None):
                         help="PyTorch intra-op threads for SB3 (SB3's advice for small nets on a CPU: 1; on a "
                              "shared 2-core host 2 threads made each 128 x 32 linear layer ~40x slower)")
     parser.add_argument("--skip-sb3", action="store_true", help="arbjax rows only (e.g. on a GPU machine)")
+    parser.add_argument("--skip-one-seed", action="store_true",
+                        help="arbjax: only the --seeds rows, not the one-seed rows (with --skip-sb3)")
     parser.add_argument("--unroll", type=int, default=1, help="arbjax: DDPGConfig.unroll (the step scan's)")
     parser.add_argument("--arbjax-nets", default="paper,mlp", help="comma-separated: paper, mlp")
     parser.add_argument("--eval-episodes", type=int, default=20)
@@ -362,6 +364,8 @@ def main(argv=None):
 
     if args.devices > 1:  # on a CPU: one JAX device per core, made before JAX starts its backend
         train.set_cpu_devices(args.devices, explicit=False)
+    if args.skip_one_seed and not args.skip_sb3:
+        parser.error("--skip-one-seed needs --skip-sb3 (the SB3 rows are compared with both)")
     if args.sb3_from and not args.skip_sb3:
         parser.error("--sb3-from needs --skip-sb3")
     if args.rows_from and not (args.sb3_from and args.skip_sb3):
@@ -381,7 +385,7 @@ def main(argv=None):
         for name in _RUN_ARGS:  # the saved run's budget and hyperparameters describe its rows
             setattr(args, name, rows_record["args"][name])
         runs = [Run.from_json(d) for d in rows_record["runs"] if not d["name"].startswith("SB3")]
-    for seeds in () if args.rows_from else (1, args.seeds):
+    for seeds in () if args.rows_from else ((args.seeds,) if args.skip_one_seed else (1, args.seeds)):
         for net in nets:
             for warm in (False, True):
                 run, warmup = run_arbjax(arb_env, args, net, seeds, warm=warm)
