@@ -9,9 +9,10 @@ time. Subprocesses a test starts do not inherit it unless they are given it.
 
 The suite runs in two processes (pytest-xdist, `-n 2 --dist loadfile` in pyproject.toml: each
 test file in one of them, so a file's fixtures are built once); both share the one cache
-folder, named after the run, and the first process to start makes it. The files are handed out
-longest first (`FILE_SECONDS`, `--no-loadscope-reorder`), so that the last file to start is a
-short one and the two processes end together, instead of one running a long file alone.
+folder, which the controller makes before it starts them (`ARBJAX_TESTS_JAX_CACHE`) and removes
+when they are done. The files are handed out longest first (`FILE_SECONDS`,
+`--no-loadscope-reorder`), so that the last file to start is a short one and the two processes
+end together, instead of one running a long file alone.
 
 Shared fixtures: `env` (the paper scene) and `policy` (its packaged sub-policy).
 
@@ -30,12 +31,12 @@ import tempfile
 import jax
 import pytest
 
-_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
-if _RUN:
-    _CACHE = os.path.join(tempfile.gettempdir(), f"arbjax-tests-jax-cache-{_RUN}")
-    os.makedirs(_CACHE, exist_ok=True)
-else:
-    _CACHE = tempfile.mkdtemp(prefix="arbjax-tests-jax-cache-")
+# The controller (or a run without workers) makes the folder and names it in the environment,
+# which the worker processes it starts afterwards inherit; it alone removes the folder at the end.
+_OWNER = "ARBJAX_TESTS_JAX_CACHE" not in os.environ
+if _OWNER:
+    os.environ["ARBJAX_TESTS_JAX_CACHE"] = tempfile.mkdtemp(prefix="arbjax-tests-jax-cache-")
+_CACHE = os.environ["ARBJAX_TESTS_JAX_CACHE"]
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
@@ -118,5 +119,6 @@ def policy(env):
 
 
 def pytest_unconfigure(config):
-    if not hasattr(config, "workerinput"):  # the controller (or a run without workers) cleans up
+    if _OWNER and not hasattr(config, "workerinput"):
         shutil.rmtree(_CACHE, ignore_errors=True)
+        del os.environ["ARBJAX_TESTS_JAX_CACHE"]
