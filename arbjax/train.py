@@ -77,6 +77,10 @@ def parser() -> argparse.ArgumentParser:
                              "$ARBJAX_CACHE_DIR, else ~/.cache/arbjax/jax; the next run then loads them)")
     parser.add_argument("--stop-after", type=int, default=None,
                         help="stop after this many episodes (a checkpoint is written; --resume continues)")
+    parser.add_argument("--checkpoint-interval", type=float, default=training.CHECKPOINT_INTERVAL_S,
+                        help="seconds of training between two checkpoints, which --resume continues from (a kill "
+                             "loses at most this much, plus a chunk); 0: after every chunk. The run's last state "
+                             "is always written")
     options.add_flags(parser)
     return parser
 
@@ -132,7 +136,8 @@ def _main(argv: list[str] | None) -> int:
     # stops early, or only on the first of several processes, which evaluates).
     ahead = None if args.no_eval or args.stop_after is not None or not sharding.is_primary() else evaluation.compile_ahead
     run = training.train(config, args.run, resume=args.resume, overwrite=args.overwrite, devices=args.devices,
-                         stop_after=args.stop_after, compile_cache=not args.no_compile_cache, ahead=ahead,
+                         stop_after=args.stop_after, checkpoint_interval=args.checkpoint_interval,
+                         compile_cache=not args.no_compile_cache, ahead=ahead,
                          meanwhile=None if ahead is None else prefetch_plotting)
     if not sharding.is_primary():  # the first process writes files, plots and evaluates
         return 0

@@ -2,10 +2,12 @@
 `train_s` goes between the chunks' compute, the metrics written after each, and the checkpoints.
 
 One process trains a preset once to compile (or read back) its programs, then `--rounds` times
-with the programs in memory, alternating two ways:
-- `checkpoints`: as `python -m arbjax.train` does (`Checkpoints`, a worker thread);
-- `no checkpoints`: every `arbjax.run.folder.save_checkpoint` call skipped, so what is left is
-  the compute and the metrics.
+with the programs in memory, alternating three ways:
+- `after every chunk`: `--checkpoint-interval 0` (`Checkpoints`, a worker thread, passes over a
+  state only while the last write goes on);
+- `every 30 s (default)`: as `python -m arbjax.train` does (`training.CHECKPOINT_INTERVAL_S`);
+- `none`: every `arbjax.run.folder.save_checkpoint` call skipped, so what is left is the
+  compute and the metrics.
 Each row: `train_s` (the run's timings.json), the first chunk's seconds, the median of the others
 (the wall time between two chunks' reports), the wait after the last chunk for the last
 checkpoint (`Checkpoints.close`), and the checkpoints written with their seconds.
@@ -35,7 +37,7 @@ from arbjax.run import folder as runs
 from arbjax.run import training
 
 
-def one_run(config, run_dir: Path, write_checkpoints: bool) -> dict:
+def one_run(config, run_dir: Path, write_checkpoints: bool, interval: float = 0.0) -> dict:
     """Trains `config` into `run_dir`; the chunks' report times and the checkpoint writes."""
     reports, writes, closing, dispatched = [], [], [], []
     save, checkpoints = runs.save_checkpoint, training.Checkpoints
@@ -55,7 +57,7 @@ def one_run(config, run_dir: Path, write_checkpoints: bool) -> dict:
     runs.save_checkpoint, training.Checkpoints = timed_save, TimedCheckpoints
     try:
         with contextlib.redirect_stdout(io.StringIO()):
-            training.train(config, run_dir, meanwhile=lambda: dispatched.append(time.perf_counter()),
+            training.train(config, run_dir, checkpoint_interval=interval, meanwhile=lambda: dispatched.append(time.perf_counter()),
                            progress=lambda done, planned, summary: reports.append(time.perf_counter()))
     finally:
         runs.save_checkpoint, training.Checkpoints = save, checkpoints
@@ -76,12 +78,15 @@ def main(argv=None):
     config = arbjax.PRESETS[args.preset]
     root = Path(tempfile.mkdtemp(prefix="arbjax-training-loop-"))
     start = time.perf_counter()
-    one_run(config, root / "first", True)
+    one_run(config, root / "first", False)
     print(f"first run (compiles or reads back the programs): {time.perf_counter() - start:.1f} s", flush=True)
     rows = []
-    for i in range(args.rounds):
-        for name, write in (("checkpoints", True), ("no checkpoints", False)):
-            r = one_run(config, root / f"{name.replace(' ', '_')}_{i}", write)
+    for _ in range(args.rounds):
+        for name, write, interval in (("after every chunk", True, 0.0),
+                                      (f"every {training.CHECKPOINT_INTERVAL_S:g} s (default)", True,
+                                       training.CHECKPOINT_INTERVAL_S),
+                                      ("none", False, 0.0)):
+            r = one_run(config, root / f"run_{len(rows)}", write, interval)
             w = r["writes"]
             rows.append([name, f"{r['train_s']:.2f}", f"{r['first']:.3f}", f"{r['others']:.3f}",
                          f"{r['after_last']:.3f}",

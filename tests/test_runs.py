@@ -179,7 +179,7 @@ def test_checkpoints_pass_over_a_state_while_the_last_write_goes_on_and_always_w
         writes.append((run, state, done))
 
     monkeypatch.setattr(runs, "save_checkpoint", slow_save)
-    checkpoints = training.Checkpoints(tmp_path)
+    checkpoints = training.Checkpoints(tmp_path, interval=0)
     assert checkpoints.offer("s2", 2)
     assert not checkpoints.offer("s4", 4) and not checkpoints.offer("s6", 6)  # the first write still goes on
     release.set()
@@ -191,7 +191,7 @@ def test_checkpoints_pass_over_a_state_while_the_last_write_goes_on_and_always_w
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(runs, "save_checkpoint", full_disk)
-    failing = training.Checkpoints(tmp_path)
+    failing = training.Checkpoints(tmp_path, interval=0)
     failing.offer("s2", 2)
     with pytest.raises(OSError, match="No space left"):
         failing.close()
@@ -199,6 +199,27 @@ def test_checkpoints_pass_over_a_state_while_the_last_write_goes_on_and_always_w
 
     writes.clear()
     monkeypatch.setattr(runs, "save_checkpoint", lambda run, state, done: writes.append(done))
-    every = training.Checkpoints(tmp_path, every_chunk=True)
+    every = training.Checkpoints(tmp_path, every_chunk=True)  # the interval does not apply
     assert all(every.offer(f"s{d}", d) for d in (2, 4, 6)) and writes == [2, 4, 6]
     every.close()
+
+
+def test_checkpoints_wait_out_the_interval_from_the_start_and_from_each_write(tmp_path, monkeypatch):
+    """`training.Checkpoints(interval=10)` on a clock of the test's: a state offered within 10 s
+    of the training's start or of the last write's start is passed over, the first one after is
+    written, and the last is written whatever the clock says."""
+    from arbjax.run import training
+
+    now, writes = [100.0], []
+    monkeypatch.setattr(runs, "save_checkpoint", lambda run, state, done: writes.append(done))
+    checkpoints = training.Checkpoints(tmp_path, interval=10, clock=lambda: now[0])
+    offered = []
+    for done, t in ((2, 104.0), (4, 109.9), (6, 110.0), (8, 115.0), (10, 119.0), (12, 121.0), (14, 122.0)):
+        now[0] = t
+        offered.append(checkpoints.offer(f"s{done}", done))
+        checkpoints.wait()
+    now[0] = 123.0
+    assert checkpoints.offer("s16", 16, last=True)
+    checkpoints.close()
+    assert offered == [False, False, True, False, False, True, False]
+    assert writes == checkpoints.written == [6, 12, 16]

@@ -81,6 +81,8 @@ def sharded_runs(request, tmp_path_factory):
         (["--train-users", "biased,biased"], "--train-users=biased,biased: names a user twice"),
         (["--seed", str(10**23)], f"--seed={10**23}: must be an integer in"),
         (["--stop-after", "-1"], "--stop-after=-1: must be an integer >= 1"),  # no run folder without a checkpoint
+        (["--checkpoint-interval", "-5"], "--checkpoint-interval=-5.0: must be a number of seconds >= 0"),
+        (["--checkpoint-interval", "inf"], "--checkpoint-interval=inf: must be a number of seconds >= 0"),
         (["--seeds", str(2**40)], f"--seeds={2**40}: must be an integer in [1, 2147483647]"),
     ],
 )
@@ -256,7 +258,9 @@ def test_resumed_run_ends_with_the_same_metrics(short_run, stopped_run, tmp_path
 
 def test_each_chunk_starts_before_the_last_ones_checkpoint_is_written(short_run, tmp_path, monkeypatch):
     """The training loop dispatches chunk k + 1 before it writes chunk k's metrics and
-    checkpoint (the devices train while the host writes), and the run is the uninterrupted one's."""
+    checkpoint (the devices train while the host writes), and the run is the uninterrupted one's;
+    with `--checkpoint-interval 0` every chunk's state is written, with the default (30 s) only the
+    last one of this short run."""
     from arbjax.run import training
 
     events = []
@@ -272,10 +276,16 @@ def test_each_chunk_starts_before_the_last_ones_checkpoint_is_written(short_run,
                                                                               save(run, state, done))[1])
     run = tmp_path / "r"
     with contextlib.redirect_stdout(io.StringIO()):
-        assert train.main(TINY + ["--run", str(run)]) == 0
+        assert train.main(TINY + ["--run", str(run), "--checkpoint-interval", "0"]) == 0
     assert events == ["chunk", "chunk", "save 2", "save 4"]
     assert runs.read_metrics(run) == runs.read_metrics(short_run)
     assert [n for _, n in runs.checkpoints(run)] == [2, 4]
+    events.clear()
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert train.main(TINY + ["--run", str(tmp_path / "default")]) == 0
+    assert events == ["chunk", "chunk", "save 4"]
+    assert runs.read_metrics(tmp_path / "default") == runs.read_metrics(short_run)
+    assert [n for _, n in runs.checkpoints(tmp_path / "default")] == [4]
 
 
 def test_the_returned_run_is_the_newest_checkpoint_and_meanwhile_follows_the_first_dispatch(
@@ -464,6 +474,7 @@ FAULTS = [
     ("train", "marked-by-dataset", ["--overwrite"], "written by arbjax.rrt_dataset, not arbjax.train"),
     ("train", None, ["--resume", "--stop-after", "-1"], "--stop-after=-1: must be an integer >= 1"),
     ("train", None, ["--stop-after", "0", "--overwrite"], "--stop-after=0"),
+    ("train", None, ["--resume", "--checkpoint-interval", "nan"], "--checkpoint-interval=nan"),
     ("train", "checkpoints-damaged", ["--resume"], "every checkpoint is damaged"),
     ("train", None, ["--resume", "--buffer-size", "1000000000000"], "--buffer-size=1000000000000"),
     ("train", None, ["--resume", "--variants", "combined,combined"], "--variants=combined,combined: names a variant twice"),

@@ -3,8 +3,9 @@
 The library's entry point behind `python -m arbjax.train`. It checks everything first (the
 options, the memory the replay buffers need, the sub-policy, the run folder, the cache folder),
 then runs the compiled program (`Program.run_chunk`) in chunks of episodes; after each chunk it
-appends the metrics, checkpoints (`Checkpoints`: a later `resume=True` continues from any
-checkpoint exactly) and reports progress, while the next chunk runs. The `Run` it returns holds
+appends the metrics, checkpoints once `checkpoint_interval` seconds have passed since the last
+and always at the end (`Checkpoints`: a later `resume=True` continues from any checkpoint
+exactly) and reports progress, while the next chunk runs. The `Run` it returns holds
 the trained actors (`arbjax.run.loading`).
 """
 
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -41,6 +43,11 @@ from arbjax.run.program import Program, TrainConfig
 # against the program's state shapes.
 REPLAY_BYTES_PER_TRANSITION = 400
 WRITER = "arbjax.train"  # the name in a run folder's marker (`arbjax.errors`)
+
+# Seconds of training between two checkpoints (`--checkpoint-interval`): a kill loses at most
+# this much, plus a chunk, and a run keeps a checkpoint per interval instead of one per chunk
+# (each holds the replay buffers). benchmarks/training_loop.py times the training with each.
+CHECKPOINT_INTERVAL_S = 30.0
 
 # progress(episodes done, episodes planned, the last chunk's metrics per variant: success, R_env)
 Progress = Callable[[int, int, dict[str, dict[str, float]]], None]
@@ -96,12 +103,15 @@ def _unmarked_detail(run_dir: pathlib.Path) -> str:
 
 
 def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite: bool, devices: int | None,
-          stop_after: int | None) -> None:
+          stop_after: int | None, checkpoint_interval: float = CHECKPOINT_INTERVAL_S) -> None:
     """Every check `train` makes before it touches a file: a `UsageError` naming the bad option."""
     config.validate()
     if stop_after is not None and (not isinstance(stop_after, int) or isinstance(stop_after, bool)
                                    or stop_after < 1):
         raise UsageError(f"--stop-after={stop_after!r}: must be an integer >= 1 (a checkpoint is written then)")
+    if (not isinstance(checkpoint_interval, (int, float)) or isinstance(checkpoint_interval, bool)
+            or not math.isfinite(checkpoint_interval) or checkpoint_interval < 0):
+        raise UsageError(f"--checkpoint-interval={checkpoint_interval!r}: must be a number of seconds >= 0")
     try:
         sharding.make_mesh(devices)
     except ValueError as err:
@@ -198,18 +208,22 @@ def progress_bar(config: TrainConfig, done: int) -> tuple[Progress, Callable[[],
 class Checkpoints:
     """The training's checkpoints, written in a worker thread while the training goes on.
 
-    Each chunk's state is offered (`offer`). It is written unless the last write is still going,
-    in which case it is passed over for a later one; the run's last state is always written,
+    Each chunk's state is offered (`offer`). It is written once `interval` seconds have passed
+    since the last write began (the training's start counts as one), unless that write is still
+    going; otherwise it is passed over for a later one. The run's last state is always written,
     once the write before it is done. So a host that writes slower than the devices train
-    checkpoints every few chunks instead of holding the training back, and one that keeps up
-    checkpoints every chunk. Over several processes every chunk's state is written, in the
-    calling thread (their saves meet at barriers, so they must make the same choices).
-    `written`: the episode counts of the finished writes, in order.
+    checkpoints less often instead of holding the training back; `interval=0` offers every
+    chunk's state. Over several processes every chunk's state is written, in the calling thread
+    (their saves meet at barriers, so they must make the same choices, which a clock of each
+    process's own cannot promise). `written`: the episode counts of the finished writes, in order.
     """
 
-    def __init__(self, run_dir: pathlib.Path, every_chunk: bool | None = None):
+    def __init__(self, run_dir: pathlib.Path, every_chunk: bool | None = None,
+                 interval: float = CHECKPOINT_INTERVAL_S, clock: Callable[[], float] = time.monotonic):
         self.run_dir = run_dir
         self.every_chunk = jax.process_count() > 1 if every_chunk is None else every_chunk
+        self.interval, self._clock = interval, clock
+        self._began = clock()
         self.written: list[int] = []
         self._pool = None if self.every_chunk else concurrent.futures.ThreadPoolExecutor(
             1, thread_name_prefix="arbjax-checkpoint")
@@ -221,14 +235,16 @@ class Checkpoints:
 
     def offer(self, state, done: int, last: bool = False) -> bool:
         """Writes `state` as the checkpoint after `done` episodes, or passes it over (returns
-        False) while the last write is still going, unless `last`. Raises what an earlier
-        write raised."""
+        False) while the interval since the last write has not passed or that write is still
+        going, unless `last`. Raises what an earlier write raised."""
         if self._pool is None:
             self._write(state, done)
             return True
-        if self._writing is not None and not self._writing.done() and not last:
+        if not last and (self._clock() - self._began < self.interval
+                         or (self._writing is not None and not self._writing.done())):
             return False
         self.wait()
+        self._began = self._clock()
         self._writing = self._pool.submit(self._write, state, done)
         return True
 
@@ -250,6 +266,7 @@ class Checkpoints:
 def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: bool = False,
           overwrite: bool = False, progress: bool | Progress = True, devices: int | None = None,
           stop_after: int | None = None, compile_cache: bool = True,
+          checkpoint_interval: float = CHECKPOINT_INTERVAL_S,
           ahead: Callable[[Program], Any] | None = None, meanwhile: Callable[[], Any] | None = None) -> Run:
     """Trains `config.seeds` agents per reward variant of `config` into the run folder `run`
     (default `runs/<preset>`) and returns the `Run`.
@@ -262,6 +279,8 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
         chunk's summary.
       devices: devices to shard the seeds x variants over (default: all JAX sees).
       stop_after: stop after this many episodes (a checkpoint is written; resume continues).
+      checkpoint_interval: seconds of training between two checkpoints (0: after every chunk
+        the host keeps up with); the last state is always written.
       compile_cache: keep compiled programs in the persistent cache (`arbjax.compilation`).
       ahead: called with the training `Program` once it is built, before the set-up runs: to
         begin compiling what follows the training meanwhile (`python -m arbjax.train` begins
@@ -274,7 +293,8 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
       UsageError: naming the bad option or file, before any file is touched.
     """
     run_dir = pathlib.Path(run if run is not None else f"runs/{config.preset}")
-    check(config, run_dir, resume=resume, overwrite=overwrite, devices=devices, stop_after=stop_after)
+    check(config, run_dir, resume=resume, overwrite=overwrite, devices=devices, stop_after=stop_after,
+          checkpoint_interval=checkpoint_interval)
     try:
         cache = compilation.enable_cache(compile_cache)
     except ValueError as err:
@@ -307,7 +327,7 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     # Each chunk is dispatched before the last one's metrics are written, and the checkpoints
     # are written by `Checkpoints`' worker thread, so the devices train while the host writes (no
     # buffer is donated: a checkpoint reads a state a running chunk started from).
-    checkpoints = Checkpoints(run_dir)
+    checkpoints = Checkpoints(run_dir, interval=checkpoint_interval)
     pending = run_chunk(state, program.variant_ids) if done < stop else None
     if meanwhile is not None and pending is not None:
         meanwhile()
