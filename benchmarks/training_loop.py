@@ -57,7 +57,8 @@ def one_run(config, run_dir: Path, write_checkpoints: bool, interval: float = 0.
     runs.save_checkpoint, training.Checkpoints = timed_save, TimedCheckpoints
     try:
         with contextlib.redirect_stdout(io.StringIO()):
-            training.train(config, run_dir, checkpoint_interval=interval, meanwhile=lambda: dispatched.append(time.perf_counter()),
+            training.train(config, run_dir, checkpoint_interval=interval,
+                           meanwhile=lambda: dispatched.append(time.perf_counter()),
                            progress=lambda done, planned, summary: reports.append(time.perf_counter()))
     finally:
         runs.save_checkpoint, training.Checkpoints = save, checkpoints
