@@ -5,7 +5,7 @@ one DDPG update per step, hindsight relabelling per episode), vmapped over 1, 12
 programs (seeds), timed per chunk of episodes after compilation; plus compile time cold and
 with JAX's persistent compilation cache (a second process reading the cache).
 
-    python benchmarks/train_throughput.py [--programs 1 12 256] [--episodes 10]
+    python benchmarks/train_throughput.py [--programs 1 12 256] [--episodes 10] [--buffer-size 20000]
 """
 
 from __future__ import annotations
@@ -32,13 +32,13 @@ from arbjax.run.program import TASK_DDPG
 from arbjax.task import arbitration, learning
 
 
-def setup(episodes: int, unroll: int):
+def setup(episodes: int, unroll: int, buffer_size: int = 20_000):
     """The benchmarked training program: (arbitration env, DDPG config, trainer, networks). One
     warm-up episode, batch 128, a short pretraining (untimed)."""
     env = env_lib.BaxterReach()
     arb = arbitration.ArbitrationEnv(env, subpolicy.load(None, env.config))
     cfg = TASK_DDPG.replace(episode_length=env.config.episode_length,
-        num_episodes=episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=128, buffer_size=20_000,
+        num_episodes=episodes, warmup_episodes=1, actor_delay_episodes=0, batch_size=128, buffer_size=buffer_size,
         unroll=unroll)
     networks = arbitration.make_networks(cfg, arb.observation_size)
     trainer = learning.make_trainer(arb, cfg, learning.PretrainConfig(episodes=4, head_steps=50, actor_steps=50),
@@ -46,8 +46,8 @@ def setup(episodes: int, unroll: int):
     return arb, cfg, trainer, networks
 
 
-def build(programs: int, episodes: int, unroll: int):
-    arb, _, trainer, _ = setup(episodes, unroll)
+def build(programs: int, episodes: int, unroll: int, buffer_size: int = 20_000):
+    arb, _, trainer, _ = setup(episodes, unroll, buffer_size)
     env = arb.env
     keys = jax.random.split(jax.random.PRNGKey(0), programs)
     variants = jnp.arange(programs) % 2
@@ -57,8 +57,8 @@ def build(programs: int, episodes: int, unroll: int):
     return init, run, keys, variants, env.config.episode_length
 
 
-def compile_seconds(programs: int, episodes: int, unroll: int) -> float:
-    init, run, keys, variants, _ = build(programs, episodes, unroll)
+def compile_seconds(programs: int, episodes: int, unroll: int, buffer_size: int = 20_000) -> float:
+    init, run, keys, variants, _ = build(programs, episodes, unroll, buffer_size)
     state = init(keys, variants)
     start = time.perf_counter()
     compilation.compile_lowered(run.lower(state, variants))
@@ -70,15 +70,16 @@ def main(argv=None):
     parser.add_argument("--programs", type=int, nargs="+", default=[1, 12, 256])
     parser.add_argument("--episodes", type=int, default=10, help="episodes per timed chunk")
     parser.add_argument("--unroll", type=int, default=1)
+    parser.add_argument("--buffer-size", type=int, default=20_000, help="each program's replay buffer (transitions)")
     parser.add_argument("--compile-only", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
     if args.compile_only:  # child process for the persistent-cache measurement
-        print(json.dumps({"compile_s": compile_seconds(args.programs[0], args.episodes, args.unroll)}))
+        print(json.dumps({"compile_s": compile_seconds(args.programs[0], args.episodes, args.unroll, args.buffer_size)}))
         return
     rows = []
     for n in args.programs:
-        init, run, keys, variants, horizon = build(n, args.episodes, args.unroll)
+        init, run, keys, variants, horizon = build(n, args.episodes, args.unroll, args.buffer_size)
         state = init(keys, variants)
         t0 = time.perf_counter()
         compiled = compilation.compile_lowered(run.lower(state, variants))
@@ -103,7 +104,7 @@ def main(argv=None):
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1"}
     child = [sys.executable, os.path.abspath(__file__), "--compile-only", "--programs", "12",
-             "--episodes", str(args.episodes), "--unroll", str(args.unroll)]
+             "--episodes", str(args.episodes), "--unroll", str(args.unroll), "--buffer-size", str(args.buffer_size)]
     cold = json.loads(subprocess.run(child, env=env, capture_output=True, text=True, check=True).stdout.splitlines()[-1])
     warm = json.loads(subprocess.run(child, env=env, capture_output=True, text=True, check=True).stdout.splitlines()[-1])
     table = _common.markdown_table(
@@ -118,7 +119,8 @@ def main(argv=None):
         _common.append_results(
             "Training throughput (benchmarks/train_throughput.py)", _common.command_line(),
             table + "\n\n" + cache_table,
-            notes=f"{args.episodes} episodes of {horizon} steps per timed chunk, one DDPG update (batch 128) "
+            notes=f"{args.episodes} episodes of {horizon} steps per timed chunk, one DDPG update (batch 128, a "
+                  f"buffer of {args.buffer_size:,} transitions) "
                   "per environment step, programs alternate the two reward variants; median of 3 chunks "
                   "after a first chunk.")
 
