@@ -127,7 +127,7 @@ class Fields:
                 self.fail(field, why.rstrip())
             try:
                 x = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):  # OverflowError: an int past float64
                 if self.placeholders:
                     continue
                 self.fail(field, why.rstrip())

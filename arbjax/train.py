@@ -2,8 +2,9 @@
 
 The command line of `arbjax.train` (`arbjax.run.training.train`): it parses the flags into a
 `TrainConfig`, trains (a progress bar with the success rate and return, per-episode metrics in
-`metrics.jsonl`, orbax checkpoints between chunks that `--resume` continues from exactly), plots
-the training curves, and finally runs the evaluation (`arbjax.evaluate`).
+`metrics.jsonl`, orbax checkpoints every `--checkpoint-interval` seconds and at the end, which
+`--resume` continues from exactly), plots the training curves, and finally runs the evaluation
+(`arbjax.evaluate`).
 
 Presets: `cpu` (default; 2 CPU cores, a few minutes) and `paper` (12 seeds, both variants,
 200 episodes, for a GPU).
@@ -79,8 +80,8 @@ def parser() -> argparse.ArgumentParser:
                         help="stop after this many episodes (a checkpoint is written; --resume continues)")
     parser.add_argument("--checkpoint-interval", type=float, default=training.CHECKPOINT_INTERVAL_S,
                         help="seconds of training between two checkpoints, which --resume continues from (a kill "
-                             "loses at most this much, plus a chunk); 0: after every chunk. The run's last state "
-                             "is always written")
+                             "loses about this much, plus a chunk and a write); 0: after every chunk. The run's "
+                             "last state is always written; over several processes, every chunk's")
     options.add_flags(parser)
     return parser
 

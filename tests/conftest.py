@@ -31,15 +31,20 @@ import tempfile
 import jax
 import pytest
 
-# The controller (or a run without workers) makes the folder and names it in the environment,
-# which the worker processes it starts afterwards inherit; it alone removes the folder at the end.
-_OWNER = "ARBJAX_TESTS_JAX_CACHE" not in os.environ
-if _OWNER:
-    os.environ["ARBJAX_TESTS_JAX_CACHE"] = tempfile.mkdtemp(prefix="arbjax-tests-jax-cache-")
-_CACHE = os.environ["ARBJAX_TESTS_JAX_CACHE"]
-jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+_CACHE_VAR = "ARBJAX_TESTS_JAX_CACHE"
+_MADE: list[str] = []  # the folder this process made (and removes), if it made one
+
+
+def pytest_configure(config):
+    """The controller (or a run without workers) makes the cache folder and names it in the
+    environment, which the worker processes it starts afterwards inherit; every process then
+    compiles into it."""
+    if not hasattr(config, "workerinput") and _CACHE_VAR not in os.environ:
+        _MADE.append(tempfile.mkdtemp(prefix="arbjax-tests-jax-cache-"))
+        os.environ[_CACHE_VAR] = _MADE[-1]
+    jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VAR])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 _LOG = os.environ.get("ARBJAX_TEST_COMPILE_LOG")
 
@@ -119,6 +124,6 @@ def policy(env):
 
 
 def pytest_unconfigure(config):
-    if _OWNER and not hasattr(config, "workerinput"):
-        shutil.rmtree(_CACHE, ignore_errors=True)
-        del os.environ["ARBJAX_TESTS_JAX_CACHE"]
+    while _MADE:
+        shutil.rmtree(_MADE.pop(), ignore_errors=True)
+        os.environ.pop(_CACHE_VAR, None)

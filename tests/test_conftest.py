@@ -1,5 +1,5 @@
 """The suite's own settings (tests/conftest.py): its two worker processes share one persistent
-compilation cache, and the folder is gone when the run ends."""
+compilation cache, and the folder is gone when the run ends, failed or not."""
 
 import os
 import pathlib
@@ -24,19 +24,19 @@ def test_second(tmp_path_factory):
 '''
 
 
-def test_the_workers_share_one_cache_folder_and_the_run_removes_it(tmp_path):
+def test_the_workers_share_one_cache_folder_and_a_failed_run_removes_it(tmp_path):
     suite, tmp, out = tmp_path / "suite", tmp_path / "tmp", tmp_path / "out"
     for d in (suite, tmp, out):
         d.mkdir()
     shutil.copy(pathlib.Path(__file__).with_name("conftest.py"), suite / "conftest.py")
     (suite / "test_a.py").write_text(_PROBE)
-    (suite / "test_b.py").write_text(_PROBE)
+    (suite / "test_b.py").write_text(_PROBE + "\n\ndef test_that_fails():\n    assert False\n")
     env = {k: v for k, v in os.environ.items() if k != "ARBJAX_TESTS_JAX_CACHE" and not k.startswith("PYTEST_")}
     env.update(TMPDIR=str(tmp), PROBE_OUT=str(out), JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "2",
                         "--dist", "loadfile", "--rootdir", str(suite), str(suite)],
                        cwd=suite, env=env, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode == 1 and "1 failed, 4 passed" in r.stdout, r.stdout + r.stderr
     seen = {p.name: p.read_text() for p in out.iterdir()}
     assert sorted(seen) == ["gw0", "gw1"], seen
     assert len(set(seen.values())) == 1, seen

@@ -204,6 +204,36 @@ def test_checkpoints_pass_over_a_state_while_the_last_write_goes_on_and_always_w
     every.close()
 
 
+@pytest.mark.parametrize("interval, shown", [(-1, "-1"), (np.float32(-1), "np.float32(-1.0)"), (True, "True"),
+                                             ("30", "'30'"), (10**400, "1000"), (float("nan"), "nan")])
+def test_train_names_a_bad_checkpoint_interval_before_it_touches_a_file(tmp_path, interval, shown):
+    from arbjax.run import training
+
+    with pytest.raises(UsageError, match="^--checkpoint-interval=" + re.escape(shown)):
+        training.train(PRESETS["cpu"], tmp_path / "r", checkpoint_interval=interval, progress=False)
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_failed_checkpoint_write_is_raised_at_the_next_chunk_within_the_interval(tmp_path, monkeypatch):
+    """A write that failed is raised when the next chunk's state is offered, though that state
+    would be passed over for the interval."""
+    from arbjax.run import training
+
+    def full_disk(run, state, done):
+        raise OSError(28, "No space left on device")
+
+    now = [0.0]
+    monkeypatch.setattr(runs, "save_checkpoint", full_disk)
+    checkpoints = training.Checkpoints(tmp_path, interval=10, clock=lambda: now[0])
+    now[0] = 10.0
+    assert checkpoints.offer("s2", 2)
+    assert isinstance(checkpoints._writing.exception(timeout=10), OSError)  # the write has failed
+    now[0] = 11.0
+    with pytest.raises(OSError, match="No space left"):
+        checkpoints.offer("s4", 4)
+    checkpoints.close()
+
+
 def test_checkpoints_wait_out_the_interval_from_the_start_and_from_each_write(tmp_path, monkeypatch):
     """`training.Checkpoints(interval=10)` on a clock of the test's: a state offered within 10 s
     of the training's start or of the last write's start is passed over, the first one after is

@@ -81,8 +81,8 @@ def sharded_runs(request, tmp_path_factory):
         (["--train-users", "biased,biased"], "--train-users=biased,biased: names a user twice"),
         (["--seed", str(10**23)], f"--seed={10**23}: must be an integer in"),
         (["--stop-after", "-1"], "--stop-after=-1: must be an integer >= 1"),  # no run folder without a checkpoint
-        (["--checkpoint-interval", "-5"], "--checkpoint-interval=-5.0: must be a number of seconds >= 0"),
-        (["--checkpoint-interval", "inf"], "--checkpoint-interval=inf: must be a number of seconds >= 0"),
+        (["--checkpoint-interval", "-5"], "--checkpoint-interval=-5.0: must be a finite number >= 0"),
+        (["--checkpoint-interval", "inf"], "--checkpoint-interval=inf: must be a finite number >= 0"),
         (["--seeds", str(2**40)], f"--seeds={2**40}: must be an integer in [1, 2147483647]"),
     ],
 )
@@ -597,12 +597,14 @@ KILLS = ("metrics-append@2", "checkpoint-done@1")
 def killed_runs(short_run, tmp_path_factory):
     """TINY uninterrupted (`short_run`, in this process, which fills the compilation cache), and
     TINY in fresh processes at once, each killed with SIGKILL at one of `KILLS` (arbjax.run.folder'
-    fault points)."""
+    fault points). They checkpoint after every chunk (`--checkpoint-interval 0`), so that a kill
+    at the second chunk's metrics finds the first chunk's checkpoint to resume from."""
     root = tmp_path_factory.mktemp("kills")
     env = dict(os.environ)
     env.update(JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir,
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
-    procs = {fault: subprocess.Popen([sys.executable, "-m", "arbjax.train", *TINY, "--run", str(root / str(i))],
+    procs = {fault: subprocess.Popen([sys.executable, "-m", "arbjax.train", *TINY, "--checkpoint-interval", "0",
+                                      "--run", str(root / str(i))],
                                      env={**env, "ARBJAX_FAULT": fault}, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True)
              for i, fault in enumerate(KILLS)}

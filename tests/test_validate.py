@@ -46,6 +46,7 @@ def test_describe_reads_the_interval(args, words):
         ("rate", np.inf, lambda c: c.number("rate"), "Probe.rate=inf: must be a finite number"),
         ("rate", True, lambda c: c.number("rate"), "Probe.rate=True: must be a finite number"),
         ("rate", "1", lambda c: c.number("rate"), "Probe.rate='1': must be a finite number"),
+        ("rate", 10**400, lambda c: c.number("rate"), "Probe.rate=1000"),  # past float64: no OverflowError
         ("rate", np.array([0.5, 2.0]), lambda c: c.number("rate", low=0, high=1),
          "Probe.rate=array([0.5, 2. ]): must be a finite number in [0, 1]"),
         ("rate", np.array([0.5]), lambda c: c.number("rate", scalar=True), "Probe.rate=array([0.5])"),

@@ -62,7 +62,7 @@ class TrainConfig:
     seeds: int = option(2, "independent agents per reward variant")
     variants: tuple[str, ...] = option(arbitration.VARIANTS, "reward variants: combined (R_agree + R_env), env",
                                        names=arbitration.VARIANTS)
-    chunk: int = option(10, "episodes per compiled call (progress, metrics and checkpoints between)")
+    chunk: int = option(10, "episodes per compiled call (progress and metrics between; checkpoints as --checkpoint-interval allows)")
     ddpg: ddpg_lib.DDPGConfig = option(TASK_DDPG, "DDPG (Algorithm 1)")
     pretrain_episodes: int = option(_PRETRAIN.episodes, "rollouts whose states the pretraining imitates on")
     pretrain_steps: int = option(_PRETRAIN.head_steps, "pretraining steps of the head, then of the actor")

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import concurrent.futures
 import json
-import math
 import os
 import pathlib
 import shutil
 import time
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -25,6 +25,7 @@ import jax
 import numpy as np
 
 from arbjax import compilation, sharding, subpolicy
+from arbjax._validate import Fields
 from arbjax.errors import (
     UsageError,
     check_overwrite,
@@ -44,9 +45,10 @@ from arbjax.run.program import Program, TrainConfig
 REPLAY_BYTES_PER_TRANSITION = 400
 WRITER = "arbjax.train"  # the name in a run folder's marker (`arbjax.errors`)
 
-# Seconds of training between two checkpoints (`--checkpoint-interval`): a kill loses at most
-# this much, plus a chunk, and a run keeps a checkpoint per interval instead of one per chunk
-# (each holds the replay buffers). benchmarks/training_loop.py times the training with each.
+# Seconds of training between two checkpoints (`--checkpoint-interval`), on one process: a kill
+# loses about this much of the training, plus a chunk and a write, and a run keeps a checkpoint
+# per interval (each holds the replay buffers). benchmarks/training_loop.py times the training
+# with each policy.
 CHECKPOINT_INTERVAL_S = 30.0
 
 # progress(episodes done, episodes planned, the last chunk's metrics per variant: success, R_env)
@@ -109,9 +111,8 @@ def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite
     if stop_after is not None and (not isinstance(stop_after, int) or isinstance(stop_after, bool)
                                    or stop_after < 1):
         raise UsageError(f"--stop-after={stop_after!r}: must be an integer >= 1 (a checkpoint is written then)")
-    if (not isinstance(checkpoint_interval, (int, float)) or isinstance(checkpoint_interval, bool)
-            or not math.isfinite(checkpoint_interval) or checkpoint_interval < 0):
-        raise UsageError(f"--checkpoint-interval={checkpoint_interval!r}: must be a number of seconds >= 0")
+    Fields(types.SimpleNamespace(checkpoint_interval=checkpoint_interval), "--", error=UsageError).number(
+        "checkpoint_interval", low=0, scalar=True)
     try:
         sharding.make_mesh(devices)
     except ValueError as err:
@@ -212,8 +213,8 @@ class Checkpoints:
     since the last write began (the training's start counts as one), unless that write is still
     going; otherwise it is passed over for a later one. The run's last state is always written,
     once the write before it is done. So a host that writes slower than the devices train
-    checkpoints less often instead of holding the training back; `interval=0` offers every
-    chunk's state. Over several processes every chunk's state is written, in the calling thread
+    checkpoints less often instead of holding the training back; with `interval=0` it writes
+    every chunk's state that it can. Over several processes every chunk's state is written, in the calling thread
     (their saves meet at barriers, so they must make the same choices, which a clock of each
     process's own cannot promise). `written`: the episode counts of the finished writes, in order.
     """
@@ -240,6 +241,8 @@ class Checkpoints:
         if self._pool is None:
             self._write(state, done)
             return True
+        if self._writing is not None and self._writing.done():
+            self.wait()  # a failed write is raised at the next chunk, not at the next one due
         if not last and (self._clock() - self._began < self.interval
                          or (self._writing is not None and not self._writing.done())):
             return False
@@ -280,7 +283,8 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
       devices: devices to shard the seeds x variants over (default: all JAX sees).
       stop_after: stop after this many episodes (a checkpoint is written; resume continues).
       checkpoint_interval: seconds of training between two checkpoints (0: after every chunk
-        the host keeps up with); the last state is always written.
+        the host keeps up with); the last state is always written. Over several processes
+        every chunk's state is written.
       compile_cache: keep compiled programs in the persistent cache (`arbjax.compilation`).
       ahead: called with the training `Program` once it is built, before the set-up runs: to
         begin compiling what follows the training meanwhile (`python -m arbjax.train` begins
