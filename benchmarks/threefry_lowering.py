@@ -59,7 +59,7 @@ def child(lowering: str, state_file: str) -> None:
         result = compiled(*args)
         leaves = jax.tree_util.tree_leaves(result)
         digest = hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in leaves)).hexdigest()[:16]
-        out[name] = [seconds, digest]
+        out[name] = [seconds, digest, 0.0]
         return result
 
     timed("actor init", jax.vmap(lambda k: actor.init(k, obs)), keys)
@@ -70,7 +70,10 @@ def child(lowering: str, state_file: str) -> None:
         np.savez(state_file, *[np.asarray(x) for x in leaves])
     else:
         with np.load(state_file) as saved:
-            state = jax.tree_util.tree_unflatten(tree, [saved[f"arr_{i}"] for i in range(len(leaves))])
+            rolled = [saved[f"arr_{i}"] for i in range(len(leaves))]
+        out["set-up"][2] = max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)), initial=0.0))
+                               for x, y in zip(leaves, rolled))
+        state = jax.tree_util.tree_unflatten(tree, rolled)
     timed("training chunk", program.run_chunk, state, variants)
     print(json.dumps(out))
 
@@ -102,17 +105,21 @@ def main(argv=None):
         digests = {r[name][1] for lowering in runs for r in runs[lowering]}
         return "yes" if len(digests) == 1 else "no"
 
-    rows = [[name, seconds("rolled", name), seconds("unrolled", name), same(name)] for name in PROGRAMS]
+    def largest(name):
+        return f"{max(r[name][2] for r in runs['unrolled']):.3g}"
+
+    rows = [[name, seconds("rolled", name), seconds("unrolled", name), same(name), largest(name)] for name in PROGRAMS]
     table = _common.markdown_table(
         ["cpu preset's program", "compile, rolled (JAX's CPU default) (s)", "compile, unrolled (s)",
-         "outputs the same bits"], rows)
+         "outputs the same bits", "largest difference of an output"], rows)
     print(table)
     if not args.no_append:
         _common.append_results(
             "Threefry lowering on the CPU (benchmarks/threefry_lowering.py)", _common.command_line(), table,
             notes="Each lowering in a fresh process without a persistent cache, one after the other; a program's "
-                  "outputs are compared by a digest of their bytes. Both training chunks start from the rolled "
-                  "set-up's output.")
+                  "outputs are compared by a digest of their bytes, and the set-up's element by element (its largest "
+                  "difference; 0 where the program's outputs were not compared elementwise). Both training chunks "
+                  "start from the rolled set-up's output.")
 
 
 if __name__ == "__main__":
