@@ -13,6 +13,9 @@
 set -u
 OUT=${OUT:-/tmp/gpu_figures}
 mkdir -p "$OUT"
+case "$(realpath -m "${PACK:-/}")/" in "$(realpath "$OUT")"/*)  # the pack would hold itself
+  echo "PACK=$PACK is inside OUT=$OUT: name a file outside it (OUT=... PACK=... are set left to right)" >&2; exit 2 ;;
+esac
 export PYTHONUNBUFFERED=1
 export ARBJAX_CACHE_DIR=${ARBJAX_CACHE_DIR:-$(mktemp -d)}
 work=$(mktemp -d)
