@@ -116,10 +116,10 @@ def main(argv=None):
     if not args.no_append:
         _common.append_results(
             "Threefry lowering on the CPU (benchmarks/threefry_lowering.py)", _common.command_line(), table,
-            notes="Each lowering in a fresh process without a persistent cache, one after the other; a program's "
-                  "outputs are compared by a digest of their bytes, and the set-up's element by element (its largest "
-                  "difference; 0 where the program's outputs were not compared elementwise). Both training chunks "
-                  "start from the rolled set-up's output.")
+            notes="Each lowering in a fresh process without a persistent cache, the two alternating (`--rounds` "
+                  "times each). A program's outputs are compared by a digest of their bytes; the set-up's also "
+                  "element by element with the rolled run's (its largest difference; the other programs' is 0 where "
+                  "their digests agree). Both training chunks start from the rolled set-up's output.")
 
 
 if __name__ == "__main__":
