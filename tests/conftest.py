@@ -46,6 +46,7 @@ def pytest_configure(config):
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+
 _LOG = os.environ.get("ARBJAX_TEST_COMPILE_LOG")
 
 

@@ -214,9 +214,10 @@ class Checkpoints:
     going; otherwise it is passed over for a later one. The run's last state is always written,
     once the write before it is done. So a host that writes slower than the devices train
     checkpoints less often instead of holding the training back; with `interval=0` it writes
-    every chunk's state that it can. Over several processes every chunk's state is written, in the calling thread
-    (their saves meet at barriers, so they must make the same choices, which a clock of each
-    process's own cannot promise). `written`: the episode counts of the finished writes, in order.
+    every chunk's state that it can. Over several processes every chunk's state is written, in
+    the calling thread (their saves meet at barriers, so they must make the same choices, which
+    a clock of each process's own cannot promise). `written`: the episode counts of the finished
+    writes, in order.
     """
 
     def __init__(self, run_dir: pathlib.Path, every_chunk: bool | None = None,
