@@ -1,0 +1,111 @@
+"""The main job's training chunk against `train_throughput.py`'s, per episode, with the paper
+preset's replay buffer (50,000 transitions) and the benchmark's (20,000), side by side in one
+process: which of the two differences makes the main job's chunk slower per episode.
+
+Four programs, each vmapped over `--programs` agents and compiled once:
+- `train_throughput`: `train_throughput.build` (its own task and networks);
+- `main job`: `arbjax.run.program.Program` of the paper preset, as `python -m arbjax.train
+  --preset paper` builds it (its users, intent, decision test and networks), with
+  `--programs / 2` seeds x its two reward variants.
+Both with one warm-up episode, the actor learning from the first update, a short pretraining
+(untimed) and `--episodes` episodes a chunk. After a first chunk, each program's chunk is timed
+five times (the median); the programs alternate, `--rounds` times.
+
+    python benchmarks/step_gap.py [--programs 24] [--episodes 10] [--rounds 2] [--no-append]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+
+try:
+    from benchmarks import _common
+    from benchmarks import train_throughput
+except ImportError:  # run as a script from the benchmarks folder
+    import _common
+    import train_throughput
+
+import arbjax
+from arbjax import compilation
+from arbjax.run.program import Program
+
+BUFFERS = (20_000, 50_000)
+
+
+def build(which: str, programs: int, episodes: int, buffer_size: int):
+    """(compiled chunk, its first state, variants) of one of the four programs."""
+    if which == "train_throughput":
+        init, run, keys, variants, _ = train_throughput.build(programs, episodes, 1, buffer_size)
+        state = init(keys, variants)
+        return compilation.compile_lowered(run.lower(state, variants)), state, variants
+    paper = arbjax.PRESETS["paper"]
+    config = paper.replace(seeds=programs // 2, chunk=episodes, pretrain_episodes=4, pretrain_steps=50,
+                           ddpg=paper.ddpg.replace(buffer_size=buffer_size, warmup_episodes=1, actor_delay_episodes=0))
+    program = Program(config)
+    state = program.initial_state()
+    return compilation.compile_lowered(program.run_chunk.lower(state, program.variant_ids)), state, program.variant_ids
+
+
+def ms_per_episode(compiled, state, variants, episodes: int) -> float:
+    """The median of five chunks after a first one, per episode."""
+    state, metrics = compiled(state, variants)  # the first chunk fills the buffer past a batch
+    jax.block_until_ready(metrics)
+    times = []
+    for _ in range(5):
+        start = time.perf_counter()
+        _, metrics = compiled(state, variants)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) / episodes * 1e3
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--programs", type=int, default=24, help="agents vmapped in each program (even)")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes per timed chunk")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--no-append", action="store_true", help="print only, record nothing")
+    args = parser.parse_args(argv)
+    if args.programs < 2 or args.programs % 2:
+        parser.error(f"--programs {args.programs}: an even number of agents, 2 or more (seeds x two variants)")
+    if args.episodes < 1 or args.rounds < 1:
+        parser.error(f"--episodes {args.episodes} and --rounds {args.rounds}: 1 or more each")
+    built, compile_s = {}, {}
+    for which in ("train_throughput", "main job"):
+        for buffer_size in BUFFERS:
+            start = time.perf_counter()
+            built[which, buffer_size] = build(which, args.programs, args.episodes, buffer_size)
+            compile_s[which, buffer_size] = time.perf_counter() - start
+            print(f"{which}, buffer {buffer_size:,}: built and compiled in {compile_s[which, buffer_size]:.1f} s",
+                  flush=True)
+    horizon = arbjax.PRESETS["paper"].ddpg.episode_length
+    times = {k: [] for k in built}
+    for r in range(args.rounds):
+        for k, (compiled, state, variants) in built.items():
+            times[k].append(ms_per_episode(compiled, state, variants, args.episodes))
+            print(f"round {r + 1}: {k[0]}, buffer {k[1]:,}: {times[k][-1]:.2f} ms per episode", flush=True)
+    rows = [[which, f"{buffer_size:,}", f"{compile_s[which, buffer_size]:.1f}",
+             " / ".join(f"{t:.2f}" for t in times[which, buffer_size]),
+             " / ".join(f"{t / horizon * 1e3:.1f}" for t in times[which, buffer_size])]
+            for which, buffer_size in built]
+    table = _common.markdown_table(
+        ["chunk", "buffer (transitions)", "build and compile (s)", "ms per episode, each round",
+         "us per scan step, each round"], rows)
+    print(table)
+    if not args.no_append:
+        _common.append_results(
+            "The main job's chunk against train_throughput's (benchmarks/step_gap.py)", _common.command_line(), table,
+            notes=f"{args.programs} agents a program, {args.episodes} episodes of {horizon} steps a chunk, one DDPG "
+                  "update (batch 128) per step, the actor learning from the first update; each figure the median "
+                  f"of five chunks after a first one; the four programs alternate, {args.rounds} rounds. "
+                  "`main job`: the paper preset's `Program` with those settings; `train_throughput`: that "
+                  "benchmark's `build`. Build and compile: the program's set-up (a short pretraining) and its "
+                  "chunk's compile.")
+
+
+if __name__ == "__main__":
+    main()
