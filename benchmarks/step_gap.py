@@ -8,8 +8,8 @@ Four programs, each vmapped over `--programs` agents and compiled once:
   --preset paper` builds it (its users, intent, decision test and networks), with
   `--programs / 2` seeds x its two reward variants.
 Both with one warm-up episode, the actor learning from the first update, a short pretraining
-(untimed) and `--episodes` episodes a chunk. After a first chunk, each program's chunk is timed
-five times (the median); the programs alternate, `--rounds` times.
+(untimed) and `--episodes` episodes a chunk. After a first chunk, five chunks of each program are
+timed, each going on from the last (the median); the programs alternate, `--rounds` times.
 
     python benchmarks/step_gap.py [--programs 24] [--episodes 10] [--rounds 2] [--no-append]
 """
@@ -20,11 +20,8 @@ import argparse
 import statistics
 import time
 
-import jax
-
 try:
-    from benchmarks import _common
-    from benchmarks import train_throughput
+    from benchmarks import _common, train_throughput
 except ImportError:  # run as a script from the benchmarks folder
     import _common
     import train_throughput
@@ -51,15 +48,8 @@ def build(which: str, programs: int, episodes: int, buffer_size: int):
 
 
 def ms_per_episode(compiled, state, variants, episodes: int) -> float:
-    """The median of five chunks after a first one, per episode."""
-    state, metrics = compiled(state, variants)  # the first chunk fills the buffer past a batch
-    jax.block_until_ready(metrics)
-    times = []
-    for _ in range(5):
-        start = time.perf_counter()
-        _, metrics = compiled(state, variants)
-        jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - start)
+    """The median of five chunks after a first one, per episode (`train_throughput.time_chunks`)."""
+    times, _, _ = train_throughput.time_chunks(compiled, state, variants, 5)
     return statistics.median(times) / episodes * 1e3
 
 

@@ -65,6 +65,20 @@ def compile_seconds(programs: int, episodes: int, unroll: int, buffer_size: int 
     return time.perf_counter() - start
 
 
+def time_chunks(compiled, state, variants, repeats: int):
+    """(the seconds of each of `repeats` chunks after a first one, the last state, its metrics).
+    The first chunk warms up and fills the replay buffer; each chunk goes on from the last."""
+    state, metrics = compiled(state, variants)
+    jax.block_until_ready(metrics)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        state, metrics = compiled(state, variants)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - start)
+    return times, state, metrics
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--programs", type=int, nargs="+", default=[1, 12, 256])
@@ -84,14 +98,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         compiled = compilation.compile_lowered(run.lower(state, variants))
         compile_s = time.perf_counter() - t0
-        state, metrics = compiled(state, variants)  # first chunk: warm-up and buffer fill
-        jax.block_until_ready(metrics)
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            state, metrics = compiled(state, variants)
-            jax.block_until_ready(metrics)
-            times.append(time.perf_counter() - t0)
+        times, state, metrics = time_chunks(compiled, state, variants, 3)
         seconds = sorted(times)[1]
         steps = float(jnp.sum(metrics["episode_length"]))
         scan_steps = n and args.episodes * horizon
