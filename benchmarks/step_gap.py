@@ -11,8 +11,10 @@ replay buffer size of `--buffers`:
 - `main job, exported`: the same program through the main job's own compile path, its kept
   `jax.export` artifact (`arbjax.run.training.compiled_program`);
 - `main job, paper schedule`: the paper preset's warm-up and actor delay instead of the others'
-  one warm-up episode and the actor learning from the first update, timed once past both.
-All with a short pretraining (untimed) and `--episodes` episodes a chunk. After a first chunk, five chunks of each program are
+  one warm-up episode and the actor learning from the first update, timed once past both;
+- `paper preset`: the paper preset itself (its pretraining too) but for the agents, the chunk
+  and the buffer, timed once past the warm-up and the actor's delay.
+The others have a short pretraining (untimed); all run `--episodes` episodes a chunk. After a first chunk, five chunks of each program are
 timed, each going on from the last (the median); the programs alternate, `--rounds` times.
 
     python benchmarks/step_gap.py [--programs 24] [--episodes 10] [--rounds 2] [--which ...] [--buffers ...]
@@ -44,7 +46,7 @@ from arbjax.run.program import Program
 BUFFERS = (20_000, 50_000)
 
 
-WHICH = ("train_throughput", "main job", "main job, exported", "main job, paper schedule")
+WHICH = ("train_throughput", "main job", "main job, exported", "main job, paper schedule", "paper preset")
 
 
 def build(which: str, programs: int, episodes: int, buffer_size: int):
@@ -54,9 +56,12 @@ def build(which: str, programs: int, episodes: int, buffer_size: int):
         state = init(keys, variants)
         return compilation.compile_lowered(run.lower(state, variants)), state, variants
     paper = arbjax.PRESETS["paper"]
-    schedule = {} if which == "main job, paper schedule" else {"warmup_episodes": 1, "actor_delay_episodes": 0}
-    config = paper.replace(seeds=programs // 2, chunk=episodes, pretrain_episodes=4, pretrain_steps=50,
-                           ddpg=paper.ddpg.replace(buffer_size=buffer_size, **schedule))
+    if which == "paper preset":  # the main job's own config but for the agents, chunk and buffer
+        config = paper.replace(seeds=programs // 2, chunk=episodes, ddpg=paper.ddpg.replace(buffer_size=buffer_size))
+    else:
+        schedule = {} if which == "main job, paper schedule" else {"warmup_episodes": 1, "actor_delay_episodes": 0}
+        config = paper.replace(seeds=programs // 2, chunk=episodes, pretrain_episodes=4, pretrain_steps=50,
+                               ddpg=paper.ddpg.replace(buffer_size=buffer_size, **schedule))
     program = Program(config)
     state = program.initial_state()
     if which == "main job, exported":  # as `arbjax.run.training.train` compiles and calls it
@@ -64,7 +69,7 @@ def build(which: str, programs: int, episodes: int, buffer_size: int):
                                         program.run_chunk, (state, program.variant_ids),
                                         sharding.LOOP_COMPILER_OPTIONS)
         return run, state, program.variant_ids
-    if which == "main job, paper schedule":  # past the warm-up and the actor's delay, as the main job mostly is
+    if which in ("main job, paper schedule", "paper preset"):  # past the warm-up and the actor's delay
         run = compilation.compile_lowered(program.run_chunk.lower(state, program.variant_ids))
         while int(np.max(np.asarray(state.episode))) < paper.ddpg.warmup_episodes + paper.ddpg.actor_delay_episodes:
             state, _ = run(state, program.variant_ids)
@@ -130,7 +135,8 @@ def main(argv=None):
                   "settings, one warm-up episode and the actor learning from the first update, compiled directly; "
                   "`main job, exported`: the same through the main job's kept `jax.export` artifact "
                   "(`training.compiled_program`, as `python -m arbjax.train` calls it); `main job, paper schedule`: "
-                  "the paper preset's warm-up and actor delay, timed past them; `train_throughput`: that "
+                  "the paper preset's warm-up and actor delay, timed past them; `paper preset`: that preset itself (its "
+                  "pretraining too) but for the agents, chunk and buffer, timed past them; `train_throughput`: that "
                   "benchmark's `build`. Build and compile: the program's set-up (a short pretraining) and its "
                   "chunk's compile.")
 
