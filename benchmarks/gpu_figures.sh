@@ -5,7 +5,8 @@
 #   2. benchmarks/vs_sb3.py --skip-sb3 (cold and warm rows), compile_time.py --presets paper,
 #      train_throughput.py: their tables go to benchmarks/results/*_gpu.json;
 #   3. `--preset beyond`, train and evaluate, cold (run second, before the benchmarks).
-#   4. benchmarks/step_gap.py --programs 24, only when STEPS names `step_gap`.
+#   4. benchmarks/step_gap.py, the main job's chunk from a short pretraining's state and from the
+#      paper preset's own (20 episodes a chunk, 50,000 transitions), only when STEPS names `step_gap`.
 # Logs and the *_gpu.json tables are copied to $OUT (default /tmp/gpu_figures). STEPS="name ..."
 # runs only the steps named (default: all of them but step_gap); VS_SB3_ARGS and TRAIN_THROUGHPUT_ARGS are added
 # to those benchmarks' command lines. PACK=FILE.tgz keeps $OUT packed there after
@@ -54,7 +55,7 @@ cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null; pack
 step train_throughput 240 python3 benchmarks/train_throughput.py ${TRAIN_THROUGHPUT_ARGS:-}
 cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null; pack
 case " ${STEPS:-all} " in *" step_gap "*)  # only when named: with it, all the steps take longer than one 600 s call
-  step step_gap 240 python3 benchmarks/step_gap.py --programs 24
+  step step_gap 240 python3 benchmarks/step_gap.py --programs 24 --episodes 20 --which "main job" "paper preset" --buffers 50000
   cp benchmarks/results/*_gpu.json "$OUT/" 2>/dev/null; pack ;;
 esac
 cp benchmarks/README.md "$OUT/benchmarks_README.md" 2>/dev/null
