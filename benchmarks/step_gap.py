@@ -1,6 +1,6 @@
-"""The main job's training chunk against `train_throughput.py`'s, per episode, with the paper
-preset's replay buffer (50,000 transitions) and the benchmark's (20,000), side by side in one
-process: which of the two differences makes the main job's chunk slower per episode.
+"""The main job's training chunk against `train_throughput.py`'s and against variants of itself,
+per episode, side by side in one process: which difference makes the main job's chunk slower per
+episode than that benchmark's.
 
 The programs (`--which`), each vmapped over `--programs` agents and compiled once, with each
 replay buffer size of `--buffers`:
@@ -14,8 +14,9 @@ replay buffer size of `--buffers`:
   one warm-up episode and the actor learning from the first update, timed once past both;
 - `paper preset`: the paper preset itself (its pretraining too) but for the agents, the chunk
   and the buffer, timed once past the warm-up and the actor's delay.
-The others have a short pretraining (untimed); all run `--episodes` episodes a chunk. After a first chunk, five chunks of each program are
-timed, each going on from the last (the median); the programs alternate, `--rounds` times.
+The others have a short pretraining (untimed); all run `--episodes` episodes a chunk. After a
+first chunk, five chunks of each program are timed, each going on from the last (the median); the
+programs alternate, `--rounds` times.
 
     python benchmarks/step_gap.py [--programs 24] [--episodes 10] [--rounds 2] [--which ...] [--buffers ...]
                                   [--no-append]
@@ -29,6 +30,7 @@ import tempfile
 import time
 
 import jax
+import numpy as np
 
 try:
     from benchmarks import _common, train_throughput
@@ -36,17 +38,14 @@ except ImportError:  # run as a script from the benchmarks folder
     import _common
     import train_throughput
 
-import numpy as np
-
 import arbjax
 from arbjax import compilation, sharding
 from arbjax.run import exported, training
 from arbjax.run.program import Program
 
 BUFFERS = (20_000, 50_000)
-
-
 WHICH = ("train_throughput", "main job", "main job, exported", "main job, paper schedule", "paper preset")
+"""The programs `--which` chooses from (the module docstring says what each is)."""
 
 
 def build(which: str, programs: int, episodes: int, buffer_size: int):
@@ -68,13 +67,12 @@ def build(which: str, programs: int, episodes: int, buffer_size: int):
         run = training.compiled_program(program, f"training program ({episodes} episodes a call)",
                                         program.run_chunk, (state, program.variant_ids),
                                         sharding.LOOP_COMPILER_OPTIONS)
-        return run, state, program.variant_ids
-    if which in ("main job, paper schedule", "paper preset"):  # past the warm-up and the actor's delay
+    else:
         run = compilation.compile_lowered(program.run_chunk.lower(state, program.variant_ids))
+    if which in ("main job, paper schedule", "paper preset"):  # past the warm-up and the actor's delay
         while int(np.max(np.asarray(state.episode))) < paper.ddpg.warmup_episodes + paper.ddpg.actor_delay_episodes:
             state, _ = run(state, program.variant_ids)
-        return run, state, program.variant_ids
-    return compilation.compile_lowered(program.run_chunk.lower(state, program.variant_ids)), state, program.variant_ids
+    return run, state, program.variant_ids
 
 
 def ms_per_episode(compiled, state, variants, episodes: int) -> float:
@@ -90,8 +88,9 @@ def main(argv=None):
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--which", nargs="+", default=list(WHICH[:2]), choices=WHICH,
                         help="the programs: train_throughput's, the main job's `Program` compiled directly, the same "
-                             "through the main job's kept `jax.export` artifact (`training.compiled_program`), and "
-                             "with the paper preset's warm-up and actor delay (timed past them)")
+                             "through the main job's kept `jax.export` artifact (`training.compiled_program`), with "
+                             "the paper preset's warm-up and actor delay (timed past them), and the paper preset "
+                             "itself, its pretraining too")
     parser.add_argument("--buffers", nargs="+", type=int, default=list(BUFFERS), help="replay buffer sizes")
     parser.add_argument("--no-append", action="store_true", help="print only, record nothing")
     args = parser.parse_args(argv)
