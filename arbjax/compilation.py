@@ -21,7 +21,10 @@ seconds (CPU) to minutes (GPU) to compile. So every CLI
 - lowers JAX's threefry PRNG on GPUs to its one-kernel form (`jax_threefry_gpu_kernel_lowering`,
   the same bits) instead of the rounds unrolled into XLA ops: the CPU's lowering is a loop, so
   without it a GPU compiles 10-40% more ops than the CPU for the same program
-  (`tests/test_compile_size.py` pins both).
+  (`tests/test_compile_size.py` pins both). The training chunk is the exception
+  (`prng_lowering(kernel=False)`): it runs the draws of every step of every episode, and there the
+  kernel, a launch of its own for each draw that XLA cannot fuse, makes a GPU step about half as
+  slow again (docs/performance.md, "The training loop and its checkpoints").
 """
 
 from __future__ import annotations
@@ -69,6 +72,19 @@ def _listen(event: str, **_: Any) -> None:
 def configure() -> None:
     """The compile settings every program of arbjax is built with (module docstring)."""
     jax.config.update("jax_threefry_gpu_kernel_lowering", True)
+
+
+def prng_lowering(kernel: bool | None) -> contextlib.AbstractContextManager:
+    """Within it, in this thread, programs lower JAX's threefry on GPUs as one kernel a draw
+    (`kernel=True`, `configure()`'s setting: fewer ops to compile) or as the hash's rounds in
+    XLA ops that fuse with the work around them (`kernel=False`, JAX's default: faster to run);
+    `None` leaves the process's setting. The CPU's lowering is the same either way. A program's
+    persistent-cache key holds the setting, so the two forms of a program are kept apart."""
+    if kernel is None:
+        return contextlib.nullcontext()
+    from jax._src import config as jax_config  # the flag's thread-local context; JAX has no public one
+
+    return jax_config.threefry_gpu_kernel_lowering(kernel)
 
 
 COMPILER_OPTIONS: dict[str, Any] = {"xla_gpu_enable_triton_gemm": False}

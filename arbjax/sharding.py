@@ -40,6 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from arbjax import compilation
+
 AXIS = "programs"
 
 ENV_COORDINATOR = "ARBJAX_COORDINATOR"
@@ -181,7 +183,7 @@ value at every compile, on the CPU too."""
 
 
 def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] = (),
-                 compiler_options: Mapping[str, Any] | None = None) -> Callable:
+                 compiler_options: Mapping[str, Any] | None = None, prng_kernel: bool | None = None) -> Callable:
     """`jax.jit(jax.vmap(fn))` with the mapped axis sharded over `mesh`.
 
     Every positional argument not in `static_argnums` is mapped over its leading (program)
@@ -203,6 +205,10 @@ def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] =
         static_argnums: positions of compile-time arguments (as for `jax.jit`).
         compiler_options: XLA options for the compile (as for `jax.jit`), e.g.
             `LOOP_COMPILER_OPTIONS`.
+        prng_kernel: how its `lower` lowers threefry on a GPU (`compilation.prng_lowering`;
+            None: the process's setting). Kept as the function's `prng_kernel` attribute for
+            those that lower its `placed` function themselves
+            (`arbjax.run.training.compiled_program`).
 
     Returns:
         A function of the same arguments with (programs, ...) mapped inputs, returning
@@ -251,7 +257,8 @@ def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] =
         """The program for these arguments (arrays or `jax.ShapeDtypeStruct`s), lowered
         (`jax.stages.Lowered`), for `platforms` (default: the devices')."""
         jitted, full = placed(args)
-        return jitted.lower(*full) if platforms is None else jitted.trace(*full).lower(lowering_platforms=platforms)
+        with compilation.prng_lowering(prng_kernel):
+            return jitted.lower(*full) if platforms is None else jitted.trace(*full).lower(lowering_platforms=platforms)
 
     def bind(compiled):
         """`call` through an executable compiled from `lower(...)` (no static arguments)."""
@@ -259,7 +266,7 @@ def sharded_vmap(fn: Callable, mesh: Mesh, static_argnums: int | Sequence[int] =
             raise ValueError("bind: a program with static arguments")
         return lambda *args: compiled(*placed(args)[1])
 
-    call.lower, call.bind, call.placed = lower, bind, placed
+    call.lower, call.bind, call.placed, call.prng_kernel = lower, bind, placed, prng_kernel
     return call
 
 

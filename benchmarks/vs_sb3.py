@@ -177,9 +177,10 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
     if state_shape is None:
         state_shape = jax.eval_shape(shapes_of, keys)
     options = dict(sharding.LOOP_COMPILER_OPTIONS)
-    run_c = exported.compile_exported(f"vs_sb3 {networks} x{seeds} run",
-                                      jax.jit(run, in_shardings=split, out_shardings=split, compiler_options=options),
-                                      (state_shape,), key, compiler_options=options, out=quiet)
+    with compilation.prng_lowering(False):  # as the main job's training chunk (`Program.run_chunk`)
+        run_c = exported.compile_exported(f"vs_sb3 {networks} x{seeds} run",
+                                          jax.jit(run, in_shardings=split, out_shardings=split, compiler_options=options),
+                                          (state_shape,), key, compiler_options=options, out=quiet)
     init_c = init_c.result()
     compile_s = time.perf_counter() - start
     jax.monitoring.unregister_event_duration_listener(on_read)

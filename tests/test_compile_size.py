@@ -24,7 +24,10 @@ PINNED = {  # program: (ops for the CPU, ops for CUDA)
     # Each program resets episodes, whose IK's Newton step is in it once: one loop over both
     # halves of the iterations (-7% to -10% over one loop per half).
     "set-up": (7657, 6153),
-    "training chunk": (8532, 8104),
+    # The chunk's PRNG is lowered as XLA ops on a GPU, not as one kernel a draw
+    # (`compilation.prng_lowering`): +16% CUDA ops (8104 with the kernel), for a GPU step that
+    # runs in two thirds of the time.
+    "training chunk": (8532, 9406),
     # The evaluation picks each actor's parameters itself and returns the trajectory figure's
     # episode (its start, sub-policy actions and scores), so that no figure or argument of the
     # evaluation runs op by op: +5% over the program without them. It rolls out both protocols,
@@ -35,8 +38,19 @@ MARGIN = 0.05
 
 
 @pytest.fixture(scope="module")
-def sizes():
-    return compile_time.sizes(arbjax.PRESETS["paper"])
+def lowered():
+    """{platform: {program: lowered}} of the paper preset's main job (`compile_time.sizes`' lowering)."""
+    from arbjax import compilation, train
+
+    compilation.configure()
+    program = train.Program(arbjax.PRESETS["paper"])
+    return {platform: train.lower_main_job(program, (platform,)) for platform in ("cpu", "cuda")}
+
+
+@pytest.fixture(scope="module")
+def sizes(lowered):
+    return {name: {platform: compile_time.op_count(lowered[platform][name]) for platform in lowered}
+            for name in lowered["cpu"]}
 
 
 @pytest.mark.parametrize("program", sorted(PINNED))
@@ -46,11 +60,28 @@ def test_program_size_is_pinned(sizes, program):
         assert abs(got - pinned) <= MARGIN * pinned, f"{program} for {platform}: {got} ops, pinned {pinned}"
 
 
+RUN_BOUND = ("training chunk",)  # lowered with the PRNG in XLA ops (`Program.run_chunk`)
+
+
 def test_the_gpu_is_given_no_more_than_the_cpu(sizes):
     # No per-platform branch of arbjax's own: what CUDA compiles is the CPU's program (its
-    # PRNG as one kernel, arbjax.compilation), so the CPU-side pins cover the GPU.
+    # PRNG as one kernel, arbjax.compilation), so the CPU-side pins cover the GPU. The training
+    # chunk's PRNG is the hash's rounds as XLA ops on a GPU, where the CPU's is a loop of them.
     for program, size in sizes.items():
-        assert size["cuda"] <= size["cpu"], (program, size)
+        if program not in RUN_BOUND:
+            assert size["cuda"] <= size["cpu"], (program, size)
+
+
+def test_only_the_training_chunk_draws_without_the_prng_kernel(lowered):
+    """On a GPU the set-up and the evaluation (each run once) call JAX's threefry kernel, the
+    training chunk (run for every step) has the rounds in XLA ops, which fuse: the kernel there
+    made the paper preset's chunk 0.38-0.40 s against 0.23-0.24 s (H100, docs/performance.md)."""
+    import re
+
+    for name, program in lowered["cuda"].items():
+        calls = set(re.findall(r"custom_call @(\w+)", program.as_text()))
+        kernel = any("threefry" in call for call in calls)
+        assert kernel == (name not in RUN_BOUND), (name, sorted(calls))
 
 
 def test_op_count_counts_ops():

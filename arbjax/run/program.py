@@ -233,8 +233,10 @@ class Program:
         self.mesh = sharding.make_mesh(devices)
         self.init = sharding.sharded_vmap(self.trainer.init, self.mesh)
         chunk = config.chunk
+        # The chunk runs every draw of its episodes' steps: its PRNG in fused XLA ops, not one
+        # kernel a draw (`compilation.prng_lowering`).
         self.run_chunk = sharding.sharded_vmap(lambda s, v: self.trainer.run_episodes(s, v, chunk), self.mesh,
-                                               compiler_options=sharding.LOOP_COMPILER_OPTIONS)
+                                               compiler_options=sharding.LOOP_COMPILER_OPTIONS, prng_kernel=False)
         self._state_shape = None
 
     def arbitration_env(self, user_names: tuple[str, ...]) -> arbitration.ArbitrationEnv:

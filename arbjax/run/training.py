@@ -151,10 +151,12 @@ def _program_key(program: Program, label: str) -> tuple:
 def compiled_program(program: Program, label: str, fn, args: tuple, compiler_options=None):
     """`fn` (a `sharding.sharded_vmap` function of `program`) compiled for `args` (arrays or
     `jax.ShapeDtypeStruct`s), through a kept `jax.export` artifact where one device runs it
-    (`arbjax.run.exported`); returns a function of arguments shaped as `args`."""
+    (`arbjax.run.exported`), its PRNG lowered as `fn.prng_kernel` says; returns a function of
+    arguments shaped as `args`."""
     jitted, placed = fn.placed(args)
-    call = exported.compile_exported(label, jitted, tuple(placed), compiler_options=compiler_options,
-                                     key=_program_key(program, label))
+    with compilation.prng_lowering(getattr(fn, "prng_kernel", None)):
+        call = exported.compile_exported(label, jitted, tuple(placed), compiler_options=compiler_options,
+                                         key=_program_key(program, label))
     return lambda *a: call(*fn.placed(a)[1])
 
 
