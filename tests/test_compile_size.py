@@ -25,8 +25,8 @@ PINNED = {  # program: (ops for the CPU, ops for CUDA)
     # halves of the iterations (-7% to -10% over one loop per half).
     "set-up": (7657, 6153),
     # The chunk's PRNG is lowered as XLA ops on a GPU, not as one kernel a draw
-    # (`compilation.prng_lowering`): +16% CUDA ops (8104 with the kernel), for a GPU step that
-    # runs in two thirds of the time.
+    # (`compilation.prng_lowering`): +16% CUDA ops (8104 with the kernel), for a chunk that runs in
+    # 0.23-0.24 s where it took 0.38-0.40 s (the paper preset's, one H100, docs/performance.md).
     "training chunk": (8532, 9406),
     # The evaluation picks each actor's parameters itself and returns the trajectory figure's
     # episode (its start, sub-policy actions and scores), so that no figure or argument of the
@@ -38,13 +38,19 @@ MARGIN = 0.05
 
 
 @pytest.fixture(scope="module")
-def lowered():
-    """{platform: {program: lowered}} of the paper preset's main job (`compile_time.sizes`' lowering)."""
+def paper_program():
     from arbjax import compilation, train
 
     compilation.configure()
-    program = train.Program(arbjax.PRESETS["paper"])
-    return {platform: train.lower_main_job(program, (platform,)) for platform in ("cpu", "cuda")}
+    return train.Program(arbjax.PRESETS["paper"])
+
+
+@pytest.fixture(scope="module")
+def lowered(paper_program):
+    """{platform: {program: lowered}} of the paper preset's main job (`compile_time.sizes`' lowering)."""
+    from arbjax import train
+
+    return {platform: train.lower_main_job(paper_program, (platform,)) for platform in ("cpu", "cuda")}
 
 
 @pytest.fixture(scope="module")
@@ -92,3 +98,28 @@ def test_op_count_counts_ops():
     assert compile_time.op_count(lowered) >= 3  # sine, add, return (and the function)
     bigger = jax.jit(lambda x: jnp.cos(jnp.sin(x) + 1.0) * 2.0).lower(jnp.zeros(3))
     assert compile_time.op_count(bigger) > compile_time.op_count(lowered)
+
+
+def test_the_main_job_compiles_its_chunk_without_the_prng_kernel(paper_program, monkeypatch):
+    """The main job's compile path (`training.compiled_program`, through `jax.export`, in a worker
+    thread) lowers the chunk with the kernel off and the set-up with it on: the setting each
+    program's export and cache key see (nothing is compiled here)."""
+    import jax
+
+    from arbjax import compilation
+    from arbjax.run import exported, training
+
+    seen = {}
+
+    def record(label, *args, **kwargs):
+        seen[label] = jax.config.jax_threefry_gpu_kernel_lowering
+        return lambda *a: None
+
+    monkeypatch.setattr(exported, "compile_exported", record)
+    program = paper_program
+    state = training.state_shape(program)
+    compilation.ahead(training.compiled_program, program, "chunk", program.run_chunk,
+                      (state, program.variant_ids)).result()
+    training.compiled_program(program, "set-up", program.init, (program.keys(), program.variant_ids))
+    assert seen == {"chunk": False, "set-up": True}
+    assert jax.config.jax_threefry_gpu_kernel_lowering  # the process's setting is left as it was
