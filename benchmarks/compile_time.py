@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
          "compile warm (s)"], rows)
     print(table)
     notes = ("Ops: StableHLO ops of each program lowered on shapes alone (`train.lower_main_job`); CUDA's with "
-             "JAX's one-kernel threefry (`arbjax.compilation`). Cold: compiled with an empty persistent cache; "
+             "JAX's one-kernel threefry (`arbjax.compilation`), but for the training chunk's, whose draws are XLA ops "
+             "(`compilation.prng_lowering`). Cold: compiled with an empty persistent cache; "
              "warm: loaded from the cache the cold compile filled.")
     if not args.no_append:
         out = _common.append_results("Compile time", _common.command_line(), table, notes)
