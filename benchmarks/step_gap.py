@@ -53,7 +53,7 @@ def build(which: str, programs: int, episodes: int, buffer_size: int):
     if which == "train_throughput":
         init, run, keys, variants, _ = train_throughput.build(programs, episodes, 1, buffer_size)
         state = init(keys, variants)
-        return compilation.compile_lowered(run.lower(state, variants)), state, variants
+        return compilation.compile_lowered(train_throughput.lower_run(run, state, variants)), state, variants
     paper = arbjax.PRESETS["paper"]
     if which == "paper preset":  # the main job's own config but for the agents, chunk and buffer
         config = paper.replace(seeds=programs // 2, chunk=episodes, ddpg=paper.ddpg.replace(buffer_size=buffer_size))
@@ -98,6 +98,7 @@ def main(argv=None):
         parser.error(f"--programs {args.programs}: an even number of agents, 2 or more (seeds x two variants)")
     if args.episodes < 1 or args.rounds < 1:
         parser.error(f"--episodes {args.episodes} and --rounds {args.rounds}: 1 or more each")
+    compilation.configure()  # the main job's compile settings (its chunk's draws as XLA ops all the same)
     if "main job, exported" in args.which:  # the kept artifacts live beside the persistent cache
         jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="arbjax-step-gap-"))
         if not exported.usable():

@@ -57,11 +57,19 @@ def build(programs: int, episodes: int, unroll: int, buffer_size: int = 20_000):
     return init, run, keys, variants, env.config.episode_length
 
 
+def lower_run(run, state, variants):
+    """`run` lowered as the main job lowers its training chunk: threefry as XLA ops on a GPU
+    (`compilation.prng_lowering`), where `main`'s `compilation.configure()` gives the rest the
+    main job's one-kernel form."""
+    with compilation.prng_lowering(False):
+        return run.lower(state, variants)
+
+
 def compile_seconds(programs: int, episodes: int, unroll: int, buffer_size: int = 20_000) -> float:
     init, run, keys, variants, _ = build(programs, episodes, unroll, buffer_size)
     state = init(keys, variants)
     start = time.perf_counter()
-    compilation.compile_lowered(run.lower(state, variants))
+    compilation.compile_lowered(lower_run(run, state, variants))
     return time.perf_counter() - start
 
 
@@ -88,6 +96,7 @@ def main(argv=None):
     parser.add_argument("--compile-only", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--no-append", action="store_true")
     args = parser.parse_args(argv)
+    compilation.configure()  # the main job's compile settings
     if args.compile_only:  # child process for the persistent-cache measurement
         print(json.dumps({"compile_s": compile_seconds(args.programs[0], args.episodes, args.unroll, args.buffer_size)}))
         return
@@ -96,7 +105,7 @@ def main(argv=None):
         init, run, keys, variants, horizon = build(n, args.episodes, args.unroll, args.buffer_size)
         state = init(keys, variants)
         t0 = time.perf_counter()
-        compiled = compilation.compile_lowered(run.lower(state, variants))
+        compiled = compilation.compile_lowered(lower_run(run, state, variants))
         compile_s = time.perf_counter() - t0
         times, state, metrics = time_chunks(compiled, state, variants, 3)
         seconds = sorted(times)[1]
