@@ -17,7 +17,8 @@ process, from the state the last chunk returned, each call blocked on: its line 
 lists the seconds of each. Against the loop's own calls, it tells whether a chunk runs slower
 during the training loop than after it (work beside the loop) or in this process at all (the
 process's state). The line `THREADS [...]` lists the CPU seconds each of the process's threads
-used from the first chunk's call to the last chunk's end (its metrics read), busiest first, with its name.
+used from the first chunk's call to the last chunk's end (its metrics read), busiest first, with
+its name.
 """
 
 import functools
@@ -73,6 +74,7 @@ def main(argv=None) -> int:
 
     training.Checkpoints.offer = offer_and_count
     compiled_program, progress_bar = training.compiled_program, training.progress_bar
+
     def compiled_and_kept(program, label, *a, **k):
         fn = compiled_program(program, label, *a, **k)
         if not label.startswith("training program"):
