@@ -80,11 +80,12 @@ def prng_lowering(kernel: bool | None) -> contextlib.AbstractContextManager:
     XLA ops that fuse with the work around them (`kernel=False`, JAX's default: faster to run);
     `None` leaves the process's setting. The CPU's lowering is the same either way. A program's
     persistent-cache key holds the setting, so the two forms of a program are kept apart."""
-    if kernel is None:
-        return contextlib.nullcontext()
     from jax._src import config as jax_config  # the flag's thread-local context; JAX has no public one
 
-    return jax_config.threefry_gpu_kernel_lowering(kernel)
+    state = getattr(jax_config, "threefry_gpu_kernel_lowering", None)
+    if kernel is None or state is None:  # a JAX without the flag lowers threefry its own way
+        return contextlib.nullcontext()
+    return state(kernel)
 
 
 COMPILER_OPTIONS: dict[str, Any] = {"xla_gpu_enable_triton_gemm": False}
