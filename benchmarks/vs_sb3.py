@@ -105,17 +105,22 @@ def make_arbjax(arb_env, args, networks: str):
     states' shapes without tracing the pretraining), all vmapped."""
     config = ddpg_config(args, arb_env.env.config.episode_length)
     combined = jnp.int32(arbitration.VARIANTS.index("combined"))
+    # `two-loops`: a known start (0), so the warm-up episodes are a loop of their own without the
+    # update; `one-loop`: the main job's chunk form, every step's update computed and masked in the
+    # warm-up (the env step once in the program, not twice). The same updates; XLA may round the
+    # two programs differently in the last bits.
+    start = 0 if args.run_form == "two-loops" else None
     if networks == "paper":
         pretrain = learning.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
                                               actor_steps=args.pretrain_steps)
         trainer = learning.make_trainer(arb_env, config, pretrain)
         init = jax.vmap(lambda key: trainer.init(key, combined))
-        run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=0))
+        run = jax.vmap(lambda s: trainer.run_episodes(s, combined, args.episodes, start_episode=start))
         return init, run, arbitration.Actor().apply, jax.vmap(lambda key: trainer.init_shapes(key, combined))
     fns = ddpg.make_train_fns(config, arb_env, relabel=arb_env.relabel(combined))
     actor = ddpg.make_networks(config, arb_env.observation_size, arb_env.action_size).actor
     init = jax.vmap(fns.init)
-    return init, jax.vmap(lambda s: fns.run_episodes(s, args.episodes, 0)), actor.apply, init
+    return init, jax.vmap(lambda s: fns.run_episodes(s, args.episodes, start)), actor.apply, init
 
 
 def make_evaluate(arb_env, actor_apply):
@@ -333,6 +338,9 @@ def main(argv=None):
     parser.add_argument("--skip-one-seed", action="store_true",
                         help="arbjax: only the --seeds rows, not the one-seed rows (with --skip-sb3)")
     parser.add_argument("--unroll", type=int, default=1, help="arbjax: DDPGConfig.unroll (the step scan's)")
+    parser.add_argument("--run-form", choices=("two-loops", "one-loop"), default="two-loops",
+                        help="arbjax's run program: the warm-up episodes a loop of their own (two-loops), or "
+                             "one loop whose warm-up updates are masked (one-loop, the main job's chunk)")
     parser.add_argument("--arbjax-nets", default="paper,mlp", help="comma-separated: paper, mlp")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=10_000)
@@ -387,7 +395,7 @@ def main(argv=None):
     if args.rows_from:  # render a saved run: its own command, date and device go in the notes
         rows_record = json.loads(pathlib.Path(args.rows_from).read_text())
         for name in _RUN_ARGS:  # the saved run's budget and hyperparameters describe its rows
-            setattr(args, name, rows_record["args"][name])
+            setattr(args, name, rows_record["args"].get(name, "two-loops" if name == "run_form" else None))
         runs = [Run.from_json(d) for d in rows_record["runs"] if not d["name"].startswith("SB3")]
     for seeds in () if args.rows_from else ((args.seeds,) if args.skip_one_seed else (1, args.seeds)):
         for net in nets:
@@ -477,7 +485,9 @@ def main(argv=None):
         f"{args.episodes} training episodes per seed (at most 80 steps each; episodes end at the goal), "
         f"{args.warmup_episodes} warm-up episodes, one update per env step after them (actor and critic from the "
         f"first update: arbjax's presets hold the actor back for {train.PRESETS['paper'].ddpg.actor_delay_episodes} "
-        "episodes more, which SB3 cannot, so that is off here); batch "
+        "episodes more, which SB3 cannot, so that is off here; arbjax's run program: "
+        + ("the warm-up episodes a loop of their own" if args.run_form == "two-loops" else
+           "one loop, the warm-up's updates computed and masked") + "); batch "
         f"{args.batch_size}, "
         f"buffer {args.buffer_size:,}, actor lr {args.actor_lr:g}, critic lr {args.critic_lr:g}, "
         f"gamma {args.gamma:g}, tau {args.tau:g}, Gaussian action noise std {args.noise:g}; reward: combined "
@@ -518,7 +528,8 @@ def main(argv=None):
 
 
 _RUN_ARGS = ("episodes", "warmup_episodes", "seeds", "batch_size", "buffer_size", "actor_lr", "critic_lr", "gamma",
-             "tau", "noise", "pretrain_episodes", "pretrain_steps", "eval_episodes", "eval_seed", "seed", "devices")
+             "tau", "noise", "pretrain_episodes", "pretrain_steps", "eval_episodes", "eval_seed", "seed", "devices",
+             "run_form")
 
 
 def _device_name() -> str:
