@@ -161,6 +161,10 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
     devices = args.devices if seeds % args.devices == 0 else 1
     split = sharding.program_sharding(sharding.make_mesh(devices))
     keys = jax.device_put(keys, split)
+    # Each row compiles or reads back its programs as a new process would, none from memory. The
+    # earlier rows' executables are freed here, before the clock starts: a new process has none
+    # to free (on a CPU that took 0.15 s of a 1.4 s warm row).
+    exported.forget()
     start = time.perf_counter()
     key = ("vs_sb3", networks, seeds, devices, args.unroll, {n: getattr(args, n) for n in _RUN_ARGS},
            exported.env_key(arb_env))
@@ -172,7 +176,6 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
             reads.append(round(seconds, 2))
 
     jax.monitoring.register_event_duration_secs_listener(on_read)
-    exported.forget()  # each row compiles or reads back its programs as a new process would, none from memory
     # The two programs compile side by side, as the main job's do (`arbjax.compilation.ahead`).
     init_label = f"vs_sb3 {networks} x{seeds} init"
     init_c = compilation.ahead(exported.compile_exported, init_label,
@@ -338,9 +341,10 @@ def main(argv=None):
     parser.add_argument("--skip-one-seed", action="store_true",
                         help="arbjax: only the --seeds rows, not the one-seed rows (with --skip-sb3)")
     parser.add_argument("--unroll", type=int, default=1, help="arbjax: DDPGConfig.unroll (the step scan's)")
-    parser.add_argument("--run-form", choices=("two-loops", "one-loop"), default="two-loops",
+    parser.add_argument("--run-form", choices=("auto", "two-loops", "one-loop"), default="auto",
                         help="arbjax's run program: the warm-up episodes a loop of their own (two-loops), or "
-                             "one loop whose warm-up updates are masked (one-loop, the main job's chunk)")
+                             "one loop whose warm-up updates are masked (one-loop, the main job's chunk); auto: "
+                             "two-loops on a CPU, one-loop on an accelerator (docs/performance.md)")
     parser.add_argument("--arbjax-nets", default="paper,mlp", help="comma-separated: paper, mlp")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=10_000)
@@ -388,6 +392,10 @@ def main(argv=None):
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
         compilation.enable_cache()  # that folder (set above), and the compile messages' cache counts
+    if args.run_form == "auto" and not args.rows_from:
+        # On a CPU the warm-up's masked updates cost their compute; on an accelerator, whose
+        # one-seed run is short, the smaller program's compile and read count for more.
+        args.run_form = "two-loops" if jax.default_backend() == "cpu" else "one-loop"
     arb_env = gym_adapter.default_arb_env()
     runs: list[Run] = []
     warmup_steps = {}
