@@ -80,6 +80,7 @@ class Run:
     devices: int = 1  # devices the seeds were split over
     device: str = ""  # e.g. "cpu" or "NVIDIA H100 80GB HBM3"
     cache_reads_s: list[float] | None = None  # warm rows: each program's read from the compilation cache
+    run_form: str | None = None  # arbjax rows: "two-loops" or "one-loop" (`run_form`)
 
     def to_json(self) -> dict:
         out = dataclasses.asdict(self)
@@ -100,7 +101,17 @@ def ddpg_config(args, episode_length: int) -> ddpg.DDPGConfig:
         unroll=args.unroll)
 
 
-def make_arbjax(arb_env, args, networks: str):
+def run_form(args, seeds: int) -> str:
+    """The run program's form for `seeds` seeds: `--run-form`, or where that is `auto`, two loops
+    only on a CPU with several seeds. On a CPU the warm-up's masked updates cost compute in
+    proportion to the seeds; with one seed, or on an accelerator, the smaller program's compile
+    and executable read gain more than that (docs/performance.md, "Against Stable-Baselines3")."""
+    if args.run_form != "auto":
+        return args.run_form
+    return "two-loops" if jax.default_backend() == "cpu" and seeds > 1 else "one-loop"
+
+
+def make_arbjax(arb_env, args, networks: str, form: str = "two-loops"):
     """(init(keys) -> states, run(states) -> (states, metrics), actor apply, shapes(keys) -> the
     states' shapes without tracing the pretraining), all vmapped."""
     config = ddpg_config(args, arb_env.env.config.episode_length)
@@ -109,7 +120,7 @@ def make_arbjax(arb_env, args, networks: str):
     # update; `one-loop`: the main job's chunk form, every step's update computed and masked in the
     # warm-up (the env step once in the program, not twice). The same updates; XLA may round the
     # two programs differently in the last bits.
-    start = 0 if args.run_form == "two-loops" else None
+    start = 0 if form == "two-loops" else None
     if networks == "paper":
         pretrain = learning.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
                                               actor_steps=args.pretrain_steps)
@@ -154,7 +165,8 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
     row exports them and fills the persistent cache; a `warm` row, run after the cold one,
     reads the kept programs and loads their executables from that cache.
     """
-    init, run, actor_apply, shapes_of = make_arbjax(arb_env, args, networks)
+    form = run_form(args, seeds)
+    init, run, actor_apply, shapes_of = make_arbjax(arb_env, args, networks, form)
     base = jax.random.PRNGKey(args.seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(seeds))
     # Seeds split over the devices (one per core on a CPU), where they divide evenly.
@@ -166,7 +178,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
     # to free (on a CPU that took 0.15 s of a 1.4 s warm row).
     exported.forget()
     start = time.perf_counter()
-    key = ("vs_sb3", networks, seeds, devices, args.unroll, {n: getattr(args, n) for n in _RUN_ARGS},
+    key = ("vs_sb3", networks, seeds, devices, args.unroll, form, {n: getattr(args, n) for n in _RUN_ARGS},
            exported.env_key(arb_env))
     quiet = io.StringIO()  # the compile lines of arbjax.compilation; this benchmark prints its own
     reads: list[float] = []  # JAX's own timing of each executable read from the persistent cache
@@ -211,7 +223,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
                  updates=np.asarray(state.num_updates), compile_s=compile_s,
                  pretrain_s=pretrain_s if networks == "paper" else None, train_s=train_s,
                  success=np.asarray(success).mean(axis=1), device=_device_name(),
-                 cache_reads_s=sorted(reads) if warm else None)
+                 cache_reads_s=sorted(reads) if warm else None, run_form=form)
     return result, lengths[:, : args.warmup_episodes].sum(axis=1)
 
 
@@ -304,6 +316,23 @@ def table_rows(runs: list[Run], sb3: dict[int, Run]) -> list[list[str]]:
     return rows
 
 
+def _forms_note(runs: list[Run], args) -> str:
+    """Which form each arbjax row's run program took (`run_form`)."""
+    described = {"two-loops": "the warm-up episodes a loop of their own, without updates",
+                 "one-loop": "one loop, the warm-up's updates computed and masked"}
+    forms: dict[str, list[str]] = {}
+    for r in runs:
+        if not r.name.startswith("SB3"):
+            label = f"{r.networks} x{r.seeds}"
+            rows = forms.setdefault(r.run_form or args.run_form, [])
+            if label not in rows:
+                rows.append(label)
+    if not forms:
+        return ""
+    return (f" arbjax's run program (`--run-form {args.run_form}`): "
+            + "; ".join(f"{described[f]} ({', '.join(rows)})" for f, rows in forms.items()) + ".")
+
+
 def _cache_reads_note(runs: list[Run]) -> str:
     """What the warm rows' compile spent reading executables from the cache (JAX's own timing)."""
     rows = [f"{r.networks} x{r.seeds} {' / '.join(f'{s:.2f}' for s in r.cache_reads_s)} s"
@@ -392,10 +421,6 @@ def main(argv=None):
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
         compilation.enable_cache()  # that folder (set above), and the compile messages' cache counts
-    if args.run_form == "auto" and not args.rows_from:
-        # On a CPU the warm-up's masked updates cost their compute; on an accelerator, whose
-        # one-seed run is short, the smaller program's compile and read count for more.
-        args.run_form = "two-loops" if jax.default_backend() == "cpu" else "one-loop"
     arb_env = gym_adapter.default_arb_env()
     runs: list[Run] = []
     warmup_steps = {}
@@ -493,9 +518,7 @@ def main(argv=None):
         f"{args.episodes} training episodes per seed (at most 80 steps each; episodes end at the goal), "
         f"{args.warmup_episodes} warm-up episodes, one update per env step after them (actor and critic from the "
         f"first update: arbjax's presets hold the actor back for {train.PRESETS['paper'].ddpg.actor_delay_episodes} "
-        "episodes more, which SB3 cannot, so that is off here; arbjax's run program: "
-        + ("the warm-up episodes a loop of their own" if args.run_form == "two-loops" else
-           "one loop, the warm-up's updates computed and masked") + "); batch "
+        "episodes more, which SB3 cannot, so that is off here); batch "
         f"{args.batch_size}, "
         f"buffer {args.buffer_size:,}, actor lr {args.actor_lr:g}, critic lr {args.critic_lr:g}, "
         f"gamma {args.gamma:g}, tau {args.tau:g}, Gaussian action noise std {args.noise:g}; reward: combined "
@@ -521,6 +544,7 @@ def main(argv=None):
         "tests/test_gym_adapter.py)." + notes_sb3
         + (f" arbjax's seeds are split over {args.devices} devices (`--devices`; a seed count they do not divide "
            "runs on one)." if args.devices > 1 else "")
+        + _forms_note(runs, args)
         + _cache_reads_note(runs)
         + f" Host load average (1 min) at the start and the end: {load_start:.1f}, {os.getloadavg()[0]:.1f}.")
     if args.save_json:
