@@ -111,16 +111,36 @@ def run_form(args, seeds: int) -> str:
     return "two-loops" if jax.default_backend() == "cpu" and seeds > 1 else "one-loop"
 
 
-def make_arbjax(arb_env, args, networks: str, form: str = "two-loops"):
+def start_episode(form: str) -> int | None:
+    """The run's `start_episode` for a form. `two-loops`: a known start (0), so the warm-up
+    episodes are a loop of their own without the update; `one-loop`: none, the main job's chunk
+    form, every step's update computed and masked in the warm-up (the env step once in the
+    program, not twice). The same updates; XLA may round the two programs differently in the last
+    bits."""
+    forms = {"two-loops": 0, "one-loop": None}
+    if form not in forms:
+        raise ValueError(f"run form {form!r}: choose from {', '.join(forms)}")
+    return forms[form]
+
+
+def saved_run_args(record: dict) -> dict:
+    """The budget and hyperparameters (`_RUN_ARGS`) of a `--save-json` record. A record from
+    before `--run-form` ran two loops."""
+    args = dict(record["args"])
+    args.setdefault("run_form", "two-loops")
+    missing = [name for name in _RUN_ARGS if name not in args]
+    if missing:
+        raise ValueError(f"the saved run's args lack {', '.join(missing)}")
+    return {name: args[name] for name in _RUN_ARGS}
+
+
+def make_arbjax(arb_env, args, networks: str, form: str):
     """(init(keys) -> states, run(states) -> (states, metrics), actor apply, shapes(keys) -> the
-    states' shapes without tracing the pretraining), all vmapped."""
+    states' shapes without tracing the pretraining), all vmapped; the run of `form`
+    (`start_episode`)."""
+    start = start_episode(form)
     config = ddpg_config(args, arb_env.env.config.episode_length)
     combined = jnp.int32(arbitration.VARIANTS.index("combined"))
-    # `two-loops`: a known start (0), so the warm-up episodes are a loop of their own without the
-    # update; `one-loop`: the main job's chunk form, every step's update computed and masked in the
-    # warm-up (the env step once in the program, not twice). The same updates; XLA may round the
-    # two programs differently in the last bits.
-    start = 0 if form == "two-loops" else None
     if networks == "paper":
         pretrain = learning.PretrainConfig(episodes=args.pretrain_episodes, head_steps=args.pretrain_steps,
                                               actor_steps=args.pretrain_steps)
@@ -175,7 +195,7 @@ def run_arbjax(arb_env, args, networks: str, seeds: int, warm: bool = False) -> 
     keys = jax.device_put(keys, split)
     # Each row compiles or reads back its programs as a new process would, none from memory. The
     # earlier rows' executables are freed here, before the clock starts: a new process has none
-    # to free (on a CPU that took 0.15 s of a 1.4 s warm row).
+    # to free.
     exported.forget()
     start = time.perf_counter()
     key = ("vs_sb3", networks, seeds, devices, args.unroll, form, {n: getattr(args, n) for n in _RUN_ARGS},
@@ -316,20 +336,23 @@ def table_rows(runs: list[Run], sb3: dict[int, Run]) -> list[list[str]]:
     return rows
 
 
-def _forms_note(runs: list[Run], args) -> str:
-    """Which form each arbjax row's run program took (`run_form`)."""
+def _forms_note(runs: list[Run], args, saved: bool = False) -> str:
+    """Which form each arbjax row's run program took (`run_form`); `saved`: the rows are a
+    `--rows-from` record's, so its command, not this one, chose the form."""
     described = {"two-loops": "the warm-up episodes a loop of their own, without updates",
-                 "one-loop": "one loop, the warm-up's updates computed and masked"}
-    forms: dict[str, list[str]] = {}
+                 "one-loop": "one loop, the warm-up's updates computed and masked",
+                 None: "a form the record does not say"}
+    forms: dict[str | None, list[str]] = {}
     for r in runs:
         if not r.name.startswith("SB3"):
             label = f"{r.networks} x{r.seeds}"
-            rows = forms.setdefault(r.run_form or args.run_form, [])
+            rows = forms.setdefault(r.run_form or (None if args.run_form == "auto" else args.run_form), [])
             if label not in rows:
                 rows.append(label)
     if not forms:
         return ""
-    return (f" arbjax's run program (`--run-form {args.run_form}`): "
+    how = "as the saved run made it" if saved else f"`--run-form {args.run_form}`"
+    return (f" arbjax's run program ({how}): "
             + "; ".join(f"{described[f]} ({', '.join(rows)})" for f, rows in forms.items()) + ".")
 
 
@@ -373,7 +396,7 @@ def main(argv=None):
     parser.add_argument("--run-form", choices=("auto", "two-loops", "one-loop"), default="auto",
                         help="arbjax's run program: the warm-up episodes a loop of their own (two-loops), or "
                              "one loop whose warm-up updates are masked (one-loop, the main job's chunk); auto: "
-                             "two-loops on a CPU, one-loop on an accelerator (docs/performance.md)")
+                             "two-loops only on a CPU with several seeds, else one-loop (docs/performance.md)")
     parser.add_argument("--arbjax-nets", default="paper,mlp", help="comma-separated: paper, mlp")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--eval-seed", type=int, default=10_000)
@@ -427,8 +450,8 @@ def main(argv=None):
     rows_record = None
     if args.rows_from:  # render a saved run: its own command, date and device go in the notes
         rows_record = json.loads(pathlib.Path(args.rows_from).read_text())
-        for name in _RUN_ARGS:  # the saved run's budget and hyperparameters describe its rows
-            setattr(args, name, rows_record["args"].get(name, "two-loops" if name == "run_form" else None))
+        for name, value in saved_run_args(rows_record).items():  # the saved run's budget and hyperparameters
+            setattr(args, name, value)
         runs = [Run.from_json(d) for d in rows_record["runs"] if not d["name"].startswith("SB3")]
     for seeds in () if args.rows_from else ((args.seeds,) if args.skip_one_seed else (1, args.seeds)):
         for net in nets:
@@ -544,7 +567,7 @@ def main(argv=None):
         "tests/test_gym_adapter.py)." + notes_sb3
         + (f" arbjax's seeds are split over {args.devices} devices (`--devices`; a seed count they do not divide "
            "runs on one)." if args.devices > 1 else "")
-        + _forms_note(runs, args)
+        + _forms_note(runs, args, saved=bool(args.rows_from))
         + _cache_reads_note(runs)
         + f" Host load average (1 min) at the start and the end: {load_start:.1f}, {os.getloadavg()[0]:.1f}.")
     if args.save_json:
