@@ -450,7 +450,11 @@ def main(argv=None):
     rows_record = None
     if args.rows_from:  # render a saved run: its own command, date and device go in the notes
         rows_record = json.loads(pathlib.Path(args.rows_from).read_text())
-        for name, value in saved_run_args(rows_record).items():  # the saved run's budget and hyperparameters
+        try:
+            saved = saved_run_args(rows_record)
+        except ValueError as err:
+            parser.error(f"--rows-from={args.rows_from}: {err}")
+        for name, value in saved.items():  # the saved run's budget and hyperparameters describe its rows
             setattr(args, name, value)
         runs = [Run.from_json(d) for d in rows_record["runs"] if not d["name"].startswith("SB3")]
     for seeds in () if args.rows_from else ((args.seeds,) if args.skip_one_seed else (1, args.seeds)):
