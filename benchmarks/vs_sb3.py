@@ -51,9 +51,10 @@ from arbjax.run.program import TASK_DDPG
 from arbjax.task import arbitration, gym_adapter, learning
 
 try:
-    from benchmarks import _common
+    from benchmarks import _common, compile_time
 except ImportError:  # run as a script from the benchmarks folder
     import _common
+    import compile_time
 
 # SB3 MLPs as close to the paper's networks as an MLP gets (see the notes of the table):
 # actor: head 3 x 32 -> 3 x 16 -> tanh; critic: head 3 x 32 -> 2 x 128.
@@ -152,6 +153,15 @@ def make_arbjax(arb_env, args, networks: str, form: str):
     actor = ddpg.make_networks(config, arb_env.observation_size, arb_env.action_size).actor
     init = jax.vmap(fns.init)
     return init, jax.vmap(lambda s: fns.run_episodes(s, args.episodes, start)), actor.apply, init
+
+
+def run_program_sizes(arb_env, args, seeds: int, form: str) -> dict[str, int]:
+    """{platform: StableHLO ops} of the paper networks' run program for `seeds` seeds in `form`,
+    lowered on the state's shapes alone (`compile_time.op_count`), for the CPU and for CUDA."""
+    _, run, _, shapes_of = make_arbjax(arb_env, args, "paper", form)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(args.seed), i))(jnp.arange(seeds))
+    traced = jax.jit(run, compiler_options=dict(sharding.LOOP_COMPILER_OPTIONS)).trace(jax.eval_shape(shapes_of, keys))
+    return {platform: compile_time.op_count(traced.lower(lowering_platforms=(platform,))) for platform in ("cpu", "cuda")}
 
 
 def make_evaluate(arb_env, actor_apply):
@@ -422,6 +432,9 @@ def main(argv=None):
     parser.add_argument("--rows-from", default=None,
                         help="a --save-json file of a --skip-sb3 run (e.g. on a GPU machine): render its arbjax rows "
                              "against --sb3-from's SB3 rows instead of training (nothing runs)")
+    parser.add_argument("--sizes-only", action="store_true",
+                        help="print the paper run program's StableHLO ops (CPU and CUDA) in each --run-form, for "
+                             "one seed and --seeds, lowered on shapes alone; nothing trains")
     parser.add_argument("--no-append", action="store_true", help="print only, record nothing (benchmarks/results, README.md)")
     args = parser.parse_args(argv)
     nets = tuple(n for n in args.arbjax_nets.split(",") if n)
@@ -445,6 +458,12 @@ def main(argv=None):
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
         compilation.enable_cache()  # that folder (set above), and the compile messages' cache counts
     arb_env = gym_adapter.default_arb_env()
+    if args.sizes_only:
+        for seeds in (1, args.seeds):
+            for form in ("two-loops", "one-loop"):
+                print(f"paper x{seeds} {form}: " + ", ".join(
+                    f"{platform} {ops} ops" for platform, ops in run_program_sizes(arb_env, args, seeds, form).items()))
+        return 0
     runs: list[Run] = []
     warmup_steps = {}
     rows_record = None
