@@ -18,9 +18,9 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[3] / "benchmarks"))
 import jax  # noqa: E402
+import vs_sb3  # noqa: E402
 from jax.experimental import serialize_executable  # noqa: E402
 
-import vs_sb3  # noqa: E402
 from arbjax import compilation, sharding, train  # noqa: E402
 from arbjax.task import gym_adapter  # noqa: E402
 
