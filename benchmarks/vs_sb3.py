@@ -33,11 +33,13 @@ On a GPU machine `--skip-sb3` gives the arbjax rows of that device (SB3 stays a 
 from __future__ import annotations
 
 import argparse
+import atexit
 import dataclasses
 import io
 import json
 import os
 import pathlib
+import shutil
 import tempfile
 import time
 
@@ -261,6 +263,7 @@ def run_sb3(arb_env, args, seed: int, total_steps: int, learning_starts: int) ->
     """One SB3 DDPG run (impure): (learn seconds, gradient updates, eval success rate)."""
     import torch
     from stable_baselines3 import DDPG
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.noise import NormalActionNoise
 
     class TwoRateDDPG(DDPG):
@@ -287,6 +290,7 @@ def run_sb3(arb_env, args, seed: int, total_steps: int, learning_starts: int) ->
         device="cpu", seed=seed, verbose=0)
     for group in model.actor.optimizer.param_groups:
         group["lr"] = args.actor_lr
+    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's own would make an empty SB3-<date> folder in /tmp each run
     start = time.perf_counter()
     model.learn(total_timesteps=int(total_steps))
     learn_s = time.perf_counter() - start
@@ -453,7 +457,9 @@ def main(argv=None):
         parser.error("--rows-from needs --skip-sb3 and --sb3-from")
     load_start = os.getloadavg()[0]
     if not args.rows_from:  # before any compile: the cold rows fill a fresh persistent cache, the warm rows load it
-        jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="arbjax-vs-sb3-cache-"))
+        cache_dir = tempfile.mkdtemp(prefix="arbjax-vs-sb3-cache-")
+        atexit.register(shutil.rmtree, cache_dir, ignore_errors=True)  # the run's own, so not left in /tmp
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
         compilation.enable_cache()  # that folder (set above), and the compile messages' cache counts

@@ -102,3 +102,19 @@ def test_make_arbjax_runs_the_form_it_is_given(monkeypatch):
         run = vs_sb3.make_arbjax(env, args, "mlp", form)[1]
         run(np.zeros(2, np.float32))
     assert seen == [(20, 0), (20, None)]
+
+
+def test_an_sb3_run_leaves_no_log_folder(tmp_path, monkeypatch):
+    """SB3's own logger makes an empty `SB3-<date>` folder in the temporary folder at each
+    `learn()`; the benchmark gives its model a logger with no outputs instead."""
+    pytest.importorskip("stable_baselines3")
+    from arbjax.task import gym_adapter
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.setattr(vs_sb3.tempfile, "tempdir", None)  # gettempdir() reads TMPDIR afresh
+    args = argparse.Namespace(torch_threads=1, actor_lr=1e-3, critic_lr=1e-3, buffer_size=100, batch_size=4,
+                              tau=0.005, gamma=0.95, noise=0.1, eval_episodes=1, eval_seed=0)
+    learn_s, updates, success = vs_sb3.run_sb3(gym_adapter.default_arb_env(), args, seed=0, total_steps=8,
+                                               learning_starts=4)
+    assert updates > 0 and 0.0 <= success <= 1.0
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3-")] == []  # (torch makes its own cache there)
