@@ -135,8 +135,10 @@ class WithoutLines:
 
 def json_loads(text: str | bytes, **kwargs) -> object:
     """`json.loads`, where every way `text` fails to be JSON that Python can hold is a
-    `json.JSONDecodeError`: also a nesting deeper than the interpreter's recursion allows, and an
-    integer of more digits than it converts."""
+    `json.JSONDecodeError`: also a nesting deeper than the interpreter's recursion allows, an
+    integer of more digits than it converts, and an object that names a key twice (which
+    `json.loads` would read as its last value, unseen; arbjax's writers name each key once)."""
+    kwargs.setdefault("object_pairs_hook", _unique_keys)
     try:
         return json.loads(text, **kwargs)
     except (json.JSONDecodeError, UnicodeDecodeError):
@@ -145,6 +147,15 @@ def json_loads(text: str | bytes, **kwargs) -> object:
         raise json.JSONDecodeError("nested too deeply", str(text[:0]), 0) from None
     except ValueError as err:  # int()'s digit limit, raised from inside the decoder
         raise json.JSONDecodeError(str(err), str(text[:0]), 0) from None
+
+
+def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    data = dict(pairs)
+    if len(data) != len(pairs):
+        seen: set[str] = set()
+        twice = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise ValueError(f"the key {twice!r} is named twice in one object")
+    return data
 
 
 # ------------------------------------------------------------------ output folders

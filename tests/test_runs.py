@@ -48,6 +48,9 @@ def test_config_round_trip_and_atomic_write(tmp_path):
     (None, "not a run folder"), ("", "damaged, not JSON"), ('{"version": 3, "seeds": 2', "damaged, not JSON"),
     ("[1, 2]", "not a run config"), ('{"version": 3, "colour": "red"}', "unknown keys ['colour']"),
     ('{"version": 9}', "version 9"), ('{"version": 3, "fused_update": "on"}', "GPU kernels that arbjax does not have"),
+    ('{"version": 4.0}', "version 4.0"), ('{"version": true}', "version True"),
+    ('{"version": 4, "seeds": 2, "seeds": 3}', "damaged, not JSON (the key 'seeds' is named twice in one object"),
+    ('{"version": 4, "ddpg": {"gamma": 0.9, "gamma": 0.5}}', "the key 'gamma' is named twice"),
 ])
 def test_a_bad_config_is_one_error_naming_the_file(tmp_path, text, words):
     if text is not None:
@@ -279,3 +282,14 @@ def test_checkpoints_wait_out_the_interval_from_the_start_and_from_each_write(tm
     checkpoints.close()
     assert offered == [False, False, True, False, False, True, False]
     assert writes == checkpoints.written == [6, 12, 16]
+
+
+def test_every_reader_refuses_a_key_named_twice():
+    """`errors.json_loads`, which the run's, the sub-policy's, the dataset's and the recordings'
+    readers use: an object naming a key twice is damaged JSON, at any depth, not its last value."""
+    from arbjax import errors
+
+    assert errors.json_loads('{"a": {"b": 1}, "c": [{"b": 2}, {"b": 3}]}') == {"a": {"b": 1}, "c": [{"b": 2}, {"b": 3}]}
+    for text, key in (('{"a": 1, "a": 1}', "a"), ('[{"x": {"y": 1, "z": 2, "y": 3}}]', "y")):
+        with pytest.raises(json.JSONDecodeError, match=f"the key '{key}' is named twice"):
+            errors.json_loads(text)

@@ -106,9 +106,9 @@ def migrate(data: dict[str, Any], source: str) -> tuple[dict[str, Any], dict[str
         if value != "off":
             raise UsageError(f"{source}: {key}={value!r}: this run used GPU kernels that arbjax does not have; "
                              "it cannot be continued here")
-    if version not in (1, 2, 3, RUN_VERSION):
+    if type(version) is not int or version not in (1, 2, 3, RUN_VERSION):  # 4.0 and true are not versions
         raise UsageError(f"{source}: run folder version {version!r}, expected {RUN_VERSION}")
-    if version == RUN_VERSION:
+    if version == RUN_VERSION:  # a key this version added later is missing from older folders: its default
         ddpg = data.pop("ddpg", {})
         if not isinstance(ddpg, dict):
             raise UsageError(f"{source}: ddpg={ddpg!r} is not an object")
