@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import fnmatch
 import json
+import logging
 import os
 import pathlib
 import re
@@ -156,6 +157,35 @@ def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
         twice = next(k for k, _ in pairs if k in seen or seen.add(k))
         raise ValueError(f"the key {twice!r} is named twice in one object")
     return data
+
+
+def quiet_failed_restore(path: str | os.PathLike) -> None:
+    """After orbax failed to read the checkpoint at `path` (impure): what its other reads report
+    afterwards is dropped. Those reads were still in flight on tensorstore's threads when the first
+    error ended orbax's event loop; each then completes into the closed loop, which Python reports
+    as an unraisable `RuntimeError: Event loop is closed`, and asyncio logs each failed read's task
+    as "Task exception was never retrieved": tracebacks after the command's one-line error. Every
+    other unraisable exception and log line goes where it went before."""
+    where = str(pathlib.Path(path).resolve())
+    _QUIET_PATHS.add(where)
+    if not _QUIET_PATHS - {where}:  # the first failure in this process: install both filters once
+        previous = sys.unraisablehook
+
+        def unraisable(args):
+            if not (type(args.exc_value) is RuntimeError and str(args.exc_value) == "Event loop is closed"):
+                previous(args)
+
+        sys.unraisablehook = unraisable
+        logging.getLogger("asyncio").addFilter(_orphaned_read)
+
+
+_QUIET_PATHS: set[str] = set()
+
+
+def _orphaned_read(record: logging.LogRecord) -> bool:
+    message = record.getMessage()
+    return not (message.startswith("Task exception was never retrieved")
+                and any(where in message for where in _QUIET_PATHS))
 
 
 # ------------------------------------------------------------------ output folders

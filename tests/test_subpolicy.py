@@ -241,3 +241,38 @@ def test_cli_removes_a_killed_saves_folder_before_training(tmp_path, monkeypatch
     with pytest.raises(RuntimeError, match=r"training started beside \['out.tmp-2', 'out.tmp-3'\]"):
         cli.main(["--dataset", str(tmp_path / "ds.npz"), "--out", str(tmp_path / "out")])
     assert (mine / "thesis.tex").read_text() == "mine"
+
+
+_DAMAGED_LOADS = """
+import sys
+from arbjax import subpolicy
+for _ in range(10):
+    try:
+        subpolicy.load(sys.argv[1])
+    except ValueError as err:
+        assert "could not restore the parameters" in str(err), err
+class Other:
+    def __del__(self):
+        raise KeyError("another unraisable error")
+Other()
+import time; time.sleep(0.3)  # for the last reads still in flight
+"""
+
+
+def test_a_damaged_checkpoint_is_the_error_alone(tmp_path):
+    """orbax's reads still in flight when the first one fails complete into its closed event loop:
+    without `errors.quiet_failed_restore` each was an unraisable "Event loop is closed" traceback
+    or an asyncio "Task exception was never retrieved" log after the error (17 in 10 loads here).
+    Other unraisable errors are still reported."""
+    import subprocess
+    import sys
+
+    bad = tmp_path / "damaged"
+    shutil.copytree(subpolicy.packaged_checkpoint(), bad)
+    for chunk in (bad / "params").rglob("ocdbt.process_0/d/*"):
+        chunk.write_bytes(b"\0" * 40)  # each parameter file cut short
+    proc = subprocess.run([sys.executable, "-c", _DAMAGED_LOADS, str(bad)], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "Event loop is closed" not in proc.stderr and "never retrieved" not in proc.stderr, proc.stderr
+    assert proc.stderr.count("Traceback") == 1 and "another unraisable error" in proc.stderr, proc.stderr

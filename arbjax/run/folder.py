@@ -36,7 +36,7 @@ import numpy as np
 
 from arbjax import sharding
 from arbjax._validate import Fields
-from arbjax.errors import UsageError, json_loads, marker, write_atomic
+from arbjax.errors import UsageError, json_loads, marker, quiet_failed_restore, write_atomic
 from arbjax.run.program import MAX_COUNT, TrainConfig
 
 RUN_VERSION = 4
@@ -249,6 +249,7 @@ def load_checkpoint(path: pathlib.Path, shape_tree):
     try:
         state = ocp.PyTreeCheckpointer().restore(pathlib.Path(path).resolve(), item=target)
     except Exception as err:  # orbax raises many types for damaged or foreign files
+        quiet_failed_restore(path)
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise UsageError(f"{path}: damaged, or not a checkpoint of this run's program ({first[:200]})") from err
     leaves, want = jax.tree_util.tree_leaves_with_path(state), jax.tree_util.tree_leaves(target)

@@ -19,7 +19,7 @@ import numpy as np
 
 from arbjax import env as env_lib
 from arbjax import subpolicy as subpolicy_lib
-from arbjax.errors import UsageError
+from arbjax.errors import UsageError, quiet_failed_restore
 from arbjax.run import folder as runs
 from arbjax.run.program import TrainConfig, make_task
 from arbjax.task import arbitration, methods
@@ -100,6 +100,7 @@ def check_agents(path: pathlib.Path, shapes: Any) -> None:
         stored = meta.item_metadata["actor_params"]
         held = {int(leaf.shape[0]) for leaf in jax.tree_util.tree_leaves(stored) if len(leaf.shape)}
     except Exception as err:  # orbax raises many types for damaged or foreign files
+        quiet_failed_restore(path)
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise UsageError(f"{path}: damaged, or not a checkpoint of this run's program ({first[:200]})") from err
     want = {int(s.shape[0]) for s in jax.tree_util.tree_leaves(shapes)}
@@ -118,6 +119,7 @@ def load_actors(path: pathlib.Path, shapes: Any) -> Any:
         restored = ocp.PyTreeCheckpointer().restore(
             pathlib.Path(path).resolve(), args=ocp.args.PyTreeRestore(item=target, partial_restore=True))
     except Exception as err:  # orbax raises many types for damaged or foreign files
+        quiet_failed_restore(path)
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise UsageError(f"{path}: damaged, or not a checkpoint of this run's program ({first[:200]})") from err
     got = restored["actor_params"]

@@ -164,6 +164,7 @@ def _load(directory: pathlib.Path, env_config: env_lib.EnvConfig | None) -> SubP
     try:
         params = ocp.PyTreeCheckpointer().restore((directory / "params").resolve(), item=target)
     except Exception as err:  # orbax raises many types for damaged files
+        errors.quiet_failed_restore(directory / "params")
         raise ValueError(f"{directory}: could not restore the parameters ({err})") from err
     shapes_ok = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: np.shape(a) == np.shape(b), params, target))
     if not shapes_ok:
