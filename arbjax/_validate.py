@@ -33,6 +33,8 @@ from typing import Any, NoReturn
 import jax
 import numpy as np
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # past it a config's number is inf in the programs
+
 
 def describe(low: float = -math.inf, high: float = math.inf, open_low: bool = False,
              open_high: bool = False) -> str:
@@ -117,7 +119,7 @@ class Fields:
     def number(self, *fields: str, low: float = -math.inf, high: float = math.inf,
                open_low: bool = False, open_high: bool = False, scalar: bool = False) -> None:
         """Each field a finite real number in the interval, or an array of them (every element
-        checked) unless `scalar`."""
+        checked) unless `scalar`; finite in float32 too (the programs' floats: 1e39 is inf there)."""
         why = "must be a finite number " + describe(low, high, open_low, open_high)
         for field in fields:
             value = getattr(self.config, field)
@@ -131,7 +133,8 @@ class Fields:
                 if self.placeholders:
                     continue
                 self.fail(field, why.rstrip())
-            if (scalar and x.ndim) or not (np.all(np.isfinite(x)) and np.all(within(x, low, high, open_low, open_high))):
+            if (scalar and x.ndim) or not (np.all(np.abs(x) <= FLOAT32_MAX)
+                                           and np.all(within(x, low, high, open_low, open_high))):
                 self.fail(field, why.rstrip())
 
     def integer(self, *fields: str, low: int = 1, high: float = math.inf) -> None:

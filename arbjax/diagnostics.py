@@ -230,10 +230,15 @@ def _main(argv: list[str] | None) -> int:
     try:
         if not 1 <= args.episodes <= MAX_COUNT:
             raise ValueError(f"--episodes={args.episodes}: must be an integer in [1, {MAX_COUNT}]")
+        evaluate.evaluation.check_seed(args.seed)
         user_names = tuple(u for u in args.users.split(",") if u)
         bad = [u for u in user_names if u not in arbitration.EVAL_USERS]
         if bad or not user_names:
             raise ValueError(f"--users={args.users}: choose from {arbitration.EVAL_USERS}")
+        given = [options.flag_of(f) for f in args.run_options if getattr(args, f) is not None]
+        if args.run is not None and given:  # a run is diagnosed with its own config.json's options
+            raise ValueError(f"{given[0]}: a task option is for the task alone; --run={args.run} is "
+                             "diagnosed with its own options (drop one or the other)")
         if args.run is not None:
             run = _load_run(args.run)
             config = run.config

@@ -152,6 +152,7 @@ def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Cal
         raise UsageError(f"--run={args.run}: {err}") from None
     episodes = config.eval_episodes if args.episodes is None else args.episodes
     evaluation.check_episodes(episodes, args.paper_episodes)
+    evaluation.check_seed(args.seed)
     found = runs.checkpoints(run_dir)
     if not found:
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")

@@ -133,7 +133,10 @@ def _main(argv: list[str] | None) -> int:
         evaluate.check_output(pathlib.Path(args.run or f"runs/{config.preset}"))
     if not args.no_eval:  # the evaluation that follows the training is checked before it
         evaluation.check_memory(config.validate(), config.eval_episodes, "--eval-episodes")
-    sharding.initialize_distributed_from_env()
+    try:
+        sharding.initialize_distributed_from_env()
+    except ValueError as err:  # a bad ARBJAX_* variable, named
+        raise UsageError(str(err)) from None
     # The evaluation's programs compile while the training's compile and run (unless the run
     # stops early, or only on the first of several processes, which evaluates).
     ahead = None if args.no_eval or args.stop_after is not None or not sharding.is_primary() else evaluation.compile_ahead

@@ -293,3 +293,102 @@ def test_every_reader_refuses_a_key_named_twice():
     for text, key in (('{"a": 1, "a": 1}', "a"), ('[{"x": {"y": 1, "z": 2, "y": 3}}]', "y")):
         with pytest.raises(json.JSONDecodeError, match=f"the key '{key}' is named twice"):
             errors.json_loads(text)
+
+
+_HOLD_LOCK = """
+import fcntl, os, sys, time
+fd = os.open(sys.argv[1], os.O_RDONLY)
+fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+print("held", flush=True)
+time.sleep(60)
+"""
+
+
+def _marked_run(run, config):
+    from arbjax.errors import MARKER
+
+    run.mkdir()
+    (run / MARKER).write_text(json.dumps({"written_by": "arbjax.train"}))
+    runs.write_config(run, config)
+
+
+def test_a_run_another_process_trains_is_refused_before_anything_changes(tmp_path):
+    """Two trainers of one run folder mixed their metrics and checkpoints, each exiting 0 (and a
+    resume deleted the other's half-written checkpoint): the trainer holds a lock on the folder
+    (`folder.RunLock`), and a second `train` into it, resumed or `--overwrite`, is refused first."""
+    import subprocess
+    import sys
+
+    from arbjax.run import training
+
+    config = TrainConfig(seeds=1, chunk=2, ddpg=TrainConfig().ddpg.replace(
+        num_episodes=4, warmup_episodes=1, actor_delay_episodes=1)).validate()
+    run = tmp_path / "run"
+    _marked_run(run, config)
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "000004.partial").mkdir()  # the other trainer's checkpoint, half written
+    before = sorted(p.relative_to(run) for p in run.rglob("*"))
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(run)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        for how in ({"resume": True}, {"overwrite": True}):
+            with pytest.raises(UsageError, match=re.escape(f"--run={run}: another process is training into it")):
+                training.train(config, run, progress=False, compile_cache=False, **how)
+        with pytest.raises(UsageError, match="another process is training into it"):
+            training._start_folder(run, config, resume=True, overwrite=False)  # past the check, as in a race
+        assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
+    finally:
+        holder.kill()
+        holder.wait()
+    lock = runs.RunLock(run)  # free again once the holder is gone
+    with pytest.raises(UsageError, match="another process is training into it"):
+        runs.check_not_training(run)
+    lock.close()
+    runs.check_not_training(run)
+
+
+def test_a_resumed_runs_timings_add_its_segments(tmp_path, capsys):
+    """timings.json held only the last segment's seconds: a resume of a finished run replaced a
+    50 s set-up and its training with the resume's 1 s and nothing."""
+    assert runs.read_timings(tmp_path) is None
+    first = {"setup_s": 50.0, "train_s": 3.0, "env_steps": 568.0}
+    write_atomic(tmp_path / "timings.json", json.dumps(first))
+    both = runs.add_timings(runs.read_timings(tmp_path), {"setup_s": 1.5, "train_s": 0.5, "env_steps": 600.0})
+    assert both == {"setup_s": 51.5, "train_s": 3.5, "segments": 2, "env_steps": 600.0}
+    write_atomic(tmp_path / "timings.json", json.dumps(both))
+    assert runs.add_timings(runs.read_timings(tmp_path), {"setup_s": 1, "train_s": 1, "env_steps": 1})["segments"] == 3
+    for damaged in ("{half", '{"setup_s": "50", "train_s": 3}', "[1]"):
+        (tmp_path / "timings.json").write_text(damaged)
+        assert runs.read_timings(tmp_path) is None
+        assert "timings.json: damaged" in capsys.readouterr().err
+    assert runs.add_timings(None, first) == {**first, "segments": 1}
+
+
+def test_a_failed_saves_orbax_folder_goes_at_the_next_start(tmp_path):
+    """orbax writes `NNNNNN.partial` through `NNNNNN.partial.orbax-checkpoint-tmp`; a save that
+    failed (a full disk) left that folder after every restart."""
+    run = tmp_path / "run"
+    _marked_run(run, TrainConfig())
+    root = run / "checkpoints"
+    for name in ("000002", "000004.partial", "000006.partial.orbax-checkpoint-tmp", "notes.partial.orbax-checkpoint-tmp"):
+        (root / name).mkdir(parents=True)
+    runs.remove_partial_checkpoints(run)
+    assert sorted(p.name for p in root.iterdir()) == ["000002", "notes.partial.orbax-checkpoint-tmp"]
+
+
+def test_a_config_of_numpy_numbers_and_paths_is_written_as_json(tmp_path):
+    """The library's `TrainConfig` takes NumPy numbers and paths (its checks do), and config.json
+    raised a TypeError for them after the folder was made, leaving a folder no resume could read."""
+    config = TrainConfig(seed=np.int64(3), subpolicy=pathlib.Path("/data/sp"),
+                         ddpg=TrainConfig().ddpg.replace(actor_lr=np.float32(1e-3))).validate()
+    runs.write_config(tmp_path, config)
+    back = runs.read_config(tmp_path)
+    assert (back.seed, back.subpolicy, back.ddpg.actor_lr) == (3, "/data/sp", float(np.float32(1e-3)))
+
+
+def test_a_number_past_float32_is_refused(tmp_path):
+    """The programs' floats are float32, where 1e39 is inf: it passed as finite and gave NaNs."""
+    for field, flag, value in (("intent_beta", "--intent-beta", 1e39), ("collision_reward", "--collision-reward", -1e39)):
+        with pytest.raises(ValueError, match=re.escape(f"{flag}={value}: must be a finite number")):
+            TrainConfig(**{field: value}).validate()
+    TrainConfig(intent_beta=1e30).validate()

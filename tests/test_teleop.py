@@ -692,6 +692,24 @@ def test_http_front_caps_the_connections_of_one_client(loaded, tmp_path, monkeyp
         thread.join(timeout=5)
 
 
+def test_the_printed_url_carries_any_token_and_the_seed_is_checked():
+    """The URL the server prints held the token unquoted: a "+" read back as a space, "&" and
+    "#" cut it short, so the page refused its own link (403). And a --seed past int64 passed the
+    config's checks, to fail after the run's compile."""
+    import urllib.parse
+
+    for token in ("abcd+efgh", "ab&cd#ef%41", "plain-token-1"):
+        config = server.TeleopConfig(access_token=token).validate()
+        srv = server.TeleopServer(("127.0.0.1", 0), types.SimpleNamespace(config=config))  # bound, never served
+        try:
+            assert urllib.parse.parse_qs(urllib.parse.urlsplit(srv.url).query)["token"] == [token], srv.url
+        finally:
+            srv.server_close()
+    with pytest.raises(ValueError, match=r"seed=18446744073709551616: must be an integer in \[-2\*\*63, 2\*\*63\)"):
+        server.TeleopConfig(seed=2**64).validate()
+    server.TeleopConfig(seed=2**63 - 1).validate()
+
+
 def test_access_token_beyond_loopback(loaded, tmp_path):
     session = make_session(loaded, tmp_path, port=0, method="direct", access_token="correct-horse-battery")
     srv, thread = server.serve_in_thread(session)

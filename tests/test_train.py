@@ -685,3 +685,53 @@ def test_kill_9_at_any_point_resumes_to_the_same_run(killed_runs, fault):
     assert name_a == name_b == "000004" and len(a) == len(b)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_a_seed_an_env_variable_or_a_flag_mix_that_cannot_run_is_one_line(tmp_path, capsys, monkeypatch):
+    """A --seed past int64 (evaluate, diagnostics) raised OverflowError after the run was loaded;
+    a bad ARBJAX_* variable of a multi-host job raised a traceback; `diagnostics --run` silently
+    diagnosed the run's own task where a task flag asked for another. Each is now one error line,
+    exit 2, with nothing written."""
+    from arbjax.errors import MARKER
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / MARKER).write_text(json.dumps({"written_by": "arbjax.train"}))
+    runs.write_config(run, arbjax.TrainConfig())
+    big = str(2**64)
+    cases = [
+        (evaluate.main, ["--run", str(run), "--seed", big, "--out", str(tmp_path / "eval")],
+         f"error: --seed={big}: must be an integer in [-2**63, 2**63)"),
+        (diagnostics.main, ["--seed", big, "--episodes", "2", "--users", "straight", "--out", str(tmp_path / "d1")],
+         f"error: --seed={big}: must be an integer in [-2**63, 2**63)"),
+        (diagnostics.main, ["--run", str(run), "--scene", "tall", "--episodes", "2", "--out", str(tmp_path / "d2")],
+         f"error: --scene: a task option is for the task alone; --run={run} is diagnosed with its own options"),
+    ]
+    for main, argv, want in cases:
+        assert main(argv) == 2, argv
+        err = [line for line in capsys.readouterr().err.splitlines() if line and not line.startswith("Failed to import")]
+        assert len(err) == 1 and err[0].startswith(want), err
+    for env in (("ARBJAX_NUM_PROCESSES", "two"), ("ARBJAX_PROCESS_ID", "0"), ("ARBJAX_COORDINATOR", "localhost:1234")):
+        monkeypatch.setenv(*env)
+    assert train.main(TINY + ["--run", str(tmp_path / "new")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: ARBJAX_NUM_PROCESSES='two': must be an integer"], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_a_relative_subpolicy_is_kept_as_the_folder_it_names(tmp_path, monkeypatch):
+    """config.json kept `--subpolicy sp` as typed, so the run loaded only from the folder it was
+    trained in (and from another folder holding an `sp`, that one, silently)."""
+    from arbjax.run import training
+
+    seen = []
+
+    def stop(config, run_dir, **kwargs):
+        seen.append(config.subpolicy)
+        raise runs.UsageError("stopped here")
+
+    monkeypatch.setattr(training, "check", stop)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(runs.UsageError, match="stopped here"):
+        training.train(arbjax.TrainConfig(subpolicy="sp"), tmp_path / "run", progress=False)
+    assert seen == [str(tmp_path / "sp")]

@@ -91,6 +91,12 @@ def check_episodes(episodes: int, paper_episodes: int) -> None:
             raise UsageError(f"{flag}={value!r}: must be an integer in [2, {MAX_COUNT}]")
 
 
+def check_seed(seed: int, flag: str = "--seed") -> None:
+    """UsageError naming the flag unless `seed` is an integer a PRNG key takes (an int64)."""
+    if not isinstance(seed, int) or isinstance(seed, bool) or not -2**63 <= seed < 2**63:
+        raise UsageError(f"{flag}={seed!r}: must be an integer in [-2**63, 2**63)")
+
+
 # Bytes of the sound protocol's per-step trace per step and rollout (45 for the paper's task:
 # positions, actions, flags, the decision-point verdict and its measures), and of its per-episode
 # statistics; tests/test_evaluate.py pins them against the rollout's output shapes.
@@ -156,6 +162,7 @@ def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,
     config = run.config
     episodes = config.eval_episodes if episodes is None else episodes
     check_episodes(episodes, paper_episodes)
+    check_seed(seed, "seed")
     check_memory(config, episodes, paper_episodes=paper_episodes)
     t0 = time.time()
     task = task_of(run)

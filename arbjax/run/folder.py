@@ -19,6 +19,7 @@ and the teleoperation page.
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import functools
 import json
 import os
@@ -166,8 +167,46 @@ def read_config(run_dir: pathlib.Path) -> TrainConfig:
     return config_from_json(data, str(path))
 
 
+def _plain(value: Any) -> Any:
+    """A config value as JSON holds it: a NumPy scalar as its Python number, a path as its string."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    raise TypeError(f"Object of type {type(value).__name__} is not JSON serializable")
+
+
 def write_config(run_dir: pathlib.Path, config: TrainConfig) -> None:
-    write_atomic(pathlib.Path(run_dir) / "config.json", json.dumps(config_to_json(config), indent=2))
+    write_atomic(pathlib.Path(run_dir) / "config.json", json.dumps(config_to_json(config), indent=2, default=_plain))
+
+
+def read_timings(run_dir: pathlib.Path) -> dict[str, float] | None:
+    """The run's `timings.json` (`setup_s`, `train_s`: seconds summed over the run's segments that
+    reached their end; `segments`: how many; `env_steps`: all of the run's), or None where there is
+    none; a damaged one is named on stderr and read as none (it holds no results)."""
+    path = pathlib.Path(run_dir) / "timings.json"
+    try:
+        data = json_loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        print(f"{path}: damaged ({err}); the run's earlier seconds are not counted", file=sys.stderr)
+        return None
+    ok = isinstance(data, dict) and all(
+        isinstance(data.get(k), (int, float)) and not isinstance(data.get(k), bool) and data[k] >= 0
+        for k in ("setup_s", "train_s")) and isinstance(data.get("segments", 1), int)
+    if not ok:
+        print(f"{path}: damaged (not a run's timings); the run's earlier seconds are not counted", file=sys.stderr)
+        return None
+    return data
+
+
+def add_timings(before: dict[str, float] | None, segment: dict[str, float]) -> dict[str, float]:
+    """A resumed run's timings: the segment's seconds added to the earlier segments' (`before`)."""
+    if before is None:
+        return {**segment, "segments": 1}
+    return {"setup_s": before["setup_s"] + segment["setup_s"], "train_s": before["train_s"] + segment["train_s"],
+            "segments": int(before.get("segments", 1)) + 1, "env_steps": segment["env_steps"]}
 
 
 EVAL_FILES = ("table1_*", "episodes_sound.npz", "authority.png", "trajectories.png", "summary.json", "recorded_*")
@@ -181,6 +220,41 @@ RUN_ENTRIES = {**dict.fromkeys(("config.json", "metrics.jsonl", "checkpoints", "
 """What a run folder holds (`errors.unowned`): what `arbjax.train` writes, and the evaluation's
 and the diagnostics' folders of the run, which `--overwrite` replaces with it. Anything else
 there (a user's file, the teleop page's recordings in `RUN/teleop`) it refuses to delete."""
+
+
+class RunLock:
+    """An exclusive `flock` on a run folder itself (its directory, so no file of the run changes
+    and the lock moves with the folder), held by the process training into it: a second
+    `python -m arbjax.train` into the same folder, or an `--overwrite` of it, is refused while the
+    first one trains. The lock ends with `close()` or with the process. A file system that cannot
+    lock a directory gives no lock and no refusal."""
+
+    def __init__(self, run_dir: pathlib.Path, flag: str = "--run"):
+        self.fd: int | None = None
+        try:
+            fd = os.open(run_dir, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        except OSError:
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise UsageError(f"{flag}={run_dir}: another process is training into it; wait for it to end, "
+                             "or stop it") from None
+        except OSError:
+            os.close(fd)
+            return
+        self.fd = fd
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def check_not_training(run_dir: pathlib.Path, flag: str = "--run") -> None:
+    """UsageError naming the folder if a process trains into it now (`RunLock`); changes nothing."""
+    RunLock(run_dir, flag).close()
 
 
 def is_run_folder(path: pathlib.Path) -> bool:
@@ -223,7 +297,9 @@ def remove_partial_checkpoints(run_dir: pathlib.Path) -> None:
     if marker(run_dir) is None or not root.is_dir():
         return
     for p in root.iterdir():
-        if p.name.endswith(".partial") and p.name[:-len(".partial")].isdigit() and p.is_dir() and not p.is_symlink():
+        # orbax writes NNNNNN.partial through NNNNNN.partial.orbax-checkpoint-tmp: a failed save leaves that
+        stem = p.name.removesuffix(".orbax-checkpoint-tmp")
+        if stem.endswith(".partial") and stem[:-len(".partial")].isdigit() and p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)
 
 

@@ -123,22 +123,27 @@ def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite
     except ValueError as err:
         raise UsageError(f"--subpolicy={config.subpolicy or '(the packaged one)'}: {err}") from None
     check_run_folder(run_dir, config, resume, overwrite)
+    if sharding.is_primary() and run_dir.is_dir():  # the first process of a job takes the folder's lock
+        runs.check_not_training(run_dir)
 
 
-def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, overwrite: bool
-                  ) -> pathlib.Path | None:
-    """Makes (and marks) the run folder; with `overwrite` the old run is moved aside, under a
-    free name (returned), until the new one has its first checkpoint."""
-    replaced = None
+def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, overwrite: bool):
+    """Makes (and marks) the run folder and takes its lock (`folder.RunLock`): (the old run's
+    free name, where `overwrite` moved it aside until the new one has its first checkpoint, or
+    None; the lock, or None on the job's other processes)."""
+    replaced = lock = None
     if overwrite and run_dir.exists() and sharding.is_primary():
+        old = runs.RunLock(run_dir)  # no process may start training into it as it moves
         replaced = move_aside(run_dir, ".replaced")
+        old.close()
         print(f"--overwrite: the old run is kept in {replaced} until this one's first checkpoint")
     if sharding.is_primary():
         claim_output_folder(run_dir, WRITER, "--run", legacy=runs.is_run_folder)
+        lock = runs.RunLock(run_dir)  # before anything in it changes: a second process stops here
         runs.remove_partial_checkpoints(run_dir)
         if not resume:  # a resumed run's config.json is the one it was checked against
             runs.write_config(run_dir, config)
-    return replaced
+    return replaced, lock
 
 
 SETUP_LABEL = "set-up program (pretraining, replay buffers)"
@@ -302,13 +307,28 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     run_dir = pathlib.Path(run if run is not None else f"runs/{config.preset}")
     if run_dir.name in ("", ".", "..") or ".." in run_dir.parts:  # a name to move aside and mark
         run_dir = pathlib.Path(os.path.abspath(run_dir))
+    if config.subpolicy is not None:  # kept in config.json: a path that reads the same from any folder
+        config = config.replace(subpolicy=os.path.abspath(os.fspath(config.subpolicy)))
     check(config, run_dir, resume=resume, overwrite=overwrite, devices=devices, stop_after=stop_after,
           checkpoint_interval=checkpoint_interval)
     try:
         cache = compilation.enable_cache(compile_cache)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    replaced = _start_folder(run_dir, config, resume, overwrite)
+    replaced, lock = _start_folder(run_dir, config, resume, overwrite)
+    try:
+        return _train_in(run_dir, config, replaced, resume=resume, devices=devices, stop_after=stop_after,
+                         checkpoint_interval=checkpoint_interval, progress=progress, ahead=ahead,
+                         meanwhile=meanwhile, cache=cache)
+    finally:
+        if lock is not None:
+            lock.close()  # the folder's lock, held while the run trained
+
+
+def _train_in(run_dir: pathlib.Path, config: TrainConfig, replaced: pathlib.Path | None, *, resume: bool,
+              devices: int | None, stop_after: int | None, checkpoint_interval: float, progress, ahead, meanwhile,
+              cache) -> Run:
+    """`train`'s work once the run folder is made, marked and locked."""
     if cache is not None:
         print(f"compilation cache: {cache}")
     t0 = time.time()
@@ -361,6 +381,8 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     timings["train_s"] = time.time() - t_train
     if sharding.is_primary():
         timings["env_steps"] = sum(r["episode_length"] for r in runs.read_metrics(run_dir))
+        if resume:  # the seconds of every segment of the run that reached its end, the last one's added
+            timings = runs.add_timings(runs.read_timings(run_dir), timings)
         write_atomic(run_dir / "timings.json", json.dumps(timings, indent=2))
     latest = runs.latest_checkpoint(run_dir)
     checkpoint = latest[0] if latest else None

@@ -108,7 +108,8 @@ class TeleopServer(BoundedServer):
     def url(self) -> str:
         host = self.server_address[0]
         host = f"[{host}]" if ":" in host else host
-        query = f"?token={self.access_token}" if self.access_token else ""
+        # Quoted: a token's "+", "&", "#" or "%" would otherwise read back as another token.
+        query = f"?token={urllib.parse.quote(self.access_token, safe='')}" if self.access_token else ""
         return f"http://{host}:{self.server_address[1]}/{query}"
 
 
