@@ -398,7 +398,7 @@ def test_not_a_dataset_is_refused(tmp_path):
 @pytest.mark.parametrize("field,value", [
     ("tree_size", 1), ("rrt_iterations", 0), ("waypoints", 2), ("rrt_step", 0.0),
     ("goal_bias", 1.5), ("damping_up", 1.0), ("damping_down", 1.0), ("speed", float("nan")),
-    ("batch_size", 2.5), ("weight_posture", -1.0),
+    ("batch_size", 2.5), ("weight_posture", -1.0), ("batch_size", 2**31), ("tree_size", 2**31), ("waypoints", 2**40),
 ])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"DatasetConfig.{field}="):

@@ -191,8 +191,10 @@ def test_cli_checks_every_option_before_training_in_one_line(tmp_path, capsys):
     unmarked.mkdir()
     (unmarked / "config.json").write_text(json.dumps({"subpolicy": {}}))
     base = ["--dataset", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "out")]
-    for extra, words in ((["--eval-episodes", "0"], "--eval-episodes=0: must be an integer >= 1"),
-                         (["--steps", "0"], "--steps=0: must be an integer >= 1"),
+    for extra, words in ((["--eval-episodes", "0"], "--eval-episodes=0: must be an integer in [1, 100000]"),
+                         (["--eval-episodes", str(10**6)], "--eval-episodes=1000000: must be an integer in [1, 100000]"),
+                         (["--steps", "0"], "--steps=0: must be an integer in [1, 2147483647]"),
+                         (["--batch-size", str(2**31)], f"--batch-size={2**31}: must be an integer in [1, 2147483647]"),
                          (["--out", str(mine)], "exists; pass --overwrite"),
                          (["--out", str(mine), "--overwrite"], "no .arbjax-output marker"),
                          (["--out", str(run), "--overwrite"], "written by arbjax.train, not arbjax.subpolicy"),
@@ -205,7 +207,7 @@ def test_cli_checks_every_option_before_training_in_one_line(tmp_path, capsys):
                           capture_output=True, text=True, cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
                           timeout=120)
     lines = [line for line in proc.stderr.splitlines() if line and not line.startswith("Failed to import")]
-    assert proc.returncode == 2 and lines == ["error: --eval-episodes=-1: must be an integer >= 1"], proc.stderr
+    assert proc.returncode == 2 and lines == ["error: --eval-episodes=-1: must be an integer in [1, 100000]"], proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "run", "unmarked"]
     assert (mine / "thesis.tex").read_text() == "mine" and sorted(p.name for p in run.iterdir()) == [".arbjax-output"]
 

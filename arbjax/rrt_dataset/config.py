@@ -98,10 +98,11 @@ class DatasetConfig:
           ValueError: naming the first bad field, its value and the rule it breaks.
         """
         check = Fields(self)
+        # Sizes and loop counts the programs hold as int32.
         check.integer("batch_size", "rrt_iterations", "edge_points", "ik_iterations",
-                      "init_ik_iterations", "gn_iterations", low=1)
-        check.integer("tree_size", low=2)
-        check.integer("waypoints", low=3)
+                      "init_ik_iterations", "gn_iterations", low=1, high=2**31 - 1)
+        check.integer("tree_size", low=2, high=2**31 - 1)
+        check.integer("waypoints", low=3, high=2**31 - 1)
         check.number("rrt_step", "weight_smooth", "weight_clearance", "weight_plane",
                      "weight_endpoint", "damping_init", "speed", low=0, open_low=True)
         check.number("rrt_margin", "rrt_goal_margin", "goal_margin", "sample_margin",

@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 EVAL_EPISODES = 1000  # robot-only episodes rolled out after training
+MAX_EVAL_EPISODES = 100_000
 
 
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.SubPolicyConfig]:
@@ -46,8 +47,10 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.Su
     flags = {f: "--" + f.replace("_", "-") for f in ("steps", "batch_size", "hidden", "seed", "inputs")}
     config = defaults.replace(steps=args.steps, batch_size=args.batch_size, hidden=tuple(args.hidden),
                               seed=args.seed, inputs=args.inputs).validate(flags=flags, error=UsageError)
-    if args.eval_episodes < 1:
-        raise UsageError(f"--eval-episodes={args.eval_episodes}: must be an integer >= 1")
+    # Checked before the training: the rollouts after it are one vmapped batch, every episode's
+    # state at once, so a count past memory would fail only then, the trained network unsaved.
+    if not 1 <= args.eval_episodes <= MAX_EVAL_EPISODES:
+        raise UsageError(f"--eval-episodes={args.eval_episodes}: must be an integer in [1, {MAX_EVAL_EPISODES}]")
     if not 0 <= args.seed < 2**32:
         raise UsageError(f"--seed={args.seed}: must be an integer in [0, 2**32)")
     out = pathlib.Path(args.out)

@@ -50,7 +50,7 @@ class SubPolicyConfig:
         check = Fields(self, error=error, flags=flags)
         check.integers("hidden", high=2**31 - 1, nonempty=True)  # a width XLA can index
         check.number("learning_rate", "final_learning_rate", low=0, open_low=True)
-        check.integer("steps", "batch_size", low=1)
+        check.integer("steps", "batch_size", low=1, high=2**31 - 1)  # int32 in the programs
         check.number("holdout_fraction", low=0, high=0.5, open_low=True, open_high=True)
         check.choice("inputs", NUM_FEATURES)
         check.number("weight_decay", low=0)
