@@ -22,6 +22,7 @@ name beside the user's (`RUN.replaced`) is the first free one (`RUN.replaced`, `
 
 from __future__ import annotations
 
+import errno
 import fnmatch
 import json
 import logging
@@ -53,6 +54,13 @@ def run_cli(main: Callable[[], int | None]) -> int:
     except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"error: {where}no space left on the device (what was written before stays; free some and "
+              "run the command again, a training with --resume)", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
@@ -159,16 +167,28 @@ def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
     return data
 
 
-def quiet_failed_restore(path: str | os.PathLike) -> None:
-    """After orbax failed to read the checkpoint at `path` (impure): what its other reads report
-    afterwards is dropped. Those reads were still in flight on tensorstore's threads when the first
-    error ended orbax's event loop; each then completes into the closed loop, which Python reports
-    as an unraisable `RuntimeError: Event loop is closed`, and asyncio logs each failed read's task
-    as "Task exception was never retrieved": tracebacks after the command's one-line error. Every
-    other unraisable exception and log line goes where it went before."""
+def quiet_orbax_logs(path: str | os.PathLike) -> None:
+    """orbax's own log records of a failure at `path` dropped, and asyncio's of its tasks there
+    (impure): a caller that raises that failure itself, as one error line, calls this before it
+    reads or writes. orbax logs a failed write of its worker threads with `logging.exception`, a
+    traceback, before the save raises it; asyncio logs each failed task it never awaited as "Task
+    exception was never retrieved". Records that do not name `path` pass as before."""
     where = str(pathlib.Path(path).resolve())
+    if not _QUIET_PATHS:
+        for name in ("asyncio", "absl"):
+            logging.getLogger(name).addFilter(_about_elsewhere)
     _QUIET_PATHS.add(where)
-    if not _QUIET_PATHS - {where}:  # the first failure in this process: install both filters once
+
+
+def quiet_failed_restore(path: str | os.PathLike) -> None:
+    """After orbax failed to read or write the checkpoint at `path` (impure): what its other reads
+    or writes report afterwards is dropped (`quiet_orbax_logs`, and one more report). They were
+    still in flight on tensorstore's threads when the first error ended orbax's event loop; each
+    then completes into the closed loop, which Python reports as an unraisable `RuntimeError:
+    Event loop is closed`: tracebacks after the command's one-line error. Every other unraisable
+    exception goes where it went before."""
+    quiet_orbax_logs(path)
+    if not _QUIET_UNRAISABLE:
         previous = sys.unraisablehook
 
         def unraisable(args):
@@ -176,16 +196,16 @@ def quiet_failed_restore(path: str | os.PathLike) -> None:
                 previous(args)
 
         sys.unraisablehook = unraisable
-        logging.getLogger("asyncio").addFilter(_orphaned_read)
+        _QUIET_UNRAISABLE.append(unraisable)
 
 
 _QUIET_PATHS: set[str] = set()
+_QUIET_UNRAISABLE: list = []
 
 
-def _orphaned_read(record: logging.LogRecord) -> bool:
+def _about_elsewhere(record: logging.LogRecord) -> bool:
     message = record.getMessage()
-    return not (message.startswith("Task exception was never retrieved")
-                and any(where in message for where in _QUIET_PATHS))
+    return not any(where in message for where in _QUIET_PATHS)
 
 
 # ------------------------------------------------------------------ output folders

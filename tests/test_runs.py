@@ -392,3 +392,39 @@ def test_a_number_past_float32_is_refused(tmp_path):
         with pytest.raises(ValueError, match=re.escape(f"{flag}={value}: must be a finite number")):
             TrainConfig(**{field: value}).validate()
     TrainConfig(intent_beta=1e30).validate()
+
+
+def test_a_full_disk_is_one_error_line_and_the_half_checkpoint_goes(tmp_path, capsys, monkeypatch):
+    """A training on a full disk printed a wall of orbax's tracebacks (33 on a 3 MiB tmpfs) and
+    left the failed save's folder behind. The save is now an ENOSPC `OSError` naming the
+    checkpoint, its half-written folders removed, and each command prints it as one line."""
+    import errno
+
+    import orbax.checkpoint as ocp
+
+    from arbjax import errors
+
+    def full(self, directory, *args, **kwargs):
+        half = pathlib.Path(str(directory) + ".orbax-checkpoint-tmp")
+        (half / "d").mkdir(parents=True)
+        (half / "d" / "chunk").write_bytes(b"\0" * 100)
+        raise ValueError(f'RESOURCE_EXHAUSTED: Error writing "x" in OCDBT database at local file "{half}/": '
+                         "Failed to write 18294 bytes to file 15: No space left on device [os_error_code='28']")
+
+    monkeypatch.setattr(ocp.PyTreeCheckpointer, "save", full)
+    with pytest.raises(OSError) as err:
+        runs.save_checkpoint(tmp_path, {"a": np.zeros(2)}, 14)
+    assert err.value.errno == errno.ENOSPC and err.value.filename == str((tmp_path / "checkpoints" / "000014").resolve())
+    assert list((tmp_path / "checkpoints").iterdir()) == []
+
+    def body(e):
+        def main():
+            raise e
+        return main
+
+    assert errors.run_cli(body(err.value)) == 1
+    assert capsys.readouterr().err.splitlines() == [
+        f"error: {err.value.filename}: no space left on the device (what was written before stays; free some and "
+        "run the command again, a training with --resume)"]
+    with pytest.raises(PermissionError):  # any other OSError is not this one
+        errors.run_cli(body(PermissionError(errno.EACCES, "Permission denied", "/x")))

@@ -19,6 +19,7 @@ and the teleoperation page.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import fcntl
 import functools
 import json
@@ -37,7 +38,7 @@ import numpy as np
 
 from arbjax import sharding
 from arbjax._validate import Fields
-from arbjax.errors import UsageError, json_loads, marker, quiet_failed_restore, write_atomic
+from arbjax.errors import UsageError, json_loads, marker, quiet_failed_restore, quiet_orbax_logs, write_atomic
 from arbjax.run.program import MAX_COUNT, TrainConfig
 
 RUN_VERSION = 4
@@ -279,7 +280,17 @@ def save_checkpoint(run_dir: pathlib.Path, state, episodes_done: int) -> pathlib
     if sharding.is_primary() and tmp.exists():
         shutil.rmtree(tmp)
     sharding.barrier("checkpoint-start")
-    ocp.PyTreeCheckpointer().save(tmp, sharding.unshard(state))
+    quiet_orbax_logs(tmp)  # a failed save is raised below, as one error
+    try:
+        ocp.PyTreeCheckpointer().save(tmp, sharding.unshard(state))
+    except Exception as err:  # orbax raises a full disk as a ValueError ("RESOURCE_EXHAUSTED: ... No space left")
+        if "No space left on device" not in str(err) and "Disk quota exceeded" not in str(err):
+            raise
+        quiet_failed_restore(tmp)  # its other writes, in flight, fail into a closed event loop
+        if sharding.is_primary():  # the half-written checkpoint's space back
+            for half in (tmp, tmp.with_name(tmp.name + ".orbax-checkpoint-tmp")):
+                shutil.rmtree(half, ignore_errors=True)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(final)) from None
     _fault_point("checkpoint-written")
     if sharding.is_primary():
         write_atomic(tmp / "DONE", json.dumps({"episodes": episodes_done}))

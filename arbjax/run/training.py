@@ -357,23 +357,28 @@ def _train_in(run_dir: pathlib.Path, config: TrainConfig, replaced: pathlib.Path
     # are written by `Checkpoints`' worker thread, so the devices train while the host writes (no
     # buffer is donated: a checkpoint reads a state a running chunk started from).
     checkpoints = Checkpoints(run_dir, interval=checkpoint_interval)
-    pending = run_chunk(state, program.variant_ids) if done < stop else None
-    if meanwhile is not None and pending is not None:
-        meanwhile()
-    while pending is not None:
-        state, metrics = pending
-        pending = run_chunk(state, program.variant_ids) if done + config.chunk < stop else None
-        metrics = sharding.unshard(metrics)
-        if sharding.is_primary():
-            runs.append_metrics(run_dir, config, metrics, done)
-        done += config.chunk
-        checkpoints.offer(state, done, last=pending is None)
-        if replaced is not None and checkpoints.written and sharding.is_primary():
-            shutil.rmtree(replaced)  # the old run this command moved aside, and nothing else
-            replaced = None
-        if report is not None:
-            report(done, config.ddpg.num_episodes, chunk_summary(config, metrics))
-    checkpoints.close()
+    try:
+        pending = run_chunk(state, program.variant_ids) if done < stop else None
+        if meanwhile is not None and pending is not None:
+            meanwhile()
+        while pending is not None:
+            state, metrics = pending
+            pending = run_chunk(state, program.variant_ids) if done + config.chunk < stop else None
+            metrics = sharding.unshard(metrics)
+            if sharding.is_primary():
+                runs.append_metrics(run_dir, config, metrics, done)
+            done += config.chunk
+            checkpoints.offer(state, done, last=pending is None)
+            if replaced is not None and checkpoints.written and sharding.is_primary():
+                shutil.rmtree(replaced)  # the old run this command moved aside, and nothing else
+                replaced = None
+            if report is not None:
+                report(done, config.ddpg.num_episodes, chunk_summary(config, metrics))
+        checkpoints.close()
+    except BaseException:
+        if close is not None:
+            close()  # the bar's line ends before the error's
+        raise
     if replaced is not None and checkpoints.written and sharding.is_primary():
         shutil.rmtree(replaced)
     if close is not None:
