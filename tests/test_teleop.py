@@ -791,3 +791,18 @@ def test_http_front_answers_generated_requests_once_and_never_fails(loaded, tmp_
         thread.join(timeout=5)
     err = capsys.readouterr().err
     assert "Traceback" not in err, err[-3000:]
+
+
+def test_a_port_in_use_is_told_before_the_run_is_loaded(tmp_path, capsys):
+    """The port was bound only after the run's load and the step's compile, so a port in use
+    was told seconds to minutes late; it is now told first (here the run does not even exist)."""
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    try:
+        port = taken.getsockname()[1]
+        assert teleop_cli.main(["--run", str(tmp_path / "no-run"), "--port", str(port)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: --host=127.0.0.1 --port={port}: cannot listen there"), err
+    finally:
+        taken.close()

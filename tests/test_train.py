@@ -735,3 +735,24 @@ def test_a_relative_subpolicy_is_kept_as_the_folder_it_names(tmp_path, monkeypat
     with pytest.raises(runs.UsageError, match="stopped here"):
         training.train(arbjax.TrainConfig(subpolicy="sp"), tmp_path / "run", progress=False)
     assert seen == [str(tmp_path / "sp")]
+
+
+def test_lists_in_a_library_config_train_as_their_tuples(tmp_path, monkeypatch):
+    """`TrainConfig(variants=[...])` from Python passed its checks, and its own run then refused a
+    resume ("other options": the list against config.json's tuple). `train` keeps tuples."""
+    from arbjax.run import training
+
+    seen = []
+
+    def stop(config, run_dir, **kwargs):
+        seen.append(config)
+        raise runs.UsageError("stopped here")
+
+    monkeypatch.setattr(training, "check", stop)
+    given = arbjax.TrainConfig(variants=["combined"], train_users=["straight"],
+                               ddpg=arbjax.TrainConfig().ddpg.replace(actor_hidden=[16, 16]))
+    with pytest.raises(runs.UsageError, match="stopped here"):
+        training.train(given, tmp_path / "run", progress=False)
+    (config,) = seen
+    assert (config.variants, config.train_users, config.ddpg.actor_hidden) == (("combined",), ("straight",), (16, 16))
+    assert runs.config_from_json(json.loads(json.dumps(runs.config_to_json(config)))) == config

@@ -10,6 +10,7 @@ import argparse
 import pathlib
 import signal
 import sys
+import types
 
 from arbjax.errors import check_output_folder
 from arbjax.task.methods import METHODS
@@ -60,6 +61,17 @@ def main(argv: list[str] | None = None) -> int:
         # Before the run is loaded and the step compiled (Session makes and marks the folder).
         check_output_folder(pathlib.Path(config.record_dir or pathlib.Path(args.run) / "teleop"), "--record-dir",
                             RECORDINGS, "arbjax.teleop")
+    except (ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if config.port:  # a port taken or not ours is told now, not after the run's load and compile
+        try:
+            server.TeleopServer((config.host, config.port), types.SimpleNamespace(config=config)).server_close()
+        except OSError as err:
+            print(f"error: --host={config.host} --port={config.port}: cannot listen there ({err.strerror or err})",
+                  file=sys.stderr)
+            return 2
+    try:
         run = server.load_run(args.run, config.actor_seed)
         session = server.Session(run, config)
     except (ValueError, OSError) as err:
