@@ -4,6 +4,10 @@
     RUN/config.json             the run's `TrainConfig` (with the folder format's version)
     RUN/metrics.jsonl           one JSON line per (episode, seed, reward variant)
     RUN/checkpoints/NNNNNN/     orbax checkpoints after NNNNNN episodes (`DONE` marks a finished one)
+    RUN/timings.json            seconds of the set-up and the training, summed over a resumed run's segments
+
+The process that trains into a run folder holds a lock on it (`RunLock`, a `flock` of the
+folder itself): a second trainer, resumed or `--overwrite`, is refused while it trains.
 
 Writers leave a file whole or unchanged: `config.json` and a truncated `metrics.jsonl` go
 through a temporary file and a rename, a checkpoint is written into `NNNNNN.partial` and
