@@ -711,6 +711,9 @@ def test_a_seed_an_env_variable_or_a_flag_mix_that_cannot_run_is_one_line(tmp_pa
         assert main(argv) == 2, argv
         err = [line for line in capsys.readouterr().err.splitlines() if line and not line.startswith("Failed to import")]
         assert len(err) == 1 and err[0].startswith(want), err
+    assert train.main(TINY + ["--run", str(tmp_path / "new"), "--devices", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --devices=0: must be an integer in [1, "), err  # not num_devices=
     for env in (("ARBJAX_NUM_PROCESSES", "two"), ("ARBJAX_PROCESS_ID", "0"), ("ARBJAX_COORDINATOR", "localhost:1234")):
         monkeypatch.setenv(*env)
     assert train.main(TINY + ["--run", str(tmp_path / "new")]) == 2

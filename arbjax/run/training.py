@@ -116,8 +116,8 @@ def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite
         "checkpoint_interval", low=0, scalar=True)
     try:
         sharding.make_mesh(devices)
-    except ValueError as err:
-        raise UsageError(str(err)) from None
+    except ValueError as err:  # named by the flag, as every other option is
+        raise UsageError(str(err).replace("num_devices=", "--devices=", 1)) from None
     check_memory(config)
     try:
         subpolicy.load(config.subpolicy, config.env_config())
