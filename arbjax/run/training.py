@@ -12,7 +12,6 @@ the trained actors (`arbjax.run.loading`).
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import json
 import os
 import pathlib
@@ -126,16 +125,6 @@ def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite
     check_run_folder(run_dir, config, resume, overwrite)
     if sharding.is_primary() and run_dir.is_dir():  # the first process of a job takes the folder's lock
         runs.check_not_training(run_dir)
-
-
-def _tuples(config: TrainConfig) -> TrainConfig:
-    """`config` with its lists as tuples, as config.json reads back (`variants=[...]` given from
-    Python would otherwise differ from its own run at a resume)."""
-    def fix(c):
-        lists = {f.name: tuple(getattr(c, f.name)) for f in dataclasses.fields(c) if isinstance(getattr(c, f.name), list)}
-        return c.replace(**lists) if lists else c
-    config = fix(config)
-    return config.replace(ddpg=fix(config.ddpg)) if dataclasses.is_dataclass(config.ddpg) else config
 
 
 def _start_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, overwrite: bool):
@@ -318,9 +307,7 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     run_dir = pathlib.Path(run if run is not None else f"runs/{config.preset}")
     if run_dir.name in ("", ".", "..") or ".." in run_dir.parts:  # a name to move aside and mark
         run_dir = pathlib.Path(os.path.abspath(run_dir))
-    if config.subpolicy is not None:  # kept in config.json: a path that reads the same from any folder
-        config = config.replace(subpolicy=os.path.abspath(os.fspath(config.subpolicy)))
-    config = _tuples(config)
+    config = runs.portable(config)  # as its config.json reads back, from any folder
     check(config, run_dir, resume=resume, overwrite=overwrite, devices=devices, stop_after=stop_after,
           checkpoint_interval=checkpoint_interval)
     try:
