@@ -738,6 +738,19 @@ def test_a_relative_subpolicy_is_kept_as_the_folder_it_names(tmp_path, monkeypat
     with pytest.raises(runs.UsageError, match="stopped here"):
         training.train(arbjax.TrainConfig(subpolicy="sp"), tmp_path / "run", progress=False)
     assert seen == [str(tmp_path / "sp")]
+    # A run an older arbjax wrote with the relative path resumes with the same flag, from its folder.
+    from arbjax.errors import MARKER
+
+    monkeypatch.undo()
+    monkeypatch.chdir(tmp_path)
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / MARKER).write_text(json.dumps({"written_by": "arbjax.train"}))
+    config = arbjax.TrainConfig(subpolicy="sp")
+    runs.write_config(old, config)
+    training.check_run_folder(old, runs.portable(config), resume=True, overwrite=False)
+    with pytest.raises(runs.UsageError, match="other options"):
+        training.check_run_folder(old, runs.portable(config.replace(subpolicy="other")), resume=True, overwrite=False)
 
 
 def test_lists_in_a_library_config_train_as_their_tuples(tmp_path, monkeypatch):

@@ -89,7 +89,8 @@ def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, o
             saved = runs.read_config(run_dir)
         except UsageError as err:
             raise UsageError(f"--resume: {err}; --resume touches nothing there") from None
-        if saved != config:
+        # An older folder kept a relative --subpolicy as typed: the same flag, made absolute here, is its own.
+        if saved != config and runs.portable(saved) != config:
             diff = saved.differences(config)
             raise UsageError(f"--resume with other options than the run's (saved, given): {diff}")
     check_writable_folder(run_dir.parent if overwrite and run_dir.exists() else run_dir, "--run")
