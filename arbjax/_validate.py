@@ -145,6 +145,13 @@ class Fields:
             if not is_int(value) or not low <= value <= high:
                 self.fail(field, why)
 
+    def seed(self, *fields: str) -> None:
+        """Each field a PRNG seed: an integer a key takes, an int64."""
+        for field in fields:
+            value = getattr(self.config, field)
+            if not is_int(value) or not -2**63 <= value < 2**63:
+                self.fail(field, "must be an integer in [-2**63, 2**63) (a PRNG seed is an int64)")
+
     def integers(self, field: str, *, low: int = 1, high: float = math.inf, nonempty: bool = False) -> None:
         """The field a tuple of integers in [low, high] (layer widths)."""
         value = getattr(self.config, field)

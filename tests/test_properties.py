@@ -188,7 +188,7 @@ def test_a_config_json_reads_as_a_valid_config_or_one_line_naming_the_file(chang
     ("variants", "combined", 'variants="combined": must be a list of strings'),
     ("seeds", 0, "seeds=0: must be an integer in [1, 2147483647]"),
     ("seeds", 10**24, "seeds=1000000000000000000000000: must be an integer in [1, 2147483647]"),
-    ("seed", 2**64, "seed=18446744073709551616: must be an integer in [-9223372036854775808, 9223372036854775807]"),
+    ("seed", 2**64, "seed=18446744073709551616: must be an integer in [-2**63, 2**63) (a PRNG seed is an int64)"),
 ])
 def test_the_config_reader_names_the_file_key_and_value(key, value, words):
     data = json.loads(json.dumps(VALID))

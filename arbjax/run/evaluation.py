@@ -20,12 +20,14 @@ import json
 import os
 import pathlib
 import time
+import types
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import numpy as np
 
+from arbjax._validate import Fields
 from arbjax.errors import UsageError, claim_output_folder, only_files, write_atomic
 from arbjax.report.figures import plot_authority, plot_trajectories
 from arbjax.report.tables import Evaluation, paper_markdown, paper_rows, sound_markdown, sound_rows, write_csv
@@ -93,8 +95,7 @@ def check_episodes(episodes: int, paper_episodes: int) -> None:
 
 def check_seed(seed: int, flag: str = "--seed") -> None:
     """UsageError naming the flag unless `seed` is an integer a PRNG key takes (an int64)."""
-    if not isinstance(seed, int) or isinstance(seed, bool) or not -2**63 <= seed < 2**63:
-        raise UsageError(f"{flag}={seed!r}: must be an integer in [-2**63, 2**63)")
+    Fields(types.SimpleNamespace(seed=seed), "", error=UsageError, flags={"seed": flag}).seed("seed")
 
 
 # Bytes of the sound protocol's per-step trace per step and rollout (45 for the paper's task:

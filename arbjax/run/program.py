@@ -122,7 +122,7 @@ class TrainConfig:
         if not isinstance(self.ddpg, ddpg_lib.DDPGConfig):
             check.fail("ddpg", "must be a DDPGConfig")
         check.integer("seeds", "chunk", "pretrain_episodes", "pretrain_steps", "eval_episodes", low=1, high=MAX_COUNT)
-        check.integer("seed", low=-2**63, high=2**63 - 1)  # a PRNG key's seed is an int64
+        check.seed("seed")
         self.ddpg.validate(flags={f: DDPG_FLAGS.get(f, "ddpg." + f) for f in ddpg_lib.DDPGConfig.__dataclass_fields__},
                            error=UsageError)
         episode_length = env_lib.scene_config(self.scene).episode_length if self.scene in env_lib.SCENES else None

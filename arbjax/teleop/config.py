@@ -34,8 +34,7 @@ class TeleopConfig:
                                           "end_pause_s": "end_pause_s", "driver_idle_s": "driver_idle_s"})
         if not is_int(self.port) or not 0 <= self.port <= 65535:
             check.fail("port", "must be an integer in [0, 65535] (0: any free port)")
-        if not is_int(self.seed) or not -2**63 <= self.seed < 2**63:  # a PRNG key's seed
-            check.fail("seed", "must be an integer in [-2**63, 2**63)")
+        check.seed("seed")
         check.number("rate_hz", low=20, high=120)  # ticks per second
         check.choice("method", METHODS)
         # The page sends input every 50 ms; a shorter timeout would drop a held key.
