@@ -14,6 +14,11 @@ when they are done. The files are handed out longest first (`FILE_SECONDS`,
 `--no-loadscope-reorder`), so that the last file to start is a short one and the two processes
 end together, instead of one running a long file alone.
 
+Each process generates a program's machine code on one thread (`_ONE_PIECE`, XLA_FLAGS, which
+the workers and the subprocesses they start inherit): XLA's default splits it into parts compiled
+side by side, which on two cores busy with two processes only adds the threads' overhead. The
+code and the bits are the same (docs/performance.md, "The test suite on 2 cores").
+
 Shared fixtures: `env` (the paper scene) and `policy` (its packaged sub-policy).
 
 `ARBJAX_TEST_COMPILE_LOG=FILE` appends a JSON line per XLA program each test compiles or reads
@@ -36,6 +41,7 @@ import jax
 import pytest
 
 _CACHE_VAR = "ARBJAX_TESTS_JAX_CACHE"
+_ONE_PIECE = "--xla_cpu_parallel_codegen_split_count=1"  # each program's machine code on one thread
 _MADE: list[str] = []  # the folder this process made (and removes), if it made one
 
 
@@ -46,6 +52,9 @@ def pytest_configure(config):
     if not hasattr(config, "workerinput") and _CACHE_VAR not in os.environ:
         _MADE.append(tempfile.mkdtemp(prefix="arbjax-tests-jax-cache-"))
         os.environ[_CACHE_VAR] = _MADE[-1]
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _ONE_PIECE.split("=")[0] not in flags:  # read when the backend starts, after this
+        os.environ["XLA_FLAGS"] = f"{flags} {_ONE_PIECE}".strip()
     jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_VAR])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
