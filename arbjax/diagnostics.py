@@ -29,7 +29,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from arbjax import compilation, evaluate, subpolicy
+from arbjax import cli, compilation, evaluate, subpolicy
 from arbjax import env as env_lib
 from arbjax.errors import (
     UsageError,
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def parser() -> argparse.ArgumentParser:
     """The command line's flags."""
-    parser = argparse.ArgumentParser(prog="python -m arbjax.diagnostics", description=__doc__.split("\n\n")[0])
+    parser = cli.ArgumentParser(prog="python -m arbjax.diagnostics", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", default=None, help="a run folder of python -m arbjax.train (default: the task alone)")
     parser.add_argument("--out", default=None, help="output folder (default: <run>/diagnostics, or runs/diagnostics)")
     parser.add_argument("--episodes", type=int, default=50, help="episodes per user (and seed, for a run)")

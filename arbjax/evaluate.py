@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from arbjax import compilation
+from arbjax import cli, compilation
 from arbjax.errors import (
     UsageError,
     check_output_folder,
@@ -76,7 +76,7 @@ WRITER = "arbjax.evaluate"  # the name in the marker of an --out folder
 
 def parser() -> argparse.ArgumentParser:
     """The command line's flags."""
-    parser = argparse.ArgumentParser(prog="python -m arbjax.evaluate", description=__doc__.split("\n\n")[0])
+    parser = cli.ArgumentParser(prog="python -m arbjax.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", required=True, help="run folder written by python -m arbjax.train")
     parser.add_argument("--episodes", type=int, default=None,
                         help="episodes per seed and user for the sound protocol (default: the run's eval_episodes)")

@@ -23,7 +23,7 @@ from typing import Any
 
 import jax
 
-from arbjax import evaluate, sharding
+from arbjax import cli, evaluate, sharding
 from arbjax.errors import UsageError, run_cli
 from arbjax.report import curves
 from arbjax.run import evaluation, options, training
@@ -55,7 +55,7 @@ def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -
 # ------------------------------------------------------------------ CLI
 def parser() -> argparse.ArgumentParser:
     """The command line's flags: its own, then every run option's (`arbjax.run.options`)."""
-    parser = argparse.ArgumentParser(
+    parser = cli.ArgumentParser(
         prog="python -m arbjax.train", description=__doc__.split("\n\n")[0],
         formatter_class=options.DefaultsHelp)
     parser.add_argument("--preset", default=TrainConfig().preset, choices=tuple(PRESETS),

@@ -4,8 +4,10 @@ are made from the fields, and a flag not given leaves the config's (or the prese
 import dataclasses
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from arbjax import diagnostics, evaluate, train
+from arbjax import cli, diagnostics, evaluate, train
 from arbjax.errors import UsageError
 from arbjax.run import options
 from arbjax.run.program import DDPG_FLAGS, PRESETS, TrainConfig
@@ -121,3 +123,46 @@ def test_the_other_commands_take_their_defaults_from_their_configs():
     for dest, field in (("host", "host"), ("port", "port"), ("rate", "rate_hz"), ("method", "method"),
                         ("seed", "seed"), ("actor_seed", "actor_seed"), ("input_timeout", "input_timeout_s")):
         assert teleop[dest] == getattr(defaults, field), dest
+
+
+@given(st.floats(max_value=-1e-300, allow_nan=False, allow_infinity=False),
+       st.sampled_from(["{!r}", "{:e}", "{:E}", "{:.3g}", "{:f}"]))
+@settings(max_examples=200, deadline=None)
+def test_a_negative_number_in_any_of_floats_forms_is_a_flags_value(x, form):
+    text = form.format(x)
+    config, _ = train.parse_args(["--collision-reward", text, "--seeds", "1"])
+    assert config.collision_reward == float(text) and config.seeds == 1
+
+
+def test_negative_infinity_and_nan_reach_the_configs_check():
+    """argparse alone reads `-1e3` and `-inf` as flags ("expected one argument"); arbjax's parser
+    passes them to the config, whose check names the flag."""
+    import argparse
+
+    assert argparse.ArgumentParser()._negative_number_matcher.match("-1e3") is None  # argparse's own
+    for text in ("-inf", "-Infinity", "-nan", "-INF"):
+        config, _ = train.parse_args(["--collision-reward", text])
+        with pytest.raises(UsageError, match=f"^--collision-reward={float(text)}: must be a finite number"):
+            config.validate()
+    for not_a_number in ("-x", "-1e", "-e3", "-1.2.3", "-infx", "--1"):
+        assert not cli.NEGATIVE_NUMBER.match(not_a_number), not_a_number
+    with pytest.raises(SystemExit):
+        train.parse_args(["--collision-reward", "-x"])  # a flag: "expected one argument"
+
+
+def test_every_command_builds_arbjaxs_parser():
+    """Every command line of arbjax reads negative numbers the same way: each builds
+    `cli.ArgumentParser`, none argparse's own."""
+    import pathlib
+
+    from arbjax.rrt_dataset import __main__ as rrt_cli
+    from arbjax.teleop import __main__ as teleop_cli
+
+    for parser in (train.parser(), evaluate.parser(), diagnostics.parser(), rrt_cli.parser(), teleop_cli.parser()):
+        assert isinstance(parser, cli.ArgumentParser), parser.prog
+    package = pathlib.Path(cli.__file__).parent
+    built = [str(p.relative_to(package)) for p in sorted(package.rglob("*.py"))
+             if "argparse.ArgumentParser(" in p.read_text(encoding="utf-8")]
+    assert built == [], built
+    args = diagnostics.parser().parse_args(["--wrong-object-reward", "-2.5E-1"])
+    assert args.wrong_object_reward == -0.25

@@ -7,7 +7,6 @@ rollout toward the true goal.
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 
 import matplotlib
@@ -19,7 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib import patches  # noqa: E402
 
-from arbjax import compilation  # noqa: E402
+from arbjax import cli, compilation  # noqa: E402
 from arbjax import env as env_lib  # noqa: E402
 from arbjax.robot import kinematics  # noqa: E402
 
@@ -82,7 +81,7 @@ def straight_line_rollout(env: env_lib.BaxterReach, key: jax.Array):
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = cli.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="scene.png", help="PNG file to write")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

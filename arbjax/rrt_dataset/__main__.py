@@ -17,6 +17,7 @@ import time
 import jax
 import tqdm
 
+from arbjax import cli
 from arbjax import env as env_lib
 from arbjax.errors import (
     UsageError,
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def parser() -> argparse.ArgumentParser:
     """The command line's flags."""
-    parser = argparse.ArgumentParser(prog="python -m arbjax.rrt_dataset", description=__doc__)
+    parser = cli.ArgumentParser(prog="python -m arbjax.rrt_dataset", description=__doc__)
     parser.add_argument("--num-trajectories", type=int, default=PAPER_TRAJECTORIES,
                         help=f"kept trajectories to write (default: {PAPER_TRAJECTORIES}, the paper's)")
     parser.add_argument("--out", type=pathlib.Path, required=True, help="output directory")

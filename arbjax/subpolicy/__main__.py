@@ -13,8 +13,8 @@ import pathlib
 
 import jax
 
+from arbjax import cli, subpolicy
 from arbjax import env as env_lib
-from arbjax import subpolicy
 from arbjax.errors import UsageError, check_overwrite, check_writable_folder, run_cli
 from arbjax.subpolicy.checkpoint import CHECKPOINT_ENTRIES
 
@@ -30,8 +30,8 @@ MAX_EVAL_EPISODES = 100_000
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.SubPolicyConfig]:
     """The options and the network's config, every one checked (UsageError naming the flag)."""
     defaults = subpolicy.default_config()
-    parser = argparse.ArgumentParser(prog="python -m arbjax.subpolicy",
-                                     description="Train the goal-conditioned sub-policy by imitation.")
+    parser = cli.ArgumentParser(prog="python -m arbjax.subpolicy",
+                                description="Train the goal-conditioned sub-policy by imitation.")
     parser.add_argument("--dataset", required=True, help="dataset file from `python -m arbjax.rrt_dataset`")
     parser.add_argument("--out", required=True, help="checkpoint directory to write")
     parser.add_argument("--steps", type=int, default=defaults.steps)

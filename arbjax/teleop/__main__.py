@@ -12,6 +12,7 @@ import signal
 import sys
 import types
 
+from arbjax import cli
 from arbjax.errors import check_output_folder
 from arbjax.task.methods import METHODS
 from arbjax.teleop.config import TeleopConfig
@@ -21,8 +22,8 @@ from arbjax.teleop.session import RECORDINGS
 def parser() -> argparse.ArgumentParser:
     """The command line's flags, their defaults `TeleopConfig`'s."""
     d = TeleopConfig()
-    parser = argparse.ArgumentParser(prog="python -m arbjax.teleop", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = cli.ArgumentParser(prog="python -m arbjax.teleop", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--run", required=True, help="run folder written by python -m arbjax.train")
     parser.add_argument("--host", default=d.host, help="address to listen on (loopback by default)")
     parser.add_argument("--port", type=int, default=d.port, help="port (0: any free port)")
