@@ -48,7 +48,7 @@ from arbjax.errors import (
     write_atomic,
 )
 from arbjax.report.tables import sound_markdown, sound_rows, write_csv
-from arbjax.run import evaluation, loading
+from arbjax.run import evaluation, loading, memory
 from arbjax.run import folder as runs
 from arbjax.run.evaluation import Tables, source_line
 from arbjax.run.program import Program
@@ -175,7 +175,7 @@ def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Cal
         except UsageError as err:
             raise UsageError(f"--run={args.run}: {err}") from None
     if args.recorded is None:  # once the run is read: its seeds are its checkpoint's
-        evaluation.check_memory(config, episodes, paper_episodes=args.paper_episodes)
+        memory.check_evaluation(config, episodes, args.paper_episodes)
     if program is not None:
         run = loading.Run(run.path, run.config, run.actor_params, run.episodes, run.checkpoint, program)
     print(source_line(run.checkpoint, run.episodes, config.ddpg.num_episodes))

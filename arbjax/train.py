@@ -26,13 +26,10 @@ import jax
 from arbjax import cli, evaluate, sharding
 from arbjax.errors import UsageError, run_cli
 from arbjax.report import curves
-from arbjax.run import evaluation, options, training
+from arbjax.run import evaluation, memory, options, training
 from arbjax.run.loading import run_methods
 from arbjax.run.program import PRESETS, Program, TrainConfig
 from arbjax.task import arbitration
-
-# Re-exported for the benchmarks and tests that size the replay buffers.
-REPLAY_BYTES_PER_TRANSITION = training.REPLAY_BYTES_PER_TRANSITION
 
 
 def lower_main_job(program: Program, platforms: tuple[str, ...] | None = None) -> dict[str, Any]:
@@ -132,7 +129,7 @@ def _main(argv: list[str] | None) -> int:
     if args.resume and not args.no_eval:  # the evaluation's folder, before any training (a new run's is new)
         evaluate.check_output(pathlib.Path(args.run or f"runs/{config.preset}"))
     if not args.no_eval:  # the evaluation that follows the training is checked before it
-        evaluation.check_memory(config.validate(), config.eval_episodes, "--eval-episodes")
+        memory.check_evaluation(config.validate(), config.eval_episodes, evaluation.PAPER_EPISODES, "--eval-episodes")
     try:
         sharding.initialize_distributed_from_env()
     except ValueError as err:  # a bad ARBJAX_* variable, named

@@ -393,9 +393,9 @@ def test_a_kept_evaluation_program_is_keyed_by_every_option_of_its_task(env, pol
 
 
 def test_the_trace_sizes_the_memory_check_uses_are_the_rollouts(env, policy):
-    """`evaluation.TRACE_BYTES_PER_STEP` and `STATS_BYTES_PER_EPISODE` cover the rollout's
+    """`memory.TRACE_BYTES_PER_STEP` and `STATS_BYTES_PER_EPISODE` cover the rollout's
     outputs (by `jax.eval_shape`), for the paper's task and the beyond preset's, within 10%."""
-    from arbjax.run import evaluation, program, rollouts
+    from arbjax.run import memory, program, rollouts
 
     for preset in ("paper", "beyond"):
         task = program.make_task(program.PRESETS[preset], env, policy, arbitration.EVAL_USERS)
@@ -405,8 +405,8 @@ def test_the_trace_sizes_the_memory_check_uses_are_the_rollouts(env, policy):
                                       jax.random.PRNGKey(0))
         size = lambda tree: sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree))  # noqa: E731
         per_step = size(trace) / env.config.episode_length
-        assert per_step <= evaluation.TRACE_BYTES_PER_STEP <= 1.1 * per_step, (preset, per_step)
-        assert size(stats) <= evaluation.STATS_BYTES_PER_EPISODE <= 1.1 * size(stats), (preset, size(stats))
+        assert per_step <= memory.TRACE_BYTES_PER_STEP <= 1.1 * per_step, (preset, per_step)
+        assert size(stats) <= memory.STATS_BYTES_PER_EPISODE <= 1.1 * size(stats), (preset, size(stats))
 
 
 def test_episodes_past_the_machines_memory_are_refused_before_any_work(tmp_path, capsys):

@@ -84,6 +84,9 @@ def sharded_runs(request, tmp_path_factory):
         (["--checkpoint-interval", "-5"], "--checkpoint-interval=-5.0: must be a finite number >= 0"),
         (["--checkpoint-interval", "inf"], "--checkpoint-interval=inf: must be a finite number >= 0"),
         (["--seeds", str(2**40)], f"--seeds={2**40}: must be an integer in [1, 2147483647]"),
+        (["--pretrain-episodes", "30000000"], "--pretrain-episodes=30000000: x 80 steps is 2400000000 states"),
+        (["--pretrain-episodes", "20000000"], "--pretrain-episodes=20000000: the pretraining's states"),
+        (["--collision-reward", "-inf"], "--collision-reward=-inf: must be a finite number"),
     ],
 )
 def test_bad_options_are_rejected_before_compiling(argv, message, tmp_path, capsys):

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
 import time
 import types
@@ -32,6 +31,7 @@ from arbjax.errors import UsageError, claim_output_folder, only_files, write_ato
 from arbjax.report.figures import plot_authority, plot_trajectories
 from arbjax.report.tables import Evaluation, paper_markdown, paper_rows, sound_markdown, sound_rows, write_csv
 from arbjax.run import folder as runs
+from arbjax.run import memory
 from arbjax.run.loading import Run, run_methods
 from arbjax.run.program import MAX_COUNT
 from arbjax.run.rollouts import compile_protocols, figure_of, protocol_keys, start_protocols
@@ -98,30 +98,6 @@ def check_seed(seed: int, flag: str = "--seed") -> None:
     Fields(types.SimpleNamespace(seed=seed), "", error=UsageError, flags={"seed": flag}).seed("seed")
 
 
-# Bytes of the sound protocol's per-step trace per step and rollout (45 for the paper's task:
-# positions, actions, flags, the decision-point verdict and its measures), and of its per-episode
-# statistics; tests/test_evaluate.py pins them against the rollout's output shapes.
-TRACE_BYTES_PER_STEP = 48
-STATS_BYTES_PER_EPISODE = 32
-
-
-def check_memory(config: Any, episodes: int, flag: str = "--episodes", paper_episodes: int = PAPER_EPISODES) -> None:
-    """UsageError naming `flag` if the sound protocol's traces cannot fit in this machine's
-    memory: every user x method x seed x episode (at least `paper_episodes`, as the program
-    that also rolls out the paper protocol gives each), each step's trace, held by the
-    program's output and by its host copy."""
-    rollouts = len(arbitration.EVAL_USERS) * len(run_methods(config)) * config.seeds * max(episodes, paper_episodes)
-    need = 2 * rollouts * (config.ddpg.episode_length * TRACE_BYTES_PER_STEP + STATS_BYTES_PER_EPISODE)
-    try:
-        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return
-    if need > 0.8 * have:
-        raise UsageError(f"{flag}={episodes}: the evaluation's per-step traces need about {need / 2**30:.1f} GiB "
-                         f"({rollouts} rollouts x {config.ddpg.episode_length} steps, twice), more than this "
-                         f"machine's {have / 2**30:.1f} GiB allows")
-
-
 def task_of(run: Run) -> arbitration.ArbitrationEnv:
     """The run's task with every simulated user; the training program's, where `run` has it."""
     if run.program is not None and run.program.config == run.config:
@@ -164,7 +140,7 @@ def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,
     episodes = config.eval_episodes if episodes is None else episodes
     check_episodes(episodes, paper_episodes)
     check_seed(seed, "seed")
-    check_memory(config, episodes, paper_episodes=paper_episodes)
+    memory.check_evaluation(config, episodes, paper_episodes)
     t0 = time.time()
     task = task_of(run)
     methods = run.methods

@@ -1,12 +1,12 @@
 """`train(config, run=...) -> Run`: Algorithm 1 for every seed and reward variant of a config.
 
 The library's entry point behind `python -m arbjax.train`. It checks everything first (the
-options, the memory the replay buffers need, the sub-policy, the run folder, the cache folder),
-then runs the compiled program (`Program.run_chunk`) in chunks of episodes; after each chunk it
-appends the metrics, checkpoints once `checkpoint_interval` seconds have passed since the last
-and always at the end (`Checkpoints`: a later `resume=True` continues from any checkpoint
-exactly) and reports progress, while the next chunk runs. The `Run` it returns holds
-the trained actors (`arbjax.run.loading`).
+options, the memory the replay buffers and the pretraining need, the sub-policy, the run folder,
+the cache folder), then runs the compiled program (`Program.run_chunk`) in chunks of episodes;
+after each chunk it appends the metrics, checkpoints once `checkpoint_interval` seconds have
+passed since the last and always at the end (`Checkpoints`: a later `resume=True` continues from
+any checkpoint exactly) and reports progress, while the next chunk runs. The `Run` it returns
+holds the trained actors (`arbjax.run.loading`).
 """
 
 from __future__ import annotations
@@ -34,15 +34,11 @@ from arbjax.errors import (
     move_aside,
     write_atomic,
 )
-from arbjax.run import exported
+from arbjax.run import exported, memory
 from arbjax.run import folder as runs
 from arbjax.run.loading import Run, run_from_state
 from arbjax.run.program import Program, TrainConfig
 
-# Bytes of replay buffer per stored transition and agent (s_t, s_t+1, a, r, flags, the cached
-# head features, the episode extras), for the paper's networks; tests/test_train.py pins it
-# against the program's state shapes.
-REPLAY_BYTES_PER_TRANSITION = 400
 WRITER = "arbjax.train"  # the name in a run folder's marker (`arbjax.errors`)
 
 # Seconds of training between two checkpoints (`--checkpoint-interval`), on one process: a kill
@@ -53,23 +49,6 @@ CHECKPOINT_INTERVAL_S = 30.0
 
 # progress(episodes done, episodes planned, the last chunk's metrics per variant: success, R_env)
 Progress = Callable[[int, int, dict[str, dict[str, float]]], None]
-
-
-def check_memory(config: TrainConfig) -> None:
-    """UsageError naming --buffer-size if the replay buffers cannot fit: past int32 indices, or
-    (on a CPU) past this machine's memory."""
-    if config.ddpg.buffer_size > 2**31 - 1:
-        raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: must be < 2**31 (the buffer's int32 indices)")
-    agents = config.seeds * len(config.variants)
-    need = config.ddpg.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION
-    try:
-        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return
-    if jax.default_backend() == "cpu" and need > 0.8 * have:
-        raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: the replay buffers need about {need / 2**30:.1f} GiB "
-                         f"({config.ddpg.buffer_size} transitions x {agents} agents x ~{REPLAY_BYTES_PER_TRANSITION} B), "
-                         f"more than this machine's {have / 2**30:.1f} GiB allows")
 
 
 def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, overwrite: bool) -> None:
@@ -118,7 +97,7 @@ def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite
         sharding.make_mesh(devices)
     except ValueError as err:  # named by the flag, as every other option is
         raise UsageError(str(err).replace("num_devices=", "--devices=", 1)) from None
-    check_memory(config)
+    memory.check_training(config)
     try:
         subpolicy.load(config.subpolicy, config.env_config())
     except ValueError as err:

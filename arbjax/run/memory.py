@@ -1,0 +1,85 @@
+"""The memory a run's programs hold, checked before anything is compiled.
+
+Each check turns a size that cannot fit into a `UsageError` naming the flag behind it: past
+int32 indices, or past this machine's memory (80% of it, where the arrays live in it: training
+on a CPU; the evaluation's traces come back to it on any device). The bytes per item are
+covers of what the programs hold, which the tests pin against the programs' own shapes.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+
+from arbjax.errors import UsageError
+from arbjax.run.loading import run_methods
+from arbjax.task import arbitration
+
+# Bytes of replay buffer per stored transition and agent (s_t, s_t+1, a, r, flags, the cached
+# head features, the episode extras): the presets' largest (the beyond preset's 368 B) within
+# 10%; tests/test_train.py pins it against the set-up program's state shapes.
+REPLAY_BYTES_PER_TRANSITION = 400
+# Bytes of the set-up program's working memory per pretraining state (a step of one of the
+# `--pretrain-episodes` rollouts) and agent: s_t, the actions it is fitted to, the rollouts'
+# stacked outputs. XLA's memory analysis of the cpu preset's set-up program grows by about
+# 141 B a state (`python benchmarks/setup_memory.py`); tests/test_train.py pins the figure above
+# the bytes of s_t and its two targets.
+PRETRAIN_BYTES_PER_STATE = 160
+# Bytes of the sound protocol's per-step trace per step and rollout (45 for the paper's task:
+# positions, actions, flags, the decision-point verdict and its measures), and of its per-episode
+# statistics; tests/test_evaluate.py pins them against the rollout's output shapes.
+TRACE_BYTES_PER_STEP = 48
+STATS_BYTES_PER_EPISODE = 32
+
+
+def machine_bytes() -> int | None:
+    """This machine's memory, or None where the system does not say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_training(config: Any) -> None:
+    """UsageError naming --buffer-size or --pretrain-episodes if the replay buffers or the
+    pretraining's states cannot fit: past int32 indices, or (on a CPU) past this machine's
+    memory, the two together, since the set-up program holds both."""
+    if config.ddpg.buffer_size > 2**31 - 1:
+        raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: must be < 2**31 (the buffer's int32 indices)")
+    steps = config.ddpg.episode_length
+    states = config.pretrain_episodes * steps
+    if states > 2**31 - 1:
+        raise UsageError(f"--pretrain-episodes={config.pretrain_episodes}: x {steps} steps is {states} states, "
+                         "must be < 2**31 (the pretraining's int32 indices)")
+    agents = config.seeds * len(config.variants)
+    parts = {  # flag: (value, bytes, what they hold)
+        "--buffer-size": (config.ddpg.buffer_size, config.ddpg.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION,
+                          f"the replay buffers ({config.ddpg.buffer_size} transitions x {agents} agents x "
+                          f"~{REPLAY_BYTES_PER_TRANSITION} B)"),
+        "--pretrain-episodes": (config.pretrain_episodes, states * agents * PRETRAIN_BYTES_PER_STATE,
+                                f"the pretraining's states ({config.pretrain_episodes} rollouts x {steps} steps x "
+                                f"{agents} agents x ~{PRETRAIN_BYTES_PER_STATE} B)"),
+    }
+    have, need = machine_bytes(), sum(part[1] for part in parts.values())
+    if have is None or jax.default_backend() != "cpu" or need <= 0.8 * have:
+        return
+    flag, other = sorted(parts, key=lambda f: -parts[f][1])  # the larger is the one named
+    value, size, what = parts[flag]
+    raise UsageError(f"{flag}={value}: {what} need about {size / 2**30:.1f} GiB (with {other}'s "
+                     f"{parts[other][1] / 2**30:.1f} GiB), more than this machine's {have / 2**30:.1f} GiB allows")
+
+
+def check_evaluation(config: Any, episodes: int, paper_episodes: int, flag: str = "--episodes") -> None:
+    """UsageError naming `flag` if the sound protocol's traces cannot fit in this machine's
+    memory: every user x method x seed x episode (at least `paper_episodes`, as the program
+    that also rolls out the paper protocol gives each), each step's trace, held by the
+    program's output and by its host copy."""
+    rollouts = len(arbitration.EVAL_USERS) * len(run_methods(config)) * config.seeds * max(episodes, paper_episodes)
+    need = 2 * rollouts * (config.ddpg.episode_length * TRACE_BYTES_PER_STEP + STATS_BYTES_PER_EPISODE)
+    have = machine_bytes()
+    if have is not None and need > 0.8 * have:
+        raise UsageError(f"{flag}={episodes}: the evaluation's per-step traces need about {need / 2**30:.1f} GiB "
+                         f"({rollouts} rollouts x {config.ddpg.episode_length} steps, twice), more than this "
+                         f"machine's {have / 2**30:.1f} GiB allows")

@@ -1,0 +1,88 @@
+"""The sizes `arbjax.run.memory` checks before anything compiles: its bytes per item cover what
+the programs hold (their shapes), and a size that cannot fit is one error naming its flag."""
+
+import jax
+import numpy as np
+import pytest
+
+import arbjax
+from arbjax.errors import UsageError
+from arbjax.run import memory
+from arbjax.run.program import Program
+
+GIB = 2**30
+
+
+def _bytes(tree) -> int:
+    return sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree))
+
+
+@pytest.fixture(scope="module")
+def programs():
+    return {name: Program(config) for name, config in arbjax.PRESETS.items()}
+
+
+def test_the_replay_bytes_cover_every_presets_buffers_within_10_percent(programs):
+    per_transition = {}
+    for name, program in programs.items():
+        config = program.config
+        buffers = program.state_shape().buffer  # shapes alone: the pretraining is not traced
+        per_transition[name] = _bytes(buffers) / (config.ddpg.buffer_size * config.seeds * len(config.variants))
+    largest = max(per_transition.values())
+    assert largest <= memory.REPLAY_BYTES_PER_TRANSITION <= 1.1 * largest, per_transition
+
+
+def test_the_pretraining_bytes_cover_s_t_and_the_two_actions_it_is_fitted_to(programs):
+    for name, program in programs.items():
+        floor = 4 * (program.arb_env.observation_size + 2 + 2)  # float32 s_t, the head's and the actor's targets
+        assert floor <= memory.PRETRAIN_BYTES_PER_STATE <= 2 * floor, (name, floor)
+
+
+@pytest.fixture
+def machine(monkeypatch):
+    """A CPU machine of 16 GiB."""
+    monkeypatch.setattr(memory, "machine_bytes", lambda: 16 * GIB)
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
+
+
+def _config(buffer_size=20_000, pretrain_episodes=16, seeds=2):
+    cpu = arbjax.PRESETS["cpu"]
+    return cpu.replace(seeds=seeds, pretrain_episodes=pretrain_episodes, ddpg=cpu.ddpg.replace(buffer_size=buffer_size))
+
+
+def test_sizes_that_fit_pass(machine):
+    for config in arbjax.PRESETS.values():
+        memory.check_training(config)
+    memory.check_training(_config(buffer_size=2_000_000, pretrain_episodes=100_000))  # 3.0 + 4.8 GiB of 12.8
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"pretrain_episodes": 1_000_000},
+     "--pretrain-episodes=1000000: the pretraining's states (1000000 rollouts x 80 steps x 4 agents x ~160 B) "
+     "need about 47.7 GiB (with --buffer-size's 0.0 GiB), more than this machine's 16.0 GiB allows"),
+    ({"buffer_size": 10**8},
+     "--buffer-size=100000000: the replay buffers (100000000 transitions x 4 agents x ~400 B) need about "
+     "149.0 GiB (with --pretrain-episodes's 0.0 GiB), more than this machine's 16.0 GiB allows"),
+    # Neither alone is too much, the two together are: the larger is named, with the other's share.
+    ({"buffer_size": 5_000_000, "pretrain_episodes": 150_000},
+     "--buffer-size=5000000: the replay buffers (5000000 transitions x 4 agents x ~400 B) need about 7.5 GiB "
+     "(with --pretrain-episodes's 7.2 GiB), more than this machine's 16.0 GiB allows"),
+    ({"pretrain_episodes": 30_000_000},
+     "--pretrain-episodes=30000000: x 80 steps is 2400000000 states, must be < 2**31 (the pretraining's int32 "
+     "indices)"),
+    ({"buffer_size": 2**31}, f"--buffer-size={2**31}: must be < 2**31 (the buffer's int32 indices)"),
+])
+def test_a_size_that_cannot_fit_is_named(machine, kwargs, words):
+    with pytest.raises(UsageError) as err:
+        memory.check_training(_config(**kwargs))
+    assert str(err.value) == words
+
+
+def test_an_accelerators_memory_is_not_the_machines(monkeypatch):
+    """On a GPU the arrays live in its memory, which the check does not read: only the int32
+    bounds hold there."""
+    monkeypatch.setattr(memory, "machine_bytes", lambda: 16 * GIB)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    memory.check_training(_config(pretrain_episodes=1_000_000))
+    with pytest.raises(UsageError, match="^--pretrain-episodes=30000000: "):
+        memory.check_training(_config(pretrain_episodes=30_000_000))
