@@ -129,7 +129,8 @@ def _main(argv: list[str] | None) -> int:
     if args.resume and not args.no_eval:  # the evaluation's folder, before any training (a new run's is new)
         evaluate.check_output(pathlib.Path(args.run or f"runs/{config.preset}"))
     if not args.no_eval:  # the evaluation that follows the training is checked before it
-        memory.check_evaluation(config.validate(), config.eval_episodes, evaluation.PAPER_EPISODES, "--eval-episodes")
+        memory.check_evaluation(config.validate(), config.eval_episodes, evaluation.PAPER_EPISODES, "--eval-episodes",
+                                paper_flag=None)
     try:
         sharding.initialize_distributed_from_env()
     except ValueError as err:  # a bad ARBJAX_* variable, named

@@ -410,8 +410,9 @@ def test_the_trace_sizes_the_memory_check_uses_are_the_rollouts(env, policy):
 
 
 def test_episodes_past_the_machines_memory_are_refused_before_any_work(tmp_path, capsys):
-    """evaluate --episodes and train's --eval-episodes: one error line naming the flag and the
-    memory, exit 2, before the run is loaded or anything trained (train makes no folder)."""
+    """evaluate --episodes (or --paper-episodes) and train's --eval-episodes: one error line
+    naming the flag and the memory, exit 2, before the run is loaded or anything trained (train
+    makes no folder)."""
     from arbjax import train
     from arbjax.run.program import TrainConfig
 
@@ -422,6 +423,10 @@ def test_episodes_past_the_machines_memory_are_refused_before_any_work(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --episodes=100000000: the evaluation's per-step traces need about "), err
     assert not (run / "eval").exists()
+    # The paper protocol's episodes, where they are the more, are the flag named.
+    assert evaluate.main(["--run", str(run), "--episodes", "2", "--paper-episodes", str(10**8)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --paper-episodes=100000000: the evaluation's per-step"), err
     assert train.main(["--eval-episodes", str(10**8), "--run", str(tmp_path / "new")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --eval-episodes=100000000: the evaluation's"), err

@@ -319,6 +319,62 @@ def test_the_returned_run_is_the_newest_checkpoint_and_meanwhile_follows_the_fir
         assert np.asarray(got).tobytes() == np.asarray(want).tobytes()
 
 
+def test_a_diverged_training_stops_in_one_line_and_checkpoints_nothing_of_it(tmp_path, capsys, monkeypatch):
+    """Losses that are not finite (here made NaN in the chunk's metrics, as learning rates of
+    1e30 make them) stop the training: exit 2, one line naming the learning rates, the episode,
+    the variant and the seed; the metrics stay, no checkpoint of the diverged state is written."""
+    from arbjax import sharding
+
+    real = sharding.unshard
+
+    def nan_critic_loss(tree):
+        out = real(tree)
+        if isinstance(out, dict) and "critic_loss" in out:
+            loss = np.asarray(out["critic_loss"]).copy()
+            loss[1, 1] = np.nan  # the env variant's seed 0, the chunk's second episode
+            out = {**out, "critic_loss": loss}
+        return out
+
+    monkeypatch.setattr(sharding, "unshard", nan_critic_loss)
+    run = tmp_path / "run"
+    capsys.readouterr()
+    assert train.main(TINY + ["--run", str(run)]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error")]
+    assert err == ["error: --actor-lr=0.001, --critic-lr=0.001: the training diverged: critic_loss=nan at episode 2 "
+                   "(env, seed 0); what the run wrote before it stays (smaller learning rates, or a smaller --tau, "
+                   "may train)"], err
+    assert runs.checkpoints(run) == [] and len(runs.read_metrics(run)) == 2 * 2  # the chunk's rows, for its record
+
+
+def test_an_actor_that_is_not_finite_is_refused_by_what_loads_it(stopped_run, tmp_path, capsys):
+    from arbjax.errors import UsageError
+    from arbjax.run import loading
+    from arbjax.run.program import Program
+
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    config = runs.read_config(run)
+    state, done, _ = runs.restore_latest(run, Program(config).state_shape())
+    nan = jax.tree.map(lambda x: np.full(x.shape, np.nan, x.dtype), state.actor_params)
+    newest = runs.save_checkpoint(run, state.replace(actor_params=nan), done + 2)
+    with pytest.raises(UsageError, match=f"^{newest}: the actors' parameters are not finite"):
+        loading.load_run(run)
+    assert evaluate.main(["--run", str(run), "--episodes", "2"]) == 2
+    assert "the actors' parameters are not finite" in capsys.readouterr().err
+
+
+def test_a_resume_without_a_checkpoint_says_it_starts_again(stopped_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    shutil.rmtree(run / "checkpoints")
+    (run / "checkpoints").write_text("not a folder")
+    assert train.main(TINY + ["--run", str(run), "--resume"]) == 2
+    assert "checkpoints is a file, not the run's checkpoint folder" in capsys.readouterr().err
+    (run / "checkpoints").unlink()
+    assert train.main(TINY + ["--run", str(run), "--resume", "--stop-after", "2"]) == 0
+    assert f"resumed {run}: it has no checkpoint yet, so it starts again at episode 0" in capsys.readouterr().out
+
+
 def test_corrupt_checkpoint_is_detected(stopped_run, tmp_path):
     run = tmp_path / "r"
     shutil.copytree(stopped_run, run)

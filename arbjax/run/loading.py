@@ -166,6 +166,9 @@ def load_run(path: str | os.PathLike, warn=None) -> Run:
         except UsageError as err:
             damaged.append(err)
             continue
+        if not all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(params)):
+            raise UsageError(f"{checkpoint}: the actors' parameters are not finite (the training diverged before "
+                             "this checkpoint): train the run again, with smaller learning rates")
         for err in damaged:
             (warn or _stderr)(f"warning: {err}; using {checkpoint} (episode {episodes}) instead")
         return Run(run_dir, config, params, episodes, checkpoint)

@@ -71,14 +71,18 @@ def check_training(config: Any) -> None:
                      f"{parts[other][1] / 2**30:.1f} GiB), more than this machine's {have / 2**30:.1f} GiB allows")
 
 
-def check_evaluation(config: Any, episodes: int, paper_episodes: int, flag: str = "--episodes") -> None:
-    """UsageError naming `flag` if the sound protocol's traces cannot fit in this machine's
-    memory: every user x method x seed x episode (at least `paper_episodes`, as the program
-    that also rolls out the paper protocol gives each), each step's trace, held by the
-    program's output and by its host copy."""
+def check_evaluation(config: Any, episodes: int, paper_episodes: int, flag: str = "--episodes",
+                     paper_flag: str | None = "--paper-episodes") -> None:
+    """UsageError naming `flag` (or `paper_flag`, where the paper protocol's episodes are the
+    more) if the sound protocol's traces cannot fit in this machine's memory: every user x
+    method x seed x episode (at least `paper_episodes`, as the program that also rolls out the
+    paper protocol gives each), each step's trace, held by the program's output and by its
+    host copy."""
     rollouts = len(arbitration.EVAL_USERS) * len(run_methods(config)) * config.seeds * max(episodes, paper_episodes)
     need = 2 * rollouts * (config.ddpg.episode_length * TRACE_BYTES_PER_STEP + STATS_BYTES_PER_EPISODE)
     have = machine_bytes()
+    if paper_flag is not None and paper_episodes > episodes:
+        flag, episodes = paper_flag, paper_episodes
     if have is not None and need > 0.8 * have:
         raise UsageError(f"{flag}={episodes}: the evaluation's per-step traces need about {need / 2**30:.1f} GiB "
                          f"({rollouts} rollouts x {config.ddpg.episode_length} steps, twice), more than this "

@@ -63,6 +63,8 @@ def check_run_folder(run_dir: pathlib.Path, config: TrainConfig, resume: bool, o
         raise UsageError("--resume and --overwrite: choose one")
     if overwrite:
         check_overwrite(run_dir, WRITER, detail=_unmarked_detail(run_dir), own=runs.RUN_ENTRIES)
+    if resume and (run_dir / "checkpoints").exists() and not (run_dir / "checkpoints").is_dir():
+        raise UsageError(f"--resume: {run_dir / 'checkpoints'} is a file, not the run's checkpoint folder")
     if resume and run_dir.exists():
         try:
             saved = runs.read_config(run_dir)
@@ -162,11 +164,29 @@ def _initial_state(program: Program, run_dir: pathlib.Path, resume: bool):
             runs.truncate_metrics(run_dir, done)
         print(f"resumed {run_dir} at episode {done}")
         return state, done
+    if resume:
+        print(f"resumed {run_dir}: it has no checkpoint yet, so it starts again at episode 0")
     keys = program.keys()
     init = compiled_program(program, SETUP_LABEL, program.init, (keys, program.variant_ids))
     if sharding.is_primary():
         (run_dir / "metrics.jsonl").unlink(missing_ok=True)
     return init(keys, program.variant_ids), 0
+
+
+def check_finite(config: TrainConfig, metrics: dict[str, Any], done: int) -> None:
+    """UsageError naming the learning rates if a chunk's losses are not finite: the training
+    diverged (its parameters are NaN from then on, and its actions, which the environment
+    refuses, leave the arm still). No checkpoint of it is written; the ones before it stay."""
+    for name in ("critic_loss", "actor_loss"):
+        values = np.asarray(metrics.get(name, 0.0))
+        if np.all(np.isfinite(values)):
+            continue
+        program, episode = np.argwhere(~np.isfinite(values.reshape(values.shape[0], -1)))[0]
+        variant, seed = divmod(int(program), config.seeds)
+        raise UsageError(f"--actor-lr={config.ddpg.actor_lr}, --critic-lr={config.ddpg.critic_lr}: the training "
+                         f"diverged: {name}={float(values.reshape(values.shape[0], -1)[program, episode])} at episode "
+                         f"{done + int(episode) + 1} ({config.variants[variant]}, seed {seed}); what the run wrote before "
+                         "it stays (smaller learning rates, or a smaller --tau, may train)")
 
 
 def chunk_summary(config: TrainConfig, metrics: dict[str, Any]) -> dict[str, dict[str, float]]:
@@ -346,6 +366,11 @@ def _train_in(run_dir: pathlib.Path, config: TrainConfig, replaced: pathlib.Path
             metrics = sharding.unshard(metrics)
             if sharding.is_primary():
                 runs.append_metrics(run_dir, config, metrics, done)
+            try:
+                check_finite(config, metrics, done)  # a diverged state is never checkpointed
+            except UsageError:
+                checkpoints.close()  # the write begun before it ends first
+                raise
             done += config.chunk
             checkpoints.offer(state, done, last=pending is None)
             if replaced is not None and checkpoints.written and sharding.is_primary():
