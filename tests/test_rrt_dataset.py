@@ -413,7 +413,7 @@ def test_config_checked_against_the_env():
 
 
 def test_generate_gives_up_after_max_attempts(env):
-    with pytest.raises(RuntimeError, match="only 0 of 5 trajectories kept after 0 problems"):
+    with pytest.raises(ds.TooFewKept, match="only 0 of 5 trajectories kept after 0 problems"):
         ds.generate(env, jax.random.PRNGKey(0), 5, CONFIG, max_attempts=0)
 
 
@@ -488,3 +488,36 @@ def test_cli_removes_a_kills_temp_files_before_the_generation(tmp_path, monkeypa
     monkeypatch.setattr(cli.dataset_lib, "generate", generate)
     with pytest.raises(RuntimeError, match="the temp file is gone"):
         cli.main(["--num-trajectories", "2", "--batch-size", "4", "--out", str(out)])
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--num-trajectories", "0"], "--num-trajectories=0: must be an integer in [1, 2147483647]"),
+    (["--num-trajectories", str(10**10)], f"--num-trajectories={10**10}: must be an integer in [1, 2147483647]"),
+    (["--seed", str(2**63)], f"--seed={2**63}: must be an integer in [-2**63, 2**63) (a PRNG seed is an int64)"),
+    (["--batch-size", "0"], "--batch-size=0: must be an integer in [1, 2147483647]"),
+    (["--replay-noise", "-1e-3"], "--replay-noise=-0.001: must be a finite number >= 0"),
+])
+def test_cli_flags_are_checked_and_named_before_any_generation(tmp_path, capsys, monkeypatch, argv, words):
+    from arbjax.rrt_dataset import __main__ as cli
+
+    monkeypatch.setattr(cli.dataset_lib, "generate", lambda *a, **k: pytest.fail("generation started"))
+    assert cli.main([*argv, "--out", str(tmp_path / "ds")]) == 2
+    assert capsys.readouterr().err == f"error: {words}\n"
+    assert not (tmp_path / "ds").exists()
+
+
+def test_cli_says_in_one_line_when_the_problems_yield_too_few_trajectories(tmp_path, capsys, monkeypatch):
+    """`generate`'s TooFewKept (every problem discarded within its attempts) is one line that
+    names the options, and nothing is written."""
+    from arbjax.rrt_dataset import __main__ as cli
+
+    def generate(*args, **kwargs):
+        raise ds.TooFewKept("only 0 of 2 trajectories kept after 12 problems (discarded: {'goal_not_reached': 12})")
+
+    monkeypatch.setattr(cli.dataset_lib, "generate", generate)
+    assert cli.main(["--num-trajectories", "2", "--replay-noise", "1e30", "--out", str(tmp_path / "ds")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1] == ("error: only 0 of 2 trajectories kept after 12 problems (discarded: {'goal_not_reached': 12}): "
+                       "nothing written; the options discard (nearly) every problem (--replay-noise=1e+30, "
+                       "--scene=paper)"), err
+    assert not (tmp_path / "ds" / cli.FILE_NAME).exists()

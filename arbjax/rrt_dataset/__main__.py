@@ -19,6 +19,7 @@ import tqdm
 
 from arbjax import cli
 from arbjax import env as env_lib
+from arbjax._validate import Fields
 from arbjax.errors import (
     UsageError,
     check_output_folder,
@@ -83,15 +84,17 @@ def _main(argv: list[str] | None) -> int:
         check_overwrite(args.out, WRITER)
     check_output_folder(args.out, "--out", OUTPUT_FILES, WRITER)
     batch_size = default_batch_size() if args.batch_size is None else args.batch_size
+    flags = Fields(args, "--", error=UsageError)
+    flags.integer("num_trajectories", low=1, high=2**31 - 1)
+    flags.seed("seed")
     try:
         config = DatasetConfig(batch_size=batch_size, replay_noise=args.replay_noise)
         if args.env_starts:
             config = config.replace(start_x_range=None, start_y_range=None)
         config.validate()
-        if args.num_trajectories < 1:
-            raise ValueError(f"--num-trajectories={args.num_trajectories} must be >= 1")
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    except ValueError as e:  # the config's fields that are flags, named as the flags
+        raise UsageError(str(e).replace("DatasetConfig.batch_size=", "--batch-size=")
+                         .replace("DatasetConfig.replay_noise=", "--replay-noise=")) from None
     remove_stale_temps(args.out)  # a killed run's half-written dataset, before the generation
     env = env_lib.BaxterReach(env_lib.scene_config(args.scene))
     print(f"devices: {jax.devices()}; batch size {batch_size}", flush=True)
@@ -103,8 +106,13 @@ def _main(argv: list[str] | None) -> int:
         bar.set_postfix(attempted=attempted, discarded=discarded)
 
     start = time.perf_counter()
-    data = dataset_lib.generate(env, jax.random.PRNGKey(args.seed), args.num_trajectories,
-                                config, seed=args.seed, progress=progress)
+    try:
+        data = dataset_lib.generate(env, jax.random.PRNGKey(args.seed), args.num_trajectories,
+                                    config, seed=args.seed, progress=progress)
+    except dataset_lib.TooFewKept as e:
+        bar.close()
+        raise UsageError(f"{e}: nothing written; the options discard (nearly) every problem "
+                         f"(--replay-noise={args.replay_noise}, --scene={args.scene})") from None
     seconds = time.perf_counter() - start
     bar.close()
     meta = data.meta

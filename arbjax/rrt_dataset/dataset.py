@@ -37,6 +37,10 @@ from arbjax.rrt_dataset.config import DatasetConfig
 from arbjax.rrt_dataset.files import DISCARD_REASONS, STEP_FIELDS, TRAJECTORY_FIELDS, Dataset, DatasetMeta
 
 
+class TooFewKept(RuntimeError):
+    """`generate`'s problems yielded fewer trajectories than asked for within its attempts."""
+
+
 @struct.dataclass
 class Batch:
     """Everything `make_generate_batch` returns for B problems (kept or not)."""
@@ -249,7 +253,7 @@ def generate(
 
     Raises:
       ValueError: for a bad `num_trajectories` or config.
-      RuntimeError: if `max_attempts` problems do not yield enough trajectories.
+      TooFewKept: (a RuntimeError) if `max_attempts` problems do not yield enough trajectories.
     """
     config = DatasetConfig() if config is None else config
     if not isinstance(num_trajectories, int) or num_trajectories < 1:
@@ -265,7 +269,7 @@ def generate(
     def dispatch() -> None:
         nonlocal dispatched
         if dispatched >= max_attempts:
-            raise RuntimeError(
+            raise TooFewKept(
                 f"only {num_kept} of {num_trajectories} trajectories kept after {attempted} "
                 f"problems (discarded: {dict(zip(DISCARD_REASONS, discarded.tolist(), strict=True))})")
         in_flight.append((dispatched, core(problem_keys(key, dispatched, batch))))
