@@ -42,7 +42,7 @@ from arbjax.errors import (
 )
 from arbjax.report import tables
 from arbjax.run import folder as runs
-from arbjax.run import loading, options
+from arbjax.run import loading, memory, options
 from arbjax.run.program import MAX_COUNT, TrainConfig, make_task
 from arbjax.task import arbitration, methods
 
@@ -224,6 +224,9 @@ def _main(argv: list[str] | None) -> int:
         except ValueError as err:
             raise UsageError(f"--compare: {err}") from None
         return 0
+    if args.run is not None and not pathlib.Path(args.run).is_dir():  # before the folder inside it
+        raise UsageError(f"--run={args.run}: " + ("is a file, not a run folder" if pathlib.Path(args.run).exists()
+                                                  else "no such run folder"))
     # The output folder is checked before the rollouts, not after.
     out = pathlib.Path(args.out or (pathlib.Path(args.run) / "diagnostics" if args.run else "runs/diagnostics"))
     check_output_folder(out, "--run" if args.run and not args.out else "--out", OUTPUT_FILES, WRITER)
@@ -247,6 +250,9 @@ def _main(argv: list[str] | None) -> int:
             config = options.config_from_flags(args, TrainConfig()).replace(seeds=1, variants=("combined",)).validate()
             env = env_lib.BaxterReach(config.env_config())
             eval_env = make_task(config, env, subpolicy.load(config.subpolicy, env.config), arbitration.EVAL_USERS)
+        methods, seeds = (len(run.methods), config.seeds) if args.run is not None else (2, 1)
+        memory.check_rollouts(len(user_names) * methods * seeds * args.episodes, config.ddpg.episode_length,
+                              "--episodes", args.episodes)
     except ValueError as err:
         raise UsageError(str(err)) from None
     remove_stale_temps(out)  # what a killed run left half-written, before the rollouts

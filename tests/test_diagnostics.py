@@ -99,3 +99,19 @@ def test_an_out_folder_it_cannot_write_is_refused_before_the_rollouts(tmp_path, 
         assert diagnostics.main(["--episodes", "1", "--users", "straight", "--out", str(out)]) == 2
         assert capsys.readouterr().err == f"error: --out={out}: {locked} is not writable\n"
     assert list(locked.iterdir()) == []
+
+
+def test_episodes_past_the_memory_and_a_run_that_is_no_folder_are_one_line(tmp_path, monkeypatch, capsys):
+    """--episodes whose traces cannot fit, and a --run that is a file or missing, are refused
+    in one line naming the flag, before any rollout and before any folder is made."""
+    monkeypatch.setattr(diagnostics.evaluate, "run_evaluation", lambda *a, **k: pytest.fail("rollouts started"))
+    out = tmp_path / "diag"
+    assert diagnostics.main(["--episodes", str(10**8), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --episodes=100000000: the evaluation's per-step traces need about ") and \
+        err.count("\n") == 1, err
+    (tmp_path / "afile").write_text("x")
+    for run, words in ((tmp_path / "afile", "is a file, not a run folder"), (tmp_path / "none", "no such run folder")):
+        assert diagnostics.main(["--run", str(run)]) == 2
+        assert capsys.readouterr().err == f"error: --run={run}: {words}\n"
+    assert not out.exists() and not (tmp_path / "none").exists()

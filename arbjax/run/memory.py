@@ -79,11 +79,18 @@ def check_evaluation(config: Any, episodes: int, paper_episodes: int, flag: str 
     paper protocol gives each), each step's trace, held by the program's output and by its
     host copy."""
     rollouts = len(arbitration.EVAL_USERS) * len(run_methods(config)) * config.seeds * max(episodes, paper_episodes)
-    need = 2 * rollouts * (config.ddpg.episode_length * TRACE_BYTES_PER_STEP + STATS_BYTES_PER_EPISODE)
-    have = machine_bytes()
     if paper_flag is not None and paper_episodes > episodes:
         flag, episodes = paper_flag, paper_episodes
+    check_rollouts(rollouts, config.ddpg.episode_length, flag, episodes)
+
+
+def check_rollouts(rollouts: int, steps: int, flag: str, value: Any) -> None:
+    """UsageError naming `flag=value` if `rollouts` evaluation rollouts of `steps` steps, their
+    per-step traces held by the program's output and by its host copy, cannot fit in this
+    machine's memory."""
+    need = 2 * rollouts * (steps * TRACE_BYTES_PER_STEP + STATS_BYTES_PER_EPISODE)
+    have = machine_bytes()
     if have is not None and need > 0.8 * have:
-        raise UsageError(f"{flag}={episodes}: the evaluation's per-step traces need about {need / 2**30:.1f} GiB "
-                         f"({rollouts} rollouts x {config.ddpg.episode_length} steps, twice), more than this "
+        raise UsageError(f"{flag}={value}: the evaluation's per-step traces need about {need / 2**30:.1f} GiB "
+                         f"({rollouts} rollouts x {steps} steps, twice), more than this "
                          f"machine's {have / 2**30:.1f} GiB allows")
