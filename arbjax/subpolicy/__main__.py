@@ -16,6 +16,7 @@ import jax
 from arbjax import cli, subpolicy
 from arbjax import env as env_lib
 from arbjax.errors import UsageError, check_overwrite, check_writable_folder, run_cli
+from arbjax.run import memory
 from arbjax.subpolicy.checkpoint import CHECKPOINT_ENTRIES
 
 
@@ -25,6 +26,20 @@ def main(argv: list[str] | None = None) -> int:
 
 EVAL_EPISODES = 1000  # robot-only episodes rolled out after training
 MAX_EVAL_EPISODES = 100_000
+
+
+def check_memory(config: subpolicy.SubPolicyConfig) -> None:
+    """UsageError naming --hidden and --batch-size if the training cannot fit in this machine's
+    memory: float32 parameters four times over (themselves, their gradients, Adam's two
+    moments), and each layer's activations for a batch, forward and backward."""
+    widths = [config.num_features, *config.hidden, 2]
+    params = sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:]))
+    need = 4 * (4 * params + 2 * config.batch_size * sum(widths))
+    have = memory.machine_bytes()
+    if have is not None and need > 0.8 * have:
+        raise UsageError(f"--hidden={' '.join(map(str, config.hidden))} with --batch-size={config.batch_size}: the "
+                         f"training needs about {need / 2**30:.1f} GiB ({params} parameters), more than this "
+                         f"machine's {have / 2**30:.1f} GiB allows")
 
 
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.SubPolicyConfig]:
@@ -47,6 +62,7 @@ def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.Su
     flags = {f: "--" + f.replace("_", "-") for f in ("steps", "batch_size", "hidden", "seed", "inputs")}
     config = defaults.replace(steps=args.steps, batch_size=args.batch_size, hidden=tuple(args.hidden),
                               seed=args.seed, inputs=args.inputs).validate(flags=flags, error=UsageError)
+    check_memory(config)
     # Checked before the training: the rollouts after it are one vmapped batch, every episode's
     # state at once, so a count past memory would fail only then, the trained network unsaved.
     if not 1 <= args.eval_episodes <= MAX_EVAL_EPISODES:
