@@ -166,3 +166,29 @@ def test_every_command_builds_arbjaxs_parser():
     assert built == [], built
     args = diagnostics.parser().parse_args(["--wrong-object-reward", "-2.5E-1"])
     assert args.wrong_object_reward == -0.25
+
+
+@pytest.mark.parametrize("call, words", [
+    (lambda a: a.train(None), "config=None: must be a TrainConfig"),
+    (lambda a: a.train({"seeds": 2}), "config={'seeds': 2}: must be a TrainConfig"),
+    (lambda a: a.train(a.PRESETS["cpu"], 5), "run=5: must be a folder's path"),
+    (lambda a: a.train(a.PRESETS["cpu"], "R", progress="yes"), "progress='yes': must be True, False or a callable"),
+    (lambda a: a.train(a.PRESETS["cpu"], "R", resume="no"), "resume='no': must be True or False"),
+    (lambda a: a.train(a.PRESETS["cpu"], "R", meanwhile=3), "meanwhile=3: must be a callable or None"),
+    (lambda a: a.train(a.PRESETS["cpu"].replace(subpolicy=5), "R"), "--subpolicy=5: must be a folder's path"),
+    (lambda a: a.load_run(123), "path=123: must be a run folder's path"),
+    (lambda a: a.load_run(None), "path=None: must be a run folder's path"),
+    (lambda a: a.load_run(b"R"), "path=b'R': must be a run folder's path"),
+    (lambda a: a.evaluate("R"), "run='R': must be a Run (from arbjax.train or arbjax.load_run(folder))"),
+])
+def test_the_librarys_arguments_of_the_wrong_type_are_named(tmp_path, monkeypatch, call, words):
+    """train, load_run and evaluate from Python: an argument of the wrong type is a UsageError
+    (a ValueError) naming it, before any folder is made; a wrong `progress` used to fail after
+    the first chunk, its run half-written."""
+    import arbjax
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(UsageError) as err:
+        call(arbjax)
+    assert str(err.value).startswith(words), err.value
+    assert list(tmp_path.iterdir()) == []

@@ -136,6 +136,10 @@ def evaluate(run: Run, episodes: int | None = None, seed: int = HELD_OUT_SEED,
     Raises:
       UsageError: naming a bad count.
     """
+    if not isinstance(run, Run):
+        raise UsageError(f"run={run!r}: must be a Run (from arbjax.train or arbjax.load_run(folder))")
+    if meanwhile is not None and not callable(meanwhile):
+        raise UsageError(f"meanwhile={meanwhile!r}: must be a callable or None")
     config = run.config
     episodes = config.eval_episodes if episodes is None else episodes
     check_episodes(episodes, paper_episodes)

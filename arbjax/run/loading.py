@@ -143,6 +143,8 @@ def load_run(path: str | os.PathLike, warn=None) -> Run:
       UsageError: naming the folder or file: not a run, no finished checkpoint, a damaged
         config, metrics or checkpoint, or a sub-policy that does not load.
     """
+    if not isinstance(path, (str, os.PathLike)) or isinstance(path, bytes):
+        raise UsageError(f"path={path!r}: must be a run folder's path (a str or os.PathLike)")
     run_dir = pathlib.Path(path)
     if not run_dir.is_dir():
         raise UsageError(f"{run_dir}: no such run folder")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from typing import Any
 
 import jax
@@ -145,6 +146,8 @@ class TrainConfig:
         check.number("speed_reward_weight", low=0, scalar=True)
         check.number("peak_threshold", low=0, high=1, scalar=True)
         check.choice("preset", PRESETS)
+        if self.subpolicy is not None and not isinstance(self.subpolicy, (str, os.PathLike)):
+            check.fail("subpolicy", "must be a folder's path (a str), or None for the packaged sub-policy")
         return self
 
     def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:

@@ -11,7 +11,6 @@ holds the trained actors (`arbjax.run.loading`).
 
 from __future__ import annotations
 
-import concurrent.futures
 import json
 import os
 import pathlib
@@ -21,7 +20,6 @@ import types
 from collections.abc import Callable
 from typing import Any
 
-import jax
 import numpy as np
 
 from arbjax import compilation, sharding, subpolicy
@@ -36,16 +34,11 @@ from arbjax.errors import (
 )
 from arbjax.run import exported, memory
 from arbjax.run import folder as runs
+from arbjax.run.checkpointing import CHECKPOINT_INTERVAL_S, Checkpoints
 from arbjax.run.loading import Run, run_from_state
 from arbjax.run.program import Program, TrainConfig
 
 WRITER = "arbjax.train"  # the name in a run folder's marker (`arbjax.errors`)
-
-# Seconds of training between two checkpoints (`--checkpoint-interval`), on one process: a kill
-# loses about this much of the training, plus a chunk and a write, and a run keeps a checkpoint
-# per interval (each holds the replay buffers). benchmarks/training_loop.py times the training
-# with each policy.
-CHECKPOINT_INTERVAL_S = 30.0
 
 # progress(episodes done, episodes planned, the last chunk's metrics per variant: success, R_env)
 Progress = Callable[[int, int, dict[str, dict[str, float]]], None]
@@ -213,65 +206,20 @@ def progress_bar(config: TrainConfig, done: int) -> tuple[Progress, Callable[[],
     return update, bar.close
 
 
-class Checkpoints:
-    """The training's checkpoints, written in a worker thread while the training goes on.
-
-    Each chunk's state is offered (`offer`). It is written once `interval` seconds have passed
-    since the last write began (the training's start counts as one), unless that write is still
-    going; otherwise it is passed over for a later one. The run's last state is always written,
-    once the write before it is done. So a host that writes slower than the devices train
-    checkpoints less often instead of holding the training back; with `interval=0` it writes
-    every chunk's state that it can. Over several processes every chunk's state is written, in
-    the calling thread (their saves meet at barriers, so they must make the same choices, which
-    a clock of each process's own cannot promise). `written`: the episode counts of the finished
-    writes, in order.
-    """
-
-    def __init__(self, run_dir: pathlib.Path, every_chunk: bool | None = None,
-                 interval: float = CHECKPOINT_INTERVAL_S, clock: Callable[[], float] = time.monotonic):
-        self.run_dir = run_dir
-        self.every_chunk = jax.process_count() > 1 if every_chunk is None else every_chunk
-        self.interval, self._clock = interval, clock
-        self._began = clock()
-        self.written: list[int] = []
-        self._pool = None if self.every_chunk else concurrent.futures.ThreadPoolExecutor(
-            1, thread_name_prefix="arbjax-checkpoint")
-        self._writing: concurrent.futures.Future | None = None
-
-    def _write(self, state, done: int) -> None:
-        runs.save_checkpoint(self.run_dir, state, done)
-        self.written.append(done)
-
-    def offer(self, state, done: int, last: bool = False) -> bool:
-        """Writes `state` as the checkpoint after `done` episodes, or passes it over (returns
-        False) while the interval since the last write has not passed or that write is still
-        going, unless `last`. Raises what an earlier write raised."""
-        if self._pool is None:
-            self._write(state, done)
-            return True
-        if self._writing is not None and self._writing.done():
-            self.wait()  # a failed write is raised at the next chunk, not at the next one due
-        if not last and (self._clock() - self._began < self.interval
-                         or (self._writing is not None and not self._writing.done())):
-            return False
-        self.wait()
-        self._began = self._clock()
-        self._writing = self._pool.submit(self._write, state, done)
-        return True
-
-    def wait(self) -> None:
-        """Waits for the write in progress, if any; raises what it raised."""
-        writing, self._writing = self._writing, None
-        if writing is not None:
-            writing.result()
-
-    def close(self) -> None:
-        """`wait`, then ends the worker thread."""
-        try:
-            self.wait()
-        finally:
-            if self._pool is not None:
-                self._pool.shutdown()
+def check_arguments(config: Any, run: Any, **given: Any) -> None:
+    """UsageError naming the argument of `train` that is not of its type (before anything runs)."""
+    if not isinstance(config, TrainConfig):
+        raise UsageError(f"config={config!r}: must be a TrainConfig (arbjax.PRESETS['cpu'], or TrainConfig(...))")
+    config.validate()  # its fields' types too, before any of them is used
+    if run is not None and not isinstance(run, (str, os.PathLike)):
+        raise UsageError(f"run={run!r}: must be a folder's path (a str or os.PathLike), or None")
+    for name, value in given.items():
+        if name in ("resume", "overwrite") and not isinstance(value, bool):
+            raise UsageError(f"{name}={value!r}: must be True or False")
+        if name == "progress" and not (isinstance(value, bool) or callable(value)):
+            raise UsageError(f"progress={value!r}: must be True, False or a callable(episodes, planned, summary)")
+        if name in ("ahead", "meanwhile") and value is not None and not callable(value):
+            raise UsageError(f"{name}={value!r}: must be a callable or None")
 
 
 def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: bool = False,
@@ -304,6 +252,8 @@ def train(config: TrainConfig, run: str | os.PathLike | None = None, *, resume: 
     Raises:
       UsageError: naming the bad option or file, before any file is touched.
     """
+    check_arguments(config, run, resume=resume, overwrite=overwrite, progress=progress, ahead=ahead,
+                    meanwhile=meanwhile)
     run_dir = pathlib.Path(run if run is not None else f"runs/{config.preset}")
     if run_dir.name in ("", ".", "..") or ".." in run_dir.parts:  # a name to move aside and mark
         run_dir = pathlib.Path(os.path.abspath(run_dir))
