@@ -45,9 +45,10 @@ def machine(monkeypatch):
     monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
 
 
-def _config(buffer_size=20_000, pretrain_episodes=16, seeds=2):
+def _config(buffer_size=20_000, pretrain_episodes=16, seeds=2, updates_per_step=1):
     cpu = arbjax.PRESETS["cpu"]
-    return cpu.replace(seeds=seeds, pretrain_episodes=pretrain_episodes, ddpg=cpu.ddpg.replace(buffer_size=buffer_size))
+    return cpu.replace(seeds=seeds, pretrain_episodes=pretrain_episodes,
+                       ddpg=cpu.ddpg.replace(buffer_size=buffer_size, updates_per_step=updates_per_step))
 
 
 def test_sizes_that_fit_pass(machine):
@@ -59,14 +60,19 @@ def test_sizes_that_fit_pass(machine):
 @pytest.mark.parametrize("kwargs, words", [
     ({"pretrain_episodes": 1_000_000},
      "--pretrain-episodes=1000000: the pretraining's states (1000000 rollouts x 80 steps x 4 agents x ~160 B) "
-     "need about 47.7 GiB (with --buffer-size's 0.0 GiB), more than this machine's 16.0 GiB allows"),
+     "need about 47.7 GiB (with 0.0 GiB for --buffer-size, --updates-per-step), more than this machine's 16.0 GiB "
+     "allows"),
     ({"buffer_size": 10**8},
      "--buffer-size=100000000: the replay buffers (100000000 transitions x 4 agents x ~400 B) need about "
-     "149.0 GiB (with --pretrain-episodes's 0.0 GiB), more than this machine's 16.0 GiB allows"),
+     "149.0 GiB (with 0.0 GiB for --pretrain-episodes, --updates-per-step), more than this machine's 16.0 GiB allows"),
     # Neither alone is too much, the two together are: the larger is named, with the other's share.
     ({"buffer_size": 5_000_000, "pretrain_episodes": 150_000},
      "--buffer-size=5000000: the replay buffers (5000000 transitions x 4 agents x ~400 B) need about 7.5 GiB "
-     "(with --pretrain-episodes's 7.2 GiB), more than this machine's 16.0 GiB allows"),
+     "(with 7.2 GiB for --pretrain-episodes, --updates-per-step), more than this machine's 16.0 GiB allows"),
+    ({"updates_per_step": 10**5},
+     "--updates-per-step=100000: an episode's drawn batches (80 steps x 100000 updates x 64 rows x 4 agents x "
+     "~400 B) need about 762.9 GiB (with 0.0 GiB for --buffer-size, --pretrain-episodes), more than this machine's "
+     "16.0 GiB allows"),
     ({"pretrain_episodes": 30_000_000},
      "--pretrain-episodes=30000000: x 80 steps is 2400000000 states, must be < 2**31 (the pretraining's int32 "
      "indices)"),

@@ -27,6 +27,10 @@ REPLAY_BYTES_PER_TRANSITION = 400
 # 141 B a state (`python benchmarks/setup_memory.py`); tests/test_train.py pins the figure above
 # the bytes of s_t and its two targets.
 PRETRAIN_BYTES_PER_STATE = 160
+# Bytes of each row of the batches an episode's updates draw (every step's `--updates-per-step`
+# batches of `--batch-size` rows, per agent): XLA's out-of-memory message for the TINY run of
+# tests/tiny.py at 10**8 updates a step asked for 208 B a row; a transition's bytes cover it.
+DRAWN_BYTES_PER_ROW = REPLAY_BYTES_PER_TRANSITION
 # Bytes of the sound protocol's per-step trace per step and rollout (45 for the paper's task:
 # positions, actions, flags, the decision-point verdict and its measures), and of its per-episode
 # statistics; tests/test_evaluate.py pins them against the rollout's output shapes.
@@ -43,9 +47,9 @@ def machine_bytes() -> int | None:
 
 
 def check_training(config: Any) -> None:
-    """UsageError naming --buffer-size or --pretrain-episodes if the replay buffers or the
-    pretraining's states cannot fit: past int32 indices, or (on a CPU) past this machine's
-    memory, the two together, since the set-up program holds both."""
+    """UsageError naming --buffer-size, --pretrain-episodes or --updates-per-step if the replay
+    buffers, the pretraining's states or an episode's drawn batches cannot fit: past int32
+    indices, or (on a CPU) past this machine's memory, all of them together."""
     if config.ddpg.buffer_size > 2**31 - 1:
         raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: must be < 2**31 (the buffer's int32 indices)")
     steps = config.ddpg.episode_length
@@ -54,21 +58,28 @@ def check_training(config: Any) -> None:
         raise UsageError(f"--pretrain-episodes={config.pretrain_episodes}: x {steps} steps is {states} states, "
                          "must be < 2**31 (the pretraining's int32 indices)")
     agents = config.seeds * len(config.variants)
+    ddpg = config.ddpg
     parts = {  # flag: (value, bytes, what they hold)
-        "--buffer-size": (config.ddpg.buffer_size, config.ddpg.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION,
-                          f"the replay buffers ({config.ddpg.buffer_size} transitions x {agents} agents x "
+        "--buffer-size": (ddpg.buffer_size, ddpg.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION,
+                          f"the replay buffers ({ddpg.buffer_size} transitions x {agents} agents x "
                           f"~{REPLAY_BYTES_PER_TRANSITION} B)"),
         "--pretrain-episodes": (config.pretrain_episodes, states * agents * PRETRAIN_BYTES_PER_STATE,
                                 f"the pretraining's states ({config.pretrain_episodes} rollouts x {steps} steps x "
                                 f"{agents} agents x ~{PRETRAIN_BYTES_PER_STATE} B)"),
+        "--updates-per-step": (ddpg.updates_per_step,
+                               steps * ddpg.updates_per_step * ddpg.batch_size * agents * DRAWN_BYTES_PER_ROW,
+                               f"an episode's drawn batches ({steps} steps x {ddpg.updates_per_step} updates x "
+                               f"{ddpg.batch_size} rows x {agents} agents x ~{DRAWN_BYTES_PER_ROW} B)"),
     }
     have, need = machine_bytes(), sum(part[1] for part in parts.values())
     if have is None or jax.default_backend() != "cpu" or need <= 0.8 * have:
         return
-    flag, other = sorted(parts, key=lambda f: -parts[f][1])  # the larger is the one named
+    flag = max(parts, key=lambda f: parts[f][1])  # the largest is the one named
+    others = [f for f in parts if f != flag]
     value, size, what = parts[flag]
-    raise UsageError(f"{flag}={value}: {what} need about {size / 2**30:.1f} GiB (with {other}'s "
-                     f"{parts[other][1] / 2**30:.1f} GiB), more than this machine's {have / 2**30:.1f} GiB allows")
+    rest = sum(parts[f][1] for f in others)
+    raise UsageError(f"{flag}={value}: {what} need about {size / 2**30:.1f} GiB (with {rest / 2**30:.1f} GiB for "
+                     f"{', '.join(others)}), more than this machine's {have / 2**30:.1f} GiB allows")
 
 
 def check_evaluation(config: Any, episodes: int, paper_episodes: int, flag: str = "--episodes",
