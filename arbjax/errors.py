@@ -321,7 +321,12 @@ def claim_output_folder(path: pathlib.Path, writer: str, flag: str,
     removes the temp files a killed writer left there. Returns `path`."""
     path = pathlib.Path(path)
     check_output_folder(path, flag, legacy, writer)
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # a place no folder can be made that access() passed (/proc, for root)
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        raise UsageError(f"{flag}={path}: cannot be made ({err.strerror})") from None
     if marker(path) is None:
         write_atomic(path / MARKER, json.dumps({"written_by": writer}) + "\n")
     remove_stale_temps(path)

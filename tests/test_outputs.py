@@ -2,6 +2,7 @@
 
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -9,6 +10,22 @@ import pytest
 
 from arbjax import errors
 from arbjax.errors import UsageError
+
+
+def test_a_folder_that_cannot_be_made_is_named_by_its_flag(tmp_path, monkeypatch):
+    """A place where mkdir fails although access() passed it (/proc for root): one UsageError
+    naming the flag, not the OSError; a full disk stays the disk-full error."""
+    import errno
+
+    def refuse(self, *args, **kwargs):
+        raise OSError(errno.ENOENT if self.name == "x" else errno.ENOSPC, "refused", str(self))
+
+    monkeypatch.setattr(pathlib.Path, "mkdir", refuse)
+    with pytest.raises(errors.UsageError, match=rf"^--out={tmp_path / 'x'}: cannot be made \(refused\)$"):
+        errors.claim_output_folder(tmp_path / "x", "arbjax.test", "--out")
+    with pytest.raises(OSError) as err:
+        errors.claim_output_folder(tmp_path / "full", "arbjax.test", "--out")
+    assert err.value.errno == errno.ENOSPC and not isinstance(err.value, errors.UsageError)
 
 
 def test_a_new_or_empty_folder_is_claimed_and_marked(tmp_path):
