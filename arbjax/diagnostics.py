@@ -202,7 +202,7 @@ def parser() -> argparse.ArgumentParser:
     parser.add_argument("--compare", nargs="+", default=None, metavar="RUN",
                         help="print one table row per evaluated run folder (the combined reward by Table 1 user) "
                              "and exit; nothing is rolled out")
-    parser.add_argument("--eval-dir", default="eval",
+    parser.add_argument("--eval-dir", default=None,
                         help="with --compare: the evaluation folder inside each run (e.g. one of python -m "
                              "arbjax.evaluate --seed S --out RUN/NAME)")
     return parser
@@ -220,10 +220,12 @@ def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     if args.compare is not None:
         try:
-            print(compare([pathlib.Path(r) for r in args.compare], args.eval_dir), end="")
+            print(compare([pathlib.Path(r) for r in args.compare], args.eval_dir or "eval"), end="")
         except ValueError as err:
             raise UsageError(f"--compare: {err}") from None
         return 0
+    if args.eval_dir is not None:
+        raise UsageError(f"--eval-dir={args.eval_dir}: is for --compare (the evaluation folder in each run compared)")
     if args.run is not None and not pathlib.Path(args.run).is_dir():  # before the folder inside it
         raise UsageError(f"--run={args.run}: " + ("is a file, not a run folder" if pathlib.Path(args.run).exists()
                                                   else "no such run folder"))
@@ -238,6 +240,8 @@ def _main(argv: list[str] | None) -> int:
         bad = [u for u in user_names if u not in arbitration.EVAL_USERS]
         if bad or not user_names:
             raise ValueError(f"--users={args.users}: choose from {arbitration.EVAL_USERS}")
+        if len(set(user_names)) < len(user_names):
+            raise ValueError(f"--users={args.users}: names a user twice")
         given = [options.flag_of(f) for f in args.run_options if getattr(args, f) is not None]
         if args.run is not None and given:  # a run is diagnosed with its own config.json's options
             raise ValueError(f"{given[0]}: a task option is for the task alone; --run={args.run} is "

@@ -153,6 +153,8 @@ def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Cal
     episodes = config.eval_episodes if args.episodes is None else args.episodes
     evaluation.check_episodes(episodes, args.paper_episodes)
     evaluation.check_seed(args.seed)
+    if args.include_aborted and args.recorded is None:
+        raise UsageError("--include-aborted: is for --recorded (the simulated users abandon no episode)")
     found = runs.checkpoints(run_dir)
     if not found:
         raise UsageError(f"--run={args.run}: no finished checkpoint in {run_dir / 'checkpoints'}")
@@ -161,7 +163,7 @@ def _main(argv: list[str] | None, program: Program | None = None, meanwhile: Cal
         from arbjax.teleop import recording
 
         if not recording.episode_files(args.recorded):  # before the run is loaded
-            raise UsageError(f"--recorded={args.recorded}: no recorded episodes (episode_*.npz) there")
+            raise UsageError(f"--recorded={args.recorded}: {recording.no_episodes(args.recorded)}")
     try:
         compilation.enable_cache(not args.no_compile_cache)
     except ValueError as err:

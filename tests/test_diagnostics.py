@@ -102,8 +102,9 @@ def test_an_out_folder_it_cannot_write_is_refused_before_the_rollouts(tmp_path, 
 
 
 def test_episodes_past_the_memory_and_a_run_that_is_no_folder_are_one_line(tmp_path, monkeypatch, capsys):
-    """--episodes whose traces cannot fit, and a --run that is a file or missing, are refused
-    in one line naming the flag, before any rollout and before any folder is made."""
+    """--episodes whose traces cannot fit, a --run that is a file or missing, a user named twice
+    and a flag of --compare's without it are refused in one line naming the flag, before any
+    rollout and before any folder is made."""
     monkeypatch.setattr(diagnostics.evaluate, "run_evaluation", lambda *a, **k: pytest.fail("rollouts started"))
     out = tmp_path / "diag"
     assert diagnostics.main(["--episodes", str(10**8), "--out", str(out)]) == 2
@@ -114,4 +115,8 @@ def test_episodes_past_the_memory_and_a_run_that_is_no_folder_are_one_line(tmp_p
     for run, words in ((tmp_path / "afile", "is a file, not a run folder"), (tmp_path / "none", "no such run folder")):
         assert diagnostics.main(["--run", str(run)]) == 2
         assert capsys.readouterr().err == f"error: --run={run}: {words}\n"
+    for argv, words in ((["--users", "straight,straight"], "--users=straight,straight: names a user twice"),
+                        (["--eval-dir", "eval_777"], "--eval-dir=eval_777: is for --compare")):
+        assert diagnostics.main([*argv, "--out", str(out)]) == 2
+        assert capsys.readouterr().err.startswith(f"error: {words}")
     assert not out.exists() and not (tmp_path / "none").exists()

@@ -282,6 +282,16 @@ def test_recording_corruption_is_detected(tmp_path):
         recording.load_episode(foreign)
     with pytest.raises(ValueError, match="no recorded episodes"):
         recording.load_evaluation_set(tmp_path / "empty", 80, 0.1, 0.15)
+    # A text file under an episode's name, a look-alike name, a file where the folder should be.
+    text = tmp_path / "odd" / "episode_00001.npz"
+    text.parent.mkdir()
+    text.write_text("not an archive")
+    with pytest.raises(ValueError, match=r"episode_00001.npz: not a readable episode file \(not an .npz archive\)$"):
+        recording.load_episode(text)
+    text.rename(text.with_name("episode_1.npz"))
+    assert recording.no_episodes(text.parent) == ("no recorded episodes (episode_00001.npz, ...) there; episode_1.npz "
+                                                  "not named as the recorder names them")
+    assert recording.no_episodes(good) == "is a file, not a folder of recorded episodes"
     with pytest.raises(ValueError, match="episode_length=80"):
         recording.load_evaluation_set(tmp_path, 60, 0.1, 0.15)
 

@@ -584,6 +584,8 @@ FAULTS = [
         ("config-seeds-not-the-checkpoints", f"000002: holds 2 agents' actors, and config.json's seeds x variants is "
                                              f"{2**31}"))),
     ("evaluate", None, ["--episodes", str(2**40)], f"--episodes={2**40}: must be an integer in [2, 2147483647]"),
+    ("evaluate", None, ["--include-aborted"], "--include-aborted: is for --recorded"),
+    ("evaluate", None, ["--recorded", "RUN/config.json"], "config.json: is a file, not a folder of recorded episodes"),
     ("diagnostics", None, ["--episodes", str(2**40)], f"--episodes={2**40}: must be an integer in [1, 2147483647]"),
     ("diagnostics", None, ["--out", "RUN/config.json/diag"], "config.json is a file, not a folder"),
     ("diagnostics", "user-folder-in-out", ["--out", "COPY/mine"], "mine: holds files that arbjax did not write"),

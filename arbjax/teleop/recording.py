@@ -208,6 +208,8 @@ def load_episode(path: str | os.PathLike) -> Episode:
       ValueError: naming the file and what is wrong with it.
     """
     path = pathlib.Path(path)
+    if path.is_file() and not zipfile.is_zipfile(path):  # else numpy reads it as a pickle it refuses
+        raise ValueError(f"{path}: not a readable episode file (not an .npz archive)")
     try:
         with np.load(path, allow_pickle=False) as z:
             entries = {k: z[k] for k in z.files}
@@ -245,6 +247,17 @@ def episode_files(directory: str | os.PathLike) -> list[pathlib.Path]:
                   key=lambda p: int(FILE_PATTERN.match(p.name).group(1)))
 
 
+def no_episodes(directory: str | os.PathLike) -> str:
+    """Why `directory` has no episode files: not a folder, or none named as the recorder names
+    them (episode_00001.npz), with the look-alikes it holds."""
+    directory = pathlib.Path(directory)
+    if directory.exists() and not directory.is_dir():
+        return "is a file, not a folder of recorded episodes"
+    odd = sorted(p.name for p in directory.glob("episode_*.npz") if not FILE_PATTERN.match(p.name))
+    shown = f"; {', '.join(odd[:3])}{' ...' if len(odd) > 3 else ''} not named as the recorder names them" if odd else ""
+    return f"no recorded episodes (episode_00001.npz, ...) there{shown}"
+
+
 @dataclasses.dataclass(frozen=True)
 class EvaluationSet:
     """Recorded episodes stacked for a vmapped evaluation (E episodes, H = episode length).
@@ -278,7 +291,7 @@ def load_evaluation_set(directory: str | os.PathLike, episode_length: int, dt: f
     directory = pathlib.Path(directory)
     files = episode_files(directory)
     if not files:
-        raise ValueError(f"{directory}: no recorded episodes (episode_*.npz)")
+        raise ValueError(f"{directory}: {no_episodes(directory)}")
     loaded, damaged = [], []
     for p in files:  # one damaged file costs its episode, not the evaluation
         try:
