@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import ipaddress
+import re
 
 from arbjax._validate import Fields, is_int
 from arbjax.task.methods import METHODS
@@ -45,10 +46,16 @@ class TeleopConfig:
             check.fail("actor_seed", "'best' or a seed index >= 0")
         if not isinstance(self.host, str) or not self.host or any(c.isspace() for c in self.host):
             check.fail("host", "not a host name or address")
+        for name in self.allow_hosts:  # a name the Host header may carry (IPv6 in brackets), never empty
+            if not isinstance(name, str) or not _HOST_NAME.match(name):
+                raise ValueError(f"--allow-host={name!r}: not a host name or address (an IPv6 one in [brackets])")
         if self.access_token is not None and (len(self.access_token) < 8 or not self.access_token.isascii()
                                               or not self.access_token.isprintable()):
             raise ValueError("--token: at least 8 printable ASCII characters")  # the token is not echoed
         return self
+
+
+_HOST_NAME = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[^\s/:@\[\]]+)$")
 
 
 def is_loopback(host: str) -> bool:
