@@ -210,7 +210,9 @@ def check_arguments(config: Any, run: Any, **given: Any) -> None:
     """UsageError naming the argument of `train` that is not of its type (before anything runs)."""
     if not isinstance(config, TrainConfig):
         raise UsageError(f"config={config!r}: must be a TrainConfig (arbjax.PRESETS['cpu'], or TrainConfig(...))")
-    config.validate()  # its fields' types too, before any of them is used
+    if config.subpolicy is not None and not isinstance(config.subpolicy, (str, os.PathLike)):  # read before `check`
+        raise UsageError(f"--subpolicy={config.subpolicy!r}: must be a folder's path (a str), or None for the "
+                         "packaged sub-policy")
     if run is not None and not isinstance(run, (str, os.PathLike)):
         raise UsageError(f"run={run!r}: must be a folder's path (a str or os.PathLike), or None")
     for name, value in given.items():
