@@ -185,18 +185,15 @@ def quiet_failed_restore(path: str | os.PathLike) -> None:
     or writes report afterwards is dropped (`quiet_orbax_logs`, and one more report). They were
     still in flight on tensorstore's threads when the first error ended orbax's event loop; each
     then completes into the closed loop, which Python reports as an unraisable `RuntimeError:
-    Event loop is closed`: tracebacks after the command's one-line error. Every other unraisable
-    exception goes where it went before."""
+    Event loop is closed` (or tensorstore prints through `sys.excepthook`): tracebacks after the
+    command's one-line error. Every other exception goes where it went before."""
     quiet_orbax_logs(path)
-    if not _QUIET_UNRAISABLE:
-        previous = sys.unraisablehook
-
-        def unraisable(args):
-            if not (type(args.exc_value) is RuntimeError and str(args.exc_value) == "Event loop is closed"):
-                previous(args)
-
-        sys.unraisablehook = unraisable
-        _QUIET_UNRAISABLE.append(unraisable)
+    if not _QUIET_UNRAISABLE:  # reported as unraisable, or printed through sys.excepthook
+        previous, printed = sys.unraisablehook, sys.excepthook
+        closed = lambda value: type(value) is RuntimeError and str(value) == "Event loop is closed"  # noqa: E731
+        sys.unraisablehook = lambda args: None if closed(args.exc_value) else previous(args)
+        sys.excepthook = lambda kind, value, tb: None if closed(value) else printed(kind, value, tb)
+        _QUIET_UNRAISABLE.append(sys.unraisablehook)
 
 
 _QUIET_PATHS: set[str] = set()

@@ -5,6 +5,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import types
 
 import pytest
 
@@ -159,3 +160,20 @@ def test_overwrite_needs_the_marker_even_where_the_files_look_like_arbjaxs(tmp_p
     with pytest.raises(UsageError, match="is a link"):
         errors.check_overwrite(tmp_path / "link", "arbjax.evaluate")
     assert sorted(p.name for p in old.iterdir()) == ["table1_sound.md"]
+
+
+def test_a_failed_restores_reports_into_a_closed_event_loop_are_dropped(tmp_path, monkeypatch):
+    """orbax's reads in flight on tensorstore's threads report `RuntimeError: Event loop is
+    closed` once the first error has ended its loop, as unraisable exceptions or through
+    sys.excepthook; after `quiet_failed_restore` (called before each checkpoint read) those go,
+    and every other exception reaches the hook it reached before."""
+    reached = []
+    monkeypatch.setattr(errors, "_QUIET_UNRAISABLE", [])
+    monkeypatch.setattr(sys, "unraisablehook", lambda args: reached.append(("unraisable", str(args.exc_value))))
+    monkeypatch.setattr(sys, "excepthook", lambda kind, value, tb: reached.append(("excepthook", str(value))))
+    errors.quiet_failed_restore(tmp_path / "checkpoint")
+    for value in (RuntimeError("Event loop is closed"), RuntimeError("something else")):
+        sys.excepthook(type(value), value, None)
+        sys.unraisablehook(types.SimpleNamespace(exc_type=type(value), exc_value=value, exc_traceback=None,
+                                                 err_msg=None, object=None))
+    assert reached == [("excepthook", "something else"), ("unraisable", "something else")]

@@ -221,6 +221,7 @@ def load_checkpoint(path: pathlib.Path, shape_tree):
     import orbax.checkpoint as ocp
 
     target = jax.tree_util.tree_map(lambda s: np.zeros(s.shape, s.dtype), shape_tree)
+    quiet_failed_restore(path)  # before the read: a damaged one's warnings and threads' reports
     try:
         state = ocp.PyTreeCheckpointer().restore(pathlib.Path(path).resolve(), item=target)
     except Exception as err:  # orbax raises many types for damaged or foreign files

@@ -95,8 +95,11 @@ def check_agents(path: pathlib.Path, shapes: Any) -> None:
     (the config's seeds x variants), read off its metadata before any array is made."""
     import orbax.checkpoint as ocp
 
+    quiet_failed_restore(path)  # before the read: its warning, its threads' reports into a closed loop
     try:
         meta = ocp.PyTreeCheckpointer().metadata(pathlib.Path(path).resolve())
+        if meta.item_metadata is None:
+            raise ValueError("its metadata does not read")
         stored = meta.item_metadata["actor_params"]
         held = {int(leaf.shape[0]) for leaf in jax.tree_util.tree_leaves(stored) if len(leaf.shape)}
     except Exception as err:  # orbax raises many types for damaged or foreign files
