@@ -192,3 +192,21 @@ def test_the_librarys_arguments_of_the_wrong_type_are_named(tmp_path, monkeypatc
         call(arbjax)
     assert str(err.value).startswith(words), err.value
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_runs_actor_takes_a_variant_it_trained_and_an_integer_seed():
+    import numpy as np
+
+    from arbjax.run import loading
+    from arbjax.run.program import PRESETS
+
+    config = PRESETS["cpu"]  # 2 seeds x 2 variants
+    run = loading.Run(None, config, {"w": np.arange(4.0)}, 0, None)
+    assert float(run.actor("env", 1)["w"]) == 3.0 and float(run.actor("combined", np.int64(0))["w"]) == 0.0
+    for variant, seed, words in (("combined", "0", "seed='0': must be an integer in [0, 2)"),
+                                 ("combined", 0.5, "seed=0.5: must be an integer in [0, 2)"),
+                                 ("combined", 2, "seed=2: must be an integer in [0, 2)"),
+                                 (0, 0, "variant=0: the run trained ('combined', 'env')")):
+        with pytest.raises(UsageError) as err:
+            run.actor(variant, seed)
+        assert str(err.value).startswith(words), err.value

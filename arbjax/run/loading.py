@@ -19,6 +19,7 @@ import numpy as np
 
 from arbjax import env as env_lib
 from arbjax import subpolicy as subpolicy_lib
+from arbjax._validate import is_int
 from arbjax.errors import UsageError, quiet_failed_restore
 from arbjax.run import folder as runs
 from arbjax.run.program import TrainConfig, make_task
@@ -56,10 +57,10 @@ class Run:
 
     def actor(self, variant: str, seed: int) -> Any:
         """The actor parameters of one agent."""
-        if variant not in self.config.variants:
+        if not isinstance(variant, str) or variant not in self.config.variants:
             raise UsageError(f"variant={variant!r}: the run trained {self.config.variants}")
-        if not 0 <= seed < self.config.seeds:
-            raise UsageError(f"seed={seed!r}: the run has {self.config.seeds} seeds")
+        if not is_int(seed) or not 0 <= seed < self.config.seeds:
+            raise UsageError(f"seed={seed!r}: must be an integer in [0, {self.config.seeds}) (the run's seeds)")
         i = self.config.variants.index(variant) * self.config.seeds + seed
         return jax.tree_util.tree_map(lambda x: x[i], self.actor_params)
 
