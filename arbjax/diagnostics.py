@@ -253,7 +253,11 @@ def _main(argv: list[str] | None) -> int:
         else:
             config = options.config_from_flags(args, TrainConfig()).replace(seeds=1, variants=("combined",)).validate()
             env = env_lib.BaxterReach(config.env_config())
-            eval_env = make_task(config, env, subpolicy.load(config.subpolicy, env.config), arbitration.EVAL_USERS)
+            try:
+                policy = subpolicy.load(config.subpolicy, env.config)
+            except ValueError as err:
+                raise UsageError(f"--subpolicy={config.subpolicy}: {err}") from None
+            eval_env = make_task(config, env, policy, arbitration.EVAL_USERS)
         methods, seeds = (len(run.methods), config.seeds) if args.run is not None else (2, 1)
         memory.check_rollouts(len(user_names) * methods * seeds * args.episodes, config.ddpg.episode_length,
                               "--episodes", args.episodes)

@@ -116,7 +116,8 @@ def test_episodes_past_the_memory_and_a_run_that_is_no_folder_are_one_line(tmp_p
         assert diagnostics.main(["--run", str(run)]) == 2
         assert capsys.readouterr().err == f"error: --run={run}: {words}\n"
     for argv, words in ((["--users", "straight,straight"], "--users=straight,straight: names a user twice"),
-                        (["--eval-dir", "eval_777"], "--eval-dir=eval_777: is for --compare")):
+                        (["--eval-dir", "eval_777"], "--eval-dir=eval_777: is for --compare"),
+                        (["--subpolicy", str(tmp_path / "none")], f"--subpolicy={tmp_path / 'none'}: ")):
         assert diagnostics.main([*argv, "--out", str(out)]) == 2
         assert capsys.readouterr().err.startswith(f"error: {words}")
     assert not out.exists() and not (tmp_path / "none").exists()
