@@ -496,13 +496,16 @@ def test_cli_removes_a_kills_temp_files_before_the_generation(tmp_path, monkeypa
     (["--seed", str(2**63)], f"--seed={2**63}: must be an integer in [-2**63, 2**63) (a PRNG seed is an int64)"),
     (["--batch-size", "0"], "--batch-size=0: must be an integer in [1, 2147483647]"),
     (["--replay-noise", "-1e-3"], "--replay-noise=-0.001: must be a finite number >= 0"),
+    (["--batch-size", str(10**8)], "--batch-size=100000000: a batch needs about 27939.7 GiB (~300 kB a problem), "
+                                   "more than this machine's"),
 ])
 def test_cli_flags_are_checked_and_named_before_any_generation(tmp_path, capsys, monkeypatch, argv, words):
     from arbjax.rrt_dataset import __main__ as cli
 
     monkeypatch.setattr(cli.dataset_lib, "generate", lambda *a, **k: pytest.fail("generation started"))
     assert cli.main([*argv, "--out", str(tmp_path / "ds")]) == 2
-    assert capsys.readouterr().err == f"error: {words}\n"
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {words}") and err.count("\n") == 1, err
     assert not (tmp_path / "ds").exists()
 
 

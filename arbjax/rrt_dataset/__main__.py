@@ -32,6 +32,7 @@ from arbjax.errors import (
 from arbjax.rrt_dataset import dataset as dataset_lib
 from arbjax.rrt_dataset import files
 from arbjax.rrt_dataset.config import DatasetConfig
+from arbjax.run import memory
 
 FILE_NAME = "rrt_dataset.npz"
 # An --out folder of an arbjax older than the output markers holds only these (`arbjax.errors`).
@@ -50,6 +51,11 @@ PAPER_TRAJECTORIES = 24000  # the dataset's size in the paper (Sec. IV-B)
 
 def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: _main(argv))
+
+
+# Bytes of the batch program's working memory and outputs per problem: XLA's memory analysis of
+# the default config's compiled batch grows by 280 kB a problem from 4 to 68 problems (CPU).
+BYTES_PER_PROBLEM = 300_000
 
 
 def parser() -> argparse.ArgumentParser:
@@ -95,6 +101,11 @@ def _main(argv: list[str] | None) -> int:
     except ValueError as e:  # the config's fields that are flags, named as the flags
         raise UsageError(str(e).replace("DatasetConfig.batch_size=", "--batch-size=")
                          .replace("DatasetConfig.replay_noise=", "--replay-noise=")) from None
+    have = memory.machine_bytes()
+    if have is not None and jax.default_backend() == "cpu" and batch_size * BYTES_PER_PROBLEM > 0.8 * have:
+        raise UsageError(f"--batch-size={batch_size}: a batch needs about {batch_size * BYTES_PER_PROBLEM / 2**30:.1f} "
+                         f"GiB (~{BYTES_PER_PROBLEM // 1000} kB a problem), more than this machine's "
+                         f"{have / 2**30:.1f} GiB allows")
     remove_stale_temps(args.out)  # a killed run's half-written dataset, before the generation
     env = env_lib.BaxterReach(env_lib.scene_config(args.scene))
     print(f"devices: {jax.devices()}; batch size {batch_size}", flush=True)
