@@ -5,7 +5,7 @@ number, and its idea of one is a plain integer or decimal (`-10`, `-0.5`): `--co
 -1e3` fails with "expected one argument", and `--collision-reward -inf` the same, where the
 value should reach the config's own check ("must be a finite number"). `ArgumentParser` takes
 every negative number Python's `float` reads, in any case: decimals, an exponent (`-1e3`,
-`-2.5E-4`, `-.5e1`), `-inf`, `-infinity`, `-nan`. An argument that is one of these never names
+`-2.5E-4`, `-.5e1`), digits grouped by underscores (`-1_000`), `-inf`, `-infinity`, `-nan`. An argument that is one of these never names
 a flag (arbjax has no flag that looks like a number).
 """
 
@@ -14,7 +14,9 @@ from __future__ import annotations
 import argparse
 import re
 
-NEGATIVE_NUMBER = re.compile(r"^-((\d+\.?\d*|\.\d+)(e[-+]?\d+)?|inf|infinity|nan)$", re.IGNORECASE)
+_DIGITS = r"\d(?:_?\d)*"  # digits, with single underscores between them as Python writes them
+NEGATIVE_NUMBER = re.compile(rf"^-(({_DIGITS}\.?(?:{_DIGITS})?|\.{_DIGITS})(e[-+]?{_DIGITS})?|inf|infinity|nan)$",
+                             re.IGNORECASE)
 
 
 class ArgumentParser(argparse.ArgumentParser):

@@ -220,7 +220,7 @@ def _main(argv: list[str] | None) -> int:
     args = parser().parse_args(argv)
     if args.compare is not None:
         try:
-            print(compare([pathlib.Path(r) for r in args.compare], args.eval_dir or "eval"), end="")
+            print(compare([pathlib.Path(r) for r in args.compare], "eval" if args.eval_dir is None else args.eval_dir), end="")
         except ValueError as err:
             raise UsageError(f"--compare: {err}") from None
         return 0

@@ -31,6 +31,7 @@ import pathlib
 import re
 import sys
 import tempfile
+import threading
 from collections.abc import Callable, Iterable, Mapping
 
 MARKER = ".arbjax-output"
@@ -181,18 +182,20 @@ def quiet_orbax_logs(path: str | os.PathLike) -> None:
 
 
 def quiet_failed_restore(path: str | os.PathLike) -> None:
-    """After orbax failed to read or write the checkpoint at `path` (impure): what its other reads
-    or writes report afterwards is dropped (`quiet_orbax_logs`, and one more report). They were
-    still in flight on tensorstore's threads when the first error ended orbax's event loop; each
-    then completes into the closed loop, which Python reports as an unraisable `RuntimeError:
-    Event loop is closed` (or tensorstore prints through `sys.excepthook`): tracebacks after the
-    command's one-line error. Every other exception goes where it went before."""
+    """Before orbax reads the checkpoint at `path`, or after it failed to write one (impure):
+    what a failure's other reads or writes report is dropped (`quiet_orbax_logs`, and one more
+    report). They are still in flight on tensorstore's threads when the first error ends
+    orbax's event loop; each then completes into the closed loop, which Python reports as an
+    unraisable `RuntimeError: Event loop is closed`, or tensorstore prints through
+    `sys.excepthook` from its thread: tracebacks beside the command's one-line error. Only
+    those go: the same error raised in the main thread, and every other one, is printed."""
     quiet_orbax_logs(path)
-    if not _QUIET_UNRAISABLE:  # reported as unraisable, or printed through sys.excepthook
+    if not _QUIET_UNRAISABLE:
         previous, printed = sys.unraisablehook, sys.excepthook
         closed = lambda value: type(value) is RuntimeError and str(value) == "Event loop is closed"  # noqa: E731
         sys.unraisablehook = lambda args: None if closed(args.exc_value) else previous(args)
-        sys.excepthook = lambda kind, value, tb: None if closed(value) else printed(kind, value, tb)
+        sys.excepthook = lambda kind, value, tb: None if (
+            closed(value) and threading.current_thread() is not threading.main_thread()) else printed(kind, value, tb)
         _QUIET_UNRAISABLE.append(sys.unraisablehook)
 
 

@@ -55,24 +55,34 @@ def test_sizes_that_fit_pass(machine):
     for config in arbjax.PRESETS.values():
         memory.check_training(config)
     memory.check_training(_config(buffer_size=2_000_000, pretrain_episodes=100_000))  # 3.0 + 4.8 GiB of 12.8
+    # The pretraining's states and the drawn batches are held by two programs, one after the other.
+    memory.check_training(_config(buffer_size=2_000_000, pretrain_episodes=100_000, updates_per_step=500))
+
+
+def test_a_drawn_row_is_counted_as_a_buffered_transition(programs):
+    """A row of the batches the updates draw is a transition gathered from the buffer: the
+    drawn bytes a row cover every preset's transition."""
+    for name, program in programs.items():
+        config = program.config
+        per_transition = _bytes(program.state_shape().buffer) / (
+            config.ddpg.buffer_size * config.seeds * len(config.variants))
+        assert per_transition <= memory.DRAWN_BYTES_PER_ROW, (name, per_transition)
 
 
 @pytest.mark.parametrize("kwargs, words", [
     ({"pretrain_episodes": 1_000_000},
      "--pretrain-episodes=1000000: the pretraining's states (1000000 rollouts x 80 steps x 4 agents x ~160 B) "
-     "need about 47.7 GiB (with 0.0 GiB for --buffer-size, --updates-per-step), more than this machine's 16.0 GiB "
-     "allows"),
+     "need about 47.7 GiB (with 0.0 GiB for --buffer-size), more than this machine's 16.0 GiB allows"),
     ({"buffer_size": 10**8},
      "--buffer-size=100000000: the replay buffers (100000000 transitions x 4 agents x ~400 B) need about "
-     "149.0 GiB (with 0.0 GiB for --pretrain-episodes, --updates-per-step), more than this machine's 16.0 GiB allows"),
+     "149.0 GiB (with 0.0 GiB for --updates-per-step), more than this machine's 16.0 GiB allows"),
     # Neither alone is too much, the two together are: the larger is named, with the other's share.
     ({"buffer_size": 5_000_000, "pretrain_episodes": 150_000},
      "--buffer-size=5000000: the replay buffers (5000000 transitions x 4 agents x ~400 B) need about 7.5 GiB "
-     "(with 7.2 GiB for --pretrain-episodes, --updates-per-step), more than this machine's 16.0 GiB allows"),
+     "(with 7.2 GiB for --pretrain-episodes), more than this machine's 16.0 GiB allows"),
     ({"updates_per_step": 10**5},
      "--updates-per-step=100000: an episode's drawn batches (80 steps x 100000 updates x 64 rows x 4 agents x "
-     "~400 B) need about 762.9 GiB (with 0.0 GiB for --buffer-size, --pretrain-episodes), more than this machine's "
-     "16.0 GiB allows"),
+     "~400 B) need about 762.9 GiB (with 0.0 GiB for --buffer-size), more than this machine's 16.0 GiB allows"),
     ({"pretrain_episodes": 30_000_000},
      "--pretrain-episodes=30000000: x 80 steps is 2400000000 states, must be < 2**31 (the pretraining's int32 "
      "indices)"),

@@ -126,7 +126,7 @@ def test_the_other_commands_take_their_defaults_from_their_configs():
 
 
 @given(st.floats(max_value=-1e-300, allow_nan=False, allow_infinity=False),
-       st.sampled_from(["{!r}", "{:e}", "{:E}", "{:.3g}", "{:f}"]))
+       st.sampled_from(["{!r}", "{:e}", "{:E}", "{:.3g}", "{:f}", "{:_}", "{:_.2f}"]))
 @settings(max_examples=200, deadline=None)
 def test_a_negative_number_in_any_of_floats_forms_is_a_flags_value(x, form):
     text = form.format(x)
@@ -144,7 +144,7 @@ def test_negative_infinity_and_nan_reach_the_configs_check():
         config, _ = train.parse_args(["--collision-reward", text])
         with pytest.raises(UsageError, match=f"^--collision-reward={float(text)}: must be a finite number"):
             config.validate()
-    for not_a_number in ("-x", "-1e", "-e3", "-1.2.3", "-infx", "--1"):
+    for not_a_number in ("-x", "-1e", "-e3", "-1.2.3", "-infx", "--1", "-1__0", "-_1", "-1_"):
         assert not cli.NEGATIVE_NUMBER.match(not_a_number), not_a_number
     with pytest.raises(SystemExit):
         train.parse_args(["--collision-reward", "-x"])  # a flag: "expected one argument"
@@ -172,7 +172,7 @@ def test_every_command_builds_arbjaxs_parser():
     (lambda a: a.train(None), "config=None: must be a TrainConfig"),
     (lambda a: a.train({"seeds": 2}), "config={'seeds': 2}: must be a TrainConfig"),
     (lambda a: a.train(a.PRESETS["cpu"], 5), "run=5: must be a folder's path"),
-    (lambda a: a.train(a.PRESETS["cpu"], "R", progress="yes"), "progress='yes': must be True, False or a callable"),
+    (lambda a: a.train(a.PRESETS["cpu"], "R", progress="yes"), "progress='yes': must be True, False (or None) or a callable"),
     (lambda a: a.train(a.PRESETS["cpu"], "R", resume="no"), "resume='no': must be True or False"),
     (lambda a: a.train(a.PRESETS["cpu"], "R", meanwhile=3), "meanwhile=3: must be a callable or None"),
     (lambda a: a.train(a.PRESETS["cpu"].replace(subpolicy=5), "R"), "--subpolicy=5: must be a folder's path"),

@@ -5,6 +5,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import threading
 import types
 
 import pytest
@@ -165,15 +166,20 @@ def test_overwrite_needs_the_marker_even_where_the_files_look_like_arbjaxs(tmp_p
 def test_a_failed_restores_reports_into_a_closed_event_loop_are_dropped(tmp_path, monkeypatch):
     """orbax's reads in flight on tensorstore's threads report `RuntimeError: Event loop is
     closed` once the first error has ended its loop, as unraisable exceptions or through
-    sys.excepthook; after `quiet_failed_restore` (called before each checkpoint read) those go,
-    and every other exception reaches the hook it reached before."""
+    sys.excepthook from its thread; after `quiet_failed_restore` (called before each checkpoint
+    read) those go, and every other exception reaches the hook it reached before."""
     reached = []
     monkeypatch.setattr(errors, "_QUIET_UNRAISABLE", [])
     monkeypatch.setattr(sys, "unraisablehook", lambda args: reached.append(("unraisable", str(args.exc_value))))
     monkeypatch.setattr(sys, "excepthook", lambda kind, value, tb: reached.append(("excepthook", str(value))))
     errors.quiet_failed_restore(tmp_path / "checkpoint")
     for value in (RuntimeError("Event loop is closed"), RuntimeError("something else")):
-        sys.excepthook(type(value), value, None)
+        worker = threading.Thread(target=sys.excepthook, args=(type(value), value, None))  # tensorstore's thread
+        worker.start()
+        worker.join()
         sys.unraisablehook(types.SimpleNamespace(exc_type=type(value), exc_value=value, exc_traceback=None,
                                                  err_msg=None, object=None))
     assert reached == [("excepthook", "something else"), ("unraisable", "something else")]
+    # The same error raised in the main thread (the program's own, uncaught) is printed.
+    sys.excepthook(RuntimeError, RuntimeError("Event loop is closed"), None)
+    assert reached[-1] == ("excepthook", "Event loop is closed")

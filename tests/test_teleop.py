@@ -371,7 +371,7 @@ def test_cli_rejects_bad_input_by_name(run, tmp_path, capsys):
                           (["--actor-seed", "x"], "--actor-seed='x'"), (["--input-timeout", "0"], "--input-timeout=0.0"),
                           (["--input-timeout", "0.05"], "--input-timeout=0.05"),
                           (["--allow-host", ""], "--allow-host='': not a host name"),
-                          (["--allow-host", "::1"], "--allow-host='::1': not a host name or address (an IPv6 one in")):
+                          (["--allow-host", "::1"], "--allow-host='::1': not a host name or address (without a port; an IPv6")):
         assert teleop_cli.main(["--run", str(run)] + argv) == 2
         assert message in capsys.readouterr().err
     assert evaluate.main(["--run", str(run), "--recorded", str(tmp_path / "notrun")]) == 2

@@ -85,7 +85,6 @@ def sharded_runs(request, tmp_path_factory):
         (["--checkpoint-interval", "inf"], "--checkpoint-interval=inf: must be a finite number >= 0"),
         (["--seeds", str(2**40)], f"--seeds={2**40}: must be an integer in [1, 2147483647]"),
         (["--pretrain-episodes", "30000000"], "--pretrain-episodes=30000000: x 80 steps is 2400000000 states"),
-        (["--pretrain-episodes", "20000000"], "--pretrain-episodes=20000000: the pretraining's states"),
         (["--collision-reward", "-inf"], "--collision-reward=-inf: must be a finite number"),
     ],
 )
@@ -341,9 +340,27 @@ def test_a_diverged_training_stops_in_one_line_and_checkpoints_nothing_of_it(tmp
     assert train.main(TINY + ["--run", str(run)]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error")]
     assert err == ["error: --actor-lr=0.001, --critic-lr=0.001: the training diverged: critic_loss=nan at episode 2 "
-                   "(env, seed 0); what the run wrote before it stays (smaller learning rates, or a smaller --tau, "
-                   "may train)"], err
+                   "(env, seed 0); what the run wrote before it stays (smaller learning rates or --tau, or rewards "
+                   "of a smaller scale, may train)"], err
     assert runs.checkpoints(run) == [] and len(runs.read_metrics(run)) == 2 * 2  # the chunk's rows, for its record
+
+
+def test_actors_that_are_not_finite_after_finite_losses_are_a_divergence_too():
+    """The chunk's last update can make the actors NaN while the losses it reported (computed
+    before it) are finite: the actors are checked too, before their state is checkpointed."""
+    from arbjax.errors import UsageError
+    from arbjax.run import training
+
+    config = arbjax.PRESETS["cpu"]  # 2 seeds x 2 variants, chunks of 10 episodes
+    metrics = {"critic_loss": np.zeros((4, 10)), "actor_loss": np.zeros((4, 10))}
+    actors = {"w": np.zeros((4, 3)), "b": np.zeros((4,))}
+    training.check_finite(config, metrics, 20, actors)
+    actors["b"][3] = np.inf
+    with pytest.raises(UsageError, match=r"diverged: its actor is not finite after episode 30 \(env, seed 1\)"):
+        training.check_finite(config, metrics, 20, actors)
+    metrics["actor_loss"][2, 4] = np.nan  # a loss is named first, with its episode
+    with pytest.raises(UsageError, match=r"diverged: actor_loss=nan at episode 25 \(env, seed 0\)"):
+        training.check_finite(config, metrics, 20, actors)
 
 
 def test_an_actor_that_is_not_finite_is_refused_by_what_loads_it(stopped_run, tmp_path, capsys):

@@ -19,17 +19,18 @@ from arbjax.task import arbitration
 
 # Bytes of replay buffer per stored transition and agent (s_t, s_t+1, a, r, flags, the cached
 # head features, the episode extras): the presets' largest (the beyond preset's 368 B) within
-# 10%; tests/test_train.py pins it against the set-up program's state shapes.
+# 10%; tests/test_memory.py pins it against the set-up program's state shapes.
 REPLAY_BYTES_PER_TRANSITION = 400
 # Bytes of the set-up program's working memory per pretraining state (a step of one of the
 # `--pretrain-episodes` rollouts) and agent: s_t, the actions it is fitted to, the rollouts'
 # stacked outputs. XLA's memory analysis of the cpu preset's set-up program grows by about
-# 141 B a state (`python benchmarks/setup_memory.py`); tests/test_train.py pins the figure above
+# 141 B a state (`python benchmarks/setup_memory.py`); tests/test_memory.py pins the figure above
 # the bytes of s_t and its two targets.
 PRETRAIN_BYTES_PER_STATE = 160
 # Bytes of each row of the batches an episode's updates draw (every step's `--updates-per-step`
 # batches of `--batch-size` rows, per agent): XLA's out-of-memory message for the TINY run of
-# tests/tiny.py at 10**8 updates a step asked for 208 B a row; a transition's bytes cover it.
+# tests/tiny.py at 10**8 updates a step asked for 208 B a row; a transition's bytes cover it
+# (tests/test_memory.py).
 DRAWN_BYTES_PER_ROW = REPLAY_BYTES_PER_TRANSITION
 # Bytes of the sound protocol's per-step trace per step and rollout (45 for the paper's task:
 # positions, actions, flags, the decision-point verdict and its measures), and of its per-episode
@@ -49,7 +50,7 @@ def machine_bytes() -> int | None:
 def check_training(config: Any) -> None:
     """UsageError naming --buffer-size, --pretrain-episodes or --updates-per-step if the replay
     buffers, the pretraining's states or an episode's drawn batches cannot fit: past int32
-    indices, or (on a CPU) past this machine's memory, all of them together."""
+    indices, or (on a CPU) past this machine's memory, with what the same program holds beside."""
     if config.ddpg.buffer_size > 2**31 - 1:
         raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: must be < 2**31 (the buffer's int32 indices)")
     steps = config.ddpg.episode_length
@@ -71,15 +72,18 @@ def check_training(config: Any) -> None:
                                f"an episode's drawn batches ({steps} steps x {ddpg.updates_per_step} updates x "
                                f"{ddpg.batch_size} rows x {agents} agents x ~{DRAWN_BYTES_PER_ROW} B)"),
     }
-    have, need = machine_bytes(), sum(part[1] for part in parts.values())
+    # The set-up program holds the buffers and the pretraining's states, the training program
+    # the buffers and the drawn batches: the larger of the two is what must fit.
+    programs = [("--buffer-size", "--pretrain-episodes"), ("--buffer-size", "--updates-per-step")]
+    held = max(programs, key=lambda flags: sum(parts[f][1] for f in flags))
+    have, need = machine_bytes(), sum(parts[f][1] for f in held)
     if have is None or jax.default_backend() != "cpu" or need <= 0.8 * have:
         return
-    flag = max(parts, key=lambda f: parts[f][1])  # the largest is the one named
-    others = [f for f in parts if f != flag]
+    flag = max(held, key=lambda f: parts[f][1])  # the larger is the one named
+    (other,) = [f for f in held if f != flag]
     value, size, what = parts[flag]
-    rest = sum(parts[f][1] for f in others)
-    raise UsageError(f"{flag}={value}: {what} need about {size / 2**30:.1f} GiB (with {rest / 2**30:.1f} GiB for "
-                     f"{', '.join(others)}), more than this machine's {have / 2**30:.1f} GiB allows")
+    raise UsageError(f"{flag}={value}: {what} need about {size / 2**30:.1f} GiB (with {parts[other][1] / 2**30:.1f} "
+                     f"GiB for {other}), more than this machine's {have / 2**30:.1f} GiB allows")
 
 
 def check_evaluation(config: Any, episodes: int, paper_episodes: int, flag: str = "--episodes",

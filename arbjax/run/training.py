@@ -20,6 +20,7 @@ import types
 from collections.abc import Callable
 from typing import Any
 
+import jax
 import numpy as np
 
 from arbjax import compilation, sharding, subpolicy
@@ -166,20 +167,29 @@ def _initial_state(program: Program, run_dir: pathlib.Path, resume: bool):
     return init(keys, program.variant_ids), 0
 
 
-def check_finite(config: TrainConfig, metrics: dict[str, Any], done: int) -> None:
-    """UsageError naming the learning rates if a chunk's losses are not finite: the training
-    diverged (its parameters are NaN from then on, and its actions, which the environment
-    refuses, leave the arm still). No checkpoint of it is written; the ones before it stay."""
+def check_finite(config: TrainConfig, metrics: dict[str, Any], done: int, actor_params: Any = None) -> None:
+    """UsageError naming the learning rates if a chunk's losses, or its last actors
+    (`actor_params`, where given), are not finite: the training diverged (its parameters are
+    NaN from then on, and its actions, which the environment refuses, leave the arm still).
+    Every agent stops with the first. No checkpoint of it is written; the ones before it stay."""
+    where = None
     for name in ("critic_loss", "actor_loss"):
-        values = np.asarray(metrics.get(name, 0.0))
-        if np.all(np.isfinite(values)):
-            continue
-        program, episode = np.argwhere(~np.isfinite(values.reshape(values.shape[0], -1)))[0]
-        variant, seed = divmod(int(program), config.seeds)
+        values = np.asarray(metrics.get(name, 0.0)).reshape(len(config.variants) * config.seeds, -1)
+        if not np.all(np.isfinite(values)):
+            program, episode = np.argwhere(~np.isfinite(values))[0]
+            where = int(program), f"{name}={float(values[program, episode])} at episode {done + int(episode) + 1}"
+            break
+    if where is None and actor_params is not None:
+        leaves = [np.asarray(x).reshape(len(config.variants) * config.seeds, -1)
+                  for x in jax.tree_util.tree_leaves(jax.device_get(actor_params))]
+        bad = np.flatnonzero(~np.all(np.isfinite(np.concatenate(leaves, axis=1)), axis=1))
+        if bad.size:
+            where = int(bad[0]), f"its actor is not finite after episode {done + config.chunk}"
+    if where is not None:
+        variant, seed = divmod(where[0], config.seeds)
         raise UsageError(f"--actor-lr={config.ddpg.actor_lr}, --critic-lr={config.ddpg.critic_lr}: the training "
-                         f"diverged: {name}={float(values.reshape(values.shape[0], -1)[program, episode])} at episode "
-                         f"{done + int(episode) + 1} ({config.variants[variant]}, seed {seed}); what the run wrote before "
-                         "it stays (smaller learning rates, or a smaller --tau, may train)")
+                         f"diverged: {where[1]} ({config.variants[variant]}, seed {seed}); what the run wrote before "
+                         "it stays (smaller learning rates or --tau, or rewards of a smaller scale, may train)")
 
 
 def chunk_summary(config: TrainConfig, metrics: dict[str, Any]) -> dict[str, dict[str, float]]:
@@ -218,8 +228,9 @@ def check_arguments(config: Any, run: Any, **given: Any) -> None:
     for name, value in given.items():
         if name in ("resume", "overwrite") and not isinstance(value, bool):
             raise UsageError(f"{name}={value!r}: must be True or False")
-        if name == "progress" and not (isinstance(value, bool) or callable(value)):
-            raise UsageError(f"progress={value!r}: must be True, False or a callable(episodes, planned, summary)")
+        if name == "progress" and not (value is None or isinstance(value, bool) or callable(value)):
+            raise UsageError(f"progress={value!r}: must be True, False (or None) or a callable(episodes, planned, "
+                             "summary)")
         if name in ("ahead", "meanwhile") and value is not None and not callable(value):
             raise UsageError(f"{name}={value!r}: must be a callable or None")
 
@@ -318,8 +329,8 @@ def _train_in(run_dir: pathlib.Path, config: TrainConfig, replaced: pathlib.Path
             metrics = sharding.unshard(metrics)
             if sharding.is_primary():
                 runs.append_metrics(run_dir, config, metrics, done)
-            try:
-                check_finite(config, metrics, done)  # a diverged state is never checkpointed
+            try:  # a diverged state is never checkpointed
+                check_finite(config, metrics, done, state.actor_params if jax.process_count() == 1 else None)
             except UsageError:
                 checkpoints.close()  # the write begun before it ends first
                 raise

@@ -30,13 +30,13 @@ MAX_EVAL_EPISODES = 100_000
 
 def check_memory(config: subpolicy.SubPolicyConfig) -> None:
     """UsageError naming --hidden and --batch-size if the training cannot fit in this machine's
-    memory: float32 parameters four times over (themselves, their gradients, Adam's two
+    memory (on a CPU, where the arrays live in it): float32 parameters four times over (themselves, their gradients, Adam's two
     moments), and each layer's activations for a batch, forward and backward."""
     widths = [config.num_features, *config.hidden, 2]
     params = sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:]))
     need = 4 * (4 * params + 2 * config.batch_size * sum(widths))
     have = memory.machine_bytes()
-    if have is not None and need > 0.8 * have:
+    if have is not None and jax.default_backend() == "cpu" and need > 0.8 * have:
         raise UsageError(f"--hidden={' '.join(map(str, config.hidden))} with --batch-size={config.batch_size}: the "
                          f"training needs about {need / 2**30:.1f} GiB ({params} parameters), more than this "
                          f"machine's {have / 2**30:.1f} GiB allows")

@@ -48,7 +48,7 @@ class TeleopConfig:
             check.fail("host", "not a host name or address")
         for name in self.allow_hosts:  # a name the Host header may carry (IPv6 in brackets), never empty
             if not isinstance(name, str) or not _HOST_NAME.match(name):
-                raise ValueError(f"--allow-host={name!r}: not a host name or address (an IPv6 one in [brackets])")
+                raise ValueError(f"--allow-host={name!r}: not a host name or address (without a port; an IPv6 one in [brackets])")
         if self.access_token is not None and (len(self.access_token) < 8 or not self.access_token.isascii()
                                               or not self.access_token.isprintable()):
             raise ValueError("--token: at least 8 printable ASCII characters")  # the token is not echoed
