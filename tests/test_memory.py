@@ -94,11 +94,29 @@ def test_a_size_that_cannot_fit_is_named(machine, kwargs, words):
     assert str(err.value) == words
 
 
-def test_an_accelerators_memory_is_not_the_machines(monkeypatch):
-    """On a GPU the arrays live in its memory, which the check does not read: only the int32
-    bounds hold there."""
-    monkeypatch.setattr(memory, "machine_bytes", lambda: 16 * GIB)
+class _Accelerator:
+    def __init__(self, stats):
+        self.stats = stats
+
+    def memory_stats(self):
+        return self.stats
+
+
+def test_on_an_accelerator_its_own_memory_counts(monkeypatch):
+    """On a GPU the arrays live in its memory, not the machine's: the allocator's limit of the
+    smallest device, times the devices the agents are spread over."""
+    monkeypatch.setattr(memory, "machine_bytes", lambda: 2 * GIB)  # never read there
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    memory.check_training(_config(pretrain_episodes=1_000_000))
-    with pytest.raises(UsageError, match="^--pretrain-episodes=30000000: "):
+    monkeypatch.setattr(jax, "local_devices", lambda: [_Accelerator({"bytes_limit": 60 * GIB}),
+                                                       _Accelerator({"bytes_limit": 40 * GIB})])
+    monkeypatch.setattr(jax, "device_count", lambda: 2)
+    memory.check_training(_config(pretrain_episodes=100_000))  # 4.8 GiB: the machine's 2 GiB do not count
+    with pytest.raises(UsageError) as err:
+        memory.check_training(_config(buffer_size=50_000_000))  # 74.5 GiB, past 0.8 x 2 x 40
+    assert str(err.value).endswith("more than the 2 gpu device(s)' 80.0 GiB allows"), err.value
+    memory.check_training(_config(buffer_size=50_000_000), devices=4)  # spread over 4 of them: 160 GiB
+    with pytest.raises(UsageError, match="^--pretrain-episodes=30000000: "):  # the int32 bounds hold everywhere
         memory.check_training(_config(pretrain_episodes=30_000_000))
+    # A backend that keeps no count: only the int32 bounds.
+    monkeypatch.setattr(jax, "local_devices", lambda: [_Accelerator(None)])
+    memory.check_training(_config(buffer_size=50_000_000))

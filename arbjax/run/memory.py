@@ -1,9 +1,10 @@
 """The memory a run's programs hold, checked before anything is compiled.
 
 Each check turns a size that cannot fit into a `UsageError` naming the flag behind it: past
-int32 indices, or past this machine's memory (80% of it, where the arrays live in it: training
-on a CPU; the evaluation's traces come back to it on any device). The bytes per item are
-covers of what the programs hold, which the tests pin against the programs' own shapes.
+int32 indices, or past 80% of the memory the arrays live in (the training's: this machine's on
+a CPU, the accelerators' allocator limit elsewhere; the evaluation's traces come back to this
+machine on any device). The bytes per item are covers of what the programs hold, which the
+tests pin against the programs' own shapes.
 """
 
 from __future__ import annotations
@@ -47,10 +48,25 @@ def machine_bytes() -> int | None:
         return None
 
 
-def check_training(config: Any) -> None:
+def device_bytes(devices: int | None = None) -> tuple[int | None, str]:
+    """(bytes, whose) the training's arrays may take: this machine's memory on a CPU, else the
+    allocator's limit of each accelerator (`memory_stats()["bytes_limit"]`, the smallest) times
+    the devices the agents are spread over (`devices`, default all); None where nothing says."""
+    if jax.default_backend() == "cpu":
+        return machine_bytes(), "this machine's"
+    try:
+        limits = [d.memory_stats()["bytes_limit"] for d in jax.local_devices()]
+    except (KeyError, TypeError, AttributeError, RuntimeError):  # a backend that keeps no such count
+        return None, ""
+    count = jax.device_count() if devices is None else devices
+    return min(limits) * count, f"the {count} {jax.default_backend()} device(s)'"
+
+
+def check_training(config: Any, devices: int | None = None) -> None:
     """UsageError naming --buffer-size, --pretrain-episodes or --updates-per-step if the replay
     buffers, the pretraining's states or an episode's drawn batches cannot fit: past int32
-    indices, or (on a CPU) past this machine's memory, with what the same program holds beside."""
+    indices, or past the memory of the devices they live on (`device_bytes`), with what the
+    same program holds beside."""
     if config.ddpg.buffer_size > 2**31 - 1:
         raise UsageError(f"--buffer-size={config.ddpg.buffer_size}: must be < 2**31 (the buffer's int32 indices)")
     steps = config.ddpg.episode_length
@@ -76,14 +92,14 @@ def check_training(config: Any) -> None:
     # the buffers and the drawn batches: the larger of the two is what must fit.
     programs = [("--buffer-size", "--pretrain-episodes"), ("--buffer-size", "--updates-per-step")]
     held = max(programs, key=lambda flags: sum(parts[f][1] for f in flags))
-    have, need = machine_bytes(), sum(parts[f][1] for f in held)
-    if have is None or jax.default_backend() != "cpu" or need <= 0.8 * have:
+    (have, whose), need = device_bytes(devices), sum(parts[f][1] for f in held)
+    if have is None or need <= 0.8 * have:
         return
     flag = max(held, key=lambda f: parts[f][1])  # the larger is the one named
     (other,) = [f for f in held if f != flag]
     value, size, what = parts[flag]
     raise UsageError(f"{flag}={value}: {what} need about {size / 2**30:.1f} GiB (with {parts[other][1] / 2**30:.1f} "
-                     f"GiB for {other}), more than this machine's {have / 2**30:.1f} GiB allows")
+                     f"GiB for {other}), more than {whose} {have / 2**30:.1f} GiB allows")
 
 
 def check_evaluation(config: Any, episodes: int, paper_episodes: int, flag: str = "--episodes",

@@ -93,7 +93,7 @@ def check(config: TrainConfig, run_dir: pathlib.Path, *, resume: bool, overwrite
         sharding.make_mesh(devices)
     except ValueError as err:  # named by the flag, as every other option is
         raise UsageError(str(err).replace("num_devices=", "--devices=", 1)) from None
-    memory.check_training(config)
+    memory.check_training(config, devices)
     try:
         subpolicy.load(config.subpolicy, config.env_config())
     except ValueError as err:
