@@ -101,11 +101,8 @@ def _main(argv: list[str] | None) -> int:
     except ValueError as e:  # the config's fields that are flags, named as the flags
         raise UsageError(str(e).replace("DatasetConfig.batch_size=", "--batch-size=")
                          .replace("DatasetConfig.replay_noise=", "--replay-noise=")) from None
-    have = memory.machine_bytes()
-    if have is not None and jax.default_backend() == "cpu" and batch_size * BYTES_PER_PROBLEM > 0.8 * have:
-        raise UsageError(f"--batch-size={batch_size}: a batch needs about {batch_size * BYTES_PER_PROBLEM / 2**30:.1f} "
-                         f"GiB (~{BYTES_PER_PROBLEM // 1000} kB a problem), more than this machine's "
-                         f"{have / 2**30:.1f} GiB allows")
+    memory.check_host(batch_size * BYTES_PER_PROBLEM, f"--batch-size={batch_size}: a batch needs",
+                      f" (~{BYTES_PER_PROBLEM // 1000} kB a problem)")
     remove_stale_temps(args.out)  # a killed run's half-written dataset, before the generation
     env = env_lib.BaxterReach(env_lib.scene_config(args.scene))
     print(f"devices: {jax.devices()}; batch size {batch_size}", flush=True)

@@ -62,6 +62,16 @@ def device_bytes(devices: int | None = None) -> tuple[int | None, str]:
     return min(limits) * count, f"the {count} {jax.default_backend()} device(s)'"
 
 
+def check_host(need: int, subject: str, detail: str = "", any_device: bool = False) -> None:
+    """UsageError "`subject` about N GiB `detail`, more than this machine's M GiB allows" if
+    `need` bytes pass 80% of this machine's memory: on a CPU, where the arrays live in it, or
+    on any device (`any_device`) for what comes back to the host."""
+    have = machine_bytes()
+    if have is not None and (any_device or jax.default_backend() == "cpu") and need > 0.8 * have:
+        raise UsageError(f"{subject} about {need / 2**30:.1f} GiB{detail}, more than this machine's "
+                         f"{have / 2**30:.1f} GiB allows")
+
+
 def check_training(config: Any, devices: int | None = None) -> None:
     """UsageError naming --buffer-size, --pretrain-episodes or --updates-per-step if the replay
     buffers, the pretraining's states or an episode's drawn batches cannot fit: past int32
@@ -119,9 +129,6 @@ def check_rollouts(rollouts: int, steps: int, flag: str, value: Any) -> None:
     """UsageError naming `flag=value` if `rollouts` evaluation rollouts of `steps` steps, their
     per-step traces held by the program's output and by its host copy, cannot fit in this
     machine's memory."""
-    need = 2 * rollouts * (steps * TRACE_BYTES_PER_STEP + STATS_BYTES_PER_EPISODE)
-    have = machine_bytes()
-    if have is not None and need > 0.8 * have:
-        raise UsageError(f"{flag}={value}: the evaluation's per-step traces need about {need / 2**30:.1f} GiB "
-                         f"({rollouts} rollouts x {steps} steps, twice), more than this "
-                         f"machine's {have / 2**30:.1f} GiB allows")
+    check_host(2 * rollouts * (steps * TRACE_BYTES_PER_STEP + STATS_BYTES_PER_EPISODE),
+               f"{flag}={value}: the evaluation's per-step traces need", f" ({rollouts} rollouts x {steps} steps, twice)",
+               any_device=True)

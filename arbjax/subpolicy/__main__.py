@@ -35,11 +35,8 @@ def check_memory(config: subpolicy.SubPolicyConfig) -> None:
     widths = [config.num_features, *config.hidden, 2]
     params = sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:]))
     need = 4 * (4 * params + 2 * config.batch_size * sum(widths))
-    have = memory.machine_bytes()
-    if have is not None and jax.default_backend() == "cpu" and need > 0.8 * have:
-        raise UsageError(f"--hidden={' '.join(map(str, config.hidden))} with --batch-size={config.batch_size}: the "
-                         f"training needs about {need / 2**30:.1f} GiB ({params} parameters), more than this "
-                         f"machine's {have / 2**30:.1f} GiB allows")
+    memory.check_host(need, f"--hidden={' '.join(map(str, config.hidden))} with --batch-size={config.batch_size}: "
+                            "the training needs", f" ({params} parameters)")
 
 
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, subpolicy.SubPolicyConfig]:
