@@ -428,3 +428,34 @@ def test_a_full_disk_is_one_error_line_and_the_half_checkpoint_goes(tmp_path, ca
         "run the command again, a training with --resume)"]
     with pytest.raises(PermissionError):  # any other OSError is not this one
         errors.run_cli(body(PermissionError(errno.EACCES, "Permission denied", "/x")))
+
+
+def test_a_training_that_fails_ends_the_checkpoint_write_in_flight_first(tmp_path, monkeypatch):
+    """An error mid-training (here the second chunk's metrics write) is raised once the checkpoint
+    write in flight has ended: the checkpoint is whole, none is left half-written, and the
+    process cannot exit under the write."""
+    import time
+
+    from tiny import TINY
+
+    from arbjax import train as train_cli
+    from arbjax.run import training
+
+    config = train_cli.parse_args(TINY)[0]
+    save, append = runs.save_checkpoint, runs.append_metrics
+
+    def slow_save(run, state, done):
+        time.sleep(2.0)  # still writing when the next chunk's metrics fail
+        return save(run, state, done)
+
+    def failing_append(run, cfg, metrics, done):
+        if done > 0:
+            raise RuntimeError("the metrics file went away")
+        return append(run, cfg, metrics, done)
+
+    monkeypatch.setattr(runs, "save_checkpoint", slow_save)
+    monkeypatch.setattr(runs, "append_metrics", failing_append)
+    with pytest.raises(RuntimeError, match="the metrics file went away"):
+        training.train(config, tmp_path / "r", progress=False, checkpoint_interval=0)
+    kept = sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir())
+    assert kept == ["000002"] and (tmp_path / "r" / "checkpoints" / "000002" / "DONE").is_file(), kept

@@ -7,6 +7,7 @@ buffers included; `--checkpoint-interval` sets how often one is written.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import pathlib
 import time
 from collections.abc import Callable
@@ -73,6 +74,13 @@ class Checkpoints:
         writing, self._writing = self._writing, None
         if writing is not None:
             writing.result()
+
+    def end(self) -> None:
+        """`close` on the way out of a failed training: the write in flight ends first, its
+        checkpoint kept (a process that exits mid-write cuts it off and leaves it half-written),
+        and what the write raised is dropped, the training's own error being the one raised."""
+        with contextlib.suppress(Exception):  # the error that stopped the training is raised instead
+            self.close()
 
     def close(self) -> None:
         """`wait`, then ends the worker thread."""

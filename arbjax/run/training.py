@@ -345,6 +345,7 @@ def _train_in(run_dir: pathlib.Path, config: TrainConfig, replaced: pathlib.Path
     except BaseException:
         if close is not None:
             close()  # the bar's line ends before the error's
+        checkpoints.end()  # a write in flight ends before the process can
         raise
     if replaced is not None and checkpoints.written and sharding.is_primary():
         shutil.rmtree(replaced)
