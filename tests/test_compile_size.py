@@ -123,3 +123,22 @@ def test_the_main_job_compiles_its_chunk_without_the_prng_kernel(paper_program, 
     training.compiled_program(program, "set-up", program.init, (program.keys(), program.variant_ids))
     assert seen == {"chunk": False, "set-up": True}
     assert jax.config.jax_threefry_gpu_kernel_lowering  # the process's setting is left as it was
+
+
+def test_the_training_chunk_donates_no_buffer(lowered):
+    """A chunk's input state outlives it (a checkpoint write may still read it), so no buffer is
+    donated and a chunk holds its input's replay buffers and its output's: the copies
+    `arbjax.run.memory.TRAINING_BUFFER_COPIES` counts. A change that donates the state must
+    count the copies anew (`benchmarks/training_memory.py`)."""
+    import jax
+    import jax.numpy as jnp
+
+    from arbjax.run import memory
+
+    def donates(text: str) -> bool:
+        return "tf.aliasing_output" in text or "jax.buffer_donor" in text
+
+    assert donates(jax.jit(lambda x: x + 1, donate_argnums=0).lower(jnp.zeros(3)).as_text())
+    for platform in lowered:
+        assert not donates(lowered[platform]["training chunk"].as_text()), platform
+    assert memory.TRAINING_BUFFER_COPIES == 3

@@ -54,9 +54,11 @@ def _config(buffer_size=20_000, pretrain_episodes=16, seeds=2, updates_per_step=
 def test_sizes_that_fit_pass(machine):
     for config in arbjax.PRESETS.values():
         memory.check_training(config)
-    memory.check_training(_config(buffer_size=2_000_000, pretrain_episodes=100_000))  # 3.0 + 4.8 GiB of 12.8
-    # The pretraining's states and the drawn batches are held by two programs, one after the other.
-    memory.check_training(_config(buffer_size=2_000_000, pretrain_episodes=100_000, updates_per_step=500))
+    # The set-up: 2 copies of the buffers (3.0 GiB) + 4.8 GiB of states, of 12.8 GiB.
+    memory.check_training(_config(buffer_size=1_000_000, pretrain_episodes=100_000))
+    # The pretraining's states and the drawn batches are held by two programs, one after the other:
+    # the training, 5 copies on a CPU (7.5 GiB) + 3.8 GiB of batches.
+    memory.check_training(_config(buffer_size=1_000_000, pretrain_episodes=100_000, updates_per_step=500))
 
 
 def test_a_drawn_row_is_counted_as_a_buffered_transition(programs):
@@ -72,17 +74,22 @@ def test_a_drawn_row_is_counted_as_a_buffered_transition(programs):
 @pytest.mark.parametrize("kwargs, words", [
     ({"pretrain_episodes": 1_000_000},
      "--pretrain-episodes=1000000: the pretraining's states (1000000 rollouts x 80 steps x 4 agents x ~160 B) "
-     "need about 47.7 GiB (with 0.0 GiB for --buffer-size), more than this machine's 16.0 GiB allows"),
+     "need about 47.7 GiB (with 0.1 GiB for --buffer-size), more than 80% of this machine's 16.0 GiB allows"),
     ({"buffer_size": 10**8},
-     "--buffer-size=100000000: the replay buffers (100000000 transitions x 4 agents x ~400 B) need about "
-     "149.0 GiB (with 0.0 GiB for --updates-per-step), more than this machine's 16.0 GiB allows"),
-    # Neither alone is too much, the two together are: the larger is named, with the other's share.
-    ({"buffer_size": 5_000_000, "pretrain_episodes": 150_000},
-     "--buffer-size=5000000: the replay buffers (5000000 transitions x 4 agents x ~400 B) need about 7.5 GiB "
-     "(with 7.2 GiB for --pretrain-episodes), more than this machine's 16.0 GiB allows"),
+     "--buffer-size=100000000: the replay buffers (100000000 transitions x 4 agents x ~400 B, 5 copies) need about "
+     "745.1 GiB (with 0.0 GiB for --updates-per-step), more than 80% of this machine's 16.0 GiB allows"),
+    # Neither alone is too much, the two together are: the larger is named, with the other's share,
+    # and each program with the copies of the buffers it holds (the set-up 2, a training chunk on a CPU 5).
+    ({"buffer_size": 1_500_000, "updates_per_step": 600},
+     "--buffer-size=1500000: the replay buffers (1500000 transitions x 4 agents x ~400 B, 5 copies) need about "
+     "11.2 GiB (with 4.6 GiB for --updates-per-step), more than 80% of this machine's 16.0 GiB allows"),
+    ({"buffer_size": 1_000_000, "pretrain_episodes": 220_000},
+     "--pretrain-episodes=220000: the pretraining's states (220000 rollouts x 80 steps x 4 agents x ~160 B) need "
+     "about 10.5 GiB (with 3.0 GiB for --buffer-size), more than 80% of this machine's 16.0 GiB allows"),
     ({"updates_per_step": 10**5},
      "--updates-per-step=100000: an episode's drawn batches (80 steps x 100000 updates x 64 rows x 4 agents x "
-     "~400 B) need about 762.9 GiB (with 0.0 GiB for --buffer-size), more than this machine's 16.0 GiB allows"),
+     "~400 B) need about 762.9 GiB (with 0.1 GiB for --buffer-size), more than 80% of this machine's 16.0 GiB "
+     "allows"),
     ({"pretrain_episodes": 30_000_000},
      "--pretrain-episodes=30000000: x 80 steps is 2400000000 states, must be < 2**31 (the pretraining's int32 "
      "indices)"),
@@ -103,20 +110,35 @@ class _Accelerator:
 
 
 def test_on_an_accelerator_its_own_memory_counts(monkeypatch):
-    """On a GPU the arrays live in its memory, not the machine's: the allocator's limit of the
-    smallest device, times the devices the agents are spread over."""
-    monkeypatch.setattr(memory, "machine_bytes", lambda: 2 * GIB)  # never read there
+    """On a GPU the arrays live in its memory: the allocator's limit of the smallest device,
+    times the devices the agents are spread over. This machine's memory holds what a checkpoint
+    reads back of the buffers."""
+    host = {"bytes": 2 * GIB}
+    monkeypatch.setattr(memory, "machine_bytes", lambda: host["bytes"])
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(jax, "local_devices", lambda: [_Accelerator({"bytes_limit": 60 * GIB}),
                                                        _Accelerator({"bytes_limit": 40 * GIB})])
     monkeypatch.setattr(jax, "device_count", lambda: 2)
-    memory.check_training(_config(pretrain_episodes=100_000))  # 4.8 GiB: the machine's 2 GiB do not count
-    with pytest.raises(UsageError) as err:
-        memory.check_training(_config(buffer_size=50_000_000))  # 74.5 GiB, past 0.8 x 2 x 40
-    assert str(err.value).endswith("more than the 2 gpu device(s)' 80.0 GiB allows"), err.value
-    memory.check_training(_config(buffer_size=50_000_000), devices=4)  # spread over 4 of them: 160 GiB
+    memory.check_training(_config(pretrain_episodes=100_000))  # 4.8 GiB of states: the machine's 2 GiB do not count
+    host["bytes"] = 1024 * GIB
+    with pytest.raises(UsageError) as err:  # 3 copies on the devices, 89.4 GiB, past 0.8 x 2 x 40
+        memory.check_training(_config(buffer_size=20_000_000))
+    assert str(err.value).endswith("(20000000 transitions x 4 agents x ~400 B, 3 copies) need about 89.4 GiB (with "
+                                   "0.0 GiB for --updates-per-step), more than 80% of the 2 gpu device(s)' 80.0 GiB "
+                                   "allows"), err.value
+    memory.check_training(_config(buffer_size=20_000_000), devices=4)  # spread over 4 of them: 160 GiB
+    host["bytes"] = 16 * GIB
+    with pytest.raises(UsageError) as err:  # the devices hold 22.4 GiB; a checkpoint brings as much here
+        memory.check_training(_config(buffer_size=5_000_000))
+    assert str(err.value) == ("--buffer-size=5000000: a checkpoint's copies of the replay buffers need about 22.4 GiB "
+                              "(5000000 transitions x 4 agents x ~400 B, 3 copies), more than 80% of this machine's "
+                              "16.0 GiB allows"), err.value
     with pytest.raises(UsageError, match="^--pretrain-episodes=30000000: "):  # the int32 bounds hold everywhere
         memory.check_training(_config(pretrain_episodes=30_000_000))
-    # A backend that keeps no count: only the int32 bounds.
+    # A backend that keeps no count: the devices are not checked, this machine still is.
     monkeypatch.setattr(jax, "local_devices", lambda: [_Accelerator(None)])
+    host["bytes"] = 1024 * GIB
     memory.check_training(_config(buffer_size=50_000_000))
+    host["bytes"] = 16 * GIB
+    with pytest.raises(UsageError, match="^--buffer-size=50000000: a checkpoint's copies"):
+        memory.check_training(_config(buffer_size=50_000_000))

@@ -497,7 +497,7 @@ def test_cli_removes_a_kills_temp_files_before_the_generation(tmp_path, monkeypa
     (["--batch-size", "0"], "--batch-size=0: must be an integer in [1, 2147483647]"),
     (["--replay-noise", "-1e-3"], "--replay-noise=-0.001: must be a finite number >= 0"),
     (["--batch-size", str(10**8)], "--batch-size=100000000: a batch needs about 27939.7 GiB (~300 kB a problem), "
-                                   "more than this machine's 16.0 GiB allows"),
+                                   "more than 80% of this machine's 16.0 GiB allows"),
 ])
 def test_cli_flags_are_checked_and_named_before_any_generation(tmp_path, capsys, monkeypatch, argv, words):
     from arbjax.rrt_dataset import __main__ as cli

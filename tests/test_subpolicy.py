@@ -197,7 +197,7 @@ def test_cli_checks_every_option_before_training_in_one_line(tmp_path, capsys):
                          (["--batch-size", str(2**31)], f"--batch-size={2**31}: must be an integer in [1, 2147483647]"),
                          # A network or batch past any machine's memory (the kernel's OOM killer, else).
                          (["--hidden", str(10**9)], f"--hidden={10**9} with --batch-size=512: the training needs about "
-                                                    "4023.3 GiB (14000000002 parameters), more than this machine's"),
+                                                    "4023.3 GiB (14000000002 parameters), more than 80% of this machine's"),
                          (["--batch-size", str(10**9)], f"--hidden=128 128 128 with --batch-size={10**9}: the training "
                                                         "needs about 2957.9 GiB"),
                          (["--out", str(mine)], "exists; pass --overwrite"),

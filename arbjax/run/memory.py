@@ -22,6 +22,18 @@ from arbjax.task import arbitration
 # head features, the episode extras): the presets' largest (the beyond preset's 368 B) within
 # 10%; tests/test_memory.py pins it against the set-up program's state shapes.
 REPLAY_BYTES_PER_TRANSITION = 400
+# Copies of the replay buffers held at once (`python benchmarks/training_memory.py`, the peak
+# resident memory of runs whose checkpoint writes overlap their chunks, against their buffer
+# size). On the devices: the set-up program two (the buffers it fills and its output), the
+# training three (a chunk's input and output, as no buffer is donated, and the state a checkpoint
+# write still reads). A checkpoint write's own copies lie in this machine's memory: on an
+# accelerator's host the state read back and its serialised form (2.1-2.5 copies measured, on an
+# H200's host), on a CPU, where the read-back shares the devices' memory, two more than the
+# training's three (4.4-5.1 in all measured).
+SETUP_BUFFER_COPIES = 2
+TRAINING_BUFFER_COPIES = 3
+CHECKPOINT_HOST_COPIES = 3
+CPU_CHECKPOINT_COPIES = 2
 # Bytes of the set-up program's working memory per pretraining state (a step of one of the
 # `--pretrain-episodes` rollouts) and agent: s_t, the actions it is fitted to, the rollouts'
 # stacked outputs. XLA's memory analysis of the cpu preset's set-up program grows by about
@@ -63,12 +75,12 @@ def device_bytes(devices: int | None = None) -> tuple[int | None, str]:
 
 
 def check_host(need: int, subject: str, detail: str = "", any_device: bool = False) -> None:
-    """UsageError "`subject` about N GiB `detail`, more than this machine's M GiB allows" if
+    """UsageError "`subject` about N GiB `detail`, more than 80% of this machine's M GiB allows" if
     `need` bytes pass 80% of this machine's memory: on a CPU, where the arrays live in it, or
     on any device (`any_device`) for what comes back to the host."""
     have = machine_bytes()
     if have is not None and (any_device or jax.default_backend() == "cpu") and need > 0.8 * have:
-        raise UsageError(f"{subject} about {need / 2**30:.1f} GiB{detail}, more than this machine's "
+        raise UsageError(f"{subject} about {need / 2**30:.1f} GiB{detail}, more than 80% of this machine's "
                          f"{have / 2**30:.1f} GiB allows")
 
 
@@ -86,10 +98,10 @@ def check_training(config: Any, devices: int | None = None) -> None:
                          "must be < 2**31 (the pretraining's int32 indices)")
     agents = config.seeds * len(config.variants)
     ddpg = config.ddpg
+    on_cpu = jax.default_backend() == "cpu"
+    buffers = ddpg.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION
+    what = f"{ddpg.buffer_size} transitions x {agents} agents x ~{REPLAY_BYTES_PER_TRANSITION} B"
     parts = {  # flag: (value, bytes, what they hold)
-        "--buffer-size": (ddpg.buffer_size, ddpg.buffer_size * agents * REPLAY_BYTES_PER_TRANSITION,
-                          f"the replay buffers ({ddpg.buffer_size} transitions x {agents} agents x "
-                          f"~{REPLAY_BYTES_PER_TRANSITION} B)"),
         "--pretrain-episodes": (config.pretrain_episodes, states * agents * PRETRAIN_BYTES_PER_STATE,
                                 f"the pretraining's states ({config.pretrain_episodes} rollouts x {steps} steps x "
                                 f"{agents} agents x ~{PRETRAIN_BYTES_PER_STATE} B)"),
@@ -99,17 +111,23 @@ def check_training(config: Any, devices: int | None = None) -> None:
                                f"{ddpg.batch_size} rows x {agents} agents x ~{DRAWN_BYTES_PER_ROW} B)"),
     }
     # The set-up program holds the buffers and the pretraining's states, the training program
-    # the buffers and the drawn batches: the larger of the two is what must fit.
-    programs = [("--buffer-size", "--pretrain-episodes"), ("--buffer-size", "--updates-per-step")]
-    held = max(programs, key=lambda flags: sum(parts[f][1] for f in flags))
-    (have, whose), need = device_bytes(devices), sum(parts[f][1] for f in held)
-    if have is None or need <= 0.8 * have:
-        return
-    flag = max(held, key=lambda f: parts[f][1])  # the larger is the one named
-    (other,) = [f for f in held if f != flag]
-    value, size, what = parts[flag]
-    raise UsageError(f"{flag}={value}: {what} need about {size / 2**30:.1f} GiB (with {parts[other][1] / 2**30:.1f} "
-                     f"GiB for {other}), more than {whose} {have / 2**30:.1f} GiB allows")
+    # the buffers and the drawn batches: each is checked with the copies of the buffers it holds.
+    copies = {"--pretrain-episodes": SETUP_BUFFER_COPIES,
+              "--updates-per-step": TRAINING_BUFFER_COPIES + on_cpu * CPU_CHECKPOINT_COPIES}
+    (have, whose), (other, need) = device_bytes(devices), max(
+        ((f, copies[f] * buffers + parts[f][1]) for f in parts), key=lambda fn: fn[1])
+    if have is not None and need > 0.8 * have:
+        flag = "--buffer-size" if copies[other] * buffers >= parts[other][1] else other
+        if flag == "--buffer-size":
+            value, size, what, other_size = (ddpg.buffer_size, copies[other] * buffers,
+                                             f"the replay buffers ({what}, {copies[other]} copies)", parts[other][1])
+        else:
+            (value, size, what), other, other_size = parts[flag], "--buffer-size", copies[flag] * buffers
+        raise UsageError(f"{flag}={value}: {what} need about {size / 2**30:.1f} GiB (with {other_size / 2**30:.1f} "
+                         f"GiB for {other}), more than 80% of {whose} {have / 2**30:.1f} GiB allows")
+    if not on_cpu:  # a checkpoint reads the buffers back to this machine
+        check_host(CHECKPOINT_HOST_COPIES * buffers, f"--buffer-size={ddpg.buffer_size}: a checkpoint's copies of the "
+                   "replay buffers need", f" ({what}, {CHECKPOINT_HOST_COPIES} copies)", any_device=True)
 
 
 def check_evaluation(config: Any, episodes: int, paper_episodes: int, flag: str = "--episodes",
