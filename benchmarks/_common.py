@@ -55,6 +55,7 @@ shared, so every ratio is measured side by side in one run.
 | `training_loop.py` | the main job's training loop chunk by chunk, with its checkpoints and without |
 | `step_gap.py` | the main job's training chunk against `train_throughput.py`'s, with a 20,000- and a 50,000-transition buffer: ms per episode |
 | `setup_memory.py` | the set-up program's memory (XLA's analysis) against its pretraining episodes and buffer: bytes a pretraining state and a transition add, beside the figures the memory check counts |
+| `training_memory.py` | the main job's peak resident memory against its replay buffer, checkpoint writes overlapping its chunks: the copies of the buffers it holds, beside those the memory check counts |
 | `threefry_lowering.py` | the cpu preset's programs compiled with JAX's rolled (CPU) and unrolled threefry lowering: seconds, and whether the bits agree |
 | `executable_load.py` | a new process reading the training chunk's executable back from the persistent cache, and with `--perf` where that time goes (lines, no table) |
 | `gpu_figures.sh`, `gpu_side_by_side.sh`, `gpu_xla_flags.sh` | the GPU figures of docs/performance.md in one lent call; the main job of a base commit against this tree's on one GPU; the paper preset's compiles and main job under XLA flag variants |

@@ -68,11 +68,13 @@ def buffer_bytes(config) -> int:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="cpu", choices=tuple(arbjax.PRESETS))
-    parser.add_argument("--buffers", type=int, nargs="+", default=[1_000_000, 3_000_000],
+    parser.add_argument("--buffers", type=int, nargs="+", default=[1_000_000, 2_000_000],
                         help="buffer sizes (transitions) measured against the small one")
     parser.add_argument("--small", type=int, default=20_000, help="the buffer size whose peak is the baseline")
     parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--chunk", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="runs of each larger buffer (whether a write overlaps a chunk varies from run to run)")
     parser.add_argument("--no-append", action="store_true", help="print the table without recording it")
     args = parser.parse_args(argv)
     base = arbjax.PRESETS[args.preset]
@@ -81,16 +83,23 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as folder:
         for size in [args.small, *args.buffers]:
             held = buffer_bytes(base.replace(ddpg=base.ddpg.replace(buffer_size=size)))
-            peak, wall, platform = peak_bytes(args.preset, size, args.episodes, args.chunk, f"{folder}/run_{size}")
-            copies = "-" if small is None else f"{(peak - small[0]) / (held - small[1]):.2f}"
-            small = small or (peak, held)
-            rows.append([f"{size:,}", f"{held / 2**30:.2f}", f"{peak / 2**30:.2f}", f"{wall:.1f}", copies])
+            runs = [peak_bytes(args.preset, size, args.episodes, args.chunk, f"{folder}/run_{size}_{i}")
+                    for i in range(1 if small is None else args.repeats)]
+            platform = runs[0][2]
+            if small is None:
+                small, copies = (runs[0][0], held), "-"
+            else:
+                copies = [(peak - small[0]) / (held - small[1]) for peak, _, _ in runs]
+                copies = f"{min(copies):.2f}-{max(copies):.2f}"
+            rows.append([f"{size:,}", f"{held / 2**30:.2f}", f"{max(r[0] for r in runs) / 2**30:.2f}",
+                         f"{max(r[1] for r in runs):.1f}", len(runs), copies])
             print(rows[-1], flush=True)
     per_transition = buffer_bytes(base) / (base.ddpg.buffer_size * agents)
     on_cpu = platform == "cpu"
     counted = (memory.TRAINING_BUFFER_COPIES + memory.CPU_CHECKPOINT_COPIES) if on_cpu else memory.CHECKPOINT_HOST_COPIES
     table = _common.markdown_table(
-        ["buffer (transitions)", "buffers (GiB)", "peak resident (GiB)", "wall (s)", "copies held here"], rows)
+        ["buffer (transitions)", "buffers (GiB)", "peak resident (GiB, the most)", "wall (s, the most)", "runs",
+         "copies held here (the runs' least-most)"], rows)
     notes = (f"{args.preset} preset, {agents} agents, {args.episodes} episodes in chunks of {args.chunk}, a checkpoint "
              f"offered after every chunk (`--checkpoint-interval 0`), no evaluation. Buffers: the set-up program's "
              f"state shapes ({per_transition:.0f} B a transition and agent; the check counts "

@@ -57,7 +57,7 @@ def test_sizes_that_fit_pass(machine):
     # The set-up: 2 copies of the buffers (3.0 GiB) + 4.8 GiB of states, of 12.8 GiB.
     memory.check_training(_config(buffer_size=1_000_000, pretrain_episodes=100_000))
     # The pretraining's states and the drawn batches are held by two programs, one after the other:
-    # the training, 5 copies on a CPU (7.5 GiB) + 3.8 GiB of batches.
+    # the training, 4 copies on a CPU (6.0 GiB) + 3.8 GiB of batches.
     memory.check_training(_config(buffer_size=1_000_000, pretrain_episodes=100_000, updates_per_step=500))
 
 
@@ -76,13 +76,13 @@ def test_a_drawn_row_is_counted_as_a_buffered_transition(programs):
      "--pretrain-episodes=1000000: the pretraining's states (1000000 rollouts x 80 steps x 4 agents x ~160 B) "
      "need about 47.7 GiB (with 0.1 GiB for --buffer-size), more than 80% of this machine's 16.0 GiB allows"),
     ({"buffer_size": 10**8},
-     "--buffer-size=100000000: the replay buffers (100000000 transitions x 4 agents x ~400 B, 5 copies) need about "
-     "745.1 GiB (with 0.0 GiB for --updates-per-step), more than 80% of this machine's 16.0 GiB allows"),
+     "--buffer-size=100000000: the replay buffers (100000000 transitions x 4 agents x ~400 B, 4 copies) need about "
+     "596.0 GiB (with 0.0 GiB for --updates-per-step), more than 80% of this machine's 16.0 GiB allows"),
     # Neither alone is too much, the two together are: the larger is named, with the other's share,
-    # and each program with the copies of the buffers it holds (the set-up 2, a training chunk on a CPU 5).
+    # and each program with the copies of the buffers it holds (the set-up 2, a training chunk on a CPU 4).
     ({"buffer_size": 1_500_000, "updates_per_step": 600},
-     "--buffer-size=1500000: the replay buffers (1500000 transitions x 4 agents x ~400 B, 5 copies) need about "
-     "11.2 GiB (with 4.6 GiB for --updates-per-step), more than 80% of this machine's 16.0 GiB allows"),
+     "--buffer-size=1500000: the replay buffers (1500000 transitions x 4 agents x ~400 B, 4 copies) need about "
+     "8.9 GiB (with 4.6 GiB for --updates-per-step), more than 80% of this machine's 16.0 GiB allows"),
     ({"buffer_size": 1_000_000, "pretrain_episodes": 220_000},
      "--pretrain-episodes=220000: the pretraining's states (220000 rollouts x 80 steps x 4 agents x ~160 B) need "
      "about 10.5 GiB (with 3.0 GiB for --buffer-size), more than 80% of this machine's 16.0 GiB allows"),

@@ -22,18 +22,18 @@ from arbjax.task import arbitration
 # head features, the episode extras): the presets' largest (the beyond preset's 368 B) within
 # 10%; tests/test_memory.py pins it against the set-up program's state shapes.
 REPLAY_BYTES_PER_TRANSITION = 400
-# Copies of the replay buffers held at once (`python benchmarks/training_memory.py`, the peak
+# Copies of the replay buffers held at once (`python benchmarks/training_memory.py`: the peak
 # resident memory of runs whose checkpoint writes overlap their chunks, against their buffer
-# size). On the devices: the set-up program two (the buffers it fills and its output), the
-# training three (a chunk's input and output, as no buffer is donated, and the state a checkpoint
-# write still reads). A checkpoint write's own copies lie in this machine's memory: on an
-# accelerator's host the state read back and its serialised form (2.1-2.5 copies measured, on an
-# H200's host), on a CPU, where the read-back shares the devices' memory, two more than the
-# training's three (4.4-5.1 in all measured).
+# size, each program read from the compilation cache). On the devices: the set-up program two (the
+# buffers it fills and its output), the training three (a chunk's input and output, as no buffer
+# is donated, and the state a checkpoint write still reads). A checkpoint write's own copies lie
+# in this machine's memory: on an accelerator's host the state read back and its serialised form
+# (2.1-2.5 copies measured, on a GPU's host); on a CPU, where the read-back is the devices' own
+# memory, its serialised form beside the training's three (3.1-4.0 in all measured).
 SETUP_BUFFER_COPIES = 2
 TRAINING_BUFFER_COPIES = 3
 CHECKPOINT_HOST_COPIES = 3
-CPU_CHECKPOINT_COPIES = 2
+CPU_CHECKPOINT_COPIES = 1
 # Bytes of the set-up program's working memory per pretraining state (a step of one of the
 # `--pretrain-episodes` rollouts) and agent: s_t, the actions it is fitted to, the rollouts'
 # stacked outputs. XLA's memory analysis of the cpu preset's set-up program grows by about
