@@ -378,6 +378,24 @@ def test_cli_rejects_bad_input_by_name(run, tmp_path, capsys):
     assert "no recorded episodes" in capsys.readouterr().err
 
 
+
+def test_cli_on_a_full_disk_exits_1_as_every_command_does(run, tmp_path, monkeypatch, capsys):
+    """A full disk while the recordings' folder is made is `errors.run_cli`'s one line and exit
+    status 1, not a usage error's 2."""
+    import errno
+
+    from arbjax.teleop import server
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "rec"))
+
+    monkeypatch.setattr(server, "Session", full)
+    assert teleop_cli.main(["--run", str(run), "--record-dir", str(tmp_path / "rec")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: {tmp_path / 'rec'}: no space left on the device (what was written before stays; free "
+                   "some and run the command again, a training with --resume)"], err
+
+
 # ------------------------------------------------------------------ the HTTP front
 def request(srv, method, path, body=None, headers=None):
     host, port = srv.server_address[:2]

@@ -7,13 +7,14 @@ SIGTERM (an episode in progress is then recorded as aborted).
 from __future__ import annotations
 
 import argparse
+import errno
 import pathlib
 import signal
 import sys
 import types
 
 from arbjax import cli
-from arbjax.errors import check_output_folder
+from arbjax.errors import check_output_folder, run_cli
 from arbjax.task.methods import METHODS
 from arbjax.teleop.config import TeleopConfig
 from arbjax.teleop.session import RECORDINGS
@@ -54,6 +55,20 @@ def parse_args(argv: list[str] | None):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command: 0 once stopped, 2 with one line for bad input, 1 for a full disk (as every
+    command of arbjax's, `errors.run_cli`)."""
+    return run_cli(lambda: _serve(argv))
+
+
+def _told(err: Exception) -> int:
+    """2 after one line naming what `err` says, unless it is a full disk, raised for `run_cli`."""
+    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+        raise err
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+
+
+def _serve(argv: list[str] | None) -> int:
     from arbjax.teleop import server
 
     try:
@@ -63,8 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         check_output_folder(pathlib.Path(config.record_dir or pathlib.Path(args.run) / "teleop"), "--record-dir",
                             RECORDINGS, "arbjax.teleop")
     except (ValueError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return _told(err)
     if config.port:  # a port taken or not ours is told now, not after the run's load and compile
         try:
             server.TeleopServer((config.host, config.port), types.SimpleNamespace(config=config)).server_close()
@@ -76,8 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         run = server.load_run(args.run, config.actor_seed)
         session = server.Session(run, config)
     except (ValueError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return _told(err)
     try:
         httpd = server.make_server(session)
     except OSError as err:
