@@ -417,6 +417,32 @@ def test_generate_gives_up_after_max_attempts(env):
         ds.generate(env, jax.random.PRNGKey(0), 5, CONFIG, max_attempts=0)
 
 
+@pytest.mark.parametrize("kept_every, stops_after", [(None, 64), (6, 384)])
+def test_generate_gives_up_once_the_kept_rate_cannot_reach_the_trajectories(env, monkeypatch, kept_every,
+                                                                             stops_after):
+    """Options that discard (nearly) every problem end once the kept rate so far, estimated
+    high, cannot reach the trajectories asked for within the attempts: after a 64-problem batch
+    of none kept, not after the 4 x 100 + 64 attempts; one problem kept in 6 (17%, against the
+    22% needed) after six batches of the eight. A stand-in for the planner keeps its problems so."""
+    import types
+
+    batches = []
+
+    def core(keys):
+        b = keys.shape[0]
+        batches.append(b)
+        start = 64 * (len(batches) - 1)
+        index = np.arange(start, start + b)
+        kept = np.zeros(b, bool) if kept_every is None else index % kept_every == 0
+        fields = {name: np.zeros((b, 2), np.float32) for name in ds.STEP_FIELDS + ds.TRAJECTORY_FIELDS}
+        return types.SimpleNamespace(**fields, reason=np.where(kept, -1, 0).astype(np.int32))
+
+    monkeypatch.setattr(ds, "make_generate_batch", lambda env, config: core)
+    with pytest.raises(ds.TooFewKept, match=rf"after {stops_after} problems, too few to reach 100 within 464"):
+        ds.generate(env, jax.random.PRNGKey(0), 100, CONFIG.replace(batch_size=64))
+    assert 64 * len(batches) <= stops_after + 2 * 64  # the batches in flight at most
+
+
 def test_cli_writes_a_dataset_and_refuses_to_overwrite(env, tmp_path, capsys, monkeypatch):
     from arbjax.rrt_dataset import __main__ as cli
 

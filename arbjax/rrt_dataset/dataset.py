@@ -253,7 +253,8 @@ def generate(
 
     Raises:
       ValueError: for a bad `num_trajectories` or config.
-      TooFewKept: (a RuntimeError) if `max_attempts` problems do not yield enough trajectories.
+      TooFewKept: (a RuntimeError) if `max_attempts` problems do not yield enough trajectories,
+        or the kept rate so far says that they will not.
     """
     config = DatasetConfig() if config is None else config
     if not isinstance(num_trajectories, int) or num_trajectories < 1:
@@ -299,6 +300,15 @@ def generate(
         attempted = start + cut
         if progress is not None:
             progress(num_kept, attempted, int(discarded.sum()))
+        # Given up early once even a high estimate of the kept rate so far (three standard
+        # errors above it, and at least 3 in `attempted` where none was kept) cannot reach the
+        # trajectories asked for within the attempts left.
+        likely = (num_kept + 3 + 3 * num_kept**0.5) / attempted
+        if num_kept < num_trajectories and num_kept + likely * (max_attempts + batch - attempted) < num_trajectories:
+            raise TooFewKept(
+                f"only {num_kept} of {num_trajectories} trajectories kept after {attempted} problems, too few to "
+                f"reach {num_trajectories} within {max_attempts} (discarded: "
+                f"{dict(zip(DISCARD_REASONS, discarded.tolist(), strict=True))})")
         if num_kept < num_trajectories and not in_flight:
             dispatch()
     arrays = {name: np.concatenate([k[name] for k in kept]) for name in kept[0]}
