@@ -29,7 +29,7 @@ REPLAY_BYTES_PER_TRANSITION = 400
 # is donated, and the state a checkpoint write still reads). A checkpoint write's own copies lie
 # in this machine's memory: on an accelerator's host the state read back and its serialised form
 # (2.1-2.5 copies measured, on a GPU's host); on a CPU, where the read-back is the devices' own
-# memory, its serialised form beside the training's three (3.1-4.0 in all measured).
+# memory, its serialised form beside the training's three (3.0-4.1 in all measured).
 SETUP_BUFFER_COPIES = 2
 TRAINING_BUFFER_COPIES = 3
 CHECKPOINT_HOST_COPIES = 3
