@@ -161,10 +161,12 @@ def _load(directory: pathlib.Path, env_config: env_lib.EnvConfig | None) -> SubP
     # The parameters' shapes alone (nothing of the network's init runs), as orbax's target.
     shapes = jax.eval_shape(lambda: init_params(config, jax.random.PRNGKey(0)))
     target = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), shapes)
+    # Before the read: a damaged file's other reads, still in flight when the first fails, report
+    # into orbax's closed event loop, from the moment it fails.
+    errors.quiet_failed_restore(directory / "params")
     try:
         params = ocp.PyTreeCheckpointer().restore((directory / "params").resolve(), item=target)
     except Exception as err:  # orbax raises many types for damaged files
-        errors.quiet_failed_restore(directory / "params")
         raise ValueError(f"{directory}: could not restore the parameters ({err})") from err
     shapes_ok = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: np.shape(a) == np.shape(b), params, target))
     if not shapes_ok:
