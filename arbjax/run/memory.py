@@ -28,7 +28,7 @@ REPLAY_BYTES_PER_TRANSITION = 400
 # buffers it fills and its output), the training three (a chunk's input and output, as no buffer
 # is donated, and the state a checkpoint write still reads). A checkpoint write's own copies lie
 # in this machine's memory: on an accelerator's host the state read back and its serialised form
-# (2.1-2.5 copies measured, on a GPU's host); on a CPU, where the read-back is the devices' own
+# (2.1-2.9 copies measured, on GPUs' hosts); on a CPU, where the read-back is the devices' own
 # memory, its serialised form beside the training's three (3.0-4.1 in all measured).
 SETUP_BUFFER_COPIES = 2
 TRAINING_BUFFER_COPIES = 3
