@@ -31,7 +31,6 @@ os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import _common  # noqa: E402
-
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 

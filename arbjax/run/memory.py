@@ -111,20 +111,20 @@ def check_training(config: Any, devices: int | None = None) -> None:
                                f"{ddpg.batch_size} rows x {agents} agents x ~{DRAWN_BYTES_PER_ROW} B)"),
     }
     # The set-up program holds the buffers and the pretraining's states, the training program
-    # the buffers and the drawn batches: each is checked with the copies of the buffers it holds.
+    # the buffers and the drawn batches, each with the copies of the buffers it holds: the one
+    # that holds the more is what must fit.
     copies = {"--pretrain-episodes": SETUP_BUFFER_COPIES,
               "--updates-per-step": TRAINING_BUFFER_COPIES + on_cpu * CPU_CHECKPOINT_COPIES}
-    (have, whose), (other, need) = device_bytes(devices), max(
-        ((f, copies[f] * buffers + parts[f][1]) for f in parts), key=lambda fn: fn[1])
+    other = max(copies, key=lambda f: copies[f] * buffers + parts[f][1])
+    held = {"--buffer-size": (ddpg.buffer_size, copies[other] * buffers,
+                              f"the replay buffers ({what}, {copies[other]} copies)"), other: parts[other]}
+    (have, whose), need = device_bytes(devices), sum(size for _, size, _ in held.values())
     if have is not None and need > 0.8 * have:
-        flag = "--buffer-size" if copies[other] * buffers >= parts[other][1] else other
-        if flag == "--buffer-size":
-            value, size, what, other_size = (ddpg.buffer_size, copies[other] * buffers,
-                                             f"the replay buffers ({what}, {copies[other]} copies)", parts[other][1])
-        else:
-            (value, size, what), other, other_size = parts[flag], "--buffer-size", copies[flag] * buffers
-        raise UsageError(f"{flag}={value}: {what} need about {size / 2**30:.1f} GiB (with {other_size / 2**30:.1f} "
-                         f"GiB for {other}), more than 80% of {whose} {have / 2**30:.1f} GiB allows")
+        flag = max(held, key=lambda f: held[f][1])  # the larger is the one named
+        (beside,) = [f for f in held if f != flag]
+        value, size, text = held[flag]
+        raise UsageError(f"{flag}={value}: {text} need about {size / 2**30:.1f} GiB (with {held[beside][1] / 2**30:.1f} "
+                         f"GiB for {beside}), more than 80% of {whose} {have / 2**30:.1f} GiB allows")
     if not on_cpu:  # a checkpoint reads the buffers back to this machine
         check_host(CHECKPOINT_HOST_COPIES * buffers, f"--buffer-size={ddpg.buffer_size}: a checkpoint's copies of the "
                    "replay buffers need", f" ({what}, {CHECKPOINT_HOST_COPIES} copies)", any_device=True)
