@@ -6,10 +6,11 @@ which `arbjax.run.memory`'s check counts.
 long run. The peak resident memory of each run (the kernel's `ru_maxrss` of that child) above the
 small buffer's, over the bytes of the buffers themselves (the set-up program's state shapes),
 is the copies this machine's memory held at once: on a CPU every copy; on an accelerator the
-copies a checkpoint reads back.
+copies a checkpoint reads back. Each size runs once untimed first, so that every measured run
+reads its programs from the compilation cache.
 
-    python benchmarks/training_memory.py                        # the cpu preset, 1M and 3M transitions
-    python benchmarks/training_memory.py --preset paper --buffers 1000000 2000000
+    python benchmarks/training_memory.py                        # the cpu preset, 1M and 2M transitions
+    python benchmarks/training_memory.py --preset paper --buffers 1000000 1500000
 
 It prints the table and records it (`benchmarks/results/`, `benchmarks/README.md`).
 """
@@ -72,7 +73,7 @@ def main(argv=None) -> None:
     parser.add_argument("--small", type=int, default=20_000, help="the buffer size whose peak is the baseline")
     parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--chunk", type=int, default=10)
-    parser.add_argument("--repeats", type=int, default=3,
+    parser.add_argument("--repeats", type=int, default=2,
                         help="runs of each larger buffer (whether a write overlaps a chunk varies from run to run)")
     parser.add_argument("--no-append", action="store_true", help="print the table without recording it")
     args = parser.parse_args(argv)
@@ -82,6 +83,9 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as folder:
         for size in [args.small, *args.buffers]:
             held = buffer_bytes(base.replace(ddpg=base.ddpg.replace(buffer_size=size)))
+            # An untimed first run compiles this size's programs (a compile's own memory is not
+            # the run's), then every measured run reads them from the compilation cache.
+            peak_bytes(args.preset, size, args.episodes, args.chunk, f"{folder}/compile_{size}")
             runs = [peak_bytes(args.preset, size, args.episodes, args.chunk, f"{folder}/run_{size}_{i}")
                     for i in range(1 if small is None else args.repeats)]
             platform = runs[0][2]
